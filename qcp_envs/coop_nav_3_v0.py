@@ -1,0 +1,11 @@
+"""CoopNav-3: three robots on a 4x4 grid reach the cells of their colours (paper Sec. IV-B).
+
+``parallel_env(n_agents=4, grid_size=5)`` makes a larger game; see :class:`CoopNavScenario`.
+"""
+
+from qcp_envs.parallel_env import game_constructors
+from qcp_envs.scenarios.coop_nav import CoopNavScenario
+
+env, raw_env, parallel_env, team_env = game_constructors(CoopNavScenario, "coop_nav_3_v0", n_agents=3, grid_size=4)
+
+__all__ = ["env", "raw_env", "parallel_env", "team_env", "CoopNavScenario"]

@@ -1,0 +1,269 @@
+"""The planning model every game implements: a pure, batched, seedable simulator.
+
+A :class:`Scenario` is the whole game. It holds no episode state: a game state is a float64
+vector of length ``state_dim`` and every method maps arrays of states to arrays, so a planner can
+branch from any state, run many roll-outs as one batch and never restore a simulator.
+
+Protocol (what a new game implements)::
+
+    sample_initial_states(rng, n) -> (n, state_dim)
+    dynamics(states, actions)     -> (next_states, rewards, success)   # deterministic, batched
+    features(states)              -> (B, n_features)                   # the paper's state features
+    render(state, width, height)  -> (height, width, 3) uint8
+
+Everything else (the 5% slip, single-state stepping, per-agent observations, state keys for the
+explored-states count, input validation) is generic and lives here.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+DEFAULT_SLIP_PROB = 0.05
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Outcome of stepping a batch of ``B`` states with a batch of joint actions.
+
+    ``executed`` are the actions the robots really performed (after slips), ``slipped`` marks the
+    agents whose action was replaced by a uniformly drawn one.
+    """
+
+    states: np.ndarray  # (B, state_dim) float64
+    rewards: np.ndarray  # (B,) float64 in [0, 1], shared by the whole team
+    terminated: np.ndarray  # (B,) bool: the task was achieved
+    slipped: np.ndarray  # (B, n_agents) bool
+    executed: np.ndarray  # (B, n_agents) int64
+
+
+class Scenario(abc.ABC):
+    """A cooperative stochastic game with a shared reward (see the module docstring).
+
+    :param slip_prob: probability that an agent's action is replaced by a uniformly drawn action
+        (the paper's 5% stochastic action outcomes).
+    :param max_cycles: episode length after which the shells truncate.
+    """
+
+    #: Short identifier, e.g. ``"coop_nav"``.
+    name: str = "scenario"
+    #: Names of the per-agent actions, in index order.
+    action_names: tuple[str, ...] = ()
+    #: Default episode length.
+    default_max_cycles: int = 100
+
+    def __init__(self, *, slip_prob: float = DEFAULT_SLIP_PROB, max_cycles: int | None = None) -> None:
+        self.slip_prob = check_probability("slip_prob", slip_prob)
+        self.max_cycles = check_positive_int(
+            "max_cycles", self.default_max_cycles if max_cycles is None else max_cycles
+        )
+
+    # ------------------------------------------------------------------ described by subclasses
+    @property
+    @abc.abstractmethod
+    def agent_names(self) -> tuple[str, ...]:
+        """Names of the agents, in index order."""
+
+    @property
+    @abc.abstractmethod
+    def feature_names(self) -> tuple[str, ...]:
+        """Names of the paper's state features, in order."""
+
+    @property
+    @abc.abstractmethod
+    def state_dim(self) -> int:
+        """Length of the raw state vector."""
+
+    @property
+    @abc.abstractmethod
+    def feature_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of each feature (for observation spaces)."""
+
+    @property
+    @abc.abstractmethod
+    def state_resolution(self) -> np.ndarray:
+        """Per-feature threshold xi: two states closer than this in every feature are the same state
+        for the explored-states count and for tree search (the paper's comparison operator)."""
+
+    @abc.abstractmethod
+    def sample_initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` states drawn from the initial distribution Delta, shape ``(n, state_dim)``."""
+
+    @abc.abstractmethod
+    def dynamics(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Deterministic batched transition for already-executed actions.
+
+        :param states: ``(B, state_dim)``; never modified.
+        :param actions: ``(B, n_agents)`` int64, each in ``[0, n_actions)``.
+        :return: ``(next_states, rewards, success)`` with shapes ``(B, state_dim)``, ``(B,)`` in
+            [0, 1] and ``(B,)`` bool.
+        """
+
+    @abc.abstractmethod
+    def features(self, states: np.ndarray) -> np.ndarray:
+        """The paper's feature vectors of a batch of states, shape ``(B, n_features)`` float64."""
+
+    @abc.abstractmethod
+    def render(self, state: np.ndarray, width: int = 400, height: int = 400) -> np.ndarray:
+        """An RGB picture of one state, ``(height, width, 3)`` uint8."""
+
+    def close(self) -> None:
+        """Release external resources (physics clients). Pure-numpy games have none."""
+
+    # ------------------------------------------------------------------ generic
+    @property
+    def n_agents(self) -> int:
+        return len(self.agent_names)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def n_features(self) -> int:
+        return len(self.feature_names)
+
+    @property
+    def observation_dim(self) -> int:
+        """Length of one agent's observation: the team features plus a one-hot agent index."""
+        return self.n_features + self.n_agents
+
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """One state drawn from the initial distribution, shape ``(state_dim,)``."""
+        return self.sample_initial_states(rng, 1)[0]
+
+    def slip(self, actions: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Apply the stochastic action outcome: each agent's action is replaced with probability
+        ``slip_prob`` by one drawn uniformly from all actions (possibly the same one)."""
+        slipped = rng.random(actions.shape) < self.slip_prob
+        if not slipped.any():
+            return actions, slipped
+        random_actions = rng.integers(0, self.n_actions, size=actions.shape)
+        return np.where(slipped, random_actions, actions), slipped
+
+    def step_batch(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> StepResult:
+        """Step ``B`` states with ``B`` joint actions: slip, then :meth:`dynamics`.
+
+        Consumes ``rng`` and nothing else; ``states`` and ``actions`` are not modified.
+        Inputs are trusted (planners call this in their inner loop): use
+        :meth:`check_joint_actions` on anything a user gave.
+        """
+        executed, slipped = self.slip(np.asarray(actions, dtype=np.int64), rng)
+        next_states, rewards, success = self.dynamics(states, executed)
+        return StepResult(next_states, rewards, success, slipped, executed)
+
+    def step(self, state: np.ndarray, joint_action: Sequence[int] | np.ndarray, rng: np.random.Generator) -> StepResult:
+        """Step one state (``(state_dim,)``) with one joint action (``(n_agents,)``).
+
+        Exactly :meth:`step_batch` on a batch of one, so both consume ``rng`` identically. The
+        joint action is validated; the result holds arrays with a leading batch axis of 1.
+        """
+        actions = self.check_joint_actions(joint_action)
+        return self.step_batch(np.asarray(state, dtype=np.float64)[None], actions[None], rng)
+
+    def observations(self, states: np.ndarray) -> np.ndarray:
+        """Per-agent observations ``(B, n_agents, observation_dim)`` float32: every agent sees the
+        team features (the game is fully observable) followed by a one-hot of its own index, so
+        that one network can serve all agents (parameter sharing)."""
+        feats = self.features(states)
+        batch = feats.shape[0]
+        obs = np.zeros((batch, self.n_agents, self.observation_dim), dtype=np.float32)
+        obs[:, :, : self.n_features] = feats[:, None, :]
+        obs[:, np.arange(self.n_agents), self.n_features + np.arange(self.n_agents)] = 1.0
+        return obs
+
+    @property
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        low, high = self.feature_bounds
+        low = np.concatenate([low, np.zeros(self.n_agents)]).astype(np.float32)
+        high = np.concatenate([high, np.ones(self.n_agents)]).astype(np.float32)
+        return low, high
+
+    def state_keys(self, states: np.ndarray) -> np.ndarray:
+        """Integer cell of each state on the grid of size :attr:`state_resolution`,
+        ``(B, n_features)`` int64. Equal rows are the same state for counting and for search."""
+        return self.feature_keys(self.features(states))
+
+    def feature_keys(self, features: np.ndarray) -> np.ndarray:
+        """:meth:`state_keys` for feature vectors already computed."""
+        return np.floor(features / self.state_resolution + 0.5).astype(np.int64)
+
+    # ------------------------------------------------------------------ validation
+    def check_joint_actions(self, joint_action: Any) -> np.ndarray:
+        """Validate a user's joint action (sequence of ``n_agents`` integers) and return it as int64.
+
+        :raises ValueError: naming the agent, the value and what is allowed.
+        """
+        if isinstance(joint_action, Mapping):
+            return self.check_action_dict(joint_action, self.agent_names)
+        try:
+            values = list(np.asarray(joint_action, dtype=object).reshape(-1))
+        except Exception as exc:  # pragma: no cover - np.asarray(object) rarely fails
+            raise ValueError(f"joint action {joint_action!r} is not a sequence of {self.n_agents} integers") from exc
+        if np.ndim(joint_action) > 1 or len(values) != self.n_agents:
+            raise ValueError(
+                f"joint action {joint_action!r} must hold exactly one action per agent "
+                f"({self.n_agents}: {', '.join(self.agent_names)})"
+            )
+        return np.array(
+            [self.check_action(agent, value) for agent, value in zip(self.agent_names, values)], dtype=np.int64
+        )
+
+    def check_action_dict(self, actions: Mapping[str, Any], expected_agents: Sequence[str]) -> np.ndarray:
+        """Validate a PettingZoo action dict that must have an action for each of ``expected_agents``."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict mapping agent name to action, got {type(actions).__name__}")
+        unknown = [a for a in actions if a not in self.agent_names]
+        if unknown:
+            raise ValueError(f"unknown agent {unknown[0]!r} in actions; the agents are {list(self.agent_names)}")
+        missing = [a for a in expected_agents if a not in actions]
+        if missing:
+            raise ValueError(f"no action for agent {missing[0]!r}; every live agent needs one: {list(expected_agents)}")
+        return np.array([self.check_action(a, actions[a]) for a in self.agent_names], dtype=np.int64)
+
+    def check_action(self, agent: str, value: Any) -> int:
+        """One agent's action as an int in ``[0, n_actions)``, or a ValueError that says why not."""
+        allowed = f"an integer in [0, {self.n_actions - 1}] ({', '.join(self.action_names)})"
+        if isinstance(value, np.ndarray) and value.shape == ():
+            value = value.item()
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer, float, np.floating)):
+            raise ValueError(f"action {value!r} of agent {agent!r} has type {type(value).__name__}; expected {allowed}")
+        if isinstance(value, (float, np.floating)):
+            if not np.isfinite(value) or value != int(value):
+                raise ValueError(f"action {value!r} of agent {agent!r} is not a whole number; expected {allowed}")
+        if not 0 <= value < self.n_actions:
+            raise ValueError(f"action {value!r} of agent {agent!r} is out of range; expected {allowed}")
+        return int(value)
+
+
+def check_probability(name: str, value: Any) -> float:
+    """``value`` as a float in [0, 1] or a ValueError naming ``name``."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}") from None
+    if not 0.0 <= number <= 1.0:
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
+    return number
+
+
+def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    """``value`` as an int >= ``minimum`` or a ValueError naming ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_positive_float(name: str, value: Any) -> float:
+    """``value`` as a finite float > 0 or a ValueError naming ``name``."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    if not np.isfinite(number) or number <= 0:
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return number

@@ -1,0 +1,126 @@
+"""CoopNav: robots on a grid, each must reach the cell of its own colour without colliding
+(paper Sec. IV-B, "Cooperative Navigation"; CoopNav-3 is 3 robots on a 4x4 grid).
+
+State = features = ``[r_x, r_y, t_x, t_y]`` per robot (cells as floats), the paper's 12 features
+for three robots. Moves are simultaneous; a robot whose move would leave the grid stays; robots
+that would end in the same cell, or swap cells, collide: they stay where they were, and every
+robot that collided costs the team ``collision_penalty / n_agents`` of that step's reward.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qcp_envs.core import Scenario, check_positive_float, check_positive_int, check_probability
+from qcp_envs.rendering import Canvas, agent_colour
+
+# noop, up, down, right, left as (dx, dy) with y pointing up.
+MOVES = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [-1, 0]], dtype=np.float64)
+
+
+class CoopNavScenario(Scenario):
+    """Cooperative navigation on a ``grid_size x grid_size`` grid.
+
+    :param n_agents: number of robots (CoopNav-3: 3).
+    :param grid_size: cells per side (CoopNav-3: 4); needs ``grid_size**2 >= n_agents``.
+    :param distance_scale: reward is ``1 / (1 + D / (distance_scale * n_agents))`` where D is the
+        sum of the robots' Manhattan distances to their targets.
+    :param collision_penalty: subtracted (times the fraction of robots that collided) from the reward.
+    """
+
+    name = "coop_nav"
+    action_names = ("noop", "up", "down", "right", "left")
+    default_max_cycles = 50
+
+    def __init__(self, n_agents: int = 3, grid_size: int = 4, *, distance_scale: float = 1.0,
+                 collision_penalty: float = 0.5, slip_prob: float = 0.05, max_cycles: int | None = None) -> None:
+        super().__init__(slip_prob=slip_prob, max_cycles=max_cycles)
+        self._n = check_positive_int("n_agents", n_agents)
+        self.grid_size = check_positive_int("grid_size", grid_size, minimum=2)
+        if self.grid_size**2 < self._n:
+            raise ValueError(
+                f"grid_size={grid_size} has {self.grid_size**2} cells, too few for n_agents={n_agents} robots"
+            )
+        self.distance_scale = check_positive_float("distance_scale", distance_scale)
+        self.collision_penalty = check_probability("collision_penalty", collision_penalty)
+        self._agents = tuple(f"robot_{i}" for i in range(self._n))
+        self._features = tuple(f"{agent}_{f}" for agent in self._agents for f in ("r_x", "r_y", "t_x", "t_y"))
+
+    @property
+    def agent_names(self) -> tuple[str, ...]:
+        return self._agents
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return self._features
+
+    @property
+    def state_dim(self) -> int:
+        return 4 * self._n
+
+    @property
+    def feature_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(self.state_dim), np.full(self.state_dim, self.grid_size - 1.0)
+
+    @property
+    def state_resolution(self) -> np.ndarray:
+        return np.ones(self.state_dim)  # cells are already discrete
+
+    def sample_initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Robots on distinct cells, targets on distinct cells, not every robot already home."""
+        cells = self.grid_size**2
+        states = np.empty((n, self._n, 4))
+        for i in range(n):
+            while True:
+                robots = rng.choice(cells, size=self._n, replace=False)
+                targets = rng.choice(cells, size=self._n, replace=False)
+                if np.any(robots != targets):
+                    break
+            states[i, :, 0], states[i, :, 1] = robots % self.grid_size, robots // self.grid_size
+            states[i, :, 2], states[i, :, 3] = targets % self.grid_size, targets // self.grid_size
+        return states.reshape(n, self.state_dim)
+
+    def dynamics(self, states: np.ndarray, actions: np.ndarray):
+        grid = states.reshape(-1, self._n, 4)
+        position, target = grid[:, :, :2], grid[:, :, 2:]
+        proposed = np.clip(position + MOVES[actions], 0, self.grid_size - 1)
+        collided = self._resolve_collisions(position, proposed)
+        next_grid = np.concatenate([proposed, target], axis=2)
+        distance = np.abs(proposed - target).sum(axis=(1, 2))
+        reward = 1.0 / (1.0 + distance / (self.distance_scale * self._n))
+        reward = np.clip(reward - self.collision_penalty * collided.mean(axis=1), 0.0, 1.0)
+        return next_grid.reshape(states.shape), reward, distance == 0
+
+    def _resolve_collisions(self, position: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+        """Send colliding robots back to their cells (in place on ``proposed``), until no two robots
+        share a cell or swap; returns which robots collided, ``(B, n)``."""
+        collided = np.zeros(proposed.shape[:2], dtype=bool)
+        for _ in range(self._n):  # each round fixes at least one robot for good
+            same = np.all(proposed[:, :, None, :] == proposed[:, None, :, :], axis=-1)
+            swap = np.all(proposed[:, :, None, :] == position[:, None, :, :], axis=-1) & np.all(
+                position[:, :, None, :] == proposed[:, None, :, :], axis=-1
+            )
+            clash = same | swap
+            clash[:, np.arange(self._n), np.arange(self._n)] = False
+            clash = clash.any(axis=2)
+            if not clash.any():
+                break
+            collided |= clash
+            proposed[clash] = position[clash]
+        return collided
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        return np.asarray(states, dtype=np.float64).reshape(-1, self.state_dim)
+
+    def render(self, state: np.ndarray, width: int = 400, height: int = 400) -> np.ndarray:
+        g = self.grid_size
+        canvas = Canvas(width, height, (0, g), (0, g))
+        grid = np.asarray(state).reshape(self._n, 4)
+        for i, (rx, ry, tx, ty) in enumerate(grid):
+            colour = agent_colour(i)
+            light = (255 - (255 - colour.astype(int)) * 0.35).astype(np.uint8)
+            canvas.rect(tx + 0.04, ty + 0.04, tx + 0.96, ty + 0.96, light)
+        canvas.grid_lines(range(g + 1), range(g + 1), thickness=0.03)
+        for i, (rx, ry, tx, ty) in enumerate(grid):
+            canvas.circle(rx + 0.5, ry + 0.5, 0.3, agent_colour(i))
+        return canvas.image

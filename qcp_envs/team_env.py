@@ -1,0 +1,120 @@
+"""The Gymnasium "team" view of a game: one controller picks the joint action and gets the shared
+reward. This is what ``gym.make("qcp/...")`` returns and what single-agent libraries train on."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from qcp_envs.core import Scenario
+from qcp_envs.parallel_env import RENDER_FPS, RENDER_MODES, check_render_mode
+from qcp_envs.rendering import HumanViewer
+
+
+class TeamEnv(gym.Env):
+    """A cooperative game as a ``gymnasium.Env``.
+
+    * observation: the team's feature vector (the paper's state features), ``Box`` float32;
+    * action: ``MultiDiscrete([n_actions] * n_agents)``, one entry per robot;
+    * reward: the shared team reward in [0, 1];
+    * terminated on success, truncated after ``max_cycles`` steps;
+    * ``info``: ``slipped`` (bool per robot), ``executed_action`` (per robot), ``is_success``.
+
+    The pure planning model is ``env.unwrapped.model``.
+    """
+
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": RENDER_FPS}
+
+    def __init__(self, scenario: Scenario, render_mode: str | None = None) -> None:
+        self.model = scenario
+        self.render_mode = check_render_mode(render_mode)
+        low, high = scenario.feature_bounds
+        self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        self.action_space = spaces.MultiDiscrete(np.full(scenario.n_agents, scenario.n_actions, dtype=np.int64))
+        self.max_cycles = scenario.max_cycles
+        self._state: np.ndarray | None = None
+        self._done = False
+        self._cycles = 0
+        self._viewer: HumanViewer | None = None
+
+    @property
+    def state(self) -> np.ndarray | None:
+        """The current raw model state (a copy), e.g. to start a planner's search from it."""
+        return None if self._state is None else self._state.copy()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._state = self.model.initial_state(self.np_random)
+        self._done = False
+        self._cycles = 0
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), {}
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("step() called before reset(); call reset() to start an episode")
+        if self._done:
+            raise RuntimeError("step() called after the episode ended; call reset() to start a new one")
+        joint = self.model.check_joint_actions(action)
+        result = self.model.step_batch(self._state[None], joint[None], self.np_random)
+        self._state = result.states[0]
+        self._cycles += 1
+        terminated = bool(result.terminated[0])
+        truncated = not terminated and self._cycles >= self.max_cycles
+        self._done = terminated or truncated
+        info = {"slipped": result.slipped[0].copy(), "executed_action": result.executed[0].copy(),
+                "is_success": terminated}
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), float(result.rewards[0]), terminated, truncated, info
+
+    def _observe(self) -> np.ndarray:
+        return self.model.features(self._state[None])[0].astype(np.float32)
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._state is None:
+            raise RuntimeError("render() called before reset()")
+        frame = self.model.render(self._state)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._viewer is None:
+            self._viewer = HumanViewer(type(self.model).__name__)
+        self._viewer.show(frame, self.metadata["render_fps"])
+        return None
+
+    def close(self) -> None:
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+        self.model.close()
+
+
+class FlattenJointAction(gym.ActionWrapper):
+    """Turns the ``MultiDiscrete`` joint action into one ``Discrete(n_actions ** n_agents)`` action,
+    for algorithms such as DQN that need a single discrete action. Index ``k`` is the joint action
+    whose digits in base ``n_actions`` are the robots' actions, robot 0 the most significant."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        if not isinstance(env.action_space, spaces.MultiDiscrete):
+            raise ValueError(f"FlattenJointAction needs a MultiDiscrete action space, got {env.action_space}")
+        self._nvec = tuple(int(n) for n in env.action_space.nvec)
+        self.action_space = spaces.Discrete(int(np.prod(self._nvec)))
+
+    def action(self, action) -> np.ndarray:
+        if isinstance(action, np.ndarray) and action.shape == (1,):
+            action = action[0]
+        if not self.action_space.contains(action):
+            raise ValueError(f"joint action index {action!r} is not an integer in [0, {self.action_space.n - 1}]")
+        return np.array(np.unravel_index(int(action), self._nvec), dtype=np.int64)
+
+    def joint_to_index(self, joint_action) -> int:
+        """The inverse map: a joint action (one entry per robot) to its flat index."""
+        return int(np.ravel_multi_index(tuple(int(a) for a in joint_action), self._nvec))
