@@ -88,24 +88,26 @@ class CoopNavScenario(Scenario):
         next_grid = np.concatenate([proposed, target], axis=2)
         distance = np.abs(proposed - target).sum(axis=(1, 2))
         reward = 1.0 / (1.0 + distance / (self.distance_scale * self._n))
-        reward = np.clip(reward - self.collision_penalty * collided.mean(axis=1), 0.0, 1.0)
+        if collided is not None:
+            reward = np.clip(reward - self.collision_penalty * collided.mean(axis=1), 0.0, 1.0)
         return next_grid.reshape(states.shape), reward, distance == 0
 
-    def _resolve_collisions(self, position: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+    def _resolve_collisions(self, position: np.ndarray, proposed: np.ndarray) -> np.ndarray | None:
         """Send colliding robots back to their cells (in place on ``proposed``), until no two robots
-        share a cell or swap; returns which robots collided, ``(B, n)``."""
-        collided = np.zeros(proposed.shape[:2], dtype=bool)
-        for _ in range(self._n):  # each round fixes at least one robot for good
-            same = np.all(proposed[:, :, None, :] == proposed[:, None, :, :], axis=-1)
-            swap = np.all(proposed[:, :, None, :] == position[:, None, :, :], axis=-1) & np.all(
-                position[:, :, None, :] == proposed[:, None, :, :], axis=-1
-            )
-            clash = same | swap
-            clash[:, np.arange(self._n), np.arange(self._n)] = False
-            clash = clash.any(axis=2)
+        share a cell or swap; returns which robots collided ``(B, n)``, or None if none did."""
+        g = self.grid_size
+        old = position[:, :, 0] + g * position[:, :, 1]  # cell indices, (B, n)
+        new = proposed[:, :, 0] + g * proposed[:, :, 1]
+        off_diagonal = ~np.eye(self._n, dtype=bool)
+        collided = None
+        for _ in range(self._n):  # each round sends at least one robot back for good
+            clash = (new[:, :, None] == new[:, None, :]) | (
+                (new[:, :, None] == old[:, None, :]) & (old[:, :, None] == new[:, None, :]))
+            clash = (clash & off_diagonal).any(axis=2)
             if not clash.any():
                 break
-            collided |= clash
+            collided = clash if collided is None else collided | clash
+            new = np.where(clash, old, new)
             proposed[clash] = position[clash]
         return collided
 
