@@ -1,0 +1,53 @@
+"""One factory for every algorithm of the benchmark: ``make_agent(name, env, seed=..., ...)``.
+
+An algorithm enters by one call to :func:`register` with a builder ``(env, seed, tensorboard_log,
+**overrides) -> agent`` whose agent has the SB3 surface (``learn``, ``predict``, ``save``, ``load``)
+and logs the shared tags of :mod:`qcp_agents.metrics`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    name: str
+    builder: Callable[..., Any]
+    agent_class: type  # what ``load`` is called on
+    description: str = ""
+    defaults: dict[str, Any] = field(default_factory=dict)
+
+
+_REGISTRY: dict[str, AlgorithmSpec] = {}
+
+
+def register(name: str, builder: Callable[..., Any], agent_class: type, description: str = "",
+             **defaults: Any) -> None:
+    """Add an algorithm to the factory (``defaults`` are overridable keyword arguments)."""
+    if name in _REGISTRY:
+        raise ValueError(f"algorithm {name!r} is already registered")
+    _REGISTRY[name] = AlgorithmSpec(name, builder, agent_class, description, dict(defaults))
+
+
+def algorithm_names() -> list[str]:
+    return list(_REGISTRY)
+
+
+def get_spec(name: str) -> AlgorithmSpec:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown algorithm {name!r}; the algorithms are {algorithm_names()}")
+    return _REGISTRY[name]
+
+
+def make_agent(name: str, env, seed: int | None = None, tensorboard_log: str | None = None, **overrides: Any):
+    """Build algorithm ``name`` on ``env`` (a qcp team env or its id) with its registered defaults,
+    updated by ``overrides``."""
+    spec = get_spec(name)
+    return spec.builder(env, seed=seed, tensorboard_log=tensorboard_log, **{**spec.defaults, **overrides})
+
+
+def load_agent(name: str, path, env=None):
+    """Load an agent saved by algorithm ``name``."""
+    return get_spec(name).agent_class.load(path, env=env)

@@ -1,0 +1,355 @@
+"""The iterative planner of Alg. 1 with the Stable-Baselines3 agent surface.
+
+:class:`UCTPlanner` is the loop every UCT-based algorithm of the benchmark shares; an algorithm is
+the loop plus an :class:`~qcp_agents.uct.ExpansionRule` (:class:`~qcp_agents.qcp.QCP` plugs in
+Q-CP's admissible actions; the baselines plug in theirs). One iteration ``i``:
+
+1. ``s_0 ~ Delta``: the environment is reset (seeded from the run's seed and ``i``);
+2. for ``t = 0 .. T-1``: at the current state every agent ``j`` runs its UCT search (the
+   principal variation gives H transitions); the team then executes ``pi^{i-1}`` (greedy on
+   ``Q-hat^{i-1}``) for one step — a "timestep" of ``learn``;
+3. every transition becomes a sample ``(s, a_j, Q^i_j(s, a_j))`` with the Q-learning target of
+   Eq. 1, computed with ``Q-hat^{i-1}``, and joins agent ``j``'s aggregated dataset ``D_j^{0:i}``;
+4. ``Q-hat^i_j`` is refit on all of ``D_j^{0:i}``; ``pi^i_j = argmax_a Q-hat^i_j(s, a)``.
+
+An iteration changes the agent only when it completes, so an interrupted ``learn`` loses at most
+the iteration in progress, and every iteration draws from its own seeded generator, so resuming
+from a checkpoint reproduces an uninterrupted run exactly.
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from qcp_agents.metrics import ExploredStates, log_iteration
+from qcp_agents.policies import GMMPolicy, MlpPolicy, QPolicy
+from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
+from qcp_envs.core import Scenario, check_positive_int, check_probability
+
+SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
+
+FORMAT_TAG = "qcp-bench/uct-planner/1"
+
+
+class AggregatedDataset:
+    """``D_j^{0:i}``: one agent's samples of all iterations: ``(s, a_j, Q^i_j(s, a_j))`` with the
+    reward ``r`` and successor ``s'`` they came from (so targets can be recomputed)."""
+
+    def __init__(self, n_features: int) -> None:
+        self.features = np.empty((0, n_features))
+        self.actions = np.empty(0, dtype=np.int64)
+        self.targets = np.empty(0)
+        self.rewards = np.empty(0)
+        self.next_features = np.empty((0, n_features))
+        self.next_terminal = np.empty(0, dtype=bool)
+        self.search_values = np.empty(0)
+        self.iterations = np.empty(0, dtype=np.int64)
+
+    def extend(self, iteration: int, **columns: np.ndarray) -> None:
+        n = len(columns["actions"])
+        columns["iterations"] = np.full(n, iteration, dtype=np.int64)
+        for name, value in columns.items():
+            setattr(self, name, np.concatenate([getattr(self, name), value]))
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+class UCTPlanner(BaseAlgorithm):
+    """An iterative UCT planner that learns action values from its searches (Alg. 1).
+
+    :param policy: the approximator of ``Q-hat``: ``"GMMPolicy"`` (Gaussian Mixture Regression, the
+        paper's) or ``"MlpPolicy"`` (a small torch Q-network ensemble), or a :class:`QPolicy` class.
+    :param env: a qcp game's Gymnasium team env (``gym.make("qcp/...")``) or its id; the planner
+        searches with the game's pure model ``env.unwrapped.model``.
+    :param n_steps: T, team steps executed (and searched from) per iteration.
+    :param horizon: H, the UCT horizon (paper: 4).
+    :param n_simulations: simulations per search.
+    :param n_rollouts: M, roll-outs per simulation, run as one batch (paper: 3).
+    :param rollout_length: cap on the steps of a roll-out.
+    :param exploration: C of Eq. 8 (paper: 0.7).
+    :param learning_rate: alpha of the Q-learning update, Eq. 1 (paper: 0.2).
+    :param gamma: discount (paper: 0.8).
+    :param epsilon: teammates and roll-outs follow their policies epsilon-greedy.
+    :param prior_weight: ``Q-hat(s, a)`` enters a node's value as this many virtual visits.
+    :param samples: what a search teaches ``Q-hat``: ``"best"``, the H edges of its principal
+        variation (the paper's "H samples"); ``"tried"``, every action tried at the nodes of that
+        path, so the regression sees the contrast between actions at the same state.
+    :param target: the return in the Eq. 1 update: ``"q_learning"``, ``r + gamma max_a' Q-hat(s', a')``
+        as the paper writes it; ``"search_value"``, the search's backed-up estimate of Q(s, a).
+    :param relabel: recompute the Eq. 1 targets of the whole aggregated dataset with the current
+        ``Q-hat`` before each refit (the samples keep their ``r`` and ``s'``), instead of keeping the
+        targets computed when each sample was collected.
+    :param execute: what the team executes at each of the T steps: ``"search"``, the action each
+        agent's search recommends (UCT guided by ``Q-hat^{i-1}``: the planner acting); ``"policy"``,
+        the greedy ``pi^{i-1}`` alone (Alg. 1 read literally).
+    :param refit: ``"iteration"`` refits ``Q-hat`` once per iteration; ``"search"`` after every search,
+        as Alg. 1 is written (T x n fits per iteration).
+    :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``).
+    :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard).
+    :param verbose: 0 silent, 1 iteration summaries.
+    :param seed: seeds everything (searches, environment resets, approximators).
+    :param device: unused by the GMM; kept for the SB3 surface.
+    """
+
+    policy_aliases: ClassVar[dict[str, type]] = {"GMMPolicy": GMMPolicy, "MlpPolicy": MlpPolicy}
+    policy: QPolicy
+
+    def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
+                 n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, exploration: float = 0.7,
+                 learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, prior_weight: float = 1.0,
+                 samples: str = "tree", target: str = "q_learning", relabel: bool = True,
+                 execute: str = "search", refit: str = "iteration", policy_kwargs: dict[str, Any] | None = None,
+                 tensorboard_log: str | None = None, verbose: int = 0, seed: int | None = None,
+                 device: str = "auto", _init_setup_model: bool = True) -> None:
+        if isinstance(policy, str) and policy not in self.policy_aliases:
+            raise ValueError(f"unknown policy {policy!r}; {type(self).__name__} takes {sorted(self.policy_aliases)}")
+        super().__init__(policy, env, learning_rate=learning_rate, policy_kwargs=policy_kwargs,
+                         tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed,
+                         support_multi_env=False, supported_action_spaces=(spaces.MultiDiscrete,))
+        self.n_steps = check_positive_int("n_steps", n_steps)
+        self.alpha = check_probability("learning_rate", learning_rate)
+        if refit not in ("iteration", "search"):
+            raise ValueError(f"refit must be 'iteration' or 'search', got {refit!r}")
+        self.refit = refit
+        if target not in ("q_learning", "search_value"):
+            raise ValueError(f"target must be 'q_learning' or 'search_value', got {target!r}")
+        self.target = target
+        self.relabel = bool(relabel)
+        if execute not in ("search", "policy"):
+            raise ValueError(f"execute must be 'search' or 'policy', got {execute!r}")
+        self.execute = execute
+        # validated by SearchConfig
+        self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
+                                  rollout_length=rollout_length, exploration=exploration, gamma=gamma,
+                                  epsilon=epsilon, prior_weight=prior_weight, samples=samples)
+        self.gamma = gamma
+        self.epsilon = epsilon
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ set-up
+    def _make_rule(self) -> ExpansionRule:
+        raise NotImplementedError
+
+    def _setup_model(self) -> None:
+        """Build what is not saved (search, game model) and, on a fresh agent, what is learned.
+        ``load`` calls this after restoring the learned state, which it must keep."""
+        if not hasattr(self, "_base_seed"):
+            self._base_seed = int(self.seed) if self.seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+        self.set_random_seed(self.seed)
+        self.search_config = SearchConfig(**self.search_kwargs)
+        self.rule = self._make_rule()
+        self.game = self._game_of(self.env) if self.env is not None else None
+        if getattr(self, "policy", None) is None:
+            n_agents = len(self.action_space.nvec)
+            n_actions = int(self.action_space.nvec[0])
+            n_features = int(np.prod(self.observation_space.shape))
+            self.policy = self.policy_class(n_agents, n_features, n_actions, seed=self._base_seed % 2**31,
+                                            **self.policy_kwargs)
+            self.datasets = [AggregatedDataset(n_features) for _ in range(n_agents)]
+            self.explored = ExploredStates()
+            self.iteration = 0
+            self.simulator_steps = 0
+            self.history: list[dict[str, float]] = []
+            self._completed_timesteps = 0
+        self._search = UCTSearch(self.game, self.search_config, self.rule) if self.game is not None else None
+
+    @staticmethod
+    def _game_of(env: VecEnv) -> Scenario:
+        try:
+            game = env.get_attr("model")[0]
+        except AttributeError:
+            game = None
+        if not isinstance(game, Scenario):
+            raise ValueError(
+                "a planner searches with the game's model: env must be a qcp_envs team env such as "
+                f"gym.make('qcp/CoopNav-3-v0'), got {env.envs[0] if hasattr(env, 'envs') else env!r}"
+            )
+        return game
+
+    def _excluded_save_params(self) -> list[str]:
+        excluded = [p for p in super()._excluded_save_params() if p != "policy"]
+        return excluded + ["game", "_search", "rule", "search_config"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return [], []  # the approximators pickle themselves (MLP state_dicts included)
+
+    def set_env(self, env, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset)
+        self.game = self._game_of(self.env)
+        self._search = UCTSearch(self.game, self.search_config, self.rule)
+
+    # ------------------------------------------------------------------ acting
+    def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = False):
+        """Greedy joint action(s) ``argmax_a Q-hat_j(s, a)`` per agent for observation(s) of shape
+        ``(n_features,)`` or ``(n_envs, n_features)``; epsilon-greedy when not ``deterministic``."""
+        obs = np.asarray(observation, dtype=np.float64)
+        n_features = self.policy.n_features
+        if obs.ndim not in (1, 2) or obs.shape[-1] != n_features or not np.all(np.isfinite(obs)):
+            raise ValueError(f"observation must be finite with shape ({n_features},) or (n_envs, {n_features}), "
+                             f"got shape {obs.shape}")
+        batch = obs.reshape(-1, n_features)
+        if deterministic:
+            actions = self.policy.greedy(batch)
+        else:
+            actions = self.policy.epsilon_greedy(batch, np.random.default_rng(), self.epsilon)
+        return (actions[0] if obs.ndim == 1 else actions), state
+
+    # ------------------------------------------------------------------ learning
+    def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
+              tb_log_name: str = "run", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfPlanner:
+        """Run iterations of Alg. 1 until ``total_timesteps`` team steps have been executed (the
+        last iteration is completed). Returns ``self``."""
+        check_positive_int("total_timesteps", total_timesteps)
+        if self.env is None or self._search is None:
+            raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
+        # a checkpoint taken mid-iteration resumes from the last completed iteration
+        self.num_timesteps = self._completed_timesteps
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name,
+                                                      progress_bar)
+        if reset_num_timesteps:
+            self._completed_timesteps = 0
+        callback.on_training_start(locals(), globals())
+        keep_going = True
+        while keep_going and self.num_timesteps < total_timesteps:
+            keep_going = self._run_iteration(callback)
+            if log_interval is not None and self.iteration % log_interval == 0:
+                log_iteration(self.logger, {**self.history[-1], "iterations": self.iteration}, self.num_timesteps)
+            if self.verbose >= 1:
+                h = self.history[-1]
+                print(f"iteration {self.iteration}: reward {h['normalized_reward']:.3f}, "
+                      f"explored {h['explored_states']:.0f} (+{h['new_states']:.0f}), {h['iteration_time']:.2f}s")
+        callback.on_training_end()
+        return self
+
+    def _iteration_rng(self, iteration: int) -> np.random.Generator:
+        return np.random.default_rng([self._base_seed, iteration])
+
+    def _run_iteration(self, callback: BaseCallback) -> bool:
+        """One iteration of Alg. 1; the agent changes only when it completes. Returns False when a
+        callback asked to stop."""
+        start = time.perf_counter()
+        iteration = self.iteration + 1
+        rng = self._iteration_rng(iteration)
+        n_agents = self.policy.n_agents
+        self.env.seed(int(rng.integers(2**31)))
+        self._last_obs = self.env.reset()
+        new_keys: list[bytes] = []
+        steps = 0
+        executed_rewards = []
+        samples: list[list] = [[] for _ in range(n_agents)]
+        keep_going = True
+        for _ in range(self.n_steps):
+            state = self.env.get_attr("state")[0]
+            planned = np.zeros(n_agents, dtype=np.int64)
+            for agent in range(n_agents):
+                result = self._search.run(state, agent, self.policy, rng, iteration)
+                planned[agent] = result.root_action
+                new_keys.extend(result.new_nodes)
+                steps += result.simulator_steps
+                samples[agent].extend(result.samples)
+                if self.refit == "search":
+                    self._commit_samples(agent, samples[agent], iteration)
+                    samples[agent] = []
+            if self.execute == "search":
+                joint = planned[None]
+            else:
+                joint = self.policy.greedy(self._last_obs.astype(np.float64), rng)
+            new_obs, rewards, dones, infos = self.env.step(joint)  # SB3's names: callbacks read them
+            steps += 1
+            self.num_timesteps += 1
+            executed_rewards.append(float(rewards[0]))
+            self._update_info_buffer(infos, dones)
+            self._last_obs = new_obs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                keep_going = False
+                break
+        for agent in range(n_agents):
+            self._commit_samples(agent, samples[agent], iteration)
+        new_states = self.explored.add(new_keys)
+        self.simulator_steps += steps
+        self.iteration = iteration
+        self._completed_timesteps = self.num_timesteps
+        self.history.append({
+            "iteration": iteration,
+            "timesteps": self.num_timesteps,
+            "normalized_reward": float(np.mean(executed_rewards)),
+            "explored_states": len(self.explored),
+            "new_states": new_states,
+            "simulator_steps": self.simulator_steps,
+            "iteration_time": time.perf_counter() - start,
+            "dataset_size": len(self.datasets[0]),
+        })
+        return keep_going
+
+    def _commit_samples(self, agent: int, edges: list, iteration: int) -> None:
+        """Eq. 1 targets for the searched transitions (with the current ``Q-hat``), aggregate them
+        into ``D_agent`` and refit ``Q-hat_agent`` on the whole dataset."""
+        if not edges:
+            return
+        data = self.datasets[agent]
+        data.extend(
+            iteration,
+            features=np.stack([e.features for e in edges]),
+            actions=np.array([e.action for e in edges], dtype=np.int64),
+            rewards=np.array([e.reward for e in edges]),
+            next_features=np.stack([e.next_features for e in edges]),
+            next_terminal=np.array([e.next_terminal for e in edges]),
+            search_values=np.array([e.value for e in edges]),
+            targets=np.zeros(len(edges)),
+        )
+        fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
+        data.targets[fresh] = self._q_targets(agent, data, fresh)
+        self.policy.fit(agent, data.features, data.actions, data.targets)
+
+    def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
+        """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` with ``G = r + gamma max_a' Q-hat(s',a')``
+        (a terminal ``s'`` is absorbing, worth ``r / (1 - gamma)``) or the search's value."""
+        actions = data.actions[rows]
+        q_now, _ = self.policy.q_values(agent, data.features[rows])
+        q_sa = q_now[np.arange(len(actions)), actions]
+        if self.target == "search_value":
+            ret = data.search_values[rows]
+        else:
+            reward, terminal = data.rewards[rows], data.next_terminal[rows]
+            q_next, _ = self.policy.q_values(agent, data.next_features[rows])
+            ret = reward + self.gamma * np.where(terminal, reward / (1.0 - self.gamma), q_next.max(axis=1))
+        return q_sa + self.alpha * (ret - q_sa)
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path, exclude=None, include=None) -> None:
+        self._format = FORMAT_TAG
+        super().save(path, exclude=exclude, include=include)
+
+    @classmethod
+    def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
+             custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
+        """Load an agent saved with :meth:`save`. A file that is not such an agent (truncated,
+        corrupted, another library's) gets a ValueError that names it."""
+        name = getattr(path, "name", path)
+        try:
+            data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)
+        except Exception as exc:
+            raise ValueError(f"cannot load {name!r}: not a readable {cls.__name__} model file ({exc})") from exc
+        if data is None or data.get("_format") != FORMAT_TAG:
+            raise ValueError(f"cannot load {name!r}: it was not saved by a qcp-bench planner")
+        saved = data.get("policy_class")
+        if not (isinstance(saved, type) and issubclass(saved, QPolicy)):
+            raise ValueError(f"cannot load {name!r}: its policy {saved!r} is not a qcp-bench QPolicy")
+        if hasattr(path, "seek"):
+            path.seek(0)
+        return super().load(path, env=env, device=device, custom_objects=custom_objects,
+                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)

@@ -1,0 +1,78 @@
+"""Team policies: one learned Q-function per agent, greedy (the policy pi_j) or epsilon-greedy
+(teammates and roll-outs inside a search).
+
+The name given to an agent (``QCP("GMMPolicy", env)``) picks the approximator: ``"GMMPolicy"``
+is the paper's Gaussian Mixture Regression, ``"MlpPolicy"`` a small torch Q-network ensemble.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
+
+
+class QPolicy:
+    """The agents' Q-functions ``Q-hat_j`` and the greedy policies ``pi_j(s) = argmax_a Q-hat_j(s, a)``.
+
+    :param n_agents, n_features, n_actions: the game's sizes.
+    :param seed: seeds agent ``j``'s approximator with ``seed + j``.
+    :param q_function_kwargs: keyword arguments of the approximator class.
+    """
+
+    q_function_class: type[QFunction] = QFunction
+
+    def __init__(self, n_agents: int, n_features: int, n_actions: int, seed: int | None = None,
+                 **q_function_kwargs: Any) -> None:
+        self.n_agents, self.n_features, self.n_actions = n_agents, n_features, n_actions
+        self.q_function_kwargs = dict(q_function_kwargs)
+        self.q_functions = [
+            self.q_function_class(n_features, n_actions, seed=None if seed is None else seed + j, **q_function_kwargs)
+            for j in range(n_agents)
+        ]
+
+    def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of ``Q-hat_agent(s, .)`` for a batch, each ``(B, A)``."""
+        return self.q_functions[agent].predict(features)
+
+    def all_q_values(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance for every agent, each ``(B, n_agents, A)``."""
+        pairs = [q.predict(features) for q in self.q_functions]
+        return np.stack([m for m, _ in pairs], axis=1), np.stack([v for _, v in pairs], axis=1)
+
+    def greedy(self, features: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Joint greedy action ``(B, n_agents)``. Ties go to the lowest index, or to a uniform
+        choice among the tied actions when ``rng`` is given (so an untrained team still moves)."""
+        mean, _ = self.all_q_values(features)
+        if rng is None:
+            return mean.argmax(axis=2)
+        best = mean >= mean.max(axis=2, keepdims=True) - 1e-12
+        noise = rng.random(best.shape)
+        return np.where(best, noise, -1.0).argmax(axis=2)
+
+    def epsilon_greedy(self, features: np.ndarray, rng: np.random.Generator, epsilon: float) -> np.ndarray:
+        actions = self.greedy(features)
+        explore = rng.random(actions.shape) < epsilon
+        if explore.any():
+            actions = np.where(explore, rng.integers(0, self.n_actions, actions.shape), actions)
+        return actions
+
+    def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
+        self.q_functions[agent].fit(features, actions, targets)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n_agents={self.n_agents}, q_function={self.q_functions[0]!r})"
+
+
+class GMMPolicy(QPolicy):
+    """The paper's approximator: Gaussian Mixture Regression over the aggregated samples."""
+
+    q_function_class = GMRQFunction
+
+
+class MlpPolicy(QPolicy):
+    """A small torch Q-network ensemble fitted on the same samples (the paper's future work)."""
+
+    q_function_class = MLPQFunction

@@ -1,0 +1,43 @@
+"""Q-CP: UCT whose admissible actions come from Gaussian-mixture action values (Riccio, Capobianco,
+Nardi, ICRA 2018), as an agent with the Stable-Baselines3 surface."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from qcp_agents.planner import UCTPlanner
+from qcp_agents.policies import QPolicy
+from qcp_agents.uct import ExpansionRule, QCPAdmissible
+
+
+class QCP(UCTPlanner):
+    """Q-value based Cooperative Planning.
+
+    ``QCP("GMMPolicy", env)`` runs Alg. 1 with the paper's parameters; every parameter of the
+    paper is a keyword argument whose default is the paper's value (Sec. IV-A), the others are
+    documented in docs/algorithm.md. See :class:`~qcp_agents.planner.UCTPlanner` for the shared
+    ones (``n_steps`` T, ``horizon`` H=4, ``n_rollouts`` M=3, ``exploration`` C=0.7,
+    ``learning_rate`` alpha=0.2, ``gamma``=0.8, ...).
+
+    :param lambda_0: initial admissibility threshold multiplier (paper: 0.5).
+    :param lambda_growth: lambda grows by this much per iteration ...
+    :param lambda_max: ... up to this value.
+    :param eps_admissible: probability that an otherwise inadmissible action is admitted (paper: 0.3).
+
+    Example::
+
+        model = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, tensorboard_log="runs/")
+        model.learn(total_timesteps=200)
+        action, _ = model.predict(obs, deterministic=True)
+    """
+
+    def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
+                 lambda_max: float = 1.0, eps_admissible: float = 0.3, _init_setup_model: bool = True,
+                 **kwargs: Any) -> None:
+        self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
+                                eps_admissible=eps_admissible)
+        QCPAdmissible(**self.rule_kwargs)  # validate before the expensive set-up
+        super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
+
+    def _make_rule(self) -> ExpansionRule:
+        return QCPAdmissible(**self.rule_kwargs)

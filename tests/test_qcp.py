@@ -1,0 +1,254 @@
+"""Q-CP as an SB3-style agent: the usage of the issue, logging read back from real TensorBoard
+event files, SB3 callbacks and evaluation, save/load, determinism and resume."""
+
+from __future__ import annotations
+
+import gc
+import weakref
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import qcp_envs  # noqa: F401  (registers the games)
+from qcp_agents import QCP, AllActions, OneRandomAction, QCPAdmissible, SearchConfig, UCTSearch
+from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+from qcp_agents.policies import GMMPolicy
+from qcp_agents.uct import EpsilonGreedySearch, ucb_scores
+
+SMALL = dict(n_steps=3, n_simulations=6, rollout_length=3)
+
+
+def small_qcp(env_id="qcp/CoopNav-3-v0", seed=0, **kwargs):
+    return QCP("GMMPolicy", gym.make(env_id), seed=seed, **{**SMALL, **kwargs})
+
+
+def test_usage_of_the_issue(tmp_path):
+    env = gym.make("qcp/CoopNav-3-v0")
+    model = QCP("GMMPolicy", env, seed=0, tensorboard_log=str(tmp_path / "runs"), **SMALL)
+    model.learn(total_timesteps=6, progress_bar=True)
+    assert model.num_timesteps == 6 and model.iteration == 2
+    obs, _ = env.reset(seed=1)
+    action, state = model.predict(obs, deterministic=True)
+    assert action.shape == (3,) and state is None and env.action_space.contains(action)
+    model.save(tmp_path / "qcp_coopnav")
+    loaded = QCP.load(tmp_path / "qcp_coopnav", env=env)
+    batch = np.stack([env.reset(seed=s)[0] for s in range(20)])
+    assert np.array_equal(loaded.predict(batch, deterministic=True)[0], model.predict(batch, deterministic=True)[0])
+    for j in range(3):
+        a, b = model.policy.q_values(j, batch.astype(float)), loaded.policy.q_values(j, batch.astype(float))
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert len(loaded.datasets[0]) == len(model.datasets[0]) > 0
+    loaded.learn(3, reset_num_timesteps=False)
+    assert loaded.iteration == 3
+
+
+def test_tensorboard_has_the_shared_tags(tmp_path):
+    model = small_qcp(tensorboard_log=str(tmp_path))
+    model.learn(9, tb_log_name="qcp")
+    runs = list(tmp_path.glob("qcp_*"))
+    assert len(runs) == 1
+    acc = EventAccumulator(str(runs[0]))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert set(TAGS.values()) | {REWARD_VS_EXPLORED_TAG} <= tags
+    explored = acc.Scalars(TAGS["explored_states"])
+    assert len(explored) == 3
+    assert [e.value for e in explored] == [h["explored_states"] for h in model.history]
+    assert all(b.value >= a.value for a, b in zip(explored, explored[1:]))
+    curve = acc.Scalars(REWARD_VS_EXPLORED_TAG)
+    assert [c.step for c in curve] == [h["explored_states"] for h in model.history]
+    rewards = [e.value for e in acc.Scalars(TAGS["normalized_reward"])]
+    assert np.allclose(rewards, [h["normalized_reward"] for h in model.history], atol=1e-6)
+    assert all(0 <= r <= 1 for r in rewards)
+
+
+def test_sb3_callbacks_and_evaluate_policy(tmp_path):
+    model = small_qcp()
+    eval_env = gym.make("qcp/CoopNav-3-v0", max_cycles=10)
+    eval_cb = EvalCallback(eval_env, eval_freq=3, n_eval_episodes=2, log_path=str(tmp_path / "eval"), verbose=0)
+    ckpt_cb = CheckpointCallback(save_freq=3, save_path=str(tmp_path / "ckpt"), name_prefix="qcp")
+    model.learn(6, callback=[eval_cb, ckpt_cb])
+    assert eval_cb.n_calls == 6 and len(np.load(tmp_path / "eval" / "evaluations.npz")["results"]) == 2
+    checkpoints = sorted((tmp_path / "ckpt").glob("qcp_*.zip"))
+    assert len(checkpoints) == 2
+    QCP.load(checkpoints[-1], env=gym.make("qcp/CoopNav-3-v0"))
+    mean, std = evaluate_policy(model, eval_env, n_eval_episodes=3, deterministic=True)
+    assert 0 <= mean <= 10 and std >= 0
+
+
+def test_callback_can_stop_learning():
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+
+    model = small_qcp(env_id="qcp/CoopNav-3-v0", n_steps=50)
+    env_steps_cap = StopTrainingOnMaxEpisodes(max_episodes=1)
+    model.env.envs[0].unwrapped.max_cycles = 4
+    model.learn(100, callback=env_steps_cap)
+    assert model.num_timesteps == 4 and model.iteration == 1
+
+
+def test_same_seed_same_agent_and_different_seed_differs():
+    a, b, c = small_qcp(seed=3), small_qcp(seed=3), small_qcp(seed=4)
+    for m in (a, b, c):
+        m.learn(6)
+    assert np.array_equal(a.datasets[1].features, b.datasets[1].features)
+    assert np.array_equal(a.datasets[1].targets, b.datasets[1].targets)
+    probe = a.datasets[0].features
+    assert np.array_equal(a.policy.q_values(0, probe)[0], b.policy.q_values(0, probe)[0])
+    assert a.history[-1]["explored_states"] == b.history[-1]["explored_states"]
+    assert not np.array_equal(a.datasets[1].features, c.datasets[1].features)
+
+
+def test_resume_from_checkpoint_equals_uninterrupted(tmp_path):
+    straight = small_qcp(seed=5)
+    straight.learn(9)
+    first = small_qcp(seed=5)
+    first.learn(6)
+    first.save(tmp_path / "half")
+    resumed = QCP.load(tmp_path / "half", env=gym.make("qcp/CoopNav-3-v0"))
+    resumed.learn(3, reset_num_timesteps=False)
+    assert resumed.iteration == straight.iteration == 3
+    probe = straight.datasets[2].features
+    for j in range(3):
+        assert np.array_equal(resumed.policy.q_values(j, probe)[0], straight.policy.q_values(j, probe)[0])
+    assert resumed.history[-1]["explored_states"] == straight.history[-1]["explored_states"]
+
+
+def test_mlp_policy_runs_through_the_same_loop():
+    model = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v0"), seed=0, policy_kwargs=dict(epochs=20), **SMALL)
+    model.learn(6)
+    assert model.policy.q_functions[0].is_fitted
+    obs = np.zeros((4, 8), dtype=np.float32)
+    assert model.predict(obs, deterministic=True)[0].shape == (4, 2)
+
+
+def test_bad_arguments_are_named(tmp_path):
+    env = gym.make("qcp/CoopNav-3-v0")
+    with pytest.raises(ValueError, match="unknown policy 'CnnPolicy'"):
+        QCP("CnnPolicy", env)
+    with pytest.raises(ValueError, match="eps_admissible"):
+        QCP("GMMPolicy", env, eps_admissible=2.0)
+    with pytest.raises(ValueError, match="horizon"):
+        QCP("GMMPolicy", env, horizon=0)
+    with pytest.raises(ValueError, match="qcp_envs team env"):
+        QCP("GMMPolicy", gym.make("CartPole-v1").unwrapped.__class__ and _multi_discrete_env())
+    model = QCP("GMMPolicy", env, **SMALL)
+    with pytest.raises(ValueError, match="shape"):
+        model.predict(np.zeros(5))
+    with pytest.raises(ValueError, match="total_timesteps"):
+        model.learn(0)
+
+
+def _multi_discrete_env():
+    class Other(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (12,))
+        action_space = gym.spaces.MultiDiscrete([5, 5, 5])
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(12, dtype=np.float32), {}
+
+        def step(self, action):
+            return np.zeros(12, dtype=np.float32), 0.0, False, False, {}
+
+    return Other()
+
+
+def test_corrupted_or_foreign_files_are_refused_by_name(tmp_path):
+    env = gym.make("qcp/CoopNav-3-v0")
+    model = small_qcp()
+    model.save(tmp_path / "good.zip")
+    truncated = tmp_path / "truncated.zip"
+    truncated.write_bytes((tmp_path / "good.zip").read_bytes()[:300])
+    with pytest.raises(ValueError, match="truncated.zip"):
+        QCP.load(truncated, env=env)
+    garbage = tmp_path / "garbage.zip"
+    garbage.write_bytes(b"not a zip at all")
+    with pytest.raises(ValueError, match="garbage.zip"):
+        QCP.load(garbage, env=env)
+    foreign = tmp_path / "dqn.zip"
+    DQN("MlpPolicy", "CartPole-v1", learning_starts=0, buffer_size=100).save(foreign)
+    with pytest.raises(ValueError, match="dqn.zip.*not saved by a qcp-bench planner"):
+        QCP.load(foreign, env=env)
+    assert zipfile.is_zipfile(tmp_path / "good.zip")
+    with pytest.raises(ValueError, match="missing.zip"):
+        QCP.load(tmp_path / "missing.zip", env=env)
+
+
+# ---------------------------------------------------------------- the UCT core
+def test_ucb_scores_follow_eq_8():
+    values = np.array([0.5, 0.2, 0.9])
+    counts = np.array([4.0, 1.0, 0.0])
+    scores = ucb_scores(values, counts, 0.7)
+    assert scores[2] == np.inf
+    assert np.isclose(scores[0], 0.5 + 0.7 * np.sqrt(np.log(5) / 4))
+    assert np.isclose(scores[1], 0.2 + 0.7 * np.sqrt(np.log(5) / 1))
+
+
+def test_qcp_admissible_rule():
+    rng = np.random.default_rng(0)
+    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.1, lambda_max=0.9, eps_admissible=0.0)
+    mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
+    zero_var = np.zeros(5)
+    assert list(rule.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
+    assert rule.threshold_multiplier(3) == pytest.approx(0.7) and rule.threshold_multiplier(50) == 0.9
+    assert list(rule.admissible(mean, zero_var, rng, iteration=3)) == [0]
+    # uncertainty widens the margin: with a large variance every action gets in sometimes
+    wide = np.mean([len(rule.admissible(mean, np.full(5, 4.0), rng, 3)) for _ in range(200)])
+    assert wide > 2.5
+    # random admission at rate eps_admissible, and never empty
+    rule = QCPAdmissible(lambda_0=1.0, lambda_growth=0.0, eps_admissible=0.3)
+    sizes = [len(rule.admissible(mean, zero_var, rng, 1)) for _ in range(2000)]
+    assert min(sizes) >= 1
+    assert abs((np.mean(sizes) - 1) / 4 - 0.3) < 0.03
+    negative = -np.array([3.0, 1.0, 2.0])
+    assert 1 in QCPAdmissible(eps_admissible=0.0).admissible(negative, np.zeros(3), rng, 1)
+
+
+def test_other_rules():
+    rng = np.random.default_rng(0)
+    assert list(AllActions().admissible(np.zeros(5), np.zeros(5), rng, 1)) == [0, 1, 2, 3, 4]
+    picks = [OneRandomAction().admissible(np.zeros(5), np.zeros(5), rng, 1) for _ in range(500)]
+    assert all(len(p) == 1 for p in picks) and len({int(p[0]) for p in picks}) == 5
+
+
+def one_robot_game():
+    from qcp_envs import coop_nav_3_v0
+
+    return coop_nav_3_v0.team_env(n_agents=2, grid_size=4, slip_prob=0.0).model
+
+
+@pytest.mark.parametrize("rule", [AllActions(), QCPAdmissible(), EpsilonGreedySearch(0.0)])
+def test_search_finds_the_step_to_the_target(rule):
+    game = one_robot_game()
+    # robot 0 at (0,0) with target (1,0): "right" (3) finishes its part; robot 1 is already home
+    state = np.array([0, 0, 1, 0, 3, 3, 3, 3], dtype=float)
+    policy = GMMPolicy(2, 8, 5, seed=0)
+    search = UCTSearch(game, SearchConfig(n_simulations=60, rollout_length=2, epsilon=0.0), rule)
+    result = search.run(state, agent=0, policy=policy, rng=np.random.default_rng(1))
+    assert result.root_action == 3
+    edge = result.principal_variation[0]
+    assert edge.action == 3 and edge.next_terminal and edge.reward == 1.0
+    assert result.simulator_steps >= 60 and len(set(result.new_nodes)) >= 2
+
+
+def test_search_tree_is_freed_after_the_search():
+    game = one_robot_game()
+    search = UCTSearch(game, SearchConfig(n_simulations=10), AllActions())
+    policy = GMMPolicy(2, 8, 5, seed=0)
+    captured = []
+    original = search._make_node
+
+    def spy(*args, **kwargs):
+        node = original(*args, **kwargs)
+        captured.append(weakref.ref(node))
+        return node
+
+    search._make_node = spy
+    search.run(game.initial_state(np.random.default_rng(0)), 0, policy, np.random.default_rng(0))
+    gc.collect()
+    assert captured and all(ref() is None for ref in captured)
