@@ -1,0 +1,280 @@
+"""Speed and quality of qcp_agents' Q-functions against the ``gmr`` package.
+
+Usage::
+
+    python -m benchmarks.gmr_bench          # full run (fit timings up to 100k samples)
+    python -m benchmarks.gmr_bench --quick  # < 20 s
+
+:func:`run` returns one dict per measurement. Kinds of rows (``row["bench"]``):
+
+* ``predict_batch`` -- predictions per second on 10,000 (state, action) rows of a mixture with
+  K=6 over 12 features + action + Q; ``gmr`` is ``gmr.GMM(...).predict`` (mean only) on the
+  *same* mixture (``GMRQFunction.mixture_``), ours returns mean and variance.
+* ``predict_node`` -- microseconds per UCT-node call: 1 state x 5 actions,
+  ``q.predict(features[None])`` against ``gmr.GMM.predict`` on the 5 (state, action) rows, and
+  against ``gmr.GMM.condition`` per action (the gmr way to get a variance too).
+* ``fit`` -- seconds to fit, at 1k / 10k / 100k samples: ours with the BIC selection over
+  K = 1..6 (joint and per-action), a single scikit-learn EM with K = 6, and
+  ``gmr.GMM.from_samples`` (K = 6, k-means++ init).
+* ``quality`` -- joint vs per-action GMR (and the MLP ensemble) on a synthetic Q-learning-like
+  dataset: RMSE of the mean, greedy-action agreement with the true Q, and the calibration of the
+  variance (mean of ``err^2 / var``; 1 is calibrated).
+
+All timings are medians over repeats of ``time.perf_counter`` differences, measured in the same
+process and run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from qcp_agents.q_functions import GMRQFunction, MLPQFunction
+
+N_FEATURES = 12
+N_ACTIONS = 5
+K = 6
+
+
+def _median_time(fn, repeats: int, inner: int = 1) -> float:
+    """Median over ``repeats`` of the mean time of ``inner`` back-to-back calls (seconds)."""
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        times.append((time.perf_counter() - start) / inner)
+    return float(np.median(times))
+
+
+def true_q(states: np.ndarray, actions: np.ndarray, n_actions: int = N_ACTIONS,
+           seed: int = 7) -> np.ndarray:
+    """A navigation-like Q: a bump around an action-specific goal in the first two features,
+    an action-dependent ripple in the third, the other features irrelevant."""
+    rng = np.random.default_rng(seed)
+    goals = rng.uniform(-0.8, 0.8, (n_actions, 2))
+    phase = rng.uniform(0, np.pi, n_actions)
+    d2 = ((states[:, :2] - goals[actions]) ** 2).sum(axis=1)
+    return 2.0 * np.exp(-d2 / 0.3) + 0.4 * np.sin(3.0 * states[:, 2] + phase[actions])
+
+
+def synthetic_dataset(n: int, seed: int = 0, n_features: int = N_FEATURES,
+                      noise: float = 0.05, greedy: float = 0.5):
+    """(features, actions, targets) from :func:`true_q` plus noise. A share ``greedy`` of the
+    actions is the true greedy action (as in data collected by a planner), the rest uniform."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1.0, 1.0, (n, n_features))
+    a = rng.integers(0, N_ACTIONS, n)
+    all_q = np.stack([true_q(x, np.full(n, j)) for j in range(N_ACTIONS)], axis=1)
+    pick = rng.random(n) < greedy
+    a[pick] = all_q[pick].argmax(axis=1)
+    y = all_q[np.arange(n), a] + noise * rng.normal(size=n)
+    return x, a, y
+
+
+def _mixture_dataset(n: int, seed: int = 0):
+    """Clearly multimodal data so that the fitted mixture really has K=6 components."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(0, 3, (K, N_FEATURES))
+    comp = rng.integers(0, K, n)
+    x = centres[comp] + rng.normal(0, 0.5, (n, N_FEATURES))
+    a = rng.integers(0, N_ACTIONS, n)
+    y = np.sin(x[:, 0]) + 0.3 * a * (comp % 2) + 0.1 * rng.normal(size=n)
+    return x, a, y
+
+
+def _fitted_joint(n: int = 5000) -> GMRQFunction:
+    x, a, y = _mixture_dataset(n)
+    q = GMRQFunction(N_FEATURES, N_ACTIONS, max_components=K, mode="joint", seed=0,
+                     held_out_fraction=0.25)
+    q.fit(x, a, y)
+    if q.n_components_ != K:  # pragma: no cover - the data is built to have K clusters
+        raise RuntimeError(f"benchmark mixture has K={q.n_components_}, expected {K}")
+    return q
+
+
+def bench_predict(quick: bool) -> list[dict]:
+    import gmr
+
+    rows = []
+    q = _fitted_joint()
+    mix = q.mixture_
+    g = gmr.GMM(n_components=mix.n_components, priors=mix.weights, means=mix.means,
+                covariances=mix.covariances, random_state=0)
+    inputs = np.arange(N_FEATURES + 1)
+    xb, ab, _ = _mixture_dataset(10_000, seed=1)
+    xa = np.hstack([xb, ab[:, None]])
+    # the same mixture: same answers
+    ours_mean, _ = q.predict_actions(xb, ab)
+    err = float(np.abs(ours_mean - g.predict(inputs, xa)[:, 0]).max())
+
+    rep = 5 if quick else 15
+    t_gmr = _median_time(lambda: g.predict(inputs, xa), rep)
+    t_ours = _median_time(lambda: q.predict_actions(xb, ab), rep * 4)
+    qp = GMRQFunction(N_FEATURES, N_ACTIONS, max_components=K, mode="per_action", seed=0)
+    qp.fit(*_mixture_dataset(5000))
+    t_pa = _median_time(lambda: qp.predict_actions(xb, ab), rep * 4)
+    n = xb.shape[0]
+    rows.append(dict(bench="predict_batch", impl="gmr.GMM.predict (mean only)", K=K,
+                     batch=n, seconds=t_gmr, per_s=n / t_gmr, ratio=1.0))
+    rows.append(dict(bench="predict_batch", impl="ours joint predict_actions (mean+var)", K=K,
+                     batch=n, seconds=t_ours, per_s=n / t_ours, ratio=t_gmr / t_ours,
+                     max_abs_diff_vs_gmr=err))
+    rows.append(dict(bench="predict_batch", impl="ours per_action predict_actions (mean+var)",
+                     K=int(qp.n_components_.max()), batch=n, seconds=t_pa, per_s=n / t_pa,
+                     ratio=t_gmr / t_pa))
+    # the planner's shape: 2,000 states x all 5 actions = the same number of predictions
+    xs = xb[: n // N_ACTIONS]
+    xa_all = np.hstack([np.repeat(xs, N_ACTIONS, axis=0),
+                        np.tile(np.arange(N_ACTIONS), xs.shape[0])[:, None]])
+    t_gmr2 = _median_time(lambda: g.predict(inputs, xa_all), rep)
+    t_all = _median_time(lambda: q.predict(xs), rep * 4)
+    rows.append(dict(bench="predict_batch", impl="gmr.GMM.predict, 2,000 states x 5 actions",
+                     K=K, batch=n, seconds=t_gmr2, per_s=n / t_gmr2, ratio=1.0))
+    rows.append(dict(bench="predict_batch", impl="ours joint predict, 2,000 states x 5 actions",
+                     K=K, batch=n, seconds=t_all, per_s=n / t_all, ratio=t_gmr2 / t_all))
+
+    # one UCT node: 1 state, all 5 actions
+    s = xb[:1]
+    node = np.hstack([np.repeat(s, N_ACTIONS, axis=0), np.arange(N_ACTIONS)[:, None]])
+    inner = 20 if quick else 50
+    rep = 15 if quick else 40
+    t_gmr = _median_time(lambda: g.predict(inputs, node), rep, inner // 5)
+
+    def gmr_condition():
+        for j in range(N_ACTIONS):
+            c = g.condition(inputs, node[j]).to_mvn()
+            c.mean, c.covariance  # noqa: B018
+
+    t_cond = _median_time(gmr_condition, rep, max(1, inner // 25))
+    t_ours = _median_time(lambda: q.predict(s), rep, inner * 10)
+    t_pa = _median_time(lambda: qp.predict(s), rep, inner * 10)
+    rows.append(dict(bench="predict_node", impl="gmr.GMM.predict (mean only)", K=K,
+                     us=t_gmr * 1e6, ratio=1.0))
+    rows.append(dict(bench="predict_node", impl="gmr.GMM.condition x5 (mean+var)", K=K,
+                     us=t_cond * 1e6, ratio=t_gmr / t_cond))
+    rows.append(dict(bench="predict_node", impl="ours joint predict (mean+var)", K=K,
+                     us=t_ours * 1e6, ratio=t_gmr / t_ours))
+    rows.append(dict(bench="predict_node", impl="ours per_action predict (mean+var)",
+                     K=int(qp.n_components_.max()), us=t_pa * 1e6, ratio=t_gmr / t_pa))
+    return rows
+
+
+def bench_fit(quick: bool) -> list[dict]:
+    import warnings
+
+    import gmr
+    from sklearn.mixture import GaussianMixture
+
+    rows = []
+    sizes = (1_000, 10_000) if quick else (1_000, 10_000, 100_000)
+    for n in sizes:
+        x, a, y = _mixture_dataset(n)
+        data = np.hstack([x, a[:, None], y[:, None]])
+        data = (data - data.mean(0)) / data.std(0)
+        rep = 1 if (quick or n >= 100_000) else 3
+
+        def ours(mode):
+            GMRQFunction(N_FEATURES, N_ACTIONS, max_components=K, mode=mode, seed=0).fit(x, a, y)
+
+        def sk():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                GaussianMixture(K, covariance_type="full", init_params="kmeans", reg_covar=1e-4,
+                                random_state=0, tol=1e-3).fit(data)
+
+        def gm():
+            gmr.GMM(K, random_state=0).from_samples(data, init_params="kmeans++")
+
+        impls = [("ours joint (BIC over K=1..6 + refit)", lambda: ours("joint")),
+                 ("ours per_action (BIC over K=1..6 x 5 actions)", lambda: ours("per_action")),
+                 ("sklearn EM, K=6 only", sk)]
+        if n <= (1_000 if quick else 10_000):  # gmr's EM is slow: ~20 s at 10k
+            impls.append(("gmr.GMM.from_samples, K=6 only", gm))
+        for impl, fn in impls:
+            times = []
+            for _ in range(rep):
+                start = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - start)
+            rows.append(dict(bench="fit", impl=impl, n=n, seconds=float(np.median(times))))
+    return rows
+
+
+def bench_quality(quick: bool) -> list[dict]:
+    rows = []
+    sizes = (2_000,) if quick else (1_000, 3_000, 10_000)
+    xt, at, _ = synthetic_dataset(5_000, seed=99)
+    all_true = np.stack([true_q(xt, np.full(len(xt), j)) for j in range(N_ACTIONS)], axis=1)
+    truth = all_true[np.arange(len(xt)), at]
+    seeds = (0,) if quick else (0, 1, 2)
+    for n in sizes:
+        for name, make in (
+            ("gmr joint", lambda s: GMRQFunction(N_FEATURES, N_ACTIONS, 5, mode="joint", seed=s)),
+            ("gmr per_action",
+             lambda s: GMRQFunction(N_FEATURES, N_ACTIONS, 5, mode="per_action", seed=s)),
+            ("gmr joint, criterion=nll",
+             lambda s: GMRQFunction(N_FEATURES, N_ACTIONS, 5, mode="joint", seed=s,
+                                    criterion="nll")),
+            ("gmr per_action, criterion=nll",
+             lambda s: GMRQFunction(N_FEATURES, N_ACTIONS, 5, mode="per_action", seed=s,
+                                    criterion="nll")),
+            ("mlp ensemble", lambda s: MLPQFunction(N_FEATURES, N_ACTIONS, seed=s)),
+        ):
+            rmse, agree, calib, ks, fit_s = [], [], [], [], []
+            for s in seeds:
+                x, a, y = synthetic_dataset(n, seed=s)
+                q = make(s).fit(x, a, y)
+                mean, var = q.predict_actions(xt, at)
+                allm, _ = q.predict(xt)
+                rmse.append(np.sqrt(np.mean((mean - truth) ** 2)))
+                agree.append(np.mean(allm.argmax(1) == all_true.argmax(1)))
+                calib.append(np.mean((mean - truth) ** 2 / var))
+                fit_s.append(q.fit_seconds_)
+                k = getattr(q, "n_components_", None)
+                ks.append("-" if k is None else str(k if np.isscalar(k) else list(map(int, k))))
+            rows.append(dict(bench="quality", impl=name, n=n, rmse=float(np.mean(rmse)),
+                             greedy_agreement=float(np.mean(agree)),
+                             z2=float(np.mean(calib)), fit_seconds=float(np.mean(fit_s)),
+                             K=ks[0], target_std=float(truth.std())))
+    return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Run every benchmark and return its rows (see the module docstring)."""
+    return bench_predict(quick) + bench_fit(quick) + bench_quality(quick)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}" if abs(v) < 1e5 else f"{v:,.0f}"
+    return str(v)
+
+
+def print_table(rows: list[dict]) -> None:
+    for bench in dict.fromkeys(r["bench"] for r in rows):
+        sub = [r for r in rows if r["bench"] == bench]
+        cols = list(dict.fromkeys(k for r in sub for k in r if k != "bench"))
+        table = [[_fmt(r.get(c, "")) for c in cols] for r in sub]
+        widths = [max(len(c), *(len(t[i]) for t in table)) for i, c in enumerate(cols)]
+        print(f"\n## {bench}")
+        print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
+        for t in table:
+            print("  ".join(v.ljust(w) for v, w in zip(t, widths)))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="skip 100k fits, fewer repeats")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    rows = run(quick=args.quick)
+    print_table(rows)
+    print(f"\n(total {time.perf_counter() - start:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

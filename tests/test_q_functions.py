@@ -1,0 +1,472 @@
+"""Tests of qcp_agents.gmr and qcp_agents.q_functions (GMR and MLP Q-functions)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from qcp_agents import gmr as G
+from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
+
+MODES = ("joint", "per_action")
+
+
+def random_spd(rng, d, scale=1.0):
+    a = rng.normal(size=(d, d))
+    return scale * (a @ a.T / d + 0.3 * np.eye(d))
+
+
+def random_mixture(rng, k, d):
+    w = rng.dirichlet(np.ones(k) * 2)
+    means = rng.normal(0, 2, (k, d))
+    covs = np.stack([random_spd(rng, d) for _ in range(k)])
+    return G.Mixture(w, means, covs)
+
+
+def simple_q(x, a):
+    return np.sin(2 * x[:, 0]) * (a - 1.5) + 0.5 * a + 0.3 * x[:, 1]
+
+
+def simple_data(n, f=3, n_actions=4, seed=0, noise=0.02):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (n, f))
+    a = rng.integers(0, n_actions, n)
+    return x, a, simple_q(x, a) + noise * rng.normal(size=n)
+
+
+def assert_sane(mean, var, shape):
+    assert mean.shape == shape and var.shape == shape
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var))
+    assert np.all(var > 0)
+
+
+# ------------------------------------------------------------------------------------------
+# Pure Gaussian-mixture math
+# ------------------------------------------------------------------------------------------
+
+
+def test_single_gaussian_conditional_matches_closed_form():
+    rng = np.random.default_rng(0)
+    d = 6
+    mu = rng.normal(size=d)
+    S = random_spd(rng, d)
+    mix = G.Mixture(np.ones(1), mu[None], S[None])
+    X = rng.normal(size=(50, d - 1)) * 3
+    mean, var = G.gmr_predict(mix, X)
+    Sxx, Sxy, Syy = S[:-1, :-1], S[:-1, -1], S[-1, -1]
+    expected = mu[-1] + (X - mu[:-1]) @ np.linalg.solve(Sxx, Sxy)
+    expected_var = Syy - Sxy @ np.linalg.solve(Sxx, Sxy)
+    np.testing.assert_allclose(mean, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(var, expected_var, rtol=1e-12)
+
+
+def test_gmrqfunction_k1_matches_closed_form_of_its_gaussian():
+    x, a, y = simple_data(200, seed=3)
+    q = GMRQFunction(3, 4, max_components=1, mode="joint", seed=0).fit(x, a, y)
+    mix = q.mixture_
+    mu, S = mix.means[0], mix.covariances[0]
+    u = np.hstack([x[:20], a[:20, None]])
+    Sxx, Sxy, Syy = S[:-1, :-1], S[:-1, -1], S[-1, -1]
+    expected = mu[-1] + (u - mu[:-1]) @ np.linalg.solve(Sxx, Sxy)
+    mean, var = q.predict_actions(x[:20], a[:20])
+    np.testing.assert_allclose(mean, expected, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(var, Syy - Sxy @ np.linalg.solve(Sxx, Sxy), rtol=1e-10)
+
+
+def test_gmr_matches_gmr_package_mean_and_variance():
+    gmr = pytest.importorskip("gmr")
+    rng = np.random.default_rng(1)
+    k, d = 4, 5
+    mix = random_mixture(rng, k, d)
+    g = gmr.GMM(n_components=k, priors=mix.weights, means=mix.means, covariances=mix.covariances)
+    X = rng.normal(0, 2, (40, d - 1))
+    mean, var = G.gmr_predict(mix, X)
+    np.testing.assert_allclose(mean, g.predict(np.arange(d - 1), X)[:, 0], rtol=1e-9, atol=1e-9)
+    for i in range(0, 40, 7):  # variance: gmr's conditional mixture collapsed to one Gaussian
+        cond = g.condition(np.arange(d - 1), X[i]).to_mvn()
+        np.testing.assert_allclose(mean[i], cond.mean[0], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(var[i], cond.covariance[0, 0], rtol=1e-8, atol=1e-10)
+
+
+def test_fast_path_matches_gmr_package_on_fitted_joint_mixture():
+    gmr = pytest.importorskip("gmr")
+    rng = np.random.default_rng(2)
+    centres = rng.normal(0, 4, (3, 4))
+    comp = rng.integers(0, 3, 1500)
+    x = centres[comp] + rng.normal(0, 0.5, (1500, 4))
+    a = rng.integers(0, 3, 1500)
+    y = np.cos(x[:, 0]) + comp + 0.1 * a
+    q = GMRQFunction(4, 3, max_components=4, mode="joint", seed=0).fit(x, a, y)
+    assert q.n_components_ > 1
+    mix = q.mixture_
+    g = gmr.GMM(mix.n_components, mix.weights, mix.means, mix.covariances)
+    xt = x[:300] + rng.normal(0, 0.3, (300, 4))
+    mean, var = q.predict(xt)
+    for act in range(3):
+        u = np.hstack([xt, np.full((300, 1), act)])
+        np.testing.assert_allclose(mean[:, act], g.predict(np.arange(5), u)[:, 0],
+                                   rtol=1e-8, atol=1e-8)
+        ref_mean, ref_var = G.gmr_predict(mix, u)
+        np.testing.assert_allclose(var[:, act], ref_var, rtol=1e-8, atol=1e-12)
+    cond = g.condition(np.arange(5), np.r_[xt[0], 1.0]).to_mvn()
+    np.testing.assert_allclose(var[0, 1], cond.covariance[0, 0], rtol=1e-7)
+
+
+def test_fast_path_matches_reference_per_action():
+    x, a, y = simple_data(1200, seed=4)
+    q = GMRQFunction(3, 4, max_components=3, mode="per_action", seed=0).fit(x, a, y)
+    mean, var = q.predict(x[:100])
+    for act, mix in enumerate(q.mixtures_):
+        ref_mean, ref_var = G.gmr_predict(mix, x[:100])
+        np.testing.assert_allclose(mean[:, act], ref_mean, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(var[:, act], ref_var, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_predict_and_predict_actions_agree(mode):
+    x, a, y = simple_data(800, seed=5)
+    q = GMRQFunction(3, 4, max_components=3, mode=mode, seed=0).fit(x, a, y)
+    mean, var = q.predict(x)
+    m2, v2 = q.predict_actions(x, a)
+    np.testing.assert_allclose(m2, mean[np.arange(len(a)), a], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(v2, var[np.arange(len(a)), a], rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning",
+                            "ignore:invalid value:RuntimeWarning")
+def test_far_away_inputs_do_not_give_nan():
+    rng = np.random.default_rng(3)
+    mix = random_mixture(rng, 3, 4)
+    X = np.array([[1e6, -1e6, 1e6], [1e12, 0, 0], [-1e8, 1e8, 3.0]])
+    mean, var = G.gmr_predict(mix, X)
+    assert np.all(np.isfinite(mean)) and np.all(var > 0)
+    x, a, y = simple_data(300)
+    for mode in MODES:
+        q = GMRQFunction(3, 4, mode=mode, seed=0).fit(x, a, y)
+        assert_sane(*q.predict(np.array([[1e6, -1e6, 1e6], [1e200, 0.0, -1e200]])), (2, 4))
+
+
+def test_log_likelihood_matches_scipy():
+    from scipy.stats import multivariate_normal
+
+    rng = np.random.default_rng(4)
+    mix = random_mixture(rng, 3, 3)
+    X = rng.normal(size=(20, 3))
+    dens = sum(w * multivariate_normal(m, c).pdf(X)
+               for w, m, c in zip(mix.weights, mix.means, mix.covariances))
+    np.testing.assert_allclose(G.log_likelihood(mix, X), np.log(dens), rtol=1e-10)
+
+
+def test_bic_picks_one_component_on_gaussian_data():
+    rng = np.random.default_rng(5)
+    X = rng.multivariate_normal(np.zeros(3), random_spd(rng, 3), size=2000)
+    sel = G.fit_gmm_bic(X, max_components=5, seed=0)
+    assert sel.n_components == 1
+    assert sel.held_out and sel.refit and sel.n_test == 500
+    assert set(sel.bic) == {1, 2, 3, 4, 5}
+
+
+def test_bic_picks_several_components_on_multimodal_data():
+    rng = np.random.default_rng(6)
+    centres = np.array([[0, 0, 0], [6, 0, 0], [0, 6, 6]], dtype=float)
+    X = centres[rng.integers(0, 3, 2000)] + rng.normal(0, 0.5, (2000, 3))
+    sel = G.fit_gmm_bic(X, max_components=5, seed=0)
+    assert sel.n_components == 3
+    assert min(sel.bic, key=sel.bic.get) == 3
+
+
+def test_gmrqfunction_bic_k1_on_linear_gaussian_and_k_gt_1_on_clusters():
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(1500, 2))
+    a = rng.integers(0, 2, 1500)
+    y = x @ [1.0, -2.0] + a + 0.1 * rng.normal(size=1500)
+    q = GMRQFunction(2, 2, mode="joint", seed=0).fit(x, a, y)
+    # (s, a, Q) is not Gaussian (a is binary) but (s, Q) per action is
+    qp = GMRQFunction(2, 2, mode="per_action", seed=0).fit(x, a, y)
+    assert list(qp.n_components_) == [1, 1]
+    assert q.n_components_ >= 1
+    centres = np.array([[0, 0], [5, 5], [-5, 5]])
+    comp = rng.integers(0, 3, 1500)
+    xc = centres[comp] + 0.3 * rng.normal(size=(1500, 2))
+    qc = GMRQFunction(2, 2, mode="per_action", seed=0).fit(xc, a, comp + 0.1 * a)
+    assert np.all(qc.n_components_ > 1)
+
+
+# ------------------------------------------------------------------------------------------
+# GMRQFunction behaviour
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
+def test_prior_before_fit(cls):
+    q = cls(3, 4, prior_variance=2.5)
+    assert isinstance(q, QFunction) and not q.is_fitted and q.n_samples_fitted == 0
+    mean, var = q.predict(np.zeros((2, 3)))
+    np.testing.assert_array_equal(mean, np.zeros((2, 4)))
+    np.testing.assert_array_equal(var, np.full((2, 4), 2.5))
+    m, v = q.predict_actions(np.zeros((3, 3)), [0, 1, 3])
+    np.testing.assert_array_equal(m, 0.0)
+    np.testing.assert_array_equal(v, 2.5)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gmr_fits_a_simple_q_function(mode):
+    x, a, y = simple_data(3000, seed=8)
+    q = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0).fit(x, a, y)
+    xt, at, _ = simple_data(1000, seed=9)
+    mean, var = q.predict_actions(xt, at)
+    truth = simple_q(xt, at)
+    rmse = np.sqrt(np.mean((mean - truth) ** 2))
+    assert rmse < 0.5 * truth.std()
+    assert q.is_fitted and q.n_samples_fitted == 3000
+    assert q.samples_per_action_.sum() == 3000
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gmr_deterministic(mode):
+    x, a, y = simple_data(600, seed=10)
+    xt = simple_data(50, seed=11)[0]
+    q1 = GMRQFunction(3, 4, mode=mode, seed=123).fit(x, a, y)
+    q2 = GMRQFunction(3, 4, mode=mode, seed=123).fit(x, a, y)
+    for r1, r2 in zip(q1.predict(xt), q2.predict(xt)):
+        np.testing.assert_array_equal(r1, r2)
+    # refitting the same object from scratch gives the same answers again
+    q1.fit(x[:100], a[:100], y[:100]).fit(x, a, y)
+    for r1, r2 in zip(q1.predict(xt), q2.predict(xt)):
+        np.testing.assert_array_equal(r1, r2)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gmr_pickle_round_trip(mode):
+    x, a, y = simple_data(500, seed=12)
+    q = GMRQFunction(3, 4, mode=mode, seed=0).fit(x, a, y)
+    q2 = pickle.loads(pickle.dumps(q))
+    for r1, r2 in zip(q.predict(x[:30]), q2.predict(x[:30])):
+        np.testing.assert_array_equal(r1, r2)
+    np.testing.assert_array_equal(q.predict_actions(x[:30], a[:30])[0],
+                                  q2.predict_actions(x[:30], a[:30])[0])
+    assert pickle.loads(pickle.dumps(GMRQFunction(3, 4))).predict(x[:1])[0].sum() == 0
+
+
+def _degenerate_cases():
+    rng = np.random.default_rng(13)
+    x = rng.normal(size=(40, 3))
+    a = rng.integers(0, 4, 40)
+    y = rng.normal(size=40)
+    collinear = np.column_stack([x[:, 0], 2 * x[:, 0] + 1, -x[:, 0]])
+    return {
+        "one_sample": (x[:1], a[:1], y[:1]),
+        "two_samples": (x[:2], a[:2], y[:2]),
+        "fewer_than_components": (x[:4], a[:4], y[:4]),
+        "constant_q": (x, a, np.full(40, 3.25)),
+        "constant_feature": (np.column_stack([x[:, :2], np.full(40, 7.0)]), a, y),
+        "all_features_constant": (np.full((40, 3), -1.0), a, y),
+        "collinear_features": (collinear, a, y),
+        "identical_states": (np.repeat(x[:1], 40, axis=0), a, y),
+        "identical_samples": (np.repeat(x[:1], 40, axis=0), np.zeros(40, int), np.ones(40)),
+        "one_action_only": (x, np.full(40, 2), y),
+        "huge_scale": (x * 1e6, a, y * 1e5),
+        "tiny_scale": (x * 1e-8, a, y * 1e-9),
+    }
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("case", list(_degenerate_cases()))
+def test_gmr_degenerate_data_never_nan(mode, case):
+    x, a, y = _degenerate_cases()[case]
+    q = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0).fit(x, a, y)
+    assert q.is_fitted
+    rng = np.random.default_rng(0)
+    probe = np.vstack([x[:5], x[:1] + rng.normal(size=(3, 3)), np.full((1, 3), 1e4)])
+    assert_sane(*q.predict(probe), (probe.shape[0], 4))
+    assert_sane(*q.predict_actions(probe, np.arange(probe.shape[0]) % 4), (probe.shape[0],))
+    if case == "constant_q":
+        np.testing.assert_allclose(q.predict(x[:5])[0], 3.25, atol=1e-6)
+    if case == "identical_samples":
+        mean, var = q.predict_actions(x[:1], [0])
+        np.testing.assert_allclose(mean, 1.0, atol=1e-6)
+
+
+def test_unseen_action_per_action_mode_returns_prior():
+    x, a, y = simple_data(300, seed=14)
+    a = np.where(a == 2, 1, a)  # action 2 never taken
+    q = GMRQFunction(3, 4, mode="per_action", seed=0, prior_variance=4.0).fit(x, a, y)
+    assert q.n_components_[2] == 0 and q.mixtures_[2] is None
+    mean, var = q.predict(x[:10])
+    np.testing.assert_array_equal(mean[:, 2], 0.0)
+    np.testing.assert_array_equal(var[:, 2], 4.0)
+    m, v = q.predict_actions(x[:3], [2, 2, 0])
+    assert m[0] == 0.0 and v[0] == 4.0 and v[2] != 4.0
+    assert_sane(mean, var, (10, 4))
+
+
+def test_mixture_diagnostics_are_raw_units():
+    x, a, y = simple_data(500, seed=15)
+    y = y * 100 + 50
+    q = GMRQFunction(3, 4, max_components=1, mode="joint", seed=0).fit(x, a, y)
+    mix = q.mixture_
+    assert mix.n_dims == 5
+    np.testing.assert_allclose(mix.means[0], np.r_[x.mean(0), a.mean(), y.mean()], rtol=1e-9)
+    np.testing.assert_allclose(mix.covariances[0][-1, -1], y.var() + 1e-4 * y.var(), rtol=1e-6)
+    assert isinstance(q.bic_, dict) and q.fit_seconds_ > 0
+    with pytest.raises(AttributeError):
+        GMRQFunction(3, 4, mode="per_action").fit(x, a, y).mixture_
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    data=hnp.arrays(np.float64, st.tuples(st.integers(1, 25), st.just(3)),
+                    elements=st.floats(-1e3, 1e3, allow_nan=False, width=64)),
+    acts=st.lists(st.integers(0, 2), min_size=25, max_size=25),
+    mode=st.sampled_from(MODES),
+    round_to=st.sampled_from([None, 0]),
+)
+def test_gmr_never_nan_property(data, acts, mode, round_to):
+    if round_to is not None:  # many duplicate values
+        data = np.round(data, round_to)
+    n = data.shape[0]
+    x, y = data[:, :2], data[:, 2]
+    q = GMRQFunction(2, 3, max_components=4, mode=mode, seed=0).fit(x, np.array(acts[:n]), y)
+    probe = np.vstack([x, np.zeros((1, 2)), np.full((1, 2), 1e5)])
+    assert_sane(*q.predict(probe), (probe.shape[0], 3))
+
+
+# ------------------------------------------------------------------------------------------
+# Validation
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
+def test_validation_errors_name_the_argument(cls):
+    q = cls(3, 4)
+    x, a, y = simple_data(10)
+    cases = [
+        ((x[:, :2], a, y), "features"),
+        ((x[0], a, y), "features"),
+        ((np.where(np.arange(30).reshape(10, 3) == 4, np.nan, x), a, y), "features"),
+        ((np.where(np.arange(30).reshape(10, 3) == 4, np.inf, x), a, y), "features"),
+        ((x, a[:9], y), "actions"),
+        ((x, np.r_[a[:9], 4], y), "actions"),
+        ((x, np.r_[a[:9], -1], y), "actions"),
+        ((x, a + 0.5, y), "actions"),
+        ((x, a.astype(str), y), "actions"),
+        ((x, a, y[:8]), "targets"),
+        ((x, a, np.r_[y[:9], np.nan]), "targets"),
+        ((x, a, y[:, None]), "targets"),
+        ((x[:0], a[:0], y[:0]), "features"),
+    ]
+    for args, name in cases:
+        with pytest.raises(ValueError, match=name):
+            q.fit(*args)
+    q.fit(x, a.astype(float), y)  # integral floats are accepted
+    with pytest.raises(ValueError, match=r"features.*\(B, n_features=3\)"):
+        q.predict(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="features must be finite"):
+        q.predict(np.array([[0.0, np.nan, 1.0]]))
+    with pytest.raises(ValueError, match="actions"):
+        q.predict_actions(np.zeros((2, 3)), [0, 7])
+    with pytest.raises(ValueError, match="actions"):
+        q.predict_actions(np.zeros((2, 3)), [0])
+
+
+def test_constructor_validation():
+    with pytest.raises(ValueError, match="mode"):
+        GMRQFunction(3, 4, mode="shared")
+    with pytest.raises(ValueError, match="n_actions"):
+        GMRQFunction(3, 0)
+    with pytest.raises(ValueError, match="max_components"):
+        GMRQFunction(3, 4, max_components=0)
+    with pytest.raises(ValueError, match="held_out_fraction"):
+        GMRQFunction(3, 4, held_out_fraction=1.0)
+    with pytest.raises(ValueError, match="prior_variance"):
+        MLPQFunction(3, 4, prior_variance=0.0)
+    with pytest.raises(ValueError, match="seed"):
+        MLPQFunction(3, 4, seed=-1)
+    with pytest.raises(ValueError, match="criterion"):
+        GMRQFunction(3, 4, criterion="aic")
+
+
+def test_fit_does_not_leave_thread_limits_changed():
+    from threadpoolctl import threadpool_info
+
+    before = [i["num_threads"] for i in threadpool_info()]
+    GMRQFunction(3, 4, seed=0).fit(*simple_data(200))
+    assert [i["num_threads"] for i in threadpool_info()] == before
+
+
+# ------------------------------------------------------------------------------------------
+# MLPQFunction
+# ------------------------------------------------------------------------------------------
+
+
+def test_mlp_fits_a_simple_q_function_quickly():
+    x, a, y = simple_data(3000, seed=20)
+    q = MLPQFunction(3, 4, seed=0)
+    q.fit(x[:50], a[:50], y[:50])  # warm up torch
+    q.fit(x, a, y)
+    assert q.fit_seconds_ < 3.0  # typically ~0.3-0.5 s on 2 cores
+    xt, at, _ = simple_data(1000, seed=21)
+    mean, var = q.predict_actions(xt, at)
+    truth = simple_q(xt, at)
+    assert np.sqrt(np.mean((mean - truth) ** 2)) < 0.15 * truth.std()
+    assert np.all(var > 0)
+    # predictive variance grows away from the data
+    far = q.predict(xt * 8)[1].mean()
+    assert far > 2 * var.mean()
+
+
+def test_mlp_deterministic_and_seed_dependent():
+    x, a, y = simple_data(400, seed=22)
+    kw = dict(epochs=5, min_steps=30)
+    q1 = MLPQFunction(3, 4, seed=7, **kw).fit(x, a, y)
+    q2 = MLPQFunction(3, 4, seed=7, **kw).fit(x, a, y)
+    q3 = MLPQFunction(3, 4, seed=8, **kw).fit(x, a, y)
+    for r1, r2 in zip(q1.predict(x), q2.predict(x)):
+        np.testing.assert_array_equal(r1, r2)
+    assert not np.array_equal(q1.predict(x)[0], q3.predict(x)[0])
+
+
+def test_mlp_does_not_touch_global_torch_state():
+    import torch
+
+    threads = torch.get_num_threads()
+    rng_state = torch.get_rng_state().clone()
+    MLPQFunction(3, 4, seed=0, epochs=2, min_steps=10).fit(*simple_data(100))
+    assert torch.get_num_threads() == threads
+    assert torch.equal(torch.get_rng_state(), rng_state)
+
+
+def test_mlp_pickle_round_trip():
+    x, a, y = simple_data(300, seed=23)
+    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=20).fit(x, a, y)
+    blob = pickle.dumps(q)
+    q2 = pickle.loads(blob)
+    for r1, r2 in zip(q.predict(x), q2.predict(x)):
+        np.testing.assert_array_equal(r1, r2)
+    assert b"torch" not in blob  # plain numpy weights
+
+
+@pytest.mark.parametrize("case", ["one_sample", "constant_q", "identical_states",
+                                  "all_features_constant", "one_action_only", "huge_scale"])
+def test_mlp_degenerate_data(case):
+    x, a, y = _degenerate_cases()[case]
+    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=20).fit(x, a, y)
+    probe = np.vstack([x[:3], np.full((1, 3), 1e4)])
+    mean, var = q.predict(probe)
+    assert_sane(mean, var, (probe.shape[0], 4))
+    if case == "constant_q":  # only 20 gradient steps here
+        np.testing.assert_allclose(mean[:3], 3.25, atol=0.1)
+    unseen = q.samples_per_action_ == 0
+    np.testing.assert_array_equal(mean[:, unseen], 0.0)
+    np.testing.assert_array_equal(var[:, unseen], q.prior_variance)
+
+
+def test_mlp_single_member_ensemble():
+    x, a, y = simple_data(200, seed=24)
+    q = MLPQFunction(3, 4, n_ensemble=1, seed=0, epochs=3, min_steps=20).fit(x, a, y)
+    assert_sane(*q.predict(x[:5]), (5, 4))
