@@ -484,7 +484,7 @@ class GMRQFunction(QFunction):
         t = self._tables
         u = self._with_ones(x)
         W = self._matmul(u, t["WTw"])
-        CM = u @ t["WTc"]
+        CM = self._matmul(u, t["WTc"])
         if clip:
             np.clip(W, -1e150, 1e150, out=W)
             np.clip(CM, -1e150, 1e150, out=CM)
