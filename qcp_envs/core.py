@@ -18,6 +18,7 @@ explored-states count, input validation) is generic and lives here.
 from __future__ import annotations
 
 import abc
+import functools
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
@@ -170,11 +171,15 @@ class Scenario(abc.ABC):
         team features (the game is fully observable) followed by a one-hot of its own index, so
         that one network can serve all agents (parameter sharing)."""
         feats = self.features(states)
-        batch = feats.shape[0]
-        obs = np.zeros((batch, self.n_agents, self.observation_dim), dtype=np.float32)
+        obs = np.repeat(self._one_hot_observation[None], feats.shape[0], axis=0)
         obs[:, :, : self.n_features] = feats[:, None, :]
-        obs[:, np.arange(self.n_agents), self.n_features + np.arange(self.n_agents)] = 1.0
         return obs
+
+    @functools.cached_property
+    def _one_hot_observation(self) -> np.ndarray:
+        template = np.zeros((self.n_agents, self.observation_dim), dtype=np.float32)
+        template[np.arange(self.n_agents), self.n_features + np.arange(self.n_agents)] = 1.0
+        return template
 
     @property
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -227,6 +232,9 @@ class Scenario(abc.ABC):
 
     def check_action(self, agent: str, value: Any) -> int:
         """One agent's action as an int in ``[0, n_actions)``, or a ValueError that says why not."""
+        if type(value) is int or type(value) is np.int64:  # the common case, checked first for speed
+            if 0 <= value < self.n_actions:
+                return int(value)
         allowed = f"an integer in [0, {self.n_actions - 1}] ({', '.join(self.action_names)})"
         if isinstance(value, np.ndarray) and value.shape == ():
             value = value.item()

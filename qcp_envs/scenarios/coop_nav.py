@@ -44,6 +44,7 @@ class CoopNavScenario(Scenario):
         self.distance_scale = check_positive_float("distance_scale", distance_scale)
         self.collision_penalty = check_probability("collision_penalty", collision_penalty)
         self._agents = tuple(f"robot_{i}" for i in range(self._n))
+        self._off_diagonal = ~np.eye(self._n, dtype=bool)
         self._features = tuple(f"{agent}_{f}" for agent in self._agents for f in ("r_x", "r_y", "t_x", "t_y"))
 
     @property
@@ -83,13 +84,13 @@ class CoopNavScenario(Scenario):
     def dynamics(self, states: np.ndarray, actions: np.ndarray):
         grid = states.reshape(-1, self._n, 4)
         position, target = grid[:, :, :2], grid[:, :, 2:]
-        proposed = np.clip(position + MOVES[actions], 0, self.grid_size - 1)
+        proposed = np.minimum(np.maximum(position + MOVES[actions], 0.0), self.grid_size - 1.0)
         collided = self._resolve_collisions(position, proposed)
         next_grid = np.concatenate([proposed, target], axis=2)
         distance = np.abs(proposed - target).sum(axis=(1, 2))
         reward = 1.0 / (1.0 + distance / (self.distance_scale * self._n))
         if collided is not None:
-            reward = np.clip(reward - self.collision_penalty * collided.mean(axis=1), 0.0, 1.0)
+            reward = np.maximum(reward - (self.collision_penalty / self._n) * collided.sum(axis=1), 0.0)
         return next_grid.reshape(states.shape), reward, distance == 0
 
     def _resolve_collisions(self, position: np.ndarray, proposed: np.ndarray) -> np.ndarray | None:
@@ -98,7 +99,7 @@ class CoopNavScenario(Scenario):
         g = self.grid_size
         old = position[:, :, 0] + g * position[:, :, 1]  # cell indices, (B, n)
         new = proposed[:, :, 0] + g * proposed[:, :, 1]
-        off_diagonal = ~np.eye(self._n, dtype=bool)
+        off_diagonal = self._off_diagonal
         collided = None
         for _ in range(self._n):  # each round sends at least one robot back for good
             clash = (new[:, :, None] == new[:, None, :]) | (

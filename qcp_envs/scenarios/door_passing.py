@@ -92,18 +92,13 @@ class DoorPassingScenario(Scenario):
         return np.full(8, self.step_size)
 
     # ---------------------------------------------------------------- geometry
-    def _wall_clearance(self, xy: np.ndarray) -> np.ndarray:
-        """Distance from points ``(..., 2)`` to the wall (both leaves beside the door)."""
-        x, y = xy[..., 0], xy[..., 1]
+    def _wall_clearance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Distance from points to the wall (both leaves beside the door)."""
         dx = np.maximum(np.maximum(self.wall_x[0] - x, x - self.wall_x[1]), 0.0)
         below = np.maximum(y - self.door_y[0], 0.0)  # lower leaf spans y in [0, door_y[0]]
         above = np.maximum(self.door_y[1] - y, 0.0)  # upper leaf spans y in [door_y[1], height]
-        return np.minimum(np.hypot(dx, below), np.hypot(dx, above))
-
-    def _free(self, xy: np.ndarray) -> np.ndarray:
-        r = self.robot_radius
-        inside = (xy[..., 0] >= r) & (xy[..., 0] <= self.width - r) & (xy[..., 1] >= r) & (xy[..., 1] <= self.height - r)
-        return inside & (self._wall_clearance(xy) >= r)
+        dx2 = dx * dx
+        return np.sqrt(dx2 + np.minimum(below * below, above * above))
 
     def sample_initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         r, margin = self.robot_radius, self.robot_radius + 0.05
@@ -121,31 +116,40 @@ class DoorPassingScenario(Scenario):
 
     def dynamics(self, states: np.ndarray, actions: np.ndarray):
         s = states.reshape(-1, 2, 4)
-        position, target = s[:, :, :2], s[:, :, 2:]
-        proposed = position + self.step_size * MOVES[actions]
-        blocked = ~self._free(proposed)
-        proposed[blocked] = position[blocked]
+        x, y = s[:, :, 0], s[:, :, 1]  # (B, 2) each
+        move = MOVES[actions]
+        nx, ny = x + self.step_size * move[:, :, 0], y + self.step_size * move[:, :, 1]
+        r = self.robot_radius
+        clearance = self._wall_clearance(nx, ny)
+        free = (nx >= r) & (nx <= self.width - r) & (ny >= r) & (ny <= self.height - r) & (clearance >= r)
+        if not free.all():
+            nx, ny = np.where(free, nx, x), np.where(free, ny, y)
+            clearance = self._wall_clearance(nx, ny)
         # robots may not overlap: the ones that moved go back, first both if both moved
-        moved = np.any(proposed != position, axis=2)
+        moved = (nx != x) | (ny != y)
         for _ in range(2):
-            overlap = np.linalg.norm(proposed[:, 0] - proposed[:, 1], axis=1) < 2 * self.robot_radius
+            overlap = (nx[:, 0] - nx[:, 1]) ** 2 + (ny[:, 0] - ny[:, 1]) ** 2 < (2 * r) ** 2
             back = overlap[:, None] & moved
-            proposed[back] = position[back]
+            if not back.any():
+                break
+            nx, ny = np.where(back, x, nx), np.where(back, y, ny)
             moved &= ~back
-        next_s = np.concatenate([proposed, target], axis=2)
-        reward, success = self._reward(proposed, target)
+            clearance = self._wall_clearance(nx, ny)
+        next_s = s.copy()
+        next_s[:, :, 0], next_s[:, :, 1] = nx, ny
+        reward, success = self._reward(nx, ny, s[:, :, 2], s[:, :, 3], clearance)
         return next_s.reshape(states.shape), reward, success
 
-    def _reward(self, position: np.ndarray, target: np.ndarray):
-        distance = np.linalg.norm(position - target, axis=2)  # (B, 2)
+    def _reward(self, x, y, tx, ty, clearance):
+        distance = np.sqrt((x - tx) ** 2 + (y - ty) ** 2)  # (B, 2)
         to_go = np.maximum(distance - self.goal_tolerance, 0.0)
-        reach = (1.0 / (1.0 + to_go / self.distance_scale)).mean(axis=1)
-        clearance = np.clip(self._wall_clearance(position) - self.robot_radius, 0.0, self.clearance_scale)
-        clear = (clearance / self.clearance_scale).mean(axis=1)
-        separation = np.linalg.norm(position[:, 0] - position[:, 1], axis=1)
+        reach = (1.0 / (1.0 + to_go / self.distance_scale)).sum(axis=1) * 0.5
+        clear = np.minimum(np.maximum(clearance - self.robot_radius, 0.0), self.clearance_scale).sum(axis=1)
+        separation = np.sqrt((x[:, 0] - x[:, 1]) ** 2 + (y[:, 0] - y[:, 1]) ** 2)
         apart = np.minimum(separation, self.safe_separation) / self.safe_separation
-        reward = self.weights[0] * reach + self.weights[1] * clear + self.weights[2] * apart
-        return np.clip(reward, 0.0, 1.0), np.all(distance <= self.goal_tolerance, axis=1)
+        w = self.weights
+        reward = w[0] * reach + (w[1] * 0.5 / self.clearance_scale) * clear + w[2] * apart
+        return np.minimum(reward, 1.0), (distance <= self.goal_tolerance).all(axis=1)
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return np.asarray(states, dtype=np.float64).reshape(-1, 8)

@@ -1,0 +1,87 @@
+"""Env steps per second through the PettingZoo parallel API (random actions) for each game, next to
+mpe2's ``simple_spread_v3.parallel_env(N=3)`` measured in the same run, and the batched model's
+agent-steps per second.
+
+    python -m benchmarks.env_bench [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import time
+
+import numpy as np
+
+import qcp_envs
+
+
+def parallel_steps_per_second(make, seconds: float) -> float:
+    """Random-action steps/s through ``env.step(actions_dict)``, resets included."""
+    env = make()
+    env.reset(seed=0)
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    for i, a in enumerate(env.possible_agents):
+        spaces[a].seed(i)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        if not env.agents:
+            env.reset()
+        env.step({a: spaces[a].sample() for a in env.agents})
+        steps += 1
+    rate = steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def batched_agent_steps_per_second(model, batch: int, seconds: float) -> float:
+    rng = np.random.default_rng(0)
+    states = model.sample_initial_states(rng, batch)
+    actions = rng.integers(0, model.n_actions, size=(batch, model.n_agents))
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        states = model.step_batch(states, actions, rng).states
+        calls += 1
+    return calls * batch * model.n_agents / (time.perf_counter() - start)
+
+
+def run(quick: bool = False) -> list[dict]:
+    seconds = 0.5 if quick else 2.0
+    rows = []
+    try:
+        from mpe2 import simple_spread_v3
+
+        peer = parallel_steps_per_second(lambda: simple_spread_v3.parallel_env(N=3), seconds)
+        rows.append({"bench": "parallel_api", "env": "mpe2 simple_spread_v3 (N=3)", "steps_per_s": peer, "ratio": 1.0})
+    except ImportError:  # the peer is a benchmark-only dependency (extra "bench")
+        peer = None
+    for env_id, module in qcp_envs.GAMES.items():
+        mod = importlib.import_module(module)
+        rate = parallel_steps_per_second(mod.parallel_env, seconds)
+        rows.append({"bench": "parallel_api", "env": env_id, "steps_per_s": rate,
+                     "ratio": rate / peer if peer else float("nan")})
+    for env_id in qcp_envs.GAMES:
+        model = qcp_envs.make_model(env_id)
+        for batch in (1, 1024):
+            rate = batched_agent_steps_per_second(model, batch, seconds)
+            rows.append({"bench": "batched_model", "env": env_id, "batch": batch, "agent_steps_per_s": rate})
+        model.close()
+    return rows
+
+
+def print_table(rows: list[dict]) -> None:
+    print("| bench | env | batch | steps/s | agent-steps/s | x simple_spread |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {r['bench']} | {r['env']} | {r.get('batch', '')} | {r.get('steps_per_s', float('nan')):,.0f} | "
+              f"{r.get('agent_steps_per_s', float('nan')):,.0f} | {r.get('ratio', float('nan')):.2f} |")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    print_table(run(parser.parse_args(argv).quick))
+
+
+if __name__ == "__main__":
+    main()
