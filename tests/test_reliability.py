@@ -1,0 +1,166 @@
+"""What users meet when things go wrong: fuzzed env input, calls out of order, interrupted learning,
+degenerate data, leaked physics clients."""
+
+from __future__ import annotations
+
+import importlib
+import math
+
+import gymnasium as gym
+import numpy as np
+import pybullet
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import qcp_envs
+from qcp_agents import QCP
+
+GAME_IDS = list(qcp_envs.GAMES)
+
+junk = st.one_of(
+    st.none(), st.booleans(), st.text(max_size=3), st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(min_value=-10**12, max_value=10**12), st.lists(st.integers(-3, 12), max_size=4),
+    st.dictionaries(st.text(max_size=3), st.integers(0, 4), max_size=3), st.binary(max_size=3),
+    st.tuples(st.integers(-2, 12), st.floats(allow_nan=True)),
+)
+
+
+def _module(env_id):
+    return importlib.import_module(qcp_envs.GAMES[env_id])
+
+
+@pytest.fixture(scope="module")
+def parallel_envs():
+    envs = {env_id: _module(env_id).parallel_env() for env_id in GAME_IDS}
+    yield envs
+    for env in envs.values():
+        env.close()
+
+
+@pytest.mark.parametrize("env_id", GAME_IDS)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(values=st.lists(junk, min_size=0, max_size=4), extra=st.booleans())
+def test_fuzzed_parallel_actions_are_valid_or_refused(parallel_envs, env_id, values, extra):
+    env = parallel_envs[env_id]
+    env.reset(seed=0)
+    before = env.model.features(env._state[None]).copy()
+    actions = dict(zip(env.agents, values))
+    if extra:
+        actions["intruder"] = 0
+    n = env.model.n_actions
+    valid = (not extra and len(actions) == len(env.agents)
+             and all(_is_valid_action(v, n) for v in actions.values()))
+    if valid:
+        out = env.step(actions)
+        assert all(np.all(np.isfinite(o)) for o in out[0].values())
+    else:
+        with pytest.raises(ValueError):
+            env.step(actions)
+        assert np.array_equal(env.model.features(env._state[None]), before), "a refused step changed the state"
+
+
+def _is_valid_action(value, n):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    if isinstance(value, float) and (not math.isfinite(value) or value != int(value)):
+        return False
+    return 0 <= value < n
+
+
+@pytest.mark.parametrize("env_id", GAME_IDS)
+@settings(max_examples=40, deadline=None)
+@given(action=st.one_of(junk, st.lists(st.one_of(st.integers(-2, 12), st.floats()), min_size=0, max_size=4)))
+def test_fuzzed_team_actions_are_valid_or_refused(env_id, action):
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=1)
+    state = env.state
+    try:
+        joint = env.model.check_joint_actions(action)
+    except ValueError:
+        with pytest.raises(ValueError):
+            env.step(action)
+        assert np.array_equal(env.state, state)
+    else:
+        assert joint.shape == (env.model.n_agents,)
+        env.step(action)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", GAME_IDS)
+def test_render_after_close_and_double_close(env_id):
+    env = gym.make(env_id, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.close()
+    env.close()  # closing twice is harmless
+    frame = env.render()  # documented: rendering reopens what it needs (a fresh physics client)
+    assert frame.dtype == np.uint8
+    env.close()
+
+
+def test_hundreds_of_youbot_envs_leak_no_physics_clients():
+    from qcp_envs import youbot_handover_v0
+
+    def connected():
+        return sum(pybullet.getConnectionInfo(i)["isConnected"] for i in range(64))
+
+    start = connected()
+    for i in range(150):
+        env = youbot_handover_v0.parallel_env(render_mode="rgb_array")
+        env.reset(seed=i)
+        if i % 10 == 0:
+            env.render()
+        env.close()
+    assert connected() == start
+
+
+# ---------------------------------------------------------------- agents
+SMALL = dict(n_steps=3, n_simulations=5, rollout_length=3)
+
+
+class InterruptAfter:
+    """Raises KeyboardInterrupt inside the model's search after ``calls`` searches."""
+
+    def __init__(self, model, calls):
+        self.model, self.left = model, calls
+        self.original = model._search.run
+        model._search.run = self
+
+    def __call__(self, *args, **kwargs):
+        self.left -= 1
+        if self.left < 0:
+            raise KeyboardInterrupt
+        return self.original(*args, **kwargs)
+
+    def restore(self):
+        self.model._search.run = self.original
+
+
+def test_keyboard_interrupt_loses_at_most_the_iteration_in_progress():
+    straight = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **SMALL)
+    straight.learn(9)
+    model = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **SMALL)
+    interrupt = InterruptAfter(model, calls=2 * 9 + 4)  # two iterations (3 steps x 3 agents) and a bit
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(9)
+    interrupt.restore()
+    assert model.iteration == 2 and len(model.history) == 2
+    assert set(model.datasets[0].iterations.tolist()) == {1, 2}  # nothing of the interrupted iteration
+    assert model._completed_timesteps == 6  # the next learn() restarts from there
+    model.learn(3, reset_num_timesteps=False)  # picks up at the interrupted iteration
+    assert model.iteration == 3 and model.num_timesteps == 9
+    probe = straight.datasets[0].features
+    for j in range(3):
+        assert np.array_equal(model.policy.q_values(j, probe)[0], straight.policy.q_values(j, probe)[0])
+
+
+def test_degenerate_data_never_crashes_learning():
+    # one step per iteration, a 2-robot 2x2 grid: tiny, repetitive datasets
+    from qcp_envs import coop_nav_3_v0
+
+    env = coop_nav_3_v0.team_env(n_agents=2, grid_size=2)
+    model = QCP("GMMPolicy", env, seed=0, n_steps=1, n_simulations=2, rollout_length=1, horizon=1,
+                policy_kwargs=dict(max_components=5))
+    model.learn(6)
+    mean, var = model.policy.q_values(0, np.zeros((3, 8)))
+    assert np.all(np.isfinite(mean)) and np.all(var >= 0)
