@@ -37,10 +37,38 @@ class QPolicy:
         """Mean and variance of ``Q-hat_agent(s, .)`` for a batch, each ``(B, A)``."""
         return self.q_functions[agent].predict(features)
 
+    #: cached states at most; the cache is dropped when full or when a Q-function is refit
+    cache_size = 200_000
+
     def all_q_values(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance for every agent, each ``(B, n_agents, A)``."""
-        pairs = [q.predict(features) for q in self.q_functions]
-        return np.stack([m for m, _ in pairs], axis=1), np.stack([v for _, v in pairs], axis=1)
+        """Mean and variance for every agent, each ``(B, n_agents, A)``.
+
+        Searches ask for the same states again and again (roll-outs revisit them, blocked moves
+        repeat them) while ``Q-hat`` is fixed, so answers are cached by the exact feature bytes
+        until the next :meth:`fit` (runs stay deterministic: the cache fills in the same order).
+        """
+        features = np.ascontiguousarray(features, dtype=np.float64)
+        cache = self.__dict__.setdefault("_cache", {})
+        keys = [row.tobytes() for row in features]
+        missing = [i for i, k in enumerate(keys) if k not in cache]
+        if missing:
+            if len(cache) + len(missing) > self.cache_size:
+                cache.clear()
+            rows = features[missing]
+            pairs = [q.predict(rows) for q in self.q_functions]
+            mean = np.stack([m for m, _ in pairs], axis=1)
+            var = np.stack([v for _, v in pairs], axis=1)
+            for j, i in enumerate(missing):
+                cache[keys[i]] = (mean[j], var[j])
+            if len(missing) == len(keys):
+                return mean, var
+        hits = [cache[k] for k in keys]
+        return np.stack([m for m, _ in hits]), np.stack([v for _, v in hits])
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_cache", None)  # derived, rebuilt on demand
+        return state
 
     def greedy(self, features: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Joint greedy action ``(B, n_agents)``. Ties go to the lowest index, or to a uniform
@@ -61,6 +89,7 @@ class QPolicy:
 
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
         self.q_functions[agent].fit(features, actions, targets)
+        self.__dict__.pop("_cache", None)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_agents={self.n_agents}, q_function={self.q_functions[0]!r})"
