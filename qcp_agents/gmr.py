@@ -6,6 +6,8 @@ Pure numpy/scipy/scikit-learn, no Q-learning knowledge:
 * :func:`fit_gmm_bic` -- EM with k-means initialisation, the number of components chosen by the
   Bayesian Information Criterion computed on a held-out portion of the data, then (by default)
   one warm-started refit of the chosen model on all the data.
+* :func:`em_from` -- EM started from a given mixture (no k-means): the warm-started refit that
+  :class:`qcp_agents.q_functions.GMRQFunction` uses between BIC selections (``warm_start=True``).
 * :func:`gmr_tables` -- precomputes, per component, the affine map from an arbitrary affine
   encoding of the inputs to (a) the whitened input ``L_k^-1 (x - mu_k^x)`` (whose squared norm is
   the Mahalanobis distance in the marginal density of Eq. 7) and (b) the conditional mean
@@ -35,6 +37,7 @@ __all__ = [
     "BICSelection",
     "GMRTables",
     "fit_gmm_bic",
+    "em_from",
     "single_gaussian",
     "n_parameters",
     "log_likelihood",
@@ -163,6 +166,10 @@ class BICSelection:
     :param held_out: whether the BIC was computed on a held-out split.
     :param refit: whether the final mixture was refitted on all samples.
     :param fallback: ``""`` or a short reason why a simpler model than EM's was used.
+    :param how: how the mixture was obtained: ``"bic"`` (the selection over K above),
+        ``"warm"`` (EM from the previous fit's mixture at its K, :func:`em_from`) or ``"kept_k"``
+        (k-means-initialised EM at the previous fit's K, no selection).
+    :param n_iter: EM iterations of the final fit (0 when unknown, e.g. scikit-learn's).
     """
 
     mixture: Mixture
@@ -173,6 +180,8 @@ class BICSelection:
     held_out: bool = False
     refit: bool = False
     fallback: str = ""
+    how: str = "bic"
+    n_iter: int = 0
 
 
 def _n_distinct_rows(X: np.ndarray, upto: int) -> int:
@@ -221,6 +230,84 @@ def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None):
     for j in range(mix.n_components):  # raises LinAlgError if not positive definite
         np.linalg.cholesky(mix.covariances[j])
     return mix
+
+
+def _component_log_prob(X: np.ndarray, weights, means, covariances) -> np.ndarray:
+    """``log pi_k N(x; mu_k, Sigma_k)`` for every sample and component, ``(N, K)``.
+
+    One Cholesky per component and one ``(N, D) @ (D, D)`` product (the precision's Cholesky
+    factor, as scikit-learn does): raises ``LinAlgError`` if a covariance is not PD.
+    """
+    n, d = X.shape
+    k = weights.shape[0]
+    out = np.empty((n, k))
+    for j in range(k):
+        chol = np.linalg.cholesky(covariances[j])
+        prec = solve_triangular(chol, np.eye(d), lower=True).T          # Sigma^-1 = P P^T
+        z = X @ prec
+        z -= means[j] @ prec
+        out[:, j] = (math.log(max(float(weights[j]), 1e-300)) - 0.5 * d * _LOG_2PI
+                     + np.log(np.diag(prec)).sum() - 0.5 * np.einsum("ij,ij->i", z, z))
+    return out
+
+
+def em_from(
+    X: np.ndarray,
+    init: Mixture,
+    reg_covar: float = 1e-6,
+    max_iter: int = 100,
+    tol: float = 1e-3,
+) -> tuple[Mixture, int]:
+    """EM for a full-covariance GMM started from ``init`` (same K), no k-means.
+
+    The loop is scikit-learn's (E-step, M-step, stop when the mean log-likelihood of the E-step
+    changed by less than ``tol``), without its initialisation: ``GaussianMixture`` with
+    ``weights_init``/``means_init``/``precisions_init`` still runs k-means (or an extra M-step)
+    on all the data before using them, which for a warm start is most of the cost.
+
+    :param X: ``(N, D)`` samples (standardised, as for :func:`fit_gmm_bic`).
+    :param init: the starting mixture over the same D dimensions.
+    :return: ``(mixture, n_iter)``. Raises ``FloatingPointError`` / ``LinAlgError`` if EM
+        produced non-finite or non-PD parameters (the caller falls back to a selection).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    n, d = X.shape
+    if init.n_dims != d:
+        raise ValueError(f"init has D={init.n_dims}, X has D={d}")
+    weights = init.weights.copy()
+    means = init.means.copy()
+    covs = init.covariances.copy()
+    eye = reg_covar * np.eye(d)
+    eps = 10.0 * np.finfo(np.float64).eps
+    prev = -np.inf
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):
+        logp = _component_log_prob(X, weights, means, covs)
+        top = logp.max(axis=1, keepdims=True)
+        np.subtract(logp, top, out=logp)
+        np.exp(logp, out=logp)
+        total = logp.sum(axis=1, keepdims=True)
+        resp = np.divide(logp, total, out=logp)
+        ll = float((top[:, 0] + np.log(total[:, 0])).mean())
+        # M-step
+        nk = resp.sum(axis=0) + eps
+        means = (resp.T @ X) / nk[:, None]
+        for j in range(weights.shape[0]):
+            diff = X - means[j]
+            covs[j] = (resp[:, j, None] * diff).T @ diff / nk[j] + eye
+        weights = nk / nk.sum()
+        if not np.isfinite(ll):
+            raise FloatingPointError("EM log-likelihood is not finite")
+        if abs(ll - prev) < tol:
+            break
+        prev = ll
+    mix = Mixture(weights, means, 0.5 * (covs + covs.transpose(0, 2, 1)))
+    if not (np.all(np.isfinite(mix.weights)) and np.all(np.isfinite(mix.means))
+            and np.all(np.isfinite(mix.covariances))):
+        raise FloatingPointError("EM produced non-finite parameters")
+    for j in range(mix.n_components):  # raises LinAlgError if not positive definite
+        np.linalg.cholesky(mix.covariances[j])
+    return mix, n_iter
 
 
 def fit_gmm_bic(

@@ -248,6 +248,7 @@ class UCTPlanner(BaseAlgorithm):
         self._last_obs = self.env.reset()
         new_keys: list[bytes] = []
         steps = 0
+        self._refit_time = 0.0
         executed_rewards = []
         samples: list[list] = [[] for _ in range(n_agents)]
         keep_going = True
@@ -292,6 +293,8 @@ class UCTPlanner(BaseAlgorithm):
             "simulator_steps": self.simulator_steps,
             "iteration_time": time.perf_counter() - start,
             "dataset_size": len(self.datasets[0]),
+            "nodes_created": len(new_keys),
+            "refit_time": self._refit_time,
         })
         return keep_going
 
@@ -300,6 +303,7 @@ class UCTPlanner(BaseAlgorithm):
         into ``D_agent`` and refit ``Q-hat_agent`` on the whole dataset."""
         if not edges:
             return
+        start = time.perf_counter()
         data = self.datasets[agent]
         data.extend(
             iteration,
@@ -314,6 +318,7 @@ class UCTPlanner(BaseAlgorithm):
         fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
         data.targets[fresh] = self._q_targets(agent, data, fresh)
         self.policy.fit(agent, data.features, data.actions, data.targets)
+        self._refit_time += time.perf_counter() - start
 
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
         """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` with ``G = r + gamma max_a' Q-hat(s',a')``

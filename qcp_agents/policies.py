@@ -47,6 +47,13 @@ class QPolicy:
         repeat them) while ``Q-hat`` is fixed, so answers are cached by the exact feature bytes
         until the next :meth:`fit` (runs stay deterministic: the cache fills in the same order).
         """
+        entries = self._lookup(features)
+        if len(entries) == 1:
+            return entries[0][0][None], entries[0][1][None]
+        return np.stack([e[0] for e in entries]), np.stack([e[1] for e in entries])
+
+    def _lookup(self, features: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """``(mean (n, A), variance (n, A), greedy joint action (n,))`` per row, cached."""
         features = np.ascontiguousarray(features, dtype=np.float64)
         cache = self.__dict__.setdefault("_cache", {})
         keys = [row.tobytes() for row in features]
@@ -54,16 +61,13 @@ class QPolicy:
         if missing:
             if len(cache) + len(missing) > self.cache_size:
                 cache.clear()
-            rows = features[missing]
-            pairs = [q.predict(rows) for q in self.q_functions]
+            pairs = [q.predict(features[missing]) for q in self.q_functions]
             mean = np.stack([m for m, _ in pairs], axis=1)
             var = np.stack([v for _, v in pairs], axis=1)
+            greedy = mean.argmax(axis=2)
             for j, i in enumerate(missing):
-                cache[keys[i]] = (mean[j], var[j])
-            if len(missing) == len(keys):
-                return mean, var
-        hits = [cache[k] for k in keys]
-        return np.stack([m for m, _ in hits]), np.stack([v for _, v in hits])
+                cache[keys[i]] = (mean[j], var[j], greedy[j])
+        return [cache[k] for k in keys]
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -81,7 +85,7 @@ class QPolicy:
         return np.where(best, noise, -1.0).argmax(axis=2)
 
     def epsilon_greedy(self, features: np.ndarray, rng: np.random.Generator, epsilon: float) -> np.ndarray:
-        actions = self.greedy(features)
+        actions = np.array([e[2] for e in self._lookup(features)])
         explore = rng.random(actions.shape) < epsilon
         if explore.any():
             actions = np.where(explore, rng.integers(0, self.n_actions, actions.shape), actions)

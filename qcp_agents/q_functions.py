@@ -251,17 +251,59 @@ class GMRQFunction(QFunction):
     :param fit_threads: BLAS/OpenMP threads during :meth:`fit` (``threadpoolctl``, restored
         afterwards); None leaves them alone. 1 is the default because EM/k-means on a loaded
         machine ran 20-40x slower with 2 threads than with 1 (see docs/q_functions.md).
+
+    Incremental refits (all off by default: every :meth:`fit` is the paper's from-scratch BIC
+    selection; measured trade-offs in docs/performance.md). A mixture's K is *re-selected* (the
+    full held-out BIC selection over ``1..max_components``, from scratch) on the first fit, when
+    the previous fit of that mixture cannot be reused (an action not seen before, too few
+    samples or distinct rows for its K, a failed EM), on every ``reselect_every``-th fit, and
+    when its sample count has grown by the factor ``reselect_growth`` since its last selection.
+    Every other fit keeps the previous K and runs one EM on all the mixture's samples:
+
+    :param warm_start: start that EM from the previous fit's mixture, mapped affinely into the
+        new standardisation (the column means and scales move as the dataset grows), instead
+        of from k-means (:func:`qcp_agents.gmr.em_from`).
+    :param reselect_every: re-select K on fits number ``0, N, 2N, ...`` of this object (1: every
+        fit, the paper; 0: never by count). ``None`` (default): 1, or 0 when ``warm_start``.
+    :param reselect_growth: re-select K for a mixture once it has ``reselect_growth`` times the
+        samples it had at its last selection (so O(log N) selections over a run). ``None``
+        (default): off, or 2.0 when ``warm_start``; 0 turns it off explicitly.
+    :param max_fit_samples: if a mixture has more samples than this, the selection and EM see a
+        seeded uniform subsample of this size (the standardisation still uses all samples). The
+        paper is silent on this; None (default) fits on everything. Makes the refit cost bounded
+        in the dataset size.
     """
 
     MODES = ("per_action", "joint")
+    # class-level defaults, so that objects pickled before these options existed still load
+    warm_start = False
+    reselect_every = None
+    reselect_growth = None
+    max_fit_samples = None
+    _n_fits = 0
+    _selected_at: list = []
 
     def __init__(self, n_features: int, n_actions: int, max_components: int = 5,
                  mode: str = "per_action", held_out_fraction: float = 0.25,
                  reg_covar: float = 1e-4, seed: int | None = None, prior_variance: float = 1.0,
                  max_iter: int = 100, tol: float = 1e-3, refit: bool = True,
                  min_split_samples: int = 20, criterion: str = "bic",
-                 fit_threads: int | None = 1) -> None:
+                 fit_threads: int | None = 1, warm_start: bool = False,
+                 reselect_every: int | None = None, reselect_growth: float | None = None,
+                 max_fit_samples: int | None = None) -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
+        self.warm_start = bool(warm_start)
+        self.reselect_every = None if reselect_every is None else _check_positive_int(
+            reselect_every, "reselect_every", minimum=0)
+        if reselect_growth is not None:
+            g = _check_positive_float(reselect_growth, "reselect_growth", allow_zero=True)
+            if 0 < g <= 1:
+                raise ValueError(f"reselect_growth must be None, 0 (off) or > 1, "
+                                 f"got {reselect_growth!r}")
+            reselect_growth = g
+        self.reselect_growth = reselect_growth
+        self.max_fit_samples = None if max_fit_samples is None else _check_positive_int(
+            max_fit_samples, "max_fit_samples", minimum=2)
         if criterion not in ("bic", "nll"):
             raise ValueError(f"criterion must be 'bic' or 'nll', got {criterion!r}")
         self.criterion = criterion
@@ -287,6 +329,8 @@ class GMRQFunction(QFunction):
         self._std_mixtures: list = []   # standardised mixtures (None for an unseen action)
         self._scaling: dict = {}
         self._tables: dict = {}
+        self._n_fits = 0                # fits done by this object (the reselect_every clock)
+        self._selected_at = []          # per mixture: its sample count at its last selection
 
     # -- fitting ------------------------------------------------------------------------------
 
@@ -310,8 +354,92 @@ class GMRQFunction(QFunction):
         with threadpool_limits(limits=self.fit_threads):
             return self._fit_unlimited(x, a, y)
 
+    # -- incremental refits --------------------------------------------------------------------
+
+    def _effective_schedule(self) -> tuple[int, float]:
+        every = self.reselect_every
+        if every is None:
+            every = 0 if self.warm_start else 1
+        growth = self.reselect_growth
+        if growth is None:
+            growth = 2.0 if self.warm_start else 0.0
+        return int(every), float(growth)
+
+    def _previous(self, old_scaling: dict, slot: int, with_action: bool):
+        """Slot's previous standardised mixture mapped into the new standardisation, or None.
+
+        Old standardised ``u`` is raw ``u * old_std + old_mean``; the new standardised value is
+        ``(raw - new_mean) / new_std``: per dimension ``u * old_std / new_std +
+        (old_mean - new_mean) / new_std``, an affine map (:meth:`Mixture.affine`).
+        """
+        if not old_scaling or slot >= len(self._std_mixtures):
+            return None
+        mix = self._std_mixtures[slot]
+        if mix is None or (with_action and "a_mean" not in old_scaling):
+            return None
+        new = self._scaling
+        keys = [("s_mean", "s_std")] + ([("a_mean", "a_std")] if with_action else []) \
+            + [("q_mean", "q_std")]
+        old_m = np.concatenate([np.atleast_1d(old_scaling[m]) for m, _ in keys])
+        old_s = np.concatenate([np.atleast_1d(old_scaling[sd]) for _, sd in keys])
+        new_m = np.concatenate([np.atleast_1d(new[m]) for m, _ in keys])
+        new_s = np.concatenate([np.atleast_1d(new[sd]) for _, sd in keys])
+        if old_m.shape[0] != mix.n_dims:
+            return None
+        return mix.affine(old_s / new_s, (old_m - new_m) / new_s)
+
+    def _subsample(self, data: np.ndarray, i: int) -> np.ndarray:
+        cap = self.max_fit_samples
+        if cap is None or data.shape[0] <= cap:
+            return data
+        seed = None if self.seed is None else [self.seed, i, data.shape[0], 1]
+        rows = np.random.default_rng(seed).choice(data.shape[0], size=cap, replace=False)
+        rows.sort()  # keep the data's order (and memory access pattern)
+        return data[rows]
+
+    def _fit_mixture(self, data: np.ndarray, i: int, slot: int, prev, prev_sel,
+                     reselect: bool) -> _gmr.BICSelection:
+        """One mixture (``slot``; ``i`` its seed index): BIC selection or a kept-K refit."""
+        n_rows = data.shape[0]
+        fit_data = self._subsample(data, i)
+        every, growth = self._effective_schedule()
+        last = self._selected_at[slot] if slot < len(self._selected_at) else 0
+        if not reselect and (prev is None or prev_sel is None or last <= 0
+                             or (growth > 0 and n_rows >= growth * last)):
+            reselect = True
+        if not reselect:
+            k = prev.n_components
+            if (fit_data.shape[0] < 2 * k
+                    or _gmr._n_distinct_rows(fit_data, k) < k):
+                reselect = True
+        if not reselect:
+            try:
+                if self.warm_start:
+                    mix, n_iter = _gmr.em_from(fit_data, prev, self.reg_covar, self.max_iter,
+                                               self.tol)
+                    how = "warm"
+                else:
+                    mix = _gmr._em(fit_data, k, self.reg_covar, self._seed_for(i),
+                                   self.max_iter, self.tol)
+                    n_iter, how = 0, "kept_k"
+                sel = _gmr.BICSelection(mix, k, dict(prev_sel.bic), fit_data.shape[0], 0,
+                                        False, True, "", how, n_iter)
+                self._selected_at[slot] = last
+                return sel
+            except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+                pass  # fall back to a selection from scratch
+        sel = self._select(fit_data, i)
+        self._selected_at[slot] = n_rows
+        return sel
+
     def _fit_unlimited(self, x, a, y):
         F, A = self.n_features, self.n_actions
+        every, _ = self._effective_schedule()
+        old_scaling = self._scaling if self.n_samples_fitted else {}
+        old_selection = list(self.selection_) if self.n_samples_fitted else []
+        n_slots = 1 if self.mode == "joint" else A
+        self._selected_at = (list(self._selected_at) + [0] * n_slots)[:n_slots]
+        reselect = every == 1 or (every > 0 and self._n_fits % every == 0) or not old_scaling
         s_mean, s_std = _standardiser(x)
         q_mean, q_std = _standardiser(y[:, None])
         q_mean, q_std = float(q_mean[0]), float(q_std[0])
@@ -319,12 +447,18 @@ class GMRQFunction(QFunction):
         ys = ((y - q_mean) / q_std)[:, None]
         self._scaling = dict(s_mean=s_mean, s_std=s_std, q_mean=q_mean, q_std=q_std)
         self.selection_ = []
+
+        def prev_sel(slot):
+            return old_selection[slot] if slot < len(old_selection) else None
+
+        self._n_fits += 1
         if self.mode == "joint":
             a_mean, a_std = _standardiser(a[:, None].astype(np.float64))
             a_mean, a_std = float(a_mean[0]), float(a_std[0])
             self._scaling.update(a_mean=a_mean, a_std=a_std)
             data = np.hstack([xs, ((a - a_mean) / a_std)[:, None], ys])
-            sel = self._select(data, 0)
+            prev = None if reselect else self._previous(old_scaling, 0, True)
+            sel = self._fit_mixture(data, 0, 0, prev, prev_sel(0), reselect)
             self.selection_ = [sel]
             self._std_mixtures = [sel.mixture]
             self.n_components_ = sel.n_components
@@ -347,17 +481,21 @@ class GMRQFunction(QFunction):
         else:
             T = np.diag(1.0 / s_std)
             offset = (-s_mean / s_std)[None, :]
+            prevs = [None if reselect else self._previous(old_scaling, act, False)
+                     for act in range(A)]
             self._std_mixtures, tabs, ks, bics = [], [], [], []
             for act in range(A):
                 rows = a == act
                 if not rows.any():
                     self._std_mixtures.append(None)
                     self.selection_.append(None)
+                    self._selected_at[act] = 0
                     tabs.append(None)
                     ks.append(0)
                     bics.append({})
                     continue
-                sel = self._select(np.hstack([xs[rows], ys[rows]]), act + 1)
+                sel = self._fit_mixture(np.hstack([xs[rows], ys[rows]]), act + 1, act,
+                                        prevs[act], prev_sel(act), reselect)
                 self.selection_.append(sel)
                 self._std_mixtures.append(sel.mixture)
                 tabs.append(_gmr.gmr_tables(sel.mixture, T, offset, 0.0, q_std))
