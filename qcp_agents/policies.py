@@ -38,7 +38,7 @@ class QPolicy:
         return self.q_functions[agent].predict(features)
 
     #: cached states at most; the cache is dropped when full or when a Q-function is refit
-    cache_size = 200_000
+    cache_size = 50_000  # about 25 MB for 3 agents x 5 actions
 
     def all_q_values(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance for every agent, each ``(B, n_agents, A)``.

@@ -164,3 +164,29 @@ def test_degenerate_data_never_crashes_learning():
     model.learn(6)
     mean, var = model.policy.q_values(0, np.zeros((3, 8)))
     assert np.all(np.isfinite(mean)) and np.all(var >= 0)
+
+
+def test_memory_grows_only_with_the_aggregated_dataset_and_explored_states():
+    import gc
+    import pickle
+    import tracemalloc
+
+    agent = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, n_steps=4, n_simulations=8)
+    agent.learn(4)
+
+    def footprint():
+        agent.policy.__dict__.pop("_cache", None)  # bounded (cache_size), not growth
+        gc.collect()
+        data = sum(sum(v.nbytes for v in vars(d).values() if isinstance(v, np.ndarray)) for d in agent.datasets)
+        model = len(pickle.dumps(agent.policy))  # the fitted mixtures: their size follows K, not N
+        return tracemalloc.get_traced_memory()[0], data + model, len(agent.explored)
+
+    tracemalloc.start()
+    try:
+        heap0, data0, explored0 = footprint()
+        agent.learn(16, reset_num_timesteps=False)
+        heap1, data1, explored1 = footprint()
+    finally:
+        tracemalloc.stop()
+    explained = (data1 - data0) + 250 * (explored1 - explored0)  # a set entry: key bytes + slot
+    assert heap1 - heap0 < explained + 300_000, (heap1 - heap0, explained)
