@@ -109,7 +109,7 @@ class UCTPlanner(BaseAlgorithm):
     def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
                  n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, exploration: float = 0.7,
                  learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, prior_weight: float = 1.0,
-                 samples: str = "tree", target: str = "q_learning", relabel: bool = True,
+                 samples: str = "tried", target: str = "q_learning", relabel: bool = True,
                  execute: str = "search", refit: str = "iteration", policy_kwargs: dict[str, Any] | None = None,
                  tensorboard_log: str | None = None, verbose: int = 0, seed: int | None = None,
                  device: str = "auto", _init_setup_model: bool = True) -> None:
@@ -250,6 +250,7 @@ class UCTPlanner(BaseAlgorithm):
         steps = 0
         self._refit_time = 0.0
         executed_rewards = []
+        successes = 0
         samples: list[list] = [[] for _ in range(n_agents)]
         keep_going = True
         for _ in range(self.n_steps):
@@ -272,6 +273,7 @@ class UCTPlanner(BaseAlgorithm):
             steps += 1
             self.num_timesteps += 1
             executed_rewards.append(float(rewards[0]))
+            successes += int(bool(dones[0]) and bool(infos[0].get("is_success", False)))
             self._update_info_buffer(infos, dones)
             self._last_obs = new_obs
             callback.update_locals(locals())
@@ -294,6 +296,7 @@ class UCTPlanner(BaseAlgorithm):
             "iteration_time": time.perf_counter() - start,
             "dataset_size": len(self.datasets[0]),
             "nodes_created": len(new_keys),
+            "successes": successes,
             "refit_time": self._refit_time,
         })
         return keep_going

@@ -267,7 +267,8 @@ class GMRQFunction(QFunction):
         fit, the paper; 0: never by count). ``None`` (default): 1, or 0 when ``warm_start``.
     :param reselect_growth: re-select K for a mixture once it has ``reselect_growth`` times the
         samples it had at its last selection (so O(log N) selections over a run). ``None``
-        (default): off, or 2.0 when ``warm_start``; 0 turns it off explicitly.
+        (default): 2.0 when ``warm_start`` and ``reselect_every`` is None, otherwise off;
+        0 turns it off explicitly.
     :param max_fit_samples: if a mixture has more samples than this, the selection and EM see a
         seeded uniform subsample of this size (the standardisation still uses all samples). The
         paper is silent on this; None (default) fits on everything. Makes the refit cost bounded
@@ -362,7 +363,7 @@ class GMRQFunction(QFunction):
             every = 0 if self.warm_start else 1
         growth = self.reselect_growth
         if growth is None:
-            growth = 2.0 if self.warm_start else 0.0
+            growth = 2.0 if (self.warm_start and self.reselect_every is None) else 0.0
         return int(every), float(growth)
 
     def _previous(self, old_scaling: dict, slot: int, with_action: bool):

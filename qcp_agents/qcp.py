@@ -23,6 +23,8 @@ class QCP(UCTPlanner):
     :param lambda_growth: lambda grows by this much per iteration ...
     :param lambda_max: ... up to this value.
     :param eps_admissible: probability that an otherwise inadmissible action is admitted (paper: 0.3).
+    :param threshold: ``"max"``: admissible when ``Q-hat >= lambda max Q-hat - delta`` (the paper);
+        ``"range"``: ``lambda`` is taken along the node's range of ``Q-hat`` (see docs/algorithm.md).
 
     Example::
 
@@ -32,10 +34,11 @@ class QCP(UCTPlanner):
     """
 
     def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
-                 lambda_max: float = 1.0, eps_admissible: float = 0.3, _init_setup_model: bool = True,
+                 lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "max",
+                 _init_setup_model: bool = True,
                  **kwargs: Any) -> None:
         self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
-                                eps_admissible=eps_admissible)
+                                eps_admissible=eps_admissible, threshold=threshold)
         QCPAdmissible(**self.rule_kwargs)  # validate before the expensive set-up
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 

@@ -55,7 +55,7 @@ class SearchConfig:
     gamma: float = 0.8
     epsilon: float = 0.1  # teammates and roll-outs act epsilon-greedy
     prior_weight: float = 1.0  # Q-hat(s, a) counts as this many virtual visits of (s, a)
-    samples: str = "tree"  # "best": the H principal-variation edges; "tried": every tried action on
+    samples: str = "tried"  # "best": the H principal-variation edges; "tried": every tried action on
     # that path; "tree": every tried action of every node of the tree
 
 
@@ -160,14 +160,19 @@ class QCPAdmissible(ExpansionRule):
 
     i.e. delta is a half-normal draw whose variance is the predictive variance, so uncertain actions
     get a wider margin. Each other action is admitted with probability ``eps_admissible``; the
-    greedy action always is, so the set is never empty. ``lambda_i = min(lambda_max,
+    greedy action always is, so the set is never empty. With ``threshold="range"`` the bar is
+    ``max - (1 - lambda_i) (max - min)`` over the node's actions instead of ``lambda_i max``: the
+    same when the worst action is worth 0, and independent of the reward's offset and scale. ``lambda_i = min(lambda_max,
     lambda_0 + lambda_growth * (i - 1))`` grows with the iteration ``i``.
     """
 
     name = "qcp"
 
     def __init__(self, lambda_0: float = 0.5, lambda_growth: float = 0.01, lambda_max: float = 1.0,
-                 eps_admissible: float = 0.3) -> None:
+                 eps_admissible: float = 0.3, threshold: str = "max") -> None:
+        if threshold not in ("max", "range"):
+            raise ValueError(f"threshold must be 'max' (the paper's lambda * max) or 'range', got {threshold!r}")
+        self.threshold = threshold
         self.lambda_0 = check_probability("lambda_0", lambda_0)
         if not (np.isfinite(lambda_growth) and lambda_growth >= 0):
             raise ValueError(f"lambda_growth must be a non-negative number, got {lambda_growth!r}")
@@ -181,14 +186,19 @@ class QCPAdmissible(ExpansionRule):
     def admissible(self, mean, variance, rng, iteration):
         lam = self.threshold_multiplier(iteration)
         delta = np.abs(rng.standard_normal(len(mean))) * np.sqrt(np.maximum(variance, 0.0))
-        allowed = mean >= lam * mean.max() - delta
+        top = mean.max()
+        if self.threshold == "range":  # lambda of the way from the node's worst action to its best
+            bar = top - (1.0 - lam) * (top - mean.min())
+        else:  # the paper's lambda * max
+            bar = lam * top
+        allowed = mean >= bar - delta
         allowed |= rng.random(len(mean)) < self.eps_admissible
         allowed[int(np.argmax(mean))] = True
         return np.flatnonzero(allowed)
 
     def describe(self) -> dict:
         return {"rule": self.name, "lambda_0": self.lambda_0, "lambda_growth": self.lambda_growth,
-                "lambda_max": self.lambda_max, "eps_admissible": self.eps_admissible}
+                "lambda_max": self.lambda_max, "eps_admissible": self.eps_admissible, "threshold": self.threshold}
 
 
 class EpsilonGreedySearch(ExpansionRule):

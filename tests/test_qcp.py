@@ -252,3 +252,16 @@ def test_search_tree_is_freed_after_the_search():
     search.run(game.initial_state(np.random.default_rng(0)), 0, policy, np.random.default_rng(0))
     gc.collect()
     assert captured and all(ref() is None for ref in captured)
+
+
+def test_range_threshold_is_scale_and_offset_free():
+    rng = np.random.default_rng(0)
+    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, threshold="range")
+    mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
+    assert list(rule.admissible(mean, np.zeros(5), rng, 1)) == [0, 1, 4]  # same as "max" when min is 0
+    shifted = 10.0 + 3.0 * mean  # the same preferences on another reward scale
+    assert list(rule.admissible(shifted, np.zeros(5), rng, 1)) == [0, 1, 4]
+    literal = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, threshold="max")
+    assert len(literal.admissible(shifted, np.zeros(5), rng, 1)) == 5  # lambda * max admits everything
+    with pytest.raises(ValueError, match="threshold"):
+        QCPAdmissible(threshold="median")
