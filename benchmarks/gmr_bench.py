@@ -3,7 +3,7 @@
 Usage::
 
     python -m benchmarks.gmr_bench          # full run (fit timings up to 100k samples)
-    python -m benchmarks.gmr_bench --quick  # < 20 s
+    python -m benchmarks.gmr_bench --quick  # < 20 s (fit at 1k only)
 
 :func:`run` returns one dict per measurement. Kinds of rows (``row["bench"]``):
 
@@ -170,7 +170,8 @@ def bench_fit(quick: bool) -> list[dict]:
     from sklearn.mixture import GaussianMixture
 
     rows = []
-    sizes = (1_000, 10_000) if quick else (1_000, 10_000, 100_000)
+    # quick: 1k only (benchmarks.fit_bench measures the refit cost as the dataset grows)
+    sizes = (1_000,) if quick else (1_000, 10_000, 100_000)
     for n in sizes:
         x, a, y = _mixture_dataset(n)
         data = np.hstack([x, a[:, None], y[:, None]])

@@ -400,6 +400,255 @@ def test_fit_does_not_leave_thread_limits_changed():
 
 
 # ------------------------------------------------------------------------------------------
+# Incremental refits: warm_start, reselect_every, reselect_growth, max_fit_samples
+# ------------------------------------------------------------------------------------------
+
+
+def clustered_data(n, seed=0, shift=0.0):
+    """Three well-separated clusters in (s, Q) for every action: the held-out BIC picks K = 3
+    from ~100 samples per mixture on, so scratch and kept-K fits have the same K."""
+    rng = np.random.default_rng(seed)
+    centres = np.array([[-3.0, 0.0, 1.0], [0.0, 3.0, -1.0], [3.0, -2.0, 0.0]]) + shift
+    c = rng.integers(0, 3, n)
+    x = centres[c] + 0.3 * rng.normal(size=(n, 3))
+    a = rng.integers(0, 4, n)
+    y = np.array([0.0, 2.0, 4.0])[c] + 0.3 * a + 0.5 * x[:, 0] + 0.1 * rng.normal(size=n)
+    return x, a, y
+
+
+def predictive_ll(q, x, a, y):
+    mean, var = q.predict_actions(x, a)
+    return float(np.mean(-0.5 * np.log(2 * np.pi * var) - 0.5 * (mean - y) ** 2 / var))
+
+
+def density_ll(q, x, a, y):
+    """Held-out log-likelihood of the fitted densities (raw units, so comparable across fits)."""
+    if q.mode == "joint":
+        return float(G.log_likelihood(q.mixture_, np.column_stack([x, a, y])).mean())
+    total = 0.0
+    for act, mix in enumerate(q.mixtures_):
+        rows = a == act
+        total += G.log_likelihood(mix, np.column_stack([x[rows], y[rows]])).sum()
+    return float(total / x.shape[0])
+
+
+def _grow(qs, x, a, y, sizes):
+    for n in sizes:
+        for q in qs:
+            q.fit(x[:n], a[:n], y[:n])
+
+
+def test_em_from_matches_sklearn_em_with_the_same_initialisation():
+    from sklearn.mixture import GaussianMixture
+
+    rng = np.random.default_rng(0)
+    X = np.vstack([rng.normal(m, 1.0, (300, 3)) for m in (-3.0, 0.0, 3.0)])
+    init = random_mixture(rng, 3, 3)
+    ours, n_iter = G.em_from(X, init, reg_covar=1e-4, max_iter=7, tol=1e-12)
+    gm = GaussianMixture(3, covariance_type="full", reg_covar=1e-4, max_iter=7, tol=1e-12,
+                         weights_init=init.weights, means_init=init.means,
+                         precisions_init=np.linalg.inv(init.covariances), random_state=0)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gm.fit(X)
+    assert n_iter == 7
+    np.testing.assert_allclose(ours.weights, gm.weights_, rtol=1e-8)
+    np.testing.assert_allclose(ours.means, gm.means_, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(ours.covariances, gm.covariances_, rtol=1e-7, atol=1e-10)
+
+
+def test_previous_mixture_is_mapped_into_the_new_standardisation():
+    x, a, y = clustered_data(400, seed=1)
+    q = GMRQFunction(3, 4, mode="per_action", seed=0, warm_start=True).fit(x, a, y)
+    raw = q.mixtures_
+    old = dict(q._scaling)
+    x2, a2, y2 = clustered_data(1000, seed=2, shift=1.5)
+    s_mean, s_std = x2.mean(0), x2.std(0)
+    q._scaling = dict(s_mean=s_mean, s_std=s_std, q_mean=y2.mean(), q_std=y2.std())
+    for act in range(4):
+        mapped = q._previous(old, act, False)
+        back = mapped.affine(np.r_[s_std, y2.std()], np.r_[s_mean, y2.mean()])
+        np.testing.assert_allclose(back.means, raw[act].means, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(back.covariances, raw[act].covariances, rtol=1e-10,
+                                   atol=1e-10)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_warm_start_matches_scratch_on_growing_data(mode):
+    x, a, y = clustered_data(3000, seed=3)
+    xt, at, yt = clustered_data(2000, seed=4)
+    scratch = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0)
+    # K from the first fit only: every later fit is EM from the previous mixture
+    warm = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0, warm_start=True,
+                        reselect_every=0, reselect_growth=0)
+    _grow([scratch, warm], x, a, y, [600, 900, 1400, 2000, 3000])
+    assert all(sel.how == "warm" for sel in warm.selection_)
+    assert np.array_equal(np.ravel(warm.n_components_), np.ravel(scratch.n_components_))
+    assert abs(density_ll(warm, xt, at, yt) - density_ll(scratch, xt, at, yt)) < 0.02
+    assert abs(predictive_ll(warm, xt, at, yt) - predictive_ll(scratch, xt, at, yt)) < 0.02
+    # and it is cheap: a few EM iterations from the previous solution
+    assert max(sel.n_iter for sel in warm.selection_) <= 30
+
+
+def test_warm_start_survives_a_moving_standardisation():
+    """The data's location and scale drift (the column means/stds change a lot between fits):
+    the mapped warm start must still land where a fresh fit does."""
+    x, a, y = clustered_data(1500, seed=5)
+    x2, a2, y2 = clustered_data(1500, seed=6, shift=4.0)
+    x2, y2 = x2 * 3.0, y2 * 10.0 - 5.0
+    X, A, Y = np.vstack([x, x2]), np.r_[a, a2], np.r_[y, y2]
+    warm = GMRQFunction(3, 4, mode="per_action", seed=0, warm_start=True, reselect_every=0,
+                        reselect_growth=0, max_components=6)
+    warm.fit(X[:2000], A[:2000], Y[:2000]).fit(X, A, Y)
+    scratch = GMRQFunction(3, 4, mode="per_action", seed=0, max_components=6).fit(X, A, Y)
+    assert [s.how for s in warm.selection_] == ["warm"] * 4
+    assert np.array_equal(warm.n_components_, scratch.n_components_)
+    assert abs(density_ll(warm, X, A, Y) - density_ll(scratch, X, A, Y)) < 0.05
+
+
+def test_reselect_every_schedule():
+    x, a, y = clustered_data(2000, seed=7)
+    q = GMRQFunction(3, 4, mode="per_action", seed=0, reselect_every=3)
+    hows = []
+    for n in (400, 600, 800, 1000, 1200, 1400, 1600):
+        q.fit(x[:n], a[:n], y[:n])
+        hows.append({s.how for s in q.selection_})
+    assert hows == [{"bic"}, {"kept_k"}, {"kept_k"}, {"bic"}, {"kept_k"}, {"kept_k"}, {"bic"}]
+    qw = GMRQFunction(3, 4, mode="per_action", seed=0, reselect_every=3, warm_start=True)
+    for n in (400, 600, 800, 1000):
+        qw.fit(x[:n], a[:n], y[:n])
+    assert {s.how for s in qw.selection_} == {"bic"}
+    qw.fit(x[:1100], a[:1100], y[:1100])
+    assert {s.how for s in qw.selection_} == {"warm"}
+    # kept-K fits report the last selection's BIC table
+    assert qw.bic_[0] and all(np.isfinite(list(b.values())).any() for b in qw.bic_)
+
+
+def test_reselect_growth_default_with_warm_start():
+    x, a, y = clustered_data(2000, seed=8)
+    q = GMRQFunction(3, 4, mode="joint", seed=0, warm_start=True)  # growth 2.0 by default
+    q.fit(x[:500], a[:500], y[:500])
+    assert q.selection_[0].how == "bic"
+    q.fit(x[:900], a[:900], y[:900])
+    assert q.selection_[0].how == "warm"
+    q.fit(x[:1000], a[:1000], y[:1000])   # 2x the 500 of the last selection
+    assert q.selection_[0].how == "bic"
+    q.fit(x[:1900], a[:1900], y[:1900])
+    assert q.selection_[0].how == "warm"
+
+
+def test_unseen_action_then_seen_is_selected_not_warm_started():
+    x, a, y = clustered_data(1200, seed=9)
+    a0 = np.where(a == 3, 2, a)
+    q = GMRQFunction(3, 4, mode="per_action", seed=0, warm_start=True, reselect_every=0)
+    q.fit(x[:600], a0[:600], y[:600])
+    assert q.selection_[3] is None
+    q.fit(x, a, y)
+    assert q.selection_[3].how == "bic" and q.selection_[0].how == "warm"
+    assert_sane(*q.predict(x[:10]), (10, 4))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_max_fit_samples_subsamples_and_stays_accurate(mode):
+    x, a, y = clustered_data(4000, seed=10)
+    xt, at, yt = clustered_data(2000, seed=11)
+    full = GMRQFunction(3, 4, mode=mode, seed=0).fit(x, a, y)
+    cap = GMRQFunction(3, 4, mode=mode, seed=0, max_fit_samples=600).fit(x, a, y)
+    for sel in cap.selection_:
+        assert sel.n_train + sel.n_test == 600
+    assert cap.n_samples_fitted == 4000 and cap.samples_per_action_.sum() == 4000
+    assert abs(predictive_ll(cap, xt, at, yt) - predictive_ll(full, xt, at, yt)) < 0.1
+    # below the cap nothing changes: bit-identical to the default
+    small = GMRQFunction(3, 4, mode=mode, seed=0, max_fit_samples=10_000).fit(x, a, y)
+    for r1, r2 in zip(small.predict(xt[:50]), full.predict(xt[:50])):
+        np.testing.assert_array_equal(r1, r2)
+
+
+INCREMENTAL = {
+    "warm": dict(warm_start=True),
+    "warm_every2": dict(warm_start=True, reselect_every=2),
+    "kept_k_every3": dict(reselect_every=3),
+    "cap": dict(max_fit_samples=300),
+    "warm_cap": dict(warm_start=True, max_fit_samples=300),
+}
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("opt", list(INCREMENTAL))
+def test_incremental_options_deterministic_and_pickle_mid_run(mode, opt):
+    x, a, y = clustered_data(1500, seed=12)
+    sizes = [300, 500, 800, 1100, 1500]
+    q1 = GMRQFunction(3, 4, mode=mode, seed=5, **INCREMENTAL[opt])
+    q2 = GMRQFunction(3, 4, mode=mode, seed=5, **INCREMENTAL[opt])
+    _grow([q1, q2], x, a, y, sizes[:3])
+    q3 = pickle.loads(pickle.dumps(q2))      # the state for the next warm start pickles too
+    _grow([q1, q2, q3], x, a, y, sizes[3:])
+    for other in (q2, q3):
+        for r1, r2 in zip(q1.predict(x[:40]), other.predict(x[:40])):
+            np.testing.assert_array_equal(r1, r2)
+    assert [None if s is None else s.how for s in q1.selection_] == \
+        [None if s is None else s.how for s in q3.selection_]
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("opt", list(INCREMENTAL))
+def test_incremental_options_on_degenerate_data_never_crash(mode, opt):
+    x, a, y = simple_data(400, seed=13)
+    rng = np.random.default_rng(0)
+    q = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0, **INCREMENTAL[opt])
+    q.fit(x, a, y)
+    for case, (xd, ad, yd) in _degenerate_cases().items():
+        for i, data in enumerate(((xd, ad, yd),
+                                  (np.vstack([x, xd]), np.r_[a, ad], np.r_[y, yd]))):
+            q.fit(*data)
+            probe = np.vstack([data[0][:5], data[0][:1] + rng.normal(size=(3, 3)),
+                               np.full((1, 3), 1e4)])
+            assert_sane(*q.predict(probe), (probe.shape[0], 4))
+            assert_sane(*q.predict_actions(probe, np.arange(probe.shape[0]) % 4),
+                        (probe.shape[0],))
+            if case == "constant_q" and i == 0:
+                np.testing.assert_allclose(q.predict(xd[:5])[0], 3.25, atol=1e-6)
+
+
+def test_default_is_the_paper_from_scratch_refit():
+    q = GMRQFunction(3, 4)
+    assert q._effective_schedule() == (1, 0.0) and not q.warm_start
+    assert q.max_fit_samples is None
+    x, a, y = clustered_data(800, seed=14)
+    q.fit(x[:400], a[:400], y[:400]).fit(x, a, y)
+    assert {s.how for s in q.selection_} == {"bic"}
+    fresh = GMRQFunction(3, 4).fit(x, a, y)
+    assert q.n_components_.tolist() == fresh.n_components_.tolist()
+
+
+def test_old_pickles_without_the_new_options_still_load_and_fit():
+    x, a, y = clustered_data(500, seed=15)
+    q = GMRQFunction(3, 4, seed=0).fit(x, a, y)
+    state = dict(q.__dict__)
+    for k in ("warm_start", "reselect_every", "reselect_growth", "max_fit_samples",
+              "_n_fits", "_selected_at"):
+        state.pop(k)
+    old = GMRQFunction.__new__(GMRQFunction)
+    old.__dict__.update(state)
+    old = pickle.loads(pickle.dumps(old))
+    np.testing.assert_array_equal(old.predict(x[:5])[0], q.predict(x[:5])[0])
+    old.fit(x, a, y)
+    assert {s.how for s in old.selection_} == {"bic"}
+
+
+def test_incremental_constructor_validation():
+    for kwargs, name in ((dict(reselect_every=-1), "reselect_every"),
+                         (dict(reselect_every=1.5), "reselect_every"),
+                         (dict(reselect_growth=1.0), "reselect_growth"),
+                         (dict(reselect_growth=-2.0), "reselect_growth"),
+                         (dict(max_fit_samples=1), "max_fit_samples"),
+                         (dict(max_fit_samples=True), "max_fit_samples")):
+        with pytest.raises(ValueError, match=name):
+            GMRQFunction(3, 4, **kwargs)
+
+
+# ------------------------------------------------------------------------------------------
 # MLPQFunction
 # ------------------------------------------------------------------------------------------
 
