@@ -1,0 +1,92 @@
+# The paper's experiment (Sec. IV, Figs. 2-4): 3 games x 4 planners x 10 seeds.
+#
+#   python -m eval paper --out results/            # this file as it is (full run)
+#   python -m eval paper --quick --out results/q   # with the `quick:` section merged over it
+#   python -m eval paper --all ...                 # adds `extra_algorithms` (dqn, ppo) when registered
+#
+# Hyperparameters of one (game, algorithm) are merged from these layers, later wins:
+#   defaults.all, defaults.<kind>, defaults.<algo>, games.<g>.all, games.<g>.<kind>, games.<g>.<algo>
+# where <kind> is `kinds.<algo>` (planner when not listed). Everything in a layer is passed to
+# baselines.make_agent(algo, env, seed=..., **hyperparameters) except the budget keys:
+#   iterations               number of iterations (planners) / logging windows (learners)
+#   timesteps_per_iteration  env steps per iteration; default: the built agent's `n_steps`
+#   timesteps                an explicit total budget (overrides the two above)
+# A new algorithm enters with `baselines.register(...)` and, if it is not a planner, one line in
+# `kinds:` (and a layer under `defaults:` with its budget and hyperparameters).
+#
+# Budgets: the paper's iteration counts (49 / 5 / 29) with searches sized so that the whole full
+# run (120 runs) finishes in under 30 minutes on a 2-core machine (docs/benchmark.md, "Timing").
+
+experiment: paper
+seeds: 10                 # seeds 0..9; each run's seed is derived from (game, algorithm, seed)
+final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
+eval_episodes: 10         # greedy episodes of the final policy (success rate; 0 = skip)
+algorithms: [qcp, td-search, vanilla-uct, random-uct]
+extra_algorithms: [dqn, ppo, ppo-shared]   # added by --all when registered in baselines
+
+kinds:
+  dqn: learner
+  ppo: learner
+  ppo-shared: learner
+
+defaults:
+  planner:                # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults
+    n_steps: 5
+    n_simulations: 8
+  qcp:
+    lambda_0: 0.5
+    eps_admissible: 0.3
+  learner:
+    # A learner's "iteration" is a logging window of env steps. Budget: compute-matched, i.e.
+    # the same number of windows as the planners' iterations, each sized so that a learner's run
+    # costs about the wall time of a Q-CP run on the same game (see docs/benchmark.md).
+    # `log_every` is the learners' window (baselines/sb3.py); keep the two equal. Their other
+    # hyperparameters are the registered (tuned) defaults of baselines/sb3.py.
+    timesteps_per_iteration: 1000
+    log_every: 1000
+
+games:
+  coopnav:
+    env: qcp/CoopNav-3-v0
+    label: CoopNav-3
+    iterations: 49
+    planner:
+      n_steps: 5
+      n_simulations: 8
+      policy_kwargs: {max_components: 5}
+  handover:
+    env: qcp/YoubotHandover-v0
+    label: YoubotHandover
+    iterations: 5
+    planner:
+      n_steps: 10
+      n_simulations: 8
+      policy_kwargs: {max_components: 5}
+  door:
+    env: qcp/DoorPassing-v0
+    label: DoorPassing
+    iterations: 29
+    planner:
+      n_steps: 5
+      n_simulations: 8
+      policy_kwargs: {max_components: 6}   # the paper's K for door passing
+
+# --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).
+quick:
+  seeds: 2
+  final_iterations: 2
+  eval_episodes: 2
+  defaults:
+    learner:
+      timesteps_per_iteration: 200
+      log_every: 200
+  games:
+    coopnav:
+      iterations: 3
+      planner: {n_steps: 3, n_simulations: 4, rollout_length: 4}
+    handover:
+      iterations: 2
+      planner: {n_steps: 3, n_simulations: 3, rollout_length: 4}
+    door:
+      iterations: 3
+      planner: {n_steps: 3, n_simulations: 4, rollout_length: 4}

@@ -1,0 +1,185 @@
+"""``python -m eval`` / ``qcp-eval``: the paper's experiment and its report.
+
+    python -m eval paper --quick --out results/quick      # CI-sized, < 2 minutes on 2 cores
+    python -m eval paper --out results/paper               # the full run: 3 games x 4 planners x 10 seeds
+    python -m eval paper --all --workers 2                 # + the model-free learners (dqn, ppo)
+    python -m eval paper --backend ray --address auto      # on a running Ray cluster
+    python -m eval report --out results/paper              # figures / tables / claims from existing CSVs
+    python -m eval list                                    # games and algorithms
+
+An interrupted sweep resumes where it stopped when run again with the same arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one thread per run
+    os.environ.setdefault(_var, "1")
+
+from eval.configs import PAPER_CONFIG, ConfigError, apply_sets, load_experiment  # noqa: E402
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--config", default=str(PAPER_CONFIG), help="experiment file (default: configs/paper.yaml)")
+        q.add_argument("--quick", action="store_true", help="merge the config's quick: section (CI-sized run)")
+        q.add_argument("--all", action="store_true", help="add the config's extra_algorithms (dqn, ppo) "
+                       "that are registered in baselines")
+        q.add_argument("--out", default=None, help="output folder (default: results/paper or results/quick)")
+        q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override the experiment config, e.g. --set seeds=3 "
+                            "--set games.coopnav.planner.n_simulations=16 (repeatable)")
+        q.add_argument("--games", nargs="+", default=None, help="only these games (keys of the config's games:)")
+        q.add_argument("--algos", nargs="+", default=None, help="only these algorithms")
+        q.add_argument("--seeds", type=int, default=None, help="number of seeds (default: the config's)")
+
+    paper = sub.add_parser("paper", help="run the paper's experiment and write the report")
+    common(paper)
+    paper.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="parallel runs (local processes, or Ray CPUs of a local cluster); 1 = in-process")
+    paper.add_argument("--backend", choices=["local", "ray"], default="local")
+    paper.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
+    paper.add_argument("--max-retries", type=int, default=3, help="Ray: retries of a run whose worker died")
+    paper.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
+    paper.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    report = sub.add_parser("report", help="figures, table and claims from the CSVs of an earlier run")
+    common(report)
+    sub.add_parser("list", help="the games and algorithms")
+    return p
+
+
+def _algorithms(config: dict, args) -> list[str]:
+    import baselines
+
+    registered = baselines.algorithm_names()
+    if args.algos:
+        unknown = [a for a in args.algos if a not in registered]
+        if unknown:
+            raise ConfigError(f"unknown algorithm(s) {unknown}; registered: {registered}")
+        return list(args.algos)
+    algos = list(config["algorithms"])
+    if args.all:
+        for a in config.get("extra_algorithms", []):
+            if a in registered:
+                algos.append(a)
+            else:
+                print(f"note: {a!r} is not registered in baselines; skipped (registered: {registered})",
+                      file=sys.stderr)
+        algos += [a for a in registered if a not in algos and a in (config.get("kinds") or {})]
+    unknown = [a for a in algos if a not in registered]
+    if unknown:
+        raise ConfigError(f"the config names algorithm(s) {unknown} that are not registered; registered: {registered}")
+    return list(dict.fromkeys(algos))
+
+
+def _setup(args):
+    config = load_experiment(args.config, quick=args.quick)
+    apply_sets(config, args.set)
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
+        config["seeds"] = args.seeds
+    out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
+    algos = _algorithms(config, args)
+    return config, out, algos
+
+
+def _report(config, out, specs, algos, wall):
+    from eval.claims import check_claims, write_claims
+    from eval.experiment import combine
+    from eval.report import per_run, write_report
+
+    frame = combine(specs, out)
+    labels = {k: g.get("label", k) for k, g in config["games"].items()}
+    final = int(config.get("final_iterations", 5))
+    results = check_claims(frame, per_run(frame, final), final)
+    claims_md = write_claims(results, out)
+    rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
+                       claims_md=claims_md)
+    atomic = __import__("eval.experiment", fromlist=["atomic_write_text"]).atomic_write_text
+    atomic(out / "timing.json", json.dumps(rep["timing"], indent=2) + "\n")
+    print()
+    print(rep["table"])
+    for r in results:
+        print(f"[{r['verdict']:>13}] {r.get('game', r['env'])}: {r['claim']}")
+    print(f"\nwrote {out}/metrics.csv, {out}/results.md, {out}/claims.md, {out}/claims.json, "
+          f"{len(rep['figures'])} figures in {out}/figures/")
+    return results
+
+
+def _terminate_on_sigterm() -> None:
+    """SIGTERM ends the sweep like Ctrl-C: running workers are stopped, finished runs are kept."""
+    import signal
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (e.g. called from a test thread)
+        return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.command == "list":
+        import baselines
+        import qcp_envs
+
+        config = load_experiment(PAPER_CONFIG)
+        print("games:", ", ".join(f"{k} ({g['env']}, {g['iterations']} iterations)" for k, g in config["games"].items()))
+        print("registered algorithms:", ", ".join(baselines.algorithm_names()))
+        print("gymnasium ids:", ", ".join(qcp_envs.GAMES))
+        return 0
+    try:
+        config, out, algos = _setup(args)
+        if args.command == "paper" and args.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+        from eval.experiment import atomic_write_text, plan_runs, run_sweep
+
+        tb = None if (args.command != "paper" or args.no_tensorboard) else out / "tensorboard"
+        specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    wall = None
+    if args.command == "paper":
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "experiment.json", json.dumps(
+            {"config": config, "algorithms": algos, "runs": len(specs), "quick": args.quick}, indent=2,
+            default=str) + "\n")
+        print(f"{len(specs)} runs ({len({s.game for s in specs})} games x {len(algos)} algorithms x "
+              f"{len({s.seed for s in specs})} seeds) -> {out}  [backend {args.backend}, {args.workers} workers]")
+        t0 = time.perf_counter()
+        previous = _terminate_on_sigterm()
+        try:
+            sweep = run_sweep(specs, out, backend=args.backend, workers=args.workers, address=args.address,
+                              progress=not args.no_progress, max_retries=args.max_retries)
+        except RuntimeError as exc:
+            if "needs Ray" in str(exc):
+                parser.error(str(exc))
+            raise
+        finally:
+            if previous is not None:
+                import signal
+
+                signal.signal(signal.SIGTERM, previous)
+        wall = time.perf_counter() - t0
+        print(f"ran {len(sweep['done'])} runs, skipped {len(sweep['skipped'])} complete ones, in {wall:.1f} s")
+    _report(config, out, specs, algos, wall)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,195 @@
+"""Configuration files and command-line overrides, shared by ``python -m train`` and ``python -m eval``.
+
+* :func:`load_config` reads a YAML (``.yaml`` / ``.yml``, needs pyyaml) or TOML (``.toml``) file
+  into a plain dict.
+* :func:`parse_set` turns ``--set KEY=VALUE`` into ``(KEY, value)``: ``KEY`` is a dotted path
+  (``policy_kwargs.max_components``), ``VALUE`` a Python literal (``32``, ``0.5``, ``[1, 2]``,
+  ``{'a': 1}``, ``None``, ``True``) or, failing that, a YAML scalar / flow collection
+  (``true``, ``null``, ``[1, 2]``); a bare word is a string.
+* :func:`set_dotted` / :func:`deep_merge` apply them to nested dicts.
+* :func:`experiment_settings` resolves the experiment file (``configs/paper.yaml``) into the
+  hyperparameters and budget of one (game, algorithm).
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import pathlib
+import re
+from typing import Any, Iterable, Mapping
+
+#: where the shipped config files live (the repository's ``configs/``)
+CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
+PAPER_CONFIG = CONFIG_DIR / "paper.yaml"
+
+_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+class ConfigError(ValueError):
+    """A config file or an override that cannot be used; the message names what was wrong."""
+
+
+def _yaml():
+    try:
+        import yaml
+    except ImportError as exc:  # pragma: no cover - pyyaml is installed with the project
+        raise ConfigError("reading YAML needs pyyaml (pip install pyyaml), or use a .toml config") from exc
+    return yaml
+
+
+def load_config(path: str | pathlib.Path) -> dict[str, Any]:
+    """Read a YAML or TOML config file into a dict (an empty file is an empty dict)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    text = path.read_text()
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            data = _yaml().safe_load(text)
+        else:
+            raise ConfigError(f"config file {str(path)!r}: unknown format {suffix!r}; use .yaml, .yml or .toml")
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"config file {str(path)!r} is not valid {suffix[1:].upper()}: {exc}") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping at top level, got {type(data).__name__}")
+    return data
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: a Python literal, else a YAML scalar or flow collection, else a string."""
+    text = text.strip()
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+        pass
+    try:
+        yaml = _yaml()
+    except ConfigError:
+        return text
+    try:
+        value = yaml.safe_load(text)
+    except Exception as exc:
+        raise ConfigError(f"cannot parse value {text!r}: not a Python literal or a YAML value ({exc})") from exc
+    if isinstance(value, (dict, list)) or value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return text  # dates and other YAML types: keep what was typed
+
+
+def parse_set(item: str) -> tuple[str, Any]:
+    """``"policy_kwargs.max_components=6"`` -> ``("policy_kwargs.max_components", 6)``."""
+    if "=" not in item:
+        raise ConfigError(f"malformed --set {item!r}: expected KEY=VALUE, e.g. --set n_simulations=32 "
+                          "or --set policy_kwargs.max_components=6")
+    key, _, raw = item.partition("=")
+    key = key.strip()
+    if not _KEY.match(key):
+        raise ConfigError(f"malformed --set {item!r}: the key {key!r} must be a dotted name of identifiers "
+                          "(e.g. n_simulations or policy_kwargs.max_components)")
+    if raw.strip() == "":
+        raise ConfigError(f"malformed --set {item!r}: no value after '='")
+    try:
+        return key, parse_value(raw)
+    except ConfigError as exc:
+        raise ConfigError(f"malformed --set {item!r}: {exc}") from exc
+
+
+def set_dotted(target: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
+    """Set ``target["a"]["b"] = value`` for ``key="a.b"`` (creating the inner dicts)."""
+    parts = key.split(".")
+    node = target
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if child is None:
+            child = node[part] = {}
+        elif not isinstance(child, dict):
+            raise ConfigError(f"cannot set {key!r}: {'.'.join(parts[:i + 1])!r} is {child!r}, not a mapping")
+        node = child
+    node[parts[-1]] = value
+    return target
+
+
+def apply_sets(target: dict[str, Any], items: Iterable[str]) -> dict[str, Any]:
+    for item in items:
+        set_dotted(target, *parse_set(item))
+    return target
+
+
+def deep_merge(base: Mapping[str, Any], patch: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A copy of ``base`` with ``patch`` merged in recursively (patch wins; dicts merge)."""
+    out = copy.deepcopy(dict(base))
+    for key, value in (patch or {}).items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+# ---------------------------------------------------------------------- the experiment file
+def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False) -> dict[str, Any]:
+    """Read an experiment file (default ``configs/paper.yaml``); with ``quick`` its ``quick:``
+    section is merged over it. The result has ``games``, ``algorithms``, ``seeds`` ..."""
+    config = load_config(path or PAPER_CONFIG)
+    quick_patch = config.pop("quick", None)
+    if quick:
+        if not quick_patch:
+            raise ConfigError(f"config {str(path or PAPER_CONFIG)!r} has no 'quick:' section for --quick")
+        config = deep_merge(config, quick_patch)
+    for needed in ("games", "algorithms"):
+        if needed not in config:
+            raise ConfigError(f"experiment config {str(path or PAPER_CONFIG)!r} has no {needed!r} section")
+    return config
+
+
+def game_key(config: Mapping[str, Any], env_id: str) -> str:
+    """The key of ``config["games"]`` whose ``env`` is ``env_id`` (or which is ``env_id``)."""
+    games = config.get("games", {})
+    for key, game in games.items():
+        if key == env_id or game.get("env") == env_id:
+            return key
+    raise ConfigError(f"the config has no game with env {env_id!r}; it has "
+                      f"{[g.get('env', k) for k, g in games.items()]}")
+
+
+def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[str, Any]:
+    """Hyperparameters and budget of ``algo`` on ``game`` (a key of ``config["games"]``).
+
+    Layers, later wins: ``defaults.all``, ``defaults.<kind>``, ``defaults.<algo>``,
+    ``games.<game>.all``, ``games.<game>.<kind>``, ``games.<game>.<algo>``, where ``kind`` is
+    ``config["kinds"][algo]`` (e.g. ``planner`` or ``learner``; default ``planner``).
+
+    Returns ``{"hyperparameters": {...}, "iterations": int, "timesteps_per_iteration": int | None,
+    "timesteps": int | None}``; the budget keys ``iterations``, ``timesteps_per_iteration`` and
+    ``timesteps`` may sit at any layer and are taken out of the hyperparameters.
+    """
+    games = config["games"]
+    if game not in games:
+        raise ConfigError(f"unknown game {game!r}; the config has {list(games)}")
+    g = games[game]
+    kind = (config.get("kinds") or {}).get(algo, "planner")
+    defaults = config.get("defaults") or {}
+    merged: dict[str, Any] = {}
+    for layer in (defaults.get("all"), defaults.get(kind), defaults.get(algo), g.get("all"), g.get(kind), g.get(algo)):
+        merged = deep_merge(merged, layer or {})
+    iterations = merged.pop("iterations", g.get("iterations"))
+    per_iteration = merged.pop("timesteps_per_iteration", None)
+    timesteps = merged.pop("timesteps", None)
+    if iterations is None and timesteps is None:
+        raise ConfigError(f"game {game!r} has no 'iterations' in the config")
+    return {"hyperparameters": merged, "iterations": None if iterations is None else int(iterations),
+            "timesteps_per_iteration": None if per_iteration is None else int(per_iteration),
+            "timesteps": None if timesteps is None else int(timesteps), "kind": kind}
+
+
+__all__ = ["ConfigError", "load_config", "parse_value", "parse_set", "set_dotted", "apply_sets", "deep_merge",
+           "load_experiment", "game_key", "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG"]

@@ -1,0 +1,452 @@
+"""The experiment as independent runs: plan them, run them (in-process, local processes or Ray),
+write their metrics atomically, and skip the ones already done.
+
+A run is one (game, algorithm, seed). :func:`plan_runs` turns an experiment config into
+:class:`RunSpec` s; :func:`run_one` (a module-level function, so spawn- and Ray-safe) builds the
+agent through ``baselines.make_agent``, trains it for its budget, evaluates the final policy for
+a few greedy episodes and returns its per-iteration history as records; the driver
+(:func:`run_sweep`) writes each run's CSV as its result arrives (temp file + ``os.replace``), so
+an interrupted sweep loses at most the runs in flight and a rerun redoes only what is missing.
+A run's CSV carries a hash of its spec: a CSV from another configuration is not taken as done.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import pathlib
+import shutil
+import sys
+import tempfile
+import time
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from eval.configs import ConfigError, algorithm_settings
+
+#: history keys every algorithm provides (agent.history), in CSV column order
+HISTORY_KEYS = ["iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
+                "simulator_steps", "iteration_time", "dataset_size"]
+#: columns that are measured times, so differ between two runs of the same spec
+TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time"]
+
+
+def is_timing_column(name: str) -> bool:
+    """Measured durations (``*_time``, e.g. an agent's ``refit_time``): they differ between two runs
+    of the same spec, every other column is reproducible."""
+    return name in TIMING_COLUMNS or name.endswith("_time") or name.endswith("_seconds")
+RUN_COLUMNS = ["game", "env", "algo", "seed", "run_seed", "spec_hash"]
+
+
+def derive_seed(*parts: Any) -> int:
+    """A stable 31-bit seed from the parts (same on every machine and Python)."""
+    digest = hashlib.sha256("|".join(str(p) for p in parts).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Everything one run needs; picklable and hashable into ``spec_hash``."""
+
+    game: str  # key in the config ("coopnav")
+    env: str  # gymnasium id
+    algo: str
+    seed: int  # the seed index 0..n-1
+    iterations: int | None
+    timesteps_per_iteration: int | None
+    timesteps: int | None
+    hyperparameters: Mapping[str, Any]
+    eval_episodes: int = 0
+    tensorboard_dir: str | None = None
+
+    @property
+    def run_seed(self) -> int:
+        return derive_seed(self.game, self.algo, self.seed)
+
+    @property
+    def name(self) -> str:
+        return f"{self.game}/{self.algo}/seed{self.seed}"
+
+    def spec_hash(self) -> str:
+        payload = {k: v for k, v in dataclasses.asdict(self).items() if k != "tensorboard_dir"}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+    def csv_path(self, out: pathlib.Path) -> pathlib.Path:
+        return out / "runs" / self.game / self.algo / f"seed{self.seed}.csv"
+
+
+def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Sequence[str] | None = None,
+              seeds: Sequence[int] | None = None, tensorboard_root: pathlib.Path | None = None) -> list[RunSpec]:
+    """The runs of an experiment: every game x algorithm x seed, longest games first."""
+    game_keys = list(games) if games else list(config["games"])
+    for g in game_keys:
+        if g not in config["games"]:
+            raise ConfigError(f"unknown game {g!r}; the config has {list(config['games'])}")
+    seeds = list(seeds) if seeds is not None else list(range(int(config.get("seeds", 10))))
+    specs = []
+    for g in game_keys:
+        env_id = config["games"][g].get("env", g)
+        for algo in algorithms:
+            s = algorithm_settings(config, g, algo)
+            for seed in seeds:
+                tb = None
+                if tensorboard_root is not None:
+                    tb = str(tensorboard_root / g / f"{algo}_seed{seed}")
+                specs.append(RunSpec(g, env_id, algo, int(seed), s["iterations"], s["timesteps_per_iteration"],
+                                     s["timesteps"], s["hyperparameters"], int(config.get("eval_episodes", 0)), tb))
+
+    def cost(spec: RunSpec) -> float:  # a rough cost, to start the longest runs first
+        h = spec.hyperparameters
+        return (spec.iterations or 1) * float(h.get("n_steps", 1)) * float(h.get("n_simulations", 1))
+
+    return sorted(specs, key=cost, reverse=True)
+
+
+# ---------------------------------------------------------------------- one run (in a worker)
+def _limit_threads() -> None:
+    """One BLAS / torch thread per run: runs are the unit of parallelism."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except Exception:  # pragma: no cover - torch is a dependency
+        pass
+
+
+def budget_of(spec: RunSpec, agent: Any) -> int:
+    """Total timesteps of a run: explicit ``timesteps``, else iterations x (``timesteps_per_iteration``
+    or the agent's ``n_steps``, its executed steps per iteration)."""
+    if spec.timesteps is not None:
+        return int(spec.timesteps)
+    per = spec.timesteps_per_iteration or getattr(agent, "n_steps", None)
+    if not per:
+        raise ConfigError(f"{spec.name}: set timesteps_per_iteration (or timesteps) in the config: the agent has "
+                          "no n_steps to size an iteration")
+    return int(spec.iterations) * int(per)
+
+
+def evaluate_policy_episodes(agent: Any, env_id: str, episodes: int, seeds: Iterable[int]) -> dict[str, float]:
+    """Greedy episodes of the final policy on a fresh team env (``agent.predict_joint(obs)`` when the
+    agent has it, as the SB3 learners of baselines.sb3 do, else ``agent.predict(obs,
+    deterministic=True)``): success rate (``info["is_success"]``), mean per-step reward, mean episode length."""
+    import gymnasium as gym
+    import numpy as np
+
+    env = gym.make(env_id)
+    joint = getattr(agent, "predict_joint", None)  # an agent acting in its own (wrapped) env maps
+    if joint is None:                                # team observations to team actions with it
+
+        def joint(obs, deterministic=True):
+            return agent.predict(obs, deterministic=deterministic)[0]
+
+    successes, rewards, lengths = [], [], []
+    try:
+        for _, seed in zip(range(episodes), seeds):
+            obs, _ = env.reset(seed=int(seed))
+            done, success, total, n = False, False, 0.0, 0
+            while not done:
+                action = joint(obs, deterministic=True)
+                obs, reward, terminated, truncated, info = env.step(action)
+                total += float(reward)
+                n += 1
+                success = success or bool(info.get("is_success", terminated))
+                done = terminated or truncated
+            successes.append(success)
+            rewards.append(total / max(n, 1))
+            lengths.append(n)
+    finally:
+        env.close()
+    return {"eval_success_rate": float(np.mean(successes)), "eval_reward": float(np.mean(rewards)),
+            "eval_length": float(np.mean(lengths))}
+
+
+FAULT_ENV = "QCP_EVAL_FAULT_ONCE"
+
+
+def _fault_once() -> None:
+    """Fault injection for the tests of the retry path: when ``$QCP_EVAL_FAULT_ONCE`` names a file
+    that does not exist yet, the first run to see it creates it and kills its own worker process
+    (as a lost machine would); every later run proceeds."""
+    marker = os.environ.get(FAULT_ENV)
+    if not marker:
+        return
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return
+    os.close(fd)
+    os._exit(17)
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """Train one agent for its budget; return ``{"name", "records", "run_time"}`` (no files written
+    except TensorBoard logs when ``spec.tensorboard_dir`` is set)."""
+    _limit_threads()
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.utils import set_random_seed
+
+    import baselines
+    import qcp_envs  # noqa: F401  (registers the games)
+
+    _fault_once()
+    start = time.perf_counter()  # the run's time, without the worker's one-off imports
+    cpu_start = time.process_time()
+
+    run_seed = spec.run_seed
+    set_random_seed(run_seed)
+    if spec.tensorboard_dir:
+        shutil.rmtree(spec.tensorboard_dir, ignore_errors=True)  # an interrupted attempt's partial logs
+    env = gym.make(spec.env)
+    agent = baselines.make_agent(spec.algo, env, seed=run_seed, tensorboard_log=spec.tensorboard_dir,
+                                 **dict(spec.hyperparameters))
+    total = budget_of(spec, agent)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        threadpool_limits = None
+    if threadpool_limits is not None:
+        with threadpool_limits(limits=1):
+            agent.learn(total_timesteps=total, tb_log_name=spec.algo)
+    else:  # pragma: no cover
+        agent.learn(total_timesteps=total, tb_log_name=spec.algo)
+    history = list(getattr(agent, "history", []))
+    if not history:
+        raise RuntimeError(f"{spec.name}: the agent logged no history (agent.history is empty)")
+    extra: dict[str, float] = {}
+    if spec.eval_episodes > 0:
+        eval_seeds = [derive_seed("eval", spec.game, spec.seed, k) for k in range(spec.eval_episodes)]
+        extra = evaluate_policy_episodes(agent, spec.env, spec.eval_episodes, eval_seeds)
+    run_time = time.perf_counter() - start
+    cpu_time = time.process_time() - cpu_start
+    base = {"game": spec.game, "env": spec.env, "algo": spec.algo, "seed": spec.seed, "run_seed": run_seed,
+            "spec_hash": spec.spec_hash()}
+    records = []
+    wall = 0.0
+    for row in history:
+        wall += float(row.get("iteration_time", 0.0))
+        rec = {**base, **{k: row.get(k, np.nan) for k in HISTORY_KEYS},
+               **{k: v for k, v in row.items() if k not in HISTORY_KEYS}, "wall_time": wall}
+        records.append(rec)
+    for rec in records:
+        rec.update(extra)
+        rec["run_time"] = run_time
+        rec["cpu_time"] = cpu_time
+        rec["timesteps_budget"] = total
+        rec["n_iterations"] = len(records)
+    env.close()
+    return {"name": spec.name, "records": records, "run_time": run_time, "pid": os.getpid()}
+
+
+# ---------------------------------------------------------------------- files
+def atomic_write_text(path: pathlib.Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same folder and ``os.replace``."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def write_run_csv(path: pathlib.Path, records: list[dict[str, Any]]) -> None:
+    import pandas as pd
+
+    frame = pd.DataFrame.from_records(records)
+    atomic_write_text(path, frame.to_csv(index=False))
+
+
+def run_is_complete(spec: RunSpec, out: pathlib.Path) -> bool:
+    """A run is done when its CSV exists, parses, was made from this very spec and holds every
+    iteration it announces."""
+    import pandas as pd
+
+    path = spec.csv_path(out)
+    if not path.is_file():
+        return False
+    try:
+        frame = pd.read_csv(path)
+    except Exception:
+        return False
+    if frame.empty or "spec_hash" not in frame or "n_iterations" not in frame:
+        return False
+    return bool((frame["spec_hash"].astype(str) == spec.spec_hash()).all()
+                and len(frame) == int(frame["n_iterations"].iloc[0]))
+
+
+# ---------------------------------------------------------------------- backends
+def _watch_parent(parent: int) -> None:
+    """Exit when the driver is gone (killed, even by SIGKILL): no orphan runs burn CPU."""
+    while True:
+        time.sleep(1.0)
+        if os.getppid() != parent:
+            os._exit(3)
+
+
+def _init_worker(parent: int | None = None) -> None:
+    _limit_threads()
+    if parent is not None:
+        import threading
+
+        threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+
+
+def _progress(total: int, disable: bool):
+    try:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc="runs", unit="run", disable=disable, file=sys.stderr)
+    except ImportError:  # pragma: no cover
+        return None
+
+
+def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec, dict], None],
+               progress: bool) -> None:
+    bar = _progress(len(specs), not progress)
+    try:
+        if workers <= 1:
+            for spec in specs:
+                on_result(spec, run_one(spec))
+                if bar is not None:
+                    bar.update(1)
+            return
+        ctx = multiprocessing.get_context("spawn")
+        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                      initargs=(os.getpid(),))
+        try:
+            futures = {pool.submit(run_one, spec): spec for spec in specs}
+            for fut in cf.as_completed(futures):
+                try:
+                    result = fut.result()
+                except Exception as exc:
+                    raise RuntimeError(f"run {futures[fut].name} failed: {type(exc).__name__}: {exc}") from exc
+                on_result(futures[fut], result)
+                if bar is not None:
+                    bar.update(1)
+        except BaseException:  # interrupted or a run failed: stop the other runs now
+            processes = list(getattr(pool, "_processes", {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for proc in processes:
+                proc.terminate()
+            raise
+        pool.shutdown(wait=True)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError("--backend ray needs Ray: pip install 'qcp-bench[ray]' (or pip install ray)") from exc
+    return ray
+
+
+def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result, progress: bool,
+             max_retries: int = 3) -> None:
+    ray = _import_ray()
+    started_here = False
+    if not ray.is_initialized():
+        env_vars = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env_vars}, "log_to_driver": False}
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(num_cpus=max(1, workers), include_dashboard=False, **kwargs)
+        started_here = True
+    remote = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(run_one)
+    bar = _progress(len(specs), not progress)
+    try:
+        pending = {remote.remote(spec): spec for spec in specs}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                spec = pending.pop(ref)
+                on_result(spec, ray.get(ref))
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        if started_here:
+            ray.shutdown()
+
+
+def run_sweep(specs: list[RunSpec], out: pathlib.Path, *, backend: str = "local", workers: int = 2,
+              address: str | None = None, progress: bool = True, log: Callable[[str], None] = print,
+              max_retries: int = 3) -> dict[str, Any]:
+    """Run every spec whose CSV is not complete yet; write each CSV as its run finishes.
+    Returns ``{"done": [...names run now], "skipped": [...], "wall_time": s}``."""
+    out = pathlib.Path(out)
+    for stale in (out / "runs").rglob(".*.tmp") if (out / "runs").is_dir() else []:
+        stale.unlink(missing_ok=True)  # a temp file of a write that was killed; its run is redone
+    todo = [s for s in specs if not run_is_complete(s, out)]
+    skipped = [s.name for s in specs if s not in todo]
+    if skipped:
+        log(f"{len(skipped)} of {len(specs)} runs already complete in {out}; running the other {len(todo)}")
+    done: list[str] = []
+    times: dict[str, float] = {}
+
+    def on_result(spec: RunSpec, result: dict) -> None:
+        write_run_csv(spec.csv_path(out), result["records"])
+        done.append(spec.name)
+        times[spec.name] = result["run_time"]
+
+    start = time.perf_counter()
+    if todo:
+        if backend == "local":
+            _run_local(todo, workers, on_result, progress)
+        elif backend == "ray":
+            _run_ray(todo, address, workers, on_result, progress, max_retries=max_retries)
+        else:
+            raise ConfigError(f"unknown backend {backend!r}; use 'local' or 'ray'")
+    return {"done": done, "skipped": skipped, "wall_time": time.perf_counter() - start, "run_times": times}
+
+
+def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
+    """All runs' CSVs as one DataFrame (written atomically to ``out/metrics.csv``)."""
+    import pandas as pd
+
+    frames = [pd.read_csv(s.csv_path(out)) for s in specs if s.csv_path(out).is_file()]
+    if not frames:
+        raise RuntimeError(f"no run CSVs under {out / 'runs'}")
+    frame = pd.concat(frames, ignore_index=True)
+    atomic_write_text(out / "metrics.csv", frame.to_csv(index=False))
+    return frame
+
+
+__all__ = ["RunSpec", "plan_runs", "run_one", "run_sweep", "combine", "derive_seed", "atomic_write_text",
+           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

@@ -1,0 +1,269 @@
+"""train and eval end to end with real processes and a real local Ray cluster (no mocks):
+the quick pipeline, resume after an interruption, the Ray backend (with a worker that dies),
+and ``python -m train`` (model, TensorBoard tags, checkpoints, --resume)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from eval.configs import ConfigError, load_experiment, parse_set
+from eval.experiment import is_timing_column
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: a small slice of the quick experiment, for the interruption and Ray tests
+SLICE = ["--games", "handover", "--algos", "random-uct", "td-search", "--seeds", "2"]
+
+
+def _run(args, timeout=240, **kw):
+    proc = subprocess.run([sys.executable, *args], cwd=REPO, env=ENV, capture_output=True, text=True,
+                          timeout=timeout, **kw)
+    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+def _metrics(out: pathlib.Path) -> pd.DataFrame:
+    frame = pd.read_csv(out / "metrics.csv")
+    return frame.drop(columns=[c for c in frame if is_timing_column(c)]).sort_values(
+        ["game", "algo", "seed", "iteration"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory) -> pathlib.Path:
+    out = tmp_path_factory.mktemp("quick") / "results"
+    start = time.perf_counter()
+    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"])
+    (out / "_stdout.txt").write_text(proc.stdout)
+    (out / "_seconds.txt").write_text(f"{time.perf_counter() - start:.1f}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------- eval
+def test_quick_pipeline_end_to_end(quick):
+    config = load_experiment(quick=True)
+    games, algos, seeds = list(config["games"]), config["algorithms"], config["seeds"]
+    runs = sorted((quick / "runs").rglob("*.csv"))
+    assert len(runs) == len(games) * len(algos) * seeds
+    assert not list(quick.rglob("*.tmp")), "a temp file was left behind"
+    frame = pd.read_csv(quick / "metrics.csv")
+    assert set(frame["game"]) == set(games) and set(frame["algo"]) == set(algos)
+    for key in ("iteration", "timesteps", "normalized_reward", "explored_states", "new_states", "simulator_steps",
+                "iteration_time", "dataset_size", "run_seed", "eval_success_rate"):
+        assert key in frame, key
+    for (game, algo, seed), g in frame.groupby(["game", "algo", "seed"]):
+        assert list(g["iteration"]) == list(range(1, config["games"][game]["iterations"] + 1))
+        assert (np.diff(g["explored_states"]) == g["new_states"].iloc[1:]).all()
+    assert frame["normalized_reward"].between(0, 1).all()
+
+    # figures: valid PNGs that matplotlib reads back, three per game
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+
+    for game in games:
+        for kind in ("reward", "states", "reward_vs_states"):
+            path = quick / "figures" / f"{game}_{kind}.png"
+            assert path.read_bytes()[:8] == PNG_SIGNATURE, path
+            image = mpimg.imread(path)
+            assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
+
+    # the markdown table parses: one row per game x algorithm, mean [lo, hi] cells
+    text = (quick / "results.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "[" in line and "**" not in line]
+    table_rows = [r for r in rows if r.split("|")[2].strip() in algos]
+    assert len(table_rows) == len(games) * len(algos)
+    for row in table_rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        mean, lo, hi = (float(x.replace(",", "")) for x in
+                        cells[3].replace("[", " ").replace("]", " ").replace(",", " ").split())
+        assert lo <= mean <= hi
+    summary = pd.read_csv(quick / "results.csv")
+    assert len(summary) == len(games) * len(algos)
+    assert (summary["final_reward_lo"] <= summary["final_reward_hi"]).all()
+
+    # every claim is evaluated, in the file and on stdout
+    claims = json.loads((quick / "claims.json").read_text())
+    assert len(claims) == 12
+    assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD"}
+    assert all(c["measured"] for c in claims)
+    stdout = (quick / "_stdout.txt").read_text()
+    assert stdout.count("HELD]") == 12
+    assert "claims" in (quick / "claims.md").read_text()
+    assert json.loads((quick / "timing.json").read_text())["total_run_time_s"] > 0
+    assert float((quick / "_seconds.txt").read_text()) < 120
+
+
+def test_resume_redoes_only_the_missing_run(quick, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(quick, out)
+    victim = out / "runs" / "door" / "qcp" / "seed1.csv"
+    victim.unlink()
+    others = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.csv")}
+    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress"])
+    assert "23 of 24 runs already complete" in proc.stdout and "ran 1 runs" in proc.stdout
+    assert victim.is_file()
+    assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
+    pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
+
+
+def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
+    out = tmp_path / "results"
+    args = ["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress", *SLICE]
+    proc = subprocess.Popen([sys.executable, *args], cwd=REPO, env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / "runs").rglob("*.csv")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # mid-way: at least one run done, others not
+    proc.wait()
+    finished = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.csv")}
+    assert 1 <= len(finished) < 4
+    assert not list(out.rglob("*.tmp")) or all(p.name.startswith(".") for p in out.rglob("*.tmp"))
+    for path in finished:  # what was written is whole
+        frame = pd.read_csv(path)
+        assert len(frame) == int(frame["n_iterations"].iloc[0])
+    rerun = _run(args)
+    assert f"{len(finished)} of 4 runs already complete" in rerun.stdout
+    assert all(p.stat().st_mtime_ns == m for p, m in finished.items())
+    sliced = _metrics(quick)
+    sliced = sliced[(sliced["game"] == "handover") & sliced["algo"].isin(["random-uct", "td-search"])]
+    pd.testing.assert_frame_equal(_metrics(out), sliced.reset_index(drop=True))
+    claims = json.loads((out / "claims.json").read_text())
+    assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "NOT EVALUATED"}
+
+
+def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
+    ray = pytest.importorskip("ray")
+    from eval.__main__ import main
+    from eval.experiment import FAULT_ENV
+
+    marker = tmp_path / "fault-marker"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {FAULT_ENV: str(marker), "OMP_NUM_THREADS": "1"}})
+    try:
+        out = tmp_path / "results"
+        assert main(["paper", "--quick", "--out", str(out), "--backend", "ray", "--no-progress", *SLICE]) == 0
+    finally:
+        ray.shutdown()
+    assert marker.exists(), "no worker was killed: the retry path was not exercised"
+    sliced = _metrics(quick)
+    sliced = sliced[(sliced["game"] == "handover") & sliced["algo"].isin(["random-uct", "td-search"])]
+    pd.testing.assert_frame_equal(_metrics(out), sliced.reset_index(drop=True))  # same numbers as local
+
+
+def test_eval_bad_arguments_are_named(capsys):
+    from eval.__main__ import main
+
+    for argv, words in ((["paper", "--algos", "nope"], ["nope", "qcp"]),
+                        (["paper", "--games", "mars"], ["mars", "coopnav"]),
+                        (["paper", "--set", "seeds"], ["KEY=VALUE"]),
+                        (["paper", "--config", "missing.yaml"], ["missing.yaml"])):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert all(w in err for w in words), (argv, err)
+
+
+def test_set_values_are_literals():
+    assert parse_set("n_simulations=32") == ("n_simulations", 32)
+    assert parse_set("policy_kwargs.max_components=6") == ("policy_kwargs.max_components", 6)
+    assert parse_set("x=[1, 2]") == ("x", [1, 2])
+    assert parse_set("x=true") == ("x", True) and parse_set("x=None") == ("x", None)
+    assert parse_set("x={'a': 0.5}") == ("x", {"a": 0.5}) and parse_set("x=MlpPolicy") == ("x", "MlpPolicy")
+    for bad in ("novalue", "=3", "a..b=1", "x=", "x=[1, 2"):
+        with pytest.raises(ConfigError):
+            parse_set(bad)
+
+
+# ---------------------------------------------------------------------------------------- train
+def test_train_end_to_end_checkpoints_and_resume(tmp_path):
+    import gymnasium as gym
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    import baselines
+    import qcp_envs  # noqa: F401
+    from qcp_agents.metrics import TAGS
+
+    small = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
+             "--set", "policy_kwargs.max_components=6"]
+    base = ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--seed", "3", "--logdir",
+            str(tmp_path), "--checkpoint-freq", "3", *small]
+    proc = _run([*base, "--timesteps", "9"])
+    run_dir = tmp_path / "qcp_DoorPassing-v0_s3"
+    model = run_dir / "model.zip"
+    assert f"model saved to {model}" in proc.stdout
+    env = gym.make("qcp/DoorPassing-v0")
+    agent = baselines.load_agent("qcp", model, env)
+    assert agent.num_timesteps == 9 and len(agent.history) == 3
+    ckpts = sorted((run_dir / "checkpoints").glob("qcp_*_steps.zip"))
+    assert [p.name for p in ckpts] == ["qcp_3_steps.zip", "qcp_6_steps.zip", "qcp_9_steps.zip"]
+    events = list(run_dir.rglob("events.out.tfevents.*"))
+    assert len(events) == 1
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    assert set(TAGS.values()) <= set(acc.Tags()["scalars"])
+
+    # an interruption after the 6-step checkpoint: --resume continues from it to 12 steps
+    model.unlink()
+    ckpts[-1].unlink()
+    proc = _run([*base, "--timesteps", "12", "--resume"])
+    assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
+    resumed = baselines.load_agent("qcp", model, env)
+    assert resumed.num_timesteps == 12 and len(resumed.history) == 4
+    assert len(list(run_dir.rglob("events.out.tfevents.*"))) >= 1
+    # ... exactly as an uninterrupted run of 12 steps
+    straight = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
+                                    rollout_length=3, policy_kwargs={"max_components": 6})
+    straight.learn(12)
+    def reproducible(history):
+        return [{k: v for k, v in h.items() if not is_timing_column(k)} for h in history]
+
+    assert reproducible(resumed.history) == reproducible(straight.history)
+
+
+def test_train_bad_arguments_are_named(capsys, tmp_path):
+    from train.__main__ import main
+
+    common = ["--timesteps", "3", "--logdir", str(tmp_path)]
+    cases = (
+        (["--algo", "nope", "--env", "qcp/DoorPassing-v0"], ["unknown algorithm 'nope'", "qcp", "vanilla-uct"]),
+        (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v0"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations"], ["malformed --set", "KEY=VALUE"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "bogus=1"], ["bogus"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
+    )
+    for argv, words in cases:
+        with pytest.raises(SystemExit) as exc:
+            main(argv + common)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert all(w in err for w in words), (argv, err)
+
+
+def test_train_takes_the_experiment_config(tmp_path):
+    from train.__main__ import main
+
+    config = tmp_path / "exp.yaml"
+    config.write_text((REPO / "configs" / "paper.yaml").read_text())
+    assert main(["--algo", "random-uct", "--env", "qcp/YoubotHandover-v0", "--config", str(config),
+                 "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "4", "--logdir", str(tmp_path),
+                 "--no-progress"]) == 0
+    import yaml
+
+    saved = yaml.safe_load((tmp_path / "random-uct_YoubotHandover-v0_s0" / "config.yaml").read_text())
+    assert saved["hyperparameters"]["n_steps"] == 2 and saved["hyperparameters"]["policy_kwargs"] == {
+        "max_components": 5}
