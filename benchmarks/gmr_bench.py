@@ -120,12 +120,23 @@ def bench_predict(quick: bool) -> list[dict]:
     n = xb.shape[0]
     rows.append(dict(bench="predict_batch", impl="gmr.GMM.predict (mean only)", K=K,
                      batch=n, seconds=t_gmr, per_s=n / t_gmr, ratio=1.0))
+    # gmr with default BLAS threads suffers badly from other processes on a loaded 2-core
+    # machine (ours stays single-threaded); the 1-thread peer is the load-robust comparison
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        t_gmr1 = _median_time(lambda: g.predict(inputs, xa), rep)
+    rows.append(dict(bench="predict_batch", impl="gmr.GMM.predict, 1 BLAS thread", K=K,
+                     batch=n, seconds=t_gmr1, per_s=n / t_gmr1, ratio=t_gmr / t_gmr1))
     rows.append(dict(bench="predict_batch", impl="ours joint predict_actions (mean+var)", K=K,
                      batch=n, seconds=t_ours, per_s=n / t_ours, ratio=t_gmr / t_ours,
                      max_abs_diff_vs_gmr=err))
     rows.append(dict(bench="predict_batch", impl="ours per_action predict_actions (mean+var)",
                      K=int(qp.n_components_.max()), batch=n, seconds=t_pa, per_s=n / t_pa,
                      ratio=t_gmr / t_pa))
+    for row in rows[-3:]:
+        if row["impl"].startswith("ours"):
+            row["ratio_vs_gmr_1thread"] = t_gmr1 / row["seconds"]
     # the planner's shape: 2,000 states x all 5 actions = the same number of predictions
     xs = xb[: n // N_ACTIONS]
     xa_all = np.hstack([np.repeat(xs, N_ACTIONS, axis=0),
@@ -143,6 +154,8 @@ def bench_predict(quick: bool) -> list[dict]:
     inner = 20 if quick else 50
     rep = 15 if quick else 40
     t_gmr = _median_time(lambda: g.predict(inputs, node), rep, inner // 5)
+    with threadpool_limits(limits=1):
+        t_gmr_node1 = _median_time(lambda: g.predict(inputs, node), rep, inner // 5)
 
     def gmr_condition():
         for j in range(N_ACTIONS):
@@ -156,10 +169,14 @@ def bench_predict(quick: bool) -> list[dict]:
                      us=t_gmr * 1e6, ratio=1.0))
     rows.append(dict(bench="predict_node", impl="gmr.GMM.condition x5 (mean+var)", K=K,
                      us=t_cond * 1e6, ratio=t_gmr / t_cond))
+    rows.append(dict(bench="predict_node", impl="gmr.GMM.predict, 1 BLAS thread", K=K,
+                     us=t_gmr_node1 * 1e6, ratio=t_gmr / t_gmr_node1))
     rows.append(dict(bench="predict_node", impl="ours joint predict (mean+var)", K=K,
-                     us=t_ours * 1e6, ratio=t_gmr / t_ours))
+                     us=t_ours * 1e6, ratio=t_gmr / t_ours,
+                     ratio_vs_gmr_1thread=t_gmr_node1 / t_ours))
     rows.append(dict(bench="predict_node", impl="ours per_action predict (mean+var)",
-                     K=int(qp.n_components_.max()), us=t_pa * 1e6, ratio=t_gmr / t_pa))
+                     K=int(qp.n_components_.max()), us=t_pa * 1e6, ratio=t_gmr / t_pa,
+                     ratio_vs_gmr_1thread=t_gmr_node1 / t_pa))
     return rows
 
 

@@ -10,7 +10,8 @@ Public names:
   paper's future-work direction), with ensemble spread plus residual noise as its variance.
 
 All of them take ``(features (N, F), actions (N,), targets (N,))`` in :meth:`QFunction.fit`,
-refit from scratch on the whole (aggregated) dataset, and answer
+refit on the whole (aggregated) dataset (from scratch by default; GMRQFunction has opt-in
+warm starts and subsampling, docs/performance.md), and answer
 :meth:`QFunction.predict` for all actions of a batch of states at once (one UCT node = one row).
 Before the first fit they predict the paper's ``Q^0 = 0`` with variance ``prior_variance``.
 """
@@ -148,7 +149,9 @@ class QFunction:
         return self.n_samples_fitted > 0
 
     def fit(self, features, actions, targets) -> "QFunction":
-        """Fit from scratch on the whole dataset.
+        """Fit on the whole dataset: from scratch, unless the subclass was built with an
+        incremental option (GMRQFunction's ``warm_start`` / ``reselect_every`` /
+        ``reselect_growth``), which reuse the previous fit.
 
         :param features: ``(N, F)`` finite floats, N >= 1.
         :param actions: ``(N,)`` integers in ``[0, n_actions)``.
