@@ -35,7 +35,9 @@ class DoorPassingScenario(Scenario):
     :param weights: weights of (distance to targets, clearance from the wall, robot separation);
         non-negative, summing to 1.
     :param distance_scale: distance term is ``1 / (1 + max(d - goal_tolerance, 0) / distance_scale)``.
-    :param clearance_scale: clearance term is ``min(clearance, clearance_scale) / clearance_scale``.
+    :param clearance_scale: clearance term is ``min(clearance, clearance_scale) / clearance_scale``;
+        the default 0.1 m is the free half-width of the door, so a robot on the door's centre line
+        is not penalised while one grazing the wall is.
     :param safe_separation: separation term is ``min(d_robots, safe_separation) / safe_separation``.
     :param start_band: starts and targets are drawn with ``y`` in the lowest ``start_band`` of the room.
     """
@@ -48,7 +50,7 @@ class DoorPassingScenario(Scenario):
                  door_center: float = 1.6, door_width: float = 0.5, step: float = 0.2,
                  robot_radius: float = 0.15, goal_tolerance: float | None = None,
                  weights: tuple[float, float, float] = (0.7, 0.15, 0.15), distance_scale: float = 0.5,
-                 clearance_scale: float = 0.3, safe_separation: float = 0.6, start_band: float = 0.6,
+                 clearance_scale: float = 0.1, safe_separation: float = 0.6, start_band: float = 0.6,
                  slip_prob: float = 0.05, max_cycles: int | None = None) -> None:
         super().__init__(slip_prob=slip_prob, max_cycles=max_cycles)
         self.width = check_positive_float("width", width)
