@@ -31,7 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--config", default=str(PAPER_CONFIG), help="experiment file (default: configs/paper.yaml)")
+        q.add_argument("--config", default=str(PAPER_CONFIG), help="experiment file (default: eval/experiments/paper.yaml)")
         q.add_argument("--quick", action="store_true", help="merge the config's quick: section (CI-sized run)")
         q.add_argument("--all", action="store_true", help="add the config's extra_algorithms (dqn, ppo) "
                        "that are registered in baselines")

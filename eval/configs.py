@@ -7,7 +7,7 @@
   ``{'a': 1}``, ``None``, ``True``) or, failing that, a YAML scalar / flow collection
   (``true``, ``null``, ``[1, 2]``); a bare word is a string.
 * :func:`set_dotted` / :func:`deep_merge` apply them to nested dicts.
-* :func:`experiment_settings` resolves the experiment file (``configs/paper.yaml``) into the
+* :func:`experiment_settings` resolves the experiment file (``eval/experiments/paper.yaml``) into the
   hyperparameters and budget of one (game, algorithm).
 """
 
@@ -19,8 +19,8 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
-#: where the shipped config files live (the repository's ``configs/``)
-CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
+#: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
+CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "experiments"
 PAPER_CONFIG = CONFIG_DIR / "paper.yaml"
 
 _KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -137,7 +137,7 @@ def deep_merge(base: Mapping[str, Any], patch: Mapping[str, Any] | None) -> dict
 
 # ---------------------------------------------------------------------- the experiment file
 def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False) -> dict[str, Any]:
-    """Read an experiment file (default ``configs/paper.yaml``); with ``quick`` its ``quick:``
+    """Read an experiment file (default ``eval/experiments/paper.yaml``); with ``quick`` its ``quick:``
     section is merged over it. The result has ``games``, ``algorithms``, ``seeds`` ..."""
     config = load_config(path or PAPER_CONFIG)
     quick_patch = config.pop("quick", None)

@@ -258,7 +258,7 @@ def test_train_takes_the_experiment_config(tmp_path):
     from train.__main__ import main
 
     config = tmp_path / "exp.yaml"
-    config.write_text((REPO / "configs" / "paper.yaml").read_text())
+    config.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text())
     assert main(["--algo", "random-uct", "--env", "qcp/YoubotHandover-v0", "--config", str(config),
                  "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "4", "--logdir", str(tmp_path),
                  "--no-progress"]) == 0

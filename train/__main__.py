@@ -1,7 +1,7 @@
 """``python -m train`` / ``qcp-train``: train one agent of the benchmark.
 
     python -m train --algo qcp --env qcp/DoorPassing-v0 --seed 0 --timesteps 2000 --logdir runs/
-    python -m train --algo qcp --env qcp/DoorPassing-v0 --config configs/paper.yaml \\
+    python -m train --algo qcp --env qcp/DoorPassing-v0 --config eval/experiments/paper.yaml \\
         --set n_simulations=32 --set policy_kwargs.max_components=6
     python -m train ... --resume          # continue from the latest checkpoint of the same run
 
@@ -10,8 +10,8 @@ Everything of a run lives in ``LOGDIR/NAME/`` (NAME defaults to ``ALGO_GAME_sSEE
 --logdir LOGDIR``), ``checkpoints/ALGO_<steps>_steps.zip`` (every ``--checkpoint-freq`` timesteps)
 and the final ``model.zip``, whose path is printed at the end.
 
-``--config`` takes either a flat mapping of hyperparameters (``configs/train_qcp_door.yaml``) or
-an experiment file such as ``configs/paper.yaml``, from which the game's and algorithm's layers
+``--config`` takes either a flat mapping of hyperparameters (``eval/experiments/train_qcp_door.yaml``) or
+an experiment file such as ``eval/experiments/paper.yaml``, from which the game's and algorithm's layers
 are taken (and the budget, when ``--timesteps`` is not given). ``--set KEY=VALUE`` overrides
 (dotted keys for nested settings; values are Python / YAML literals).
 """
