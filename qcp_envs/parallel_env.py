@@ -12,7 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from qcp_envs.core import Scenario
-from qcp_envs.rendering import HumanViewer
+from qcp_envs.rendering import Renderer
 
 RENDER_MODES = ("human", "rgb_array")
 RENDER_FPS = 10
@@ -51,7 +51,7 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         self._rng = np.random.default_rng()
         self._state: np.ndarray | None = None
         self._cycles = 0
-        self._viewer: HumanViewer | None = None
+        self._renderer = Renderer(scenario, self.render_mode, self.metadata["name"], RENDER_FPS)
 
     # spaces are built once so that repeated calls return the same object (PettingZoo checks identity)
     def observation_space(self, agent: str) -> spaces.Box:
@@ -109,25 +109,10 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         return self.model.features(self._state[None])[0].astype(np.float32)
 
     def render(self):
-        if self.render_mode is None:
-            import gymnasium
-
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if self._state is None:
-            raise RuntimeError("render() called before reset()")
-        frame = self.model.render(self._state)
-        if self.render_mode == "rgb_array":
-            return frame
-        if self._viewer is None:
-            self._viewer = HumanViewer(self.metadata["name"])
-        self._viewer.show(frame, self.metadata["render_fps"])
-        return None
+        return self._renderer.render(self._state)
 
     def close(self) -> None:
-        if self._viewer is not None:
-            self._viewer.close()
-            self._viewer = None
+        self._renderer.close()
         self.model.close()
 
 

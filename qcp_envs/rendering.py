@@ -79,3 +79,33 @@ class HumanViewer:
 
             plt.close(self._figure)
             self._figure = None
+
+
+class Renderer:
+    """What both env shells do on ``render()``: a frame of the model's state in the shell's render
+    mode (``"rgb_array"``: returned; ``"human"``: shown, None returned)."""
+
+    def __init__(self, model, render_mode: str | None, title: str, fps: float) -> None:
+        self.model, self.render_mode, self.title, self.fps = model, render_mode, title, fps
+        self._viewer: HumanViewer | None = None
+
+    def render(self, state: np.ndarray | None):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if state is None:
+            raise RuntimeError("render() called before reset()")
+        frame = self.model.render(state)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._viewer is None:
+            self._viewer = HumanViewer(self.title)
+        self._viewer.show(frame, self.fps)
+        return None
+
+    def close(self) -> None:
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None

@@ -11,7 +11,7 @@ from gymnasium import spaces
 
 from qcp_envs.core import Scenario
 from qcp_envs.parallel_env import RENDER_FPS, RENDER_MODES, check_render_mode
-from qcp_envs.rendering import HumanViewer
+from qcp_envs.rendering import Renderer
 
 
 class TeamEnv(gym.Env):
@@ -38,7 +38,7 @@ class TeamEnv(gym.Env):
         self._state: np.ndarray | None = None
         self._done = False
         self._cycles = 0
-        self._viewer: HumanViewer | None = None
+        self._renderer = Renderer(scenario, self.render_mode, type(scenario).__name__, RENDER_FPS)
 
     @property
     def state(self) -> np.ndarray | None:
@@ -76,23 +76,10 @@ class TeamEnv(gym.Env):
         return self.model.features(self._state[None])[0].astype(np.float32)
 
     def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if self._state is None:
-            raise RuntimeError("render() called before reset()")
-        frame = self.model.render(self._state)
-        if self.render_mode == "rgb_array":
-            return frame
-        if self._viewer is None:
-            self._viewer = HumanViewer(type(self.model).__name__)
-        self._viewer.show(frame, self.metadata["render_fps"])
-        return None
+        return self._renderer.render(self._state)
 
     def close(self) -> None:
-        if self._viewer is not None:
-            self._viewer.close()
-            self._viewer = None
+        self._renderer.close()
         self.model.close()
 
 
