@@ -367,6 +367,12 @@ class BenchAgentMixin:
     #: rows of the VecEnv per team step (n_agents for per-robot learners)
     rows_per_team_step: int = 1
 
+    def __init__(self, policy: Any, env: Any, *, log_every: int = DEFAULT_LOG_EVERY, n_envs: int = 1,
+                 absorbing_success: bool = True, **kwargs: Any) -> None:
+        vec = self._bench_init(env, log_every, n_envs, absorbing_success)
+        super().__init__(policy, vec, **kwargs)  # the SB3 class, next in the MRO
+        self._attach_absorbing(self.env)
+
     def _bench_init(self, env: Any, log_every: int, n_envs: int, absorbing_success: bool = True) -> Any:
         self.absorbing_success = bool(absorbing_success)
         self.log_every = check_positive_int("log_every", log_every)
@@ -467,12 +473,6 @@ class BenchDQN(BenchAgentMixin, DQN):
     sb3_class = DQN
     default_tb_log_name = "dqn"
 
-    def __init__(self, policy: Any, env: Any, *, log_every: int = DEFAULT_LOG_EVERY, n_envs: int = 1,
-                 absorbing_success: bool = True, **kwargs: Any) -> None:
-        vec = self._bench_init(env, log_every, n_envs, absorbing_success)
-        super().__init__(policy, vec, **kwargs)
-        self._attach_absorbing(self.env)
-
     @classmethod
     def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:
         return make_team_vec_env(env, n_envs, flatten=True)
@@ -498,12 +498,6 @@ class BenchPPO(BenchAgentMixin, PPO):
     sb3_class = PPO
     default_tb_log_name = "ppo"
 
-    def __init__(self, policy: Any, env: Any, *, log_every: int = DEFAULT_LOG_EVERY, n_envs: int = 1,
-                 absorbing_success: bool = True, **kwargs: Any) -> None:
-        vec = self._bench_init(env, log_every, n_envs, absorbing_success)
-        super().__init__(policy, vec, **kwargs)
-        self._attach_absorbing(self.env)
-
     @classmethod
     def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:
         return make_team_vec_env(env, n_envs, flatten=False)
@@ -523,12 +517,6 @@ class SharedPPO(BenchAgentMixin, PPO):
 
     sb3_class = PPO
     default_tb_log_name = "ppo_shared"
-
-    def __init__(self, policy: Any, env: Any, *, log_every: int = DEFAULT_LOG_EVERY, n_envs: int = 1,
-                 absorbing_success: bool = True, **kwargs: Any) -> None:
-        vec = self._bench_init(env, log_every, n_envs, absorbing_success)
-        super().__init__(policy, vec, **kwargs)
-        self._attach_absorbing(self.env)
 
     @property
     def rows_per_team_step(self) -> int:  # type: ignore[override]
