@@ -26,7 +26,7 @@ env=...)``, callbacks and ``evaluate_policy`` work as in SB3. What the subclasse
 * for every algorithm of the benchmark a "timestep" is one team step: ``SharedPPO.learn`` counts
   team steps, although SB3 inside it counts one transition per robot.
 
-See ``docs/baselines_sb3.md`` for the design and the tuned hyperparameters.
+See ``docs/baselines.md`` for the design and the tuned hyperparameters.
 """
 
 from __future__ import annotations
@@ -615,7 +615,7 @@ def _builder(name: str, cls: type[BenchAgentMixin]) -> Callable[..., BenchAgentM
     return build
 
 
-#: the registered defaults (tuned on CoopNav-3 and DoorPassing, see docs/baselines_sb3.md)
+#: the registered defaults (tuned on CoopNav-3 and DoorPassing, see docs/baselines.md)
 DQN_DEFAULTS: dict[str, Any] = dict(
     learning_rate=1e-3, buffer_size=50_000, learning_starts=1_000, batch_size=128, gamma=0.9, n_steps=3,
     train_freq=4, gradient_steps=1, target_update_interval=500, exploration_fraction=0.1,
