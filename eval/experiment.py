@@ -244,26 +244,9 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- files
-def atomic_write_text(path: pathlib.Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same folder and ``os.replace``."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same folder, fsync and ``os.replace``: a
+    reader sees the old file or the new one, never a half-written one."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -279,6 +262,11 @@ def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_text(path: pathlib.Path, text: str) -> None:
+    """:func:`atomic_write_bytes` for text (UTF-8, newlines as given)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def write_run_csv(path: pathlib.Path, records: list[dict[str, Any]]) -> None:
