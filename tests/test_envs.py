@@ -12,7 +12,8 @@ import numpy as np
 import pettingzoo
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
-from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test, seed_test
+from pettingzoo.test import (api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test, seed_test,
+                             state_test)
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import qcp_envs
@@ -65,6 +66,10 @@ def test_pettingzoo_max_cycles(env_id):
 
 def test_pettingzoo_render(env_id):
     render_test(game_module(env_id).env)
+
+
+def test_pettingzoo_state(env_id):
+    state_test(game_module(env_id).env(), game_module(env_id).parallel_env(), num_cycles=20)
 
 
 def test_pettingzoo_registry(env_id):
