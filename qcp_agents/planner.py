@@ -81,7 +81,9 @@ class UCTPlanner(BaseAlgorithm):
     :param exploration: C of Eq. 8 (paper: 0.7).
     :param learning_rate: alpha of the Q-learning update, Eq. 1 (paper: 0.2).
     :param gamma: discount (paper: 0.8).
-    :param epsilon: teammates and roll-outs follow their policies epsilon-greedy.
+    :param epsilon: in roll-outs every agent follows its policy epsilon-greedy (the paper's step 2c).
+    :param tree_epsilon: inside the tree teammates follow their policies ``pi^{i-1}``, epsilon-greedy
+        with this rate (default 0: greedy, so only slips branch a node's outcomes).
     :param prior_weight: ``Q-hat(s, a)`` enters a node's value as this many virtual visits.
     :param samples: what a search teaches ``Q-hat``: ``"best"``, the H edges of its principal
         variation (the paper's "H samples"); ``"tried"``, every action tried at the nodes of that
@@ -108,7 +110,8 @@ class UCTPlanner(BaseAlgorithm):
 
     def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
                  n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, exploration: float = 0.7,
-                 learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, prior_weight: float = 1.0,
+                 learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, tree_epsilon: float = 0.0,
+                 prior_weight: float = 1.0,
                  samples: str = "tried", target: str = "q_learning", relabel: bool = True,
                  execute: str = "search", refit: str = "iteration", policy_kwargs: dict[str, Any] | None = None,
                  tensorboard_log: str | None = None, verbose: int = 0, seed: int | None = None,
@@ -133,7 +136,8 @@ class UCTPlanner(BaseAlgorithm):
         # validated by SearchConfig
         self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
                                   rollout_length=rollout_length, exploration=exploration, gamma=gamma,
-                                  epsilon=epsilon, prior_weight=prior_weight, samples=samples)
+                                  epsilon=epsilon, tree_epsilon=tree_epsilon, prior_weight=prior_weight,
+                                  samples=samples)
         self.gamma = gamma
         self.epsilon = epsilon
         if _init_setup_model:

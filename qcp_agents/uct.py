@@ -53,7 +53,8 @@ class SearchConfig:
     rollout_length: int = 8  # roll-out cap
     exploration: float = 0.7  # C in Eq. 8
     gamma: float = 0.8
-    epsilon: float = 0.1  # teammates and roll-outs act epsilon-greedy
+    epsilon: float = 0.1  # roll-outs: every agent acts epsilon-greedy (the paper's step 2c)
+    tree_epsilon: float = 0.0  # in the tree, teammates follow their greedy policy pi^{i-1}
     prior_weight: float = 1.0  # Q-hat(s, a) counts as this many virtual visits of (s, a)
     samples: str = "tried"  # "best": the H principal-variation edges; "tried": every tried action on
     # that path; "tree": every tried action of every node of the tree
@@ -68,6 +69,7 @@ class SearchConfig:
         if self.gamma >= 1.0:
             raise ValueError(f"gamma must be < 1 (success is valued r / (1 - gamma)), got {self.gamma}")
         check_probability("epsilon", self.epsilon)
+        check_probability("tree_epsilon", self.tree_epsilon)
         if not (np.isfinite(self.exploration) and self.exploration >= 0):
             raise ValueError(f"exploration (C) must be a non-negative number, got {self.exploration!r}")
         if self.samples not in ("best", "tried", "tree"):
@@ -289,9 +291,13 @@ class UCTSearch:
         return node
 
     def _team_action(self, node: SearchNode, own_action: int) -> np.ndarray:
-        """Teammates act epsilon-greedy on their Q-hat (cached on the node); ties go to the lowest index."""
+        """Teammates act by their policies, greedy on their Q-hat (cached on the node; ties to the
+        lowest index), epsilon-greedy with ``tree_epsilon``."""
         joint = node.team_q.argmax(axis=1)
-        explore = self._rng.random(len(joint)) < self.config.epsilon
+        if self.config.tree_epsilon == 0.0:
+            joint[self._agent] = own_action
+            return joint
+        explore = self._rng.random(len(joint)) < self.config.tree_epsilon
         if explore.any():
             joint = np.where(explore, self._rng.integers(0, self._policy.n_actions, len(joint)), joint)
         joint[self._agent] = own_action
