@@ -97,7 +97,8 @@ class UCTPlanner(BaseAlgorithm):
         agent's search recommends (UCT guided by ``Q-hat^{i-1}``: the planner acting); ``"policy"``,
         the greedy ``pi^{i-1}`` alone (Alg. 1 read literally).
     :param refit: ``"iteration"`` refits ``Q-hat`` once per iteration; ``"search"`` after every search,
-        as Alg. 1 is written (T x n fits per iteration).
+        as Alg. 1 is written (T x n fits per iteration; the agent then changes inside an iteration, so
+        an interrupted ``learn`` keeps a partly done one and resuming is no longer exact).
     :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``).
     :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard).
     :param verbose: 0 silent, 1 iteration summaries.
@@ -252,7 +253,7 @@ class UCTPlanner(BaseAlgorithm):
         self._last_obs = self.env.reset()
         new_keys: list[bytes] = []
         steps = 0
-        self._refit_time = 0.0
+        refit_time = 0.0
         executed_rewards = []
         successes = 0
         samples: list[list] = [[] for _ in range(n_agents)]
@@ -267,7 +268,7 @@ class UCTPlanner(BaseAlgorithm):
                 steps += result.simulator_steps
                 samples[agent].extend(result.samples)
                 if self.refit == "search":
-                    self._commit_samples(agent, samples[agent], iteration)
+                    refit_time += self._commit_samples(agent, samples[agent], iteration)
                     samples[agent] = []
             if self.execute == "search":
                 joint = planned[None]
@@ -285,7 +286,7 @@ class UCTPlanner(BaseAlgorithm):
                 keep_going = False
                 break
         for agent in range(n_agents):
-            self._commit_samples(agent, samples[agent], iteration)
+            refit_time += self._commit_samples(agent, samples[agent], iteration)
         new_states = self.explored.add(new_keys)
         self.simulator_steps += steps
         self.iteration = iteration
@@ -301,15 +302,15 @@ class UCTPlanner(BaseAlgorithm):
             "dataset_size": len(self.datasets[0]),
             "nodes_created": len(new_keys),
             "successes": successes,
-            "refit_time": self._refit_time,
+            "refit_time": refit_time,
         })
         return keep_going
 
-    def _commit_samples(self, agent: int, edges: list, iteration: int) -> None:
+    def _commit_samples(self, agent: int, edges: list, iteration: int) -> float:
         """Eq. 1 targets for the searched transitions (with the current ``Q-hat``), aggregate them
-        into ``D_agent`` and refit ``Q-hat_agent`` on the whole dataset."""
+        into ``D_agent`` and refit ``Q-hat_agent`` on the whole dataset. Returns the seconds spent."""
         if not edges:
-            return
+            return 0.0
         start = time.perf_counter()
         data = self.datasets[agent]
         data.extend(
@@ -325,7 +326,7 @@ class UCTPlanner(BaseAlgorithm):
         fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
         data.targets[fresh] = self._q_targets(agent, data, fresh)
         self.policy.fit(agent, data.features, data.actions, data.targets)
-        self._refit_time += time.perf_counter() - start
+        return time.perf_counter() - start
 
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
         """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` with ``G = r + gamma max_a' Q-hat(s',a')``

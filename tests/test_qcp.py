@@ -265,3 +265,15 @@ def test_range_threshold_is_scale_and_offset_free():
     assert len(literal.admissible(shifted, np.zeros(5), rng, 1)) == 5  # lambda * max admits everything
     with pytest.raises(ValueError, match="threshold"):
         QCPAdmissible(threshold="median")
+
+
+def test_refit_after_every_search_as_alg_1_is_written():
+    model = small_qcp(refit="search")
+    fits = []
+    original = model.policy.fit
+    model.policy.fit = lambda agent, *a: (fits.append(agent), original(agent, *a))
+    model.learn(3)
+    assert len(fits) == 3 * 3  # T x n searches, one refit each
+    assert model.history[-1]["refit_time"] > 0
+    with pytest.raises(ValueError, match="refit"):
+        small_qcp(refit="never")
