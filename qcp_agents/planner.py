@@ -212,6 +212,20 @@ class UCTPlanner(BaseAlgorithm):
             actions = self.policy.epsilon_greedy(batch, np.random.default_rng(), self.epsilon)
         return (actions[0] if obs.ndim == 1 else actions), state
 
+    def plan(self, state: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The joint action the agents' searches recommend at a raw model state (e.g.
+        ``env.unwrapped.state``): how the planner acts, and what ``learn`` executes with
+        ``execute="search"``. Slower than :meth:`predict`, and usually much better (docs/algorithm.md)."""
+        if self.game is None:
+            raise ValueError("plan() searches with the game's model: load the agent with env= first")
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.game.state_dim,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"state must be a finite raw model state of shape ({self.game.state_dim},), "
+                             f"got shape {state.shape}")
+        rng = np.random.default_rng() if rng is None else rng
+        return np.array([self._search.run(state, agent, self.policy, rng, self.iteration + 1).root_action
+                         for agent in range(self.policy.n_agents)], dtype=np.int64)
+
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
               tb_log_name: str = "run", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfPlanner:
@@ -260,7 +274,7 @@ class UCTPlanner(BaseAlgorithm):
         keep_going = True
         for _ in range(self.n_steps):
             state = self.env.get_attr("state")[0]
-            planned = np.zeros(n_agents, dtype=np.int64)
+            planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
             for agent in range(n_agents):
                 result = self._search.run(state, agent, self.policy, rng, iteration)
                 planned[agent] = result.root_action

@@ -277,3 +277,17 @@ def test_refit_after_every_search_as_alg_1_is_written():
     assert model.history[-1]["refit_time"] > 0
     with pytest.raises(ValueError, match="refit"):
         small_qcp(refit="never")
+
+
+def test_plan_acts_with_the_searches():
+    from qcp_envs import coop_nav_3_v0
+
+    env = coop_nav_3_v0.team_env(n_agents=2, grid_size=4, slip_prob=0.0)
+    model = QCP("GMMPolicy", env, seed=0, n_simulations=60, rollout_length=2, epsilon=0.0)
+    # robot 0 one step left of its target, robot 1 one step below its target
+    joint = model.plan(np.array([0, 0, 1, 0, 3, 2, 3, 3], dtype=float), rng=np.random.default_rng(0))
+    assert list(joint) == [3, 1]  # right, up
+    env.reset(seed=0)
+    assert env.action_space.contains(model.plan(env.state))
+    with pytest.raises(ValueError, match="raw model state of shape \\(8,\\)"):
+        model.plan(np.zeros(5))
