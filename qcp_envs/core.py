@@ -222,6 +222,13 @@ class Scenario(abc.ABC):
         """Validate a PettingZoo action dict that must have an action for each of ``expected_agents``."""
         if not isinstance(actions, Mapping):
             raise ValueError(f"actions must be a dict mapping agent name to action, got {type(actions).__name__}")
+        if len(actions) == len(self.agent_names) == len(expected_agents):  # the common case: everyone acts
+            try:
+                values = [actions[a] for a in self.agent_names]
+            except KeyError:
+                pass
+            else:
+                return np.array([self.check_action(a, v) for a, v in zip(self.agent_names, values)], dtype=np.int64)
         unknown = [a for a in actions if a not in self.agent_names]
         if unknown:
             raise ValueError(f"unknown agent {unknown[0]!r} in actions; the agents are {list(self.agent_names)}")

@@ -94,8 +94,8 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         rewards = dict.fromkeys(agents, reward)
         terminations = dict.fromkeys(agents, terminated)
         truncations = dict.fromkeys(agents, truncated)
-        slipped, executed = result.slipped[0], result.executed[0]
-        infos = {a: {"slipped": bool(slipped[i]), "executed_action": int(executed[i])} for i, a in enumerate(agents)}
+        slipped, executed = result.slipped[0].tolist(), result.executed[0].tolist()
+        infos = {a: {"slipped": slipped[i], "executed_action": executed[i]} for i, a in enumerate(agents)}
         if terminated or truncated:
             self.agents = []
         if self.render_mode == "human":

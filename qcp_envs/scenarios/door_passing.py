@@ -78,6 +78,10 @@ class DoorPassingScenario(Scenario):
         if width / 2 - wall_thickness / 2 < 4 * robot_radius:
             raise ValueError(f"width={width} leaves no room for a robot beside the wall")
         self.wall_x = (width / 2 - wall_thickness / 2, width / 2 + wall_thickness / 2)
+        self._moves = MOVES * self.step_size
+        # a disc is inside the room when |centre - room centre| <= room half-size - radius, per axis
+        self._room_centre = (width / 2, height / 2)
+        self._room_reach = (width / 2 - robot_radius, height / 2 - robot_radius)
         self.door_y = (self.door_center - door_width / 2, self.door_center + door_width / 2)
 
     agent_names = ("robot_0", "robot_1")
@@ -99,8 +103,7 @@ class DoorPassingScenario(Scenario):
         dx = np.maximum(np.maximum(self.wall_x[0] - x, x - self.wall_x[1]), 0.0)
         below = np.maximum(y - self.door_y[0], 0.0)  # lower leaf spans y in [0, door_y[0]]
         above = np.maximum(self.door_y[1] - y, 0.0)  # upper leaf spans y in [door_y[1], height]
-        dx2 = dx * dx
-        return np.sqrt(dx2 + np.minimum(below * below, above * above))
+        return np.hypot(dx, np.minimum(below, above))
 
     def sample_initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         r, margin = self.robot_radius, self.robot_radius + 0.05
@@ -119,39 +122,43 @@ class DoorPassingScenario(Scenario):
     def dynamics(self, states: np.ndarray, actions: np.ndarray):
         s = states.reshape(-1, 2, 4)
         x, y = s[:, :, 0], s[:, :, 1]  # (B, 2) each
-        move = MOVES[actions]
-        nx, ny = x + self.step_size * move[:, :, 0], y + self.step_size * move[:, :, 1]
+        move = self._moves[actions]
+        nx, ny = x + move[:, :, 0], y + move[:, :, 1]
         r = self.robot_radius
         clearance = self._wall_clearance(nx, ny)
-        free = (nx >= r) & (nx <= self.width - r) & (ny >= r) & (ny <= self.height - r) & (clearance >= r)
+        free = ((np.abs(nx - self._room_centre[0]) <= self._room_reach[0])
+                & (np.abs(ny - self._room_centre[1]) <= self._room_reach[1]) & (clearance >= r))
         if not free.all():
             nx, ny = np.where(free, nx, x), np.where(free, ny, y)
             clearance = self._wall_clearance(nx, ny)
         # robots may not overlap: the ones that moved go back, first both if both moved
-        moved = (nx != x) | (ny != y)
-        for _ in range(2):
-            overlap = (nx[:, 0] - nx[:, 1]) ** 2 + (ny[:, 0] - ny[:, 1]) ** 2 < (2 * r) ** 2
-            back = overlap[:, None] & moved
-            if not back.any():
-                break
-            nx, ny = np.where(back, x, nx), np.where(back, y, ny)
-            moved &= ~back
+        gap = np.hypot(nx[:, 0] - nx[:, 1], ny[:, 0] - ny[:, 1])
+        if np.any(gap < 2 * r):
+            moved = (nx != x) | (ny != y)
+            for _ in range(2):
+                back = (gap < 2 * r)[:, None] & moved
+                if not back.any():
+                    break
+                nx, ny = np.where(back, x, nx), np.where(back, y, ny)
+                moved &= ~back
+                gap = np.hypot(nx[:, 0] - nx[:, 1], ny[:, 0] - ny[:, 1])
             clearance = self._wall_clearance(nx, ny)
         next_s = s.copy()
         next_s[:, :, 0], next_s[:, :, 1] = nx, ny
-        reward, success = self._reward(nx, ny, s[:, :, 2], s[:, :, 3], clearance)
+        reward, success = self._reward(nx, ny, s[:, :, 2], s[:, :, 3], clearance, gap)
         return next_s.reshape(states.shape), reward, success
 
-    def _reward(self, x, y, tx, ty, clearance):
-        distance = np.sqrt((x - tx) ** 2 + (y - ty) ** 2)  # (B, 2)
-        to_go = np.maximum(distance - self.goal_tolerance, 0.0)
-        reach = (1.0 / (1.0 + to_go / self.distance_scale)).sum(axis=1) * 0.5
-        clear = np.minimum(np.maximum(clearance - self.robot_radius, 0.0), self.clearance_scale).sum(axis=1)
-        separation = np.sqrt((x[:, 0] - x[:, 1]) ** 2 + (y[:, 0] - y[:, 1]) ** 2)
-        apart = np.minimum(separation, self.safe_separation) / self.safe_separation
+    def _reward(self, x, y, tx, ty, clearance, gap):
+        # two robots: explicit sums of the two columns cost less than numpy reductions
+        distance = np.hypot(x - tx, y - ty)  # (B, 2)
+        reach = self.distance_scale / (self.distance_scale + np.maximum(distance - self.goal_tolerance, 0.0))
+        clear = np.minimum(np.maximum(clearance - self.robot_radius, 0.0), self.clearance_scale)
         w = self.weights
-        reward = w[0] * reach + (w[1] * 0.5 / self.clearance_scale) * clear + w[2] * apart
-        return np.minimum(reward, 1.0), (distance <= self.goal_tolerance).all(axis=1)
+        per_robot = (0.5 * w[0]) * reach + (0.5 * w[1] / self.clearance_scale) * clear
+        apart = np.minimum(gap, self.safe_separation)
+        reward = per_robot[:, 0] + per_robot[:, 1] + (w[2] / self.safe_separation) * apart
+        home = distance <= self.goal_tolerance
+        return np.minimum(reward, 1.0), home[:, 0] & home[:, 1]
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return np.asarray(states, dtype=np.float64).reshape(-1, 8)
