@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     for name in names:
         out = run_module(name, args.quick)
         if out is None:
-            sections.append((name, f"(skipped: see the console output)\n", 0.0))
+            sections.append((name, "(skipped: see the console output)\n", 0.0))
             continue
         table, seconds = out
         print(f"\n== {name} ({MODULES[name]}, {seconds:.1f} s) ==")

@@ -7,13 +7,13 @@ agent-steps per second.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import time
 
 import numpy as np
 
 import qcp_envs
+from benchmarks._cli import bench_main
 
 
 def parallel_steps_per_second(make, seconds: float) -> float:
@@ -78,9 +78,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    print_table(run(parser.parse_args(argv).quick))
+    bench_main(__doc__, run, print_table, argv)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,6 @@ All timings are ``time.perf_counter`` differences in one process; sizes use the 
 
 from __future__ import annotations
 
-import argparse
 import copy
 import math
 import time
@@ -50,6 +49,7 @@ import numpy as np
 
 from benchmarks.gmr_bench import N_ACTIONS, N_FEATURES, synthetic_dataset, true_q
 from qcp_agents.q_functions import GMRQFunction
+from benchmarks._cli import bench_main
 
 K_MAX = 5
 CAP = 3000
@@ -229,12 +229,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="skip 100k, a 6-iteration run")
-    args = parser.parse_args(argv)
-    start = time.perf_counter()
-    print_table(run(quick=args.quick))
-    print(f"\n(total {time.perf_counter() - start:.1f} s)")
+    bench_main(__doc__, run, print_table, argv, quick_help='skip 100k, a 6-iteration run')
 
 
 if __name__ == "__main__":

@@ -26,12 +26,12 @@ process and run.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction
+from benchmarks._cli import bench_main
 
 N_FEATURES = 12
 N_ACTIONS = 5
@@ -285,13 +285,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="skip 100k fits, fewer repeats")
-    args = parser.parse_args(argv)
-    start = time.perf_counter()
-    rows = run(quick=args.quick)
-    print_table(rows)
-    print(f"\n(total {time.perf_counter() - start:.1f} s)")
+    bench_main(__doc__, run, print_table, argv, quick_help='skip 100k fits, fewer repeats')
 
 
 if __name__ == "__main__":

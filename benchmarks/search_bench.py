@@ -7,13 +7,12 @@ the time goes (searches vs refits).
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import gymnasium as gym
-import numpy as np
 
 import qcp_envs  # noqa: F401  (registers the games)
+from benchmarks._cli import bench_main
 
 GAMES = {"qcp/CoopNav-3-v0": {}, "qcp/DoorPassing-v0": {"policy_kwargs": {"max_components": 6}}}
 
@@ -67,9 +66,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    print_table(run(parser.parse_args(argv).quick))
+    bench_main(__doc__, run, print_table, argv)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from typing import Protocol
 
 import numpy as np
 
-from qcp_envs.core import Scenario, check_positive_float, check_positive_int, check_probability
+from qcp_envs.core import Scenario, check_positive_int, check_probability
 
 
 class TeamPolicy(Protocol):

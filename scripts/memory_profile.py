@@ -37,7 +37,7 @@ def main(iterations: int = 12) -> None:
         rows.append((agent.iteration, heap, samples, dataset_bytes(agent), len(agent.explored)))
         print(f"iteration {rows[-1][0]:3d}: heap {heap / 1e6:7.2f} MB, samples {samples:7d}, "
               f"dataset {rows[-1][3] / 1e6:6.2f} MB, explored {rows[-1][4]:6d}")
-    (i0, h0, s0, d0, e0), (i1, h1, s1, d1, e1) = rows[0], rows[-1]
+    (_, h0, s0, d0, e0), (_, h1, s1, d1, e1) = rows[0], rows[-1]
     per_k = (h1 - h0) / max(s1 - s0, 1) * 1000
     print(f"heap growth per 1,000 aggregated samples: {per_k / 1e3:.1f} kB "
           f"(dataset arrays alone: {(d1 - d0) / max(s1 - s0, 1):.0f} B/sample; "

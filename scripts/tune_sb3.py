@@ -64,7 +64,6 @@ def main() -> None:
     start = time.perf_counter()
     result = {"algo": args.algo, "game": args.game, "steps": args.steps, "seed": args.seed, "overrides": overrides}
     if args.algo == "random":
-        rng = np.random.default_rng(args.seed)
         result.update(evaluate(lambda obs, env: env.action_space.sample(), args.game, args.episodes, args.seed))
     else:
         from baselines import make_agent
