@@ -21,32 +21,14 @@ import sys
 import time
 import traceback
 
+from benchmarks._cli import markdown_tables
+
 MODULES = {
     "env": "benchmarks.env_bench",
     "gmr": "benchmarks.gmr_bench",
     "fit": "benchmarks.fit_bench",
     "search": "benchmarks.search_bench",
 }
-
-
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}" if abs(v) < 1e5 else f"{v:,.0f}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_fmt(x) for x in v[:8]) + (", ..." if len(v) > 8 else "") + "]"
-    return str(v)
-
-
-def generic_table(rows: list[dict]) -> None:
-    """One markdown table per ``row["bench"]`` (all keys as columns)."""
-    for bench in dict.fromkeys(r.get("bench", "") for r in rows):
-        sub = [r for r in rows if r.get("bench", "") == bench]
-        cols = [c for c in dict.fromkeys(k for r in sub for k in r) if c != "bench"]
-        print(f"\n{bench}\n")
-        print("| " + " | ".join(cols) + " |")
-        print("| " + " | ".join("---" for _ in cols) + " |")
-        for r in sub:
-            print("| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |")
 
 
 def machine() -> dict:
@@ -84,7 +66,7 @@ def run_module(name: str, quick: bool) -> tuple[str, float] | None:
     seconds = time.perf_counter() - start
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        (getattr(mod, "print_table", None) or generic_table)(rows)
+        (getattr(mod, "print_table", None) or markdown_tables)(rows)
     return buf.getvalue(), seconds
 
 

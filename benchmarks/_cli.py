@@ -15,3 +15,24 @@ def bench_main(doc: str, run: Callable[[bool], list], print_table: Callable[[lis
     start = time.perf_counter()
     print_table(run(args.quick))
     print(f"\n(total {time.perf_counter() - start:.1f} s)")
+
+
+def format_value(v) -> str:
+    """A table cell: floats to 4 significant digits (large ones with separators), lists shortened."""
+    if isinstance(v, float):
+        return f"{v:.4g}" if abs(v) < 1e5 else f"{v:,.0f}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(format_value(x) for x in v[:8]) + (", ..." if len(v) > 8 else "") + "]"
+    return str(v)
+
+
+def markdown_tables(rows: list[dict], exclude: tuple[str, ...] = ()) -> None:
+    """One markdown table per ``row["bench"]``, every other key a column (except ``exclude``)."""
+    for bench in dict.fromkeys(r.get("bench", "") for r in rows):
+        sub = [r for r in rows if r.get("bench", "") == bench]
+        cols = [c for c in dict.fromkeys(k for r in sub for k in r) if c != "bench" and c not in exclude]
+        print(f"\n{bench}\n")
+        print("| " + " | ".join(cols) + " |")
+        print("| " + " | ".join("---" for _ in cols) + " |")
+        for r in sub:
+            print("| " + " | ".join(format_value(r.get(c, "")) for c in cols) + " |")

@@ -47,9 +47,9 @@ import time
 
 import numpy as np
 
+from benchmarks._cli import bench_main, markdown_tables
 from benchmarks.gmr_bench import N_ACTIONS, N_FEATURES, synthetic_dataset, true_q
 from qcp_agents.q_functions import GMRQFunction
-from benchmarks._cli import bench_main
 
 K_MAX = 5
 CAP = 3000
@@ -200,23 +200,9 @@ def run(quick: bool = False) -> list[dict]:
     return bench_sizes(quick) + bench_run(quick)
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.3g}" if abs(v) < 1e5 else f"{v:,.0f}"
-    return str(v)
-
-
 def print_table(rows: list[dict]) -> None:
     """Markdown tables, one per kind of row (the per-iteration lists are left out)."""
-    for bench in dict.fromkeys(r["bench"] for r in rows):
-        sub = [r for r in rows if r["bench"] == bench]
-        cols = [c for c in dict.fromkeys(k for r in sub for k in r)
-                if c not in ("bench", "per_iteration_s")]
-        print(f"\n{bench}\n")
-        print("| " + " | ".join(cols) + " |")
-        print("| " + " | ".join("---" for _ in cols) + " |")
-        for r in sub:
-            print("| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |")
+    markdown_tables(rows, exclude=("per_iteration_s",))
     runs = [r for r in rows if r["bench"] == "fit_run"]
     if runs:
         print("\nfit_run: refit seconds per iteration (every 3rd iteration)\n")

@@ -30,8 +30,8 @@ import time
 
 import numpy as np
 
+from benchmarks._cli import bench_main, markdown_tables
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction
-from benchmarks._cli import bench_main
 
 N_FEATURES = 12
 N_ACTIONS = 5
@@ -266,26 +266,8 @@ def run(quick: bool = False) -> list[dict]:
     return bench_predict(quick) + bench_fit(quick) + bench_quality(quick)
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}" if abs(v) < 1e5 else f"{v:,.0f}"
-    return str(v)
-
-
-def print_table(rows: list[dict]) -> None:
-    for bench in dict.fromkeys(r["bench"] for r in rows):
-        sub = [r for r in rows if r["bench"] == bench]
-        cols = list(dict.fromkeys(k for r in sub for k in r if k != "bench"))
-        table = [[_fmt(r.get(c, "")) for c in cols] for r in sub]
-        widths = [max(len(c), *(len(t[i]) for t in table)) for i, c in enumerate(cols)]
-        print(f"\n## {bench}")
-        print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
-        for t in table:
-            print("  ".join(v.ljust(w) for v, w in zip(t, widths)))
-
-
 def main(argv=None) -> None:
-    bench_main(__doc__, run, print_table, argv, quick_help='skip 100k fits, fewer repeats')
+    bench_main(__doc__, run, markdown_tables, argv, quick_help='skip 100k fits, fewer repeats')
 
 
 if __name__ == "__main__":
