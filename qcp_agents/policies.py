@@ -3,6 +3,16 @@
 
 The name given to an agent (``QCP("GMMPolicy", env)``) picks the approximator: ``"GMMPolicy"``
 is the paper's Gaussian Mixture Regression, ``"MlpPolicy"`` a small torch Q-network ensemble.
+What the approximator is fitted on is the policy's ``inputs`` and ``view`` (docs/q_functions.md):
+
+* ``inputs="afterstate"`` (the default where the game has afterstates): ``Q-hat_j(s, a)`` is one
+  regression over the features of the state that ``a`` leads to (the model's deterministic step,
+  teammates idle), shared by all actions, so every sample teaches every action;
+* ``inputs="state"`` (the paper's reading): one regression per action over the state's features;
+* ``view="agent"`` (default): the regression sees the game's :meth:`~qcp_envs.core.Scenario.agent_view`
+  of those features (e.g. a robot's offset to its target); ``view="team"``: the raw team features.
+
+The paper's configuration is ``inputs="state", view="team"``.
 """
 
 from __future__ import annotations
@@ -14,28 +24,85 @@ import numpy as np
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
 
 
+INPUTS = ("auto", "afterstate", "state")
+VIEWS = ("agent", "team")
+
+
 class QPolicy:
     """The agents' Q-functions ``Q-hat_j`` and the greedy policies ``pi_j(s) = argmax_a Q-hat_j(s, a)``.
 
     :param n_agents, n_features, n_actions: the game's sizes.
     :param seed: seeds agent ``j``'s approximator with ``seed + j``.
+    :param game: the game's :class:`~qcp_envs.core.Scenario`, which defines the agents' views and
+        afterstates (None: ``inputs="state", view="team"`` only).
+    :param inputs: ``"afterstate"``, ``"state"`` or ``"auto"`` (afterstates where the game has them).
+    :param view: ``"agent"`` (the game's per-agent view) or ``"team"`` (the raw team features).
     :param q_function_kwargs: keyword arguments of the approximator class.
     """
 
     q_function_class: type[QFunction] = QFunction
 
     def __init__(self, n_agents: int, n_features: int, n_actions: int, seed: int | None = None,
-                 **q_function_kwargs: Any) -> None:
+                 game: Any = None, inputs: str = "auto", view: str = "agent", **q_function_kwargs: Any) -> None:
+        if inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
+        if view not in VIEWS:
+            raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+        if inputs == "auto":
+            inputs = "afterstate" if game is not None and game.has_afterstates else "state"
+        if inputs == "afterstate" and (game is None or not game.has_afterstates):
+            raise ValueError(f"inputs='afterstate' needs a game with afterstates; "
+                             f"{type(game).__name__ if game is not None else 'no game'} has none: use inputs='state'")
+        if game is None:
+            view = "team"
         self.n_agents, self.n_features, self.n_actions = n_agents, n_features, n_actions
+        self.game, self.inputs, self.view = game, inputs, view
         self.q_function_kwargs = dict(q_function_kwargs)
+        n_inputs = self._view(np.zeros((1, n_features)), 0).shape[1]
+        outputs = 1 if inputs == "afterstate" else n_actions
         self.q_functions = [
-            self.q_function_class(n_features, n_actions, seed=None if seed is None else seed + j, **q_function_kwargs)
+            self.q_function_class(n_inputs, outputs, seed=None if seed is None else seed + j, **q_function_kwargs)
             for j in range(n_agents)
         ]
+        if game is not None and game.idle_action is not None:
+            # every agent's every action with the others idle, (n_agents * A, n_agents), row j * A + a
+            joint = np.full((n_agents, n_actions, n_agents), game.idle_action, dtype=np.int64)
+            joint[np.arange(n_agents), :, np.arange(n_agents)] = np.arange(n_actions)
+            self._solo_moves = joint.reshape(-1, n_agents)
+
+    # ------------------------------------------------------------------ inputs
+    def _view(self, features: np.ndarray, agent: int) -> np.ndarray:
+        return features if self.view == "team" else self.game.agent_view(features, agent)
+
+    def inputs_of(self, agent: int, features: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """What ``Q-hat_agent`` is fitted on for the pairs ``(features[i], actions[i])``: ``(N, D)``
+        (afterstate inputs) or ``(N, D)`` with the action kept apart (state inputs)."""
+        if self.inputs == "state":
+            return self._view(features, agent)
+        joint = np.full((len(features), self.n_agents), self.game.idle_action, dtype=np.int64)
+        joint[:, agent] = actions
+        return self._view(self.game.afterstate_features(features, joint), agent)
+
+    def _afterstates(self, features: np.ndarray) -> np.ndarray:
+        """Afterstate features of every agent's every action: ``(B, n_agents, A, F)``, one model call."""
+        B, n, A = len(features), self.n_agents, self.n_actions
+        rows = np.repeat(features, n * A, axis=0)
+        after = self.game.afterstate_features(rows, np.tile(self._solo_moves, (B, 1)))
+        return after.reshape(B, n, A, -1)
+
+    def _predict(self, agent: int, features: np.ndarray, after: np.ndarray | None = None):
+        q = self.q_functions[agent]
+        if self.inputs == "state":
+            return q.predict(self._view(features, agent))
+        if after is None:
+            after = self._afterstates(features)
+        B, A = len(features), self.n_actions
+        mean, var = q.predict(self._view(after[:, agent].reshape(B * A, -1), agent))
+        return mean.reshape(B, A), var.reshape(B, A)
 
     def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance of ``Q-hat_agent(s, .)`` for a batch, each ``(B, A)``."""
-        return self.q_functions[agent].predict(features)
+        """Mean and variance of ``Q-hat_agent(s, .)`` for a batch of team features, each ``(B, A)``."""
+        return self._predict(agent, np.asarray(features, dtype=np.float64))
 
     #: cached states at most; the cache is dropped when full or when a Q-function is refit
     cache_size = 50_000  # about 25 MB for 3 agents x 5 actions
@@ -61,7 +128,9 @@ class QPolicy:
         if missing:
             if len(cache) + len(missing) > self.cache_size:
                 cache.clear()
-            pairs = [q.predict(features[missing]) for q in self.q_functions]
+            rows = features[missing]
+            after = self._afterstates(rows) if self.inputs == "afterstate" else None
+            pairs = [self._predict(j, rows, after) for j in range(self.n_agents)]
             mean = np.stack([m for m, _ in pairs], axis=1)
             var = np.stack([v for _, v in pairs], axis=1)
             greedy = mean.argmax(axis=2)
@@ -92,11 +161,15 @@ class QPolicy:
         return actions
 
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
-        self.q_functions[agent].fit(features, actions, targets)
+        """Fit ``Q-hat_agent`` on the pairs ``(features[i], actions[i])`` with ``targets[i]``."""
+        actions = np.asarray(actions, dtype=np.int64)
+        x = self.inputs_of(agent, np.asarray(features, dtype=np.float64), actions)
+        self.q_functions[agent].fit(x, actions if self.inputs == "state" else np.zeros_like(actions), targets)
         self.__dict__.pop("_cache", None)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(n_agents={self.n_agents}, q_function={self.q_functions[0]!r})"
+        return (f"{type(self).__name__}(n_agents={self.n_agents}, inputs={self.inputs!r}, view={self.view!r}, "
+                f"q_function={self.q_functions[0]!r})")
 
 
 class GMMPolicy(QPolicy):

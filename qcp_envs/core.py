@@ -56,6 +56,10 @@ class Scenario(abc.ABC):
     action_names: tuple[str, ...] = ()
     #: Default episode length.
     default_max_cycles: int = 100
+    #: The action that leaves a robot where it is (``noop``), or None when the game has none.
+    idle_action: int | None = None
+    #: True when :meth:`features` returns the state itself, so the model can step from features.
+    features_are_state: bool = False
 
     def __init__(self, *, slip_prob: float = DEFAULT_SLIP_PROB, max_cycles: int | None = None) -> None:
         self.slip_prob = check_probability("slip_prob", slip_prob)
@@ -114,6 +118,28 @@ class Scenario(abc.ABC):
 
     def close(self) -> None:
         """Release external resources (physics clients). Pure-numpy games have none."""
+
+    # ------------------------------------------------------------------ what a Q-function sees
+    def agent_view(self, features: np.ndarray, agent: int) -> np.ndarray:
+        """What agent ``agent``'s action-value function sees of team feature vectors ``(B, F)``:
+        an array ``(B, D)``. Default: the team features themselves (the paper's state); a game may
+        give each agent its own view (e.g. its offset to its target), which the planners' learned
+        values generalise over far better (docs/q_functions.md)."""
+        return features
+
+    @property
+    def has_afterstates(self) -> bool:
+        """Whether :meth:`afterstate_features` works: the features are the state and a robot can idle."""
+        return self.features_are_state and self.idle_action is not None
+
+    def afterstate_features(self, features: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
+        """Features after the deterministic transition (no slip) of ``joint_actions`` ``(B, n_agents)``
+        from the states whose features are ``features`` ``(B, F)``: the *afterstates* through which
+        Q-functions can see an action by the state it leads to."""
+        if not self.has_afterstates:
+            raise NotImplementedError(f"{type(self).__name__} has no afterstates: its features are not its "
+                                      "state or it has no idle action")
+        return self.features(self.dynamics(features, joint_actions)[0])
 
     # ------------------------------------------------------------------ generic
     @property

@@ -31,6 +31,8 @@ class CoopNavScenario(Scenario):
     name = "coop_nav"
     action_names = ("noop", "up", "down", "right", "left")
     default_max_cycles = 50
+    idle_action = 0
+    features_are_state = True
 
     def __init__(self, n_agents: int = 3, grid_size: int = 4, *, distance_scale: float = 1.0,
                  collision_penalty: float = 0.5, slip_prob: float = 0.05, max_cycles: int | None = None) -> None:
@@ -114,6 +116,12 @@ class CoopNavScenario(Scenario):
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return np.asarray(states, dtype=np.float64).reshape(-1, self.state_dim)
+
+    def agent_view(self, features: np.ndarray, agent: int) -> np.ndarray:
+        """Robot ``agent``'s offset to its target ``(t_x - r_x, t_y - r_y)``: all its own actions
+        change; through afterstates, moves blocked by a wall or a teammate show as staying put."""
+        own = np.asarray(features).reshape(-1, self._n, 4)[:, agent]
+        return own[:, 2:] - own[:, :2]
 
     def render(self, state: np.ndarray, width: int = 400, height: int = 400) -> np.ndarray:
         g = self.grid_size

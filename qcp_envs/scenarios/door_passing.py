@@ -45,6 +45,8 @@ class DoorPassingScenario(Scenario):
     name = "door_passing"
     action_names = ("noop", "up", "down", "right", "left")
     default_max_cycles = 80
+    idle_action = 0
+    features_are_state = True
 
     def __init__(self, *, width: float = 3.0, height: float = 2.0, wall_thickness: float = 0.1,
                  door_center: float = 1.6, door_width: float = 0.5, step: float = 0.2,
@@ -162,6 +164,13 @@ class DoorPassingScenario(Scenario):
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return np.asarray(states, dtype=np.float64).reshape(-1, 8)
+
+    def agent_view(self, features: np.ndarray, agent: int) -> np.ndarray:
+        """Robot ``agent``'s offset to its target, its position (where the wall and door are) and
+        the other robot's position relative to it: ``(B, 6)``."""
+        s = np.asarray(features).reshape(-1, 2, 4)
+        own, other = s[:, agent], s[:, 1 - agent]
+        return np.concatenate([own[:, 2:] - own[:, :2], own[:, :2], other[:, :2] - own[:, :2]], axis=1)
 
     def render(self, state: np.ndarray, width: int = 480, height: int = 320) -> np.ndarray:
         canvas = Canvas(width, height, (0, self.width), (0, self.height))

@@ -1,0 +1,135 @@
+"""Do the learned action values rank actions? Agreement of ``argmax_a Q-hat_0(s, a)`` with robot 0's
+exact best one-step action (teammates idle, no slip; any of the tied best counts) on held-out
+states from the game's start distribution, for each Q-function configuration:
+
+* **ideal** data: uniform start states, every action of robot 0 labelled with its exact one-step
+  reward (the best case for any learner);
+* **Q-CP's own** data: the aggregated dataset after ``iterations`` iterations of Q-CP with the
+  experiment's settings (eval/experiments/paper.yaml), Eq. 1 targets.
+
+The configurations are the policy's ``inputs`` / ``view`` options (docs/q_functions.md): the
+paper's (one GMR per action over the raw team features) against afterstate inputs seen from each
+robot, with GMR and with the MLP ensemble. Chance is the mean share of tied-best actions.
+
+    python -m benchmarks.ranking_bench [--quick]
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from benchmarks._cli import bench_main
+
+GAMES = {"qcp/CoopNav-3-v0": "coopnav", "qcp/DoorPassing-v0": "door"}
+#: name -> (policy, policy_kwargs)
+CONFIGS = {
+    "paper: GMR per action, team features": ("GMMPolicy", {"inputs": "state", "view": "team"}),
+    "GMR afterstate, agent view (default)": ("GMMPolicy", {"inputs": "afterstate", "view": "agent"}),
+    "MLP per action, team features": ("MlpPolicy", {"inputs": "state", "view": "team"}),
+    "MLP afterstate, agent view": ("MlpPolicy", {"inputs": "afterstate", "view": "agent"}),
+}
+
+
+def exact_one_step(game, features: np.ndarray, agent: int = 0) -> np.ndarray:
+    """Exact one-step reward of each of ``agent``'s actions with the teammates idle, ``(B, A)``."""
+    rows = np.repeat(features, game.n_actions, axis=0)
+    joint = np.full((len(rows), game.n_agents), game.idle_action, dtype=np.int64)
+    joint[:, agent] = np.tile(np.arange(game.n_actions), len(features))
+    return game.dynamics(rows, joint)[1].reshape(len(features), game.n_actions)
+
+
+def agreement(q_means: np.ndarray, exact: np.ndarray) -> float:
+    """Share of rows whose argmax of ``q_means`` is one of the exact best actions."""
+    best = exact >= exact.max(axis=1, keepdims=True) - 1e-12
+    return float(best[np.arange(len(exact)), q_means.argmax(axis=1)].mean())
+
+
+def chance(exact: np.ndarray) -> float:
+    best = exact >= exact.max(axis=1, keepdims=True) - 1e-12
+    return float((best.sum(axis=1) / exact.shape[1]).mean())
+
+
+def make_policy(game, policy: str, kwargs: dict, seed: int, max_components: int):
+    from qcp_agents.policies import GMMPolicy, MlpPolicy
+
+    cls = {"GMMPolicy": GMMPolicy, "MlpPolicy": MlpPolicy}[policy]
+    extra = {"max_components": max_components} if policy == "GMMPolicy" else {}
+    return cls(game.n_agents, game.n_features, game.n_actions, seed=seed, game=game, **kwargs, **extra)
+
+
+def ideal(env_id: str, config: str, n_train: int, test: np.ndarray, seed: int = 0) -> float:
+    """Fit robot 0's Q-function on ``n_train`` uniform states x every action with exact targets."""
+    import qcp_envs
+
+    game = qcp_envs.make_model(env_id)
+    features = game.features(game.sample_initial_states(np.random.default_rng([seed, 1]), n_train))
+    targets = exact_one_step(game, features)
+    policy_name, kwargs = CONFIGS[config]
+    policy = make_policy(game, policy_name, kwargs, seed, max_components=_max_components(env_id))
+    actions = np.tile(np.arange(game.n_actions), n_train)
+    policy.fit(0, np.repeat(features, game.n_actions, axis=0), actions, targets.reshape(-1))
+    return agreement(policy.q_values(0, test)[0], exact_one_step(game, test))
+
+
+def _settings(env_id: str) -> tuple[dict, int]:
+    from eval.configs import PAPER_CONFIG, algorithm_settings, load_experiment
+
+    config = load_experiment(PAPER_CONFIG)
+    s = algorithm_settings(config, GAMES[env_id], "qcp")
+    return dict(s["hyperparameters"]), int(s["iterations"])
+
+
+def _max_components(env_id: str) -> int:
+    return int(_settings(env_id)[0].get("policy_kwargs", {}).get("max_components", 5))
+
+
+def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, seed: int = 0) -> tuple[float, int]:
+    """Agreement of robot 0's Q-hat after ``iterations`` iterations of Q-CP (the experiment's
+    settings, this Q-function configuration), and the size of its aggregated dataset."""
+    import gymnasium as gym
+
+    import qcp_envs  # noqa: F401
+    from baselines import make_agent
+
+    hyper, _ = _settings(env_id)
+    policy_name, kwargs = CONFIGS[config]
+    hyper["policy"] = policy_name
+    hyper["policy_kwargs"] = {**(hyper.get("policy_kwargs", {}) if policy_name == "GMMPolicy" else {}), **kwargs}
+    agent = make_agent("qcp", gym.make(env_id), seed=seed, **hyper)
+    agent.learn(iterations * agent.n_steps)
+    return agreement(agent.policy.q_values(0, test)[0], exact_one_step(agent.game, test)), len(agent.datasets[0])
+
+
+def run(quick: bool = False) -> list[dict]:
+    import qcp_envs
+
+    sizes = (500,) if quick else (500, 2000, 10000)
+    iterations = 3 if quick else 10
+    games = ["qcp/CoopNav-3-v0"] if quick else list(GAMES)
+    rows = []
+    for env_id in games:
+        game = qcp_envs.make_model(env_id)
+        test = game.features(game.sample_initial_states(np.random.default_rng(12345), 500 if quick else 2000))
+        base = chance(exact_one_step(game, test))
+        for config in CONFIGS:
+            row = {"bench": "ranking", "env": env_id, "q-function": config, "chance": base}
+            for n in sizes:
+                row[f"ideal, {n} states"] = ideal(env_id, config, n, test)
+            row[f"own data, {iterations} it."], row["own samples"] = own_data(env_id, config, iterations, test)
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
+def print_table(rows: list[dict]) -> None:
+    from benchmarks._cli import markdown_tables
+
+    markdown_tables(rows)
+
+
+def main(argv=None) -> None:
+    bench_main(__doc__, run, print_table, argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,73 @@
+"""What the agents' Q-functions are fitted on (qcp_agents.policies): afterstate inputs seen from each
+robot against the paper's per-action regression over the team features, measured the way
+benchmarks/ranking_bench.py measures it (argmax Q-hat against the exact best one-step action)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+import qcp_envs
+from benchmarks.ranking_bench import agreement, chance, exact_one_step
+from qcp_agents.policies import GMMPolicy, MlpPolicy
+
+
+def fitted(policy_cls, game, n_states, **kwargs):
+    """Robot 0's Q-function fitted on uniform start states x every action, exact one-step rewards."""
+    features = game.features(game.sample_initial_states(np.random.default_rng(1), n_states))
+    policy = policy_cls(game.n_agents, game.n_features, game.n_actions, seed=0, game=game, **kwargs)
+    actions = np.tile(np.arange(game.n_actions), n_states)
+    policy.fit(0, np.repeat(features, game.n_actions, axis=0), actions, exact_one_step(game, features).reshape(-1))
+    return policy
+
+
+@pytest.fixture(scope="module")
+def coopnav():
+    game = qcp_envs.make_model("qcp/CoopNav-3-v0")
+    test = game.features(game.sample_initial_states(np.random.default_rng(2), 1000))
+    return game, test, exact_one_step(game, test)
+
+
+def test_afterstates_seen_from_the_robot_rank_actions_where_the_papers_regression_cannot(coopnav):
+    game, test, exact = coopnav
+    assert 0.25 < chance(exact) < 0.35
+    default = fitted(GMMPolicy, game, 500)
+    assert default.inputs == "afterstate" and default.view == "agent"
+    assert agreement(default.q_values(0, test)[0], exact) > 0.95
+    paper = fitted(GMMPolicy, game, 500, inputs="state", view="team")
+    assert agreement(paper.q_values(0, test)[0], exact) < 0.5  # about chance (docs/q_functions.md)
+    mlp = fitted(MlpPolicy, game, 500)
+    assert agreement(mlp.q_values(0, test)[0], exact) > 0.95
+
+
+def test_afterstate_inputs_are_the_models_successors_seen_by_the_agent(coopnav):
+    game, test, _ = coopnav
+    policy = MlpPolicy(3, 12, 5, seed=0, game=game)
+    state = np.array([[1, 1, 3, 1, 0, 0, 0, 3, 2, 3, 2, 3]], dtype=float)  # robot 2 already home
+    inputs = policy.inputs_of(0, np.repeat(state, 5, axis=0), np.arange(5))
+    # robot 0 at (1, 1), target (3, 1): offset (2, 0); up, down, right, left shift it, noop keeps it
+    assert inputs.tolist() == [[2, 0], [2, -1], [2, 1], [1, 0], [3, 0]]
+    assert policy.q_functions[0].n_actions == 1  # one regression shared by every action
+    blocked = np.array([[1, 1, 3, 1, 2, 1, 2, 1, 0, 3, 0, 3]], dtype=float)  # robot 1 sits right of robot 0
+    assert policy.inputs_of(0, blocked, np.array([3])).tolist() == [[2, 0]]  # the move is blocked: no change
+
+
+def test_policy_options_are_checked_by_name():
+    handover = qcp_envs.make_model("qcp/YoubotHandover-v0")
+    assert MlpPolicy(2, 5, 10, game=handover).inputs == "state"  # auto: no afterstates in the hand-over
+    with pytest.raises(ValueError, match="inputs='afterstate' needs a game with afterstates"):
+        MlpPolicy(2, 5, 10, game=handover, inputs="afterstate")
+    with pytest.raises(ValueError, match="inputs must be one of"):
+        MlpPolicy(2, 5, 10, game=handover, inputs="sideways")
+    with pytest.raises(ValueError, match="view must be one of"):
+        MlpPolicy(2, 5, 10, game=handover, view="bird")
+    assert GMMPolicy(2, 5, 10).inputs == "state"  # no game: the paper's per-action regression
+
+
+def test_a_fitted_policy_pickles_with_its_game(coopnav):
+    game, test, _ = coopnav
+    policy = fitted(GMMPolicy, game, 200)
+    copy = pickle.loads(pickle.dumps(policy))
+    assert np.array_equal(copy.q_values(0, test)[0], policy.q_values(0, test)[0])
