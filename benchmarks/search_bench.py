@@ -32,7 +32,7 @@ def measure(algo: str, env_id: str, warmup: int, iterations: int, **overrides) -
         agent.learn(agent.n_steps, reset_num_timesteps=False)
         wall += time.perf_counter() - start
         fits += agent.history[-1]["refit_time"]
-        nodes += agent.history[-1]["nodes_created"]
+        nodes += agent.history[-1]["nodes_expanded"]
     search = wall - fits
     sim_steps = agent.simulator_steps - steps_before
     return {

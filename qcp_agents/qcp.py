@@ -20,11 +20,15 @@ class QCP(UCTPlanner):
     ``learning_rate`` alpha=0.2, ``gamma``=0.8, ...).
 
     :param lambda_0: initial admissibility threshold multiplier (paper: 0.5).
-    :param lambda_growth: lambda grows by this much per iteration ...
-    :param lambda_max: ... up to this value.
+    :param lambda_schedule: how lambda "increases with the number of iterations" (the paper does not
+        say): ``"harmonic"``, ``lambda_max - (lambda_max - lambda_0) / i``; ``"linear"``, by
+        ``lambda_growth`` per iteration up to ``lambda_max``.
+    :param lambda_growth: the linear schedule's step per iteration.
+    :param lambda_max: the value lambda grows towards.
     :param eps_admissible: probability that an otherwise inadmissible action is admitted (paper: 0.3).
-    :param threshold: ``"max"``: admissible when ``Q-hat >= lambda max Q-hat - delta`` (the paper);
-        ``"range"``: ``lambda`` is taken along the node's range of ``Q-hat`` (see docs/algorithm.md).
+    :param threshold: ``"range"``: admissible when ``Q-hat >= max - (1 - lambda)(max - min) - delta``
+        over the node's actions (scale- and offset-free); ``"max"``: ``Q-hat >= lambda max Q-hat -
+        delta``, the paper's formula read literally (see docs/algorithm.md).
 
     Example::
 
@@ -34,11 +38,12 @@ class QCP(UCTPlanner):
     """
 
     def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
-                 lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "max",
-                 _init_setup_model: bool = True,
+                 lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "range",
+                 lambda_schedule: str = "harmonic", _init_setup_model: bool = True,
                  **kwargs: Any) -> None:
         self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
-                                eps_admissible=eps_admissible, threshold=threshold)
+                                eps_admissible=eps_admissible, threshold=threshold,
+                                lambda_schedule=lambda_schedule)
         QCPAdmissible(**self.rule_kwargs)  # validate before the expensive set-up
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 

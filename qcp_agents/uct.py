@@ -1,21 +1,27 @@
 """One UCT core for every planner of the benchmark; planners differ only in their expansion rule.
 
-A search plans for one agent ``j`` from a root state. Teammates act by their current policies,
-epsilon-greedy (the paper does not model joint actions), and every transition goes through the
-game's pure model, so nothing outside the search is touched. One simulation:
+A search plans for one agent ``j`` from a root state. Teammates act by their current policies
+(the paper does not model joint actions), and every transition goes through the game's pure
+model, so nothing outside the search is touched. The tree grows the way the paper counts it
+("vanilla-UCT expands every possible action", "random-UCT expands only one random action"):
 
-1. descend at most ``horizon`` (H) levels: at each node the rule picks one of the node's
-   admissible actions (Q-CP: Eq. 8), teammates' actions are drawn, the model is stepped, and the
-   child is the node of the discretised next state (the paper's threshold-xi comparison);
-2. evaluate the leaf with ``n_rollouts`` (M) roll-outs of every agent's epsilon-greedy policy,
-   run as one batch through the model's batched step, for at most ``rollout_length`` steps;
-3. back the discounted return up the path.
+* **expansion**: a node, when first reached, asks the rule for its *admissible* actions and
+  generates their successors in one batched model call (teammates greedy, slips drawn); each
+  successor is evaluated at once by ``n_rollouts`` (M) roll-outs of every agent's epsilon-greedy
+  policy, all admissible actions' roll-outs as one batch. These successors are the node's
+  *expanded states*: what the explored-states count counts and what pruning saves, in states and
+  in simulator steps alike;
+* **one simulation** descends from the root through expanded nodes, picking one admissible action
+  per node with the rule's selection (Q-CP: Eq. 8) and drawing that action's outcome again from
+  the model (a new outcome is a new child), until it reaches a node not yet expanded (it is
+  expanded, and its best action's value is its value) or the horizon H (the leaf is valued by
+  M roll-outs); the discounted return is backed up the path.
 
 Success is absorbing: a terminal state with reward ``r`` is worth ``r / (1 - gamma)``, so no
 planner learns to avoid finishing the task because the episode would stop paying.
 
-The search hands back the principal variation (H edges along the most visited actions and
-children): the (s, a_j, r, s') tuples from which Q-CP builds its Eq. 1 samples.
+The search hands back the principal variation (the most visited actions and outcomes) and the
+(s, a_j, r, s') edges from which Q-CP builds its Eq. 1 samples.
 """
 
 from __future__ import annotations
@@ -47,18 +53,17 @@ class SearchConfig:
     """Parameters of one UCT search. Defaults: the paper's H, M, C and gamma (Sec. IV-A); the rest
     is not given by the paper (see docs/algorithm.md)."""
 
-    horizon: int = 4  # H
-    n_simulations: int = 24  # simulations per search
-    n_rollouts: int = 3  # M
-    rollout_length: int = 8  # roll-out cap
+    horizon: int = 4  # H: nodes deeper than this are not expanded (roll-outs value them)
+    n_simulations: int = 24  # descents per search, each expanding at most one node
+    n_rollouts: int = 3  # M, per expanded successor
+    rollout_length: int = 8  # roll-out cap (0: value a leaf by max_a Q-hat instead)
     exploration: float = 0.7  # C in Eq. 8
     gamma: float = 0.8
     epsilon: float = 0.1  # roll-outs: every agent acts epsilon-greedy (the paper's step 2c)
     tree_epsilon: float = 0.0  # in the tree, teammates follow their greedy policy pi^{i-1}
     prior_weight: float = 1.0  # Q-hat(s, a) counts as this many virtual visits of (s, a)
-    samples: str = "tried"  # "best": the H principal-variation edges; "tried": every tried action on
-    # that path; "tree": every tried action of every node of the tree
-
+    samples: str = "tried"  # "best": the principal-variation edges; "tried": every expanded action of
+    # the principal variation's nodes; "tree": every expanded action of every expanded node
 
     def __post_init__(self) -> None:
         check_positive_int("horizon", self.horizon)
@@ -79,24 +84,31 @@ class SearchConfig:
 
 
 class SearchNode:
-    """A state of the tree for one agent: its admissible actions and their statistics."""
+    """A state of the tree for one agent: once expanded, its admissible actions, their statistics
+    and their successors (``children[action]``: outcome key -> node)."""
 
     __slots__ = ("state", "features", "key", "admissible", "prior", "team_q", "counts", "value_sums",
-                 "children", "reward", "terminal", "visits", "__weakref__")
+                 "children", "successors", "reward", "terminal", "visits", "depth", "__weakref__")
 
-    def __init__(self, state, features, key, reward, terminal):
+    def __init__(self, state, features, key, reward, terminal, depth):
         self.state = state
         self.features = features
         self.key = key
         self.reward = reward  # reward received on entering this node
         self.terminal = terminal
+        self.depth = depth
         self.visits = 0
-        self.admissible: np.ndarray | None = None  # indices of admissible actions
+        self.admissible: np.ndarray | None = None  # indices of admissible actions; None until expanded
         self.prior: np.ndarray | None = None  # Q-hat(s, .) of the searching agent
         self.team_q: np.ndarray | None = None  # (n_agents, A) Q-hat of every agent, for teammates' moves
         self.counts: np.ndarray | None = None
         self.value_sums: np.ndarray | None = None
         self.children: dict[int, dict[bytes, SearchNode]] = {}
+        self.successors: set[bytes] = set()  # distinct successor states, over all its actions
+
+    @property
+    def expanded(self) -> bool:
+        return self.admissible is not None
 
     def values(self, prior_weight: float) -> np.ndarray:
         """Q of each action: Q-hat as ``prior_weight`` virtual visits, refined by backed-up returns."""
@@ -109,8 +121,6 @@ def ucb_scores(values: np.ndarray, counts: np.ndarray, exploration: float) -> np
     with np.errstate(divide="ignore", invalid="ignore"):
         bonus = exploration * np.sqrt(math.log(max(total, 1.0)) / counts)
     return np.where(counts > 0, values + bonus, np.inf)
-
-
 class ExpansionRule:
     """Which actions of a new node the search may try, and how it picks among them.
 
@@ -158,23 +168,37 @@ class OneRandomAction(ExpansionRule):
 class QCPAdmissible(ExpansionRule):
     """Q-CP's rule (Sec. III-B, step 2a): an action is admissible when
 
-        Q-hat(s, a) >= lambda_i * max_a' Q-hat(s, a') - delta_a,   delta_a = |z| * sigma(Q | s, a), z ~ N(0, 1),
+        Q-hat(s, a) >= bar_i(s) - delta_a,   delta_a = |z| * sigma(Q | s, a), z ~ N(0, 1),
 
     i.e. delta is a half-normal draw whose variance is the predictive variance, so uncertain actions
     get a wider margin. Each other action is admitted with probability ``eps_admissible``; the
-    greedy action always is, so the set is never empty. With ``threshold="range"`` the bar is
-    ``max - (1 - lambda_i) (max - min)`` over the node's actions instead of ``lambda_i max``: the
-    same when the worst action is worth 0, and independent of the reward's offset and scale. ``lambda_i = min(lambda_max,
-    lambda_0 + lambda_growth * (i - 1))`` grows with the iteration ``i``.
+    greedy action always is, so the set is never empty.
+
+    The bar: with ``threshold="range"`` (default) ``bar = max - (1 - lambda_i) (max - min)`` over the
+    node's actions, lambda of the way from the worst action to the best: independent of the
+    reward's offset and scale. ``threshold="max"`` is the paper's literal ``lambda_i * max_a Q-hat``,
+    which admits everything while the values are positive and differ by a few percent, and
+    over-prunes when they are negative (the two agree when the worst action is worth 0).
+
+    lambda starts at ``lambda_0`` and grows with the iteration ``i`` towards ``lambda_max``:
+    ``lambda_schedule="harmonic"`` (default) ``lambda_max - (lambda_max - lambda_0) / i``
+    (0.5, 0.75, 0.83, ... 0.99 at i = 49); ``"linear"`` ``min(lambda_max, lambda_0 +
+    lambda_growth * (i - 1))``. The measured effect of each is in docs/algorithm.md.
     """
 
     name = "qcp"
+    THRESHOLDS = ("range", "max")
+    SCHEDULES = ("harmonic", "linear")
 
     def __init__(self, lambda_0: float = 0.5, lambda_growth: float = 0.01, lambda_max: float = 1.0,
-                 eps_admissible: float = 0.3, threshold: str = "max") -> None:
-        if threshold not in ("max", "range"):
-            raise ValueError(f"threshold must be 'max' (the paper's lambda * max) or 'range', got {threshold!r}")
+                 eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "harmonic") -> None:
+        if threshold not in self.THRESHOLDS:
+            raise ValueError(f"threshold must be 'range' (lambda along the node's [min, max] of Q-hat) or 'max' "
+                             f"(the paper's lambda * max), got {threshold!r}")
+        if lambda_schedule not in self.SCHEDULES:
+            raise ValueError(f"lambda_schedule must be one of {self.SCHEDULES}, got {lambda_schedule!r}")
         self.threshold = threshold
+        self.lambda_schedule = lambda_schedule
         self.lambda_0 = check_probability("lambda_0", lambda_0)
         if not (np.isfinite(lambda_growth) and lambda_growth >= 0):
             raise ValueError(f"lambda_growth must be a non-negative number, got {lambda_growth!r}")
@@ -183,7 +207,10 @@ class QCPAdmissible(ExpansionRule):
         self.eps_admissible = check_probability("eps_admissible", eps_admissible)
 
     def threshold_multiplier(self, iteration: int) -> float:
-        return min(self.lambda_max, self.lambda_0 + self.lambda_growth * max(iteration - 1, 0))
+        i = max(int(iteration), 1)
+        if self.lambda_schedule == "harmonic":
+            return max(self.lambda_0, self.lambda_max - (self.lambda_max - self.lambda_0) / i)
+        return min(self.lambda_max, self.lambda_0 + self.lambda_growth * (i - 1))
 
     def admissible(self, mean, variance, rng, iteration):
         lam = self.threshold_multiplier(iteration)
@@ -199,8 +226,9 @@ class QCPAdmissible(ExpansionRule):
         return np.flatnonzero(allowed)
 
     def describe(self) -> dict:
-        return {"rule": self.name, "lambda_0": self.lambda_0, "lambda_growth": self.lambda_growth,
-                "lambda_max": self.lambda_max, "eps_admissible": self.eps_admissible, "threshold": self.threshold}
+        return {"rule": self.name, "lambda_0": self.lambda_0, "lambda_schedule": self.lambda_schedule,
+                "lambda_growth": self.lambda_growth, "lambda_max": self.lambda_max,
+                "eps_admissible": self.eps_admissible, "threshold": self.threshold}
 
 
 class EpsilonGreedySearch(ExpansionRule):
@@ -228,8 +256,8 @@ class EpsilonGreedySearch(ExpansionRule):
 
 @dataclass
 class Edge:
-    """One step of the principal variation: from ``features`` the agent took ``action`` and the
-    team reached ``next_features`` with ``reward``."""
+    """One expanded action: from ``features`` the agent took ``action`` and the team reached
+    ``next_features`` with ``reward``."""
 
     features: np.ndarray
     action: int
@@ -241,10 +269,12 @@ class Edge:
 
 @dataclass
 class SearchResult:
-    principal_variation: list[Edge]  # the H edges along the most visited actions and children
+    principal_variation: list[Edge]  # the edges along the most visited actions and outcomes
     samples: list[Edge]  # the edges to learn from (``SearchConfig.samples``)
-    new_nodes: list[bytes] = field(default_factory=list)  # keys of the nodes this search created
-    simulator_steps: int = 0
+    expanded_states: int = 0  # the paper's count: each expanded node's distinct successor states, summed
+    expanded_keys: list[bytes] = field(default_factory=list)  # the keys of those successors
+    simulator_steps: int = 0  # model transitions: expansions, outcome draws and roll-outs
+    nodes_expanded: int = 0
     root_action: int = 0  # the action the search recommends at the root
 
 
@@ -260,138 +290,185 @@ class UCTSearch:
     def run(self, root_state: np.ndarray, agent: int, policy: TeamPolicy, rng: np.random.Generator,
             iteration: int = 1) -> SearchResult:
         self._agent, self._policy, self._rng, self._iteration = agent, policy, rng, iteration
-        self._new_nodes: list[bytes] = []
+        self._expanded_keys: list[bytes] = []
         self._steps = 0
+        self._expansions = 0
         root_state = np.asarray(root_state, dtype=np.float64)
-        root = self._make_node(root_state, self.model.features(root_state[None])[0], reward=0.0, terminal=False)
+        root = self._new_node(root_state, self.model.features(root_state[None])[0], None, 0.0, False, 0)
         for _ in range(self.config.n_simulations):
             self._simulate(root)
         pv, samples = self._principal_variation(root)
         if self.config.samples == "tree":
             samples = self._tree_edges(root)
-        result = SearchResult(pv, samples, self._new_nodes, self._steps,
-                              pv[0].action if pv else int(root.admissible[0]))
+        result = SearchResult(pv, samples, len(self._expanded_keys), self._expanded_keys, self._steps,
+                              self._expansions, self._best_action(root))
         self._policy = None  # the tree is freed with the last reference to root
         return result
 
     # -------------------------------------------------------------- tree
-    def _make_node(self, state: np.ndarray, features: np.ndarray, reward: float, terminal: bool) -> SearchNode:
-        key = self.model.feature_keys(features).tobytes()
-        node = SearchNode(state, features, key, reward, terminal)
-        self._new_nodes.append(key)
-        if not terminal:
-            mean, var = self._policy.all_q_values(features[None])  # (1, n, A) each
-            node.team_q = mean[0]
-            node.prior = mean[0, self._agent]
-            node.admissible = np.asarray(
-                self.rule.admissible(node.prior, var[0, self._agent], self._rng, self._iteration), dtype=np.int64
-            )
-            node.counts = np.zeros(self._policy.n_actions)
-            node.value_sums = np.zeros(self._policy.n_actions)
-        return node
+    def _new_node(self, state, features, key, reward, terminal, depth) -> SearchNode:
+        if key is None:
+            key = self.model.feature_keys(features).tobytes()
+        return SearchNode(state, features, key, reward, terminal, depth)
 
-    def _team_action(self, node: SearchNode, own_action: int) -> np.ndarray:
-        """Teammates act by their policies, greedy on their Q-hat (cached on the node; ties to the
-        lowest index), epsilon-greedy with ``tree_epsilon``."""
-        joint = node.team_q.argmax(axis=1)
-        if self.config.tree_epsilon == 0.0:
-            joint[self._agent] = own_action
-            return joint
-        explore = self._rng.random(len(joint)) < self.config.tree_epsilon
-        if explore.any():
-            joint = np.where(explore, self._rng.integers(0, self._policy.n_actions, len(joint)), joint)
-        joint[self._agent] = own_action
+    def _teammates(self, node: SearchNode, rows: int) -> np.ndarray:
+        """Joint actions ``(rows, n_agents)`` of the teammates at ``node``: greedy on their Q-hat
+        (ties to the lowest index), epsilon-greedy with ``tree_epsilon``; the searching agent's
+        column is left for the caller."""
+        joint = np.repeat(node.team_q.argmax(axis=1)[None], rows, axis=0)
+        if self.config.tree_epsilon > 0.0:
+            explore = self._rng.random(joint.shape) < self.config.tree_epsilon
+            if explore.any():
+                joint = np.where(explore, self._rng.integers(0, self._policy.n_actions, joint.shape), joint)
         return joint
+
+    def _expand(self, node: SearchNode) -> float:
+        """Admit the rule's actions at ``node``, generate their successors in one batched model call
+        and value each by M roll-outs (one batch); returns the node's value (its best action's)."""
+        cfg = self.config
+        mean, var = self._policy.all_q_values(node.features[None])  # (1, n, A) each
+        node.team_q = mean[0]
+        node.prior = mean[0, self._agent]
+        adm = np.asarray(self.rule.admissible(node.prior, var[0, self._agent], self._rng, self._iteration),
+                         dtype=np.int64)
+        node.counts = np.zeros(self._policy.n_actions)
+        node.value_sums = np.zeros(self._policy.n_actions)
+        joint = self._teammates(node, len(adm))
+        joint[:, self._agent] = adm
+        step = self.model.step_batch(np.repeat(node.state[None], len(adm), axis=0), joint, self._rng)
+        features = self.model.features(step.states)
+        keys = self.model.feature_keys(features)
+        self._steps += len(adm)
+        self._expansions += 1
+        returns = np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
+        alive = ~step.terminated
+        if alive.any():
+            returns[alive] += cfg.gamma * self._leaf_values(step.states[alive], features[alive])
+        for k, action in enumerate(adm.tolist()):
+            key = keys[k].tobytes()
+            if key not in node.successors:
+                node.successors.add(key)
+                self._expanded_keys.append(key)
+            child = self._new_node(step.states[k], features[k], key, float(step.rewards[k]),
+                                   bool(step.terminated[k]), node.depth + 1)
+            child.visits = 1
+            node.children[action] = {key: child}
+            node.counts[action] = 1.0
+            node.value_sums[action] = returns[k]
+        node.admissible = adm  # set last: the node counts as expanded once its children exist
+        return float(node.values(cfg.prior_weight)[adm].max())
+
+    def _outcome(self, node: SearchNode, action: int) -> SearchNode:
+        """Draw the outcome of ``action`` at ``node`` again (slips, exploring teammates); a new
+        outcome becomes a new child."""
+        joint = self._teammates(node, 1)
+        joint[0, self._agent] = action
+        step = self.model.step_batch(node.state[None], joint, self._rng)
+        self._steps += 1
+        features = self.model.features(step.states)
+        key = self.model.feature_keys(features)[0].tobytes()
+        children = node.children[action]
+        child = children.get(key)
+        if child is None:
+            if key not in node.successors:
+                node.successors.add(key)
+                self._expanded_keys.append(key)
+            child = self._new_node(step.states[0], features[0], key, float(step.rewards[0]),
+                                   bool(step.terminated[0]), node.depth + 1)
+            children[key] = child
+        return child
 
     def _simulate(self, root: SearchNode) -> None:
         cfg = self.config
         path: list[tuple[SearchNode, int, SearchNode]] = []
         node = root
         node.visits += 1
-        for _ in range(cfg.horizon):
+        while True:  # ret: the value of the leaf's state onwards (its entering reward is on the edge)
             if node.terminal:
+                ret = node.reward * self._terminal_scale  # absorbing: the entering reward, forever
+                break
+            if not node.expanded and node.depth < cfg.horizon:
+                ret = self._expand(node)
+                break
+            if node.depth >= cfg.horizon:
+                ret = float(self._leaf_values(node.state[None], node.features[None])[0])
                 break
             action = self.rule.select(node, cfg, self._rng)
-            joint = self._team_action(node, action)
-            step = self.model.step_batch(node.state[None], joint[None], self._rng)
-            self._steps += 1
-            next_state = step.states[0]
-            features = self.model.features(step.states)[0]
-            key = self.model.feature_keys(features).tobytes()
-            children = node.children.setdefault(action, {})
-            child = children.get(key)
-            if child is None:
-                child = self._make_node(next_state, features, float(step.rewards[0]), bool(step.terminated[0]))
-                children[key] = child
+            child = self._outcome(node, action)
             child.visits += 1
             path.append((node, action, child))
             node = child
-        ret = node.reward * self._terminal_scale if node.terminal else self._rollout_value(node.state)
         for parent, action, child in reversed(path):
             ret = child.reward + cfg.gamma * ret
             parent.counts[action] += 1
             parent.value_sums[action] += ret
 
-    def _rollout_value(self, state: np.ndarray) -> float:
-        """Mean discounted return of M epsilon-greedy team roll-outs from ``state``, as one batch."""
+    def _leaf_values(self, states: np.ndarray, features: np.ndarray) -> np.ndarray:
+        """Value of each of ``K`` leaf states: the mean discounted return of M epsilon-greedy team
+        roll-outs from it (all ``K x M`` as one batch), or ``max_a Q-hat`` with ``rollout_length=0``."""
         cfg = self.config
         if cfg.rollout_length == 0:
-            return float(self._policy.all_q_values(self.model.features(state[None]))[0][0, self._agent].max())
-        states = np.repeat(state[None], cfg.n_rollouts, axis=0)
-        total = np.zeros(cfg.n_rollouts)
-        alive = np.ones(cfg.n_rollouts, dtype=bool)
+            return self._policy.all_q_values(features)[0][:, self._agent].max(axis=1)
+        m = cfg.n_rollouts
+        states = np.repeat(states, m, axis=0)
+        features = np.repeat(features, m, axis=0)
+        total = np.zeros(len(states))
+        alive = np.arange(len(states))
         discount = 1.0
         for _ in range(cfg.rollout_length):
-            idx = np.flatnonzero(alive)
-            actions = self._policy.epsilon_greedy(self.model.features(states[idx]), self._rng, cfg.epsilon)
-            step = self.model.step_batch(states[idx], actions, self._rng)
-            self._steps += len(idx)
-            value = np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
-            total[idx] += discount * value
-            states[idx] = step.states
-            alive[idx[step.terminated]] = False
+            actions = self._policy.epsilon_greedy(features, self._rng, cfg.epsilon)
+            step = self.model.step_batch(states, actions, self._rng)
+            self._steps += len(alive)
+            total[alive] += discount * np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
             discount *= cfg.gamma
-            if not alive.any():
+            going = ~step.terminated
+            if not going.any():
                 break
-        return float(total.mean())
+            alive, states = alive[going], step.states[going]
+            features = self.model.features(states)
+        return total.reshape(-1, m).mean(axis=1)
+
+    # -------------------------------------------------------------- results
+    def _best_action(self, node: SearchNode) -> int:
+        """The most visited admissible action (ties: the higher value, then the lower index)."""
+        a = node.admissible
+        counts = node.counts[a]
+        best = np.flatnonzero(counts == counts.max())
+        if len(best) > 1:
+            values = node.values(self.config.prior_weight)[a][best]
+            best = best[values == values.max()]
+        return int(a[best[0]])
+
+    def _edge(self, node: SearchNode, action: int, values: np.ndarray) -> tuple[Edge, SearchNode]:
+        child = max(node.children[action].values(), key=lambda c: c.visits)
+        return Edge(node.features, action, child.reward, child.features, child.terminal,
+                    float(values[action])), child
 
     def _tree_edges(self, root: SearchNode) -> list[Edge]:
-        """Every tried (node, action) of the tree, each with its most visited outcome."""
+        """Every expanded (node, action) of the tree, each with its most visited outcome."""
         edges: list[Edge] = []
         stack = [root]
         while stack:
             node = stack.pop()
-            if node.terminal or node.counts is None:
+            if node.terminal or not node.expanded:
                 continue
             values = node.values(self.config.prior_weight)
             for action, children in node.children.items():
-                child = max(children.values(), key=lambda c: c.visits)
-                edges.append(Edge(node.features, action, child.reward, child.features, child.terminal,
-                                  float(values[action])))
+                edges.append(self._edge(node, action, values)[0])
                 stack.extend(children.values())
         return edges
 
     def _principal_variation(self, root: SearchNode) -> tuple[list[Edge], list[Edge]]:
-        """The most visited path (ties: higher value) and the sample edges along it."""
+        """The most visited path through expanded nodes and the sample edges along it."""
         pv: list[Edge] = []
         samples: list[Edge] = []
         node = root
-        for _ in range(self.config.horizon):
-            if node.terminal or node.counts is None or node.counts.sum() == 0:
-                break
-            a = node.admissible
-            counts = node.counts[a]
-            best = np.flatnonzero(counts == counts.max())
-            if len(best) > 1:
-                values = node.values(self.config.prior_weight)[a][best]
-                best = best[values == values.max()]
-            best_action = int(a[best[0]])
-            tried = [int(x) for x in a if node.counts[x] > 0] if self.config.samples == "tried" else [best_action]
+        while node.expanded and not node.terminal:
+            best_action = self._best_action(node)
             values = node.values(self.config.prior_weight)
+            tried = node.admissible.tolist() if self.config.samples == "tried" else [best_action]
             for action in tried:
-                child = max(node.children[action].values(), key=lambda c: c.visits)
-                edge = Edge(node.features, action, child.reward, child.features, child.terminal,
-                            float(values[action]))
+                edge, child = self._edge(node, action, values)
                 samples.append(edge)
                 if action == best_action:
                     pv.append(edge)

@@ -191,11 +191,17 @@ def test_ucb_scores_follow_eq_8():
 
 def test_qcp_admissible_rule():
     rng = np.random.default_rng(0)
-    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.1, lambda_max=0.9, eps_admissible=0.0)
+    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.1, lambda_max=0.9, eps_admissible=0.0,
+                         lambda_schedule="linear")
     mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
     zero_var = np.zeros(5)
     assert list(rule.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
     assert rule.threshold_multiplier(3) == pytest.approx(0.7) and rule.threshold_multiplier(50) == 0.9
+    harmonic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0)  # the default schedule: 1 - 0.5 / i
+    assert [harmonic.threshold_multiplier(i) for i in (1, 2, 4, 50)] == pytest.approx([0.5, 0.75, 0.875, 0.99])
+    assert list(harmonic.admissible(mean, zero_var, rng, iteration=2)) == [0]
+    with pytest.raises(ValueError, match="lambda_schedule"):
+        QCPAdmissible(lambda_schedule="cosine")
     assert list(rule.admissible(mean, zero_var, rng, iteration=3)) == [0]
     # uncertainty widens the margin: with a large variance every action gets in sometimes
     wide = np.mean([len(rule.admissible(mean, np.full(5, 4.0), rng, 3)) for _ in range(200)])
@@ -233,7 +239,7 @@ def test_search_finds_the_step_to_the_target(rule):
     assert result.root_action == 3
     edge = result.principal_variation[0]
     assert edge.action == 3 and edge.next_terminal and edge.reward == 1.0
-    assert result.simulator_steps >= 60 and len(set(result.new_nodes)) >= 2
+    assert result.simulator_steps >= 60 and len(set(result.expanded_keys)) >= 2
 
 
 def test_search_tree_is_freed_after_the_search():
@@ -241,14 +247,14 @@ def test_search_tree_is_freed_after_the_search():
     search = UCTSearch(game, SearchConfig(n_simulations=10), AllActions())
     policy = GMMPolicy(2, 8, 5, seed=0)
     captured = []
-    original = search._make_node
+    original = search._new_node
 
     def spy(*args, **kwargs):
         node = original(*args, **kwargs)
         captured.append(weakref.ref(node))
         return node
 
-    search._make_node = spy
+    search._new_node = spy
     search.run(game.initial_state(np.random.default_rng(0)), 0, policy, np.random.default_rng(0))
     gc.collect()
     assert captured and all(ref() is None for ref in captured)
