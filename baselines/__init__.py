@@ -3,7 +3,8 @@
 >>> from baselines import make_agent
 >>> agent = make_agent("vanilla-uct", gym.make("qcp/CoopNav-3-v0"), seed=0, tensorboard_log="runs/")
 
-Names: "qcp", "vanilla-uct", "random-uct", "td-search" (UCT planners on Q-CP's core), and the
+Names: "qcp", "vanilla-uct", "random-uct", "td-search" (UCT planners on Q-CP's core), "qcp-q0"
+(Q-CP's search with untrained values, an ablation), and the
 model-free learners registered in :mod:`baselines.sb3`.
 """
 
@@ -23,6 +24,8 @@ def _planner(cls):
 
 
 register("qcp", _planner(QCP), QCP, "Q-CP: UCT with admissible actions from GMR Q-values")
+register("qcp-q0", _planner(QCP), QCP, "ablation: Q-CP's search with untrained values (Q-hat = 0)",
+         learn_values=False)
 register("vanilla-uct", _planner(VanillaUCT), VanillaUCT, "UCT expanding every action")
 register("random-uct", _planner(RandomUCT), RandomUCT, "UCT expanding one random action per node")
 register("td-search", _planner(TDSearch), TDSearch, "TD-search: epsilon-greedy simulations, no UCB")

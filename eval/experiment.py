@@ -130,28 +130,42 @@ def budget_of(spec: RunSpec, agent: Any) -> int:
     return int(spec.iterations) * int(per)
 
 
-def evaluate_policy_episodes(agent: Any, env_id: str, episodes: int, seeds: Iterable[int]) -> dict[str, float]:
-    """Greedy episodes of the final policy on a fresh team env (``agent.predict_joint(obs)`` when the
-    agent has it, as the SB3 learners of baselines.sb3 do, else ``agent.predict(obs,
-    deterministic=True)``): success rate (``info["is_success"]``), mean per-step reward, mean episode length."""
+def evaluate_policy_episodes(agent: Any, env_id: str, episodes: int, seeds: Iterable[int],
+                             mode: str = "predict") -> dict[str, float]:
+    """Full episodes of the final agent on a fresh team env, seeded by ``seeds``: success rate
+    (``info["is_success"]``), mean per-step reward and mean length, under ``eval_`` keys.
+
+    ``mode="predict"`` acts with the greedy policy (``agent.predict_joint(obs)`` when the agent has
+    it, as the SB3 learners of baselines.sb3 do, else ``agent.predict(obs, deterministic=True)``);
+    ``mode="plan"`` acts with the planner's searches (``agent.plan(state)``), under ``plan_`` keys:
+    how a planner's team acts, and what it executes while learning."""
     import gymnasium as gym
     import numpy as np
 
+    if mode not in ("predict", "plan"):
+        raise ValueError(f"mode must be 'predict' or 'plan', got {mode!r}")
     env = gym.make(env_id)
-    joint = getattr(agent, "predict_joint", None)  # an agent acting in its own (wrapped) env maps
-    if joint is None:                                # team observations to team actions with it
+    if mode == "plan":
+        def act(obs, episode_rng):
+            return agent.plan(env.unwrapped.state, rng=episode_rng)
+    else:
+        joint = getattr(agent, "predict_joint", None)  # an agent acting in its own (wrapped) env maps
+        if joint is None:                                # team observations to team actions with it
 
-        def joint(obs, deterministic=True):
-            return agent.predict(obs, deterministic=deterministic)[0]
+            def joint(obs, deterministic=True):
+                return agent.predict(obs, deterministic=deterministic)[0]
+
+        def act(obs, episode_rng):
+            return joint(obs, deterministic=True)
 
     successes, rewards, lengths = [], [], []
     try:
         for _, seed in zip(range(episodes), seeds):
             obs, _ = env.reset(seed=int(seed))
+            episode_rng = np.random.default_rng([int(seed), 1])  # the searches' own draws
             done, success, total, n = False, False, 0.0, 0
             while not done:
-                action = joint(obs, deterministic=True)
-                obs, reward, terminated, truncated, info = env.step(action)
+                obs, reward, terminated, truncated, info = env.step(act(obs, episode_rng))
                 total += float(reward)
                 n += 1
                 success = success or bool(info.get("is_success", terminated))
@@ -161,8 +175,10 @@ def evaluate_policy_episodes(agent: Any, env_id: str, episodes: int, seeds: Iter
             lengths.append(n)
     finally:
         env.close()
-    return {"eval_success_rate": float(np.mean(successes)), "eval_reward": float(np.mean(rewards)),
-            "eval_length": float(np.mean(lengths))}
+    prefix = "eval" if mode == "predict" else "plan"
+    return {f"{prefix}_success_rate": float(np.mean(successes)), f"{prefix}_successes": int(np.sum(successes)),
+            f"{prefix}_episodes": len(successes), f"{prefix}_reward": float(np.mean(rewards)),
+            f"{prefix}_length": float(np.mean(lengths))}
 
 
 FAULT_ENV = "QCP_EVAL_FAULT_ONCE"
@@ -222,6 +238,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     if spec.eval_episodes > 0:
         eval_seeds = [derive_seed("eval", spec.game, spec.seed, k) for k in range(spec.eval_episodes)]
         extra = evaluate_policy_episodes(agent, spec.env, spec.eval_episodes, eval_seeds)
+        if callable(getattr(agent, "plan", None)):  # a planner is also scored by its searches
+            extra.update(evaluate_policy_episodes(agent, spec.env, spec.eval_episodes, eval_seeds, mode="plan"))
     run_time = time.perf_counter() - start
     cpu_time = time.process_time() - cpu_start
     base = {"game": spec.game, "env": spec.env, "algo": spec.algo, "seed": spec.seed, "run_seed": run_seed,

@@ -99,7 +99,11 @@ class UCTPlanner(BaseAlgorithm):
     :param refit: ``"iteration"`` refits ``Q-hat`` once per iteration; ``"search"`` after every search,
         as Alg. 1 is written (T x n fits per iteration; the agent then changes inside an iteration, so
         an interrupted ``learn`` keeps a partly done one and resuming is no longer exact).
-    :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``).
+    :param learn_values: fit ``Q-hat`` on the aggregated samples (default). False keeps ``Q-hat = 0``
+        (the paper's ``Q^0``) for the whole run: the same searches with untrained values in the
+        prior, the teammates and the roll-outs, the ablation that shows what learning adds.
+    :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``, or
+        ``inputs`` / ``view``, see :mod:`qcp_agents.policies`).
     :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard).
     :param verbose: 0 silent, 1 iteration summaries.
     :param seed: seeds everything (searches, environment resets, approximators).
@@ -114,7 +118,8 @@ class UCTPlanner(BaseAlgorithm):
                  learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, tree_epsilon: float = 0.0,
                  prior_weight: float = 1.0,
                  samples: str = "tried", target: str = "q_learning", relabel: bool = True,
-                 execute: str = "search", refit: str = "iteration", policy_kwargs: dict[str, Any] | None = None,
+                 execute: str = "search", refit: str = "iteration", learn_values: bool = True,
+                 policy_kwargs: dict[str, Any] | None = None,
                  tensorboard_log: str | None = None, verbose: int = 0, seed: int | None = None,
                  device: str = "auto", _init_setup_model: bool = True) -> None:
         if isinstance(policy, str) and policy not in self.policy_aliases:
@@ -134,6 +139,7 @@ class UCTPlanner(BaseAlgorithm):
         if execute not in ("search", "policy"):
             raise ValueError(f"execute must be 'search' or 'policy', got {execute!r}")
         self.execute = execute
+        self.learn_values = bool(learn_values)
         # validated by SearchConfig
         self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
                                   rollout_length=rollout_length, exploration=exploration, gamma=gamma,
@@ -161,10 +167,11 @@ class UCTPlanner(BaseAlgorithm):
             n_agents = len(self.action_space.nvec)
             n_actions = int(self.action_space.nvec[0])
             n_features = int(np.prod(self.observation_space.shape))
-            self.policy = self.policy_class(n_agents, n_features, n_actions, seed=self._base_seed % 2**31,
+            self.policy = self.policy_class(n_agents, n_features, n_actions, seed=self._base_seed % 2**31, game=self.game,
                                             **self.policy_kwargs)
             self.datasets = [AggregatedDataset(n_features) for _ in range(n_agents)]
             self.explored = ExploredStates()
+            self.expanded_total = 0
             self.iteration = 0
             self.simulator_steps = 0
             self.history: list[dict[str, float]] = []
@@ -265,7 +272,8 @@ class UCTPlanner(BaseAlgorithm):
         n_agents = self.policy.n_agents
         self.env.seed(int(rng.integers(2**31)))
         self._last_obs = self.env.reset()
-        new_keys: list[bytes] = []
+        expanded_keys: list[bytes] = []
+        expanded = expansions = 0
         steps = 0
         refit_time = 0.0
         executed_rewards = []
@@ -278,7 +286,9 @@ class UCTPlanner(BaseAlgorithm):
             for agent in range(n_agents):
                 result = self._search.run(state, agent, self.policy, rng, iteration)
                 planned[agent] = result.root_action
-                new_keys.extend(result.new_nodes)
+                expanded_keys.extend(result.expanded_keys)
+                expanded += result.expanded_states
+                expansions += result.nodes_expanded
                 steps += result.simulator_steps
                 samples[agent].extend(result.samples)
                 if self.refit == "search":
@@ -301,7 +311,8 @@ class UCTPlanner(BaseAlgorithm):
                 break
         for agent in range(n_agents):
             refit_time += self._commit_samples(agent, samples[agent], iteration)
-        new_states = self.explored.add(new_keys)
+        self.explored.add(expanded_keys)
+        self.expanded_total += expanded
         self.simulator_steps += steps
         self.iteration = iteration
         self._completed_timesteps = self.num_timesteps
@@ -309,12 +320,14 @@ class UCTPlanner(BaseAlgorithm):
             "iteration": iteration,
             "timesteps": self.num_timesteps,
             "normalized_reward": float(np.mean(executed_rewards)),
-            "explored_states": len(self.explored),
-            "new_states": new_states,
+            "explored_states": self.expanded_total,  # the paper's count, accumulated over iterations
+            "new_states": expanded,  # states expanded in this iteration (the figures' grey tops)
+            "expanded_states": expanded,
+            "distinct_states": len(self.explored),  # distinct states the searches generated, all iterations
             "simulator_steps": self.simulator_steps,
             "iteration_time": time.perf_counter() - start,
             "dataset_size": len(self.datasets[0]),
-            "nodes_created": len(new_keys),
+            "nodes_expanded": expansions,
             "successes": successes,
             "refit_time": refit_time,
         })
@@ -337,6 +350,8 @@ class UCTPlanner(BaseAlgorithm):
             search_values=np.array([e.value for e in edges]),
             targets=np.zeros(len(edges)),
         )
+        if not self.learn_values:  # the ablation: Q-hat stays the paper's Q^0 = 0
+            return time.perf_counter() - start
         fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
         data.targets[fresh] = self._q_targets(agent, data, fresh)
         self.policy.fit(agent, data.features, data.actions, data.targets)
