@@ -194,6 +194,98 @@ def make_shared_vec_env(env: Any, n_envs: int = 1) -> VecEnv:
         return VecAbsorbingSuccess(VecMonitor(_TruncationAwareSB3Wrapper(vec.venv)))
 
 
+class SB3VecEnv(VecEnv):
+    """A Gymnasium ``VectorEnv`` as an SB3 ``VecEnv``, e.g. the batched vector env of a game::
+
+        venv = SB3VecEnv(gym.make_vec("qcp/DoorPassing-v0", num_envs=8, vectorization_mode="vector_entry_point",
+                                      autoreset_mode="SameStep"))
+        PPO("MlpPolicy", VecMonitor(venv)).learn(10_000)
+
+    SB3 resets an ended env within the step that ended it, so the vector env must autoreset in
+    ``AutoresetMode.SAME_STEP``. Steps follow SB3's ``DummyVecEnv``: ``dones = terminated |
+    truncated``; the info of an ended env is its last step's, with ``terminal_observation`` and
+    ``TimeLimit.truncated``; seeds from :meth:`seed` apply at the next reset (env ``i`` gets
+    ``seed + i``). Attributes and methods are the vector env's: ``get_attr(name)`` gives its value
+    once per index, ``env_method`` calls it once.
+    """
+
+    def __init__(self, venv: gym.vector.VectorEnv) -> None:
+        if not isinstance(venv, gym.vector.VectorEnv):
+            raise ValueError(f"SB3VecEnv needs a gymnasium.vector.VectorEnv, got {venv!r}")
+        mode = venv.metadata.get("autoreset_mode")
+        if mode != gym.vector.AutoresetMode.SAME_STEP:
+            raise ValueError(f"SB3VecEnv needs a vector env that autoresets in AutoresetMode.SAME_STEP (as SB3 does), "
+                             f"got {mode}; make it with autoreset_mode='SameStep' "
+                             "(gym.make_vec(..., vectorization_mode='vector_entry_point', autoreset_mode='SameStep'))")
+        self.venv = venv
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+        self._actions: np.ndarray | None = None
+
+    def reset(self):
+        seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
+        options = self._options[0]
+        if any(o != options for o in self._options):
+            raise ValueError(f"SB3VecEnv passes one options dict to the vector env, got different ones per env: "
+                             f"{self._options}")
+        obs, info = self.venv.reset(seed=seeds, options=options or None)
+        self.reset_infos = _unbatch_info(info, self.num_envs)
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        obs, rewards, terminated, truncated, info = self.venv.step(self._actions)
+        terminated, truncated = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
+        dones = terminated | truncated
+        infos = _unbatch_info(info, self.num_envs)
+        if dones.any():
+            finals = _unbatch_info(info["final_info"], self.num_envs)
+            for i in np.flatnonzero(dones):
+                self.reset_infos[i] = infos[i]  # the info of the reset that followed
+                infos[i] = {**finals[i], "terminal_observation": info["final_obs"][i]}
+        for i, entry in enumerate(infos):
+            entry["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+        return obs, np.asarray(rewards, dtype=np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        value = getattr(self.venv, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self.venv, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> list[np.ndarray | None]:
+        frames = self.venv.render()
+        return [None] * self.num_envs if frames is None else list(frames)
+
+
+def _unbatch_info(info: dict[str, Any], n: int) -> list[dict[str, Any]]:
+    """Gymnasium's vector info (``key`` arrays with ``_key`` masks) as one dict per env, without
+    the ``final_obs`` / ``final_info`` of ``SAME_STEP`` autoreset."""
+    out: list[dict[str, Any]] = [{} for _ in range(n)]
+    for key, value in info.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = info.get(f"_{key}", np.ones(n, dtype=bool))
+        per_env = _unbatch_info(value, n) if isinstance(value, dict) else None
+        for i in np.flatnonzero(mask):
+            out[i][key] = per_env[i] if per_env is not None else value[i]
+    return out
+
+
 class VecAbsorbingSuccess(VecEnvWrapper):
     """Treats success as the planners do: an absorbing state that keeps paying its reward.
 
@@ -637,5 +729,5 @@ register("ppo-shared", build_ppo_shared, SharedPPO,
          "SB3 PPO per robot with shared parameters on the PettingZoo parallel env (SuperSuit)", **SHARED_PPO_DEFAULTS)
 
 __all__ = ["BenchDQN", "BenchPPO", "SharedPPO", "BenchMetricsCallback", "BenchAgentMixin", "DEFAULT_LOG_EVERY",
-           "HISTORY_KEYS", "make_team_vec_env", "make_shared_vec_env", "find_game", "check_overrides", "build_dqn",
+           "HISTORY_KEYS", "SB3VecEnv", "make_team_vec_env", "make_shared_vec_env", "find_game", "check_overrides", "build_dqn",
            "build_ppo", "build_ppo_shared"]

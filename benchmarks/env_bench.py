@@ -1,6 +1,7 @@
 """Env steps per second through the PettingZoo parallel API (random actions) for each game, next to
-mpe2's ``simple_spread_v3.parallel_env(N=3)`` measured in the same run, and the batched model's
-agent-steps per second.
+mpe2's ``simple_spread_v3.parallel_env(N=3)`` measured in the same run, the batched model's
+agent-steps per second, and the Gymnasium vector env (``vectorization_mode="vector_entry_point"``)
+next to Gymnasium's ``SyncVectorEnv`` of the same id.
 
     python -m benchmarks.env_bench [--quick]
 """
@@ -45,6 +46,23 @@ def batched_agent_steps_per_second(model, batch: int, seconds: float) -> float:
     return calls * batch * model.n_agents / (time.perf_counter() - start)
 
 
+def vector_env_steps_per_second(env_id: str, mode: str, num_envs: int, seconds: float) -> float:
+    """Random-action env steps/s (vector steps x ``num_envs``) of ``gym.make_vec``, autoresets included."""
+    import gymnasium as gym
+
+    envs = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode)
+    envs.reset(seed=0)
+    envs.action_space.seed(0)
+    actions = [envs.action_space.sample() for _ in range(64)]
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        envs.step(actions[steps % 64])
+        steps += 1
+    rate = steps * num_envs / (time.perf_counter() - start)
+    envs.close()
+    return rate
+
+
 def run(quick: bool = False) -> list[dict]:
     seconds = 0.5 if quick else 2.0
     rows = []
@@ -66,6 +84,12 @@ def run(quick: bool = False) -> list[dict]:
             rate = batched_agent_steps_per_second(model, batch, seconds)
             rows.append({"bench": "batched_model", "env": env_id, "batch": batch, "agent_steps_per_s": rate})
         model.close()
+    for env_id in qcp_envs.GAMES:
+        for num_envs in (8, 64):
+            sync = vector_env_steps_per_second(env_id, "sync", num_envs, seconds)
+            batched = vector_env_steps_per_second(env_id, "vector_entry_point", num_envs, seconds)
+            rows.append({"bench": "vector_env", "env": env_id, "num_envs": num_envs, "sync_steps_per_s": sync,
+                         "batched_steps_per_s": batched, "speed_up": batched / sync})
     return rows
 
 
@@ -73,8 +97,16 @@ def print_table(rows: list[dict]) -> None:
     print("| bench | env | batch | steps/s | agent-steps/s | x simple_spread |")
     print("| --- | --- | ---: | ---: | ---: | ---: |")
     for r in rows:
+        if r["bench"] == "vector_env":
+            continue
         print(f"| {r['bench']} | {r['env']} | {r.get('batch', '')} | {r.get('steps_per_s', float('nan')):,.0f} | "
               f"{r.get('agent_steps_per_s', float('nan')):,.0f} | {r.get('ratio', float('nan')):.2f} |")
+    print("\n| gymnasium vector env | num_envs | SyncVectorEnv env-steps/s | batched env-steps/s | speed-up |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        if r["bench"] == "vector_env":
+            print(f"| {r['env']} | {r['num_envs']} | {r['sync_steps_per_s']:,.0f} | {r['batched_steps_per_s']:,.0f} | "
+                  f"{r['speed_up']:.1f}x |")
 
 
 def main(argv=None) -> None:

@@ -9,7 +9,7 @@ Protocol (what a new game implements)::
     sample_initial_states(rng, n) -> (n, state_dim)
     dynamics(states, actions)     -> (next_states, rewards, success)   # deterministic, batched
     features(states)              -> (B, n_features)                   # the paper's state features
-    render(state, width, height)  -> (height, width, 3) uint8
+    render(state, width, height)  -> (height, width, 3) uint8         # the shells pass render_size
 
 Everything else (the 5% slip, single-state stepping, per-agent observations, state keys for the
 explored-states count, input validation) is generic and lives here.
@@ -54,8 +54,10 @@ class Scenario(abc.ABC):
     name: str = "scenario"
     #: Names of the per-agent actions, in index order.
     action_names: tuple[str, ...] = ()
-    #: Default episode length.
+    #: Default episode length (the Gymnasium id's ``max_episode_steps``).
     default_max_cycles: int = 100
+    #: ``(width, height)`` of the frames the env shells ask :meth:`render` for.
+    render_size: tuple[int, int] = (400, 400)
 
     def __init__(self, *, slip_prob: float = DEFAULT_SLIP_PROB, max_cycles: int | None = None) -> None:
         self.slip_prob = check_probability("slip_prob", slip_prob)

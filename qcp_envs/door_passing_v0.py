@@ -4,8 +4,12 @@ See :class:`DoorPassingScenario` for the keyword arguments.
 """
 
 from qcp_envs.parallel_env import game_constructors
+from qcp_envs.registration import register_game
 from qcp_envs.scenarios.door_passing import DoorPassingScenario
+from qcp_envs.vector_env import vector_constructor
 
 env, raw_env, parallel_env, team_env = game_constructors(DoorPassingScenario, "door_passing_v0")
+vector_env = vector_constructor(DoorPassingScenario)
+register_game("qcp/DoorPassing-v0", __name__, max_episode_steps=DoorPassingScenario.default_max_cycles)
 
-__all__ = ["env", "raw_env", "parallel_env", "team_env", "DoorPassingScenario"]
+__all__ = ["env", "raw_env", "parallel_env", "team_env", "vector_env", "DoorPassingScenario"]

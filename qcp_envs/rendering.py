@@ -97,7 +97,11 @@ class Renderer:
             return None
         if state is None:
             raise RuntimeError("render() called before reset()")
-        frame = self.model.render(state)
+        frame = self.model.render(state, *self.model.render_size)
+        if not (isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3):
+            got = f"{frame.dtype} array of shape {frame.shape}" if isinstance(frame, np.ndarray) else repr(frame)
+            raise TypeError(f"{type(self.model).__name__}.render(state, width, height) must return a "
+                            f"(height, width, 3) uint8 array, got {got}")
         if self.render_mode == "rgb_array":
             return frame
         if self._viewer is None:

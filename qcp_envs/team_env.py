@@ -20,7 +20,8 @@ class TeamEnv(gym.Env):
     * observation: the team's feature vector (the paper's state features), ``Box`` float32;
     * action: ``MultiDiscrete([n_actions] * n_agents)``, one entry per robot;
     * reward: the shared team reward in [0, 1];
-    * terminated on success, truncated after ``max_cycles`` steps;
+    * terminated on success, truncated after ``max_cycles`` steps (``gym.make(id)`` adds Gymnasium's
+      ``TimeLimit`` at the id's ``max_episode_steps``, the game's default ``max_cycles``);
     * ``info``: ``slipped`` (bool per robot), ``executed_action`` (per robot), ``is_success``.
 
     The pure planning model is ``env.unwrapped.model``.

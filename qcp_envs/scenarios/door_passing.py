@@ -45,6 +45,7 @@ class DoorPassingScenario(Scenario):
     name = "door_passing"
     action_names = ("noop", "up", "down", "right", "left")
     default_max_cycles = 80
+    render_size = (480, 320)
 
     def __init__(self, *, width: float = 3.0, height: float = 2.0, wall_thickness: float = 0.1,
                  door_center: float = 1.6, door_width: float = 0.5, step: float = 0.2,

@@ -1,0 +1,72 @@
+"""Games by id: registering a game module with Gymnasium and PettingZoo, and finding a registered
+game's team env and planning model (built-in or third-party alike)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+
+from qcp_envs.core import Scenario, check_positive_int
+
+#: the built-in games: Gymnasium / PettingZoo id -> module (each module registers itself on import)
+BUILTIN_GAMES = {
+    "qcp/CoopNav-3-v0": "qcp_envs.coop_nav_3_v0",
+    "qcp/YoubotHandover-v0": "qcp_envs.youbot_handover_v0",
+    "qcp/DoorPassing-v0": "qcp_envs.door_passing_v0",
+}
+
+HOW_TO_REGISTER = "a game of your own is found once the module that registers it is imported (docs/planning_model.md)"
+
+
+def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
+    """Register the game module ``module`` (one made with
+    :func:`~qcp_envs.parallel_env.game_constructors` and
+    :func:`~qcp_envs.vector_env.vector_constructor`) under ``env_id``. Exactly::
+
+        gymnasium.register(env_id, entry_point=f"{module}:team_env",
+                           vector_entry_point=f"{module}:vector_env", max_episode_steps=max_episode_steps)
+        pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=max_episode_steps)
+        pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=max_episode_steps)
+
+    (an id already registered is left as it is, so re-importing the module is harmless).
+    """
+    import pettingzoo
+
+    steps = check_positive_int("max_episode_steps", max_episode_steps)
+    if env_id not in gymnasium.registry:
+        gymnasium.register(id=env_id, entry_point=f"{module}:team_env", vector_entry_point=f"{module}:vector_env",
+                           max_episode_steps=steps)
+    if env_id not in pettingzoo.parallel_registry:
+        pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=steps)
+    if env_id not in pettingzoo.aec_registry:
+        pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=steps)
+
+
+def make_team_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
+    """``gym.make(env_id, **kwargs)`` for the id of a qcp game (any env whose unwrapped env is a
+    :class:`~qcp_envs.team_env.TeamEnv`), or a ValueError that says what the id is instead."""
+    from qcp_envs.team_env import TeamEnv
+
+    if not isinstance(env_id, str):
+        raise ValueError(f"a game id must be a string such as 'qcp/CoopNav-3-v0', got {env_id!r}")
+    try:
+        env = gymnasium.make(env_id, **kwargs)
+    except (gymnasium.error.Error, ModuleNotFoundError) as exc:
+        raise ValueError(f"unknown game {env_id!r} ({exc}); the built-in games are {list(BUILTIN_GAMES)}, and "
+                         f"{HOW_TO_REGISTER}") from None
+    if not isinstance(env.unwrapped, TeamEnv):
+        kind = type(env.unwrapped).__name__
+        env.close()
+        raise ValueError(f"{env_id!r} is a Gymnasium env ({kind}) but not a qcp game: its env is not a "
+                         "qcp_envs TeamEnv over a Scenario (docs/planning_model.md)")
+    return env
+
+
+def make_model(env_id: str, **kwargs: Any) -> Scenario:
+    """The pure planning model of a registered game, e.g. ``make_model("qcp/CoopNav-3-v0")``;
+    keyword arguments go to the game (``make_model("qcp/CoopNav-3-v0", n_agents=4)``)."""
+    return make_team_env(env_id, **kwargs).unwrapped.model
+
+
+__all__ = ["BUILTIN_GAMES", "register_game", "make_team_env", "make_model"]

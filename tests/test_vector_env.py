@@ -1,0 +1,172 @@
+"""The Gymnasium side of every game: registered episode lengths, the batched vector env against
+Gymnasium's SyncVectorEnv step for step, and SB3 training on it through the VecEnv adapter."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+import qcp_envs
+from baselines.sb3 import SB3VecEnv
+from qcp_envs.vector_env import TeamVectorEnv
+
+GAME_IDS = list(qcp_envs.GAMES)
+#: a CoopNav with one robot on a 2x2 grid ends often (success or the 6-step limit): every branch runs
+SHORT = dict(n_agents=1, grid_size=2, max_cycles=6)
+
+
+@pytest.fixture(params=GAME_IDS)
+def env_id(request):
+    return request.param
+
+
+def make_vec(env_id, mode, num_envs=4, **kwargs):
+    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode=mode,
+                        **kwargs)
+
+
+def make_sync(env_id, mode, num_envs=4, **kwargs):
+    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode},
+                        **kwargs)
+
+
+def assert_same_info(a: dict, b: dict, where) -> None:
+    assert a.keys() == b.keys(), where
+    for key in a:
+        if key == "final_obs":
+            assert all((x is None and y is None) or np.array_equal(x, y) for x, y in zip(a[key], b[key])), where
+        elif isinstance(a[key], dict):
+            assert_same_info(a[key], b[key], (where, key))
+        else:
+            assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), (where, key)
+
+
+def run_both(env_id, mode, steps, seed, **kwargs):
+    """Step the batched and the sync vector env with the same actions; return the episode ends seen."""
+    vec, sync = make_vec(env_id, mode, **kwargs), make_sync(env_id, mode, **kwargs)
+    assert isinstance(vec.unwrapped, TeamVectorEnv) and vec.metadata["autoreset_mode"] is mode
+    assert vec.single_observation_space == sync.single_observation_space
+    assert vec.single_action_space == sync.single_action_space
+    obs_v, info_v = vec.reset(seed=seed)
+    obs_s, info_s = sync.reset(seed=seed)
+    assert np.array_equal(obs_v, obs_s) and info_v == info_s == {}
+    vec.action_space.seed(seed)
+    ends = 0
+    for t in range(steps):
+        actions = vec.action_space.sample()
+        out_v, out_s = vec.step(actions), sync.step(actions)
+        for name, x, y in zip(("obs", "rewards", "terminations", "truncations"), out_v[:4], out_s[:4]):
+            assert x.dtype == y.dtype and np.array_equal(x, y), (t, name, x, y)
+        assert_same_info(out_v[4], out_s[4], t)
+        ends += int((out_v[2] | out_v[3]).sum())
+        if mode is AutoresetMode.DISABLED and (out_v[2] | out_v[3]).any():
+            mask = out_v[2] | out_v[3]
+            obs_v, _ = vec.reset(options={"reset_mask": mask.copy()})
+            obs_s, _ = sync.reset(options={"reset_mask": mask.copy()})
+            assert np.array_equal(obs_v, obs_s)
+    vec.close()
+    sync.close()
+    return ends
+
+
+def test_every_id_has_its_episode_length(env_id):
+    spec = gym.spec(env_id)
+    model = qcp_envs.make_model(env_id)
+    assert spec.max_episode_steps == model.max_cycles == type(model).default_max_cycles
+    assert spec.vector_entry_point is not None
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    steps, truncated, terminated = 0, False, False
+    while not (truncated or terminated):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps += 1
+    assert terminated or steps == spec.max_episode_steps  # the shell and the TimeLimit agree
+    env.close()
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_vector_env_equals_sync_vector_env_step_for_step(env_id, mode):
+    run_both(env_id, mode, steps=30, seed=3, max_cycles=7)
+
+
+@pytest.mark.parametrize("mode", list(AutoresetMode))
+def test_every_autoreset_mode_with_successes_and_both_limits(mode):
+    assert run_both("qcp/CoopNav-3-v0", mode, steps=60, seed=11, **SHORT) > 20
+    # the TimeLimit below the game's own limit: max_episode_steps truncates, as gym.make's TimeLimit does
+    run_both("qcp/CoopNav-3-v0", mode, steps=40, seed=12, n_agents=1, grid_size=3, max_episode_steps=4)
+
+
+def test_default_make_vec_is_the_batched_env_and_seeds_like_sync():
+    envs = gym.make_vec("qcp/DoorPassing-v0", num_envs=3)  # the vector entry point is the default
+    assert isinstance(envs.unwrapped, TeamVectorEnv) and envs.unwrapped.max_episode_steps == 80
+    first, _ = envs.reset(seed=[4, 5, 6])
+    again, _ = envs.reset(seed=4)
+    assert np.array_equal(first, again)
+    assert envs.observation_space.shape == (3, 8) and envs.action_space.shape == (3, 2)
+    assert envs.unwrapped.states.shape == (3, 8)
+    envs.close()
+
+
+def test_vector_env_rejects_bad_input_clearly():
+    envs = make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=2)
+    with pytest.raises(RuntimeError, match="before reset"):
+        envs.step(np.zeros((2, 2), dtype=np.int64))
+    envs.reset(seed=0)
+    with pytest.raises(ValueError, match=r"num_envs=2, n_agents=2"):
+        envs.step(np.zeros((3, 2), dtype=np.int64))
+    with pytest.raises(ValueError, match="env 1: action 7 of agent 'robot_1' is out of range"):
+        envs.step(np.array([[0, 0], [0, 7]]))
+    with pytest.raises(ValueError, match="autoreset_mode must be one of"):
+        make_vec("qcp/DoorPassing-v0", "sometimes")
+    with pytest.raises(ValueError, match="num_envs"):
+        make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=0)
+    envs.close()
+
+
+def test_vector_env_renders_one_frame_per_env():
+    envs = make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=2, render_mode="rgb_array")
+    envs.reset(seed=0)
+    frames = envs.render()
+    assert len(frames) == 2 and frames[0].shape == (320, 480, 3) and frames[0].dtype == np.uint8
+    envs.close()
+
+
+# ---------------------------------------------------------------- SB3 through the adapter
+def test_sb3_adapter_equals_dummy_vec_env():
+    ours = SB3VecEnv(make_vec("qcp/CoopNav-3-v0", AutoresetMode.SAME_STEP, **SHORT))
+    dummy = DummyVecEnv([lambda: gym.make("qcp/CoopNav-3-v0", **SHORT) for _ in range(4)])
+    ours.seed(5)
+    dummy.seed(5)
+    assert np.array_equal(ours.reset(), dummy.reset())
+    rng = np.random.default_rng(1)
+    ends = 0
+    for t in range(40):
+        actions = rng.integers(0, 5, size=(4, 1))
+        a, b = ours.step(actions), dummy.step(actions)
+        for x, y in zip(a[:3], b[:3]):
+            assert x.dtype == y.dtype and np.array_equal(x, y), t
+        for info_a, info_b in zip(a[3], b[3]):
+            assert info_a.keys() == info_b.keys()
+            assert all(np.array_equal(info_a[k], info_b[k]) for k in info_a)
+        ends += int(a[2].sum())
+    assert ends > 20
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        SB3VecEnv(make_vec("qcp/CoopNav-3-v0", AutoresetMode.NEXT_STEP))
+
+
+def test_sb3_ppo_trains_on_the_batched_vector_env():
+    venv = VecMonitor(SB3VecEnv(make_vec("qcp/DoorPassing-v0", AutoresetMode.SAME_STEP, num_envs=8, max_cycles=20)))
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=2, seed=0, device="cpu")
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(512)
+    assert model.num_timesteps == 512
+    assert len(model.ep_info_buffer) >= 8  # 8 envs x 64 steps, 20-step episodes: the Monitor saw them end
+    assert all(0 <= e["r"] <= 20 for e in model.ep_info_buffer)
+    assert any(not np.array_equal(b, p.detach()) for b, p in zip(before, model.policy.parameters()))
+    actions, _ = model.predict(venv.reset(), deterministic=True)
+    assert actions.shape == (8, 2)
+    venv.close()
