@@ -73,9 +73,7 @@ HISTORY_KEYS = ("iteration", "timesteps", "normalized_reward", "explored_states"
 def _make_team_env(env_id: str) -> gym.Env:
     if not isinstance(env_id, str):
         raise ValueError(f"env must be a qcp team env or a game id, got {env_id!r}")
-    if env_id not in qcp_envs.GAMES:
-        raise ValueError(f"unknown game {env_id!r}; the games are {list(qcp_envs.GAMES)}")
-    return gym.make(env_id)
+    return qcp_envs.make_team_env(env_id)  # any registered qcp game, built-in or not
 
 
 def find_game(env: Any) -> Scenario | None:

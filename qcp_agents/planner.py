@@ -36,6 +36,7 @@ from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
 from qcp_envs.core import Scenario, check_positive_int, check_probability
+from qcp_envs.registration import make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
@@ -119,6 +120,8 @@ class UCTPlanner(BaseAlgorithm):
                  device: str = "auto", _init_setup_model: bool = True) -> None:
         if isinstance(policy, str) and policy not in self.policy_aliases:
             raise ValueError(f"unknown policy {policy!r}; {type(self).__name__} takes {sorted(self.policy_aliases)}")
+        if isinstance(env, str):  # a game id, built-in or third-party: made here for a clear error
+            env = make_team_env(env)
         super().__init__(policy, env, learning_rate=learning_rate, policy_kwargs=policy_kwargs,
                          tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed,
                          support_multi_env=False, supported_action_spaces=(spaces.MultiDiscrete,))
@@ -364,8 +367,8 @@ class UCTPlanner(BaseAlgorithm):
     @classmethod
     def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
              custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
-        """Load an agent saved with :meth:`save`. A file that is not such an agent (truncated,
-        corrupted, another library's) gets a ValueError that names it."""
+        """Load an agent saved with :meth:`save` (``env``: a team env or a game id). A file that is
+        not such an agent (truncated, corrupted, another library's) gets a ValueError that names it."""
         name = getattr(path, "name", path)
         try:
             data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)
@@ -378,5 +381,7 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"cannot load {name!r}: its policy {saved!r} is not a qcp-bench QPolicy")
         if hasattr(path, "seek"):
             path.seek(0)
+        if isinstance(env, str):  # a game id, as the constructor takes
+            env = make_team_env(env)
         return super().load(path, env=env, device=device, custom_objects=custom_objects,
                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)

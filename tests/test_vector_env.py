@@ -14,6 +14,8 @@ import qcp_envs
 from baselines.sb3 import SB3VecEnv
 from qcp_envs.vector_env import TeamVectorEnv
 
+from helpers import vector_and_sync_agree
+
 GAME_IDS = list(qcp_envs.GAMES)
 #: a CoopNav with one robot on a 2x2 grid ends often (success or the 6-step limit): every branch runs
 SHORT = dict(n_agents=1, grid_size=2, max_cycles=6)
@@ -27,50 +29,6 @@ def env_id(request):
 def make_vec(env_id, mode, num_envs=4, **kwargs):
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode=mode,
                         **kwargs)
-
-
-def make_sync(env_id, mode, num_envs=4, **kwargs):
-    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode},
-                        **kwargs)
-
-
-def assert_same_info(a: dict, b: dict, where) -> None:
-    assert a.keys() == b.keys(), where
-    for key in a:
-        if key == "final_obs":
-            assert all((x is None and y is None) or np.array_equal(x, y) for x, y in zip(a[key], b[key])), where
-        elif isinstance(a[key], dict):
-            assert_same_info(a[key], b[key], (where, key))
-        else:
-            assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), (where, key)
-
-
-def run_both(env_id, mode, steps, seed, **kwargs):
-    """Step the batched and the sync vector env with the same actions; return the episode ends seen."""
-    vec, sync = make_vec(env_id, mode, **kwargs), make_sync(env_id, mode, **kwargs)
-    assert isinstance(vec.unwrapped, TeamVectorEnv) and vec.metadata["autoreset_mode"] is mode
-    assert vec.single_observation_space == sync.single_observation_space
-    assert vec.single_action_space == sync.single_action_space
-    obs_v, info_v = vec.reset(seed=seed)
-    obs_s, info_s = sync.reset(seed=seed)
-    assert np.array_equal(obs_v, obs_s) and info_v == info_s == {}
-    vec.action_space.seed(seed)
-    ends = 0
-    for t in range(steps):
-        actions = vec.action_space.sample()
-        out_v, out_s = vec.step(actions), sync.step(actions)
-        for name, x, y in zip(("obs", "rewards", "terminations", "truncations"), out_v[:4], out_s[:4]):
-            assert x.dtype == y.dtype and np.array_equal(x, y), (t, name, x, y)
-        assert_same_info(out_v[4], out_s[4], t)
-        ends += int((out_v[2] | out_v[3]).sum())
-        if mode is AutoresetMode.DISABLED and (out_v[2] | out_v[3]).any():
-            mask = out_v[2] | out_v[3]
-            obs_v, _ = vec.reset(options={"reset_mask": mask.copy()})
-            obs_s, _ = sync.reset(options={"reset_mask": mask.copy()})
-            assert np.array_equal(obs_v, obs_s)
-    vec.close()
-    sync.close()
-    return ends
 
 
 def test_every_id_has_its_episode_length(env_id):
@@ -90,14 +48,14 @@ def test_every_id_has_its_episode_length(env_id):
 
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 def test_vector_env_equals_sync_vector_env_step_for_step(env_id, mode):
-    run_both(env_id, mode, steps=30, seed=3, max_cycles=7)
+    vector_and_sync_agree(env_id, mode, steps=30, seed=3, max_cycles=7)
 
 
 @pytest.mark.parametrize("mode", list(AutoresetMode))
 def test_every_autoreset_mode_with_successes_and_both_limits(mode):
-    assert run_both("qcp/CoopNav-3-v0", mode, steps=60, seed=11, **SHORT) > 20
+    assert vector_and_sync_agree("qcp/CoopNav-3-v0", mode, steps=60, seed=11, **SHORT) > 20
     # the TimeLimit below the game's own limit: max_episode_steps truncates, as gym.make's TimeLimit does
-    run_both("qcp/CoopNav-3-v0", mode, steps=40, seed=12, n_agents=1, grid_size=3, max_episode_steps=4)
+    vector_and_sync_agree("qcp/CoopNav-3-v0", mode, steps=40, seed=12, n_agents=1, grid_size=3, max_episode_steps=4)
 
 
 def test_default_make_vec_is_the_batched_env_and_seeds_like_sync():

@@ -1,0 +1,150 @@
+"""A game written from docs/planning_model.md, in a module outside the package, registered the
+documented way: it works wherever a built-in game does (PettingZoo's and Gymnasium's own tests,
+the vector env, make_model, every algorithm of the factory, the train pipeline)."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import pathlib
+import subprocess
+import sys
+from functools import partial
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pettingzoo
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from gymnasium.vector import AutoresetMode
+from pettingzoo.test import (api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test, seed_test,
+                             state_test)
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import baselines
+import qcp_envs
+from qcp_agents.planner import UCTPlanner
+
+from helpers import ROOT, forget, vector_and_sync_agree, write_module_blocks
+
+DOC = ROOT / "docs" / "planning_model.md"
+GAME_ID, MODULE = "my/Rendezvous-v0", "rendezvous_v0"
+
+#: a few team steps of every algorithm, with real updates
+TINY = {
+    "planner": dict(n_steps=2, n_simulations=4, rollout_length=2),
+    "dqn": dict(learning_starts=20, buffer_size=200, batch_size=16, target_update_interval=20, log_every=30),
+    "ppo": dict(n_envs=2, n_steps=16, batch_size=32, n_epochs=1, log_every=30),
+    "ppo-shared": dict(n_envs=2, n_steps=16, batch_size=32, n_epochs=1, log_every=30),
+}
+
+
+@pytest.fixture(scope="module")
+def game_dir(tmp_path_factory):
+    """The docs' game module, written to a folder of its own and importable from there."""
+    folder = tmp_path_factory.mktemp("third_party_game")
+    assert MODULE in write_module_blocks(DOC, folder)
+    sys.path.insert(0, str(folder))
+    forget([MODULE], [GAME_ID])
+    yield folder
+    sys.path.remove(str(folder))
+    forget([MODULE], [GAME_ID, "my/RendezvousBare-v0"])
+
+
+@pytest.fixture(scope="module")
+def game(game_dir):
+    module = importlib.import_module(MODULE)
+    assert pathlib.Path(module.__file__).parent == game_dir and "qcp_envs" not in module.__file__
+    return module
+
+
+def test_the_package_does_not_know_it_but_finds_it(game):
+    assert GAME_ID not in qcp_envs.GAMES
+    assert GAME_ID in gym.registry and GAME_ID in pettingzoo.parallel_registry and GAME_ID in pettingzoo.aec_registry
+    assert gym.spec(GAME_ID).max_episode_steps == 20
+
+
+def test_make_model(game):
+    model = qcp_envs.make_model(GAME_ID, length=8)
+    assert isinstance(model, game.Rendezvous) and model.length == 8
+    out = model.step(model.initial_state(np.random.default_rng(0)), [2, 1], np.random.default_rng(1))
+    assert out.states.shape == (1, 2) and 0 <= out.rewards[0] <= 1
+
+
+def test_pettingzoo_test_suite(game):
+    parallel_api_test(game.parallel_env(), num_cycles=100)
+    api_test(game.env(), num_cycles=100)
+    parallel_seed_test(game.parallel_env, num_cycles=50)
+    seed_test(game.env, num_cycles=50)
+    # PettingZoo's max_cycles_test assumes no episode ends within its 4 steps: on 30 cells the
+    # robots start at least 11 cells apart
+    max_cycles_test(SimpleNamespace(parallel_env=partial(game.parallel_env, length=30),
+                                    env=partial(game.env, length=30)))
+    render_test(game.env)  # the documented render(state, width, height): the shells pass render_size
+    state_test(game.env(), game.parallel_env(), num_cycles=20)
+    par = pettingzoo.make("parallel", GAME_ID)
+    obs, _ = par.reset(seed=0)
+    assert set(obs) == {"robot_0", "robot_1"} and par.max_cycles == 20
+    par.close()
+
+
+def test_gymnasium_and_sb3_checkers(game):
+    env = gym.make(GAME_ID, render_mode="rgb_array")
+    gym_check_env(env.unwrapped, skip_render_check=False)
+    sb3_check_env(gym.make(GAME_ID), warn=True)
+    env.reset(seed=0)
+    assert env.render().shape == (60, 300, 3)
+    env.close()
+
+
+@pytest.mark.parametrize("mode", list(AutoresetMode))
+def test_vector_env_equals_sync_vector_env(game, mode):
+    assert vector_and_sync_agree(GAME_ID, mode, steps=40, seed=1) > 4
+
+
+@pytest.mark.parametrize("name", baselines.algorithm_names())
+def test_every_algorithm_of_the_factory(game, name, tmp_path):
+    planner = issubclass(baselines.get_spec(name).agent_class, UCTPlanner)
+    agent = baselines.make_agent(name, GAME_ID, seed=0, tensorboard_log=str(tmp_path),
+                                 **TINY["planner" if planner else name])
+    agent.learn(4 if planner else 60)
+    assert agent.history and all(0 <= h["normalized_reward"] <= 1 for h in agent.history)
+    obs = np.stack([gym.make(GAME_ID).reset(seed=s)[0] for s in range(3)])
+    joint = agent.predict(obs, deterministic=True)[0] if planner else agent.predict_joint(obs)
+    assert np.asarray(joint).shape == (3, 2)
+    agent.save(tmp_path / "agent")
+    loaded = baselines.load_agent(name, tmp_path / "agent", env=GAME_ID)
+    again = loaded.predict(obs, deterministic=True)[0] if planner else loaded.predict_joint(obs)
+    assert np.array_equal(again, joint)
+    assert list(tmp_path.glob("*_1"))  # the TensorBoard run
+
+
+def test_a_game_registered_with_gym_register_alone(game):
+    gym.register("my/RendezvousBare-v0", entry_point=f"{MODULE}:team_env")  # no vector env, no PettingZoo
+    assert isinstance(qcp_envs.make_model("my/RendezvousBare-v0"), game.Rendezvous)
+    baselines.make_agent("qcp", "my/RendezvousBare-v0", seed=0, **TINY["planner"]).learn(2)
+    baselines.make_agent("ppo", "my/RendezvousBare-v0", seed=0, **TINY["ppo"]).learn(32)
+
+
+def test_unknown_and_foreign_ids_are_clear_errors(game):
+    with pytest.raises(ValueError, match=r"unknown game 'my/Nothing-v0'.*docs/planning_model.md"):
+        qcp_envs.make_model("my/Nothing-v0")
+    with pytest.raises(ValueError, match="'CartPole-v1' is a Gymnasium env .* but not a qcp game"):
+        baselines.make_agent("dqn", "CartPole-v1")
+    with pytest.raises(ValueError, match="unknown game"):
+        baselines.make_agent("qcp", "my/Nothing-v0")
+
+
+def test_train_pipeline_in_a_fresh_process(game_dir, tmp_path):
+    """train's main on the game, in a new interpreter that imports the game module first (the
+    train command line has no option to import a module by itself yet)."""
+    code = ("import sys, rendezvous_v0\nfrom train.__main__ import main\n"
+            "sys.exit(main(sys.argv[1:]))")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(game_dir), str(ROOT)]))
+    done = subprocess.run([sys.executable, "-c", code, "--algo", "qcp", "--env", GAME_ID, "--timesteps", "4",
+                           "--set", "n_steps=2", "--set", "n_simulations=4", "--logdir", str(tmp_path),
+                           "--no-progress"], env=env, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    run_dir = tmp_path / "qcp_Rendezvous-v0_s0"
+    assert (run_dir / "model.zip").exists() and list(run_dir.rglob("events.out.tfevents.*"))
