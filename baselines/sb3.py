@@ -523,7 +523,8 @@ class BenchAgentMixin:
                       progress_bar=progress_bar, tb_log_name=tb_log_name or self.default_tb_log_name)
         return super().learn(total_timesteps * self.rows_per_team_step, **kwargs)  # type: ignore[misc]
 
-    default_tb_log_name: ClassVar[str] = "run"
+    #: TensorBoard run name when learn() gets none (SB3 names runs after the algorithm: DQN_1, PPO_1)
+    default_tb_log_name: ClassVar[str]
 
     def predict_joint(self, observation: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Joint action(s) for the team env from team observation(s) (the feature vector),
@@ -561,7 +562,7 @@ class BenchDQN(BenchAgentMixin, DQN):
     """
 
     sb3_class = DQN
-    default_tb_log_name = "dqn"
+    default_tb_log_name = "DQN"
 
     @classmethod
     def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:
@@ -586,7 +587,7 @@ class BenchPPO(BenchAgentMixin, PPO):
     Arguments: those of :class:`stable_baselines3.PPO` and of :class:`BenchAgentMixin`."""
 
     sb3_class = PPO
-    default_tb_log_name = "ppo"
+    default_tb_log_name = "PPO"
 
     @classmethod
     def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:
@@ -606,7 +607,7 @@ class SharedPPO(BenchAgentMixin, PPO):
     """
 
     sb3_class = PPO
-    default_tb_log_name = "ppo_shared"
+    default_tb_log_name = "SharedPPO"
 
     @property
     def rows_per_team_step(self) -> int:  # type: ignore[override]

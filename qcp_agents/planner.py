@@ -28,12 +28,13 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import GMMPolicy, MlpPolicy, QPolicy
+from qcp_agents.q_functions import QFunction
 from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
 from qcp_envs.core import Scenario, check_positive_int, check_probability
 from qcp_envs.registration import make_team_env
@@ -231,9 +232,12 @@ class UCTPlanner(BaseAlgorithm):
 
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
-              tb_log_name: str = "run", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfPlanner:
+              tb_log_name: str | None = None, reset_num_timesteps: bool = True,
+              progress_bar: bool = False) -> SelfPlanner:
         """Run iterations of Alg. 1 until ``total_timesteps`` team steps have been executed (the
-        last iteration is completed). Returns ``self``."""
+        last iteration is completed). Returns ``self``. TensorBoard runs are named as in SB3:
+        ``tb_log_name`` (default: the class name, e.g. ``QCP``) and a run number, ``QCP_1``."""
+        tb_log_name = tb_log_name or type(self).__name__
         check_positive_int("total_timesteps", total_timesteps)
         if self.env is None or self._search is None:
             raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
@@ -361,14 +365,18 @@ class UCTPlanner(BaseAlgorithm):
 
     # ------------------------------------------------------------------ persistence
     def save(self, path, exclude=None, include=None) -> None:
+        """SB3's ``save`` without torch state dicts: the Q-functions are pickled with the policy
+        (numpy arrays, which torch's weights-only loader refuses as ``.pth`` parameters)."""
         self._format = FORMAT_TAG
-        super().save(path, exclude=exclude, include=include)
+        data = self.__dict__.copy()
+        exclude = set(exclude or ()).union(self._excluded_save_params())
+        for name in exclude.difference(include or ()):
+            data.pop(name, None)
+        save_to_zip_file(path, data=data)
 
     @classmethod
-    def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
-             custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
-        """Load an agent saved with :meth:`save` (``env``: a team env or a game id). A file that is
-        not such an agent (truncated, corrupted, another library's) gets a ValueError that names it."""
+    def _read_saved(cls, path, device="auto", custom_objects=None) -> dict[str, Any]:
+        """The data of a file written by :meth:`save`, or a ValueError that names the file."""
         name = getattr(path, "name", path)
         try:
             data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)
@@ -381,7 +389,55 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"cannot load {name!r}: its policy {saved!r} is not a qcp-bench QPolicy")
         if hasattr(path, "seek"):
             path.seek(0)
+        return data
+
+    @classmethod
+    def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
+             custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
+        """Load an agent saved with :meth:`save` (``env``: a team env or a game id). A file that is
+        not such an agent (truncated, corrupted, another library's) gets a ValueError that names it."""
+        cls._read_saved(path, device, custom_objects)
         if isinstance(env, str):  # a game id, as the constructor takes
             env = make_team_env(env)
         return super().load(path, env=env, device=device, custom_objects=custom_objects,
                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+
+    # ------------------------------------------------------------------ parameters (SB3's surface)
+    def get_parameters(self) -> dict[str, dict]:
+        """The learned parameters, as SB3's ``get_parameters``: ``{"policy": {"q_functions.0": ...,
+        "q_functions.1": ...}}``, agent ``j``'s fitted ``Q-hat_j`` as
+        :meth:`~qcp_agents.q_functions.QFunction.state_dict` (a deep copy). :meth:`set_parameters`
+        takes it back, on this agent or another one of the same game."""
+        return {"policy": self.policy.state_dict()}
+
+    def set_parameters(self, load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict, exact_match: bool = True,
+                       device="auto") -> None:
+        """Load Q-functions from :meth:`get_parameters`'s dict or from a file written by :meth:`save`
+        (SB3's ``set_parameters``). With ``exact_match=False`` a dict may hold only some agents; an
+        empty one (what SB3's ``load`` passes: the file has no torch parameters) changes nothing."""
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+            if not params:
+                return
+        else:
+            params = {"policy": self._read_saved(load_path_or_dict, device)["policy"].state_dict()}
+        unknown = sorted(set(params) - {"policy"})
+        if unknown or (exact_match and "policy" not in params):
+            raise ValueError(f"parameters must be {{'policy': ...}} as get_parameters() returns, got keys {sorted(params)}")
+        if "policy" in params:
+            self.policy.load_state_dict(params["policy"], strict=exact_match)
+
+    def q_function(self, agent: int | str) -> QFunction:
+        """Agent ``agent``'s learned ``Q-hat`` (its index or its name, e.g. ``"robot_0"``):
+        ``mean, var = model.q_function("robot_0").predict(features)`` gives the value of every
+        action and its variance, ``(B, n_actions)`` each, for ``(B, n_features)`` team features."""
+        n = self.policy.n_agents
+        if isinstance(agent, str):
+            names = list(self.game.agent_names) if self.game is not None else []
+            if agent not in names:
+                raise ValueError(f"unknown agent {agent!r}; the agents are "
+                                 f"{names or 'unknown without an env: use an index in [0, ' + str(n - 1) + ']'}")
+            agent = names.index(agent)
+        if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < n:
+            raise ValueError(f"agent must be an agent name or an index in [0, {n - 1}], got {agent!r}")
+        return self.policy.q_functions[int(agent)]

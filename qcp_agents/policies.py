@@ -91,6 +91,21 @@ class QPolicy:
             actions = np.where(explore, rng.integers(0, self.n_actions, actions.shape), actions)
         return actions
 
+    def state_dict(self) -> dict[str, dict]:
+        """``{"q_functions.j": agent j's QFunction.state_dict()}`` (what ``get_parameters`` returns)."""
+        return {f"q_functions.{j}": q.state_dict() for j, q in enumerate(self.q_functions)}
+
+    def load_state_dict(self, state: dict[str, dict], strict: bool = True) -> None:
+        """Load :meth:`state_dict`'s output; with ``strict=False`` only the agents it holds."""
+        expected = {f"q_functions.{j}" for j in range(self.n_agents)}
+        unexpected, missing = sorted(set(state) - expected), sorted(expected - set(state))
+        if unexpected or (strict and missing):
+            raise ValueError(f"the policy's parameters are {sorted(expected)}; got unexpected {unexpected}, "
+                             f"missing {missing if strict else []}")
+        for key, q_state in state.items():
+            self.q_functions[int(key.rsplit(".", 1)[1])].load_state_dict(q_state)
+        self.__dict__.pop("_cache", None)
+
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
         self.q_functions[agent].fit(features, actions, targets)
         self.__dict__.pop("_cache", None)

@@ -19,6 +19,7 @@ Before the first fit they predict the paper's ``Q^0 = 0`` with variance ``prior_
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import time
 
@@ -197,6 +198,24 @@ class QFunction:
 
     def __call__(self, features) -> tuple[np.ndarray, np.ndarray]:
         return self.predict(features)
+
+    def state_dict(self) -> dict:
+        """Everything the approximator holds, settings and fitted state (numpy arrays and plain
+        values, a deep copy), tagged with its class: what :meth:`load_state_dict` takes back."""
+        return {"q_function_class": type(self).__name__, **copy.deepcopy(vars(self))}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Become the approximator :meth:`state_dict` described (same class and sizes)."""
+        if not isinstance(state, dict) or "q_function_class" not in state:
+            raise ValueError(f"a {type(self).__name__} state must be a dict from state_dict(), got {type(state).__name__}")
+        got = (state["q_function_class"], state.get("n_features"), state.get("n_actions"))
+        want = (type(self).__name__, self.n_features, self.n_actions)
+        if got != want:
+            raise ValueError(f"cannot load a {got[0]}(n_features={got[1]}, n_actions={got[2]}) state into a "
+                             f"{want[0]}(n_features={want[1]}, n_actions={want[2]})")
+        fresh = copy.deepcopy({k: v for k, v in state.items() if k != "q_function_class"})
+        self.__dict__.clear()
+        self.__dict__.update(fresh)
 
     # -- to implement -------------------------------------------------------------------------
 
