@@ -1,0 +1,72 @@
+"""Every ```python block of README.md and docs/*.md runs as written, on its own (its own imports),
+in a fresh folder. A block whose first line is ``# name.py`` is a file: it is written to that folder
+(where the other blocks of its page import it) and imported.
+
+The few long examples run too, with their budgets cut by :data:`CHEAP` (each cut must still find
+its text, so an example that changes is not silently run at full length)."""
+
+from __future__ import annotations
+
+import importlib
+
+import gymnasium as gym
+import pettingzoo
+import pytest
+
+import baselines
+import qcp_envs  # noqa: F401  (the built-in ids, registered before the blocks' registry snapshots)
+from helpers import DOC_FILES, forget, python_blocks, write_module_blocks
+
+BLOCKS = [block for path in DOC_FILES for block in python_blocks(path)]
+
+#: block id prefix (page) -> (text, replacement) cuts of the examples that train for minutes
+CHEAP = {
+    "README.md": [("total_timesteps=200", "total_timesteps=20")],  # as written: ~25 s on 2 busy cores
+    "docs/algorithm.md": [("total_timesteps=490", "total_timesteps=20")],
+    "docs/baselines.md": [("agent.learn(30_000", "agent.learn(300"), ("agent.learn(200)", "agent.learn(20)")],
+    "docs/envs.md": [("learn(1_024)", "learn(512)")],
+}
+
+
+def cheap(block) -> str:
+    code = block.code
+    for page, cuts in CHEAP.items():
+        if block.id.startswith(page + ":"):
+            for text, replacement in cuts:
+                if text in block.code:
+                    code = code.replace(text, replacement)
+    return code
+
+
+def test_every_cut_still_applies():
+    for page, cuts in CHEAP.items():
+        codes = [b.code for b in BLOCKS if b.id.startswith(page + ":")]
+        for text, _ in cuts:
+            assert any(text in code for code in codes), f"{page} no longer contains {text!r}: update CHEAP"
+
+
+def test_there_are_blocks_on_every_page_that_shows_code():
+    pages = {b.id.split(":")[0] for b in BLOCKS}
+    assert {"README.md", "docs/envs.md", "docs/planning_model.md", "docs/q_functions.md"} <= pages
+
+
+@pytest.mark.parametrize("block", BLOCKS, ids=lambda b: b.id)
+def test_block_runs_as_written(block, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    modules = write_module_blocks(block.path, tmp_path)
+    registries = (gym.registry, pettingzoo.parallel_registry, pettingzoo.aec_registry)
+    before = [set(r) for r in registries]
+    algorithms = set(baselines.registry._REGISTRY)  # a block may register an algorithm (docs/benchmark.md)
+    forget(modules)
+    try:
+        if block.module_name:
+            importlib.import_module(block.module_name)
+        else:
+            exec(compile(cheap(block), block.id, "exec"), {"__name__": "__main__"})
+    finally:
+        added = set().union(*(set(r) - b for r, b in zip(registries, before)))
+        forget(modules, added)
+        for name in set(baselines.registry._REGISTRY) - algorithms:
+            del baselines.registry._REGISTRY[name]
