@@ -106,7 +106,7 @@ def _report(config, out, specs, algos, wall):
     results = check_claims(frame, per_run(frame, final), final)
     claims_md = write_claims(results, out)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
-                       claims_md=claims_md)
+                       claims_md=claims_md, smooth=int(config.get("smooth", 1)))  # --set smooth=K: reward curves
     atomic = __import__("eval.experiment", fromlist=["atomic_write_text"]).atomic_write_text
     atomic(out / "timing.json", json.dumps(rep["timing"], indent=2) + "\n")
     print()
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         config, out, algos = _setup(args)
         if args.command == "paper" and args.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-        from eval.experiment import atomic_write_text, plan_runs, run_sweep
+        from eval.experiment import atomic_write_text, plan_runs, provenance, run_sweep
 
         tb = None if (args.command != "paper" or args.no_tensorboard) else out / "tensorboard"
         specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "paper":
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "experiment.json", json.dumps(
-            {"config": config, "algorithms": algos, "runs": len(specs), "quick": args.quick}, indent=2,
+            {"config": config, "algorithms": algos, "runs": len(specs), "quick": args.quick,
+             **provenance()}, indent=2,
             default=str) + "\n")
         print(f"{len(specs)} runs ({len({s.game for s in specs})} games x {len(algos)} algorithms x "
               f"{len({s.seed for s in specs})} seeds) -> {out}  [backend {args.backend}, {args.workers} workers]")

@@ -3,7 +3,8 @@
 Definitions (also in docs/benchmark.md):
 
 * a run's **final reward** is its normalized reward averaged over the last ``final_iterations``
-  iterations; an algorithm's is the mean over seeds, with a 95% Student-t confidence interval;
+  iterations; an algorithm's is the mean over seeds, with a 95% percentile-bootstrap interval over
+  seeds (:func:`eval.report.bootstrap_interval`);
 * **explored states** of a run: the total at its last iteration (or, where a claim says "in the
   last iterations", the mean over the last ``final_iterations`` iterations); algorithms are
   compared by their means over seeds;
@@ -29,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from eval.experiment import atomic_write_text
-from eval.report import t_interval
+from eval.report import Estimate, bootstrap_interval
 
 COMPARABLE_RELATIVE = 0.10
 REMARKABLY_FEWER = 0.75
@@ -47,8 +48,8 @@ class _Game:
     def has(self, *algos: str) -> bool:
         return all(a in set(self.runs["algo"]) for a in algos)
 
-    def reward(self, algo: str) -> tuple[float, float, float, int]:
-        return t_interval(self.runs.loc[self.runs["algo"] == algo, "final_reward"].tolist())
+    def reward(self, algo: str) -> Estimate:
+        return bootstrap_interval(self.runs.loc[self.runs["algo"] == algo, "final_reward"].tolist())
 
     def states(self, algo: str) -> float:
         return float(self.runs.loc[self.runs["algo"] == algo, "explored_states"].mean())

@@ -161,8 +161,43 @@ def evaluate_policy_episodes(agent: Any, env_id: str, episodes: int, seeds: Iter
             lengths.append(n)
     finally:
         env.close()
-    return {"eval_success_rate": float(np.mean(successes)), "eval_reward": float(np.mean(rewards)),
-            "eval_length": float(np.mean(lengths))}
+    return {"eval_success_rate": float(np.mean(successes)), "eval_episodes": len(successes),
+            "eval_reward": float(np.mean(rewards)), "eval_length": float(np.mean(lengths))}
+
+
+#: the distributions whose versions experiment.json records
+PROVENANCE_PACKAGES = ("qcp-bench", "numpy", "gymnasium", "pettingzoo", "stable-baselines3", "torch", "scikit-learn",
+                       "pybullet")
+
+
+def provenance() -> dict[str, Any]:
+    """What produced a result: Python and package versions (None when not installed) and, when
+    qcp-bench runs from a git checkout, its commit (``git rev-parse HEAD``; None otherwise, e.g.
+    from a wheel) and whether the checkout had uncommitted changes."""
+    import platform
+    import subprocess
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions: dict[str, str | None] = {}
+    for name in PROVENANCE_PACKAGES:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = None
+    source = pathlib.Path(__file__).resolve().parent.parent  # the checkout when eval/ is not installed
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(source), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    top = git("rev-parse", "--show-toplevel")
+    in_checkout = top is not None and pathlib.Path(top).resolve() == source  # not a site-packages inside a repo
+    commit = git("rev-parse", "HEAD") if in_checkout else None
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no")) if commit else None
+    return {"python": platform.python_version(), "versions": versions, "git_commit": commit, "git_dirty": dirty}
 
 
 FAULT_ENV = "QCP_EVAL_FAULT_ONCE"
@@ -437,4 +472,5 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
 
 
 __all__ = ["RunSpec", "plan_runs", "run_one", "run_sweep", "combine", "derive_seed", "atomic_write_text",
-           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]
+           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column",
+           "provenance"]

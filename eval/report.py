@@ -3,14 +3,18 @@
 Per game (PNG, matplotlib Agg):
 
 * ``<game>_reward.png``: normalized reward per iteration, mean over seeds (dotted line) with a
-  +-1 std band, one colour per algorithm (Figs. 2a-4a);
+  +-1 std band (clipped to [0, 1]), one colour per algorithm (Figs. 2a-4a); ``smooth=k`` averages
+  each seed's curve over its last k iterations first;
 * ``<game>_states.png``: bars of the total explored states after each iteration (mean over seeds),
-  one bar per algorithm per iteration, the states new in that iteration as a grey top (Figs. 2b-4b);
+  one bar per algorithm per iteration: the states known before the iteration in the algorithm's
+  colour, the states new in it as a light top of the same colour (Figs. 2b-4b);
 * ``<game>_reward_vs_states.png``: normalized reward against explored states (the trade-off).
 
-``results.md`` / ``results.csv``: per game and algorithm, means and 95% confidence intervals
-(Student t over seeds) of the final normalized reward (mean over the last ``final_iterations``
-iterations of each run), total explored states, simulator steps and wall time.
+``results.md`` / ``results.csv``: per game and algorithm, over seeds, the mean, the interquartile
+mean (IQM) and a 95% interval that respects the metric (docs/benchmark.md, "Intervals"): a
+percentile bootstrap over seeds (fixed seed) for the final normalized reward (mean over the last
+``final_iterations`` iterations of each run), explored states, simulator steps and wall time; a
+Wilson score interval over the pooled greedy episodes for the success rate.
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ from __future__ import annotations
 import io
 import math
 import pathlib
-from typing import Any, Mapping, Sequence
+from statistics import NormalDist
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
@@ -40,20 +45,86 @@ def _colour(algo: str, i: int) -> str:
     return PALETTE.get(algo, f"C{i % 10}")
 
 
-def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float, float, int]:
-    """``(mean, lo, hi, n)``: the mean and its Student-t confidence interval over the values
-    (lo = hi = mean for a single value, NaN for none)."""
-    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+#: the intervals: confidence, and the percentile bootstrap's resamples and fixed seed (the same
+#: CSVs always give the same table)
+CONFIDENCE = 0.95
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+
+
+class Estimate(NamedTuple):
+    """A statistic over seeds and its interval; ``lo = hi = NaN`` when there is no interval."""
+
+    mean: float
+    lo: float
+    hi: float
+    n: int
+
+
+def _finite(values: Sequence[float]) -> np.ndarray:
+    return np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+
+
+def iqm(values: Sequence[float] | np.ndarray, axis: int = -1) -> float | np.ndarray:
+    """Interquartile mean (as rliable) along ``axis``: the mean of the middle 50%, after dropping
+    ``floor(n / 4)`` values from each end (``scipy.stats.trim_mean(x, 0.25)``); the plain mean for
+    fewer than 4 values, NaN for none."""
+    x = np.sort(np.asarray(values, dtype=float), axis=axis)
+    n = x.shape[axis]
+    if n == 0:
+        return math.nan
+    cut = n // 4
+    return np.take(x, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def bootstrap_interval(values: Sequence[float], statistic: str = "mean", confidence: float = CONFIDENCE,
+                       resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> Estimate:
+    """The ``statistic`` (``"mean"`` or ``"iqm"``) of the values (one per seed) and its percentile
+    bootstrap interval: ``resamples`` resamples of the seeds with replacement, the interval between
+    the ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles of the resampled statistic
+    (rliable's percentile bootstrap). It lies within the values' range, so never outside the
+    metric's (a rate in [0, 1], a count >= 0). One value: no interval; none: NaN."""
+    if statistic not in ("mean", "iqm"):
+        raise ValueError(f"statistic must be 'mean' or 'iqm', got {statistic!r}")
+    x = _finite(values)
     n = len(x)
     if n == 0:
-        return math.nan, math.nan, math.nan, 0
-    mean = float(x.mean())
-    if n == 1:  # no interval from one value
-        return mean, math.nan, math.nan, 1
-    from scipy import stats
+        return Estimate(math.nan, math.nan, math.nan, 0)
+    point = float(x.mean() if statistic == "mean" else iqm(x))
+    if n == 1:
+        return Estimate(point, math.nan, math.nan, 1)
+    samples = x[np.random.default_rng(seed).integers(0, n, size=(resamples, n))]
+    stats = samples.mean(axis=1) if statistic == "mean" else iqm(samples, axis=1)
+    lo, hi = np.clip(np.quantile(stats, [(1 - confidence) / 2, (1 + confidence) / 2]), x.min(), x.max())
+    return Estimate(point, float(lo), float(hi), n)
 
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * x.std(ddof=1) / math.sqrt(n))
-    return mean, mean - half, mean + half, n
+
+def wilson_interval(successes: float, trials: float, confidence: float = CONFIDENCE) -> Estimate:
+    """A rate ``successes / trials`` and its Wilson score interval (inside [0, 1], sensible at 0 and
+    at 1 and for few trials, unlike the normal approximation); NaN for no trials."""
+    n = float(trials)
+    if n <= 0:
+        return Estimate(math.nan, math.nan, math.nan, 0)
+    p = float(successes) / n
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    denominator = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    lo = 0.0 if successes <= 0 else max(0.0, centre - half)
+    hi = 1.0 if successes >= n else min(1.0, centre + half)
+    return Estimate(p, lo, hi, int(round(n)))
+
+
+def success_interval(rates: Sequence[float], episodes: Sequence[float] | None) -> Estimate:
+    """The greedy success rate of an algorithm: the episodes of all seeds pooled (``rate x
+    episodes`` successes of each seed), with its Wilson interval; without episode counts, the
+    mean of the per-seed rates with a bootstrap interval over seeds."""
+    r = np.asarray(rates, dtype=float)
+    if episodes is None or not np.all(np.isfinite(np.asarray(episodes, dtype=float))):
+        return bootstrap_interval(r)
+    e = np.asarray(episodes, dtype=float)
+    keep = np.isfinite(r)
+    return wilson_interval(float(np.round(r[keep] * e[keep]).sum()), float(e[keep].sum()))
 
 
 def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
@@ -69,7 +140,7 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
                "simulator_steps": float(last["simulator_steps"]),
                "wall_time": float(last.get("run_time", g["iteration_time"].sum())),
                "iterations": len(g)}
-        for col in ("eval_success_rate", "eval_reward", "cpu_time"):
+        for col in ("eval_success_rate", "eval_episodes", "eval_reward", "cpu_time"):
             if col in g:
                 row[col] = float(last[col])
         rows.append(row)
@@ -77,7 +148,8 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
 
 
 def summary_table(runs: pd.DataFrame, algo_order: Sequence[str]) -> pd.DataFrame:
-    """Mean and 95% CI over seeds of every metric, per game and algorithm."""
+    """Per game and algorithm, over seeds: every metric's mean, IQM and 95% interval (``_mean``,
+    ``_iqm``, ``_lo``, ``_hi``; see :func:`bootstrap_interval`, :func:`success_interval`)."""
     rows = []
     metrics = list(METRICS) + [c for c in ("eval_success_rate",) if c in runs]
     for game, g in runs.groupby("game", sort=False):
@@ -85,8 +157,14 @@ def summary_table(runs: pd.DataFrame, algo_order: Sequence[str]) -> pd.DataFrame
             r = g[g["algo"] == algo]
             row: dict[str, Any] = {"game": game, "algo": algo, "seeds": len(r)}
             for m in metrics:
-                mean, lo, hi, _ = t_interval(r[m].tolist())
+                if m == "eval_success_rate":
+                    episodes = r["eval_episodes"].tolist() if "eval_episodes" in r else None
+                    mean, lo, hi, n = success_interval(r[m].tolist(), episodes)
+                    row[f"{m}_episodes"] = n
+                else:
+                    mean, lo, hi, _ = bootstrap_interval(r[m].tolist())
                 row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"] = mean, lo, hi
+                row[f"{m}_iqm"] = float(iqm(_finite(r[m].tolist())))
             rows.append(row)
     return pd.DataFrame(rows)
 
@@ -101,16 +179,33 @@ def _fmt(mean: float, lo: float, hi: float, digits: int) -> str:
     return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+#: metrics whose IQM gets a column of its own next to the mean in results.md (all are in results.csv)
+IQM_COLUMNS = ("final_reward", "explored_states")
+
+
 def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
     digits = {"final_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1, "eval_success_rate": 2}
     metrics = [m for m in digits if f"{m}_mean" in summary]
-    head = ["game", "algorithm", "seeds"] + [METRICS.get(m, "greedy success rate") for m in metrics]
+    head = ["game", "algorithm", "seeds"]
+    for m in metrics:
+        head.append(METRICS.get(m, "greedy success rate"))
+        if m in IQM_COLUMNS:
+            head.append("IQM")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for _, row in summary.iterrows():
         cells = [labels.get(row["game"], row["game"]), row["algo"], str(int(row["seeds"]))]
-        cells += [_fmt(row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"], digits[m]) for m in metrics]
+        for m in metrics:
+            cells.append(_fmt(row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"], digits[m]))
+            if m in IQM_COLUMNS:
+                cells.append(_number(row[f"{m}_iqm"], digits[m]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _number(value: float, digits: int) -> str:
+    if not np.isfinite(value):
+        return "n/a"
+    return f"{value:,.0f}" if digits == 0 else f"{value:.{digits}f}"
 
 
 # ---------------------------------------------------------------------- figures
@@ -124,72 +219,124 @@ def _by_iteration(frame: pd.DataFrame, column: str) -> pd.DataFrame:
     return frame.groupby("iteration")[column].agg(["mean", "std"]).fillna(0.0)
 
 
-def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], labels: Mapping[str, str]) -> list[pathlib.Path]:
+def smoothed(frame: pd.DataFrame, column: str, window: int) -> pd.Series:
+    """``column`` of every run averaged over its last ``window`` iterations (a trailing moving
+    average per game, algorithm and seed; the first iterations average what there is)."""
+    window = int(window)
+    if window < 1:
+        raise ValueError(f"smooth must be a whole number of iterations >= 1, got {window!r}")
+    ordered = frame.sort_values("iteration", kind="stable")
+    keys = [k for k in ("game", "algo", "seed") if k in ordered]
+    out = ordered.groupby(keys, sort=False)[column].transform(lambda x: x.rolling(window, min_periods=1).mean())
+    return out.reindex(frame.index)
+
+
+def _light(colour: str, amount: float = 0.6) -> tuple[float, float, float]:
+    """``colour`` mixed with ``amount`` of white."""
+    from matplotlib.colors import to_rgb
+
+    return tuple(c + (1.0 - c) * amount for c in to_rgb(colour))
+
+
+def plot_reward(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1) -> None:
+    """Normalized reward per iteration: mean over seeds (dotted) and a +-1 std band clipped to the
+    reward's range [0, 1]; each seed's curve first averaged over ``smooth`` iterations."""
+    from matplotlib.ticker import MaxNLocator
+
+    g = g.assign(normalized_reward=smoothed(g, "normalized_reward", smooth)) if smooth > 1 else g
+    for i, algo in enumerate(algos):
+        s = _by_iteration(g[g["algo"] == algo], "normalized_reward")
+        c = _colour(algo, i)
+        ax.plot(s.index, s["mean"], ":", color=c, lw=2, label=algo, marker="." if len(s) < 15 else None)
+        ax.fill_between(s.index, (s["mean"] - s["std"]).clip(0, 1), (s["mean"] + s["std"]).clip(0, 1), color=c,
+                        alpha=0.18, lw=0)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set(xlabel="iteration", ylabel="normalized reward")
+    ax.legend(fontsize=8, ncol=min(len(algos), 3))
+    ax.grid(alpha=0.3)
+
+
+def plot_states(ax, g: pd.DataFrame, algos: Sequence[str]) -> None:
+    """Explored states after each iteration (mean over seeds), one bar per algorithm: the states
+    known before the iteration in the algorithm's colour, the new ones as a light top of it."""
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import MaxNLocator
+
+    width = 0.8 / max(len(algos), 1)
+    for i, algo in enumerate(algos):
+        a = g[g["algo"] == algo]
+        total = _by_iteration(a, "explored_states")["mean"]
+        new = _by_iteration(a, "new_states")["mean"].reindex(total.index).fillna(0.0).clip(upper=total)
+        x = total.index.to_numpy(dtype=float) + (i - (len(algos) - 1) / 2) * width
+        c = _colour(algo, i)
+        ax.bar(x, total - new, width, color=c, label=algo)
+        ax.bar(x, new, width, bottom=total - new, color=_light(c), edgecolor=c, linewidth=0.4)
+    handles, names = ax.get_legend_handles_labels()
+    handles.append(Patch(facecolor=_light("0.3"), edgecolor="0.3", linewidth=0.4))
+    names.append("light top: new in the iteration")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set(xlabel="iteration", ylabel="explored states")
+    ax.legend(handles, names, fontsize=8, ncol=min(len(algos) + 1, 3))
+    ax.grid(alpha=0.3, axis="y")
+
+
+def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1) -> None:
+    """Normalized reward (mean over seeds) against explored states; a log axis with ticks at 1, 2
+    and 5 per decade when the counts span a decade or more, a linear one otherwise."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
+
+    g = g.assign(normalized_reward=smoothed(g, "normalized_reward", smooth)) if smooth > 1 else g
+    lows, highs = [], []
+    for i, algo in enumerate(algos):
+        a = g[g["algo"] == algo]
+        r = _by_iteration(a, "normalized_reward")
+        st = _by_iteration(a, "explored_states")
+        ax.plot(st["mean"], r["mean"], "-o", ms=3, color=_colour(algo, i), label=algo)
+        lows.append(st["mean"].min())
+        highs.append(st["mean"].max())
+    low, high = (min(lows), max(highs)) if lows else (1.0, 1.0)
+    if low > 0 and high / low >= 10:
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+    else:
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=6))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}"))
+    ax.set(xlabel="explored states", ylabel="normalized reward")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], labels: Mapping[str, str],
+            smooth: int = 1) -> list[pathlib.Path]:
+    """The three figures of every game (module docstring); ``smooth``: iterations each seed's
+    reward curve is averaged over (1: none)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Patch
-    from matplotlib.ticker import MaxNLocator
 
+    smoothing = f", smoothed over {smooth} iterations" if smooth > 1 else ""
     paths = []
     for game, g in frame.groupby("game", sort=False):
         algos = [a for a in algo_order if a in set(g["algo"])]
         label = labels.get(game, game)
         n_seeds = g.groupby("algo")["seed"].nunique().max()
-
-        # (a) reward: dotted mean line, std band
-        fig, ax = plt.subplots(figsize=(7, 3.6))
-        for i, algo in enumerate(algos):
-            s = _by_iteration(g[g["algo"] == algo], "normalized_reward")
-            c = _colour(algo, i)
-            ax.plot(s.index, s["mean"], ":", color=c, lw=2, label=algo, marker="." if len(s) < 15 else None)
-            ax.fill_between(s.index, s["mean"] - s["std"], s["mean"] + s["std"], color=c, alpha=0.18, lw=0)
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set(xlabel="iteration", ylabel="normalized reward",
-               title=f"{label}: normalized reward (mean +- std over {n_seeds} seeds)")
-        ax.legend(fontsize=8, ncol=min(len(algos), 3))
-        ax.grid(alpha=0.3)
-        paths.append(out / f"{game}_reward.png")
-        _save(fig, paths[-1])
-        plt.close(fig)
-
-        # (b) explored states: total per iteration, the states new in it as a grey top
-        fig, ax = plt.subplots(figsize=(min(16, max(7, 0.08 * g["iteration"].nunique() * len(algos))), 3.8))
-        width = 0.8 / max(len(algos), 1)
-        for i, algo in enumerate(algos):
-            a = g[g["algo"] == algo]
-            total = _by_iteration(a, "explored_states")["mean"]
-            new = _by_iteration(a, "new_states")["mean"].reindex(total.index).fillna(0.0)
-            x = total.index.to_numpy(dtype=float) + (i - (len(algos) - 1) / 2) * width
-            ax.bar(x, total - new, width, color=_colour(algo, i), label=algo)
-            ax.bar(x, new, width, bottom=total - new, color="0.65", edgecolor="none")
-        handles, names = ax.get_legend_handles_labels()
-        handles.append(Patch(color="0.65"))
-        names.append("new in the iteration")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set(xlabel="iteration", ylabel="explored states",
-               title=f"{label}: explored states (mean over seeds; grey: new in the iteration)")
-        ax.legend(handles, names, fontsize=8, ncol=min(len(algos) + 1, 3))
-        ax.grid(alpha=0.3, axis="y")
-        paths.append(out / f"{game}_states.png")
-        _save(fig, paths[-1])
-        plt.close(fig)
-
-        # (c) reward against explored states
-        fig, ax = plt.subplots(figsize=(7, 3.6))
-        for i, algo in enumerate(algos):
-            a = g[g["algo"] == algo]
-            r = _by_iteration(a, "normalized_reward")
-            st = _by_iteration(a, "explored_states")
-            ax.plot(st["mean"], r["mean"], "-o", ms=3, color=_colour(algo, i), label=algo)
-        ax.set(xlabel="explored states", ylabel="normalized reward", title=f"{label}: reward against explored states")
-        ax.set_xscale("symlog", linthresh=10)
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        paths.append(out / f"{game}_reward_vs_states.png")
-        _save(fig, paths[-1])
-        plt.close(fig)
+        panels = [
+            ("reward", (7, 3.6), lambda ax: plot_reward(ax, g, algos, smooth),
+             f"{label}: normalized reward (mean +- std over {n_seeds} seeds{smoothing})"),
+            ("states", (min(16, max(7, 0.08 * g["iteration"].nunique() * len(algos))), 3.8),
+             lambda ax: plot_states(ax, g, algos), f"{label}: explored states (mean over seeds)"),
+            ("reward_vs_states", (7, 3.6), lambda ax: plot_reward_vs_states(ax, g, algos, smooth),
+             f"{label}: reward against explored states{smoothing}"),
+        ]
+        for kind, size, draw, title in panels:
+            fig, ax = plt.subplots(figsize=size)
+            draw(ax)
+            ax.set_title(title)
+            paths.append(out / f"{game}_{kind}.png")
+            _save(fig, paths[-1])
+            plt.close(fig)
     return paths
 
 
@@ -232,20 +379,25 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
 
 
 def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence[str], labels: Mapping[str, str],
-                 final_iterations: int, sweep_wall: float | None = None, claims_md: str = "") -> dict[str, Any]:
+                 final_iterations: int, sweep_wall: float | None = None, claims_md: str = "",
+                 smooth: int = 1) -> dict[str, Any]:
+    """results.csv, runs_summary.csv, results.md and the figures (``smooth``: see :func:`figures`)."""
     out = pathlib.Path(out)
     frame = order_games(frame, list(labels))
     runs = per_run(frame, final_iterations)
     summary = summary_table(runs, algo_order)
     atomic_write_text(out / "results.csv", summary.to_csv(index=False))
     atomic_write_text(out / "runs_summary.csv", runs.to_csv(index=False))
-    figs = figures(frame, out / "figures", algo_order, labels)
+    figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth)
     timing = timing_summary(frame, runs, sweep_wall)
     table = markdown_table(summary, labels)
     text = ["# Results", "",
-            f"Means over seeds with 95% confidence intervals (Student t). Final normalized reward = mean "
-            f"over the last {final_iterations} iterations of each run; explored states and simulator steps at "
-            "the end of the run; wall time = the run's time in its worker.", "", table, "",
+            "Means over seeds with 95% intervals: a percentile bootstrap over seeds (10,000 resamples, fixed "
+            "seed) for rewards, counts and times, a Wilson score interval over the pooled greedy episodes for "
+            "the success rate; IQM = interquartile mean over seeds (docs/benchmark.md, \"Intervals\"). "
+            f"Final normalized reward = mean over the last {final_iterations} iterations of each run; explored "
+            "states and simulator steps at the end of the run; wall time = the run's time in its worker.", "",
+            table, "",
             "## Figures", ""]
     text += [f"![{p.stem}](figures/{p.name})" for p in figs]
     text += ["", "## Time", "", timing_markdown(timing)]
@@ -255,4 +407,5 @@ def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence
     return {"summary": summary, "runs": runs, "figures": figs, "timing": timing, "table": table}
 
 
-__all__ = ["t_interval", "per_run", "summary_table", "markdown_table", "figures", "write_report", "timing_summary"]
+__all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table", "markdown_table",
+           "figures", "plot_reward", "plot_states", "plot_reward_vs_states", "smoothed", "write_report", "timing_summary"]

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -103,6 +104,10 @@ def test_quick_pipeline_end_to_end(quick):
     assert stdout.count("HELD]") == 12
     assert "claims" in (quick / "claims.md").read_text()
     assert json.loads((quick / "timing.json").read_text())["total_run_time_s"] > 0
+    experiment = json.loads((quick / "experiment.json").read_text())  # what produced the results
+    assert experiment["versions"]["gymnasium"] == gym.__version__ and experiment["versions"]["torch"]
+    assert "git_commit" in experiment and "python" in experiment
+    assert summary["eval_success_rate_lo"].between(0, 1).all() and summary["eval_success_rate_hi"].between(0, 1).all()
     assert float((quick / "_seconds.txt").read_text()) < 120
 
 

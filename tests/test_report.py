@@ -1,0 +1,178 @@
+"""The statistics of the tables (against scipy, and inside each metric's range), the figures
+(colours, ticks, smoothing read back from the matplotlib artists) and the provenance record."""
+
+from __future__ import annotations
+
+import subprocess
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.colors import rgb_to_hsv, to_rgb  # noqa: E402
+from scipy import stats  # noqa: E402
+
+from eval.claims import check_claims  # noqa: E402
+from eval.experiment import provenance  # noqa: E402
+from eval.report import (bootstrap_interval, iqm, markdown_table, per_run, plot_reward, plot_reward_vs_states,  # noqa: E402
+                         plot_states, smoothed, success_interval, summary_table, wilson_interval)
+
+from helpers import ROOT  # noqa: E402
+
+ALGOS = ["qcp", "vanilla-uct", "random-uct"]
+
+
+def synthetic_frame(iterations=12, seeds=3) -> pd.DataFrame:
+    """Metrics as the sweep writes them: per game, algorithm, seed and iteration."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for a, algo in enumerate(ALGOS):
+        for seed in range(seeds):
+            explored = 0
+            for it in range(1, iterations + 1):
+                new = int(rng.integers(50, 300) * (a + 1) * (3 if it == 1 else 1))
+                explored += new
+                rows.append(dict(game="coopnav", env="qcp/CoopNav-3-v0", algo=algo, seed=seed, iteration=it,
+                                 normalized_reward=float(np.clip(0.2 + 0.03 * it + rng.normal(0, 0.05), 0, 1)),
+                                 explored_states=explored, new_states=new, simulator_steps=100 * it,
+                                 iteration_time=0.1, eval_success_rate=[0.9, 1.0, 0.7][seed], eval_episodes=10))
+    return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------------- statistics
+def test_iqm_is_scipys_trimmed_mean():
+    rng = np.random.default_rng(1)
+    for n in range(1, 13):
+        x = rng.random(n)
+        assert iqm(x) == pytest.approx(stats.trim_mean(x, 0.25))
+    assert np.isnan(iqm([]))
+
+
+def test_wilson_is_scipys_wilson_interval():
+    for k, n in [(0, 5), (3, 10), (9, 10), (20, 20), (37, 100)]:
+        expected = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+        est = wilson_interval(k, n)
+        assert est.mean == k / n and est.n == n
+        assert (est.lo, est.hi) == pytest.approx((expected.low, expected.high), abs=1e-12)
+
+
+@pytest.mark.parametrize("values, low, high", [([0.9, 1.0], 0, 1), ([0.9, 1.0, 1.0, 0.8], 0, 1),
+                                               ([3, 0, 0], 0, np.inf), ([120, 4000, 80, 95, 101], 0, np.inf)])
+def test_bootstrap_interval_stays_in_the_metric_range(values, low, high):
+    for statistic in ("mean", "iqm"):
+        est = bootstrap_interval(values, statistic)
+        assert low <= min(values) <= est.lo <= est.mean <= est.hi <= max(values) <= high
+        assert bootstrap_interval(values, statistic) == est  # fixed seed: the same table every time
+    # the Student-t interval these replace left the range on the same data
+    x = np.asarray(values, dtype=float)
+    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    assert x.mean() - half < low or x.mean() + half > high or len(x) > 4
+
+
+def test_bootstrap_edge_cases():
+    one = bootstrap_interval([0.4])
+    assert one.mean == 0.4 and np.isnan(one.lo) and one.n == 1
+    assert bootstrap_interval([]).n == 0 and np.isnan(bootstrap_interval([np.nan]).mean)
+    with pytest.raises(ValueError, match="'mean' or 'iqm'"):
+        bootstrap_interval([1, 2], "median")
+
+
+def test_success_rate_pools_the_episodes_of_all_seeds():
+    est = success_interval([0.9, 1.0, 0.7], [10, 10, 10])
+    assert est.mean == pytest.approx(26 / 30) and est.n == 30
+    assert (est.lo, est.hi) == pytest.approx(tuple(stats.binomtest(26, 30).proportion_ci(method="wilson")))
+    no_counts = success_interval([0.9, 1.0, 0.7], None)  # old CSVs: seeds as the unit
+    assert 0.7 <= no_counts.lo <= no_counts.hi <= 1.0
+
+
+def test_summary_table_and_markdown():
+    runs = per_run(synthetic_frame(), final_iterations=3)
+    summary = summary_table(runs, ALGOS)
+    for m in ("final_reward", "explored_states", "simulator_steps", "wall_time", "eval_success_rate"):
+        assert (summary[f"{m}_lo"] <= summary[f"{m}_mean"]).all() and (summary[f"{m}_mean"] <= summary[f"{m}_hi"]).all()
+        assert summary[f"{m}_iqm"].notna().all()
+    assert summary["eval_success_rate_hi"].max() <= 1 and (summary["eval_success_rate_episodes"] == 30).all()
+    table = markdown_table(summary, {"coopnav": "CoopNav-3"})
+    header = table.splitlines()[0]
+    assert header.count("IQM") == 2 and "greedy success rate" in header
+    row = table.splitlines()[2].split("|")
+    assert "[" in row[4] and "[" not in row[5]  # mean [lo, hi], then the IQM
+    results = check_claims(synthetic_frame(), runs, 3)
+    assert all(len(r["measured"]) for r in results)
+
+
+# ---------------------------------------------------------------- figures
+def bar_colours(ax):
+    return [tuple(np.round(p.get_facecolor()[:3], 3)) for p in ax.patches]
+
+
+def test_states_figure_colours_every_bar_by_algorithm():
+    g = synthetic_frame(iterations=3)
+    fig, ax = plt.subplots()
+    plot_states(ax, g, ALGOS)
+    colours = bar_colours(ax)
+    per_algo = len(colours) // len(ALGOS)  # 3 base bars then 3 tops, per algorithm
+    grey = tuple(np.round(to_rgb("0.65"), 3))
+    tops = [set(colours[i * per_algo + 3: (i + 1) * per_algo]) for i in range(len(ALGOS))]
+    assert all(len(t) == 1 for t in tops) and len(set.union(*tops)) == len(ALGOS), "one light top colour per algorithm"
+    assert grey not in set(colours)
+    # iteration 1: every state is new, so its bar is all top: a light tint of the algorithm's own hue
+    for i in range(len(ALGOS)):
+        base, top = (rgb_to_hsv(np.array(colours[i * per_algo + k])) for k in (0, 3))
+        assert abs(base[0] - top[0]) < 0.02 and top[1] < base[1] and top[2] >= base[2]
+    plt.close(fig)
+
+
+def visible_major_ticks(ax):
+    lo, hi = ax.get_xlim()
+    return [t for t in ax.get_xticks() if lo <= t <= hi]
+
+
+@pytest.mark.parametrize("scale", [1, 100])  # a narrow and a wide range of explored states
+def test_reward_vs_states_axis_has_several_ticks(scale):
+    g = synthetic_frame()
+    if scale == 1:
+        g = g.assign(explored_states=2000 + g["iteration"] * 40)
+    else:
+        g = g.assign(explored_states=g["explored_states"] * g["algo"].map({"qcp": 1, "vanilla-uct": 10, "random-uct": 100}))
+    fig, ax = plt.subplots()
+    plot_reward_vs_states(ax, g, ALGOS)
+    fig.canvas.draw()
+    assert len(visible_major_ticks(ax)) >= 3
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert len(labels) >= 3
+    plt.close(fig)
+
+
+def test_reward_curves_can_be_smoothed():
+    g = synthetic_frame()
+    fig, ax = plt.subplots()
+    plot_reward(ax, g, ["qcp"], smooth=5)
+    line = ax.get_lines()[0].get_ydata()
+    q = g[g["algo"] == "qcp"].copy()
+    q["r"] = q.groupby("seed")["normalized_reward"].transform(lambda x: x.rolling(5, min_periods=1).mean())
+    np.testing.assert_allclose(line, q.groupby("iteration")["r"].mean().to_numpy())
+    raw = q.groupby("iteration")["normalized_reward"].mean().to_numpy()
+    assert np.abs(np.diff(line)).sum() < np.abs(np.diff(raw)).sum()  # smoother
+    assert smoothed(g, "normalized_reward", 1).equals(g["normalized_reward"])
+    with pytest.raises(ValueError, match="smooth"):
+        smoothed(g, "normalized_reward", 0)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- provenance
+def test_provenance_records_versions_and_the_commit():
+    import gymnasium
+    import stable_baselines3
+
+    p = provenance()
+    assert p["versions"]["gymnasium"] == gymnasium.__version__
+    assert p["versions"]["stable-baselines3"] == stable_baselines3.__version__
+    assert set(p["versions"]) == {"qcp-bench", "numpy", "gymnasium", "pettingzoo", "stable-baselines3", "torch",
+                                  "scikit-learn", "pybullet"}
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:  # the tests run from a checkout
+        assert p["git_commit"] == head.stdout.strip() and isinstance(p["git_dirty"], bool)
