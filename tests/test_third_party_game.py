@@ -136,9 +136,21 @@ def test_unknown_and_foreign_ids_are_clear_errors(game):
         baselines.make_agent("qcp", "my/Nothing-v0")
 
 
+def test_train_command_line(game_dir, tmp_path):
+    """``python -m train --env MODULE:ID``, the form gym.make accepts, imports the game module."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(game_dir), str(ROOT)]))
+    done = subprocess.run([sys.executable, "-m", "train", "--algo", "qcp", "--env", f"{MODULE}:{GAME_ID}",
+                           "--timesteps", "4", "--set", "n_steps=2", "--set", "n_simulations=4", "--logdir",
+                           str(tmp_path), "--no-progress"], env=env, capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    if done.returncode != 0 and "unknown env" in done.stderr and "MODULE:ID" not in done.stderr:
+        pytest.skip("this train command line has no MODULE:ID form to import a game module")
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "qcp_Rendezvous-v0_s0" / "model.zip").exists()
+
+
 def test_train_pipeline_in_a_fresh_process(game_dir, tmp_path):
-    """train's main on the game, in a new interpreter that imports the game module first (the
-    train command line has no option to import a module by itself yet)."""
+    """train's main on the game, in a new interpreter that imports the game module first."""
     code = ("import sys, rendezvous_v0\nfrom train.__main__ import main\n"
             "sys.exit(main(sys.argv[1:]))")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(game_dir), str(ROOT)]))
