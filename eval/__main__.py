@@ -42,6 +42,8 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--games", nargs="+", default=None, help="only these games (keys of the config's games:)")
         q.add_argument("--algos", nargs="+", default=None, help="only these algorithms")
         q.add_argument("--seeds", type=int, default=None, help="number of seeds (default: the config's)")
+        q.add_argument("--smooth", type=_iterations, default=1, metavar="K",
+                       help="figures: average each seed's reward curve over its last K iterations (default 1: none)")
 
     paper = sub.add_parser("paper", help="run the paper's experiment and write the report")
     common(paper)
@@ -95,7 +97,7 @@ def _setup(args):
     return config, out, algos
 
 
-def _report(config, out, specs, algos, wall):
+def _report(config, out, specs, algos, wall, smooth=1):
     from eval.claims import check_claims, write_claims
     from eval.experiment import combine
     from eval.report import per_run, write_report
@@ -106,7 +108,7 @@ def _report(config, out, specs, algos, wall):
     results = check_claims(frame, per_run(frame, final), final)
     claims_md = write_claims(results, out)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
-                       claims_md=claims_md, smooth=int(config.get("smooth", 1)))  # --set smooth=K: reward curves
+                       claims_md=claims_md, smooth=smooth)
     atomic = __import__("eval.experiment", fromlist=["atomic_write_text"]).atomic_write_text
     atomic(out / "timing.json", json.dumps(rep["timing"], indent=2) + "\n")
     print()
@@ -116,6 +118,20 @@ def _report(config, out, specs, algos, wall):
     print(f"\nwrote {out}/metrics.csv, {out}/results.md, {out}/claims.md, {out}/claims.json, "
           f"{len(rep['figures'])} figures in {out}/figures/")
     return results
+
+
+def _iterations(text: str) -> int:
+    """argparse type of --smooth: a whole number of iterations >= 1."""
+    if not text.strip().isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number of iterations >= 1, got {text!r}")
+    return int(text)
+
+
+def _experiment_record(config, algos, specs, quick) -> dict:
+    """experiment.json: the resolved experiment and what produced it (package versions, git commit)."""
+    from eval.experiment import provenance
+
+    return {"config": config, "algorithms": algos, "runs": len(specs), "quick": quick, **provenance()}
 
 
 def _terminate_on_sigterm() -> None:
@@ -147,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         config, out, algos = _setup(args)
         if args.command == "paper" and args.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-        from eval.experiment import atomic_write_text, plan_runs, provenance, run_sweep
+        from eval.experiment import atomic_write_text, plan_runs, run_sweep
 
         tb = None if (args.command != "paper" or args.no_tensorboard) else out / "tensorboard"
         specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
@@ -157,8 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "paper":
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "experiment.json", json.dumps(
-            {"config": config, "algorithms": algos, "runs": len(specs), "quick": args.quick,
-             **provenance()}, indent=2,
+            _experiment_record(config, algos, specs, args.quick), indent=2,
             default=str) + "\n")
         print(f"{len(specs)} runs ({len({s.game for s in specs})} games x {len(algos)} algorithms x "
               f"{len({s.seed for s in specs})} seeds) -> {out}  [backend {args.backend}, {args.workers} workers]")
@@ -178,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(signal.SIGTERM, previous)
         wall = time.perf_counter() - t0
         print(f"ran {len(sweep['done'])} runs, skipped {len(sweep['skipped'])} complete ones, in {wall:.1f} s")
-    _report(config, out, specs, algos, wall)
+    _report(config, out, specs, algos, wall, smooth=args.smooth)
     return 0
 
 

@@ -472,5 +472,4 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
 
 
 __all__ = ["RunSpec", "plan_runs", "run_one", "run_sweep", "combine", "derive_seed", "atomic_write_text",
-           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column",
-           "provenance"]
+           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

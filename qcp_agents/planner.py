@@ -102,7 +102,8 @@ class UCTPlanner(BaseAlgorithm):
         as Alg. 1 is written (T x n fits per iteration; the agent then changes inside an iteration, so
         an interrupted ``learn`` keeps a partly done one and resuming is no longer exact).
     :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``).
-    :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard).
+    :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard); as in SB3 a run is
+        named after ``learn``'s ``tb_log_name``, by default the class name (``QCP_1``, ``QCP_2``, ...).
     :param verbose: 0 silent, 1 iteration summaries.
     :param seed: seeds everything (searches, environment resets, approximators).
     :param device: unused by the GMM; kept for the SB3 surface.
@@ -235,16 +236,14 @@ class UCTPlanner(BaseAlgorithm):
               tb_log_name: str | None = None, reset_num_timesteps: bool = True,
               progress_bar: bool = False) -> SelfPlanner:
         """Run iterations of Alg. 1 until ``total_timesteps`` team steps have been executed (the
-        last iteration is completed). Returns ``self``. TensorBoard runs are named as in SB3:
-        ``tb_log_name`` (default: the class name, e.g. ``QCP``) and a run number, ``QCP_1``."""
-        tb_log_name = tb_log_name or type(self).__name__
+        last iteration is completed). Returns ``self``."""
         check_positive_int("total_timesteps", total_timesteps)
         if self.env is None or self._search is None:
             raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
         # a checkpoint taken mid-iteration resumes from the last completed iteration
         self.num_timesteps = self._completed_timesteps
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name,
-                                                      progress_bar)
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps,
+                                                      tb_log_name or type(self).__name__, progress_bar)
         if reset_num_timesteps:
             self._completed_timesteps = 0
         callback.on_training_start(locals(), globals())
@@ -375,8 +374,10 @@ class UCTPlanner(BaseAlgorithm):
         save_to_zip_file(path, data=data)
 
     @classmethod
-    def _read_saved(cls, path, device="auto", custom_objects=None) -> dict[str, Any]:
-        """The data of a file written by :meth:`save`, or a ValueError that names the file."""
+    def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
+             custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
+        """Load an agent saved with :meth:`save`. A file that is not such an agent (truncated,
+        corrupted, another library's) gets a ValueError that names it."""
         name = getattr(path, "name", path)
         try:
             data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)
@@ -389,14 +390,6 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"cannot load {name!r}: its policy {saved!r} is not a qcp-bench QPolicy")
         if hasattr(path, "seek"):
             path.seek(0)
-        return data
-
-    @classmethod
-    def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
-             custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
-        """Load an agent saved with :meth:`save` (``env``: a team env or a game id). A file that is
-        not such an agent (truncated, corrupted, another library's) gets a ValueError that names it."""
-        cls._read_saved(path, device, custom_objects)
         if isinstance(env, str):  # a game id, as the constructor takes
             env = make_team_env(env)
         return super().load(path, env=env, device=device, custom_objects=custom_objects,
@@ -419,8 +412,8 @@ class UCTPlanner(BaseAlgorithm):
             params = load_path_or_dict
             if not params:
                 return
-        else:
-            params = {"policy": self._read_saved(load_path_or_dict, device)["policy"].state_dict()}
+        else:  # a file saved by this class of planner, checked as load() checks it
+            params = type(self).load(load_path_or_dict, device=device).get_parameters()
         unknown = sorted(set(params) - {"policy"})
         if unknown or (exact_match and "policy" not in params):
             raise ValueError(f"parameters must be {{'policy': ...}} as get_parameters() returns, got keys {sorted(params)}")

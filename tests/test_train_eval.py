@@ -124,6 +124,18 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
 
 
+def test_report_smooths_the_reward_curves_on_request(quick, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(quick, out)
+    _run(["-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "2"])
+    for game in load_experiment(quick=True)["games"]:
+        assert (out / "figures" / f"{game}_reward.png").read_bytes() != (quick / "figures" / f"{game}_reward.png").read_bytes()
+        assert (out / "figures" / f"{game}_states.png").read_bytes() == (quick / "figures" / f"{game}_states.png").read_bytes()
+    bad = subprocess.run([sys.executable, "-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "0"],
+                         cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--smooth: must be a whole number of iterations >= 1, got '0'" in bad.stderr
+
+
 def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
     out = tmp_path / "results"
     args = ["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress", *SLICE]
