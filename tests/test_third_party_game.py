@@ -89,6 +89,20 @@ def test_pettingzoo_test_suite(game):
     par.close()
 
 
+def test_a_render_that_returns_no_picture_is_named(game):
+    from qcp_envs.parallel_env import CooperativeParallelEnv
+
+    class FloatPicture(game.Rendezvous):
+        def render(self, state, width, height):
+            return np.zeros((height, width, 3))
+
+    par = CooperativeParallelEnv(FloatPicture(), render_mode="rgb_array")
+    par.reset(seed=0)
+    with pytest.raises(TypeError, match=r"FloatPicture.render\(state, width, height\) must return a \(height, "
+                                        r"width, 3\) uint8 array, got float64 array of shape \(60, 300, 3\)"):
+        par.render()
+
+
 def test_gymnasium_and_sb3_checkers(game):
     env = gym.make(GAME_ID, render_mode="rgb_array")
     gym_check_env(env.unwrapped, skip_render_check=False)
