@@ -73,9 +73,7 @@ HISTORY_KEYS = ("iteration", "timesteps", "normalized_reward", "explored_states"
 def _make_team_env(env_id: str) -> gym.Env:
     if not isinstance(env_id, str):
         raise ValueError(f"env must be a qcp team env or a game id, got {env_id!r}")
-    if env_id not in qcp_envs.GAMES:
-        raise ValueError(f"unknown game {env_id!r}; the games are {list(qcp_envs.GAMES)}")
-    return gym.make(env_id)
+    return qcp_envs.make_team_env(env_id)  # any registered qcp game, built-in or not
 
 
 def find_game(env: Any) -> Scenario | None:
@@ -192,6 +190,98 @@ def make_shared_vec_env(env: Any, n_envs: int = 1) -> VecEnv:
     with warnings.catch_warnings():  # SuperSuit's wrapper has no render_mode list: harmless
         warnings.filterwarnings("ignore", message=".*render_mode.*")
         return VecAbsorbingSuccess(VecMonitor(_TruncationAwareSB3Wrapper(vec.venv)))
+
+
+class SB3VecEnv(VecEnv):
+    """A Gymnasium ``VectorEnv`` as an SB3 ``VecEnv``, e.g. the batched vector env of a game::
+
+        venv = SB3VecEnv(gym.make_vec("qcp/DoorPassing-v0", num_envs=8, vectorization_mode="vector_entry_point",
+                                      autoreset_mode="SameStep"))
+        PPO("MlpPolicy", VecMonitor(venv)).learn(10_000)
+
+    SB3 resets an ended env within the step that ended it, so the vector env must autoreset in
+    ``AutoresetMode.SAME_STEP``. Steps follow SB3's ``DummyVecEnv``: ``dones = terminated |
+    truncated``; the info of an ended env is its last step's, with ``terminal_observation`` and
+    ``TimeLimit.truncated``; seeds from :meth:`seed` apply at the next reset (env ``i`` gets
+    ``seed + i``). Attributes and methods are the vector env's: ``get_attr(name)`` gives its value
+    once per index, ``env_method`` calls it once.
+    """
+
+    def __init__(self, venv: gym.vector.VectorEnv) -> None:
+        if not isinstance(venv, gym.vector.VectorEnv):
+            raise ValueError(f"SB3VecEnv needs a gymnasium.vector.VectorEnv, got {venv!r}")
+        mode = venv.metadata.get("autoreset_mode")
+        if mode != gym.vector.AutoresetMode.SAME_STEP:
+            raise ValueError(f"SB3VecEnv needs a vector env that autoresets in AutoresetMode.SAME_STEP (as SB3 does), "
+                             f"got {mode}; make it with autoreset_mode='SameStep' "
+                             "(gym.make_vec(..., vectorization_mode='vector_entry_point', autoreset_mode='SameStep'))")
+        self.venv = venv
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+        self._actions: np.ndarray | None = None
+
+    def reset(self):
+        seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
+        options = self._options[0]
+        if any(o != options for o in self._options):
+            raise ValueError(f"SB3VecEnv passes one options dict to the vector env, got different ones per env: "
+                             f"{self._options}")
+        obs, info = self.venv.reset(seed=seeds, options=options or None)
+        self.reset_infos = _unbatch_info(info, self.num_envs)
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        obs, rewards, terminated, truncated, info = self.venv.step(self._actions)
+        terminated, truncated = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
+        dones = terminated | truncated
+        infos = _unbatch_info(info, self.num_envs)
+        if dones.any():
+            finals = _unbatch_info(info["final_info"], self.num_envs)
+            for i in np.flatnonzero(dones):
+                self.reset_infos[i] = infos[i]  # the info of the reset that followed
+                infos[i] = {**finals[i], "terminal_observation": info["final_obs"][i]}
+        for i, entry in enumerate(infos):
+            entry["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+        return obs, np.asarray(rewards, dtype=np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        value = getattr(self.venv, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self.venv, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> list[np.ndarray | None]:
+        frames = self.venv.render()
+        return [None] * self.num_envs if frames is None else list(frames)
+
+
+def _unbatch_info(info: dict[str, Any], n: int) -> list[dict[str, Any]]:
+    """Gymnasium's vector info (``key`` arrays with ``_key`` masks) as one dict per env, without
+    the ``final_obs`` / ``final_info`` of ``SAME_STEP`` autoreset."""
+    out: list[dict[str, Any]] = [{} for _ in range(n)]
+    for key, value in info.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = info.get(f"_{key}", np.ones(n, dtype=bool))
+        per_env = _unbatch_info(value, n) if isinstance(value, dict) else None
+        for i in np.flatnonzero(mask):
+            out[i][key] = per_env[i] if per_env is not None else value[i]
+    return out
 
 
 class VecAbsorbingSuccess(VecEnvWrapper):
@@ -433,7 +523,8 @@ class BenchAgentMixin:
                       progress_bar=progress_bar, tb_log_name=tb_log_name or self.default_tb_log_name)
         return super().learn(total_timesteps * self.rows_per_team_step, **kwargs)  # type: ignore[misc]
 
-    default_tb_log_name: ClassVar[str] = "run"
+    #: TensorBoard run name when learn() gets none (SB3 names runs after the algorithm: DQN_1, PPO_1)
+    default_tb_log_name: ClassVar[str]
 
     def predict_joint(self, observation: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Joint action(s) for the team env from team observation(s) (the feature vector),
@@ -471,7 +562,7 @@ class BenchDQN(BenchAgentMixin, DQN):
     """
 
     sb3_class = DQN
-    default_tb_log_name = "dqn"
+    default_tb_log_name = "DQN"
 
     @classmethod
     def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:
@@ -496,7 +587,7 @@ class BenchPPO(BenchAgentMixin, PPO):
     Arguments: those of :class:`stable_baselines3.PPO` and of :class:`BenchAgentMixin`."""
 
     sb3_class = PPO
-    default_tb_log_name = "ppo"
+    default_tb_log_name = "PPO"
 
     @classmethod
     def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:
@@ -516,7 +607,7 @@ class SharedPPO(BenchAgentMixin, PPO):
     """
 
     sb3_class = PPO
-    default_tb_log_name = "ppo_shared"
+    default_tb_log_name = "SharedPPO"
 
     @property
     def rows_per_team_step(self) -> int:  # type: ignore[override]
@@ -637,5 +728,5 @@ register("ppo-shared", build_ppo_shared, SharedPPO,
          "SB3 PPO per robot with shared parameters on the PettingZoo parallel env (SuperSuit)", **SHARED_PPO_DEFAULTS)
 
 __all__ = ["BenchDQN", "BenchPPO", "SharedPPO", "BenchMetricsCallback", "BenchAgentMixin", "DEFAULT_LOG_EVERY",
-           "HISTORY_KEYS", "make_team_vec_env", "make_shared_vec_env", "find_game", "check_overrides", "build_dqn",
+           "HISTORY_KEYS", "SB3VecEnv", "make_team_vec_env", "make_shared_vec_env", "find_game", "check_overrides", "build_dqn",
            "build_ppo", "build_ppo_shared"]

@@ -28,14 +28,16 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from qcp_agents.metrics import ExploredStates, log_iteration
-from qcp_agents.policies import GMMPolicy, MlpPolicy, QPolicy
+from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
+from qcp_agents.q_functions import QFunction
 from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
 from qcp_envs.core import Scenario, check_positive_int, check_probability
+from qcp_envs.registration import make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
@@ -104,7 +106,8 @@ class UCTPlanner(BaseAlgorithm):
         prior, the teammates and the roll-outs, the ablation that shows what learning adds.
     :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``, or
         ``inputs`` / ``view``, see :mod:`qcp_agents.policies`).
-    :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard).
+    :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard); as in SB3 a run is
+        named after ``learn``'s ``tb_log_name``, by default the class name (``QCP_1``, ``QCP_2``, ...).
     :param verbose: 0 silent, 1 iteration summaries.
     :param seed: seeds everything (searches, environment resets, approximators).
     :param device: unused by the GMM; kept for the SB3 surface.
@@ -124,6 +127,8 @@ class UCTPlanner(BaseAlgorithm):
                  device: str = "auto", _init_setup_model: bool = True) -> None:
         if isinstance(policy, str) and policy not in self.policy_aliases:
             raise ValueError(f"unknown policy {policy!r}; {type(self).__name__} takes {sorted(self.policy_aliases)}")
+        if isinstance(env, str):  # a game id, built-in or third-party: made here for a clear error
+            env = make_team_env(env)
         super().__init__(policy, env, learning_rate=learning_rate, policy_kwargs=policy_kwargs,
                          tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed,
                          support_multi_env=False, supported_action_spaces=(spaces.MultiDiscrete,))
@@ -235,7 +240,8 @@ class UCTPlanner(BaseAlgorithm):
 
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
-              tb_log_name: str = "run", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfPlanner:
+              tb_log_name: str | None = None, reset_num_timesteps: bool = True,
+              progress_bar: bool = False) -> SelfPlanner:
         """Run iterations of Alg. 1 until ``total_timesteps`` team steps have been executed (the
         last iteration is completed). Returns ``self``."""
         check_positive_int("total_timesteps", total_timesteps)
@@ -243,8 +249,8 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
         # a checkpoint taken mid-iteration resumes from the last completed iteration
         self.num_timesteps = self._completed_timesteps
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name,
-                                                      progress_bar)
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps,
+                                                      tb_log_name or type(self).__name__, progress_bar)
         if reset_num_timesteps:
             self._completed_timesteps = 0
         callback.on_training_start(locals(), globals())
@@ -373,8 +379,14 @@ class UCTPlanner(BaseAlgorithm):
 
     # ------------------------------------------------------------------ persistence
     def save(self, path, exclude=None, include=None) -> None:
+        """SB3's ``save`` without torch state dicts: the Q-functions are pickled with the policy
+        (numpy arrays, which torch's weights-only loader refuses as ``.pth`` parameters)."""
         self._format = FORMAT_TAG
-        super().save(path, exclude=exclude, include=include)
+        data = self.__dict__.copy()
+        exclude = set(exclude or ()).union(self._excluded_save_params())
+        for name in exclude.difference(include or ()):
+            data.pop(name, None)
+        save_to_zip_file(path, data=data)
 
     @classmethod
     def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
@@ -393,5 +405,48 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"cannot load {name!r}: its policy {saved!r} is not a qcp-bench QPolicy")
         if hasattr(path, "seek"):
             path.seek(0)
+        if isinstance(env, str):  # a game id, as the constructor takes
+            env = make_team_env(env)
         return super().load(path, env=env, device=device, custom_objects=custom_objects,
                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+
+    # ------------------------------------------------------------------ parameters (SB3's surface)
+    def get_parameters(self) -> dict[str, dict]:
+        """The learned parameters, as SB3's ``get_parameters``: ``{"policy": {"q_functions.0": ...,
+        "q_functions.1": ...}}``, agent ``j``'s fitted ``Q-hat_j`` as
+        :meth:`~qcp_agents.q_functions.QFunction.state_dict` (a deep copy). :meth:`set_parameters`
+        takes it back, on this agent or another one of the same game."""
+        return {"policy": self.policy.state_dict()}
+
+    def set_parameters(self, load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict, exact_match: bool = True,
+                       device="auto") -> None:
+        """Load Q-functions from :meth:`get_parameters`'s dict or from a file written by :meth:`save`
+        (SB3's ``set_parameters``). With ``exact_match=False`` a dict may hold only some agents; an
+        empty one (what SB3's ``load`` passes: the file has no torch parameters) changes nothing."""
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+            if not params:
+                return
+        else:  # a file saved by this class of planner, checked as load() checks it
+            params = type(self).load(load_path_or_dict, device=device).get_parameters()
+        unknown = sorted(set(params) - {"policy"})
+        if unknown or (exact_match and "policy" not in params):
+            raise ValueError(f"parameters must be {{'policy': ...}} as get_parameters() returns, got keys {sorted(params)}")
+        if "policy" in params:
+            self.policy.load_state_dict(params["policy"], strict=exact_match)
+
+    def q_function(self, agent: int | str) -> AgentQFunction:
+        """Agent ``agent``'s learned ``Q-hat`` (its index or its name, e.g. ``"robot_0"``):
+        ``mean, var = model.q_function("robot_0").predict(features)`` gives the value of every
+        action and its variance, ``(B, n_actions)`` each, for ``(B, n_features)`` team features;
+        ``.approximator`` is the fitted approximator itself."""
+        n = self.policy.n_agents
+        if isinstance(agent, str):
+            names = list(self.game.agent_names) if self.game is not None else []
+            if agent not in names:
+                raise ValueError(f"unknown agent {agent!r}; the agents are "
+                                 f"{names or 'unknown without an env: use an index in [0, ' + str(n - 1) + ']'}")
+            agent = names.index(agent)
+        if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < n:
+            raise ValueError(f"agent must be an agent name or an index in [0, {n - 1}], got {agent!r}")
+        return AgentQFunction(self.policy, int(agent))

@@ -25,6 +25,28 @@ from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
 
 
 INPUTS = ("auto", "afterstate", "state")
+
+
+class AgentQFunction:
+    """One agent's ``Q-hat_j`` on team features, whatever its approximator is fitted on:
+    ``mean, var = q.predict(features)`` gives ``(B, n_actions)`` each for ``(B, n_features)``
+    team features; ``q.approximator`` is the fitted :class:`~qcp_agents.q_functions.QFunction`
+    (whose own inputs are the policy's :meth:`QPolicy.inputs_of`)."""
+
+    def __init__(self, policy: "QPolicy", agent: int) -> None:
+        self.policy, self.agent = policy, agent
+
+    @property
+    def approximator(self) -> QFunction:
+        return self.policy.q_functions[self.agent]
+
+    def predict(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.policy.q_values(self.agent, features)
+
+    __call__ = predict
+
+    def __repr__(self) -> str:
+        return f"AgentQFunction(agent={self.agent}, approximator={self.approximator!r})"
 VIEWS = ("agent", "team")
 
 
@@ -102,7 +124,11 @@ class QPolicy:
 
     def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of ``Q-hat_agent(s, .)`` for a batch of team features, each ``(B, A)``."""
-        return self._predict(agent, np.asarray(features, dtype=np.float64))
+        features = np.asarray(features, dtype=np.float64)
+        if features.ndim != 2 or features.shape[1] != self.n_features or not np.isfinite(features).all():
+            raise ValueError(f"features must be finite team features of shape (B, {self.n_features}), "
+                             f"got shape {features.shape}")
+        return self._predict(agent, features)
 
     #: cached states at most; the cache is dropped when full or when a Q-function is refit
     cache_size = 50_000  # about 25 MB for 3 agents x 5 actions
@@ -159,6 +185,21 @@ class QPolicy:
         if explore.any():
             actions = np.where(explore, rng.integers(0, self.n_actions, actions.shape), actions)
         return actions
+
+    def state_dict(self) -> dict[str, dict]:
+        """``{"q_functions.j": agent j's QFunction.state_dict()}`` (what ``get_parameters`` returns)."""
+        return {f"q_functions.{j}": q.state_dict() for j, q in enumerate(self.q_functions)}
+
+    def load_state_dict(self, state: dict[str, dict], strict: bool = True) -> None:
+        """Load :meth:`state_dict`'s output; with ``strict=False`` only the agents it holds."""
+        expected = {f"q_functions.{j}" for j in range(self.n_agents)}
+        unexpected, missing = sorted(set(state) - expected), sorted(expected - set(state))
+        if unexpected or (strict and missing):
+            raise ValueError(f"the policy's parameters are {sorted(expected)}; got unexpected {unexpected}, "
+                             f"missing {missing if strict else []}")
+        for key, q_state in state.items():
+            self.q_functions[int(key.rsplit(".", 1)[1])].load_state_dict(q_state)
+        self.__dict__.pop("_cache", None)
 
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
         """Fit ``Q-hat_agent`` on the pairs ``(features[i], actions[i])`` with ``targets[i]``."""

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -103,6 +104,10 @@ def test_quick_pipeline_end_to_end(quick):
     assert stdout.count("HELD]") == 12
     assert "claims" in (quick / "claims.md").read_text()
     assert json.loads((quick / "timing.json").read_text())["total_run_time_s"] > 0
+    experiment = json.loads((quick / "experiment.json").read_text())  # what produced the results
+    assert experiment["versions"]["gymnasium"] == gym.__version__ and experiment["versions"]["torch"]
+    assert "git_commit" in experiment and "python" in experiment
+    assert summary["eval_success_rate_lo"].between(0, 1).all() and summary["eval_success_rate_hi"].between(0, 1).all()
     assert float((quick / "_seconds.txt").read_text()) < 120
 
 
@@ -117,6 +122,18 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     assert victim.is_file()
     assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
     pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
+
+
+def test_report_smooths_the_reward_curves_on_request(quick, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(quick, out)
+    _run(["-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "2"])
+    for game in load_experiment(quick=True)["games"]:
+        assert (out / "figures" / f"{game}_reward.png").read_bytes() != (quick / "figures" / f"{game}_reward.png").read_bytes()
+        assert (out / "figures" / f"{game}_states.png").read_bytes() == (quick / "figures" / f"{game}_states.png").read_bytes()
+    bad = subprocess.run([sys.executable, "-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "0"],
+                         cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--smooth: must be a whole number of iterations >= 1, got '0'" in bad.stderr
 
 
 def test_killed_sweep_resumes_without_corruption(quick, tmp_path):

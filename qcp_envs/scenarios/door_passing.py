@@ -45,6 +45,7 @@ class DoorPassingScenario(Scenario):
     name = "door_passing"
     action_names = ("noop", "up", "down", "right", "left")
     default_max_cycles = 80
+    render_size = (480, 320)
     idle_action = 0
     features_are_state = True
 
