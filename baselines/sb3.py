@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import errno
 import inspect
 import io
 import pathlib
@@ -55,6 +56,7 @@ from stable_baselines3.common.monitor import Monitor
 import qcp_envs  # noqa: F401  (registers the games)
 from baselines.registry import register
 from qcp_agents.metrics import ExploredStates, log_iteration
+from qcp_agents.planner import model_file_missing
 from qcp_envs.core import Scenario, check_positive_int
 from qcp_envs.parallel_env import CooperativeParallelEnv
 from qcp_envs.team_env import FlattenJointAction, TeamEnv
@@ -454,6 +456,8 @@ class BenchAgentMixin:
              custom_objects: dict | None = None, print_system_info: bool = False, force_reset: bool = True,
              n_envs: int = 1, **kwargs: Any):
         """SB3's ``load``; ``env`` may be a team env or a game id (``n_envs`` copies of it)."""
+        if model_file_missing(path):
+            raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
         vec = cls.make_env(env, n_envs) if env is not None else None
         model = super().load(path, env=vec, device=device, custom_objects=custom_objects,  # type: ignore[misc]
                              print_system_info=print_system_info, force_reset=force_reset, **kwargs)

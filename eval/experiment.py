@@ -19,9 +19,9 @@ import json
 import multiprocessing
 import os
 import pathlib
+import secrets
 import shutil
 import sys
-import tempfile
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -246,10 +246,13 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 # ---------------------------------------------------------------------- files
 def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder, fsync and ``os.replace``: a
-    reader sees the old file or the new one, never a half-written one."""
+    reader sees the old file or the new one, never a half-written one. The file's mode follows the
+    umask, as a plain ``open(path, "w")`` would."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    # mode 0o666 less the umask, as open() gives (tempfile.mkstemp would make every file 0600)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)

@@ -20,6 +20,7 @@ from a checkpoint reproduces an uninterrupted run exactly.
 from __future__ import annotations
 
 import io
+import os
 import pathlib
 import time
 from typing import Any, ClassVar, TypeVar
@@ -40,6 +41,14 @@ from qcp_envs.core import Scenario, check_positive_int, check_probability
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
 FORMAT_TAG = "qcp-bench/uct-planner/1"
+
+
+def model_file_missing(path) -> bool:
+    """True when ``path`` (a str or path-like) names no file, with or without the ``.zip`` suffix SB3
+    adds (whose error would name ``path.zip``, a file the user never mentioned)."""
+    if not isinstance(path, (str, os.PathLike)):
+        return False
+    return not (os.path.isfile(path) or os.path.isfile(f"{os.fspath(path)}.zip"))
 
 
 class AggregatedDataset:
@@ -366,6 +375,8 @@ class UCTPlanner(BaseAlgorithm):
              custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
         """Load an agent saved with :meth:`save`. A file that is not such an agent (truncated,
         corrupted, another library's) gets a ValueError that names it."""
+        if model_file_missing(path):
+            raise ValueError(f"cannot load {os.fspath(path)!r}: no such file")
         name = getattr(path, "name", path)
         try:
             data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)

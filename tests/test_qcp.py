@@ -175,8 +175,18 @@ def test_corrupted_or_foreign_files_are_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="dqn.zip.*not saved by a qcp-bench planner"):
         QCP.load(foreign, env=env)
     assert zipfile.is_zipfile(tmp_path / "good.zip")
-    with pytest.raises(ValueError, match="missing.zip"):
-        QCP.load(tmp_path / "missing.zip", env=env)
+
+def test_a_missing_file_is_named_as_given(tmp_path):
+    import baselines
+
+    env = gym.make("qcp/CoopNav-3-v0")
+    for given in (tmp_path / "missing.zip", str(tmp_path / "missing")):  # SB3 would try and name 'missing.zip.zip'
+        with pytest.raises(ValueError) as planner_error:
+            QCP.load(given, env=env)
+        with pytest.raises(FileNotFoundError) as learner_error:
+            baselines.load_agent("dqn", given, env)
+        for exc in (planner_error.value, learner_error.value):
+            assert repr(str(given)) in str(exc) and f"{given}.zip" not in str(exc), str(exc)
 
 
 # ---------------------------------------------------------------- the UCT core

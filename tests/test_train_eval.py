@@ -178,6 +178,20 @@ def test_eval_bad_arguments_are_named(capsys):
         assert all(w in err for w in words), (argv, err)
 
 
+def test_written_files_follow_the_umask(tmp_path):
+    import stat
+
+    from eval.experiment import atomic_write_text
+
+    for umask, mode in ((0o022, 0o644), (0o027, 0o640), (0o002, 0o664)):
+        old = os.umask(umask)
+        try:
+            atomic_write_text(tmp_path / f"{umask:o}.csv", "a,b\n")
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE((tmp_path / f"{umask:o}.csv").stat().st_mode) == mode, f"umask {umask:o}"
+
+
 def test_set_values_are_literals():
     assert parse_set("n_simulations=32") == ("n_simulations", 32)
     assert parse_set("policy_kwargs.max_components=6") == ("policy_kwargs.max_components", 6)
