@@ -239,7 +239,12 @@ class UCTPlanner(BaseAlgorithm):
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
               tb_log_name: str = "run", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfPlanner:
         """Run iterations of Alg. 1 until ``total_timesteps`` team steps have been executed (the
-        last iteration is completed). Returns ``self``."""
+        last iteration is completed). Returns ``self``.
+
+        Callbacks: ``on_step`` after every executed team step (the agent is then inside an
+        iteration that it has not committed); ``on_rollout_start`` / ``on_rollout_end`` around
+        each iteration, ``on_rollout_end`` once the iteration is committed, so an agent saved
+        there holds exactly ``num_timesteps`` timesteps."""
         check_positive_int("total_timesteps", total_timesteps)
         if self.env is None or self._search is None:
             raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
@@ -252,6 +257,7 @@ class UCTPlanner(BaseAlgorithm):
         callback.on_training_start(locals(), globals())
         keep_going = True
         while keep_going and self.num_timesteps < total_timesteps:
+            callback.on_rollout_start()
             keep_going = self._run_iteration(callback)
             if log_interval is not None and self.iteration % log_interval == 0:
                 log_iteration(self.logger, {**self.history[-1], "iterations": self.iteration}, self.num_timesteps)
@@ -259,6 +265,9 @@ class UCTPlanner(BaseAlgorithm):
                 h = self.history[-1]
                 print(f"iteration {self.iteration}: reward {h['normalized_reward']:.3f}, "
                       f"explored {h['explored_states']:.0f} (+{h['new_states']:.0f}), {h['iteration_time']:.2f}s")
+            # the iteration is committed (and logged): the one point where a saved agent holds
+            # exactly num_timesteps (== _completed_timesteps); checkpoint callbacks save here
+            callback.on_rollout_end()
         callback.on_training_end()
         return self
 

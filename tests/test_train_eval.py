@@ -204,49 +204,108 @@ def test_set_values_are_literals():
 
 
 # ---------------------------------------------------------------------------------------- train
-def test_train_end_to_end_checkpoints_and_resume(tmp_path):
+TRAIN_SMALL = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
+               "--set", "policy_kwargs.max_components=6"]
+
+
+def _train_args(logdir, *extra):
+    return ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--seed", "3", "--logdir", str(logdir),
+            "--checkpoint-freq", "3", *TRAIN_SMALL, *extra]
+
+
+def _straight(timesteps):
+    """The uninterrupted run the resumed ones must equal."""
     import gymnasium as gym
+
+    import baselines
+
+    agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
+                                 rollout_length=3, policy_kwargs={"max_components": 6})
+    return agent.learn(timesteps)
+
+
+def _reproducible(history):
+    return [{k: v for k, v in h.items() if not is_timing_column(k)} for h in history]
+
+
+def _scalars(run_dir: pathlib.Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of the run's TensorBoard folder as written (no purging of out-of-order steps)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    folders = {p.parent for p in run_dir.rglob("events.out.tfevents.*")}
+    assert len(folders) == 1, f"one TensorBoard run expected, got {sorted(folders)}"
+    acc = EventAccumulator(str(folders.pop()), purge_orphaned_data=False)
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def _load(path):
+    import gymnasium as gym
 
     import baselines
     import qcp_envs  # noqa: F401
-    from qcp_agents.metrics import TAGS
 
-    small = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
-             "--set", "policy_kwargs.max_components=6"]
-    base = ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--seed", "3", "--logdir",
-            str(tmp_path), "--checkpoint-freq", "3", *small]
-    proc = _run([*base, "--timesteps", "9"])
-    run_dir = tmp_path / "qcp_DoorPassing-v0_s3"
+    return baselines.load_agent("qcp", path, gym.make("qcp/DoorPassing-v0"))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[pathlib.Path, str]:
+    """A 9-step run (3 iterations) with a checkpoint every 3 steps."""
+    logdir = tmp_path_factory.mktemp("train")
+    proc = _run(_train_args(logdir, "--timesteps", "9"))
+    return logdir / "qcp_DoorPassing-v0_s3", proc.stdout
+
+
+def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
+    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+
+    source, stdout = trained
+    run_dir = tmp_path / source.name
+    shutil.copytree(source, run_dir)
     model = run_dir / "model.zip"
-    assert f"model saved to {model}" in proc.stdout
-    env = gym.make("qcp/DoorPassing-v0")
-    agent = baselines.load_agent("qcp", model, env)
+    assert f"model saved to {source / 'model.zip'}" in stdout
+    agent = _load(model)
     assert agent.num_timesteps == 9 and len(agent.history) == 3
     ckpts = sorted((run_dir / "checkpoints").glob("qcp_*_steps.zip"))
     assert [p.name for p in ckpts] == ["qcp_3_steps.zip", "qcp_6_steps.zip", "qcp_9_steps.zip"]
-    events = list(run_dir.rglob("events.out.tfevents.*"))
-    assert len(events) == 1
-    acc = EventAccumulator(str(events[0].parent))
-    acc.Reload()
-    assert set(TAGS.values()) <= set(acc.Tags()["scalars"])
+    for path in ckpts:  # a checkpoint holds what its name says: N timesteps, all of them committed
+        n = int(path.name.split("_")[1])
+        saved = _load(path)
+        assert (saved.num_timesteps, saved._completed_timesteps, len(saved.history)) == (n, n, n // 3), path.name
+    assert set(TAGS.values()) <= set(_scalars(run_dir))
 
-    # an interruption after the 6-step checkpoint: --resume continues from it to 12 steps
+    # killed after the 6-step checkpoint, once iteration 3 was logged: --resume continues from it to 15 steps
     model.unlink()
     ckpts[-1].unlink()
-    proc = _run([*base, "--timesteps", "12", "--resume"])
+    proc = _run([*_train_args(tmp_path, "--timesteps", "15", "--resume")])
     assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
-    resumed = baselines.load_agent("qcp", model, env)
-    assert resumed.num_timesteps == 12 and len(resumed.history) == 4
-    assert len(list(run_dir.rglob("events.out.tfevents.*"))) >= 1
-    # ... exactly as an uninterrupted run of 12 steps
-    straight = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
-                                    rollout_length=3, policy_kwargs={"max_components": 6})
-    straight.learn(12)
-    def reproducible(history):
-        return [{k: v for k, v in h.items() if not is_timing_column(k)} for h in history]
+    resumed = _load(model)
+    assert resumed.num_timesteps == 15 and len(resumed.history) == 5
+    straight = _straight(15)  # ... exactly as an uninterrupted run of 15 steps
+    assert _reproducible(resumed.history) == _reproducible(straight.history)
+    # one TensorBoard curve per tag, every iteration logged once, as the uninterrupted run would
+    scalars = _scalars(run_dir)
+    assert [s for s, _ in scalars[TAGS["normalized_reward"]]] == [3, 6, 9, 12, 15]
+    np.testing.assert_allclose([v for _, v in scalars[TAGS["normalized_reward"]]],
+                               [h["normalized_reward"] for h in straight.history], rtol=1e-6)
+    assert [s for s, _ in scalars[REWARD_VS_EXPLORED_TAG]] == [h["explored_states"] for h in straight.history]
 
-    assert reproducible(resumed.history) == reproducible(straight.history)
+
+def test_train_resume_falls_back_to_the_newest_checkpoint_that_loads(trained, tmp_path):
+    source, _ = trained
+    run_dir = tmp_path / source.name
+    shutil.copytree(source, run_dir)
+    (run_dir / "model.zip").unlink()
+    ckpts = run_dir / "checkpoints"
+    (ckpts / "qcp_9_steps.zip").write_bytes(b"")  # what a kill during an in-place write leaves
+    (ckpts / ".qcp_12_steps.zip.0123abcd.tmp").write_bytes(b"PK\x03\x04")  # ... and during an atomic one
+    proc = _run([*_train_args(tmp_path, "--timesteps", "12", "--resume")])
+    assert "cannot load" in proc.stderr and "qcp_9_steps.zip" in proc.stderr
+    assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
+    assert not list(run_dir.rglob("*.tmp"))
+    resumed = _load(run_dir / "model.zip")
+    assert _reproducible(resumed.history) == _reproducible(_straight(12).history)
+    assert [s for s, _ in _scalars(run_dir)["bench/normalized_reward"]] == [3, 6, 9, 12]
 
 
 def test_train_bad_arguments_are_named(capsys, tmp_path):

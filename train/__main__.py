@@ -19,13 +19,15 @@ are taken (and the budget, when ``--timesteps`` is not given). ``--set KEY=VALUE
 from __future__ import annotations
 
 import argparse
+import io
 import json
-import os
 import pathlib
 import re
 import sys
 import time
 from typing import Any
+
+from stable_baselines3.common.callbacks import BaseCallback
 
 from eval.configs import (ConfigError, algorithm_settings, apply_sets, deep_merge, game_key, load_config,
                           load_experiment)
@@ -84,9 +86,118 @@ def _checkpoint_steps(path: pathlib.Path) -> int:
     return int(m.group(1)) if m else -1
 
 
-def latest_checkpoint(run_dir: pathlib.Path) -> pathlib.Path | None:
-    ckpts = sorted((run_dir / "checkpoints").glob("*_steps.zip"), key=_checkpoint_steps)
-    return ckpts[-1] if ckpts else None
+def save_agent(agent, path: pathlib.Path) -> None:
+    """``agent.save`` written atomically (:func:`~eval.experiment.atomic_write_bytes`): killed at any
+    moment, ``path`` is the old file or the new one, never a truncated one."""
+    from eval.experiment import atomic_write_bytes
+
+    buf = io.BytesIO()
+    agent.save(buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class Checkpoints(BaseCallback):
+    """Saves the agent as ``PREFIX_<N>_steps.zip`` whenever its timesteps pass a multiple of ``freq``,
+    atomically, and only where the agent holds exactly N timesteps: a planner (an agent that commits
+    its work at iteration ends, ``_completed_timesteps``) at the end of an iteration, an SB3 learner
+    after any step (as SB3's ``CheckpointCallback``)."""
+
+    def __init__(self, freq: int, folder: pathlib.Path, prefix: str) -> None:
+        super().__init__()
+        self.freq, self.folder, self.prefix = freq, pathlib.Path(folder), prefix
+        self.last = 0
+
+    def _on_training_start(self) -> None:
+        self.last = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        self._save_if_due()
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._save_if_due()
+
+    def _save_if_due(self) -> None:
+        n = self.model.num_timesteps
+        if n // self.freq > self.last // self.freq and n == getattr(self.model, "_completed_timesteps", n):
+            save_agent(self.model, self.folder / f"{self.prefix}_{n}_steps.zip")
+            self.last = n
+
+
+def load_latest(algo: str, run_dir: pathlib.Path, env) -> tuple[Any, pathlib.Path] | None:
+    """(agent, path) of the run's most advanced file that loads: its newest checkpoint that loads
+    (a damaged one is reported and skipped) or ``model.zip``, whichever holds more timesteps."""
+    import baselines
+
+    def load(path):
+        try:
+            return baselines.load_agent(algo, path, env)
+        except Exception as exc:  # a damaged or foreign file: say so and try the next one
+            print(f"warning: cannot load {path}: {exc}", file=sys.stderr)
+            return None
+
+    found = None
+    for path in sorted((run_dir / "checkpoints").glob("*_steps.zip"), key=_checkpoint_steps, reverse=True):
+        agent = load(path)
+        if agent is not None:
+            found = (agent, path)
+            break
+    model_path = run_dir / "model.zip"
+    if model_path.is_file():
+        agent = load(model_path)
+        if agent is not None and (found is None or agent.num_timesteps >= found[0].num_timesteps):
+            found = (agent, model_path)
+    return found
+
+
+def truncate_tensorboard(folder: pathlib.Path, history: list[dict], timesteps: int) -> int:
+    """Drop from the TensorBoard event files under ``folder`` every scalar logged after the state
+    of an agent saved at ``timesteps`` with ``history`` (a killed run logs past its last
+    checkpoint), so that the run resumed from that save continues one curve per tag with no step
+    logged twice. Each file is rewritten atomically; returns the number of scalars dropped.
+
+    Kept: the tags indexed by timesteps up to ``timesteps``, and of the reward-vs-explored-states
+    and reward-vs-simulator-steps curves (indexed by those counts) the points of the iterations in
+    ``history``; everything that is not a scalar."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    from eval.experiment import atomic_write_bytes
+    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG
+
+    points: dict[str, dict[int, int]] = {REWARD_VS_EXPLORED_TAG: {}, REWARD_VS_SIMULATOR_TAG: {}}
+    for h in history:  # how many points each of these curves keeps at each x
+        for tag, key in ((REWARD_VS_EXPLORED_TAG, "explored_states"), (REWARD_VS_SIMULATOR_TAG, "simulator_steps")):
+            points[tag][int(h[key])] = points[tag].get(int(h[key]), 0) + 1
+
+    def keep(tag: str, step: int) -> bool:
+        if tag not in points:
+            return step <= timesteps
+        left = points[tag].get(step, 0)
+        points[tag][step] = left - 1
+        return left > 0
+
+    dropped = 0
+    for path in sorted(pathlib.Path(folder).rglob("events.out.tfevents.*")):  # in the order they were written
+        buf = io.BytesIO()
+        writer, before = RecordWriter(buf), dropped
+        for raw in RawEventFileLoader(str(path)).Load():
+            event = Event.FromString(raw)
+            values = list(event.summary.value)
+            if values:
+                kept = [v for v in values if keep(v.tag, event.step)]
+                if len(kept) < len(values):
+                    dropped += len(values) - len(kept)
+                    if not kept:
+                        continue
+                    del event.summary.value[:]
+                    event.summary.value.extend(kept)
+                    raw = event.SerializeToString()
+            writer.write(raw)
+        if dropped > before:
+            atomic_write_bytes(path, buf.getvalue())
+    return dropped
 
 
 def _fail(parser: argparse.ArgumentParser, message: str) -> None:
@@ -120,8 +231,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint_freq is not None and args.checkpoint_freq < 1:
         _fail(parser, f"--checkpoint-freq must be >= 1, got {args.checkpoint_freq}")
 
-    from stable_baselines3.common.callbacks import CheckpointCallback
-
     name = args.name or f"{args.algo}_{_slug(args.env)}_s{args.seed}"
     run_dir = pathlib.Path(args.logdir) / name
     ckpt_dir = run_dir / "checkpoints"
@@ -129,33 +238,20 @@ def main(argv: list[str] | None = None) -> int:
     env = gym.make(args.env)
 
     agent = None
-    fresh = True
     if args.resume:
-        candidates = []
-        ckpt = latest_checkpoint(run_dir)
-        if ckpt is not None:
-            candidates.append(ckpt)
-        if model_path.is_file():
-            candidates.append(model_path)
-        loaded = []
-        for path in candidates:
-            try:
-                loaded.append((baselines.load_agent(args.algo, path, env), path))
-            except Exception as exc:  # a corrupt file: say so and use the other candidate
-                print(f"warning: cannot load {path}: {exc}", file=sys.stderr)
+        for stale in run_dir.rglob(".*.tmp"):  # a write that was killed
+            stale.unlink(missing_ok=True)
+        loaded = load_latest(args.algo, run_dir, env)
         if loaded:
-            agent, source = max(loaded, key=lambda p: (p[0].num_timesteps, p[1] == model_path))
-            fresh = False
+            agent, source = loaded
             print(f"resuming {name} from {source} at {agent.num_timesteps} timesteps")
             if args.set or args.config:
                 print("note: a resumed run keeps the hyperparameters it was saved with; --config/--set ignored",
                       file=sys.stderr)
-            if source == model_path and agent.num_timesteps >= timesteps:
-                print(f"{name} already has {agent.num_timesteps} >= {timesteps} timesteps; nothing to do")
-                print(f"model saved to {model_path}")
-                return 0
         else:
             print(f"no checkpoint in {ckpt_dir}; starting {name} from scratch")
+        # what a killed attempt logged after its last save is logged again from there: drop it
+        truncate_tensorboard(run_dir, getattr(agent, "history", None) or [], 0 if agent is None else agent.num_timesteps)
     if agent is None:
         try:
             agent = baselines.make_agent(args.algo, env, seed=args.seed, tensorboard_log=str(run_dir),
@@ -179,23 +275,15 @@ def main(argv: list[str] | None = None) -> int:
         agent.tensorboard_log = str(run_dir)  # the same TensorBoard run continues
 
     freq = args.checkpoint_freq or max(1, timesteps // 10)
-    checkpoint = CheckpointCallback(save_freq=freq, save_path=str(ckpt_dir), name_prefix=args.algo)
     start = time.perf_counter()
-    first = True
-    # learn() until the budget is met. A planner resumed from a checkpoint taken inside an
-    # iteration restarts that iteration, so one call may stop one iteration short: loop.
-    while first or agent.num_timesteps < timesteps:
-        before = agent.num_timesteps
-        remaining = max(timesteps - agent.num_timesteps, 1)
-        agent.learn(total_timesteps=remaining, callback=checkpoint, tb_log_name=args.algo,
-                    reset_num_timesteps=fresh and first, progress_bar=not args.no_progress)
-        first = False
-        if agent.num_timesteps <= before:  # no progress: do not spin
-            break
+    if agent.num_timesteps < timesteps:
+        # resumed (even from scratch): continue the run's TensorBoard folder ALGO_1, not a new ALGO_2
+        agent.learn(total_timesteps=timesteps - agent.num_timesteps, callback=Checkpoints(freq, ckpt_dir, args.algo),
+                    tb_log_name=args.algo, reset_num_timesteps=not args.resume, progress_bar=not args.no_progress)
+    else:
+        print(f"{name} already has {agent.num_timesteps} >= {timesteps} timesteps; nothing to do")
     elapsed = time.perf_counter() - start
-    tmp = run_dir / ".model.tmp.zip"  # atomic: a crash never leaves a half-written model.zip
-    agent.save(tmp)
-    os.replace(tmp, model_path)
+    save_agent(agent, model_path)
     history = getattr(agent, "history", None) or []
     if history:
         h = history[-1]
