@@ -12,20 +12,34 @@ from __future__ import annotations
 from baselines.registry import algorithm_names, get_spec, load_agent, make_agent, register
 from baselines.uct_baselines import RandomUCT, TDSearch, VanillaUCT
 from qcp_agents import QCP
+from qcp_agents.planner import UCTPlanner
+from qcp_envs.core import accepted_params, reject_unknown
 
 
-def _planner(cls):
+def _planner(name, cls):
+    accepted = {"policy"}.union(*(accepted_params(k.__init__, ("env", "_init_setup_model"))
+                                  for k in cls.__mro__ if issubclass(k, UCTPlanner)))
+
     def build(env, seed=None, tensorboard_log=None, policy="GMMPolicy", **kwargs):
+        reject_unknown(kwargs, accepted, f"hyperparameter {{key!r}} for {name!r}")
+        policy_kwargs = kwargs.get("policy_kwargs") or {}
+        if not isinstance(policy_kwargs, dict):
+            raise ValueError(f"policy_kwargs for {name!r} must be a dict, got {policy_kwargs!r}")
+        policy_class = cls.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
+        q_function = getattr(policy_class, "q_function_class", None)
+        if q_function is not None:
+            reject_unknown(policy_kwargs, accepted_params(q_function.__init__, ("n_features", "n_actions", "seed")),
+                           f"policy_kwargs entry {{key!r}} for {name!r} ({q_function.__name__})")
         return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
 
     build.__doc__ = f"Build a {cls.__name__} (keyword arguments: see its class)."
     return build
 
 
-register("qcp", _planner(QCP), QCP, "Q-CP: UCT with admissible actions from GMR Q-values")
-register("vanilla-uct", _planner(VanillaUCT), VanillaUCT, "UCT expanding every action")
-register("random-uct", _planner(RandomUCT), RandomUCT, "UCT expanding one random action per node")
-register("td-search", _planner(TDSearch), TDSearch, "TD-search: epsilon-greedy simulations, no UCB")
+register("qcp", _planner("qcp", QCP), QCP, "Q-CP: UCT with admissible actions from GMR Q-values")
+register("vanilla-uct", _planner("vanilla-uct", VanillaUCT), VanillaUCT, "UCT expanding every action")
+register("random-uct", _planner("random-uct", RandomUCT), RandomUCT, "UCT expanding one random action per node")
+register("td-search", _planner("td-search", TDSearch), TDSearch, "TD-search: epsilon-greedy simulations, no UCB")
 
 import importlib.util
 

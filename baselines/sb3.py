@@ -32,14 +32,12 @@ See ``docs/baselines.md`` for the design and the tuned hyperparameters.
 from __future__ import annotations
 
 import copy
-import difflib
 import errno
-import inspect
 import io
 import pathlib
 import time
 import warnings
-from typing import Any, Callable, ClassVar, Iterable, TypeVar
+from typing import Any, Callable, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -57,7 +55,7 @@ import qcp_envs  # noqa: F401  (registers the games)
 from baselines.registry import register
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.planner import model_file_missing
-from qcp_envs.core import Scenario, check_positive_int
+from qcp_envs.core import Scenario, accepted_params, check_positive_int, reject_unknown
 from qcp_envs.parallel_env import CooperativeParallelEnv
 from qcp_envs.team_env import FlattenJointAction, TeamEnv
 
@@ -564,33 +562,19 @@ class SharedPPO(BenchAgentMixin, PPO):
 
 
 # ---------------------------------------------------------------------------------------------- factory
-def _accepted_params(func: Callable, skip: Iterable[str]) -> set[str]:
-    return {p for p in inspect.signature(func).parameters if p not in set(skip) | {"self", "args", "kwargs"}}
-
-
-def _reject_unknown(keys, accepted: set[str], what: str) -> None:
-    """A ValueError for the first key not in ``accepted``: ``what`` (formatted with ``key``), the
-    close matches and everything accepted."""
-    for key in keys:
-        if key not in accepted:
-            close = difflib.get_close_matches(key, sorted(accepted), n=3)
-            hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
-            raise ValueError(f"unknown {what.format(key=key)}.{hint} Accepted: {', '.join(sorted(accepted))}")
-
-
 def check_overrides(name: str, cls: type[BenchAgentMixin], overrides: dict[str, Any], policy: Any = "MlpPolicy") -> None:
     """A ValueError naming the bad key (and the close matches) for an unknown hyperparameter or
     ``policy_kwargs`` entry, or an obviously invalid value, before SB3 sees it."""
-    accepted = _accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model"))
+    accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model"))
     accepted |= set(cls.bench_params)
-    _reject_unknown(overrides, accepted, f"hyperparameter {{key!r}} for {name!r}")
+    reject_unknown(overrides, accepted, f"hyperparameter {{key!r}} for {name!r}")
     policy_cls = cls.sb3_class.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
     policy_kwargs = overrides.get("policy_kwargs") or {}
     if not isinstance(policy_kwargs, dict):
         raise ValueError(f"policy_kwargs for {name!r} must be a dict, got {policy_kwargs!r}")
     if isinstance(policy_cls, type):
-        allowed = _accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
-        _reject_unknown(policy_kwargs, allowed, f"policy_kwargs entry {{key!r}} for {name!r} ({policy_cls.__name__})")
+        allowed = accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
+        reject_unknown(policy_kwargs, allowed, f"policy_kwargs entry {{key!r}} for {name!r} ({policy_cls.__name__})")
     for key in ("gamma", "gae_lambda", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
                 "tau"):
         if key in overrides and not (isinstance(overrides[key], (int, float)) and 0 <= overrides[key] <= 1):

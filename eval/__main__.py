@@ -22,7 +22,8 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one thread per run
     os.environ.setdefault(_var, "1")
 
-from eval.configs import PAPER_CONFIG, ConfigError, apply_sets, load_experiment  # noqa: E402
+from eval.configs import (PAPER_CONFIG, ConfigError, apply_experiment_sets, check_experiment,  # noqa: E402
+                          load_experiment)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -84,15 +85,32 @@ def _algorithms(config: dict, args) -> list[str]:
 
 
 def _setup(args):
+    """The experiment, its output folder, algorithms and runs, all checked: a ConfigError here is
+    the only way bad input stops a sweep, and it does so before the first run."""
+    import baselines
+    from eval.experiment import check_output_dir, check_runs, plan_runs
+
     config = load_experiment(args.config, quick=args.quick)
-    apply_sets(config, args.set)
+    apply_experiment_sets(config, args.set)
     if args.seeds is not None:
         if args.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
         config["seeds"] = args.seeds
-    out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
+    check_experiment(config, baselines.algorithm_names())
     algos = _algorithms(config, args)
-    return config, out, algos
+    out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
+    if args.command == "paper":
+        if args.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+        tb = None if args.no_tensorboard else out / "tensorboard"
+        specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
+        check_runs(specs)
+        check_output_dir(out, "--out")
+    else:
+        specs = plan_runs(config, algorithms=algos, games=args.games)
+        if not out.is_dir():
+            raise ConfigError(f"--out {str(out)!r} is not a folder of an earlier run (python -m eval paper --out ...)")
+    return config, out, algos, specs
 
 
 def _report(config, out, specs, algos, wall):
@@ -144,18 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         print("gymnasium ids:", ", ".join(qcp_envs.GAMES))
         return 0
     try:
-        config, out, algos = _setup(args)
-        if args.command == "paper" and args.workers < 1:
-            raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-        from eval.experiment import atomic_write_text, plan_runs, run_sweep
-
-        tb = None if (args.command != "paper" or args.no_tensorboard) else out / "tensorboard"
-        specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
+        config, out, algos, specs = _setup(args)
     except ConfigError as exc:
         parser.error(str(exc))
     wall = None
     if args.command == "paper":
-        out.mkdir(parents=True, exist_ok=True)
+        from eval.experiment import atomic_write_text, run_sweep
+
         atomic_write_text(out / "experiment.json", json.dumps(
             {"config": config, "algorithms": algos, "runs": len(specs), "quick": args.quick}, indent=2,
             default=str) + "\n")

@@ -19,6 +19,8 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
+from qcp_envs.core import check_positive_int, reject_unknown
+
 #: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "experiments"
 PAPER_CONFIG = CONFIG_DIR / "paper.yaml"
@@ -151,6 +153,77 @@ def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False)
     return config
 
 
+#: what an experiment file holds at top level (``quick:`` is merged by --quick and then gone)
+EXPERIMENT_KEYS = ("experiment", "description", "seeds", "final_iterations", "eval_episodes", "algorithms",
+                   "extra_algorithms", "kinds", "defaults", "games")
+#: what a game of ``games:`` holds besides its layers of hyperparameters
+GAME_KEYS = ("env", "label", "iterations")
+#: the budget keys a layer may hold besides hyperparameters
+BUDGET_KEYS = ("iterations", "timesteps_per_iteration", "timesteps")
+
+
+def _count(key: str, value: Any, minimum: int = 1) -> int:
+    try:
+        return check_positive_int(key, value, minimum)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def apply_experiment_sets(config: dict[str, Any], items: Iterable[str]) -> dict[str, Any]:
+    """:func:`apply_sets` for an experiment: a ``--set games.G...`` must name one of its games."""
+    for item in items:
+        key, value = parse_set(item)
+        parts = key.split(".")
+        if parts[0] == "games" and len(parts) > 1:
+            reject_unknown([parts[1]], config.get("games") or {}, f"game {{key!r}} in --set {item}", ConfigError)
+        set_dotted(config, key, value)
+    return config
+
+
+def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) -> None:
+    """A ConfigError that names the key, for anything in an experiment (file and ``--set`` merged)
+    that would stop a run later: an unknown key (with the close matches and what is accepted),
+    a count that is not a positive integer, a layer that is not a mapping. ``algorithms``: the
+    registered names (each may name a layer). Hyperparameters inside the layers are checked by
+    building the agents (:func:`eval.experiment.check_runs`)."""
+    reject_unknown(config, EXPERIMENT_KEYS, "key {key!r} in the experiment", ConfigError)
+    for key, minimum in (("seeds", 1), ("final_iterations", 1), ("eval_episodes", 0)):
+        if key in config:
+            _count(key, config[key], minimum)
+    for key in ("algorithms", "extra_algorithms"):
+        if not isinstance(config.get(key, []), list) or not all(isinstance(a, str) for a in config.get(key, [])):
+            raise ConfigError(f"{key} must be a list of algorithm names, got {config[key]!r}")
+    kinds = config.get("kinds") or {}
+    if not isinstance(kinds, dict):
+        raise ConfigError(f"kinds must be a mapping of algorithm to kind (e.g. dqn: learner), got {kinds!r}")
+    layers = {"all", "planner", "learner", *kinds, *map(str, kinds.values()), *algorithms, *config["algorithms"],
+              *config.get("extra_algorithms", [])}
+    defaults = config.get("defaults") or {}
+    if not isinstance(defaults, dict):
+        raise ConfigError(f"defaults must be a mapping of layers, got {defaults!r}")
+    reject_unknown(defaults, layers, "layer {key!r} in defaults", ConfigError)
+    sections = [(f"defaults.{name}", layer) for name, layer in defaults.items()]
+    games = config["games"]
+    if not isinstance(games, dict) or not games:
+        raise ConfigError(f"games must be a mapping of game name to its settings, got {games!r}")
+    for g, game in games.items():
+        if not isinstance(game, dict):
+            raise ConfigError(f"games.{g} must be a mapping (env, iterations, layers), got {game!r}")
+        reject_unknown(game, {*GAME_KEYS, *layers}, f"key {{key!r}} in games.{g} (hyperparameters go in a layer, "
+                       f"e.g. games.{g}.planner.KEY)", ConfigError)
+        if not isinstance(game.get("env", g), str):
+            raise ConfigError(f"games.{g}.env must be a gymnasium id, got {game['env']!r}")
+        if "iterations" in game:
+            _count(f"games.{g}.iterations", game["iterations"])
+        sections += [(f"games.{g}.{name}", layer) for name, layer in game.items() if name not in GAME_KEYS]
+    for where, layer in sections:
+        if not isinstance(layer, dict):
+            raise ConfigError(f"{where} must be a mapping of hyperparameters, got {layer!r}")
+        for key in BUDGET_KEYS:
+            if key in layer:
+                _count(f"{where}.{key}", layer[key])
+
+
 def game_key(config: Mapping[str, Any], env_id: str) -> str:
     """The key of ``config["games"]`` whose ``env`` is ``env_id`` (or which is ``env_id``)."""
     games = config.get("games", {})
@@ -192,4 +265,5 @@ def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[
 
 
 __all__ = ["ConfigError", "load_config", "parse_value", "parse_set", "set_dotted", "apply_sets", "deep_merge",
-           "load_experiment", "game_key", "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG"]
+           "load_experiment", "apply_experiment_sets", "check_experiment", "game_key", "algorithm_settings",
+           "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS"]

@@ -243,6 +243,56 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     return {"name": spec.name, "records": records, "run_time": run_time, "pid": os.getpid()}
 
 
+def check_runs(specs: Sequence[RunSpec]) -> None:
+    """Build the agent of every (game, algorithm) of the sweep once, with its hyperparameters, and
+    size its budget: an unknown or misspelt hyperparameter, a value out of range or a missing extra
+    (the agents check their arguments when built) stops the sweep before its first run, with a
+    ConfigError naming the game, the algorithm and the agent's message. Costs milliseconds a pair."""
+    import gymnasium as gym
+
+    import baselines
+    import qcp_envs
+
+    checked = set()
+    for spec in specs:
+        if (spec.game, spec.algo) in checked:  # the seeds of a (game, algorithm) share its settings
+            continue
+        checked.add((spec.game, spec.algo))
+        if spec.env not in gym.registry:
+            raise ConfigError(f"games.{spec.game}.env: unknown gymnasium id {spec.env!r}; the qcp games are "
+                              f"{list(qcp_envs.GAMES)}")
+        env = gym.make(spec.env)
+        try:
+            agent = baselines.make_agent(spec.algo, env, seed=spec.run_seed, **dict(spec.hyperparameters))
+            budget_of(spec, agent)
+            agent.env.close()
+        except (ValueError, TypeError, ImportError) as exc:
+            raise ConfigError(f"{spec.game} / {spec.algo}: {exc}") from None
+        finally:
+            env.close()
+
+
+def check_output_dir(path: pathlib.Path, option: str) -> pathlib.Path:
+    """Create the folder ``path`` (with its parents) and write a probe file in it; a ConfigError
+    naming ``option``, the path and the reason when it cannot be used (a file in the way, no
+    permission, a read-only file system)."""
+    path = pathlib.Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), path)
+        raise ConfigError(f"{option} {str(path)!r} cannot be created: {str(blocker)!r} is a file") from None
+    except OSError as exc:
+        raise ConfigError(f"{option} {str(path)!r} cannot be created: {exc.strerror or exc}") from None
+    probe = path / f".qcp-bench-probe-{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666))
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"{option} {str(path)!r} is not writable: {exc.strerror or exc}") from None
+    return path
+
+
 # ---------------------------------------------------------------------- files
 def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder, fsync and ``os.replace``: a
@@ -439,5 +489,5 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
     return frame
 
 
-__all__ = ["RunSpec", "plan_runs", "run_one", "run_sweep", "combine", "derive_seed", "atomic_write_text",
-           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]
+__all__ = ["RunSpec", "plan_runs", "check_runs", "check_output_dir", "run_one", "run_sweep", "combine", "derive_seed",
+           "atomic_write_text", "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

@@ -18,9 +18,11 @@ explored-states count, input validation) is generic and lives here.
 from __future__ import annotations
 
 import abc
+import difflib
 import functools
+import inspect
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -282,3 +284,19 @@ def check_positive_float(name: str, value: Any) -> float:
     if not np.isfinite(number) or number <= 0:
         raise ValueError(f"{name} must be a positive number, got {value!r}")
     return number
+
+
+def accepted_params(func: Callable, skip: Iterable[str] = ()) -> set[str]:
+    """The keyword parameters of ``func`` (without ``self``, ``*args``, ``**kwargs`` and ``skip``)."""
+    return {p for p in inspect.signature(func).parameters if p not in set(skip) | {"self", "args", "kwargs"}}
+
+
+def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str, error: type[Exception] = ValueError) -> None:
+    """``error`` for the first key not in ``accepted``: "unknown ``what``" (formatted with ``key``),
+    the close matches and everything accepted."""
+    accepted = sorted(accepted)
+    for key in keys:
+        if key not in accepted:
+            close = difflib.get_close_matches(key, accepted, n=3)
+            hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
+            raise error(f"unknown {what.format(key=key)}.{hint} Accepted: {', '.join(accepted)}")

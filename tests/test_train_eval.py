@@ -164,18 +164,83 @@ def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
     pd.testing.assert_frame_equal(_metrics(out), sliced.reset_index(drop=True))  # same numbers as local
 
 
-def test_eval_bad_arguments_are_named(capsys):
+def _unwritable_dir(tmp_path: pathlib.Path) -> pathlib.Path:
+    """A folder this process cannot write in: a read-only one, or for root (whom permissions do
+    not stop) a pseudo file system's."""
+    def writable(folder):
+        try:
+            (folder / ".probe").touch()
+        except OSError:
+            return False
+        (folder / ".probe").unlink()
+        return True
+
+    read_only = tmp_path / "read-only"
+    read_only.mkdir()
+    read_only.chmod(0o555)
+    for folder in (read_only, pathlib.Path("/sys"), pathlib.Path("/proc")):
+        if folder.is_dir() and not writable(folder):
+            return folder
+    pytest.skip("no folder that this user cannot write in")
+
+
+#: bad input to `python -m eval paper`: each must end with exit code 2, before any run, and one
+#: error line holding these words
+EVAL_BAD_INPUT = [
+    (["--algos", "nope"], ["nope", "qcp"]),
+    (["--games", "mars"], ["mars", "coopnav"]),
+    (["--set", "seeds"], ["KEY=VALUE"]),
+    (["--config", "missing.yaml"], ["missing.yaml"]),
+    (["--set", "games.coopnav.planner.n_simulatons=3"], ["'n_simulatons'", "Did you mean 'n_simulations'?"]),
+    (["--set", "games.coopnav.planner.n_simulations=-3"], ["coopnav / qcp", "n_simulations must be an integer >= 1", "-3"]),
+    (["--set", "games.door.qcp.policy_kwargs.max_component=6"], ["'max_component'", "'max_components'"]),
+    (["--set", "games.coopnav.iterations=-1"], ["games.coopnav.iterations must be an integer >= 1", "-1"]),
+    (["--set", "defaults.planner.horizon=0"], ["horizon must be an integer >= 1", "got 0"]),
+    (["--set", "seeds=abc"], ["seeds must be an integer >= 1", "'abc'"]),
+    (["--set", "seedz=3"], ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
+    (["--set", "games.nope.x=1"], ["unknown game 'nope'", "coopnav, door, handover"]),
+    (["--set", "games.coopnav.plannr.n_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
+    (["--set", "games.coopnav.n_steps=2"], ["'n_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
+    (["--set", "games.door.env=qcp/Door-v0"], ["qcp/Door-v0", "qcp/DoorPassing-v0"]),
+    (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "positive integer"]),
+    (["--seeds", "0"], ["--seeds must be >= 1"]),
+    (["--workers", "0"], ["--workers must be >= 1"]),
+]
+
+
+@pytest.mark.parametrize("argv, words", EVAL_BAD_INPUT, ids=[" ".join(a) for a, _ in EVAL_BAD_INPUT])
+def test_eval_bad_input_is_one_line_and_exit_2_before_any_run(capsys, tmp_path, argv, words):
     from eval.__main__ import main
 
-    for argv, words in ((["paper", "--algos", "nope"], ["nope", "qcp"]),
-                        (["paper", "--games", "mars"], ["mars", "coopnav"]),
-                        (["paper", "--set", "seeds"], ["KEY=VALUE"]),
-                        (["paper", "--config", "missing.yaml"], ["missing.yaml"])):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 2
-        err = capsys.readouterr().err
-        assert all(w in err for w in words), (argv, err)
+    out = tmp_path / "results"
+    with pytest.raises(SystemExit) as exc:
+        main(["paper", "--quick", "--out", str(out), *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert all(w in errors[0] for w in words), (argv, err)
+    assert not out.exists(), "a run started before the input was checked"
+
+
+def test_eval_and_train_refuse_an_output_folder_they_cannot_create(capsys, tmp_path):
+    from eval.__main__ import main as eval_main
+    from train.__main__ import main as train_main
+
+    (tmp_path / "afile").write_text("")
+    read_only = _unwritable_dir(tmp_path)
+    cases = [(tmp_path / "afile" / "sub", "is a file"), (tmp_path / "afile", "is a file"),
+             (read_only / "sub", "cannot be created"), (read_only, "not writable")]
+    for folder, words in cases:
+        for main, argv in ((eval_main, ["paper", "--quick", "--out", str(folder)]),
+                           (train_main, ["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--timesteps", "3",
+                                         "--logdir", str(folder)])):
+            with pytest.raises(SystemExit) as exc:
+                main(argv)
+            assert exc.value.code == 2
+            err = capsys.readouterr().err
+            errors = [line for line in err.splitlines() if "error:" in line]
+            assert len(errors) == 1 and str(folder) in errors[0] and words in errors[0], err
 
 
 def test_written_files_follow_the_umask(tmp_path):
@@ -312,11 +377,19 @@ def test_train_bad_arguments_are_named(capsys, tmp_path):
     from train.__main__ import main
 
     common = ["--timesteps", "3", "--logdir", str(tmp_path)]
+    bad_experiment = tmp_path / "exp.yaml"
+    bad_experiment.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text() + "seedz: 3\n")
     cases = (
         (["--algo", "nope", "--env", "qcp/DoorPassing-v0"], ["unknown algorithm 'nope'", "qcp", "vanilla-uct"]),
         (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v0"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations"], ["malformed --set", "KEY=VALUE"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "bogus=1"], ["bogus"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulatons=3"], ["Did you mean 'n_simulations'?"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations=-3"], ["n_simulations", ">= 1"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.max_component=6"],
+         ["Did you mean 'max_components'?"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(bad_experiment)],
+         ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
     )
     for argv, words in cases:

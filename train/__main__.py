@@ -29,8 +29,8 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from eval.configs import (ConfigError, algorithm_settings, apply_sets, deep_merge, game_key, load_config,
-                          load_experiment)
+from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, deep_merge, game_key,
+                          load_config, load_experiment)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -60,14 +60,16 @@ def _slug(env_id: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", env_id.split("/")[-1]).strip("-")
 
 
-def resolve_hyperparameters(args) -> tuple[dict[str, Any], int | None]:
-    """(hyperparameters, timesteps from the config or None) from --config and --set."""
+def resolve_hyperparameters(args, algorithms: list[str] = ()) -> tuple[dict[str, Any], int | None]:
+    """(hyperparameters, timesteps from the config or None) from --config and --set; an experiment
+    file is checked whole (:func:`~eval.configs.check_experiment`, ``algorithms`` the registered ones)."""
     hyper: dict[str, Any] = {}
     timesteps = None
     if args.config:
         data = load_config(args.config)
         if "games" in data:  # an experiment file
             config = load_experiment(args.config)
+            check_experiment(config, algorithms)
             s = algorithm_settings(config, game_key(config, args.env), args.algo)
             hyper = s["hyperparameters"]
             if s["timesteps"] is not None:
@@ -220,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         _fail(parser, f"unknown env {args.env!r}; the qcp games are {list(qcp_envs.GAMES)} "
                       "(any registered gymnasium id is accepted)")
     try:
-        hyper, config_timesteps = resolve_hyperparameters(args)
+        hyper, config_timesteps = resolve_hyperparameters(args, names)
     except ConfigError as exc:
         _fail(parser, str(exc))
     timesteps = args.timesteps if args.timesteps is not None else config_timesteps
@@ -235,6 +237,13 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = pathlib.Path(args.logdir) / name
     ckpt_dir = run_dir / "checkpoints"
     model_path = run_dir / "model.zip"
+    from eval.experiment import atomic_write_text, check_output_dir
+
+    try:
+        check_output_dir(pathlib.Path(args.logdir), "--logdir")
+        check_output_dir(run_dir, "the run folder (--logdir/--name)")
+    except ConfigError as exc:
+        _fail(parser, str(exc))
     env = gym.make(args.env)
 
     agent = None
@@ -258,11 +267,10 @@ def main(argv: list[str] | None = None) -> int:
                                          verbose=args.verbose, **hyper)
         except TypeError as exc:
             _fail(parser, f"algorithm {args.algo!r} does not take these hyperparameters {sorted(hyper)}: {exc}")
-        except ValueError as exc:
-            _fail(parser, f"bad hyperparameter for {args.algo!r}: {exc}")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        from eval.experiment import atomic_write_text
-
+        except ValueError as exc:  # the agents name the hyperparameter and what it takes
+            _fail(parser, str(exc))
+        except ImportError as exc:  # an optional extra, e.g. SuperSuit for ppo-shared
+            _fail(parser, str(exc))
         try:
             import yaml
 
