@@ -175,7 +175,10 @@ def make_shared_vec_env(env: Any, n_envs: int = 1) -> VecEnv:
 
     ``env`` is a game id, a team env (its game model is reused) or a qcp PettingZoo parallel env.
     """
-    import supersuit as ss
+    try:
+        import supersuit as ss
+    except ImportError as exc:
+        raise ImportError("ppo-shared needs SuperSuit: pip install 'qcp-bench[ppo-shared]' (or pip install supersuit)") from exc
 
     if isinstance(env, VecEnv):
         return env

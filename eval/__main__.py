@@ -23,7 +23,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # o
     os.environ.setdefault(_var, "1")
 
 from eval.configs import (PAPER_CONFIG, ConfigError, apply_experiment_sets, check_experiment,  # noqa: E402
-                          load_experiment)
+                          load_experiment, packaged_configs)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -32,7 +32,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--config", default=str(PAPER_CONFIG), help="experiment file (default: eval/experiments/paper.yaml)")
+        q.add_argument("--config", default="paper", help="experiment file, or the name of a packaged one "
+                       f"({', '.join(packaged_configs())}; default: paper)")
         q.add_argument("--quick", action="store_true", help="merge the config's quick: section (CI-sized run)")
         q.add_argument("--all", action="store_true", help="add the config's extra_algorithms (dqn, ppo) "
                        "that are registered in baselines")
@@ -160,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         print("games:", ", ".join(f"{k} ({g['env']}, {g['iterations']} iterations)" for k, g in config["games"].items()))
         print("registered algorithms:", ", ".join(baselines.algorithm_names()))
         print("gymnasium ids:", ", ".join(qcp_envs.GAMES))
+        print("packaged configs (--config NAME):", ", ".join(packaged_configs()))
         return 0
     try:
         config, out, algos, specs = _setup(args)

@@ -1,7 +1,7 @@
 """Configuration files and command-line overrides, shared by ``python -m train`` and ``python -m eval``.
 
 * :func:`load_config` reads a YAML (``.yaml`` / ``.yml``, needs pyyaml) or TOML (``.toml``) file
-  into a plain dict.
+  into a plain dict; a config shipped in the package is also found by its name (``paper``).
 * :func:`parse_set` turns ``--set KEY=VALUE`` into ``(KEY, value)``: ``KEY`` is a dotted path
   (``policy_kwargs.max_components``), ``VALUE`` a Python literal (``32``, ``0.5``, ``[1, 2]``,
   ``{'a': 1}``, ``None``, ``True``) or, failing that, a YAML scalar / flow collection
@@ -40,11 +40,28 @@ def _yaml():
     return yaml
 
 
+def packaged_configs() -> list[str]:
+    """Names of the config files shipped in the package (``eval/experiments/NAME.yaml``)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def resolve_config(path: str | pathlib.Path) -> pathlib.Path:
+    """The file ``path`` names: a file, else a config shipped in the package by name (``paper``,
+    ``train_qcp_door``, with or without ``.yaml``), which works from an installed wheel too."""
+    given = pathlib.Path(path)
+    if given.is_file():
+        return given
+    packaged = CONFIG_DIR / (given.name if given.suffix else f"{given.name}.yaml")
+    if given.parent == pathlib.Path() and packaged.is_file():
+        return packaged
+    raise ConfigError(f"config file {str(path)!r} does not exist; the packaged configs are "
+                      f"{', '.join(packaged_configs())} (e.g. --config paper)")
+
+
 def load_config(path: str | pathlib.Path) -> dict[str, Any]:
-    """Read a YAML or TOML config file into a dict (an empty file is an empty dict)."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
+    """Read a YAML or TOML config file (or a packaged config by name, :func:`resolve_config`) into
+    a dict (an empty file is an empty dict)."""
+    path = resolve_config(path)
     text = path.read_text()
     suffix = path.suffix.lower()
     try:
@@ -264,6 +281,6 @@ def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[
             "timesteps": None if timesteps is None else int(timesteps), "kind": kind}
 
 
-__all__ = ["ConfigError", "load_config", "parse_value", "parse_set", "set_dotted", "apply_sets", "deep_merge",
+__all__ = ["ConfigError", "packaged_configs", "resolve_config", "load_config", "parse_value", "parse_set", "set_dotted", "apply_sets", "deep_merge",
            "load_experiment", "apply_experiment_sets", "check_experiment", "game_key", "algorithm_settings",
            "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS"]

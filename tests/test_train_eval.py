@@ -413,3 +413,47 @@ def test_train_takes_the_experiment_config(tmp_path):
     saved = yaml.safe_load((tmp_path / "random-uct_YoubotHandover-v0_s0" / "config.yaml").read_text())
     assert saved["hyperparameters"]["n_steps"] == 2 and saved["hyperparameters"]["policy_kwargs"] == {
         "max_components": 5}
+
+
+def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatch, capsys):
+    import yaml
+
+    from eval.__main__ import main as eval_main
+    from eval.configs import load_config
+    from train.__main__ import main as train_main
+
+    monkeypatch.chdir(tmp_path)  # no eval/experiments/ here, as with a wheel installed elsewhere
+    assert load_experiment("paper") == load_experiment("paper.yaml") and "door" in load_experiment("paper")["games"]
+    with pytest.raises(ConfigError, match="the packaged configs are paper, train_qcp_door"):
+        load_config("eval/experiments/paper.yaml")
+    assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door", "--set", "n_steps=2",
+                       "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs", "--no-progress"]) == 0
+    saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v0_s0" / "config.yaml").read_text())
+    assert saved["hyperparameters"]["policy_kwargs"] == {"max_components": 6}
+    with pytest.raises(SystemExit):  # eval reads the packaged experiment by name (and checks it)
+        eval_main(["paper", "--config", "paper", "--set", "seedz=3"])
+    assert "unknown key 'seedz'" in capsys.readouterr().err
+
+
+def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
+    """ppo-shared without SuperSuit: eval --all and train --algo ppo-shared say what to install."""
+    script = (
+        "import sys; sys.modules['supersuit'] = None  # as if SuperSuit were not installed\n"
+        "from eval.__main__ import main as eval_main\n"
+        "from train.__main__ import main as train_main\n"
+        "for main, argv in ((eval_main, ['paper', '--quick', '--all', '--out', sys.argv[1]]),\n"
+        "                   (train_main, ['--algo', 'ppo-shared', '--env', 'qcp/CoopNav-3-v0', '--timesteps', '2',\n"
+        "                                 '--logdir', sys.argv[2]])):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit as exc:\n"
+        "        print('exit', exc.code)\n"
+    )
+    out = tmp_path / "results"
+    proc = subprocess.run([sys.executable, "-c", script, str(out), str(tmp_path / "runs")], cwd=REPO, env=ENV,
+                          capture_output=True, text=True, timeout=240)
+    assert proc.stdout.split() == ["exit", "2", "exit", "2"], proc.stdout + proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert all("ppo-shared needs SuperSuit: pip install 'qcp-bench[ppo-shared]'" in e for e in errors), errors
+    assert not out.exists(), "eval started the sweep"

@@ -1,7 +1,7 @@
 """``python -m train`` / ``qcp-train``: train one agent of the benchmark.
 
     python -m train --algo qcp --env qcp/DoorPassing-v0 --seed 0 --timesteps 2000 --logdir runs/
-    python -m train --algo qcp --env qcp/DoorPassing-v0 --config eval/experiments/paper.yaml \\
+    python -m train --algo qcp --env qcp/DoorPassing-v0 --config paper \\
         --set n_simulations=32 --set policy_kwargs.max_components=6
     python -m train ... --resume          # continue from the latest checkpoint of the same run
 
@@ -10,9 +10,10 @@ Everything of a run lives in ``LOGDIR/NAME/`` (NAME defaults to ``ALGO_GAME_sSEE
 --logdir LOGDIR``), ``checkpoints/ALGO_<steps>_steps.zip`` (every ``--checkpoint-freq`` timesteps)
 and the final ``model.zip``, whose path is printed at the end.
 
-``--config`` takes either a flat mapping of hyperparameters (``eval/experiments/train_qcp_door.yaml``) or
-an experiment file such as ``eval/experiments/paper.yaml``, from which the game's and algorithm's layers
-are taken (and the budget, when ``--timesteps`` is not given). ``--set KEY=VALUE`` overrides
+``--config`` takes either a flat mapping of hyperparameters (``--config train_qcp_door``, the packaged
+``eval/experiments/train_qcp_door.yaml``) or an experiment file such as ``--config paper``, from which
+the game's and algorithm's layers are taken (and the budget, when ``--timesteps`` is not given); a
+packaged config is named without its folder, any other file by its path. ``--set KEY=VALUE`` overrides
 (dotted keys for nested settings; values are Python / YAML literals).
 """
 
@@ -44,7 +45,8 @@ def _parser() -> argparse.ArgumentParser:
                         "default: the budget of an experiment --config")
     p.add_argument("--logdir", default="runs", help="root of the run folders (default: runs/)")
     p.add_argument("--name", default=None, help="run folder name (default: ALGO_GAME_sSEED)")
-    p.add_argument("--config", default=None, help="YAML/TOML file of hyperparameters or an experiment file")
+    p.add_argument("--config", default=None, help="YAML/TOML file of hyperparameters or an experiment file, or the "
+                   "name of a packaged one (paper, train_qcp_door)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set n_simulations=32 "
                         "--set policy_kwargs.max_components=6 (repeatable)")

@@ -1,4 +1,4 @@
-# Hyperparameters for `python -m train --algo qcp --env qcp/DoorPassing-v0 --config eval/experiments/train_qcp_door.yaml`
+# Hyperparameters for `python -m train --algo qcp --env qcp/DoorPassing-v0 --config train_qcp_door`
 # (a flat mapping: every key is a keyword argument of baselines.make_agent; --set overrides them).
 n_steps: 10
 n_simulations: 16
