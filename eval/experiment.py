@@ -98,11 +98,17 @@ def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Se
                 specs.append(RunSpec(g, env_id, algo, int(seed), s["iterations"], s["timesteps_per_iteration"],
                                      s["timesteps"], s["hyperparameters"], int(config.get("eval_episodes", 0)), tb))
 
-    def cost(spec: RunSpec) -> float:  # a rough cost, to start the longest runs first
-        h = spec.hyperparameters
-        return (spec.iterations or 1) * float(h.get("n_steps", 1)) * float(h.get("n_simulations", 1))
+    return sorted(specs, key=run_cost, reverse=True)
 
-    return sorted(specs, key=cost, reverse=True)
+
+def run_cost(spec: RunSpec) -> float:
+    """A run's planned cost in its own unit: timesteps x simulations per search (1 for a learner).
+    Runs of one algorithm on one game cost about the same seconds per unit; across algorithms and
+    games the rate differs (see :class:`SweepProgress`). The longest runs are started first."""
+    h = spec.hyperparameters
+    per_iteration = spec.timesteps_per_iteration or h.get("n_steps", 1)
+    timesteps = spec.timesteps or (spec.iterations or 1) * float(per_iteration)
+    return float(timesteps) * float(h.get("n_simulations", 1))
 
 
 # ---------------------------------------------------------------------- one run (in a worker)
@@ -194,6 +200,10 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     import baselines
     import qcp_envs  # noqa: F401  (registers the games)
 
+    try:  # imported by the first mixture fit: a one-off cost of the worker (1.3 s), not of its first run
+        import sklearn.mixture  # noqa: F401
+    except ImportError:  # pragma: no cover
+        pass
     _fault_once()
     start = time.perf_counter()  # the run's time, without the worker's one-off imports
     cpu_start = time.process_time()
@@ -364,48 +374,78 @@ def _init_worker(parent: int | None = None) -> None:
         threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
 
-def _progress(total: int, disable: bool):
-    try:
-        from tqdm import tqdm
+class SweepProgress:
+    """The sweep's progress bar (stderr) with an estimate of the time left that does not
+    extrapolate from the first finished run: no estimate until a run has finished, then every run
+    not finished yet costs its :func:`run_cost` at the seconds per unit measured on the finished
+    runs (their ``run_time`` in the worker, without its start-up) of the same game and algorithm,
+    else of the same algorithm, else of all, shared by the ``workers``."""
 
-        return tqdm(total=total, desc="runs", unit="run", disable=disable, file=sys.stderr)
-    except ImportError:  # pragma: no cover
-        return None
-
-
-def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec, dict], None],
-               progress: bool) -> None:
-    bar = _progress(len(specs), not progress)
-    try:
-        if workers <= 1:
-            for spec in specs:
-                on_result(spec, run_one(spec))
-                if bar is not None:
-                    bar.update(1)
-            return
-        ctx = multiprocessing.get_context("spawn")
-        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                      initargs=(os.getpid(),))
+    def __init__(self, specs: Sequence[RunSpec], workers: int, disable: bool = False) -> None:
+        self.pending = {s.name: s for s in specs}
+        self.workers = max(1, workers)
+        self.spent: dict[tuple, list[float]] = {}  # (game, algo) / (algo,) / () -> [seconds, cost]
         try:
-            futures = {pool.submit(run_one, spec): spec for spec in specs}
-            for fut in cf.as_completed(futures):
-                try:
-                    result = fut.result()
-                except Exception as exc:
-                    raise RuntimeError(f"run {futures[fut].name} failed: {type(exc).__name__}: {exc}") from exc
-                on_result(futures[fut], result)
-                if bar is not None:
-                    bar.update(1)
-        except BaseException:  # interrupted or a run failed: stop the other runs now
-            processes = list(getattr(pool, "_processes", {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for proc in processes:
-                proc.terminate()
-            raise
-        pool.shutdown(wait=True)
-    finally:
-        if bar is not None:
-            bar.close()
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(specs), desc="runs", unit="run", disable=disable, file=sys.stderr,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        except ImportError:  # pragma: no cover
+            self.bar = None
+
+    def seconds_left(self) -> float | None:
+        """The estimate, or None before the first run has finished."""
+        if not self.spent:
+            return None
+        total = 0.0
+        for spec in self.pending.values():
+            for key in ((spec.game, spec.algo), (spec.algo,), ()):
+                if key in self.spent:
+                    seconds, cost = self.spent[key]
+                    total += run_cost(spec) * seconds / max(cost, 1e-12)
+                    break
+        return total / min(self.workers, max(len(self.pending), 1))
+
+    def update(self, spec: RunSpec, run_time: float) -> None:
+        self.pending.pop(spec.name, None)
+        for key in ((spec.game, spec.algo), (spec.algo,), ()):
+            spent = self.spent.setdefault(key, [0.0, 0.0])
+            spent[0] += run_time
+            spent[1] += run_cost(spec)
+        if self.bar is not None:
+            left = self.seconds_left()
+            self.bar.set_postfix_str(f"about {self.bar.format_interval(left)} left" if self.pending else "",
+                                     refresh=False)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec, dict], None]) -> None:
+    if workers <= 1:
+        for spec in specs:
+            on_result(spec, run_one(spec))
+        return
+    ctx = multiprocessing.get_context("spawn")
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(os.getpid(),))
+    try:
+        futures = {pool.submit(run_one, spec): spec for spec in specs}
+        for fut in cf.as_completed(futures):
+            try:
+                result = fut.result()
+            except Exception as exc:
+                raise RuntimeError(f"run {futures[fut].name} failed: {type(exc).__name__}: {exc}") from exc
+            on_result(futures[fut], result)
+    except BaseException:  # interrupted or a run failed: stop the other runs now
+        processes = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            proc.terminate()
+        raise
+    pool.shutdown(wait=True)
 
 
 def _import_ray():
@@ -416,8 +456,7 @@ def _import_ray():
     return ray
 
 
-def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result, progress: bool,
-             max_retries: int = 3) -> None:
+def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result, max_retries: int = 3) -> None:
     ray = _import_ray()
     started_here = False
     if not ray.is_initialized():
@@ -429,7 +468,6 @@ def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result,
             ray.init(num_cpus=max(1, workers), include_dashboard=False, **kwargs)
         started_here = True
     remote = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(run_one)
-    bar = _progress(len(specs), not progress)
     try:
         pending = {remote.remote(spec): spec for spec in specs}
         while pending:
@@ -437,11 +475,7 @@ def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result,
             for ref in done:
                 spec = pending.pop(ref)
                 on_result(spec, ray.get(ref))
-                if bar is not None:
-                    bar.update(1)
     finally:
-        if bar is not None:
-            bar.close()
         if started_here:
             ray.shutdown()
 
@@ -461,19 +495,24 @@ def run_sweep(specs: list[RunSpec], out: pathlib.Path, *, backend: str = "local"
     done: list[str] = []
     times: dict[str, float] = {}
 
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"unknown backend {backend!r}; use 'local' or 'ray'")
+    bar = SweepProgress(todo, workers, disable=not progress)
+
     def on_result(spec: RunSpec, result: dict) -> None:
         write_run_csv(spec.csv_path(out), result["records"])
         done.append(spec.name)
         times[spec.name] = result["run_time"]
+        bar.update(spec, result["run_time"])
 
     start = time.perf_counter()
-    if todo:
-        if backend == "local":
-            _run_local(todo, workers, on_result, progress)
-        elif backend == "ray":
-            _run_ray(todo, address, workers, on_result, progress, max_retries=max_retries)
-        else:
-            raise ConfigError(f"unknown backend {backend!r}; use 'local' or 'ray'")
+    try:
+        if todo and backend == "local":
+            _run_local(todo, workers, on_result)
+        elif todo:
+            _run_ray(todo, address, workers, on_result, max_retries=max_retries)
+    finally:
+        bar.close()
     return {"done": done, "skipped": skipped, "wall_time": time.perf_counter() - start, "run_times": times}
 
 
@@ -489,5 +528,5 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
     return frame
 
 
-__all__ = ["RunSpec", "plan_runs", "check_runs", "check_output_dir", "run_one", "run_sweep", "combine", "derive_seed",
+__all__ = ["RunSpec", "plan_runs", "run_cost", "SweepProgress", "check_runs", "check_output_dir", "run_one", "run_sweep", "combine", "derive_seed",
            "atomic_write_text", "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

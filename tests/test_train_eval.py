@@ -457,3 +457,37 @@ def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
     assert len(errors) == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert all("ppo-shared needs SuperSuit: pip install 'qcp-bench[ppo-shared]'" in e for e in errors), errors
     assert not out.exists(), "eval started the sweep"
+
+
+def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path):
+    proc = subprocess.Popen([sys.executable, *_train_args(tmp_path, "--timesteps", "15")], cwd=REPO, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    first = proc.stdout.readline()  # a pipe, not a terminal: no bar, a line per 5% of the budget
+    running = proc.poll() is None
+    rest = proc.stdout.read()
+    assert proc.wait(timeout=240) == 0
+    assert first.startswith("qcp_DoorPassing-v0_s3: 3/15 timesteps (20%), 1 iterations, normalized reward"), first
+    assert running, "the first progress line came only when train ended"
+    lines = [first, *rest.splitlines()]
+    assert [line.split()[1] for line in lines[:5]] == ["3/15", "6/15", "9/15", "12/15", "15/15"]
+
+
+def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
+    from eval.experiment import SweepProgress, plan_runs, run_cost
+
+    config = load_experiment(quick=True)
+    specs = plan_runs(config, algorithms=config["algorithms"])
+    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015}  # s per unit of cost
+    progress = SweepProgress(specs, workers=2, disable=True)
+    assert progress.seconds_left() is None, "no estimate before a run has finished"
+    for i, spec in enumerate(specs):
+        progress.update(spec, run_cost(spec) * rate[spec.algo])
+        rest = specs[i + 1:]
+        if {s.algo for s in rest} <= {s.algo for s in specs[:i + 1]}:  # every algorithm of the rest measured
+            truth = sum(run_cost(s) * rate[s.algo] for s in rest) / min(2, max(len(rest), 1))
+            assert progress.seconds_left() == pytest.approx(truth)
+    # the first estimate: the other runs' planned cost at the first run's rate, over the 2 workers
+    # (tqdm's was the elapsed time, worker start-up included, times 23 runs)
+    progress = SweepProgress(specs, workers=2, disable=True)
+    progress.update(specs[0], run_cost(specs[0]) * rate[specs[0].algo])
+    assert progress.seconds_left() == pytest.approx(sum(map(run_cost, specs[1:])) * rate[specs[0].algo] / 2)

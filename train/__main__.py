@@ -53,7 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-freq", type=int, default=None,
                    help="save a checkpoint every N timesteps (default: a tenth of the budget)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint of this run")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (on a terminal) or progress lines "
+                   "(every 5%% of the budget, when the output is a file or a pipe)")
     p.add_argument("--verbose", type=int, default=0)
     return p
 
@@ -100,32 +101,73 @@ def save_agent(agent, path: pathlib.Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-class Checkpoints(BaseCallback):
-    """Saves the agent as ``PREFIX_<N>_steps.zip`` whenever its timesteps pass a multiple of ``freq``,
-    atomically, and only where the agent holds exactly N timesteps: a planner (an agent that commits
-    its work at iteration ends, ``_completed_timesteps``) at the end of an iteration, an SB3 learner
-    after any step (as SB3's ``CheckpointCallback``)."""
+def team_timesteps(agent) -> int:
+    """The agent's timesteps in team steps, the unit of --timesteps (per-robot PPO's SB3 counter
+    counts a transition per robot)."""
+    return agent.num_timesteps // getattr(agent, "rows_per_team_step", 1)
 
-    def __init__(self, freq: int, folder: pathlib.Path, prefix: str) -> None:
+
+class _AtCommittedMultiples(BaseCallback):
+    """Calls :meth:`_at` whenever the agent's timesteps pass a multiple of ``every``, at a point
+    where the agent holds exactly that many: for a planner (an agent that commits its work at
+    iteration ends, ``_completed_timesteps``) the end of an iteration, for an SB3 learner any step."""
+
+    def __init__(self, every: int) -> None:
         super().__init__()
-        self.freq, self.folder, self.prefix = freq, pathlib.Path(folder), prefix
-        self.last = 0
+        self.every, self.last = every, 0
 
     def _on_training_start(self) -> None:
-        self.last = self.model.num_timesteps
+        self.last = team_timesteps(self.model)
 
     def _on_step(self) -> bool:
-        self._save_if_due()
+        self._check()
         return True
 
     def _on_rollout_end(self) -> None:
-        self._save_if_due()
+        self._check()
 
-    def _save_if_due(self) -> None:
-        n = self.model.num_timesteps
-        if n // self.freq > self.last // self.freq and n == getattr(self.model, "_completed_timesteps", n):
-            save_agent(self.model, self.folder / f"{self.prefix}_{n}_steps.zip")
+    def _check(self) -> None:
+        n = team_timesteps(self.model)
+        if n // self.every > self.last // self.every and n == getattr(self.model, "_completed_timesteps", n):
             self.last = n
+            self._at(n)
+
+    def _at(self, timesteps: int) -> None:
+        raise NotImplementedError
+
+
+class Checkpoints(_AtCommittedMultiples):
+    """Saves the agent as ``PREFIX_<N>_steps.zip`` (atomically) every ``every`` timesteps, so that a
+    checkpoint holds exactly the N timesteps its name says (SB3's ``CheckpointCallback`` saves a
+    planner inside an iteration it has not committed)."""
+
+    def __init__(self, every: int, folder: pathlib.Path, prefix: str) -> None:
+        super().__init__(every)
+        self.folder, self.prefix = pathlib.Path(folder), prefix
+
+    def _at(self, timesteps: int) -> None:
+        save_agent(self.model, self.folder / f"{self.prefix}_{timesteps}_steps.zip")
+
+
+class ProgressLines(_AtCommittedMultiples):
+    """One line on stdout (flushed) every ``every`` timesteps: what a progress bar shows, for an
+    output that is not a terminal (a log file, a pipe, a batch job)."""
+
+    def __init__(self, every: int, total: int, name: str) -> None:
+        super().__init__(every)
+        self.total, self.name = total, name
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self.first, self.start = team_timesteps(self.model), time.perf_counter()
+
+    def _at(self, timesteps: int) -> None:
+        elapsed = time.perf_counter() - self.start
+        left = elapsed * (self.total - timesteps) / max(timesteps - self.first, 1)
+        history = getattr(self.model, "history", None) or []
+        last = f", {len(history)} iterations, normalized reward {history[-1]['normalized_reward']:.3f}" if history else ""
+        print(f"{self.name}: {timesteps}/{self.total} timesteps ({100 * timesteps / self.total:.0f}%){last}, "
+              f"{elapsed:.1f} s, about {left:.0f} s left", flush=True)
 
 
 def load_latest(algo: str, run_dir: pathlib.Path, env) -> tuple[Any, pathlib.Path] | None:
@@ -154,22 +196,26 @@ def load_latest(algo: str, run_dir: pathlib.Path, env) -> tuple[Any, pathlib.Pat
     return found
 
 
-def truncate_tensorboard(folder: pathlib.Path, history: list[dict], timesteps: int) -> int:
+def truncate_tensorboard(folder: pathlib.Path, agent) -> int:
     """Drop from the TensorBoard event files under ``folder`` every scalar logged after the state
-    of an agent saved at ``timesteps`` with ``history`` (a killed run logs past its last
-    checkpoint), so that the run resumed from that save continues one curve per tag with no step
-    logged twice. Each file is rewritten atomically; returns the number of scalars dropped.
+    of ``agent`` (loaded from a save; None: nothing was saved), since a killed run logs past its
+    last checkpoint, so that the run resumed from that save continues one curve per tag with no
+    step logged twice. Each file is rewritten atomically; returns the number of scalars dropped.
 
-    Kept: the tags indexed by timesteps up to ``timesteps``, and of the reward-vs-explored-states
-    and reward-vs-simulator-steps curves (indexed by those counts) the points of the iterations in
-    ``history``; everything that is not a scalar."""
+    Kept: the benchmark's tags up to the agent's timesteps (team steps), SB3's own tags up to its
+    counter, of the reward-vs-explored-states and reward-vs-simulator-steps curves (indexed by
+    those counts) the points of the iterations in ``agent.history``, and everything that is not a
+    scalar."""
     from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
     from tensorboard.compat.proto.event_pb2 import Event
     from tensorboard.summary.writer.record_writer import RecordWriter
 
     from eval.experiment import atomic_write_bytes
-    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG
+    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
 
+    history = (getattr(agent, "history", None) or []) if agent is not None else []
+    team = team_timesteps(agent) if agent is not None else 0
+    counter = agent.num_timesteps if agent is not None else 0
     points: dict[str, dict[int, int]] = {REWARD_VS_EXPLORED_TAG: {}, REWARD_VS_SIMULATOR_TAG: {}}
     for h in history:  # how many points each of these curves keeps at each x
         for tag, key in ((REWARD_VS_EXPLORED_TAG, "explored_states"), (REWARD_VS_SIMULATOR_TAG, "simulator_steps")):
@@ -177,7 +223,7 @@ def truncate_tensorboard(folder: pathlib.Path, history: list[dict], timesteps: i
 
     def keep(tag: str, step: int) -> bool:
         if tag not in points:
-            return step <= timesteps
+            return step <= (team if tag in TAGS.values() else counter)
         left = points[tag].get(step, 0)
         points[tag][step] = left - 1
         return left > 0
@@ -255,14 +301,14 @@ def main(argv: list[str] | None = None) -> int:
         loaded = load_latest(args.algo, run_dir, env)
         if loaded:
             agent, source = loaded
-            print(f"resuming {name} from {source} at {agent.num_timesteps} timesteps")
+            print(f"resuming {name} from {source} at {team_timesteps(agent)} timesteps")
             if args.set or args.config:
                 print("note: a resumed run keeps the hyperparameters it was saved with; --config/--set ignored",
                       file=sys.stderr)
         else:
             print(f"no checkpoint in {ckpt_dir}; starting {name} from scratch")
         # what a killed attempt logged after its last save is logged again from there: drop it
-        truncate_tensorboard(run_dir, getattr(agent, "history", None) or [], 0 if agent is None else agent.num_timesteps)
+        truncate_tensorboard(run_dir, agent)
     if agent is None:
         try:
             agent = baselines.make_agent(args.algo, env, seed=args.seed, tensorboard_log=str(run_dir),
@@ -284,20 +330,24 @@ def main(argv: list[str] | None = None) -> int:
     else:
         agent.tensorboard_log = str(run_dir)  # the same TensorBoard run continues
 
-    freq = args.checkpoint_freq or max(1, timesteps // 10)
+    callbacks = [Checkpoints(args.checkpoint_freq or max(1, timesteps // 10), ckpt_dir, args.algo)]
+    bar = not args.no_progress and sys.stdout.isatty()
+    if not args.no_progress and not bar:  # a log file sees a line every 5% (a bar would show nothing until the end)
+        callbacks.append(ProgressLines(max(1, timesteps // 20), timesteps, name))
     start = time.perf_counter()
-    if agent.num_timesteps < timesteps:
+    done = team_timesteps(agent)
+    if done < timesteps:
         # resumed (even from scratch): continue the run's TensorBoard folder ALGO_1, not a new ALGO_2
-        agent.learn(total_timesteps=timesteps - agent.num_timesteps, callback=Checkpoints(freq, ckpt_dir, args.algo),
-                    tb_log_name=args.algo, reset_num_timesteps=not args.resume, progress_bar=not args.no_progress)
+        agent.learn(total_timesteps=timesteps - done, callback=callbacks, tb_log_name=args.algo,
+                    reset_num_timesteps=not args.resume, progress_bar=bar)
     else:
-        print(f"{name} already has {agent.num_timesteps} >= {timesteps} timesteps; nothing to do")
+        print(f"{name} already has {done} >= {timesteps} timesteps; nothing to do")
     elapsed = time.perf_counter() - start
     save_agent(agent, model_path)
     history = getattr(agent, "history", None) or []
     if history:
         h = history[-1]
-        print(f"{name}: {agent.num_timesteps} timesteps, {len(history)} iterations, normalized reward "
+        print(f"{name}: {team_timesteps(agent)} timesteps, {len(history)} iterations, normalized reward "
               f"{h.get('normalized_reward', float('nan')):.3f}, explored states {h.get('explored_states', 0):.0f}, "
               f"{elapsed:.1f} s")
     print(f"TensorBoard logs: {run_dir} (tensorboard --logdir {args.logdir})")
