@@ -491,3 +491,31 @@ def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
     progress = SweepProgress(specs, workers=2, disable=True)
     progress.update(specs[0], run_cost(specs[0]) * rate[specs[0].algo])
     assert progress.seconds_left() == pytest.approx(sum(map(run_cost, specs[1:])) * rate[specs[0].algo] / 2)
+
+
+def test_train_imports_a_game_module_given_as_module_colon_id(tmp_path, monkeypatch, capsys):
+    import gymnasium as gym
+    import yaml
+
+    from train.__main__ import main
+
+    (tmp_path / "tinygames.py").write_text(
+        "import gymnasium as gym\n"
+        "from qcp_envs import coop_nav_3_v0\n"
+        "gym.register('tiny/Nav-v0', entry_point=lambda **kw: coop_nav_3_v0.team_env(n_agents=2, grid_size=3, **kw))\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    argv = ["--algo", "random-uct", "--timesteps", "4", "--set", "n_steps=2", "--set", "n_simulations=2",
+            "--logdir", str(tmp_path / "runs"), "--no-progress"]
+    try:
+        with pytest.raises(SystemExit):  # not imported: the error says how to import it
+            main(["--env", "tiny/Nav-v0", *argv])
+        assert "--env MODULE:ID imports the module" in capsys.readouterr().err
+        with pytest.raises(SystemExit):
+            main(["--env", "tinygamez:tiny/Nav-v0", *argv])
+        assert "cannot import 'tinygamez'" in capsys.readouterr().err
+        assert main(["--env", "tinygames:tiny/Nav-v0", *argv]) == 0
+    finally:
+        gym.registry.pop("tiny/Nav-v0", None)
+    run_dir = tmp_path / "runs" / "random-uct_Nav-v0_s0"
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["env"] == "tinygames:tiny/Nav-v0"
+    assert (run_dir / "model.zip").is_file()

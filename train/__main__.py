@@ -4,6 +4,7 @@
     python -m train --algo qcp --env qcp/DoorPassing-v0 --config paper \\
         --set n_simulations=32 --set policy_kwargs.max_components=6
     python -m train ... --resume          # continue from the latest checkpoint of the same run
+    python -m train --algo qcp --env mygames.tiny:my/Tiny-v0 ...   # import mygames.tiny (it registers my/Tiny-v0)
 
 Everything of a run lives in ``LOGDIR/NAME/`` (NAME defaults to ``ALGO_GAME_sSEED``):
 ``config.yaml`` (the resolved hyperparameters), TensorBoard logs (``ALGO_1/``; ``tensorboard
@@ -20,6 +21,7 @@ packaged config is named without its folder, any other file by its path. ``--set
 from __future__ import annotations
 
 import argparse
+import importlib
 import io
 import json
 import pathlib
@@ -38,7 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m train", description="Train one agent of the qcp benchmark.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--algo", required=True, help="algorithm name in the baselines factory (python -m eval list)")
-    p.add_argument("--env", required=True, help="gymnasium id, e.g. qcp/DoorPassing-v0")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. qcp/DoorPassing-v0; MODULE:ID (as in gym.make) "
+                   "imports MODULE first, e.g. a game of your own: --env mygames.tiny:my/Tiny-v0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timesteps", type=int, default=None,
                    help="total timesteps (planners: executed team steps; iterations = timesteps / n_steps); "
@@ -266,9 +269,16 @@ def main(argv: list[str] | None = None) -> int:
     names = baselines.algorithm_names()
     if args.algo not in names:
         _fail(parser, f"unknown algorithm {args.algo!r}; choose one of {names}")
+    env_arg = args.env
+    if ":" in args.env:  # gymnasium's "module:Id": import the module that registers a game of one's own
+        module, _, args.env = args.env.partition(":")
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            _fail(parser, f"cannot import {module!r}, the game module of --env {env_arg!r}: {exc}")
     if args.env not in gym.registry:
-        _fail(parser, f"unknown env {args.env!r}; the qcp games are {list(qcp_envs.GAMES)} "
-                      "(any registered gymnasium id is accepted)")
+        _fail(parser, f"unknown env {args.env!r}; the qcp games are {list(qcp_envs.GAMES)} (any registered "
+                      "gymnasium id is accepted; --env MODULE:ID imports the module that registers ID first)")
     try:
         hyper, config_timesteps = resolve_hyperparameters(args, names)
     except ConfigError as exc:
@@ -322,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             import yaml
 
-            text = yaml.safe_dump({"algo": args.algo, "env": args.env, "seed": args.seed, "timesteps": timesteps,
+            text = yaml.safe_dump({"algo": args.algo, "env": env_arg, "seed": args.seed, "timesteps": timesteps,
                                    "hyperparameters": hyper}, sort_keys=False)
             atomic_write_text(run_dir / "config.yaml", text)
         except ImportError:  # pragma: no cover
