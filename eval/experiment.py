@@ -19,6 +19,7 @@ import json
 import multiprocessing
 import os
 import pathlib
+import re
 import secrets
 import shutil
 import sys
@@ -35,9 +36,11 @@ TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time"]
 
 
 def is_timing_column(name: str) -> bool:
-    """Measured durations (``*_time``, e.g. an agent's ``refit_time``): they differ between two runs
-    of the same spec, every other column is reproducible."""
-    return name in TIMING_COLUMNS or name.endswith("_time") or name.endswith("_seconds")
+    """Measured durations (``*_time``, e.g. an agent's ``refit_time``) and the report's statistics
+    of them (``wall_time_mean``, ``_lo``, ``_hi``): they differ between two runs of the same spec,
+    every other column is reproducible."""
+    base = re.sub(r"_(mean|lo|hi|std|iqm)$", "", name)
+    return base in TIMING_COLUMNS or base.endswith("_time") or base.endswith("_seconds")
 RUN_COLUMNS = ["game", "env", "algo", "seed", "run_seed", "spec_hash"]
 
 
