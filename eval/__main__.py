@@ -89,7 +89,7 @@ def _setup(args):
     """The experiment, its output folder, algorithms and runs, all checked: a ConfigError here is
     the only way bad input stops a sweep, and it does so before the first run."""
     import baselines
-    from eval.experiment import check_output_dir, check_runs, plan_runs
+    from eval.experiment import check_output_dir, check_runs, import_ray, plan_runs
 
     config = load_experiment(args.config, quick=args.quick)
     apply_experiment_sets(config, args.set)
@@ -103,6 +103,11 @@ def _setup(args):
     if args.command == "paper":
         if args.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+        if args.backend == "ray":
+            try:
+                import_ray()
+            except RuntimeError as exc:  # says which extra to install
+                raise ConfigError(str(exc)) from None
         tb = None if args.no_tensorboard else out / "tensorboard"
         specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
         check_runs(specs)
@@ -181,10 +186,6 @@ def main(argv: list[str] | None = None) -> int:
         try:
             sweep = run_sweep(specs, out, backend=args.backend, workers=args.workers, address=args.address,
                               progress=not args.no_progress, max_retries=args.max_retries)
-        except RuntimeError as exc:
-            if "needs Ray" in str(exc):
-                parser.error(str(exc))
-            raise
         finally:
             if previous is not None:
                 import signal

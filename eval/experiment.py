@@ -451,7 +451,7 @@ def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec,
     pool.shutdown(wait=True)
 
 
-def _import_ray():
+def import_ray():
     try:
         import ray
     except ImportError as exc:
@@ -460,7 +460,7 @@ def _import_ray():
 
 
 def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result, max_retries: int = 3) -> None:
-    ray = _import_ray()
+    ray = import_ray()
     started_here = False
     if not ray.is_initialized():
         env_vars = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
