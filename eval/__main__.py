@@ -193,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(signal.SIGTERM, previous)
         wall = time.perf_counter() - t0
         print(f"ran {len(sweep['done'])} runs, skipped {len(sweep['skipped'])} complete ones, in {wall:.1f} s")
+    else:
+        from eval.experiment import remove_stale_temp_files
+
+        remove_stale_temp_files(out)  # of a report that was killed
     _report(config, out, specs, algos, wall)
     return 0
 

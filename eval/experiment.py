@@ -330,6 +330,13 @@ def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
         raise
 
 
+def remove_stale_temp_files(folder: pathlib.Path) -> None:
+    """Delete the temp files that :func:`atomic_write_bytes` left under ``folder`` when it was killed
+    before its rename (the files they were for are written again)."""
+    for stale in pathlib.Path(folder).rglob(".*.tmp"):
+        stale.unlink(missing_ok=True)
+
+
 def atomic_write_text(path: pathlib.Path, text: str) -> None:
     """:func:`atomic_write_bytes` for text (UTF-8, newlines as given)."""
     atomic_write_bytes(path, text.encode("utf-8"))
@@ -489,8 +496,7 @@ def run_sweep(specs: list[RunSpec], out: pathlib.Path, *, backend: str = "local"
     """Run every spec whose CSV is not complete yet; write each CSV as its run finishes.
     Returns ``{"done": [...names run now], "skipped": [...], "wall_time": s}``."""
     out = pathlib.Path(out)
-    for stale in (out / "runs").rglob(".*.tmp") if (out / "runs").is_dir() else []:
-        stale.unlink(missing_ok=True)  # a temp file of a write that was killed; its run is redone
+    remove_stale_temp_files(out)  # of writes that were killed: a run's CSV is redone, the report rewritten
     todo = [s for s in specs if not run_is_complete(s, out)]
     skipped = [s.name for s in specs if s not in todo]
     if skipped:
@@ -531,5 +537,6 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
     return frame
 
 
-__all__ = ["RunSpec", "plan_runs", "run_cost", "SweepProgress", "check_runs", "check_output_dir", "run_one", "run_sweep", "combine", "derive_seed",
-           "atomic_write_text", "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]
+__all__ = ["RunSpec", "plan_runs", "run_cost", "SweepProgress", "check_runs", "check_output_dir", "run_one",
+           "run_sweep", "combine", "derive_seed", "atomic_write_text", "atomic_write_bytes", "remove_stale_temp_files",
+           "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

@@ -111,10 +111,12 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     shutil.copytree(quick, out)
     victim = out / "runs" / "door" / "qcp" / "seed1.csv"
     victim.unlink()
+    stale = out / "figures" / ".door_reward.png.0123456789ab.tmp"  # a figure write that was killed
+    stale.write_bytes(b"\x89PNG")
     others = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.csv")}
     proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress"])
     assert "23 of 24 runs already complete" in proc.stdout and "ran 1 runs" in proc.stdout
-    assert victim.is_file()
+    assert victim.is_file() and not stale.exists()
     assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
     pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
 

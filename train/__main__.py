@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = pathlib.Path(args.logdir) / name
     ckpt_dir = run_dir / "checkpoints"
     model_path = run_dir / "model.zip"
-    from eval.experiment import atomic_write_text, check_output_dir
+    from eval.experiment import atomic_write_text, check_output_dir, remove_stale_temp_files
 
     try:
         check_output_dir(pathlib.Path(args.logdir), "--logdir")
@@ -306,8 +306,7 @@ def main(argv: list[str] | None = None) -> int:
 
     agent = None
     if args.resume:
-        for stale in run_dir.rglob(".*.tmp"):  # a write that was killed
-            stale.unlink(missing_ok=True)
+        remove_stale_temp_files(run_dir)  # of writes that were killed
         loaded = load_latest(args.algo, run_dir, env)
         if loaded:
             agent, source = loaded
