@@ -178,7 +178,8 @@ def make_shared_vec_env(env: Any, n_envs: int = 1) -> VecEnv:
     try:
         import supersuit as ss
     except ImportError as exc:
-        raise ImportError("ppo-shared needs SuperSuit: pip install 'qcp-bench[ppo-shared]' (or pip install supersuit)") from exc
+        raise ImportError("ppo-shared needs SuperSuit: pip install 'qcp-bench[ppo-shared]' "
+                          "(or pip install supersuit)") from exc
 
     if isinstance(env, VecEnv):
         return env

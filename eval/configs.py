@@ -281,6 +281,6 @@ def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[
             "timesteps": None if timesteps is None else int(timesteps), "kind": kind}
 
 
-__all__ = ["ConfigError", "packaged_configs", "resolve_config", "load_config", "parse_value", "parse_set", "set_dotted", "apply_sets", "deep_merge",
-           "load_experiment", "apply_experiment_sets", "check_experiment", "game_key", "algorithm_settings",
-           "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS"]
+__all__ = ["ConfigError", "packaged_configs", "resolve_config", "load_config", "parse_value", "parse_set", "set_dotted",
+           "apply_sets", "deep_merge", "load_experiment", "apply_experiment_sets", "check_experiment", "game_key",
+           "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS"]

@@ -291,7 +291,8 @@ def accepted_params(func: Callable, skip: Iterable[str] = ()) -> set[str]:
     return {p for p in inspect.signature(func).parameters if p not in set(skip) | {"self", "args", "kwargs"}}
 
 
-def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str, error: type[Exception] = ValueError) -> None:
+def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str,
+                   error: type[Exception] = ValueError) -> None:
     """``error`` for the first key not in ``accepted``: "unknown ``what``" (formatted with ``key``),
     the close matches and everything accepted."""
     accepted = sorted(accepted)

@@ -194,7 +194,8 @@ EVAL_BAD_INPUT = [
     (["--set", "seeds"], ["KEY=VALUE"]),
     (["--config", "missing.yaml"], ["missing.yaml"]),
     (["--set", "games.coopnav.planner.n_simulatons=3"], ["'n_simulatons'", "Did you mean 'n_simulations'?"]),
-    (["--set", "games.coopnav.planner.n_simulations=-3"], ["coopnav / qcp", "n_simulations must be an integer >= 1", "-3"]),
+    (["--set", "games.coopnav.planner.n_simulations=-3"],
+     ["coopnav / qcp", "n_simulations must be an integer >= 1", "-3"]),
     (["--set", "games.door.qcp.policy_kwargs.max_component=6"], ["'max_component'", "'max_components'"]),
     (["--set", "games.coopnav.iterations=-1"], ["games.coopnav.iterations must be an integer >= 1", "-1"]),
     (["--set", "defaults.planner.horizon=0"], ["horizon must be an integer >= 1", "got 0"]),
@@ -386,7 +387,8 @@ def test_train_bad_arguments_are_named(capsys, tmp_path):
         (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v0"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations"], ["malformed --set", "KEY=VALUE"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "bogus=1"], ["bogus"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulatons=3"], ["Did you mean 'n_simulations'?"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulatons=3"],
+         ["Did you mean 'n_simulations'?"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations=-3"], ["n_simulations", ">= 1"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.max_component=6"],
          ["Did you mean 'max_components'?"]),
@@ -428,8 +430,9 @@ def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatc
     assert load_experiment("paper") == load_experiment("paper.yaml") and "door" in load_experiment("paper")["games"]
     with pytest.raises(ConfigError, match="the packaged configs are paper, train_qcp_door"):
         load_config("eval/experiments/paper.yaml")
-    assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door", "--set", "n_steps=2",
-                       "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs", "--no-progress"]) == 0
+    assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door",
+                       "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",
+                       "--no-progress"]) == 0
     saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v0_s0" / "config.yaml").read_text())
     assert saved["hyperparameters"]["policy_kwargs"] == {"max_components": 6}
     with pytest.raises(SystemExit):  # eval reads the packaged experiment by name (and checks it)

@@ -168,7 +168,8 @@ class ProgressLines(_AtCommittedMultiples):
         elapsed = time.perf_counter() - self.start
         left = elapsed * (self.total - timesteps) / max(timesteps - self.first, 1)
         history = getattr(self.model, "history", None) or []
-        last = f", {len(history)} iterations, normalized reward {history[-1]['normalized_reward']:.3f}" if history else ""
+        last = (f", {len(history)} iterations, normalized reward {history[-1]['normalized_reward']:.3f}"
+                if history else "")
         print(f"{self.name}: {timesteps}/{self.total} timesteps ({100 * timesteps / self.total:.0f}%){last}, "
               f"{elapsed:.1f} s, about {left:.0f} s left", flush=True)
 
