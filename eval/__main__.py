@@ -22,7 +22,8 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one thread per run
     os.environ.setdefault(_var, "1")
 
-from eval.configs import PAPER_CONFIG, ConfigError, apply_sets, load_experiment  # noqa: E402
+from eval.configs import (PAPER_CONFIG, ConfigError, apply_experiment_sets, check_experiment,  # noqa: E402
+                          load_experiment, packaged_configs)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -31,7 +32,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--config", default=str(PAPER_CONFIG), help="experiment file (default: eval/experiments/paper.yaml)")
+        q.add_argument("--config", default="paper", help="experiment file, or the name of a packaged one "
+                       f"({', '.join(packaged_configs())}; default: paper)")
         q.add_argument("--quick", action="store_true", help="merge the config's quick: section (CI-sized run)")
         q.add_argument("--all", action="store_true", help="add the config's extra_algorithms (dqn, ppo) "
                        "that are registered in baselines")
@@ -86,15 +88,37 @@ def _algorithms(config: dict, args) -> list[str]:
 
 
 def _setup(args):
+    """The experiment, its output folder, algorithms and runs, all checked: a ConfigError here is
+    the only way bad input stops a sweep, and it does so before the first run."""
+    import baselines
+    from eval.experiment import check_output_dir, check_runs, import_ray, plan_runs
+
     config = load_experiment(args.config, quick=args.quick)
-    apply_sets(config, args.set)
+    apply_experiment_sets(config, args.set)
     if args.seeds is not None:
         if args.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
         config["seeds"] = args.seeds
-    out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
+    check_experiment(config, baselines.algorithm_names())
     algos = _algorithms(config, args)
-    return config, out, algos
+    out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
+    if args.command == "paper":
+        if args.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+        if args.backend == "ray":
+            try:
+                import_ray()
+            except RuntimeError as exc:  # says which extra to install
+                raise ConfigError(str(exc)) from None
+        tb = None if args.no_tensorboard else out / "tensorboard"
+        specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
+        check_runs(specs)
+        check_output_dir(out, "--out")
+    else:
+        specs = plan_runs(config, algorithms=algos, games=args.games)
+        if not out.is_dir():
+            raise ConfigError(f"--out {str(out)!r} is not a folder of an earlier run (python -m eval paper --out ...)")
+    return config, out, algos, specs
 
 
 def _report(config, out, specs, algos, wall, smooth=1):
@@ -158,20 +182,16 @@ def main(argv: list[str] | None = None) -> int:
         print("games:", ", ".join(f"{k} ({g['env']}, {g['iterations']} iterations)" for k, g in config["games"].items()))
         print("registered algorithms:", ", ".join(baselines.algorithm_names()))
         print("gymnasium ids:", ", ".join(qcp_envs.GAMES))
+        print("packaged configs (--config NAME):", ", ".join(packaged_configs()))
         return 0
     try:
-        config, out, algos = _setup(args)
-        if args.command == "paper" and args.workers < 1:
-            raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-        from eval.experiment import atomic_write_text, plan_runs, run_sweep
-
-        tb = None if (args.command != "paper" or args.no_tensorboard) else out / "tensorboard"
-        specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
+        config, out, algos, specs = _setup(args)
     except ConfigError as exc:
         parser.error(str(exc))
     wall = None
     if args.command == "paper":
-        out.mkdir(parents=True, exist_ok=True)
+        from eval.experiment import atomic_write_text, run_sweep
+
         atomic_write_text(out / "experiment.json", json.dumps(
             _experiment_record(config, algos, specs, args.quick), indent=2,
             default=str) + "\n")
@@ -182,10 +202,6 @@ def main(argv: list[str] | None = None) -> int:
         try:
             sweep = run_sweep(specs, out, backend=args.backend, workers=args.workers, address=args.address,
                               progress=not args.no_progress, max_retries=args.max_retries)
-        except RuntimeError as exc:
-            if "needs Ray" in str(exc):
-                parser.error(str(exc))
-            raise
         finally:
             if previous is not None:
                 import signal
@@ -193,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(signal.SIGTERM, previous)
         wall = time.perf_counter() - t0
         print(f"ran {len(sweep['done'])} runs, skipped {len(sweep['skipped'])} complete ones, in {wall:.1f} s")
+    else:
+        from eval.experiment import remove_stale_temp_files
+
+        remove_stale_temp_files(out)  # of a report that was killed
     _report(config, out, specs, algos, wall, smooth=args.smooth)
     return 0
 

@@ -19,9 +19,10 @@ import json
 import multiprocessing
 import os
 import pathlib
+import re
+import secrets
 import shutil
 import sys
-import tempfile
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -35,9 +36,11 @@ TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time"]
 
 
 def is_timing_column(name: str) -> bool:
-    """Measured durations (``*_time``, e.g. an agent's ``refit_time``): they differ between two runs
-    of the same spec, every other column is reproducible."""
-    return name in TIMING_COLUMNS or name.endswith("_time") or name.endswith("_seconds")
+    """Measured durations (``*_time``, e.g. an agent's ``refit_time``) and the report's statistics
+    of them (``wall_time_mean``, ``_lo``, ``_hi``): they differ between two runs of the same spec,
+    every other column is reproducible."""
+    base = re.sub(r"_(mean|lo|hi|std|iqm)$", "", name)
+    return base in TIMING_COLUMNS or base.endswith("_time") or base.endswith("_seconds")
 RUN_COLUMNS = ["game", "env", "algo", "seed", "run_seed", "spec_hash"]
 
 
@@ -98,11 +101,17 @@ def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Se
                 specs.append(RunSpec(g, env_id, algo, int(seed), s["iterations"], s["timesteps_per_iteration"],
                                      s["timesteps"], s["hyperparameters"], int(config.get("eval_episodes", 0)), tb))
 
-    def cost(spec: RunSpec) -> float:  # a rough cost, to start the longest runs first
-        h = spec.hyperparameters
-        return (spec.iterations or 1) * float(h.get("n_steps", 1)) * float(h.get("n_simulations", 1))
+    return sorted(specs, key=run_cost, reverse=True)
 
-    return sorted(specs, key=cost, reverse=True)
+
+def run_cost(spec: RunSpec) -> float:
+    """A run's planned cost in its own unit: timesteps x simulations per search (1 for a learner).
+    Runs of one algorithm on one game cost about the same seconds per unit; across algorithms and
+    games the rate differs (see :class:`SweepProgress`). The longest runs are started first."""
+    h = spec.hyperparameters
+    per_iteration = spec.timesteps_per_iteration or h.get("n_steps", 1)
+    timesteps = spec.timesteps or (spec.iterations or 1) * float(per_iteration)
+    return float(timesteps) * float(h.get("n_simulations", 1))
 
 
 # ---------------------------------------------------------------------- one run (in a worker)
@@ -244,6 +253,10 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     import baselines
     import qcp_envs  # noqa: F401  (registers the games)
 
+    try:  # imported by the first mixture fit: a one-off cost of the worker (1.3 s), not of its first run
+        import sklearn.mixture  # noqa: F401
+    except ImportError:  # pragma: no cover
+        pass
     _fault_once()
     start = time.perf_counter()  # the run's time, without the worker's one-off imports
     cpu_start = time.process_time()
@@ -295,13 +308,66 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     return {"name": spec.name, "records": records, "run_time": run_time, "pid": os.getpid()}
 
 
+def check_runs(specs: Sequence[RunSpec]) -> None:
+    """Build the agent of every (game, algorithm) of the sweep once, with its hyperparameters, and
+    size its budget: an unknown or misspelt hyperparameter, a value out of range or a missing extra
+    (the agents check their arguments when built) stops the sweep before its first run, with a
+    ConfigError naming the game, the algorithm and the agent's message. Costs milliseconds a pair."""
+    import gymnasium as gym
+
+    import baselines
+    import qcp_envs
+
+    checked = set()
+    for spec in specs:
+        if (spec.game, spec.algo) in checked:  # the seeds of a (game, algorithm) share its settings
+            continue
+        checked.add((spec.game, spec.algo))
+        if spec.env not in gym.registry:
+            raise ConfigError(f"games.{spec.game}.env: unknown gymnasium id {spec.env!r}; the qcp games are "
+                              f"{list(qcp_envs.GAMES)}")
+        env = gym.make(spec.env)
+        try:
+            agent = baselines.make_agent(spec.algo, env, seed=spec.run_seed, **dict(spec.hyperparameters))
+            budget_of(spec, agent)
+            agent.env.close()
+        except (ValueError, TypeError, ImportError) as exc:
+            raise ConfigError(f"{spec.game} / {spec.algo}: {exc}") from None
+        finally:
+            env.close()
+
+
+def check_output_dir(path: pathlib.Path, option: str) -> pathlib.Path:
+    """Create the folder ``path`` (with its parents) and write a probe file in it; a ConfigError
+    naming ``option``, the path and the reason when it cannot be used (a file in the way, no
+    permission, a read-only file system)."""
+    path = pathlib.Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), path)
+        raise ConfigError(f"{option} {str(path)!r} cannot be created: {str(blocker)!r} is a file") from None
+    except OSError as exc:
+        raise ConfigError(f"{option} {str(path)!r} cannot be created: {exc.strerror or exc}") from None
+    probe = path / f".qcp-bench-probe-{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666))
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"{option} {str(path)!r} is not writable: {exc.strerror or exc}") from None
+    return path
+
+
 # ---------------------------------------------------------------------- files
 def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder, fsync and ``os.replace``: a
-    reader sees the old file or the new one, never a half-written one."""
+    reader sees the old file or the new one, never a half-written one. The file's mode follows the
+    umask, as a plain ``open(path, "w")`` would."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    # mode 0o666 less the umask, as open() gives (tempfile.mkstemp would make every file 0600)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -314,6 +380,13 @@ def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def remove_stale_temp_files(folder: pathlib.Path) -> None:
+    """Delete the temp files that :func:`atomic_write_bytes` left under ``folder`` when it was killed
+    before its rename (the files they were for are written again)."""
+    for stale in pathlib.Path(folder).rglob(".*.tmp"):
+        stale.unlink(missing_ok=True)
 
 
 def atomic_write_text(path: pathlib.Path, text: str) -> None:
@@ -363,51 +436,81 @@ def _init_worker(parent: int | None = None) -> None:
         threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
 
-def _progress(total: int, disable: bool):
-    try:
-        from tqdm import tqdm
+class SweepProgress:
+    """The sweep's progress bar (stderr) with an estimate of the time left that does not
+    extrapolate from the first finished run: no estimate until a run has finished, then every run
+    not finished yet costs its :func:`run_cost` at the seconds per unit measured on the finished
+    runs (their ``run_time`` in the worker, without its start-up) of the same game and algorithm,
+    else of the same algorithm, else of all, shared by the ``workers``."""
 
-        return tqdm(total=total, desc="runs", unit="run", disable=disable, file=sys.stderr)
-    except ImportError:  # pragma: no cover
-        return None
-
-
-def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec, dict], None],
-               progress: bool) -> None:
-    bar = _progress(len(specs), not progress)
-    try:
-        if workers <= 1:
-            for spec in specs:
-                on_result(spec, run_one(spec))
-                if bar is not None:
-                    bar.update(1)
-            return
-        ctx = multiprocessing.get_context("spawn")
-        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                      initargs=(os.getpid(),))
+    def __init__(self, specs: Sequence[RunSpec], workers: int, disable: bool = False) -> None:
+        self.pending = {s.name: s for s in specs}
+        self.workers = max(1, workers)
+        self.spent: dict[tuple, list[float]] = {}  # (game, algo) / (algo,) / () -> [seconds, cost]
         try:
-            futures = {pool.submit(run_one, spec): spec for spec in specs}
-            for fut in cf.as_completed(futures):
-                try:
-                    result = fut.result()
-                except Exception as exc:
-                    raise RuntimeError(f"run {futures[fut].name} failed: {type(exc).__name__}: {exc}") from exc
-                on_result(futures[fut], result)
-                if bar is not None:
-                    bar.update(1)
-        except BaseException:  # interrupted or a run failed: stop the other runs now
-            processes = list(getattr(pool, "_processes", {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for proc in processes:
-                proc.terminate()
-            raise
-        pool.shutdown(wait=True)
-    finally:
-        if bar is not None:
-            bar.close()
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(specs), desc="runs", unit="run", disable=disable, file=sys.stderr,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        except ImportError:  # pragma: no cover
+            self.bar = None
+
+    def seconds_left(self) -> float | None:
+        """The estimate, or None before the first run has finished."""
+        if not self.spent:
+            return None
+        total = 0.0
+        for spec in self.pending.values():
+            for key in ((spec.game, spec.algo), (spec.algo,), ()):
+                if key in self.spent:
+                    seconds, cost = self.spent[key]
+                    total += run_cost(spec) * seconds / max(cost, 1e-12)
+                    break
+        return total / min(self.workers, max(len(self.pending), 1))
+
+    def update(self, spec: RunSpec, run_time: float) -> None:
+        self.pending.pop(spec.name, None)
+        for key in ((spec.game, spec.algo), (spec.algo,), ()):
+            spent = self.spent.setdefault(key, [0.0, 0.0])
+            spent[0] += run_time
+            spent[1] += run_cost(spec)
+        if self.bar is not None:
+            left = self.seconds_left()
+            self.bar.set_postfix_str(f"about {self.bar.format_interval(left)} left" if self.pending else "",
+                                     refresh=False)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
-def _import_ray():
+def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec, dict], None]) -> None:
+    if workers <= 1:
+        for spec in specs:
+            on_result(spec, run_one(spec))
+        return
+    ctx = multiprocessing.get_context("spawn")
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(os.getpid(),))
+    try:
+        futures = {pool.submit(run_one, spec): spec for spec in specs}
+        for fut in cf.as_completed(futures):
+            try:
+                result = fut.result()
+            except Exception as exc:
+                raise RuntimeError(f"run {futures[fut].name} failed: {type(exc).__name__}: {exc}") from exc
+            on_result(futures[fut], result)
+    except BaseException:  # interrupted or a run failed: stop the other runs now
+        processes = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            proc.terminate()
+        raise
+    pool.shutdown(wait=True)
+
+
+def import_ray():
     try:
         import ray
     except ImportError as exc:
@@ -415,9 +518,8 @@ def _import_ray():
     return ray
 
 
-def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result, progress: bool,
-             max_retries: int = 3) -> None:
-    ray = _import_ray()
+def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result, max_retries: int = 3) -> None:
+    ray = import_ray()
     started_here = False
     if not ray.is_initialized():
         env_vars = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
@@ -428,7 +530,6 @@ def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result,
             ray.init(num_cpus=max(1, workers), include_dashboard=False, **kwargs)
         started_here = True
     remote = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(run_one)
-    bar = _progress(len(specs), not progress)
     try:
         pending = {remote.remote(spec): spec for spec in specs}
         while pending:
@@ -436,11 +537,7 @@ def _run_ray(specs: list[RunSpec], address: str | None, workers: int, on_result,
             for ref in done:
                 spec = pending.pop(ref)
                 on_result(spec, ray.get(ref))
-                if bar is not None:
-                    bar.update(1)
     finally:
-        if bar is not None:
-            bar.close()
         if started_here:
             ray.shutdown()
 
@@ -451,8 +548,7 @@ def run_sweep(specs: list[RunSpec], out: pathlib.Path, *, backend: str = "local"
     """Run every spec whose CSV is not complete yet; write each CSV as its run finishes.
     Returns ``{"done": [...names run now], "skipped": [...], "wall_time": s}``."""
     out = pathlib.Path(out)
-    for stale in (out / "runs").rglob(".*.tmp") if (out / "runs").is_dir() else []:
-        stale.unlink(missing_ok=True)  # a temp file of a write that was killed; its run is redone
+    remove_stale_temp_files(out)  # of writes that were killed: a run's CSV is redone, the report rewritten
     todo = [s for s in specs if not run_is_complete(s, out)]
     skipped = [s.name for s in specs if s not in todo]
     if skipped:
@@ -460,19 +556,24 @@ def run_sweep(specs: list[RunSpec], out: pathlib.Path, *, backend: str = "local"
     done: list[str] = []
     times: dict[str, float] = {}
 
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"unknown backend {backend!r}; use 'local' or 'ray'")
+    bar = SweepProgress(todo, workers, disable=not progress)
+
     def on_result(spec: RunSpec, result: dict) -> None:
         write_run_csv(spec.csv_path(out), result["records"])
         done.append(spec.name)
         times[spec.name] = result["run_time"]
+        bar.update(spec, result["run_time"])
 
     start = time.perf_counter()
-    if todo:
-        if backend == "local":
-            _run_local(todo, workers, on_result, progress)
-        elif backend == "ray":
-            _run_ray(todo, address, workers, on_result, progress, max_retries=max_retries)
-        else:
-            raise ConfigError(f"unknown backend {backend!r}; use 'local' or 'ray'")
+    try:
+        if todo and backend == "local":
+            _run_local(todo, workers, on_result)
+        elif todo:
+            _run_ray(todo, address, workers, on_result, max_retries=max_retries)
+    finally:
+        bar.close()
     return {"done": done, "skipped": skipped, "wall_time": time.perf_counter() - start, "run_times": times}
 
 
@@ -488,5 +589,6 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
     return frame
 
 
-__all__ = ["RunSpec", "plan_runs", "run_one", "run_sweep", "combine", "derive_seed", "atomic_write_text",
-           "atomic_write_bytes", "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]
+__all__ = ["RunSpec", "plan_runs", "run_cost", "SweepProgress", "check_runs", "check_output_dir", "run_one",
+           "run_sweep", "combine", "derive_seed", "atomic_write_text", "atomic_write_bytes", "remove_stale_temp_files",
+           "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

@@ -20,6 +20,7 @@ from a checkpoint reproduces an uninterrupted run exactly.
 from __future__ import annotations
 
 import io
+import os
 import pathlib
 import time
 from typing import Any, ClassVar, TypeVar
@@ -42,6 +43,14 @@ from qcp_envs.registration import make_team_env
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
 FORMAT_TAG = "qcp-bench/uct-planner/1"
+
+
+def model_file_missing(path) -> bool:
+    """True when ``path`` (a str or path-like) names no file, with or without the ``.zip`` suffix SB3
+    adds (whose error would name ``path.zip``, a file the user never mentioned)."""
+    if not isinstance(path, (str, os.PathLike)):
+        return False
+    return not (os.path.isfile(path) or os.path.isfile(f"{os.fspath(path)}.zip"))
 
 
 class AggregatedDataset:
@@ -243,7 +252,12 @@ class UCTPlanner(BaseAlgorithm):
               tb_log_name: str | None = None, reset_num_timesteps: bool = True,
               progress_bar: bool = False) -> SelfPlanner:
         """Run iterations of Alg. 1 until ``total_timesteps`` team steps have been executed (the
-        last iteration is completed). Returns ``self``."""
+        last iteration is completed). Returns ``self``.
+
+        Callbacks: ``on_step`` after every executed team step (the agent is then inside an
+        iteration that it has not committed); ``on_rollout_start`` / ``on_rollout_end`` around
+        each iteration, ``on_rollout_end`` once the iteration is committed, so an agent saved
+        there holds exactly ``num_timesteps`` timesteps."""
         check_positive_int("total_timesteps", total_timesteps)
         if self.env is None or self._search is None:
             raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
@@ -256,6 +270,7 @@ class UCTPlanner(BaseAlgorithm):
         callback.on_training_start(locals(), globals())
         keep_going = True
         while keep_going and self.num_timesteps < total_timesteps:
+            callback.on_rollout_start()
             keep_going = self._run_iteration(callback)
             if log_interval is not None and self.iteration % log_interval == 0:
                 log_iteration(self.logger, {**self.history[-1], "iterations": self.iteration}, self.num_timesteps)
@@ -263,6 +278,9 @@ class UCTPlanner(BaseAlgorithm):
                 h = self.history[-1]
                 print(f"iteration {self.iteration}: reward {h['normalized_reward']:.3f}, "
                       f"explored {h['explored_states']:.0f} (+{h['new_states']:.0f}), {h['iteration_time']:.2f}s")
+            # the iteration is committed (and logged): the one point where a saved agent holds
+            # exactly num_timesteps (== _completed_timesteps); checkpoint callbacks save here
+            callback.on_rollout_end()
         callback.on_training_end()
         return self
 
@@ -393,6 +411,8 @@ class UCTPlanner(BaseAlgorithm):
              custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
         """Load an agent saved with :meth:`save`. A file that is not such an agent (truncated,
         corrupted, another library's) gets a ValueError that names it."""
+        if model_file_missing(path):
+            raise ValueError(f"cannot load {os.fspath(path)!r}: no such file")
         name = getattr(path, "name", path)
         try:
             data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)

@@ -116,10 +116,12 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     shutil.copytree(quick, out)
     victim = out / "runs" / "door" / "qcp" / "seed1.csv"
     victim.unlink()
+    stale = out / "figures" / ".door_reward.png.0123456789ab.tmp"  # a figure write that was killed
+    stale.write_bytes(b"\x89PNG")
     others = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.csv")}
     proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress"])
     assert "23 of 24 runs already complete" in proc.stdout and "ran 1 runs" in proc.stdout
-    assert victim.is_file()
+    assert victim.is_file() and not stale.exists()
     assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
     pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
 
@@ -181,18 +183,98 @@ def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
     pd.testing.assert_frame_equal(_metrics(out), sliced.reset_index(drop=True))  # same numbers as local
 
 
-def test_eval_bad_arguments_are_named(capsys):
+def _unwritable_dir(tmp_path: pathlib.Path) -> pathlib.Path:
+    """A folder this process cannot write in: a read-only one, or for root (whom permissions do
+    not stop) a pseudo file system's."""
+    def writable(folder):
+        try:
+            (folder / ".probe").touch()
+        except OSError:
+            return False
+        (folder / ".probe").unlink()
+        return True
+
+    read_only = tmp_path / "read-only"
+    read_only.mkdir()
+    read_only.chmod(0o555)
+    for folder in (read_only, pathlib.Path("/sys"), pathlib.Path("/proc")):
+        if folder.is_dir() and not writable(folder):
+            return folder
+    pytest.skip("no folder that this user cannot write in")
+
+
+#: bad input to `python -m eval paper`: each must end with exit code 2, before any run, and one
+#: error line holding these words
+EVAL_BAD_INPUT = [
+    (["--algos", "nope"], ["nope", "qcp"]),
+    (["--games", "mars"], ["mars", "coopnav"]),
+    (["--set", "seeds"], ["KEY=VALUE"]),
+    (["--config", "missing.yaml"], ["missing.yaml"]),
+    (["--set", "games.coopnav.planner.n_simulatons=3"], ["'n_simulatons'", "Did you mean 'n_simulations'?"]),
+    (["--set", "games.coopnav.planner.n_simulations=-3"],
+     ["coopnav / qcp", "n_simulations must be an integer >= 1", "-3"]),
+    (["--set", "games.door.qcp.policy_kwargs.max_component=6"], ["'max_component'", "'max_components'"]),
+    (["--set", "games.coopnav.iterations=-1"], ["games.coopnav.iterations must be an integer >= 1", "-1"]),
+    (["--set", "defaults.planner.horizon=0"], ["horizon must be an integer >= 1", "got 0"]),
+    (["--set", "seeds=abc"], ["seeds must be an integer >= 1", "'abc'"]),
+    (["--set", "seedz=3"], ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
+    (["--set", "games.nope.x=1"], ["unknown game 'nope'", "coopnav, door, handover"]),
+    (["--set", "games.coopnav.plannr.n_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
+    (["--set", "games.coopnav.n_steps=2"], ["'n_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
+    (["--set", "games.door.env=qcp/Door-v0"], ["qcp/Door-v0", "qcp/DoorPassing-v0"]),
+    (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "positive integer"]),
+    (["--seeds", "0"], ["--seeds must be >= 1"]),
+    (["--workers", "0"], ["--workers must be >= 1"]),
+]
+
+
+@pytest.mark.parametrize("argv, words", EVAL_BAD_INPUT, ids=[" ".join(a) for a, _ in EVAL_BAD_INPUT])
+def test_eval_bad_input_is_one_line_and_exit_2_before_any_run(capsys, tmp_path, argv, words):
     from eval.__main__ import main
 
-    for argv, words in ((["paper", "--algos", "nope"], ["nope", "qcp"]),
-                        (["paper", "--games", "mars"], ["mars", "coopnav"]),
-                        (["paper", "--set", "seeds"], ["KEY=VALUE"]),
-                        (["paper", "--config", "missing.yaml"], ["missing.yaml"])):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 2
-        err = capsys.readouterr().err
-        assert all(w in err for w in words), (argv, err)
+    out = tmp_path / "results"
+    with pytest.raises(SystemExit) as exc:
+        main(["paper", "--quick", "--out", str(out), *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert all(w in errors[0] for w in words), (argv, err)
+    assert not out.exists(), "a run started before the input was checked"
+
+
+def test_eval_and_train_refuse_an_output_folder_they_cannot_create(capsys, tmp_path):
+    from eval.__main__ import main as eval_main
+    from train.__main__ import main as train_main
+
+    (tmp_path / "afile").write_text("")
+    read_only = _unwritable_dir(tmp_path)
+    cases = [(tmp_path / "afile" / "sub", "is a file"), (tmp_path / "afile", "is a file"),
+             (read_only / "sub", "cannot be created"), (read_only, "not writable")]
+    for folder, words in cases:
+        for main, argv in ((eval_main, ["paper", "--quick", "--out", str(folder)]),
+                           (train_main, ["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--timesteps", "3",
+                                         "--logdir", str(folder)])):
+            with pytest.raises(SystemExit) as exc:
+                main(argv)
+            assert exc.value.code == 2
+            err = capsys.readouterr().err
+            errors = [line for line in err.splitlines() if "error:" in line]
+            assert len(errors) == 1 and str(folder) in errors[0] and words in errors[0], err
+
+
+def test_written_files_follow_the_umask(tmp_path):
+    import stat
+
+    from eval.experiment import atomic_write_text
+
+    for umask, mode in ((0o022, 0o644), (0o027, 0o640), (0o002, 0o664)):
+        old = os.umask(umask)
+        try:
+            atomic_write_text(tmp_path / f"{umask:o}.csv", "a,b\n")
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE((tmp_path / f"{umask:o}.csv").stat().st_mode) == mode, f"umask {umask:o}"
 
 
 def test_set_values_are_literals():
@@ -207,60 +289,128 @@ def test_set_values_are_literals():
 
 
 # ---------------------------------------------------------------------------------------- train
-def test_train_end_to_end_checkpoints_and_resume(tmp_path):
+TRAIN_SMALL = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
+               "--set", "policy_kwargs.max_components=6"]
+
+
+def _train_args(logdir, *extra):
+    return ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--seed", "3", "--logdir", str(logdir),
+            "--checkpoint-freq", "3", *TRAIN_SMALL, *extra]
+
+
+def _straight(timesteps):
+    """The uninterrupted run the resumed ones must equal."""
     import gymnasium as gym
+
+    import baselines
+
+    agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
+                                 rollout_length=3, policy_kwargs={"max_components": 6})
+    return agent.learn(timesteps)
+
+
+def _reproducible(history):
+    return [{k: v for k, v in h.items() if not is_timing_column(k)} for h in history]
+
+
+def _scalars(run_dir: pathlib.Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of the run's TensorBoard folder as written (no purging of out-of-order steps)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    folders = {p.parent for p in run_dir.rglob("events.out.tfevents.*")}
+    assert len(folders) == 1, f"one TensorBoard run expected, got {sorted(folders)}"
+    acc = EventAccumulator(str(folders.pop()), purge_orphaned_data=False)
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def _load(path):
+    import gymnasium as gym
 
     import baselines
     import qcp_envs  # noqa: F401
-    from qcp_agents.metrics import TAGS
 
-    small = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
-             "--set", "policy_kwargs.max_components=6"]
-    base = ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--seed", "3", "--logdir",
-            str(tmp_path), "--checkpoint-freq", "3", *small]
-    proc = _run([*base, "--timesteps", "9"])
-    run_dir = tmp_path / "qcp_DoorPassing-v0_s3"
+    return baselines.load_agent("qcp", path, gym.make("qcp/DoorPassing-v0"))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[pathlib.Path, str]:
+    """A 9-step run (3 iterations) with a checkpoint every 3 steps."""
+    logdir = tmp_path_factory.mktemp("train")
+    proc = _run(_train_args(logdir, "--timesteps", "9"))
+    return logdir / "qcp_DoorPassing-v0_s3", proc.stdout
+
+
+def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
+    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+
+    source, stdout = trained
+    run_dir = tmp_path / source.name
+    shutil.copytree(source, run_dir)
     model = run_dir / "model.zip"
-    assert f"model saved to {model}" in proc.stdout
-    env = gym.make("qcp/DoorPassing-v0")
-    agent = baselines.load_agent("qcp", model, env)
+    assert f"model saved to {source / 'model.zip'}" in stdout
+    agent = _load(model)
     assert agent.num_timesteps == 9 and len(agent.history) == 3
     ckpts = sorted((run_dir / "checkpoints").glob("qcp_*_steps.zip"))
     assert [p.name for p in ckpts] == ["qcp_3_steps.zip", "qcp_6_steps.zip", "qcp_9_steps.zip"]
-    events = list(run_dir.rglob("events.out.tfevents.*"))
-    assert len(events) == 1
-    acc = EventAccumulator(str(events[0].parent))
-    acc.Reload()
-    assert set(TAGS.values()) <= set(acc.Tags()["scalars"])
+    for path in ckpts:  # a checkpoint holds what its name says: N timesteps, all of them committed
+        n = int(path.name.split("_")[1])
+        saved = _load(path)
+        assert (saved.num_timesteps, saved._completed_timesteps, len(saved.history)) == (n, n, n // 3), path.name
+    assert set(TAGS.values()) <= set(_scalars(run_dir))
 
-    # an interruption after the 6-step checkpoint: --resume continues from it to 12 steps
+    # killed after the 6-step checkpoint, once iteration 3 was logged: --resume continues from it to 15 steps
     model.unlink()
     ckpts[-1].unlink()
-    proc = _run([*base, "--timesteps", "12", "--resume"])
+    proc = _run([*_train_args(tmp_path, "--timesteps", "15", "--resume")])
     assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
-    resumed = baselines.load_agent("qcp", model, env)
-    assert resumed.num_timesteps == 12 and len(resumed.history) == 4
-    assert len(list(run_dir.rglob("events.out.tfevents.*"))) >= 1
-    # ... exactly as an uninterrupted run of 12 steps
-    straight = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
-                                    rollout_length=3, policy_kwargs={"max_components": 6})
-    straight.learn(12)
-    def reproducible(history):
-        return [{k: v for k, v in h.items() if not is_timing_column(k)} for h in history]
+    resumed = _load(model)
+    assert resumed.num_timesteps == 15 and len(resumed.history) == 5
+    straight = _straight(15)  # ... exactly as an uninterrupted run of 15 steps
+    assert _reproducible(resumed.history) == _reproducible(straight.history)
+    # one TensorBoard curve per tag, every iteration logged once, as the uninterrupted run would
+    scalars = _scalars(run_dir)
+    assert [s for s, _ in scalars[TAGS["normalized_reward"]]] == [3, 6, 9, 12, 15]
+    np.testing.assert_allclose([v for _, v in scalars[TAGS["normalized_reward"]]],
+                               [h["normalized_reward"] for h in straight.history], rtol=1e-6)
+    assert [s for s, _ in scalars[REWARD_VS_EXPLORED_TAG]] == [h["explored_states"] for h in straight.history]
 
-    assert reproducible(resumed.history) == reproducible(straight.history)
+
+def test_train_resume_falls_back_to_the_newest_checkpoint_that_loads(trained, tmp_path):
+    source, _ = trained
+    run_dir = tmp_path / source.name
+    shutil.copytree(source, run_dir)
+    (run_dir / "model.zip").unlink()
+    ckpts = run_dir / "checkpoints"
+    (ckpts / "qcp_9_steps.zip").write_bytes(b"")  # what a kill during an in-place write leaves
+    (ckpts / ".qcp_12_steps.zip.0123abcd.tmp").write_bytes(b"PK\x03\x04")  # ... and during an atomic one
+    proc = _run([*_train_args(tmp_path, "--timesteps", "12", "--resume")])
+    assert "cannot load" in proc.stderr and "qcp_9_steps.zip" in proc.stderr
+    assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
+    assert not list(run_dir.rglob("*.tmp"))
+    resumed = _load(run_dir / "model.zip")
+    assert _reproducible(resumed.history) == _reproducible(_straight(12).history)
+    assert [s for s, _ in _scalars(run_dir)["bench/normalized_reward"]] == [3, 6, 9, 12]
 
 
 def test_train_bad_arguments_are_named(capsys, tmp_path):
     from train.__main__ import main
 
     common = ["--timesteps", "3", "--logdir", str(tmp_path)]
+    bad_experiment = tmp_path / "exp.yaml"
+    bad_experiment.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text() + "seedz: 3\n")
     cases = (
         (["--algo", "nope", "--env", "qcp/DoorPassing-v0"], ["unknown algorithm 'nope'", "qcp", "vanilla-uct"]),
         (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v0"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations"], ["malformed --set", "KEY=VALUE"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "bogus=1"], ["bogus"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulatons=3"],
+         ["Did you mean 'n_simulations'?"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations=-3"], ["n_simulations", ">= 1"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.max_component=6"],
+         ["Did you mean 'max_components'?"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(bad_experiment)],
+         ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
     )
     for argv, words in cases:
@@ -284,3 +434,110 @@ def test_train_takes_the_experiment_config(tmp_path):
     saved = yaml.safe_load((tmp_path / "random-uct_YoubotHandover-v0_s0" / "config.yaml").read_text())
     assert saved["hyperparameters"]["n_steps"] == 2 and saved["hyperparameters"]["policy_kwargs"] == {
         "max_components": 5}
+
+
+def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatch, capsys):
+    import yaml
+
+    from eval.__main__ import main as eval_main
+    from eval.configs import load_config
+    from train.__main__ import main as train_main
+
+    monkeypatch.chdir(tmp_path)  # no eval/experiments/ here, as with a wheel installed elsewhere
+    assert load_experiment("paper") == load_experiment("paper.yaml") and "door" in load_experiment("paper")["games"]
+    with pytest.raises(ConfigError, match="the packaged configs are paper, train_qcp_door"):
+        load_config("eval/experiments/paper.yaml")
+    assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door",
+                       "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",
+                       "--no-progress"]) == 0
+    saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v0_s0" / "config.yaml").read_text())
+    assert saved["hyperparameters"]["policy_kwargs"] == {"max_components": 6}
+    with pytest.raises(SystemExit):  # eval reads the packaged experiment by name (and checks it)
+        eval_main(["paper", "--config", "paper", "--set", "seedz=3"])
+    assert "unknown key 'seedz'" in capsys.readouterr().err
+
+
+def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
+    """ppo-shared without SuperSuit: eval --all and train --algo ppo-shared say what to install."""
+    script = (
+        "import sys; sys.modules['supersuit'] = None  # as if SuperSuit were not installed\n"
+        "from eval.__main__ import main as eval_main\n"
+        "from train.__main__ import main as train_main\n"
+        "for main, argv in ((eval_main, ['paper', '--quick', '--all', '--out', sys.argv[1]]),\n"
+        "                   (train_main, ['--algo', 'ppo-shared', '--env', 'qcp/CoopNav-3-v0', '--timesteps', '2',\n"
+        "                                 '--logdir', sys.argv[2]])):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit as exc:\n"
+        "        print('exit', exc.code)\n"
+    )
+    out = tmp_path / "results"
+    proc = subprocess.run([sys.executable, "-c", script, str(out), str(tmp_path / "runs")], cwd=REPO, env=ENV,
+                          capture_output=True, text=True, timeout=240)
+    assert proc.stdout.split() == ["exit", "2", "exit", "2"], proc.stdout + proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert all("ppo-shared needs SuperSuit: pip install 'qcp-bench[ppo-shared]'" in e for e in errors), errors
+    assert not out.exists(), "eval started the sweep"
+
+
+def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path):
+    proc = subprocess.Popen([sys.executable, *_train_args(tmp_path, "--timesteps", "15")], cwd=REPO, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    first = proc.stdout.readline()  # a pipe, not a terminal: no bar, a line per 5% of the budget
+    running = proc.poll() is None
+    rest = proc.stdout.read()
+    assert proc.wait(timeout=240) == 0
+    assert first.startswith("qcp_DoorPassing-v0_s3: 3/15 timesteps (20%), 1 iterations, normalized reward"), first
+    assert running, "the first progress line came only when train ended"
+    lines = [first, *rest.splitlines()]
+    assert [line.split()[1] for line in lines[:5]] == ["3/15", "6/15", "9/15", "12/15", "15/15"]
+
+
+def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
+    from eval.experiment import SweepProgress, plan_runs, run_cost
+
+    config = load_experiment(quick=True)
+    specs = plan_runs(config, algorithms=config["algorithms"])
+    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015}  # s per unit of cost
+    progress = SweepProgress(specs, workers=2, disable=True)
+    assert progress.seconds_left() is None, "no estimate before a run has finished"
+    for i, spec in enumerate(specs):
+        progress.update(spec, run_cost(spec) * rate[spec.algo])
+        rest = specs[i + 1:]
+        if {s.algo for s in rest} <= {s.algo for s in specs[:i + 1]}:  # every algorithm of the rest measured
+            truth = sum(run_cost(s) * rate[s.algo] for s in rest) / min(2, max(len(rest), 1))
+            assert progress.seconds_left() == pytest.approx(truth)
+    # the first estimate: the other runs' planned cost at the first run's rate, over the 2 workers
+    # (tqdm's was the elapsed time, worker start-up included, times 23 runs)
+    progress = SweepProgress(specs, workers=2, disable=True)
+    progress.update(specs[0], run_cost(specs[0]) * rate[specs[0].algo])
+    assert progress.seconds_left() == pytest.approx(sum(map(run_cost, specs[1:])) * rate[specs[0].algo] / 2)
+
+
+def test_train_imports_a_game_module_given_as_module_colon_id(tmp_path, monkeypatch, capsys):
+    import gymnasium as gym
+    import yaml
+
+    from train.__main__ import main
+
+    (tmp_path / "tinygames.py").write_text(
+        "import gymnasium as gym\n"
+        "from qcp_envs import coop_nav_3_v0\n"
+        "gym.register('tiny/Nav-v0', entry_point=lambda **kw: coop_nav_3_v0.team_env(n_agents=2, grid_size=3, **kw))\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    argv = ["--algo", "random-uct", "--timesteps", "4", "--set", "n_steps=2", "--set", "n_simulations=2",
+            "--logdir", str(tmp_path / "runs"), "--no-progress"]
+    try:
+        with pytest.raises(SystemExit):  # not imported: the error says how to import it
+            main(["--env", "tiny/Nav-v0", *argv])
+        assert "--env MODULE:ID imports the module" in capsys.readouterr().err
+        with pytest.raises(SystemExit):
+            main(["--env", "tinygamez:tiny/Nav-v0", *argv])
+        assert "cannot import 'tinygamez'" in capsys.readouterr().err
+        assert main(["--env", "tinygames:tiny/Nav-v0", *argv]) == 0
+    finally:
+        gym.registry.pop("tiny/Nav-v0", None)
+    run_dir = tmp_path / "runs" / "random-uct_Nav-v0_s0"
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["env"] == "tinygames:tiny/Nav-v0"
+    assert (run_dir / "model.zip").is_file()
