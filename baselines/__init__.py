@@ -4,7 +4,8 @@
 >>> agent = make_agent("vanilla-uct", gym.make("qcp/CoopNav-3-v0"), seed=0, tensorboard_log="runs/")
 
 Names: "qcp", "vanilla-uct", "random-uct", "td-search" (UCT planners on Q-CP's core), "qcp-q0"
-(Q-CP's search with untrained values, an ablation), and the
+(Q-CP's search with untrained values, an ablation), "qcp-paper" (Q-CP with the paper's GMR and
+bar read literally), and the
 model-free learners registered in :mod:`baselines.sb3`.
 """
 
@@ -21,7 +22,7 @@ def _planner(name, cls):
     accepted = {"policy"}.union(*(accepted_params(k.__init__, ("env", "_init_setup_model"))
                                   for k in cls.__mro__ if issubclass(k, UCTPlanner)))
 
-    def build(env, seed=None, tensorboard_log=None, policy="GMMPolicy", **kwargs):
+    def build(env, seed=None, tensorboard_log=None, policy="MlpPolicy", **kwargs):
         reject_unknown(kwargs, accepted, f"hyperparameter {{key!r}} for {name!r}")
         policy_kwargs = kwargs.get("policy_kwargs") or {}
         if not isinstance(policy_kwargs, dict):
@@ -41,6 +42,10 @@ def _planner(name, cls):
 register("qcp", _planner("qcp", QCP), QCP, "Q-CP: UCT with admissible actions from learned Q-values")
 register("qcp-q0", _planner("qcp-q0", QCP), QCP, "ablation: Q-CP's search with untrained values (Q-hat = 0)",
          learn_values=False)
+register("qcp-paper", _planner("qcp-paper", QCP), QCP, "Q-CP read literally: the paper's GMR per action over the "
+         "team features, the lambda * max bar, each action admitted at random with eps_A",
+         policy="GMMPolicy", policy_kwargs={"inputs": "state", "view": "team"}, threshold="max",
+         lambda_schedule="linear", random_admission="each")
 register("vanilla-uct", _planner("vanilla-uct", VanillaUCT), VanillaUCT, "UCT expanding every action")
 register("random-uct", _planner("random-uct", RandomUCT), RandomUCT, "UCT expanding one random action per node")
 register("td-search", _planner("td-search", TDSearch), TDSearch, "TD-search: epsilon-greedy simulations, no UCB")

@@ -43,9 +43,12 @@ def get_spec(name: str) -> AlgorithmSpec:
 
 def make_agent(name: str, env, seed: int | None = None, tensorboard_log: str | None = None, **overrides: Any):
     """Build algorithm ``name`` on ``env`` (a qcp team env or its id) with its registered defaults,
-    updated by ``overrides``."""
+    updated by ``overrides`` (a ``policy_kwargs`` override updates the registered one)."""
     spec = get_spec(name)
-    return spec.builder(env, seed=seed, tensorboard_log=tensorboard_log, **{**spec.defaults, **overrides})
+    kwargs = {**spec.defaults, **overrides}
+    if isinstance(spec.defaults.get("policy_kwargs"), dict) and isinstance(overrides.get("policy_kwargs"), dict):
+        kwargs["policy_kwargs"] = {**spec.defaults["policy_kwargs"], **overrides["policy_kwargs"]}  # e.g. K on top
+    return spec.builder(env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
 
 
 def load_agent(name: str, path, env=None):

@@ -14,7 +14,7 @@ import gymnasium as gym
 import qcp_envs  # noqa: F401  (registers the games)
 from benchmarks._cli import bench_main
 
-GAMES = {"qcp/CoopNav-3-v0": {}, "qcp/DoorPassing-v0": {"policy_kwargs": {"max_components": 6}}}
+GAMES = {"qcp/CoopNav-3-v0": {}, "qcp/DoorPassing-v0": {}}
 
 
 def measure(algo: str, env_id: str, warmup: int, iterations: int, **overrides) -> dict:

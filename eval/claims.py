@@ -5,9 +5,12 @@ Definitions (also in docs/benchmark.md):
 * a run's **final reward** is its normalized reward averaged over the last ``final_iterations``
   iterations; an algorithm's is the mean over seeds, with a 95% percentile-bootstrap interval over
   seeds (:func:`eval.report.bootstrap_interval`);
-* **explored states** of a run: the total at its last iteration (or, where a claim says "in the
-  last iterations", the mean over the last ``final_iterations`` iterations); algorithms are
-  compared by their means over seeds;
+* **explored states** of a planner's run: the states its searches expanded (each expanded node's
+  distinct successors, summed), in total at its last iteration; where a claim speaks of
+  iterations ("since first iterations", "during last iterations") the states expanded *in* each
+  iteration (``expanded_states``), from the second iteration on (in the first, ``Q-hat = 0``
+  and every planner that ranks by it admits every action); algorithms are compared by their
+  means over seeds;
 * reward A is **comparable** to reward B when ``|A - B| <= 10% of B`` or their 95% CIs overlap;
 * **remarkably fewer** states: at most 75% of the other's (25% fewer or more);
 * **poor** reward: below every other planner's mean and not comparable to Q-CP's;
@@ -55,12 +58,17 @@ class _Game:
         return float(self.runs.loc[self.runs["algo"] == algo, "explored_states"].mean())
 
     def states_last(self, algo: str) -> float:
-        """Mean explored states over the last ``k`` iterations (mean over seeds per iteration)."""
-        per_it = self.frame[self.frame["algo"] == algo].groupby("iteration")["explored_states"].mean().sort_index()
+        """Mean states expanded per iteration over the last ``k`` iterations (means over seeds)."""
+        per_it = self.states_by_iteration(algo)
         return float(per_it.iloc[-max(1, min(self.k, len(per_it))):].mean())
 
     def states_by_iteration(self, algo: str) -> pd.Series:
-        return self.frame[self.frame["algo"] == algo].groupby("iteration")["explored_states"].mean().sort_index()
+        """States expanded in each iteration after the first, mean over seeds (``expanded_states``;
+        the new states of the iteration for results written before that column existed)."""
+        rows = self.frame[self.frame["algo"] == algo]
+        column = "expanded_states" if "expanded_states" in rows and rows["expanded_states"].notna().all() else "new_states"
+        per_it = rows.groupby("iteration")[column].mean().sort_index()
+        return per_it[per_it.index > per_it.index.min()] if len(per_it) > 1 else per_it
 
     def success(self, algo: str) -> float | None:
         if "eval_success_rate" not in self.runs:
@@ -156,8 +164,8 @@ def _handover_claims() -> list[dict[str, Any]]:
                "vanilla-UCT's final reward >= Q-CP's or comparable (within 10% / CIs overlap)",
                ("vanilla-uct", "qcp"), h1),
         _claim(G, "handover-qcp-under-45pct-states", "Q-CP expands under about 45% of vanilla-UCT's nodes since "
-               "the first iterations", "Q-CP / vanilla-UCT explored states (means over seeds) <= 0.50 in every "
-               "iteration", ("qcp", "vanilla-uct"), h2),
+               "the first iterations", "Q-CP / vanilla-UCT states expanded per iteration (means over seeds) <= 0.50 "
+               "in every iteration after the first", ("qcp", "vanilla-uct"), h2),
         _claim(G, "handover-td-lower-reward", "TD-search reports a lower reward",
                "TD-search's final reward below Q-CP's and vanilla-UCT's", ("td-search", "qcp", "vanilla-uct"),
                lower("td-search")),
@@ -188,7 +196,8 @@ def _door_claims() -> list[dict[str, Any]]:
     G = DOOR
     return [
         _claim(G, "door-qcp-60pct-fewer-states", "Q-CP explores about 60% fewer states than vanilla-UCT in the last "
-               "iterations", "1 - Q-CP / vanilla-UCT explored states (mean over the last iterations) >= 0.55",
+               "iterations", "1 - Q-CP / vanilla-UCT states expanded per iteration (mean over the last iterations) "
+               ">= 0.55",
                ("qcp", "vanilla-uct"), d1),
         _claim(G, "door-td-fails", "TD-search fails to pass the door (no competitive policy)",
                "TD-search's final reward below Q-CP's and not comparable (10% / CIs), and, when greedy episodes "

@@ -316,7 +316,7 @@ class UCTPlanner(BaseAlgorithm):
                 steps += result.simulator_steps
                 samples[agent].extend(result.samples)
                 if self.refit == "search":
-                    refit_time += self._commit_samples(agent, samples[agent], iteration)
+                    refit_time += self._commit_samples({agent: samples[agent]}, iteration)
                     samples[agent] = []
             if self.execute == "search":
                 joint = planned[None]
@@ -333,8 +333,7 @@ class UCTPlanner(BaseAlgorithm):
             if not callback.on_step():
                 keep_going = False
                 break
-        for agent in range(n_agents):
-            refit_time += self._commit_samples(agent, samples[agent], iteration)
+        refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
         self.explored.add(expanded_keys)
         self.expanded_total += expanded
         self.simulator_steps += steps
@@ -357,28 +356,33 @@ class UCTPlanner(BaseAlgorithm):
         })
         return keep_going
 
-    def _commit_samples(self, agent: int, edges: list, iteration: int) -> float:
-        """Eq. 1 targets for the searched transitions (with the current ``Q-hat``), aggregate them
-        into ``D_agent`` and refit ``Q-hat_agent`` on the whole dataset. Returns the seconds spent."""
-        if not edges:
-            return 0.0
+    def _commit_samples(self, samples: dict[int, list], iteration: int) -> float:
+        """Eq. 1 targets for each agent's searched transitions (with the current ``Q-hat``),
+        aggregated into ``D_agent``; then every such agent's ``Q-hat`` is refit on its whole
+        dataset, all in one :meth:`QPolicy.fit_all`. Returns the seconds spent."""
         start = time.perf_counter()
-        data = self.datasets[agent]
-        data.extend(
-            iteration,
-            features=np.stack([e.features for e in edges]),
-            actions=np.array([e.action for e in edges], dtype=np.int64),
-            rewards=np.array([e.reward for e in edges]),
-            next_features=np.stack([e.next_features for e in edges]),
-            next_terminal=np.array([e.next_terminal for e in edges]),
-            search_values=np.array([e.value for e in edges]),
-            targets=np.zeros(len(edges)),
-        )
-        if not self.learn_values:  # the ablation: Q-hat stays the paper's Q^0 = 0
-            return time.perf_counter() - start
-        fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
-        data.targets[fresh] = self._q_targets(agent, data, fresh)
-        self.policy.fit(agent, data.features, data.actions, data.targets)
+        jobs = []
+        for agent, edges in samples.items():
+            if not edges:
+                continue
+            data = self.datasets[agent]
+            data.extend(
+                iteration,
+                features=np.stack([e.features for e in edges]),
+                actions=np.array([e.action for e in edges], dtype=np.int64),
+                rewards=np.array([e.reward for e in edges]),
+                next_features=np.stack([e.next_features for e in edges]),
+                next_terminal=np.array([e.next_terminal for e in edges]),
+                search_values=np.array([e.value for e in edges]),
+                targets=np.zeros(len(edges)),
+            )
+            if not self.learn_values:  # the ablation: Q-hat stays the paper's Q^0 = 0
+                continue
+            fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
+            data.targets[fresh] = self._q_targets(agent, data, fresh)
+            jobs.append((agent, data.features, data.actions, data.targets))
+        if jobs:
+            self.policy.fit_all(jobs)
         return time.perf_counter() - start
 
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:

@@ -59,13 +59,22 @@ class QPolicy:
         afterstates (None: ``inputs="state", view="team"`` only).
     :param inputs: ``"afterstate"``, ``"state"`` or ``"auto"`` (afterstates where the game has them).
     :param view: ``"agent"`` (the game's per-agent view) or ``"team"`` (the raw team features).
+    :param action_variance: what :meth:`q_values` reports as the variance of ``Q-hat(s, a)``:
+        ``"gap"`` (default where the approximator is an ensemble), the variance across its members
+        of ``a``'s value minus the greedy action's at the same state, i.e. how uncertain it is
+        that ``a`` is worse (a common offset of all actions does not count); ``"approximator"``,
+        the approximator's own variance of ``Q-hat(s, a)`` (GMR: Eq. 4's conditional variance).
     :param q_function_kwargs: keyword arguments of the approximator class.
     """
 
     q_function_class: type[QFunction] = QFunction
 
     def __init__(self, n_agents: int, n_features: int, n_actions: int, seed: int | None = None,
-                 game: Any = None, inputs: str = "auto", view: str = "agent", **q_function_kwargs: Any) -> None:
+                 game: Any = None, inputs: str = "auto", view: str = "agent", action_variance: str = "gap",
+                 **q_function_kwargs: Any) -> None:
+        if action_variance not in ("gap", "approximator"):
+            raise ValueError(f"action_variance must be 'gap' or 'approximator', got {action_variance!r}")
+        self.action_variance = action_variance
         if inputs not in INPUTS:
             raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
         if view not in VIEWS:
@@ -114,12 +123,21 @@ class QPolicy:
 
     def _predict(self, agent: int, features: np.ndarray, after: np.ndarray | None = None):
         q = self.q_functions[agent]
-        if self.inputs == "state":
-            return q.predict(self._view(features, agent))
-        if after is None:
-            after = self._afterstates(features)
         B, A = len(features), self.n_actions
-        mean, var = q.predict(self._view(after[:, agent].reshape(B * A, -1), agent))
+        if self.inputs == "state":
+            x = self._view(features, agent)
+        else:
+            if after is None:
+                after = self._afterstates(features)
+            x = self._view(after[:, agent].reshape(B * A, -1), agent)
+        if (self.action_variance == "gap" and hasattr(q, "predict_members") and q.is_fitted
+                and q.samples_per_action_.all()):
+            members = q.predict_members(x).reshape(-1, B, A)                 # (E, B, A)
+            mean = members.mean(axis=0)
+            greedy = members[:, np.arange(B), mean.argmax(axis=1)]           # (E, B)
+            var = np.maximum((members - greedy[:, :, None]).var(axis=0), q.min_variance)
+            return mean, var
+        mean, var = q.predict(x)
         return mean.reshape(B, A), var.reshape(B, A)
 
     def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -203,9 +221,18 @@ class QPolicy:
 
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
         """Fit ``Q-hat_agent`` on the pairs ``(features[i], actions[i])`` with ``targets[i]``."""
-        actions = np.asarray(actions, dtype=np.int64)
-        x = self.inputs_of(agent, np.asarray(features, dtype=np.float64), actions)
-        self.q_functions[agent].fit(x, actions if self.inputs == "state" else np.zeros_like(actions), targets)
+        self.fit_all([(agent, features, actions, targets)])
+
+    def fit_all(self, jobs: list) -> None:
+        """:meth:`fit` for several ``(agent, features, actions, targets)`` at once (the approximator
+        may batch them: MLPQFunction trains every agent's ensemble in one loop)."""
+        work = []
+        for agent, features, actions, targets in jobs:
+            actions = np.asarray(actions, dtype=np.int64)
+            x = self.inputs_of(agent, np.asarray(features, dtype=np.float64), actions)
+            work.append((self.q_functions[agent], x, actions if self.inputs == "state" else np.zeros_like(actions),
+                         targets))
+        self.q_function_class.fit_many(work)
         self.__dict__.pop("_cache", None)
 
     def __repr__(self) -> str:

@@ -25,7 +25,10 @@ class QCP(UCTPlanner):
         ``lambda_growth`` per iteration up to ``lambda_max``.
     :param lambda_growth: the linear schedule's step per iteration.
     :param lambda_max: the value lambda grows towards.
-    :param eps_admissible: probability that an otherwise inadmissible action is admitted (paper: 0.3).
+    :param eps_admissible: the paper's eps_A (0.3): the probability of a random admission.
+    :param random_admission: ``"one"``: with probability ``eps_admissible`` one random inadmissible
+        action is admitted at a node; ``"each"``: each inadmissible action is, with that probability
+        (the paper's sentence allows both; docs/algorithm.md).
     :param threshold: ``"range"``: admissible when ``Q-hat >= max - (1 - lambda)(max - min) - delta``
         over the node's actions (scale- and offset-free); ``"max"``: ``Q-hat >= lambda max Q-hat -
         delta``, the paper's formula read literally (see docs/algorithm.md).
@@ -39,11 +42,11 @@ class QCP(UCTPlanner):
 
     def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
                  lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "range",
-                 lambda_schedule: str = "harmonic", _init_setup_model: bool = True,
+                 lambda_schedule: str = "harmonic", random_admission: str = "one", _init_setup_model: bool = True,
                  **kwargs: Any) -> None:
         self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
                                 eps_admissible=eps_admissible, threshold=threshold,
-                                lambda_schedule=lambda_schedule)
+                                lambda_schedule=lambda_schedule, random_admission=random_admission)
         QCPAdmissible(**self.rule_kwargs)  # validate before the expensive set-up
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 

@@ -171,8 +171,11 @@ class QCPAdmissible(ExpansionRule):
         Q-hat(s, a) >= bar_i(s) - delta_a,   delta_a = |z| * sigma(Q | s, a), z ~ N(0, 1),
 
     i.e. delta is a half-normal draw whose variance is the predictive variance, so uncertain actions
-    get a wider margin. Each other action is admitted with probability ``eps_admissible``; the
-    greedy action always is, so the set is never empty.
+    get a wider margin. The paper adds that "an action can be randomly determined to be admissible
+    with eps_A probability", which reads two ways: ``random_admission="one"`` (default), with
+    probability ``eps_admissible`` one uniformly drawn inadmissible action joins the set;
+    ``"each"``, every inadmissible action joins with that probability (docs/algorithm.md measures
+    both). The greedy action always is admissible, so the set is never empty.
 
     The bar: with ``threshold="range"`` (default) ``bar = max - (1 - lambda_i) (max - min)`` over the
     node's actions, lambda of the way from the worst action to the best: independent of the
@@ -182,16 +185,23 @@ class QCPAdmissible(ExpansionRule):
 
     lambda starts at ``lambda_0`` and grows with the iteration ``i`` towards ``lambda_max``:
     ``lambda_schedule="harmonic"`` (default) ``lambda_max - (lambda_max - lambda_0) / i``
-    (0.5, 0.75, 0.83, ... 0.99 at i = 49); ``"linear"`` ``min(lambda_max, lambda_0 +
-    lambda_growth * (i - 1))``. The measured effect of each is in docs/algorithm.md.
+    (0.5, 0.75, 0.83, ... 0.99 at i = 49), ``"quadratic"`` the same with ``i**2`` (0.5, 0.875,
+    0.94, ...), ``"linear"`` ``min(lambda_max, lambda_0 + lambda_growth * (i - 1))``. The measured
+    effect of each is in docs/algorithm.md.
     """
 
     name = "qcp"
     THRESHOLDS = ("range", "max")
-    SCHEDULES = ("harmonic", "linear")
+    SCHEDULES = ("harmonic", "quadratic", "linear")
+    RANDOM_ADMISSIONS = ("one", "each")
 
     def __init__(self, lambda_0: float = 0.5, lambda_growth: float = 0.01, lambda_max: float = 1.0,
-                 eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "harmonic") -> None:
+                 eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "harmonic",
+                 random_admission: str = "one") -> None:
+        if random_admission not in self.RANDOM_ADMISSIONS:
+            raise ValueError(f"random_admission must be 'one' (with probability eps_admissible one random action "
+                             f"joins) or 'each' (every action joins with that probability), got {random_admission!r}")
+        self.random_admission = random_admission
         if threshold not in self.THRESHOLDS:
             raise ValueError(f"threshold must be 'range' (lambda along the node's [min, max] of Q-hat) or 'max' "
                              f"(the paper's lambda * max), got {threshold!r}")
@@ -208,8 +218,9 @@ class QCPAdmissible(ExpansionRule):
 
     def threshold_multiplier(self, iteration: int) -> float:
         i = max(int(iteration), 1)
-        if self.lambda_schedule == "harmonic":
-            return max(self.lambda_0, self.lambda_max - (self.lambda_max - self.lambda_0) / i)
+        if self.lambda_schedule in ("harmonic", "quadratic"):
+            power = 1 if self.lambda_schedule == "harmonic" else 2
+            return max(self.lambda_0, self.lambda_max - (self.lambda_max - self.lambda_0) / i**power)
         return min(self.lambda_max, self.lambda_0 + self.lambda_growth * (i - 1))
 
     def admissible(self, mean, variance, rng, iteration):
@@ -221,14 +232,18 @@ class QCPAdmissible(ExpansionRule):
         else:  # the paper's lambda * max
             bar = lam * top
         allowed = mean >= bar - delta
-        allowed |= rng.random(len(mean)) < self.eps_admissible
         allowed[int(np.argmax(mean))] = True
+        if self.random_admission == "each":
+            allowed |= rng.random(len(mean)) < self.eps_admissible
+        elif rng.random() < self.eps_admissible and not allowed.all():
+            allowed[rng.choice(np.flatnonzero(~allowed))] = True
         return np.flatnonzero(allowed)
 
     def describe(self) -> dict:
         return {"rule": self.name, "lambda_0": self.lambda_0, "lambda_schedule": self.lambda_schedule,
                 "lambda_growth": self.lambda_growth, "lambda_max": self.lambda_max,
-                "eps_admissible": self.eps_admissible, "threshold": self.threshold}
+                "eps_admissible": self.eps_admissible, "random_admission": self.random_admission,
+                "threshold": self.threshold}
 
 
 class EpsilonGreedySearch(ExpansionRule):

@@ -692,7 +692,7 @@ def test_mlp_does_not_touch_global_torch_state():
 
 def test_mlp_pickle_round_trip():
     x, a, y = simple_data(300, seed=23)
-    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=20).fit(x, a, y)
+    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=60).fit(x, a, y)
     blob = pickle.dumps(q)
     q2 = pickle.loads(blob)
     for r1, r2 in zip(q.predict(x), q2.predict(x)):
@@ -704,11 +704,11 @@ def test_mlp_pickle_round_trip():
                                   "all_features_constant", "one_action_only", "huge_scale"])
 def test_mlp_degenerate_data(case):
     x, a, y = _degenerate_cases()[case]
-    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=20).fit(x, a, y)
+    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=60).fit(x, a, y)
     probe = np.vstack([x[:3], np.full((1, 3), 1e4)])
     mean, var = q.predict(probe)
     assert_sane(mean, var, (probe.shape[0], 4))
-    if case == "constant_q":  # only 20 gradient steps here
+    if case == "constant_q":  # only 60 gradient steps here
         np.testing.assert_allclose(mean[:3], 3.25, atol=0.1)
     unseen = q.samples_per_action_ == 0
     np.testing.assert_array_equal(mean[:, unseen], 0.0)

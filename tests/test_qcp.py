@@ -216,11 +216,17 @@ def test_qcp_admissible_rule():
     # uncertainty widens the margin: with a large variance every action gets in sometimes
     wide = np.mean([len(rule.admissible(mean, np.full(5, 4.0), rng, 3)) for _ in range(200)])
     assert wide > 2.5
-    # random admission at rate eps_admissible, and never empty
-    rule = QCPAdmissible(lambda_0=1.0, lambda_growth=0.0, eps_admissible=0.3)
+    # random admission at rate eps_admissible, and never empty: each other action with that
+    # probability ("each"), or with that probability one of them ("one")
+    rule = QCPAdmissible(lambda_0=1.0, lambda_growth=0.0, eps_admissible=0.3, random_admission="each")
     sizes = [len(rule.admissible(mean, zero_var, rng, 1)) for _ in range(2000)]
     assert min(sizes) >= 1
     assert abs((np.mean(sizes) - 1) / 4 - 0.3) < 0.03
+    rule = QCPAdmissible(lambda_0=1.0, lambda_growth=0.0, eps_admissible=0.3, random_admission="one")
+    sizes = np.array([len(rule.admissible(mean, zero_var, rng, 1)) for _ in range(2000)])
+    assert set(sizes) == {1, 2} and abs(np.mean(sizes == 2) - 0.3) < 0.03
+    with pytest.raises(ValueError, match="random_admission"):
+        QCPAdmissible(random_admission="some")
     negative = -np.array([3.0, 1.0, 2.0])
     assert 1 in QCPAdmissible(eps_admissible=0.0).admissible(negative, np.zeros(3), rng, 1)
 
@@ -286,10 +292,10 @@ def test_range_threshold_is_scale_and_offset_free():
 def test_refit_after_every_search_as_alg_1_is_written():
     model = small_qcp(refit="search")
     fits = []
-    original = model.policy.fit
-    model.policy.fit = lambda agent, *a: (fits.append(agent), original(agent, *a))
+    original = model.policy.fit_all
+    model.policy.fit_all = lambda jobs: (fits.extend(job[0] for job in jobs), original(jobs))
     model.learn(3)
-    assert len(fits) == 3 * 3  # T x n searches, one refit each
+    assert fits == [0, 1, 2] * 3  # T x n searches, one refit each
     assert model.history[-1]["refit_time"] > 0
     with pytest.raises(ValueError, match="refit"):
         small_qcp(refit="never")

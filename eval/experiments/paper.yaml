@@ -53,7 +53,6 @@ games:
     planner:
       n_steps: 5
       n_simulations: 8
-      policy_kwargs: {max_components: 5}
   handover:
     env: qcp/YoubotHandover-v0
     label: YoubotHandover
@@ -61,7 +60,6 @@ games:
     planner:
       n_steps: 10
       n_simulations: 8
-      policy_kwargs: {max_components: 5}
   door:
     env: qcp/DoorPassing-v0
     label: DoorPassing
@@ -69,7 +67,6 @@ games:
     planner:
       n_steps: 5
       n_simulations: 8
-      policy_kwargs: {max_components: 6}   # the paper's K for door passing
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).
 quick:

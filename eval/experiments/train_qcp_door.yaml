@@ -4,5 +4,4 @@ n_steps: 10
 n_simulations: 16
 lambda_0: 0.5
 eps_admissible: 0.3
-policy_kwargs:
-  max_components: 6   # the paper's K for door passing
+# the paper's approximator instead of the default MLP: --set policy=GMMPolicy --set policy_kwargs.max_components=6
