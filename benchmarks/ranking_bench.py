@@ -21,12 +21,14 @@ import numpy as np
 from benchmarks._cli import bench_main
 
 GAMES = {"qcp/CoopNav-3-v0": "coopnav", "qcp/DoorPassing-v0": "door"}
+#: the paper's number of mixture components per game (Sec. IV-A)
+PAPER_K = {"qcp/CoopNav-3-v0": 5, "qcp/DoorPassing-v0": 6}
 #: name -> (policy, policy_kwargs)
 CONFIGS = {
     "paper: GMR per action, team features": ("GMMPolicy", {"inputs": "state", "view": "team"}),
-    "GMR afterstate, agent view (default)": ("GMMPolicy", {"inputs": "afterstate", "view": "agent"}),
+    "GMR afterstate, agent view": ("GMMPolicy", {"inputs": "afterstate", "view": "agent"}),
     "MLP per action, team features": ("MlpPolicy", {"inputs": "state", "view": "team"}),
-    "MLP afterstate, agent view": ("MlpPolicy", {"inputs": "afterstate", "view": "agent"}),
+    "MLP afterstate, agent view (default)": ("MlpPolicy", {"inputs": "afterstate", "view": "agent"}),
 }
 
 
@@ -65,7 +67,7 @@ def ideal(env_id: str, config: str, n_train: int, test: np.ndarray, seed: int = 
     features = game.features(game.sample_initial_states(np.random.default_rng([seed, 1]), n_train))
     targets = exact_one_step(game, features)
     policy_name, kwargs = CONFIGS[config]
-    policy = make_policy(game, policy_name, kwargs, seed, max_components=_max_components(env_id))
+    policy = make_policy(game, policy_name, kwargs, seed, max_components=PAPER_K[env_id])
     actions = np.tile(np.arange(game.n_actions), n_train)
     policy.fit(0, np.repeat(features, game.n_actions, axis=0), actions, targets.reshape(-1))
     return agreement(policy.q_values(0, test)[0], exact_one_step(game, test))
@@ -79,10 +81,6 @@ def _settings(env_id: str) -> tuple[dict, int]:
     return dict(s["hyperparameters"]), int(s["iterations"])
 
 
-def _max_components(env_id: str) -> int:
-    return int(_settings(env_id)[0].get("policy_kwargs", {}).get("max_components", 5))
-
-
 def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, seed: int = 0) -> tuple[float, int]:
     """Agreement of robot 0's Q-hat after ``iterations`` iterations of Q-CP (the experiment's
     settings, this Q-function configuration), and the size of its aggregated dataset."""
@@ -94,7 +92,7 @@ def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, seed: 
     hyper, _ = _settings(env_id)
     policy_name, kwargs = CONFIGS[config]
     hyper["policy"] = policy_name
-    hyper["policy_kwargs"] = {**(hyper.get("policy_kwargs", {}) if policy_name == "GMMPolicy" else {}), **kwargs}
+    hyper["policy_kwargs"] = {**({"max_components": PAPER_K[env_id]} if policy_name == "GMMPolicy" else {}), **kwargs}
     agent = make_agent("qcp", gym.make(env_id), seed=seed, **hyper)
     agent.learn(iterations * agent.n_steps)
     return agreement(agent.policy.q_values(0, test)[0], exact_one_step(agent.game, test)), len(agent.datasets[0])

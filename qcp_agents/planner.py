@@ -244,8 +244,8 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"state must be a finite raw model state of shape ({self.game.state_dim},), "
                              f"got shape {state.shape}")
         rng = np.random.default_rng() if rng is None else rng
-        return np.array([self._search.run(state, agent, self.policy, rng, self.iteration + 1).root_action
-                         for agent in range(self.policy.n_agents)], dtype=np.int64)
+        results = self._search.run_team(state, self.policy, rng, self.iteration + 1)
+        return np.array([result.root_action for result in results], dtype=np.int64)
 
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
@@ -307,8 +307,11 @@ class UCTPlanner(BaseAlgorithm):
         for _ in range(self.n_steps):
             state = self.env.get_attr("state")[0]
             planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
-            for agent in range(n_agents):
-                result = self._search.run(state, agent, self.policy, rng, iteration)
+            if self.refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
+                results = (self._search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
+            else:  # Q-hat is fixed during the iteration: the agents' searches run in lockstep
+                results = self._search.run_team(state, self.policy, rng, iteration)
+            for agent, result in enumerate(results):
                 planned[agent] = result.root_action
                 expanded_keys.extend(result.expanded_keys)
                 expanded += result.expanded_states

@@ -171,7 +171,9 @@ class QPolicy:
         missing = [i for i, k in enumerate(keys) if k not in cache]
         if missing:
             if len(cache) + len(missing) > self.cache_size:
-                cache.clear()
+                cache.clear()  # then every row of this batch is missing
+                missing = range(len(keys))
+            missing = list({keys[i]: i for i in reversed(missing)}.values())  # each distinct row once
             rows = features[missing]
             after = self._afterstates(rows) if self.inputs == "afterstate" else None
             pairs = [self._predict(j, rows, after) for j in range(self.n_agents)]

@@ -293,8 +293,23 @@ class SearchResult:
     root_action: int = 0  # the action the search recommends at the root
 
 
+class _Tree:
+    """One agent's search tree and its bookkeeping, while a (team) search runs."""
+
+    __slots__ = ("agent", "root", "expanded_keys", "steps", "expansions")
+
+    def __init__(self, agent: int, root: SearchNode) -> None:
+        self.agent, self.root = agent, root
+        self.expanded_keys: list[bytes] = []
+        self.steps = 0
+        self.expansions = 0
+
+
 class UCTSearch:
-    """UCT for one agent with a pluggable :class:`ExpansionRule` (see the module docstring)."""
+    """UCT with a pluggable :class:`ExpansionRule` (see the module docstring): :meth:`run` searches
+    for one agent; :meth:`run_team` runs every agent's search from the same state in lockstep, one
+    simulation of each at a time, so that their model steps and Q-hat queries go out as one batch
+    (the trees stay separate: the same results as separate searches, up to the random draws)."""
 
     def __init__(self, model: Scenario, config: SearchConfig, rule: ExpansionRule) -> None:
         self.model = model
@@ -304,136 +319,188 @@ class UCTSearch:
 
     def run(self, root_state: np.ndarray, agent: int, policy: TeamPolicy, rng: np.random.Generator,
             iteration: int = 1) -> SearchResult:
-        self._agent, self._policy, self._rng, self._iteration = agent, policy, rng, iteration
-        self._expanded_keys: list[bytes] = []
-        self._steps = 0
-        self._expansions = 0
+        """Agent ``agent``'s search from ``root_state``."""
+        return self.run_team(root_state, policy, rng, iteration, agents=(agent,))[0]
+
+    def run_team(self, root_state: np.ndarray, policy: TeamPolicy, rng: np.random.Generator, iteration: int = 1,
+                 agents=None) -> list[SearchResult]:
+        """The searches of ``agents`` (default: every agent) from ``root_state``, in lockstep."""
+        self._policy, self._rng, self._iteration = policy, rng, iteration
         root_state = np.asarray(root_state, dtype=np.float64)
-        root = self._new_node(root_state, self.model.features(root_state[None])[0], None, 0.0, False, 0)
+        features = self.model.features(root_state[None])[0]
+        key = self.model.feature_keys(features).tobytes()
+        agents = tuple(range(policy.n_agents)) if agents is None else tuple(agents)
+        trees = [_Tree(agent, SearchNode(root_state, features, key, 0.0, False, 0)) for agent in agents]
         for _ in range(self.config.n_simulations):
-            self._simulate(root)
-        pv, samples = self._principal_variation(root)
-        if self.config.samples == "tree":
-            samples = self._tree_edges(root)
-        result = SearchResult(pv, samples, len(self._expanded_keys), self._expanded_keys, self._steps,
-                              self._expansions, self._best_action(root))
-        self._policy = None  # the tree is freed with the last reference to root
-        return result
+            self._simulate(trees)
+        results = []
+        for tree in trees:
+            pv, samples = self._principal_variation(tree.root)
+            if self.config.samples == "tree":
+                samples = self._tree_edges(tree.root)
+            results.append(SearchResult(pv, samples, len(tree.expanded_keys), tree.expanded_keys, tree.steps,
+                                        tree.expansions, self._best_action(tree.root)))
+        self._policy = None  # the trees are freed with the last references to their roots
+        return results
 
     # -------------------------------------------------------------- tree
     def _new_node(self, state, features, key, reward, terminal, depth) -> SearchNode:
-        if key is None:
-            key = self.model.feature_keys(features).tobytes()
         return SearchNode(state, features, key, reward, terminal, depth)
 
-    def _teammates(self, node: SearchNode, rows: int) -> np.ndarray:
-        """Joint actions ``(rows, n_agents)`` of the teammates at ``node``: greedy on their Q-hat
-        (ties to the lowest index), epsilon-greedy with ``tree_epsilon``; the searching agent's
-        column is left for the caller."""
-        joint = np.repeat(node.team_q.argmax(axis=1)[None], rows, axis=0)
+    def _joint_actions(self, nodes: list[SearchNode], agents: list[int], actions: list[np.ndarray]) -> np.ndarray:
+        """One row per (node, own action): the teammates act greedy on their Q-hat at the node
+        (ties to the lowest index; epsilon-greedy with ``tree_epsilon``), the searching agent as given."""
+        joint = np.repeat(np.stack([node.team_q.argmax(axis=1) for node in nodes]),
+                          [len(a) for a in actions], axis=0)
         if self.config.tree_epsilon > 0.0:
             explore = self._rng.random(joint.shape) < self.config.tree_epsilon
             if explore.any():
                 joint = np.where(explore, self._rng.integers(0, self._policy.n_actions, joint.shape), joint)
+        rows = np.arange(len(joint))
+        joint[rows, np.repeat(agents, [len(a) for a in actions])] = np.concatenate(actions)
         return joint
 
-    def _expand(self, node: SearchNode) -> float:
-        """Admit the rule's actions at ``node``, generate their successors in one batched model call
-        and value each by M roll-outs (one batch); returns the node's value (its best action's)."""
-        cfg = self.config
-        mean, var = self._policy.all_q_values(node.features[None])  # (1, n, A) each
-        node.team_q = mean[0]
-        node.prior = mean[0, self._agent]
-        adm = np.asarray(self.rule.admissible(node.prior, var[0, self._agent], self._rng, self._iteration),
-                         dtype=np.int64)
-        node.counts = np.zeros(self._policy.n_actions)
-        node.value_sums = np.zeros(self._policy.n_actions)
-        joint = self._teammates(node, len(adm))
-        joint[:, self._agent] = adm
-        step = self.model.step_batch(np.repeat(node.state[None], len(adm), axis=0), joint, self._rng)
+    def _step(self, nodes: list[SearchNode], agents: list[int], actions: list[np.ndarray]):
+        """One batched model call: every node's state with each of its actions."""
+        joint = self._joint_actions(nodes, agents, actions)
+        states = np.repeat(np.stack([node.state for node in nodes]), [len(a) for a in actions], axis=0)
+        step = self.model.step_batch(states, joint, self._rng)
         features = self.model.features(step.states)
-        keys = self.model.feature_keys(features)
-        self._steps += len(adm)
-        self._expansions += 1
+        return step, features, self.model.feature_keys(features)
+
+    def _successor(self, tree: _Tree, node: SearchNode, key_row: np.ndarray) -> bytes:
+        """Count a successor of ``node`` (once per node: its distinct successors) and give its key."""
+        key = key_row.tobytes()
+        if key not in node.successors:
+            node.successors.add(key)
+            tree.expanded_keys.append(key)
+        return key
+
+    def _expand(self, trees: list[_Tree], nodes: list[SearchNode]) -> list[float]:
+        """Expand each node for its tree's agent: admit the rule's actions, generate all nodes'
+        admissible successors in one batched model call and value them by M roll-outs each (one
+        batch); returns each node's value (its best action's)."""
+        cfg = self.config
+        mean, var = self._policy.all_q_values(np.stack([node.features for node in nodes]))  # (K, n, A) each
+        agents = [tree.agent for tree in trees]
+        admissible = []
+        for k, (node, agent) in enumerate(zip(nodes, agents)):
+            node.team_q = mean[k]
+            node.prior = mean[k, agent]
+            admissible.append(np.asarray(self.rule.admissible(node.prior, var[k, agent], self._rng, self._iteration),
+                                         dtype=np.int64))
+            node.counts = np.zeros(self._policy.n_actions)
+            node.value_sums = np.zeros(self._policy.n_actions)
+        step, features, keys = self._step(nodes, agents, admissible)
+        owner = np.repeat(np.arange(len(nodes)), [len(a) for a in admissible])
         returns = np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
-        alive = ~step.terminated
-        if alive.any():
-            returns[alive] += cfg.gamma * self._leaf_values(step.states[alive], features[alive])
-        for k, action in enumerate(adm.tolist()):
+        alive = np.flatnonzero(~step.terminated)
+        if len(alive):
+            values, steps = self._leaf_values(step.states[alive], features[alive], [agents[k] for k in owner[alive]])
+            returns[alive] += cfg.gamma * values
+            for k, n in zip(owner[alive], steps):
+                trees[k].steps += int(n)
+        out, row = [], 0
+        for tree, node, adm in zip(trees, nodes, admissible):
+            tree.steps += len(adm)
+            tree.expansions += 1
+            for action in adm.tolist():
+                key = self._successor(tree, node, keys[row])
+                child = self._new_node(step.states[row], features[row], key, float(step.rewards[row]),
+                                       bool(step.terminated[row]), node.depth + 1)
+                child.visits = 1
+                node.children[action] = {key: child}
+                node.counts[action] = 1.0
+                node.value_sums[action] = returns[row]
+                row += 1
+            node.admissible = adm  # set last: the node counts as expanded once its children exist
+            out.append(float(node.values(cfg.prior_weight)[adm].max()))
+        return out
+
+    def _outcomes(self, trees: list[_Tree], nodes: list[SearchNode], actions: list[int]) -> list[SearchNode]:
+        """Draw the outcome of each node's selected action again (slips, exploring teammates), all
+        in one model call; a new outcome becomes a new child."""
+        step, features, keys = self._step(nodes, [t.agent for t in trees], [np.array([a]) for a in actions])
+        children = []
+        for k, (tree, node, action) in enumerate(zip(trees, nodes, actions)):
+            tree.steps += 1
             key = keys[k].tobytes()
-            if key not in node.successors:
-                node.successors.add(key)
-                self._expanded_keys.append(key)
-            child = self._new_node(step.states[k], features[k], key, float(step.rewards[k]),
-                                   bool(step.terminated[k]), node.depth + 1)
-            child.visits = 1
-            node.children[action] = {key: child}
-            node.counts[action] = 1.0
-            node.value_sums[action] = returns[k]
-        node.admissible = adm  # set last: the node counts as expanded once its children exist
-        return float(node.values(cfg.prior_weight)[adm].max())
+            outcomes = node.children[action]
+            child = outcomes.get(key)
+            if child is None:
+                self._successor(tree, node, keys[k])
+                child = self._new_node(step.states[k], features[k], key, float(step.rewards[k]),
+                                       bool(step.terminated[k]), node.depth + 1)
+                outcomes[key] = child
+            children.append(child)
+        return children
 
-    def _outcome(self, node: SearchNode, action: int) -> SearchNode:
-        """Draw the outcome of ``action`` at ``node`` again (slips, exploring teammates); a new
-        outcome becomes a new child."""
-        joint = self._teammates(node, 1)
-        joint[0, self._agent] = action
-        step = self.model.step_batch(node.state[None], joint, self._rng)
-        self._steps += 1
-        features = self.model.features(step.states)
-        key = self.model.feature_keys(features)[0].tobytes()
-        children = node.children[action]
-        child = children.get(key)
-        if child is None:
-            if key not in node.successors:
-                node.successors.add(key)
-                self._expanded_keys.append(key)
-            child = self._new_node(step.states[0], features[0], key, float(step.rewards[0]),
-                                   bool(step.terminated[0]), node.depth + 1)
-            children[key] = child
-        return child
-
-    def _simulate(self, root: SearchNode) -> None:
+    def _simulate(self, trees: list[_Tree]) -> None:
+        """One simulation of every tree: the descents advance level by level together, then the
+        leaves are expanded (or rolled out at the horizon) together, then each path is backed up."""
         cfg = self.config
-        path: list[tuple[SearchNode, int, SearchNode]] = []
-        node = root
-        node.visits += 1
-        while True:  # ret: the value of the leaf's state onwards (its entering reward is on the edge)
-            if node.terminal:
-                ret = node.reward * self._terminal_scale  # absorbing: the entering reward, forever
-                break
-            if not node.expanded and node.depth < cfg.horizon:
-                ret = self._expand(node)
-                break
-            if node.depth >= cfg.horizon:
-                ret = float(self._leaf_values(node.state[None], node.features[None])[0])
-                break
-            action = self.rule.select(node, cfg, self._rng)
-            child = self._outcome(node, action)
-            child.visits += 1
-            path.append((node, action, child))
-            node = child
-        for parent, action, child in reversed(path):
-            ret = child.reward + cfg.gamma * ret
-            parent.counts[action] += 1
-            parent.value_sums[action] += ret
+        nodes = [tree.root for tree in trees]
+        paths: list[list[tuple[SearchNode, int, SearchNode]]] = [[] for _ in trees]
+        leaf = [0.0] * len(trees)  # value of each leaf's state onwards (its entering reward is on the edge)
+        expand, horizon = [], []
+        descending = list(range(len(trees)))
+        for node in nodes:
+            node.visits += 1
+        while descending:
+            going = []
+            for i in descending:
+                node = nodes[i]
+                if node.terminal:
+                    leaf[i] = node.reward * self._terminal_scale  # absorbing: the entering reward, forever
+                elif node.depth >= cfg.horizon:
+                    horizon.append(i)
+                elif not node.expanded:
+                    expand.append(i)
+                else:
+                    going.append(i)
+            if going:
+                actions = [self.rule.select(nodes[i], cfg, self._rng) for i in going]
+                children = self._outcomes([trees[i] for i in going], [nodes[i] for i in going], actions)
+                for i, action, child in zip(going, actions, children):
+                    child.visits += 1
+                    paths[i].append((nodes[i], action, child))
+                    nodes[i] = child
+            descending = going
+        if expand:
+            for i, value in zip(expand, self._expand([trees[i] for i in expand], [nodes[i] for i in expand])):
+                leaf[i] = value
+        if horizon:
+            values, steps = self._leaf_values(np.stack([nodes[i].state for i in horizon]),
+                                              np.stack([nodes[i].features for i in horizon]),
+                                              [trees[i].agent for i in horizon])
+            for i, value, n in zip(horizon, values, steps):
+                leaf[i] = float(value)
+                trees[i].steps += int(n)
+        for path, ret in zip(paths, leaf):
+            for parent, action, child in reversed(path):
+                ret = child.reward + cfg.gamma * ret
+                parent.counts[action] += 1
+                parent.value_sums[action] += ret
 
-    def _leaf_values(self, states: np.ndarray, features: np.ndarray) -> np.ndarray:
-        """Value of each of ``K`` leaf states: the mean discounted return of M epsilon-greedy team
-        roll-outs from it (all ``K x M`` as one batch), or ``max_a Q-hat`` with ``rollout_length=0``."""
+    def _leaf_values(self, states: np.ndarray, features: np.ndarray, agents: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Value of each of ``K`` leaf states for its agent: the mean discounted return of M
+        epsilon-greedy team roll-outs from it (all ``K x M`` as one batch), or ``max_a Q-hat`` with
+        ``rollout_length=0``; and the model steps each leaf's roll-outs took, ``(K,)`` each."""
         cfg = self.config
         if cfg.rollout_length == 0:
-            return self._policy.all_q_values(features)[0][:, self._agent].max(axis=1)
+            q = self._policy.all_q_values(features)[0]
+            return q[np.arange(len(agents)), agents].max(axis=1), np.zeros(len(agents), dtype=np.int64)
         m = cfg.n_rollouts
         states = np.repeat(states, m, axis=0)
         features = np.repeat(features, m, axis=0)
         total = np.zeros(len(states))
+        steps = np.zeros(len(states), dtype=np.int64)
         alive = np.arange(len(states))
         discount = 1.0
         for _ in range(cfg.rollout_length):
             actions = self._policy.epsilon_greedy(features, self._rng, cfg.epsilon)
             step = self.model.step_batch(states, actions, self._rng)
-            self._steps += len(alive)
+            steps[alive] += 1
             total[alive] += discount * np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
             discount *= cfg.gamma
             going = ~step.terminated
@@ -441,7 +508,7 @@ class UCTSearch:
                 break
             alive, states = alive[going], step.states[going]
             features = self.model.features(states)
-        return total.reshape(-1, m).mean(axis=1)
+        return total.reshape(-1, m).mean(axis=1), steps.reshape(-1, m).sum(axis=1)
 
     # -------------------------------------------------------------- results
     def _best_action(self, node: SearchNode) -> int:

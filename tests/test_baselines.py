@@ -52,11 +52,11 @@ def _expansions(name: str, **overrides) -> list[tuple[int, int, int]]:
         calls.append(len(states))
         return step_batch(states, actions, rng)
 
-    def spy_expand(node):
+    def spy_expand(trees, nodes):
         calls.clear()
-        value = uct.UCTSearch._expand(search, node)
-        seen.append((node, calls[0]))
-        return value
+        values = uct.UCTSearch._expand(search, trees, nodes)
+        seen.extend((node, calls[0]) for node in nodes)  # one search: one node per expansion
+        return values
 
     search.model.step_batch, search._expand = spy_step, spy_expand
     state = agent.game.initial_state(np.random.default_rng(3))

@@ -71,3 +71,14 @@ def test_a_fitted_policy_pickles_with_its_game(coopnav):
     policy = fitted(GMMPolicy, game, 200)
     copy = pickle.loads(pickle.dumps(policy))
     assert np.array_equal(copy.q_values(0, test)[0], policy.q_values(0, test)[0])
+
+
+def test_the_answer_cache_survives_being_full(coopnav):
+    game, test, _ = coopnav
+    policy = fitted(MlpPolicy, game, 200)
+    policy.cache_size = 8
+    expected = policy.q_values(0, test[:12])[0]
+    policy.all_q_values(test[:6])  # 6 cached
+    mean, _ = policy.all_q_values(np.vstack([test[:6], test[6:12], test[:2]]))  # overflows: cleared, all recomputed
+    assert np.allclose(mean[:12, 0], expected) and np.allclose(mean[12:, 0], expected[:2])
+    assert np.array_equal(policy.greedy(test[:12]), policy.all_q_values(test[:12])[0].argmax(axis=2))
