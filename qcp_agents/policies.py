@@ -121,24 +121,51 @@ class QPolicy:
         after = self.game.afterstate_features(rows, np.tile(self._solo_moves, (B, 1)))
         return after.reshape(B, n, A, -1)
 
-    def _predict(self, agent: int, features: np.ndarray, after: np.ndarray | None = None):
-        q = self.q_functions[agent]
-        B, A = len(features), self.n_actions
+    def _inputs(self, agent: int, features: np.ndarray, after: np.ndarray | None) -> np.ndarray:
+        """Agent's approximator inputs for every action of a batch: ``(B, D)`` (state inputs) or
+        ``(B * A, D)`` (afterstate inputs, row ``b * A + a``)."""
         if self.inputs == "state":
-            x = self._view(features, agent)
-        else:
-            if after is None:
-                after = self._afterstates(features)
-            x = self._view(after[:, agent].reshape(B * A, -1), agent)
-        if (self.action_variance == "gap" and hasattr(q, "predict_members") and q.is_fitted
-                and q.samples_per_action_.all()):
-            members = q.predict_members(x).reshape(-1, B, A)                 # (E, B, A)
-            mean = members.mean(axis=0)
-            greedy = members[:, np.arange(B), mean.argmax(axis=1)]           # (E, B)
-            var = np.maximum((members - greedy[:, :, None]).var(axis=0), q.min_variance)
-            return mean, var
+            return self._view(features, agent)
+        return self._view(after[:, agent].reshape(len(features) * self.n_actions, -1), agent)
+
+    def _uses_gap(self, agents) -> bool:
+        return self.action_variance == "gap" and all(
+            hasattr(q, "predict_members") and q.is_fitted and q.samples_per_action_.all()
+            for q in (self.q_functions[j] for j in agents))
+
+    def _from_members(self, members: np.ndarray, B: int, min_variance: float):
+        """Mean over an ensemble's members and the gap variance (see ``action_variance``)."""
+        members = members.reshape(-1, B, self.n_actions)                     # (E, B, A)
+        mean = members.sum(axis=0)
+        mean /= members.shape[0]
+        gap = members - members[:, np.arange(B), mean.argmax(axis=1)][:, :, None]
+        spread = np.einsum("ebk,ebk->bk", gap, gap) / members.shape[0]
+        spread -= np.square(gap.sum(axis=0) / members.shape[0])               # E[gap^2] - E[gap]^2
+        return mean, np.maximum(spread, min_variance)
+
+    def _predict(self, agent: int, features: np.ndarray, after: np.ndarray | None = None):
+        """Mean and variance of ``Q-hat_agent(s, .)``, ``(B, A)`` each."""
+        if after is None and self.inputs == "afterstate":
+            after = self._afterstates(features)
+        q, x, B = self.q_functions[agent], self._inputs(agent, features, after), len(features)
+        if self._uses_gap([agent]):
+            return self._from_members(q.predict_members(x), B, q.min_variance)
         mean, var = q.predict(x)
-        return mean.reshape(B, A), var.reshape(B, A)
+        return mean.reshape(B, self.n_actions), var.reshape(B, self.n_actions)
+
+    def _predict_team(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_predict` for every agent, ``(B, n_agents, A)`` each: one model call for the
+        afterstates and, for ensembles, one batched forward pass of every agent's members."""
+        after = self._afterstates(features) if self.inputs == "afterstate" else None
+        agents = range(self.n_agents)
+        many = getattr(self.q_function_class, "predict_members_many", None)
+        if many is not None and self._uses_gap(agents):
+            members = many(self.q_functions, [self._inputs(j, features, after) for j in agents])
+            pairs = [self._from_members(m, len(features), self.q_functions[j].min_variance)
+                     for j, m in zip(agents, members)]
+        else:
+            pairs = [self._predict(j, features, after) for j in agents]
+        return np.stack([m for m, _ in pairs], axis=1), np.stack([v for _, v in pairs], axis=1)
 
     def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of ``Q-hat_agent(s, .)`` for a batch of team features, each ``(B, A)``."""
@@ -174,11 +201,7 @@ class QPolicy:
                 cache.clear()  # then every row of this batch is missing
                 missing = range(len(keys))
             missing = list({keys[i]: i for i in reversed(missing)}.values())  # each distinct row once
-            rows = features[missing]
-            after = self._afterstates(rows) if self.inputs == "afterstate" else None
-            pairs = [self._predict(j, rows, after) for j in range(self.n_agents)]
-            mean = np.stack([m for m, _ in pairs], axis=1)
-            var = np.stack([v for _, v in pairs], axis=1)
+            mean, var = self._predict_team(features[missing])
             greedy = mean.argmax(axis=2)
             for j, i in enumerate(missing):
                 cache[keys[i]] = (mean[j], var[j], greedy[j])

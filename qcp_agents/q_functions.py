@@ -60,6 +60,24 @@ def _check_seed(seed):
     return int(seed)
 
 
+#: a BLAS call with m*n*k at most this many multiply-adds stays single-threaded in OpenBLAS
+#: (SMP_THRESHOLD_MIN * GEMM_MULTITHREAD_THRESHOLD); keeping big batches in such blocks avoids the
+#: 5-30x slow-downs of multithreaded GEMM on small matrices when other processes load the cores.
+_BLOCK_MNK = 65536 * 4
+
+
+def blocked_matmul(u: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``u @ W`` for a 2-D ``W``, computed in row blocks small enough for one BLAS thread."""
+    rows = max(64, _BLOCK_MNK // (W.shape[0] * W.shape[1]))
+    B = u.shape[0]
+    if B <= rows:
+        return u @ W
+    out = np.empty((B, W.shape[1]), dtype=np.result_type(u, W))
+    for i in range(0, B, rows):
+        np.matmul(u[i:i + rows], W, out=out[i:i + rows])
+    return out
+
+
 def _standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Column means and scales; a (near-)constant column gets scale 1 so nothing divides by 0."""
     mean = x.mean(axis=0)
@@ -590,21 +608,9 @@ class GMRQFunction(QFunction):
 
     # -- prediction ---------------------------------------------------------------------------
 
-    #: a BLAS call with m*n*k at most this many multiply-adds stays single-threaded in OpenBLAS
-    #: (SMP_THRESHOLD_MIN * GEMM_MULTITHREAD_THRESHOLD); keeping big batches in such blocks
-    #: avoids the 20-30x slow-downs of multithreaded GEMM when other processes load the cores.
-    _BLOCK_MNK = 65536 * 4
-
-    @classmethod
-    def _matmul(cls, u: np.ndarray, WT: np.ndarray) -> np.ndarray:
-        rows = max(64, cls._BLOCK_MNK // (WT.shape[0] * WT.shape[1]))
-        B = u.shape[0]
-        if B <= rows:
-            return u @ WT
-        out = np.empty((B, WT.shape[1]))
-        for i in range(0, B, rows):
-            np.matmul(u[i:i + rows], WT, out=out[i:i + rows])
-        return out
+    @staticmethod
+    def _matmul(u: np.ndarray, WT: np.ndarray) -> np.ndarray:
+        return blocked_matmul(u, WT)
 
     @classmethod
     def _combine(cls, P, t, log_norm, var):
@@ -822,7 +828,7 @@ class MLPQFunction(QFunction):
     """
 
     warm_start = False  # class defaults: objects pickled before these options existed still load
-    warm_steps = 100
+    warm_steps = 50
     variance = "predictive"
     _n_fits = 0
 
@@ -830,7 +836,7 @@ class MLPQFunction(QFunction):
                  n_ensemble: int = 5, epochs: int = 30, batch_size: int = 128,
                  lr: float = 5e-3, weight_decay: float = 0.0, max_steps: int = 600,
                  min_steps: int = 200, seed: int | None = None, prior_variance: float = 1.0,
-                 min_variance: float = 1e-6, warm_start: bool = True, warm_steps: int = 100,
+                 min_variance: float = 1e-6, warm_start: bool = True, warm_steps: int = 50,
                  variance: str = "epistemic") -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
         if variance not in ("epistemic", "predictive"):
@@ -940,7 +946,8 @@ class MLPQFunction(QFunction):
         for e in range(self.n_ensemble):
             h = xs
             for i, (W, b) in enumerate(self._weights):
-                h = h @ W[e] + b[e]
+                h = blocked_matmul(h, W[e])
+                h += b[e]
                 if i < last:
                     np.maximum(h, 0.0, out=h)
             out[e] = h
@@ -949,12 +956,41 @@ class MLPQFunction(QFunction):
     def predict_members(self, features) -> np.ndarray:
         """Every ensemble member's ``Q-hat(s, a)``, ``(E, B, A)`` in target units (before the first
         fit: ``(1, B, A)`` zeros), from which a policy can measure how certain a ranking is."""
-        x = self._check_features(features)
-        if not self.n_samples_fitted:
-            return np.zeros((1, x.shape[0], self.n_actions))
-        s = self._scaling
-        out = self._members(((x - s["s_mean"]) / s["s_std"]).astype(np.float32)).astype(np.float64)
-        return s["q_mean"] + s["q_std"] * out
+        return type(self).predict_members_many([self], [features])[0]
+
+    @classmethod
+    def predict_members_many(cls, qs: list, features: list) -> list[np.ndarray]:
+        """:meth:`predict_members` of several fitted approximators (one input batch each): their
+        members' forward passes as one batched product per layer where they have the same shapes."""
+        xs = [q._check_features(f) for q, f in zip(qs, features)]
+        if not all(q.n_samples_fitted for q in qs):
+            return [q.predict_members(x) if q.n_samples_fitted else np.zeros((1, x.shape[0], q.n_actions))
+                    for q, x in zip(qs, xs)]
+        scaled = [((x - q._scaling["s_mean"]) / q._scaling["s_std"]).astype(np.float32) for q, x in zip(qs, xs)]
+        same = len({(q._batch_key(), q.n_ensemble, x.shape[0]) for q, x in zip(qs, xs)}) == 1
+        if same and xs[0].shape[0] <= cls._STACKED_ROWS:
+            outs = cls._stacked_members(qs, scaled)
+        else:
+            outs = [q._members(x) for q, x in zip(qs, scaled)]
+        return [q._scaling["q_mean"] + q._scaling["q_std"] * out.astype(np.float64) for q, out in zip(qs, outs)]
+
+    #: up to this many input rows, the members of several approximators run as one stacked product
+    #: (numpy's batched matmul is 4-6x faster than a loop for small batches, slower for large ones)
+    _STACKED_ROWS = 256
+
+    @staticmethod
+    def _stacked_members(qs: list, scaled: list) -> list[np.ndarray]:
+        n, E = len(qs), qs[0].n_ensemble
+        h = np.repeat(np.stack(scaled), E, axis=0)                     # (n E, B, D)
+        last = len(qs[0]._weights) - 1
+        for i in range(last + 1):
+            W = np.concatenate([q._weights[i][0] for q in qs])           # (n E, in, out)
+            b = np.concatenate([q._weights[i][1] for q in qs])
+            h = np.matmul(h, W)
+            h += b
+            if i < last:
+                np.maximum(h, 0.0, out=h)
+        return list(h.reshape(n, E, h.shape[1], h.shape[2]))
 
     def _predict(self, x):
         s = self._scaling

@@ -87,7 +87,7 @@ class SearchNode:
     """A state of the tree for one agent: once expanded, its admissible actions, their statistics
     and their successors (``children[action]``: outcome key -> node)."""
 
-    __slots__ = ("state", "features", "key", "admissible", "prior", "team_q", "counts", "value_sums",
+    __slots__ = ("state", "features", "key", "admissible", "prior", "team_q", "team_greedy", "counts", "value_sums",
                  "children", "successors", "reward", "terminal", "visits", "depth", "__weakref__")
 
     def __init__(self, state, features, key, reward, terminal, depth):
@@ -100,7 +100,8 @@ class SearchNode:
         self.visits = 0
         self.admissible: np.ndarray | None = None  # indices of admissible actions; None until expanded
         self.prior: np.ndarray | None = None  # Q-hat(s, .) of the searching agent
-        self.team_q: np.ndarray | None = None  # (n_agents, A) Q-hat of every agent, for teammates' moves
+        self.team_q: np.ndarray | None = None  # (n_agents, A) Q-hat of every agent
+        self.team_greedy: np.ndarray | None = None  # (n_agents,) their greedy actions: the teammates' moves
         self.counts: np.ndarray | None = None
         self.value_sums: np.ndarray | None = None
         self.children: dict[int, dict[bytes, SearchNode]] = {}
@@ -134,14 +135,24 @@ class ExpansionRule:
         raise NotImplementedError
 
     def select(self, node: SearchNode, config: SearchConfig, rng: np.random.Generator) -> int:
-        """Eq. 8 over the admissible actions; among untried ones, the highest Q-hat first."""
-        a = node.admissible
-        scores = ucb_scores(node.values(config.prior_weight)[a], node.counts[a], config.exploration)
-        best = np.flatnonzero(scores == scores.max())
+        """Eq. 8 (:func:`ucb_scores`) over the admissible actions; ties go to the higher Q-hat, then
+        at random. In plain Python: for a handful of actions it is several times faster than numpy."""
+        counts, sums, prior = node.counts.tolist(), node.value_sums.tolist(), node.prior.tolist()
+        w, c = config.prior_weight, config.exploration
+        actions = node.admissible.tolist()
+        log_total = math.log(max(sum(counts[i] for i in actions), 1.0))
+        best, top = [], -math.inf
+        for i in actions:
+            n = counts[i]
+            score = ((w * prior[i] + sums[i]) / max(w + n, 1e-12) + c * math.sqrt(log_total / n)) if n > 0 else math.inf
+            if score > top:
+                best, top = [i], score
+            elif score == top:
+                best.append(i)
         if len(best) > 1:
-            prior = node.prior[a][best]
-            best = best[prior == prior.max()]
-        return int(a[best[rng.integers(len(best))] if len(best) > 1 else best[0]])
+            high = max(prior[i] for i in best)
+            best = [i for i in best if prior[i] == high]
+        return best[int(rng.integers(len(best)))] if len(best) > 1 else best[0]
 
     def describe(self) -> dict:
         return {"rule": self.name}
@@ -350,8 +361,7 @@ class UCTSearch:
     def _joint_actions(self, nodes: list[SearchNode], agents: list[int], actions: list[np.ndarray]) -> np.ndarray:
         """One row per (node, own action): the teammates act greedy on their Q-hat at the node
         (ties to the lowest index; epsilon-greedy with ``tree_epsilon``), the searching agent as given."""
-        joint = np.repeat(np.stack([node.team_q.argmax(axis=1) for node in nodes]),
-                          [len(a) for a in actions], axis=0)
+        joint = np.repeat(np.stack([node.team_greedy for node in nodes]), [len(a) for a in actions], axis=0)
         if self.config.tree_epsilon > 0.0:
             explore = self._rng.random(joint.shape) < self.config.tree_epsilon
             if explore.any():
@@ -386,6 +396,7 @@ class UCTSearch:
         admissible = []
         for k, (node, agent) in enumerate(zip(nodes, agents)):
             node.team_q = mean[k]
+            node.team_greedy = mean[k].argmax(axis=1)
             node.prior = mean[k, agent]
             admissible.append(np.asarray(self.rule.admissible(node.prior, var[k, agent], self._rng, self._iteration),
                                          dtype=np.int64))

@@ -158,3 +158,23 @@ def test_door_bad_geometry_is_refused():
         DoorPassingScenario(weights=(0.5, 0.5, 0.5))
     with pytest.raises(ValueError, match="step"):
         DoorPassingScenario(step=-1)
+
+
+@pytest.mark.parametrize("n_agents, grid_size", [(3, 4), (4, 4), (2, 2), (5, 3)])
+def test_compiled_coop_nav_step_equals_the_numpy_rules(n_agents, grid_size):
+    """The numba kernel behind CoopNavScenario.dynamics is the numpy reference, bit for bit,
+    collisions included (thousands of them in these batches)."""
+    from qcp_envs.scenarios import coop_nav
+
+    if coop_nav._compiled_step is None:
+        pytest.skip("numba is not installed: dynamics is dynamics_numpy")
+    game = coop_nav.CoopNavScenario(n_agents=n_agents, grid_size=grid_size)
+    rng = np.random.default_rng(n_agents * 10 + grid_size)
+    states = game.sample_initial_states(rng, 5000)
+    actions = rng.integers(0, 5, (5000, n_agents))
+    fast, reference = game.dynamics(states, actions), game.dynamics_numpy(states, actions)
+    for a, b in zip(fast, reference):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    next_states = reference[0].reshape(-1, n_agents, 2, 2)  # per robot [[r_x, r_y], [t_x, t_y]]
+    unpenalised = 1.0 / (1.0 + np.abs(next_states[:, :, 0] - next_states[:, :, 1]).sum(axis=(1, 2)) / n_agents)
+    assert (reference[1] < unpenalised - 1e-12).sum() > 100  # the batch has collisions

@@ -197,6 +197,19 @@ def test_ucb_scores_follow_eq_8():
     assert scores[2] == np.inf
     assert np.isclose(scores[0], 0.5 + 0.7 * np.sqrt(np.log(5) / 4))
     assert np.isclose(scores[1], 0.2 + 0.7 * np.sqrt(np.log(5) / 1))
+    # the rules' selection is Eq. 8 on the node's values (Q-hat as a virtual visit, refined by returns)
+    from qcp_agents.uct import SearchNode
+
+    rng = np.random.default_rng(0)
+    config = SearchConfig()
+    for _ in range(200):
+        node = SearchNode(None, None, b"", 0.0, False, 0)
+        node.prior, node.admissible = rng.normal(size=5), np.sort(rng.choice(5, rng.integers(1, 6), replace=False))
+        node.counts = rng.integers(1, 6, 5).astype(float)
+        node.value_sums = node.counts * rng.normal(size=5)
+        a = node.admissible
+        scores = ucb_scores(node.values(config.prior_weight)[a], node.counts[a], config.exploration)
+        assert AllActions().select(node, config, rng) == node.admissible[np.argmax(scores)]
 
 
 def test_qcp_admissible_rule():

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from qcp_envs.core import Scenario, check_positive_float, check_positive_int, check_probability
+from qcp_envs.kernels import njit
 from qcp_envs.rendering import Canvas, agent_colour
 
 # noop, up, down, right, left as (dx, dy) with y pointing up.
@@ -84,6 +85,19 @@ class CoopNavScenario(Scenario):
         return states.reshape(n, self.state_dim)
 
     def dynamics(self, states: np.ndarray, actions: np.ndarray):
+        if _compiled_step is not None:  # the same arithmetic as dynamics_numpy, compiled (tested equal)
+            states = np.ascontiguousarray(states, dtype=np.float64)
+            out = np.empty_like(states)
+            reward = np.empty(states.shape[0])
+            success = np.empty(states.shape[0], dtype=np.bool_)
+            _compiled_step(states.reshape(-1, 4 * self._n), np.ascontiguousarray(actions, dtype=np.int64), MOVES,
+                           float(self.grid_size), self.distance_scale * self._n, self.collision_penalty / self._n,
+                           out.reshape(-1, 4 * self._n), reward, success)
+            return out, reward, success
+        return self.dynamics_numpy(states, actions)
+
+    def dynamics_numpy(self, states: np.ndarray, actions: np.ndarray):
+        """The game's rules in numpy: the reference every faster path is tested against."""
         grid = states.reshape(-1, self._n, 4)
         position, target = grid[:, :, :2], grid[:, :, 2:]
         proposed = np.minimum(np.maximum(position + MOVES[actions], 0.0), self.grid_size - 1.0)
@@ -135,3 +149,61 @@ class CoopNavScenario(Scenario):
         for i, (rx, ry, tx, ty) in enumerate(grid):
             canvas.circle(rx + 0.5, ry + 0.5, 0.3, agent_colour(i))
         return canvas.image
+
+
+@njit
+def _step_kernel(states, actions, moves, grid_size, scale_n, penalty_n, out, reward, success):
+    """:meth:`CoopNavScenario.dynamics_numpy` row by row: clip the moves to the grid, send back the
+    robots that share a cell or swap (rounds until none do), reward and success."""
+    n = actions.shape[1]
+    old = np.empty(n)
+    new = np.empty(n)
+    px = np.empty(n)
+    py = np.empty(n)
+    clash = np.empty(n, dtype=np.bool_)
+    collided = np.empty(n, dtype=np.bool_)
+    top = grid_size - 1.0
+    for b in range(states.shape[0]):
+        for i in range(n):
+            x, y = states[b, 4 * i], states[b, 4 * i + 1]
+            px[i] = min(max(x + moves[actions[b, i], 0], 0.0), top)
+            py[i] = min(max(y + moves[actions[b, i], 1], 0.0), top)
+            old[i] = x + grid_size * y
+            new[i] = px[i] + grid_size * py[i]
+            collided[i] = False
+        any_collision = False
+        for _ in range(n):
+            found = False
+            for i in range(n):
+                clash[i] = False
+                for j in range(n):
+                    if j != i and (new[i] == new[j] or (new[i] == old[j] and old[i] == new[j])):
+                        clash[i] = True
+                        found = True
+                        break
+            if not found:
+                break
+            any_collision = True
+            for i in range(n):
+                if clash[i]:
+                    collided[i] = True
+                    new[i] = old[i]
+                    px[i] = states[b, 4 * i]
+                    py[i] = states[b, 4 * i + 1]
+        distance = 0.0
+        count = 0
+        for i in range(n):
+            out[b, 4 * i] = px[i]
+            out[b, 4 * i + 1] = py[i]
+            out[b, 4 * i + 2] = states[b, 4 * i + 2]
+            out[b, 4 * i + 3] = states[b, 4 * i + 3]
+            distance += abs(px[i] - states[b, 4 * i + 2]) + abs(py[i] - states[b, 4 * i + 3])
+            count += collided[i]
+        r = 1.0 / (1.0 + distance / scale_n)
+        if any_collision:
+            r = max(r - penalty_n * count, 0.0)
+        reward[b] = r
+        success[b] = distance == 0.0
+
+
+_compiled_step = _step_kernel if getattr(_step_kernel, "compiled", False) else None
