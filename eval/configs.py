@@ -171,10 +171,11 @@ def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False)
 
 
 #: what an experiment file holds at top level (``quick:`` is merged by --quick and then gone)
-EXPERIMENT_KEYS = ("experiment", "description", "seeds", "final_iterations", "eval_episodes", "algorithms",
+EXPERIMENT_KEYS = ("experiment", "description", "seeds", "final_iterations", "eval_episodes", "plan_episodes",
+                   "algorithms",
                    "extra_algorithms", "kinds", "defaults", "games")
 #: what a game of ``games:`` holds besides its layers of hyperparameters
-GAME_KEYS = ("env", "label", "iterations")
+GAME_KEYS = ("env", "label", "iterations", "eval_episodes", "plan_episodes")
 #: the budget keys a layer may hold besides hyperparameters
 BUDGET_KEYS = ("iterations", "timesteps_per_iteration", "timesteps")
 
@@ -204,7 +205,7 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
     registered names (each may name a layer). Hyperparameters inside the layers are checked by
     building the agents (:func:`eval.experiment.check_runs`)."""
     reject_unknown(config, EXPERIMENT_KEYS, "key {key!r} in the experiment", ConfigError)
-    for key, minimum in (("seeds", 1), ("final_iterations", 1), ("eval_episodes", 0)):
+    for key, minimum in (("seeds", 1), ("final_iterations", 1), ("eval_episodes", 0), ("plan_episodes", 0)):
         if key in config:
             _count(key, config[key], minimum)
     for key in ("algorithms", "extra_algorithms"):
@@ -232,6 +233,9 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
             raise ConfigError(f"games.{g}.env must be a gymnasium id, got {game['env']!r}")
         if "iterations" in game:
             _count(f"games.{g}.iterations", game["iterations"])
+        for key in ("eval_episodes", "plan_episodes"):  # a game's own episode counts
+            if key in game:
+                _count(f"games.{g}.{key}", game[key], 0)
         sections += [(f"games.{g}.{name}", layer) for name, layer in game.items() if name not in GAME_KEYS]
     for where, layer in sections:
         if not isinstance(layer, dict):

@@ -64,6 +64,7 @@ class RunSpec:
     hyperparameters: Mapping[str, Any]
     eval_episodes: int = 0
     tensorboard_dir: str | None = None
+    plan_episodes: int = 0  # episodes acted by the searches (planners only; each step runs every agent's search)
 
     @property
     def run_seed(self) -> int:
@@ -92,6 +93,9 @@ def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Se
     specs = []
     for g in game_keys:
         env_id = config["games"][g].get("env", g)
+        # episodes of the final agent: the game's counts, else the experiment's (plan: else eval's)
+        episodes = int(config["games"][g].get("eval_episodes", config.get("eval_episodes", 0)))
+        plan_episodes = int(config["games"][g].get("plan_episodes", config.get("plan_episodes", episodes)))
         for algo in algorithms:
             s = algorithm_settings(config, g, algo)
             for seed in seeds:
@@ -99,7 +103,7 @@ def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Se
                 if tensorboard_root is not None:
                     tb = str(tensorboard_root / g / f"{algo}_seed{seed}")
                 specs.append(RunSpec(g, env_id, algo, int(seed), s["iterations"], s["timesteps_per_iteration"],
-                                     s["timesteps"], s["hyperparameters"], int(config.get("eval_episodes", 0)), tb))
+                                     s["timesteps"], s["hyperparameters"], episodes, tb, plan_episodes))
 
     return sorted(specs, key=run_cost, reverse=True)
 
@@ -282,11 +286,11 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     if not history:
         raise RuntimeError(f"{spec.name}: the agent logged no history (agent.history is empty)")
     extra: dict[str, float] = {}
+    eval_seeds = [derive_seed("eval", spec.game, spec.seed, k) for k in range(max(spec.eval_episodes, spec.plan_episodes))]
     if spec.eval_episodes > 0:
-        eval_seeds = [derive_seed("eval", spec.game, spec.seed, k) for k in range(spec.eval_episodes)]
         extra = evaluate_policy_episodes(agent, spec.env, spec.eval_episodes, eval_seeds)
-        if callable(getattr(agent, "plan", None)):  # a planner is also scored by its searches
-            extra.update(evaluate_policy_episodes(agent, spec.env, spec.eval_episodes, eval_seeds, mode="plan"))
+    if spec.plan_episodes > 0 and callable(getattr(agent, "plan", None)):  # a planner is also scored by its searches
+        extra.update(evaluate_policy_episodes(agent, spec.env, spec.plan_episodes, eval_seeds, mode="plan"))
     run_time = time.perf_counter() - start
     cpu_time = time.process_time() - cpu_start
     base = {"game": spec.game, "env": spec.env, "algo": spec.algo, "seed": spec.seed, "run_seed": run_seed,

@@ -130,6 +130,10 @@ class ExpansionRule:
     """
 
     name = "rule"
+    #: False: a new node's admissible actions are all expanded at once (the UCT planners). True:
+    #: only the action the selection picks is, and each other one when it is first picked
+    #: (TD-search follows its simulation policy and generates only the states it visits).
+    expands_selected_only = False
 
     def admissible(self, mean: np.ndarray, variance: np.ndarray, rng: np.random.Generator, iteration: int) -> np.ndarray:
         raise NotImplementedError
@@ -259,9 +263,12 @@ class QCPAdmissible(ExpansionRule):
 
 class EpsilonGreedySearch(ExpansionRule):
     """TD-search (Silver, Sutton and Mueller 2012): every action is a candidate, but the simulation
-    policy is epsilon-greedy on the value estimate, with no upper confidence bound."""
+    policy is epsilon-greedy on the value estimate, with no upper confidence bound, and only the
+    states it visits are generated: at a new node the action it picks, any other action when it
+    first picks that one ("greedily following the estimated value function", the paper's Sec. IV-B)."""
 
     name = "td-search"
+    expands_selected_only = True
 
     def __init__(self, epsilon: float = 0.1) -> None:
         self.epsilon = check_probability("epsilon", epsilon)
@@ -402,8 +409,13 @@ class UCTSearch:
                                          dtype=np.int64))
             node.counts = np.zeros(self._policy.n_actions)
             node.value_sums = np.zeros(self._policy.n_actions)
-        step, features, keys = self._step(nodes, agents, admissible)
-        owner = np.repeat(np.arange(len(nodes)), [len(a) for a in admissible])
+        expanded = admissible
+        if self.rule.expands_selected_only:
+            for node, adm in zip(nodes, admissible):
+                node.admissible = adm  # select reads it; the node counts as expanded below
+            expanded = [np.array([self.rule.select(node, cfg, self._rng)]) for node in nodes]
+        step, features, keys = self._step(nodes, agents, expanded)
+        owner = np.repeat(np.arange(len(nodes)), [len(a) for a in expanded])
         returns = np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
         alive = np.flatnonzero(~step.terminated)
         if len(alive):
@@ -412,10 +424,10 @@ class UCTSearch:
             for k, n in zip(owner[alive], steps):
                 trees[k].steps += int(n)
         out, row = [], 0
-        for tree, node, adm in zip(trees, nodes, admissible):
-            tree.steps += len(adm)
+        for tree, node, adm, generated in zip(trees, nodes, admissible, expanded):
+            tree.steps += len(generated)
             tree.expansions += 1
-            for action in adm.tolist():
+            for action in generated.tolist():
                 key = self._successor(tree, node, keys[row])
                 child = self._new_node(step.states[row], features[row], key, float(step.rewards[row]),
                                        bool(step.terminated[row]), node.depth + 1)
@@ -425,7 +437,7 @@ class UCTSearch:
                 node.value_sums[action] = returns[row]
                 row += 1
             node.admissible = adm  # set last: the node counts as expanded once its children exist
-            out.append(float(node.values(cfg.prior_weight)[adm].max()))
+            out.append(float(node.values(cfg.prior_weight)[generated].max()))
         return out
 
     def _outcomes(self, trees: list[_Tree], nodes: list[SearchNode], actions: list[int]) -> list[SearchNode]:
@@ -436,7 +448,7 @@ class UCTSearch:
         for k, (tree, node, action) in enumerate(zip(trees, nodes, actions)):
             tree.steps += 1
             key = keys[k].tobytes()
-            outcomes = node.children[action]
+            outcomes = node.children.setdefault(action, {})  # new for an action TD-search had not picked yet
             child = outcomes.get(key)
             if child is None:
                 self._successor(tree, node, keys[k])
@@ -559,7 +571,8 @@ class UCTSearch:
         while node.expanded and not node.terminal:
             best_action = self._best_action(node)
             values = node.values(self.config.prior_weight)
-            tried = node.admissible.tolist() if self.config.samples == "tried" else [best_action]
+            tried = [a for a in node.admissible.tolist() if a in node.children] if self.config.samples == "tried" \
+                else [best_action]
             for action in tried:
                 edge, child = self._edge(node, action, values)
                 samples.append(edge)

@@ -268,7 +268,8 @@ def test_search_finds_the_step_to_the_target(rule):
     assert result.root_action == 3
     edge = result.principal_variation[0]
     assert edge.action == 3 and edge.next_terminal and edge.reward == 1.0
-    assert result.simulator_steps >= 60 and len(set(result.expanded_keys)) >= 2
+    assert result.simulator_steps >= 60  # (TD-search generates only the state it visits: 1 here)
+    assert len(set(result.expanded_keys)) >= (1 if rule.expands_selected_only else 2)
 
 
 def test_search_tree_is_freed_after_the_search():

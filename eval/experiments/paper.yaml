@@ -20,9 +20,10 @@
 experiment: paper
 seeds: 10                 # seeds 0..9; each run's seed is derived from (game, algorithm, seed)
 final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
-eval_episodes: 10         # greedy episodes of the final policy (success rate; 0 = skip)
-algorithms: [qcp, td-search, vanilla-uct, random-uct]
-extra_algorithms: [dqn, ppo, ppo-shared]   # added by --all when registered in baselines
+eval_episodes: 10         # greedy episodes of the final policy (success by predict; 0 = skip)
+plan_episodes: 5          # episodes acted by a planner's searches (success by plan; default: eval_episodes)
+algorithms: [qcp, td-search, vanilla-uct, random-uct, qcp-q0]   # qcp-q0: Q-CP's search with Q-hat = 0 (ablation)
+extra_algorithms: [qcp-paper, dqn, ppo, ppo-shared]   # added by --all when registered in baselines
 
 kinds:
   dqn: learner
@@ -32,7 +33,7 @@ kinds:
 defaults:
   planner:                # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults
     n_steps: 5
-    n_simulations: 8
+    n_simulations: 32
   qcp:
     lambda_0: 0.5
     eps_admissible: 0.3
@@ -52,27 +53,31 @@ games:
     iterations: 49
     planner:
       n_steps: 5
-      n_simulations: 8
+      n_simulations: 32
+    qcp-paper: {policy_kwargs: {max_components: 5}}   # the paper's K
   handover:
     env: qcp/YoubotHandover-v0
     label: YoubotHandover
     iterations: 5
     planner:
       n_steps: 10
-      n_simulations: 8
+      n_simulations: 32
+    qcp-paper: {policy_kwargs: {max_components: 5}}
   door:
     env: qcp/DoorPassing-v0
     label: DoorPassing
     iterations: 29
     planner:
       n_steps: 5
-      n_simulations: 8
+      n_simulations: 32
+    qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).
 quick:
   seeds: 2
   final_iterations: 2
   eval_episodes: 2
+  plan_episodes: 2
   defaults:
     learner:
       timesteps_per_iteration: 200
