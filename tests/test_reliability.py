@@ -119,12 +119,13 @@ SMALL = dict(n_steps=3, n_simulations=5, rollout_length=3)
 
 
 class InterruptAfter:
-    """Raises KeyboardInterrupt inside the model's search after ``calls`` searches."""
+    """Raises KeyboardInterrupt inside the model's search after ``calls`` team searches (every
+    agent's search from one state)."""
 
     def __init__(self, model, calls):
         self.model, self.left = model, calls
-        self.original = model._search.run
-        model._search.run = self
+        self.original = model._search.run_team
+        model._search.run_team = self
 
     def __call__(self, *args, **kwargs):
         self.left -= 1
@@ -133,14 +134,14 @@ class InterruptAfter:
         return self.original(*args, **kwargs)
 
     def restore(self):
-        self.model._search.run = self.original
+        self.model._search.run_team = self.original
 
 
 def test_keyboard_interrupt_loses_at_most_the_iteration_in_progress():
     straight = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **SMALL)
     straight.learn(9)
     model = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **SMALL)
-    interrupt = InterruptAfter(model, calls=2 * 9 + 4)  # two iterations (3 steps x 3 agents) and a bit
+    interrupt = InterruptAfter(model, calls=2 * 3 + 1)  # two iterations (3 steps each) and a bit
     with pytest.raises(KeyboardInterrupt):
         model.learn(9)
     interrupt.restore()

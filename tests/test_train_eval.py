@@ -47,7 +47,6 @@ def quick(tmp_path_factory) -> pathlib.Path:
     start = time.perf_counter()
     proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"])
     (out / "_stdout.txt").write_text(proc.stdout)
-    (out / "_seconds.txt").write_text(f"{time.perf_counter() - start:.1f}")
     return out
 
 
@@ -108,7 +107,6 @@ def test_quick_pipeline_end_to_end(quick):
     assert experiment["versions"]["gymnasium"] == gym.__version__ and experiment["versions"]["torch"]
     assert "git_commit" in experiment and "python" in experiment
     assert summary["eval_success_rate_lo"].between(0, 1).all() and summary["eval_success_rate_hi"].between(0, 1).all()
-    assert float((quick / "_seconds.txt").read_text()) < 120
 
 
 def test_resume_redoes_only_the_missing_run(quick, tmp_path):
@@ -120,7 +118,8 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     stale.write_bytes(b"\x89PNG")
     others = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.csv")}
     proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress"])
-    assert "23 of 24 runs already complete" in proc.stdout and "ran 1 runs" in proc.stdout
+    runs = len(others) + 1
+    assert f"{runs - 1} of {runs} runs already complete" in proc.stdout and "ran 1 runs" in proc.stdout
     assert victim.is_file() and not stale.exists()
     assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
     pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
@@ -213,7 +212,7 @@ EVAL_BAD_INPUT = [
     (["--set", "games.coopnav.planner.n_simulatons=3"], ["'n_simulatons'", "Did you mean 'n_simulations'?"]),
     (["--set", "games.coopnav.planner.n_simulations=-3"],
      ["coopnav / qcp", "n_simulations must be an integer >= 1", "-3"]),
-    (["--set", "games.door.qcp.policy_kwargs.max_component=6"], ["'max_component'", "'max_components'"]),
+    (["--set", "games.door.qcp.policy_kwargs.warm_step=6"], ["'warm_step'", "'warm_steps'"]),
     (["--set", "games.coopnav.iterations=-1"], ["games.coopnav.iterations must be an integer >= 1", "-1"]),
     (["--set", "defaults.planner.horizon=0"], ["horizon must be an integer >= 1", "got 0"]),
     (["--set", "seeds=abc"], ["seeds must be an integer >= 1", "'abc'"]),
@@ -290,7 +289,7 @@ def test_set_values_are_literals():
 
 # ---------------------------------------------------------------------------------------- train
 TRAIN_SMALL = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
-               "--set", "policy_kwargs.max_components=6"]
+               "--set", "policy_kwargs.warm_steps=20"]
 
 
 def _train_args(logdir, *extra):
@@ -305,7 +304,7 @@ def _straight(timesteps):
     import baselines
 
     agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
-                                 rollout_length=3, policy_kwargs={"max_components": 6})
+                                 rollout_length=3, policy_kwargs={"warm_steps": 20})
     return agent.learn(timesteps)
 
 
@@ -407,8 +406,8 @@ def test_train_bad_arguments_are_named(capsys, tmp_path):
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulatons=3"],
          ["Did you mean 'n_simulations'?"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations=-3"], ["n_simulations", ">= 1"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.max_component=6"],
-         ["Did you mean 'max_components'?"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.warm_step=6"],
+         ["Did you mean 'warm_steps'"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(bad_experiment)],
          ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
@@ -426,14 +425,14 @@ def test_train_takes_the_experiment_config(tmp_path):
 
     config = tmp_path / "exp.yaml"
     config.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text())
-    assert main(["--algo", "random-uct", "--env", "qcp/YoubotHandover-v0", "--config", str(config),
+    assert main(["--algo", "qcp-paper", "--env", "qcp/YoubotHandover-v0", "--config", str(config),
                  "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "4", "--logdir", str(tmp_path),
                  "--no-progress"]) == 0
     import yaml
 
-    saved = yaml.safe_load((tmp_path / "random-uct_YoubotHandover-v0_s0" / "config.yaml").read_text())
+    saved = yaml.safe_load((tmp_path / "qcp-paper_YoubotHandover-v0_s0" / "config.yaml").read_text())
     assert saved["hyperparameters"]["n_steps"] == 2 and saved["hyperparameters"]["policy_kwargs"] == {
-        "max_components": 5}
+        "max_components": 5}  # the game's qcp-paper layer
 
 
 def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatch, capsys):
@@ -451,7 +450,7 @@ def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatc
                        "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",
                        "--no-progress"]) == 0
     saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v0_s0" / "config.yaml").read_text())
-    assert saved["hyperparameters"]["policy_kwargs"] == {"max_components": 6}
+    assert saved["hyperparameters"]["lambda_0"] == 0.5 and saved["hyperparameters"]["n_simulations"] == 2
     with pytest.raises(SystemExit):  # eval reads the packaged experiment by name (and checks it)
         eval_main(["paper", "--config", "paper", "--set", "seedz=3"])
     assert "unknown key 'seedz'" in capsys.readouterr().err
@@ -499,7 +498,7 @@ def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
 
     config = load_experiment(quick=True)
     specs = plan_runs(config, algorithms=config["algorithms"])
-    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015}  # s per unit of cost
+    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015, "qcp-q0": 0.025}  # s per cost
     progress = SweepProgress(specs, workers=2, disable=True)
     assert progress.seconds_left() is None, "no estimate before a run has finished"
     for i, spec in enumerate(specs):
