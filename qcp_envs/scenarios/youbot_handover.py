@@ -524,6 +524,10 @@ class YoubotHandoverScenario(Scenario):
         (blocked when infeasible). Then inter-robot collisions: if the joint outcome collides,
         a robot keeps its move only if it alone is collision-free and the other's alone is not;
         otherwise the colliding robots stay. Reward and success are those of the next state."""
+        return self._dynamics_numpy(states, actions)
+
+    def _dynamics_numpy(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`dynamics` in numpy, batched: the reference model (the single source of truth)."""
         states = np.asarray(states, dtype=np.float64)
         batch = states.shape[0]
         cur = states.reshape(batch * N_ROBOTS, ROBOT_DIM)  # row 2 b + i: robot i of state b (a view)
