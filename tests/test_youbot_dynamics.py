@@ -1,17 +1,19 @@
-"""YoubotHandover's ``dynamics`` against the pure-numpy model ``_dynamics_numpy`` (the reference,
-as first written): equal on many varied states for all 100 joint actions, for the default and for
-non-default parameters. The numpy model itself is checked against pybullet in
-test_youbot_handover.py."""
+"""YoubotHandover's compiled ``dynamics`` and ``features`` against the pure-numpy model
+(``_dynamics_numpy``, ``solve_arm_step``, ``_features_numpy``: the reference, as first written):
+equal to 1e-12 on many varied states for all 100 joint actions, for the default and for
+non-default parameters, and the numpy model itself when numba is missing. The numpy model is
+checked against pybullet in test_youbot_handover.py."""
 
 from __future__ import annotations
 
 import itertools
 import math
+import sys
 
 import numpy as np
 import pytest
 
-from qcp_envs.scenarios.youbot_handover import JOINT_LOWER, JOINT_UPPER, YoubotHandoverScenario
+from qcp_envs.scenarios.youbot_handover import JOINT_LOWER, JOINT_UPPER, YoubotHandoverScenario, ee_base
 
 N_ACTIONS = 10
 ALL_JOINT_ACTIONS = np.array(list(itertools.product(range(N_ACTIONS), repeat=2)), dtype=np.int64)  # (100, 2)
@@ -120,3 +122,75 @@ def test_dynamics_equals_the_numpy_model_on_any_batch_shape_and_layout():
     before = states.copy()
     sc.dynamics(states, actions)
     np.testing.assert_array_equal(states, before)  # inputs untouched
+
+
+def test_features_reward_and_success_equal_the_numpy_model():
+    sc = YoubotHandoverScenario(slip_prob=0.0)
+    states = varied_states(sc, seed=5, n=200)
+    np.testing.assert_allclose(sc.features(states), sc._features_numpy(states), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sc.features(states[0]), sc._features_numpy(states[:1]), rtol=0, atol=1e-12)
+    assert sc.features(states[:0]).shape == (0, 5)
+    f = sc._features_numpy(states)
+    d_base, d_ee = np.hypot(f[:, 0], f[:, 1]), np.sqrt(f[:, 2] ** 2 + f[:, 3] ** 2 + f[:, 4] ** 2)
+    np.testing.assert_allclose(sc.reward(states), sc._reward(d_base, d_ee), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("max_joint_step", [0.5, 0.15])
+def test_compiled_ik_equals_solve_arm_step(max_joint_step):
+    """The compiled IK prunes candidates by lower bounds on their cost: it must still find the
+    numpy model's solution (or infeasibility) for any joints and any target, near or far."""
+    from qcp_envs.scenarios import _youbot_kernel as kernel
+
+    sc = YoubotHandoverScenario(max_joint_step=max_joint_step)
+    rng = np.random.default_rng(6)
+    n = 6000
+    q = rng.uniform(JOINT_LOWER, JOINT_UPPER, size=(n, 5))
+    q[: n // 2, :4] = rng.uniform([-1, -0.4, 0.0, -0.2], [1, 0.9, 1.9, 1.6], size=(n // 2, 4))  # ready box
+    ee = ee_base(q)
+    step = rng.normal(size=(n, 3))
+    step *= rng.choice([0.01, 0.03, 0.06, 0.15], size=(n, 1)) / np.linalg.norm(step, axis=1, keepdims=True)
+    target = ee + step
+    feasible, q_new = sc.solve_arm_step(q, target)
+    assert 0.2 < feasible.mean() < 0.95
+    out = np.empty(8)
+    for i in range(n):
+        q1, q2, q3, q4 = q[i, :4]
+        t3, t4 = q2 + q3, q2 + q3 + q4
+        ok = kernel.solve_arm_step(q1, q2, q3, q4, math.sin(q2), math.cos(q2), math.sin(t3), math.cos(t3),
+                                   math.sin(t4), math.cos(t4), math.cos(q1), math.sin(q1), *target[i],
+                                   max_joint_step, out)
+        assert ok == feasible[i], i
+        if ok:
+            np.testing.assert_allclose(out[:4], q_new[i, :4], rtol=0, atol=1e-12, err_msg=str(i))
+
+
+def test_actions_out_of_range_raise():
+    sc = YoubotHandoverScenario()
+    state = sc.sample_initial_states(np.random.default_rng(0), 1)
+    for bad in ([[0, 10]], [[-1, 0]]):
+        with pytest.raises(ValueError, match=r"\[0, 10\)"):
+            sc.dynamics(state, np.array(bad))
+    with pytest.raises(ValueError):
+        sc.dynamics(state, np.array([[0, 1, 2]]))  # not one action per robot
+
+
+def test_without_numba_the_numpy_model_runs(monkeypatch):
+    import qcp_envs.scenarios
+    import qcp_envs.scenarios.youbot_handover as yh
+
+    sc = YoubotHandoverScenario(slip_prob=0.0)
+    states = varied_states(sc, seed=7, n=20)
+    actions = np.random.default_rng(8).integers(0, N_ACTIONS, size=(len(states), 2))
+    monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
+    monkeypatch.delitem(sys.modules, "qcp_envs.scenarios._youbot_kernel", raising=False)
+    monkeypatch.delattr(qcp_envs.scenarios, "_youbot_kernel", raising=False)
+    yh._compiled.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="pip install numba"):
+            got = sc.dynamics(states, actions)
+        expected = sc._dynamics_numpy(states, actions)
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(sc.features(states), sc._features_numpy(states))
+    finally:
+        yh._compiled.cache_clear()

@@ -28,7 +28,9 @@ verdicts); its DIRECT client is created lazily and released by :meth:`close`. Se
 
 from __future__ import annotations
 
+import functools
 import math
+import warnings
 import weakref
 from importlib import resources
 from typing import Any, Sequence
@@ -217,6 +219,19 @@ def _check_nonneg_float(name: str, value: Any) -> float:
     if not np.isfinite(number) or number < 0:
         raise ValueError(f"{name} must be a non-negative number, got {value!r}")
     return number
+
+
+@functools.cache
+def _compiled():
+    """The compiled loops (:mod:`qcp_envs.scenarios._youbot_kernel`), or None (with a warning,
+    once) when numba is not installed."""
+    try:
+        from qcp_envs.scenarios import _youbot_kernel
+    except ImportError as exc:
+        warnings.warn(f"YoubotHandover runs its numpy model, {exc}: install numba for the compiled one "
+                      "(pip install numba)", RuntimeWarning, stacklevel=3)
+        return None
+    return _youbot_kernel
 
 
 def _disconnect(client_id: list[int | None]) -> None:
@@ -523,8 +538,27 @@ class YoubotHandoverScenario(Scenario):
         border); an arm action moves the grasp point by ``ee_step`` through :meth:`solve_arm_step`
         (blocked when infeasible). Then inter-robot collisions: if the joint outcome collides,
         a robot keeps its move only if it alone is collision-free and the other's alone is not;
-        otherwise the colliding robots stay. Reward and success are those of the next state."""
-        return self._dynamics_numpy(states, actions)
+        otherwise the colliding robots stay. Reward and success are those of the next state.
+
+        Runs the numba-compiled loop of :mod:`qcp_envs.scenarios._youbot_kernel` (compiled on first
+        use and cached on disk), which computes the numpy model :meth:`_dynamics_numpy` state by
+        state; without numba, the numpy model itself. Actions outside ``[0, 10)`` raise ValueError.
+        """
+        kernel = _compiled()
+        if kernel is None:
+            return self._dynamics_numpy(states, actions)
+        states = np.asarray(states, dtype=np.float64)
+        batch = states.shape[0]
+        states = np.ascontiguousarray(states.reshape(batch, N_ROBOTS * ROBOT_DIM))
+        actions = np.ascontiguousarray(actions, dtype=np.int64).reshape(batch, N_ROBOTS)
+        nxt = np.empty_like(states)
+        rewards = np.empty(batch)
+        success = np.empty(batch, dtype=bool)
+        tolerance = math.inf if self.success_base_tolerance is None else self.success_base_tolerance
+        kernel.dynamics(states, actions, self._base_dirs, self._arm_dirs, self.arena_half_size,
+                        self.max_joint_step, self.base_weight, self.ee_weight, self.desired_base_distance,
+                        self.base_scale, self.ee_scale, self.handover_distance, tolerance, nxt, rewards, success)
+        return nxt, rewards, success
 
     def _dynamics_numpy(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`dynamics` in numpy, batched: the reference model (the single source of truth)."""
@@ -611,6 +645,16 @@ class YoubotHandoverScenario(Scenario):
         return self._success(*self._distances(states))
 
     def features(self, states: np.ndarray) -> np.ndarray:
+        """The 5 features (compiled, like :meth:`dynamics`; :meth:`_features_numpy` is the model)."""
+        kernel = _compiled()
+        if kernel is None:
+            return self._features_numpy(states)
+        states = np.ascontiguousarray(np.asarray(states, dtype=np.float64).reshape(-1, self.state_dim))
+        out = np.empty((states.shape[0], 5))
+        kernel.features(states, out)
+        return out
+
+    def _features_numpy(self, states: np.ndarray) -> np.ndarray:
         states = np.asarray(states, dtype=np.float64).reshape(-1, self.state_dim)
         ee = self.ee_positions(states)
         out = np.empty((states.shape[0], 5))
