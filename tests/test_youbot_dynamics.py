@@ -152,16 +152,17 @@ def test_compiled_ik_equals_solve_arm_step(max_joint_step):
     target = ee + step
     feasible, q_new = sc.solve_arm_step(q, target)
     assert 0.2 < feasible.mean() < 0.95
-    out = np.empty(8)
     for i in range(n):
         q1, q2, q3, q4 = q[i, :4]
         t3, t4 = q2 + q3, q2 + q3 + q4
-        ok = kernel.solve_arm_step(q1, q2, q3, q4, math.sin(q2), math.cos(q2), math.sin(t3), math.cos(t3),
-                                   math.sin(t4), math.cos(t4), math.cos(q1), math.sin(q1), *target[i],
-                                   max_joint_step, out)
+        ok, *solution = kernel.solve_arm_step(q1, q2, q3, q4, math.sin(q2), math.cos(q2), math.sin(t3),
+                                              math.cos(t3), math.sin(t4), math.cos(t4), math.cos(q1), math.sin(q1),
+                                              *target[i], max_joint_step)
         assert ok == feasible[i], i
         if ok:
-            np.testing.assert_allclose(out[:4], q_new[i, :4], rtol=0, atol=1e-12, err_msg=str(i))
+            np.testing.assert_allclose(solution[:4], q_new[i, :4], rtol=0, atol=1e-12, err_msg=str(i))
+            np.testing.assert_allclose(solution[4:], [math.cos(solution[0]), math.sin(solution[0]),
+                                                      math.sin(solution[1]), math.cos(solution[1])], rtol=0, atol=0)
 
 
 def test_actions_out_of_range_raise():

@@ -73,9 +73,18 @@ _Q_LOW = tuple(float(v) for v in JOINT_LOWER[:4])
 _Q_HIGH = tuple(float(v) for v in JOINT_UPPER[:4])
 _OFFSETS = np.ascontiguousarray(PITCH_OFFSETS, dtype=np.float64)
 _N_PITCH = len(PITCH_OFFSETS)
+_COS_OFFSETS = np.cos(_OFFSETS)
+_SIN_OFFSETS = np.sin(_OFFSETS)
+_REACH = A2 + A3  #: longest joint 2 - wrist distance
 #: slack of the candidate lower bounds (cost units, rad^2) against rounding: a candidate is
 #: skipped only when its bound exceeds the best cost by more than this
 _BOUND_MARGIN = 1e-9
+#: slack of cos(q3) computed through the angle-addition formula (its error is below 1e-13)
+_COS_SLACK = 1e-12
+_INFEASIBLE = (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# the bounds multiply where the model divides (a division takes several multiplications' time)
+_THIRD = 1.0 / 3.0
+_INV_TWO_A2_A3 = 1.0 / _TWO_A2_A3
 
 
 @njit(cache=True)
@@ -112,11 +121,48 @@ def _in_own_column(x, y, z):
 
 
 @njit(cache=True)
-def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, ty, tz, max_step, out):
+def _split_bound(o, m, sign):
+    """``min D**2 + (o - D)**2 / 2`` over ``D`` with ``sign * D >= m`` (any ``D`` for sign 0): the
+    least cost of a pitch change ``o`` shared by q3 (``D``) and q2 + q4 (the rest, split evenly)."""
+    d = o * _THIRD
+    if sign == 0 or sign * d >= m:
+        return o * o * _THIRD
+    d = sign * m
+    return d * d + (o - d) * (o - d) * 0.5
+
+
+@njit(cache=True)
+def _elbow_bound(g, cq, q3c, o, max_step):
+    """A lower bound of ``dq3**2 + (o - dq3)**2 / 2`` over both elbow branches of a pitch change
+    ``o`` (|o| <= 0.5) whose ``cos(q3)`` is ``g`` to :data:`_COS_SLACK`, without its ``acos``;
+    inf when neither branch can move q3 by at most ``max_step``. ``cq = cos(q3c)``.
+
+    ``acos`` is decreasing with slope at least ``1 / sqrt(1 - min(g, cq)**2)`` between two values of
+    one sign (1 otherwise), which bounds ``|acos(g) - |q3c||`` and gives its sign; a branch on the
+    other side of zero from q3c moves q3 by at least ``|q3c|``."""
+    diff = g - cq
+    if abs(diff) > _COS_SLACK:
+        slope = 1.0 / math.sqrt(1.0 - min(g * g, cq * cq) + 1e-9) if g * cq > 0.0 else 1.0
+        m_cos = (abs(diff) - _COS_SLACK) * slope
+        s_cos = -1 if diff > 0.0 else 1  # the sign of acos(g) - acos(cq)
+    else:
+        m_cos, s_cos = 0.0, 0
+    bound = math.inf
+    m, sign = (m_cos, s_cos) if q3c >= 0.0 else (-q3c, 1)  # q3 = acos(g) >= 0
+    if m <= max_step:
+        bound = _split_bound(o, m, sign)
+    m, sign = (m_cos, -s_cos) if q3c <= 0.0 else (q3c, -1)  # q3 = -acos(g) <= 0
+    if m <= max_step:
+        bound = min(bound, _split_bound(o, m, sign))
+    return bound
+
+
+@njit(cache=True)
+def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, ty, tz, max_step):
     """One row of ``YoubotHandoverScenario.solve_arm_step``: joints ``q1c..q4c`` (with the sines
-    and cosines of q1, q2, q2 + q3, q2 + q3 + q4 the caller has already computed), base-frame
-    target ``(tx, ty, tz)``. Writes q1..q4 of the solution and cos q1, sin q1, sin q2, cos q2 (for
-    its forward kinematics) into ``out`` and returns True, or returns False (infeasible)."""
+    and cosines of q2, q2 + q3, q2 + q3 + q4, q1 the caller has already computed), base-frame
+    target ``(tx, ty, tz)``. Returns ``(feasible, q1, q2, q3, q4, cos q1, sin q1, sin q2, cos q2)``
+    of the solution (the sines for its forward kinematics; meaningless when infeasible)."""
     px, py, h_t = tx - MOUNT_X, ty, tz - MOUNT_Z
     rho = math.hypot(px, py)
     behind = px * c1c + py * s1c < 0.0
@@ -130,10 +176,14 @@ def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, t
     # whole-step verdicts: joint 1, and the grasp point itself (the same for every candidate)
     d1 = abs(q1 - q1c)
     if not (q1 >= _Q_LOW[0] and q1 <= _Q_HIGH[0] and d1 <= max_step):
-        return False
+        return _INFEASIBLE
     z_ee = MOUNT_Z + h_t
     if _hits_own_box(tx, ty, z_ee) or _in_own_column(tx, ty, z_ee):
-        return False
+        return _INFEASIBLE
+    # out of reach at every pitch: the wrist is at least |target - joint 2| - D5 from joint 2
+    reach = math.hypot(r_t - A1, h_t - D1)
+    if reach - D5 > _REACH + 1e-9:
+        return _INFEASIBLE
 
     # damped-least-squares prediction of the pitch change of the minimal joint step
     t4 = q2c + q3c + q4c
@@ -152,23 +202,42 @@ def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, t
     y1 = (m22 * dr - m12 * dh) / det
     y2 = (m11 * dh - m12 * dr) / det
     dphi = y1 * (jr1 + jr2 + jr3) + y2 * (jh1 + jh2 + jh3)
-    stretch = _wrap(math.atan2(r_t - A1, h_t - D1) - t4)
+    # the pitch change that stretches the arm towards the target (slots 2, 3) needs an atan2, and
+    # is rarely competitive: bound it first by |x|**2 >= 2 (1 - cos x), x the angle between the
+    # last link and the direction to the target
+    cos_x = ((r_t - A1) * s4 + (h_t - D1) * c4) / reach if reach > 0.0 else 1.0
+    stretch_sq = 2.0 * (1.0 - cos_x) - 1e-12
+    stretch = math.nan
 
     c1, s1 = math.cos(q1), math.sin(q1)
+    cq = math.cos(q3c)
     d1_sq = d1 * d1
     best = math.inf
+    sol = _INFEASIBLE
     for k in range(_N_PITCH):
         if k == 0:
             off = dphi
-        elif k == 2:
-            off = stretch
-        elif k == 3:
-            off = 0.5 * stretch
+        elif k == 2 or k == 3:
+            if d1_sq + (stretch_sq if k == 2 else 0.25 * stretch_sq) * _THIRD - _BOUND_MARGIN > best:
+                continue
+            if stretch != stretch:
+                stretch = _wrap(math.atan2(r_t - A1, h_t - D1) - t4)
+            off = stretch if k == 2 else 0.5 * stretch
         else:
             off = _OFFSETS[k]
         bound = _dist_2pi(off)
-        if d1_sq + bound * bound / 3.0 - _BOUND_MARGIN > best:
+        if d1_sq + bound * bound * _THIRD - _BOUND_MARGIN > best:
             continue
+        if k == 1 or k > 3:  # a fixed pitch change: its cos(q3) without sin / cos / acos first
+            sphi = s4 * _COS_OFFSETS[k] + c4 * _SIN_OFFSETS[k]
+            cphi = c4 * _COS_OFFSETS[k] - s4 * _SIN_OFFSETS[k]
+            rw = r_t - A1 - D5 * sphi
+            hw = h_t - D1 - D5 * cphi
+            g = (rw * rw + hw * hw - _A23_SQ) * _INV_TWO_A2_A3
+            if abs(g) > 1.0 + _COS_SLACK:
+                continue
+            if d1_sq + _elbow_bound(g, cq, q3c, off, max_step) - _BOUND_MARGIN > best:
+                continue
         phi = t4 + off
         sphi, cphi = math.sin(phi), math.cos(phi)
         rw = r_t - A1 - D5 * sphi  # wrist relative to joint 2
@@ -196,7 +265,7 @@ def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, t
             if not d3 <= max_step:
                 continue
             bound = _dist_2pi(off - (q3 - q3c))
-            if d1_sq + d3 * d3 + bound * bound / 2.0 - _BOUND_MARGIN > best:
+            if d1_sq + d3 * d3 + bound * bound * 0.5 - _BOUND_MARGIN > best:
                 continue
             if not solved:  # shared by the two branches (sin and atan2 are odd)
                 alpha = math.atan2(rw, hw)
@@ -214,22 +283,28 @@ def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, t
             d4 = abs(q4 - q4c)
             if not d4 <= max_step:
                 continue
+            cost = d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4
+            if not cost < best:  # strict: the first of equal candidates, as numpy's argmin
+                continue
             s2n, c2n = math.sin(q2), math.cos(q2)
             r_el = A1 + A2 * s2n
             if _hits_own_box(MOUNT_X + r_el * c1, r_el * s1, _ELBOW_Z0 + A2 * c2n):
                 continue
-            cost = d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4
-            if cost < best:  # strict: the first of equal candidates, as numpy's argmin
-                best = cost
-                out[0], out[1], out[2], out[3] = q1, q2, q3, q4
-                out[4], out[5], out[6], out[7] = c1, s1, s2n, c2n
-    return best < math.inf
+            best = cost
+            sol = (True, q1, q2, q3, q4, c1, s1, s2n, c2n)
+    return sol
 
 
+CUR, PROP = 0, 1  #: the configurations in the arm-point arrays
+
+
+# The arm points of the two configurations (current, proposed) of the two robots live in one
+# array ``pts[configuration, robot, x / y / z, point]``; the helpers index it instead of taking
+# views of it (a view costs two atomic reference-count updates, a tenth of the run time).
 @njit(cache=True)
-def _arm_points(c1, s1, s2, c2, s3, c3, s4, c4, pts):
-    """``arm_points_base`` of one configuration into ``pts[0:3, :]`` (x, y, z of the 5 points)."""
-    r0, h0 = A1, D1
+def _arm_points(c1, s1, s2, c2, s3, c3, s4, c4, pts, cfg, i):
+    """``arm_points_base`` of one configuration (the sines and cosines of q1, q2, q2 + q3,
+    q2 + q3 + q4) into ``pts[cfg, i]``."""
     r1 = A1 + A2 * s2
     h1 = D1 + A2 * c2
     r2 = r1 + A3 * s3
@@ -238,39 +313,39 @@ def _arm_points(c1, s1, s2, c2, s3, c3, s4, c4, pts):
     h3 = h2 + WRIST_TO_J5 * c4
     r4 = r2 + D5 * s4
     h4 = h2 + D5 * c4
-    pts[0, 0], pts[1, 0], pts[2, 0] = MOUNT_X + r0 * c1, r0 * s1, MOUNT_Z + h0
-    pts[0, 1], pts[1, 1], pts[2, 1] = MOUNT_X + r1 * c1, r1 * s1, MOUNT_Z + h1
-    pts[0, 2], pts[1, 2], pts[2, 2] = MOUNT_X + r2 * c1, r2 * s1, MOUNT_Z + h2
-    pts[0, 3], pts[1, 3], pts[2, 3] = MOUNT_X + r3 * c1, r3 * s1, MOUNT_Z + h3
-    pts[0, 4], pts[1, 4], pts[2, 4] = MOUNT_X + r4 * c1, r4 * s1, MOUNT_Z + h4
+    pts[cfg, i, 0, 0], pts[cfg, i, 1, 0], pts[cfg, i, 2, 0] = MOUNT_X + A1 * c1, A1 * s1, MOUNT_Z + D1
+    pts[cfg, i, 0, 1], pts[cfg, i, 1, 1], pts[cfg, i, 2, 1] = MOUNT_X + r1 * c1, r1 * s1, MOUNT_Z + h1
+    pts[cfg, i, 0, 2], pts[cfg, i, 1, 2], pts[cfg, i, 2, 2] = MOUNT_X + r2 * c1, r2 * s1, MOUNT_Z + h2
+    pts[cfg, i, 0, 3], pts[cfg, i, 1, 3], pts[cfg, i, 2, 3] = MOUNT_X + r3 * c1, r3 * s1, MOUNT_Z + h3
+    pts[cfg, i, 0, 4], pts[cfg, i, 1, 4], pts[cfg, i, 2, 4] = MOUNT_X + r4 * c1, r4 * s1, MOUNT_Z + h4
 
 
 @njit(cache=True)
-def _arm_points_of(q1, q2, q3, q4, pts):
-    t3 = q2 + q3
-    t4 = t3 + q4
-    _arm_points(math.cos(q1), math.sin(q1), math.sin(q2), math.cos(q2), math.sin(t3), math.cos(t3),
-                math.sin(t4), math.cos(t4), pts)
+def _copy_current(pts, i):
+    """``pts[CUR, i]`` into ``pts[PROP, i]``: robot ``i`` keeps its arm."""
+    for c in range(3):
+        for k in range(5):
+            pts[1, i, c, k] = pts[0, i, c, k]
 
 
 @njit(cache=True)
-def _to_world(bx, by, c, s, base_pts, world):
-    """``_to_world``: base-frame points ``base_pts`` of a robot at ``(bx, by)``, heading (cos, sin)
-    ``(c, s)``, into ``world`` (x, y, z)."""
+def _to_world(bx, by, c, s, arm, world, cfg, i):
+    """``_to_world``: base-frame points ``arm[cfg, i]`` of a robot at ``(bx, by)`` with heading
+    (cos, sin) ``(c, s)`` into ``world[cfg, i]``."""
     for k in range(5):
-        x, y = base_pts[0, k], base_pts[1, k]
-        world[0, k] = bx + c * x - s * y
-        world[1, k] = by + s * x + c * y
-        world[2, k] = base_pts[2, k]
+        x, y = arm[cfg, i, 0, k], arm[cfg, i, 1, k]
+        world[cfg, i, 0, k] = bx + c * x - s * y
+        world[cfg, i, 1, k] = by + s * x + c * y
+        world[cfg, i, 2, k] = arm[cfg, i, 2, k]
 
 
 @njit(cache=True)
-def _arm_hits_other(world, ox, oy, c, s):
-    """``_arm_hits_other``: world arm points inside the chassis or arm column of the robot at
-    ``(ox, oy)`` with heading (cos, sin) ``(c, s)``, both grown by the link radius."""
+def _arm_hits_other(world, cfg, i, ox, oy, c, s):
+    """``_arm_hits_other``: the world arm points ``world[cfg, i]`` inside the chassis or arm column
+    of the robot at ``(ox, oy)`` with heading (cos, sin) ``(c, s)``, both grown by the link radius."""
     for k in range(5):
-        z = world[2, k]
-        dx, dy = world[0, k] - ox, world[1, k] - oy
+        z = world[cfg, i, 2, k]
+        dx, dy = world[cfg, i, 0, k] - ox, world[cfg, i, 1, k] - oy
         lx, ly = c * dx + s * dy, -s * dx + c * dy
         if z < _OWN_BOX_TOP and abs(lx) < _OWN_BOX_X and abs(ly) < _OWN_BOX_Y:
             return True
@@ -297,11 +372,12 @@ def _bases_overlap(x0, y0, c0, s0, x1, y1, c1, s1):
 
 
 @njit(cache=True)
-def _pair_collision(x0, y0, w0, x1, y1, w1, cos_yaw, sin_yaw):
-    """``_pair_collision`` of robot_0 at ``(x0, y0)`` with world arm points ``w0`` and robot_1."""
-    return (_bases_overlap(x0, y0, cos_yaw[0], sin_yaw[0], x1, y1, cos_yaw[1], sin_yaw[1])
-            or _arm_hits_other(w0, x1, y1, cos_yaw[1], sin_yaw[1])
-            or _arm_hits_other(w1, x0, y0, cos_yaw[0], sin_yaw[0]))
+def _pair_collision(world, x0, y0, cfg0, x1, y1, cfg1, c0, s0, c1, s1):
+    """``_pair_collision`` of robot_0 at ``(x0, y0)`` in configuration ``cfg0`` and robot_1 at
+    ``(x1, y1)`` in ``cfg1`` (headings (cos, sin) ``(c0, s0)``, ``(c1, s1)``)."""
+    return (_bases_overlap(x0, y0, c0, s0, x1, y1, c1, s1)
+            or _arm_hits_other(world, cfg0, 0, x1, y1, c1, s1)
+            or _arm_hits_other(world, cfg1, 1, x0, y0, c0, s0))
 
 
 @njit(cache=True)
@@ -311,36 +387,37 @@ def dynamics(states, actions, base_dirs, arm_dirs, arena_half_size, max_step, ba
     """``YoubotHandoverScenario._dynamics_numpy`` over C-contiguous ``states`` ``(B, 16)`` and
     ``actions`` ``(B, 2)`` int64, into ``next_states``, ``rewards``, ``success``.
     ``base_tolerance`` is ``inf`` for ``success_base_tolerance=None``."""
-    n = states.shape[0]
-    cur = np.empty((2, 8))
+    cur = np.empty((2, 8))  # the robots' current and proposed rows
     prop = np.empty((2, 8))
-    arm_base = np.empty((2, 2, 3, 5))  # [current / proposed, robot]: base-frame arm points
-    world = np.empty((2, 2, 3, 5))  # [current / proposed, robot]: world arm points
+    arm = np.empty((2, 2, 3, 5))  # [current / proposed, robot, x y z, point]: base-frame arm points
+    world = np.empty((2, 2, 3, 5))  # the same in the world frame
     cos_yaw = np.empty(2)
     sin_yaw = np.empty(2)
     moved = np.zeros(2, dtype=np.bool_)
-    accept = np.zeros(2, dtype=np.bool_)
-    q_new = np.empty(8)
-    for b in range(n):
+    for b in range(states.shape[0]):
         for i in range(2):
             for j in range(8):
                 cur[i, j] = states[b, 8 * i + j]
                 prop[i, j] = cur[i, j]
-            cos_yaw[i], sin_yaw[i] = math.cos(cur[i, 2]), math.sin(cur[i, 2])
+            c, s = math.cos(cur[i, 2]), math.sin(cur[i, 2])
+            cos_yaw[i], sin_yaw[i] = c, s
             a = actions[b, i]
             if a < 0 or a >= N_ARM_ACTIONS + 4:
                 raise ValueError("YoubotHandover actions must be in [0, 10)")
             moved[i] = False
             if a >= N_ARM_ACTIONS:
                 dx, dy = base_dirs[a - N_ARM_ACTIONS, 0], base_dirs[a - N_ARM_ACTIONS, 1]
-                nx = cur[i, 0] + cos_yaw[i] * dx - sin_yaw[i] * dy
-                ny = cur[i, 1] + sin_yaw[i] * dx + cos_yaw[i] * dy
+                nx = cur[i, 0] + c * dx - s * dy
+                ny = cur[i, 1] + s * dx + c * dy
                 if abs(nx) <= arena_half_size and abs(ny) <= arena_half_size:
                     prop[i, 0], prop[i, 1] = nx, ny
                     moved[i] = True
-                # the arm does not move: one set of base-frame points for both configurations
-                _arm_points_of(cur[i, 3], cur[i, 4], cur[i, 5], cur[i, 6], arm_base[0, i])
-                arm_base[1, i] = arm_base[0, i]
+                q1, q2 = cur[i, 3], cur[i, 4]
+                t3 = q2 + cur[i, 5]
+                t4 = t3 + cur[i, 6]
+                _arm_points(math.cos(q1), math.sin(q1), math.sin(q2), math.cos(q2), math.sin(t3), math.cos(t3),
+                            math.sin(t4), math.cos(t4), arm, CUR, i)
+                _copy_current(arm, i)  # the arm does not move
             else:
                 q1c, q2c, q3c, q4c = cur[i, 3], cur[i, 4], cur[i, 5], cur[i, 6]
                 t3 = q2c + q3c
@@ -348,46 +425,40 @@ def dynamics(states, actions, base_dirs, arm_dirs, arena_half_size, max_step, ba
                 c1c, s1c = math.cos(q1c), math.sin(q1c)
                 s2, c2, s3, c3, s4, c4 = (math.sin(q2c), math.cos(q2c), math.sin(t3), math.cos(t3),
                                           math.sin(t4), math.cos(t4))
-                _arm_points(c1c, s1c, s2, c2, s3, c3, s4, c4, arm_base[0, i])
+                _arm_points(c1c, s1c, s2, c2, s3, c3, s4, c4, arm, CUR, i)
                 # the target: ee_base(q) + the action's direction
                 r = A1 + A2 * s2 + A3 * s3 + D5 * s4
                 tx = MOUNT_X + r * c1c + arm_dirs[a, 0]
                 ty = r * s1c + arm_dirs[a, 1]
                 tz = MOUNT_Z + D1 + A2 * c2 + A3 * c3 + D5 * c4 + arm_dirs[a, 2]
-                if solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3, c3, s4, c4, c1c, s1c, tx, ty, tz, max_step,
-                                  q_new):
-                    for j in range(4):
-                        prop[i, 3 + j] = q_new[j]
+                ok, q1, q2, q3, q4, c1, s1, s2n, c2n = solve_arm_step(
+                    q1c, q2c, q3c, q4c, s2, c2, s3, c3, s4, c4, c1c, s1c, tx, ty, tz, max_step)
+                if ok:
+                    prop[i, 3], prop[i, 4], prop[i, 5], prop[i, 6] = q1, q2, q3, q4
                     moved[i] = True
-                    t3 = q_new[1] + q_new[2]
-                    t4 = t3 + q_new[3]
-                    _arm_points(q_new[4], q_new[5], q_new[6], q_new[7], math.sin(t3), math.cos(t3), math.sin(t4),
-                                math.cos(t4), arm_base[1, i])
+                    t3 = q2 + q3
+                    t4 = t3 + q4
+                    _arm_points(c1, s1, s2n, c2n, math.sin(t3), math.cos(t3), math.sin(t4), math.cos(t4), arm,
+                                PROP, i)
                 else:
-                    arm_base[1, i] = arm_base[0, i]
-            _to_world(prop[i, 0], prop[i, 1], cos_yaw[i], sin_yaw[i], arm_base[1, i], world[1, i])
-            if moved[i]:
-                _to_world(cur[i, 0], cur[i, 1], cos_yaw[i], sin_yaw[i], arm_base[0, i], world[0, i])
-            else:
-                world[0, i] = world[1, i]
+                    _copy_current(arm, i)
+            _to_world(prop[i, 0], prop[i, 1], c, s, arm, world, PROP, i)
+            _to_world(cur[i, 0], cur[i, 1], c, s, arm, world, CUR, i)
 
-        hit = _pair_collision(prop[0, 0], prop[0, 1], world[1, 0], prop[1, 0], prop[1, 1], world[1, 1],
-                              cos_yaw, sin_yaw)
-        accept[0] = moved[0] and not hit
-        accept[1] = moved[1] and not hit
+        c0, s0, c1, s1 = cos_yaw[0], sin_yaw[0], cos_yaw[1], sin_yaw[1]
+        hit = _pair_collision(world, prop[0, 0], prop[0, 1], PROP, prop[1, 0], prop[1, 1], PROP, c0, s0, c1, s1)
+        accept0 = moved[0] and not hit
+        accept1 = moved[1] and not hit
         if hit and (moved[0] or moved[1]):  # rare: decide who may move alone
-            only0 = _pair_collision(prop[0, 0], prop[0, 1], world[1, 0], cur[1, 0], cur[1, 1], world[0, 1],
-                                    cos_yaw, sin_yaw)
-            only1 = _pair_collision(cur[0, 0], cur[0, 1], world[0, 0], prop[1, 0], prop[1, 1], world[1, 1],
-                                    cos_yaw, sin_yaw)
-            accept[0] = moved[0] and not only0 and only1
-            accept[1] = moved[1] and not only1 and only0
-        for i in range(2):
-            src = prop if accept[i] else cur
-            for j in range(8):
-                next_states[b, 8 * i + j] = src[i, j]
-        e = 1 if accept[0] else 0
-        f = 1 if accept[1] else 0
+            only0 = _pair_collision(world, prop[0, 0], prop[0, 1], PROP, cur[1, 0], cur[1, 1], CUR, c0, s0, c1, s1)
+            only1 = _pair_collision(world, cur[0, 0], cur[0, 1], CUR, prop[1, 0], prop[1, 1], PROP, c0, s0, c1, s1)
+            accept0 = moved[0] and not only0 and only1
+            accept1 = moved[1] and not only1 and only0
+        for j in range(8):
+            next_states[b, j] = prop[0, j] if accept0 else cur[0, j]
+            next_states[b, 8 + j] = prop[1, j] if accept1 else cur[1, j]
+        e = PROP if accept0 else CUR
+        f = PROP if accept1 else CUR
         d_base = math.hypot(next_states[b, 8] - next_states[b, 0], next_states[b, 9] - next_states[b, 1])
         ex = world[f, 1, 0, 4] - world[e, 0, 0, 4]
         ey = world[f, 1, 1, 4] - world[e, 0, 1, 4]
