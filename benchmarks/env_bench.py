@@ -18,12 +18,15 @@ from benchmarks._cli import bench_main
 
 
 def parallel_steps_per_second(make, seconds: float) -> float:
-    """Random-action steps/s through ``env.step(actions_dict)``, resets included."""
+    """Random-action steps/s through ``env.step(actions_dict)``, resets included (after one
+    untimed step: compiled kernels load or compile on first use)."""
     env = make()
     env.reset(seed=0)
     spaces = {a: env.action_space(a) for a in env.possible_agents}
     for i, a in enumerate(env.possible_agents):
         spaces[a].seed(i)
+    env.step({a: spaces[a].sample() for a in env.agents})
+    env.reset(seed=0)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         if not env.agents:
@@ -36,12 +39,15 @@ def parallel_steps_per_second(make, seconds: float) -> float:
 
 
 def batched_agent_steps_per_second(model, batch: int, seconds: float) -> float:
+    """``step_batch`` agent-steps/s on ``batch`` random walks, new random joint actions every call
+    (one fixed set would drive every state the same way, e.g. arms into their joint limits)."""
     rng = np.random.default_rng(0)
     states = model.sample_initial_states(rng, batch)
-    actions = rng.integers(0, model.n_actions, size=(batch, model.n_agents))
+    actions = [rng.integers(0, model.n_actions, size=(batch, model.n_agents)) for _ in range(16)]
+    model.step_batch(states, actions[0], rng)  # untimed: compiled kernels load on first use
     calls, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        states = model.step_batch(states, actions, rng).states
+        states = model.step_batch(states, actions[calls % len(actions)], rng).states
         calls += 1
     return calls * batch * model.n_agents / (time.perf_counter() - start)
 
@@ -54,6 +60,8 @@ def vector_env_steps_per_second(env_id: str, mode: str, num_envs: int, seconds: 
     envs.reset(seed=0)
     envs.action_space.seed(0)
     actions = [envs.action_space.sample() for _ in range(64)]
+    envs.step(actions[0])  # untimed: compiled kernels load on first use
+    envs.reset(seed=0)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         envs.step(actions[steps % 64])
