@@ -135,10 +135,11 @@ def test_features_reward_and_success_equal_the_numpy_model():
     np.testing.assert_allclose(sc.reward(states), sc._reward(d_base, d_ee), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("max_joint_step", [0.5, 0.15])
+@pytest.mark.parametrize("max_joint_step", [0.5, 0.15, 1.5])
 def test_compiled_ik_equals_solve_arm_step(max_joint_step):
     """The compiled IK prunes candidates by lower bounds on their cost: it must still find the
-    numpy model's solution (or infeasibility) for any joints and any target, near or far."""
+    numpy model's solution (or infeasibility) for any joints (even outside their limits) and any
+    target, near or far."""
     from qcp_envs.scenarios import _youbot_kernel as kernel
 
     sc = YoubotHandoverScenario(max_joint_step=max_joint_step)
@@ -146,12 +147,13 @@ def test_compiled_ik_equals_solve_arm_step(max_joint_step):
     n = 6000
     q = rng.uniform(JOINT_LOWER, JOINT_UPPER, size=(n, 5))
     q[: n // 2, :4] = rng.uniform([-1, -0.4, 0.0, -0.2], [1, 0.9, 1.9, 1.6], size=(n // 2, 4))  # ready box
+    q[-n // 10:] = rng.uniform(JOINT_LOWER - 1.5, JOINT_UPPER + 1.5, size=(n // 10, 5))  # beyond the limits
     ee = ee_base(q)
     step = rng.normal(size=(n, 3))
     step *= rng.choice([0.01, 0.03, 0.06, 0.15], size=(n, 1)) / np.linalg.norm(step, axis=1, keepdims=True)
     target = ee + step
     feasible, q_new = sc.solve_arm_step(q, target)
-    assert 0.2 < feasible.mean() < 0.95
+    assert 0.1 < feasible.mean() < 0.95
     for i in range(n):
         q1, q2, q3, q4 = q[i, :4]
         t3, t4 = q2 + q3, q2 + q3 + q4

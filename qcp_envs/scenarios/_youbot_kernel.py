@@ -7,22 +7,27 @@ AVX-512 machines its ``arccos`` and ``arctan2`` differ in the last bit), so next
 up to about 1e-14. tests/test_youbot_dynamics.py checks them equal to 1e-12 on every rule of the
 model; the numpy model is what is checked against pybullet.
 
-What is faster than in numpy beyond the loop itself:
+What is faster than in numpy beyond the loop itself (measured with perf; libm's sin / cos / acos /
+atan2 are about half of what is left):
 
 * **IK candidates are pruned exactly.** The numpy model evaluates all 18 pitch candidates on both
-  elbow branches and takes the feasible one of least cost ``sum(dq**2)``. Here each candidate is
-  first bounded from below, and skipped when the bound already exceeds the best cost found: the
-  pitch change ``o`` of a candidate is the sum of the changes of q2, q3, q4 (modulo 2 pi), so
-  ``cost >= dq1**2 + dist(o, 2 pi Z)**2 / 3`` before anything is computed, and once q3 is known
-  (one ``acos``) ``cost >= dq1**2 + dq3**2 + dist(o - dq3, 2 pi Z)**2 / 2``. A skipped candidate
-  has a cost above the best (the bound keeps a margin of 1e-9 for rounding), so the minimum and
-  its tie-breaking (the first candidate in the numpy order) are those of the numpy model.
-  Measured on random walks: about 2 of the 36 candidates are evaluated in full per arm step.
+  elbow branches and takes the feasible one of least cost ``sum(dq**2)``. Here the candidates are
+  visited in the numpy order and each is first bounded from below, and skipped when its bound
+  already exceeds the best cost found. The pitch change ``o`` of a candidate is the sum of the
+  changes of q2, q3, q4 (modulo 2 pi), so ``cost >= dq1**2 + dist(o, 2 pi Z)**2 / 3`` before
+  anything is computed; for the 15 fixed pitch changes, ``cos(q3)`` by the angle-addition formula
+  (no sin / cos) and ``|acos a - acos b| >= |a - b|`` bound ``dq3`` before its sin, cos and acos;
+  once q3 is known, ``cost >= dq1**2 + dq3**2 + dist(o - dq3, 2 pi Z)**2 / 2``. A skipped
+  candidate costs more than the best (the bounds keep a margin of 1e-9 for rounding), so the
+  minimum and its tie-breaking (the first candidate in the numpy order) are those of the numpy
+  model. Measured on random walks, per arm step: 3 of the 18 pitches need their sin and cos, 2 of
+  the 36 candidates are solved in full.
 * Checks that rule out a whole arm step (q1 outside its limits or moving too far, the target
-  inside the floor or the own body) end it before any candidate.
-* Forward kinematics of a robot is computed once per configuration: the arm points of a base
-  move are those of the current joints in a moved frame, and the current configuration of a
-  robot that moves is only needed when its move is blocked.
+  inside the floor or the own body, the target out of reach) end it before any candidate.
+* Forward kinematics: a base move keeps the arm's base-frame points; a solved arm step reuses the
+  sines of its solution.
+* No array views inside the loop: each view costs two atomic reference-count updates, which were
+  a tenth of the run time.
 """
 
 from __future__ import annotations
@@ -138,10 +143,10 @@ def _elbow_bound(g, cq, q3c, o, max_step):
     inf when neither branch can move q3 by at most ``max_step``. ``cq = cos(q3c)``.
 
     ``acos`` is decreasing with slope at least ``1 / sqrt(1 - min(g, cq)**2)`` between two values of
-    one sign (1 otherwise), which bounds ``|acos(g) - |q3c||`` and gives its sign; a branch on the
-    other side of zero from q3c moves q3 by at least ``|q3c|``."""
+    one sign (1 otherwise), which bounds ``|acos(g) - |q3c||`` (for |q3c| <= pi) and gives its
+    sign; a branch on the other side of zero from q3c moves q3 by at least ``|q3c|``."""
     diff = g - cq
-    if abs(diff) > _COS_SLACK:
+    if abs(diff) > _COS_SLACK and abs(q3c) <= _PI:
         slope = 1.0 / math.sqrt(1.0 - min(g * g, cq * cq) + 1e-9) if g * cq > 0.0 else 1.0
         m_cos = (abs(diff) - _COS_SLACK) * slope
         s_cos = -1 if diff > 0.0 else 1  # the sign of acos(g) - acos(cq)
