@@ -2,7 +2,8 @@
 distance (paper Sec. IV-C, "Hand-over").
 
 The robots are described by our own URDF of primitive shapes (``qcp_envs/assets/youbot.urdf``,
-published youBot dimensions). The planning model is pure numpy and batched:
+published youBot dimensions). The planning model is written in numpy and batched (the reference;
+``dynamics`` and ``features`` run it compiled, see :mod:`qcp_envs.scenarios._youbot_kernel`):
 
 * **state** (16 float64): per robot ``[x, y, yaw, q1, q2, q3, q4, q5]`` (base pose on the floor in
   the world frame, arm joint angles in rad), robot_0 first. ``yaw`` never changes (there is no
@@ -23,7 +24,7 @@ published youBot dimensions). The planning model is pure numpy and batched:
 
 PyBullet is used for rendering and for verifying the numpy model (forward kinematics, collision
 verdicts); its DIRECT client is created lazily and released by :meth:`close`. See
-``docs/envs_youbot_handover.md`` for the full card.
+``docs/envs.md`` for the full card.
 """
 
 from __future__ import annotations
