@@ -1,10 +1,11 @@
 """Run the benchmark suite: every module's ``run(quick) -> list[dict]`` and its table.
 
-    python -m benchmarks [--quick] [--only env,gmr,fit,search] [--out FILE.md]
+    python -m benchmarks [--quick] [--only env,gmr,fit,search,ranking,admission] [--out FILE.md]
 
 Modules (imported lazily; a missing or broken one is skipped with a message):
 ``env`` = benchmarks.env_bench, ``gmr`` = benchmarks.gmr_bench, ``fit`` = benchmarks.fit_bench,
-``search`` = benchmarks.search_bench. Each table is printed with the module's ``print_table``
+``search`` = benchmarks.search_bench, ``ranking`` = benchmarks.ranking_bench, ``admission`` =
+benchmarks.admission_bench. Each table is printed with the module's ``print_table``
 when it has one (a generic markdown table otherwise); ``--out`` also writes the tables, with
 the machine (nproc, CPU model, load average) and the command, as markdown.
 """
@@ -28,6 +29,8 @@ MODULES = {
     "gmr": "benchmarks.gmr_bench",
     "fit": "benchmarks.fit_bench",
     "search": "benchmarks.search_bench",
+    "ranking": "benchmarks.ranking_bench",
+    "admission": "benchmarks.admission_bench",
 }
 
 

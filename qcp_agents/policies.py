@@ -133,11 +133,14 @@ class QPolicy:
             hasattr(q, "predict_members") and q.is_fitted and q.samples_per_action_.all()
             for q in (self.q_functions[j] for j in agents))
 
-    def _from_members(self, members: np.ndarray, B: int, min_variance: float):
-        """Mean over an ensemble's members and the gap variance (see ``action_variance``)."""
+    def _from_members(self, members: np.ndarray, B: int, min_variance: float, variance: bool = True):
+        """Mean over an ensemble's members and the gap variance (see ``action_variance``; None
+        without ``variance``)."""
         members = members.reshape(-1, B, self.n_actions)                     # (E, B, A)
         mean = members.sum(axis=0)
         mean /= members.shape[0]
+        if not variance:
+            return mean, None
         gap = members - members[:, np.arange(B), mean.argmax(axis=1)][:, :, None]
         spread = np.einsum("ebk,ebk->bk", gap, gap) / members.shape[0]
         spread -= np.square(gap.sum(axis=0) / members.shape[0])               # E[gap^2] - E[gap]^2
@@ -153,19 +156,21 @@ class QPolicy:
         mean, var = q.predict(x)
         return mean.reshape(B, self.n_actions), var.reshape(B, self.n_actions)
 
-    def _predict_team(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict_team(self, features: np.ndarray, variance: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`_predict` for every agent, ``(B, n_agents, A)`` each: one model call for the
-        afterstates and, for ensembles, one batched forward pass of every agent's members."""
+        afterstates and, for ensembles, one batched forward pass of every agent's members (the
+        variance only if asked: roll-outs need the greedy actions alone)."""
         after = self._afterstates(features) if self.inputs == "afterstate" else None
         agents = range(self.n_agents)
         many = getattr(self.q_function_class, "predict_members_many", None)
         if many is not None and self._uses_gap(agents):
             members = many(self.q_functions, [self._inputs(j, features, after) for j in agents])
-            pairs = [self._from_members(m, len(features), self.q_functions[j].min_variance)
+            pairs = [self._from_members(m, len(features), self.q_functions[j].min_variance, variance)
                      for j, m in zip(agents, members)]
         else:
             pairs = [self._predict(j, features, after) for j in agents]
-        return np.stack([m for m, _ in pairs], axis=1), np.stack([v for _, v in pairs], axis=1)
+        mean = np.stack([m for m, _ in pairs], axis=1)
+        return mean, (np.stack([v for _, v in pairs], axis=1) if variance else None)
 
     def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of ``Q-hat_agent(s, .)`` for a batch of team features, each ``(B, A)``."""
@@ -190,21 +195,22 @@ class QPolicy:
             return entries[0][0][None], entries[0][1][None]
         return np.stack([e[0] for e in entries]), np.stack([e[1] for e in entries])
 
-    def _lookup(self, features: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """``(mean (n, A), variance (n, A), greedy joint action (n,))`` per row, cached."""
+    def _lookup(self, features: np.ndarray, variance: bool = True) -> list[tuple]:
+        """``(mean (n, A), variance (n, A), greedy joint action (n,))`` per row, cached; without
+        ``variance`` an entry may hold None for it (computed when it is first asked for)."""
         features = np.ascontiguousarray(features, dtype=np.float64)
         cache = self.__dict__.setdefault("_cache", {})
         keys = [row.tobytes() for row in features]
-        missing = [i for i, k in enumerate(keys) if k not in cache]
+        missing = [i for i, k in enumerate(keys) if k not in cache or (variance and cache[k][1] is None)]
         if missing:
             if len(cache) + len(missing) > self.cache_size:
                 cache.clear()  # then every row of this batch is missing
                 missing = range(len(keys))
             missing = list({keys[i]: i for i in reversed(missing)}.values())  # each distinct row once
-            mean, var = self._predict_team(features[missing])
+            mean, var = self._predict_team(features[missing], variance)
             greedy = mean.argmax(axis=2)
             for j, i in enumerate(missing):
-                cache[keys[i]] = (mean[j], var[j], greedy[j])
+                cache[keys[i]] = (mean[j], None if var is None else var[j], greedy[j])
         return [cache[k] for k in keys]
 
     def __getstate__(self) -> dict:
@@ -223,7 +229,7 @@ class QPolicy:
         return np.where(best, noise, -1.0).argmax(axis=2)
 
     def epsilon_greedy(self, features: np.ndarray, rng: np.random.Generator, epsilon: float) -> np.ndarray:
-        actions = np.array([e[2] for e in self._lookup(features)])
+        actions = np.array([e[2] for e in self._lookup(features, variance=False)])
         explore = rng.random(actions.shape) < epsilon
         if explore.any():
             actions = np.where(explore, rng.integers(0, self.n_actions, actions.shape), actions)

@@ -59,6 +59,7 @@ games:
     env: qcp/YoubotHandover-v0
     label: YoubotHandover
     iterations: 5
+    plan_episodes: 2       # 100-step episodes that no planner finishes: each costs 100 team searches
     planner:
       n_steps: 10
       n_simulations: 32
