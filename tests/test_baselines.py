@@ -104,37 +104,30 @@ def test_pruning_saves_expanded_states_and_simulator_steps():
     assert qcp.simulator_steps < 0.5 * vanilla.simulator_steps
 
 
-def _robots_across(name: str, starts: np.ndarray, steps: int) -> tuple[int, int]:
-    """Robots on the far side of the wall after the planner acts ``steps`` times from each start,
-    and the starts from which both got across."""
-    game = DoorPassingScenario(slip_prob=0.0)
-    agent = make_agent(name, gym.make("qcp/DoorPassing-v0", slip_prob=0.0), seed=0, n_simulations=16)
-    rng = np.random.default_rng(0)
-    across = both = 0
+def _door_episodes(name: str, starts: np.ndarray, train_iterations: int, **kwargs) -> int:
+    """Episodes (of ``starts``) in which the planner's searches get both robots through the door
+    and home, after ``train_iterations`` iterations of 10 team steps."""
+    env = gym.make("qcp/DoorPassing-v0")
+    agent = make_agent(name, env, seed=0, n_steps=10, n_simulations=32, **kwargs)
+    agent.learn(total_timesteps=10 * train_iterations)
+    game, rng, passed = env.unwrapped.model, np.random.default_rng(0), 0
     for state in starts:
-        for _ in range(steps):
-            joint = np.array([agent._search.run(state, j, agent.policy, rng).root_action for j in range(2)])
-            step = game.step_batch(state[None], joint[None], rng)
+        for _ in range(game.max_cycles):
+            step = game.step_batch(state[None], agent.plan(state, rng)[None], rng)
             state = step.states[0]
             if step.terminated[0]:
+                passed += 1
                 break
-        crossed = int(state[0] > game.width / 2) + int(state[4] < game.width / 2)
-        across += crossed
-        both += crossed == 2
-    return across, both
+    return passed
 
 
-def test_td_search_stalls_at_the_wall():
-    """The paper (Sec. IV-B, IV-D): greedily following the value estimate deadlocks at the wall.
-
-    Measured here: TD-search never gets both robots of a start through the door (one of six can
-    stumble through on its epsilon-greedy steps). Q-CP's optimistic search does not pass either
-    at this budget (nor at 4x the simulations and 12-step roll-outs, 12 iterations of
-    40 steps: docs/baselines.md): with starts and targets below the door, the door is more than a
-    search horizon away against the distance gradient. The test records both.
-    """
-    starts = DoorPassingScenario().sample_initial_states(np.random.default_rng(7), 3)
-    td, td_both = _robots_across("td-search", starts, steps=25)
-    qcp, _ = _robots_across("qcp", starts, steps=25)
-    assert td_both == 0 and td <= 2
-    assert qcp <= 2  # the deadlock holds for Q-CP too on this game (the DoorPassing rework's subject)
+@pytest.mark.slow
+def test_q_cp_passes_the_door_where_td_search_stalls():
+    """The paper (Sec. IV-B, IV-D): greedily following the value estimate deadlocks at the wall,
+    Q-CP's optimistic search passes. At the experiment's door settings (eval/experiments/paper.yaml;
+    29 iterations there, 12 here) on 8 starts, recorded: TD-search 0, Q-CP 3 (docs/benchmark.md
+    has the 10-seed rates: Q-CP passes in about half the episodes, not the issue's 80 %)."""
+    starts = DoorPassingScenario().sample_initial_states(np.random.default_rng(7), 8)
+    td = _door_episodes("td-search", starts, 12)
+    qcp = _door_episodes("qcp", starts, 12, random_admission="each")
+    assert td <= 1 and qcp >= td + 2

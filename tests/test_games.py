@@ -76,88 +76,100 @@ def door_step(game, state, actions):
 
 
 def test_door_wall_blocks_and_door_lets_through():
-    game = DoorPassingScenario()
-    # robot 0 just left of the wall, low: moving right would hit the wall
-    state = door_state((1.25, 0.5), (2.5, 0.5), (2.5, 1.0), (0.5, 0.5))
+    game = DoorPassingScenario(side_columns=2, rows=3)  # 5 x 3 cells: the wall is column 2, the door (2, 2)
+    assert game.columns == 5 and game.wall_column == 2 and game.door_row == 2
+    state = door_state((1, 0), (3, 0), (4, 1), (0, 0))
     nxt, _, _ = door_step(game, state, [RIGHT, NOOP])
-    assert nxt[0] == 1.25
-    # in front of the door (centre 1.6): moving right passes into the door
-    state = door_state((1.25, 1.6), (2.5, 0.5), (2.5, 0.5), (0.5, 0.5))
-    nxt, _, _ = door_step(game, state, [RIGHT, NOOP])
-    assert nxt[0] == pytest.approx(1.45)
-    nxt, _, _ = door_step(game, nxt, [RIGHT, NOOP])
-    nxt, _, _ = door_step(game, nxt, [RIGHT, NOOP])
-    assert nxt[0] == pytest.approx(1.85)  # through to the other side
-    # the room's border blocks
-    state = door_state((0.16, 0.16), (2.5, 0.5), (2.5, 1.0), (0.5, 0.5))
-    nxt, _, _ = door_step(game, state, [LEFT, NOOP])
-    assert nxt[:2].tolist() == [0.16, 0.16]
+    assert nxt[:2].tolist() == [1, 0]  # into the wall: stays
+    state = door_state((1, 2), (3, 0), (4, 0), (0, 0))
+    for expected in ([2, 2], [3, 2]):  # in front of the door: right passes through it
+        state, _, _ = door_step(game, state, [RIGHT, NOOP])
+        assert state[:2].tolist() == expected
+    state = door_state((0, 0), (3, 0), (4, 2), (0, 0))
+    assert door_step(game, state, [LEFT, NOOP])[0][:2].tolist() == [0, 0]  # the room's border
+    assert door_step(game, state, [DOWN, UP])[0][[0, 1, 4, 5]].tolist() == [0, 0, 4, 2]
 
 
 def test_door_admits_one_robot_at_a_time():
-    game = DoorPassingScenario()
-    # both robots in the doorway from both sides: they would overlap, so both go back
-    state = door_state((1.3, 1.6), (2.5, 0.5), (1.7, 1.6), (0.5, 0.5))
-    nxt, _, _ = door_step(game, state, [RIGHT, LEFT])
-    assert nxt[0] == 1.3 and nxt[4] == 1.7
-    # a robot never moves into one that stands still
-    state = door_state((1.2, 1.6), (2.5, 0.5), (1.5, 1.6), (0.5, 0.5))
-    nxt, _, _ = door_step(game, state, [RIGHT, NOOP])
-    assert nxt[0] == 1.2
-    # random walks never let discs overlap each other or the wall
+    game = DoorPassingScenario(side_columns=2, rows=3)
+    # both robots step into the door from both sides: both stay
+    nxt, _, _ = door_step(game, door_state((1, 2), (3, 0), (3, 2), (0, 0)), [RIGHT, LEFT])
+    assert nxt[[0, 4]].tolist() == [1, 3]
+    # a robot in the door and one in front of it cannot swap
+    nxt, _, _ = door_step(game, door_state((2, 2), (3, 0), (3, 2), (0, 0)), [RIGHT, LEFT])
+    assert nxt[[0, 4]].tolist() == [2, 3]
+    # a robot never moves into one that stands still, but may follow one that moves on
+    assert door_step(game, door_state((1, 2), (3, 0), (2, 2), (0, 0)), [RIGHT, NOOP])[0][0] == 1
+    assert door_step(game, door_state((1, 2), (3, 0), (2, 2), (0, 0)), [RIGHT, LEFT])[0][[0, 4]].tolist() == [1, 2]
+    nxt = door_step(game, door_state((1, 2), (3, 0), (2, 2), (0, 0)), [RIGHT, RIGHT])[0]
+    assert nxt[[0, 4]].tolist() == [2, 3]
+    # random walks never put two robots in one cell or a robot in the wall
     rng = np.random.default_rng(0)
     states = game.sample_initial_states(rng, 256)
     for _ in range(150):
         states, _, _ = game.dynamics(states, rng.integers(0, 5, (256, 2)))
-        s = states.reshape(-1, 2, 4)
-        gap = np.linalg.norm(s[:, 0, :2] - s[:, 1, :2], axis=1)
-        assert np.all(gap >= 2 * game.robot_radius - 1e-9)
-        assert np.all(game._wall_clearance(s[:, :, 0], s[:, :, 1]) >= game.robot_radius - 1e-9)
+        s = states.reshape(-1, 2, 4).astype(int)
+        assert np.all(np.any(s[:, 0, :2] != s[:, 1, :2], axis=1))
+        assert game.free[s[:, :, 0], s[:, :, 1]].all()
 
 
 def test_door_reward_components_and_success():
+    game = DoorPassingScenario(side_columns=2, rows=3)
+    _, reward, success = door_step(game, door_state((3, 0), (3, 0), (1, 0), (1, 0)), [NOOP, NOOP])
+    assert success and reward == 1.0  # both home: the success bonus
+    _, r_far, success = door_step(game, door_state((0, 0), (4, 0), (4, 0), (0, 0)), [NOOP, NOOP])
+    assert not success and 0 < r_far < game.shaping
+    # nearer the targets pays more; the wall and a close teammate cost
+    near = door_step(game, door_state((0, 0), (3, 0), (4, 1), (0, 1)), [NOOP, NOOP])[1]
+    far = door_step(game, door_state((0, 2), (3, 0), (4, 1), (0, 1)), [NOOP, NOOP])[1]
+    assert near > far
+    beside_wall = door_step(game, door_state((3, 1), (4, 1), (0, 0), (1, 1)), [NOOP, NOOP])[1]
+    off_wall = door_step(game, door_state((4, 1), (4, 1), (0, 0), (1, 1)), [NOOP, NOOP])[1]
+    assert off_wall > beside_wall
+    close = door_step(game, door_state((3, 0), (3, 0), (3, 1), (0, 0)), [NOOP, NOOP])[1]
+    apart = door_step(game, door_state((3, 0), (3, 0), (4, 2), (0, 0)), [NOOP, NOOP])[1]
+    assert apart > close
+    assert game.dynamics(game.sample_initial_states(np.random.default_rng(1), 500),
+                         np.random.default_rng(2).integers(0, 5, (500, 2)))[1].max() <= 1.0
+
+
+def test_door_starts_and_targets_lie_below_the_door_on_opposite_sides():
     game = DoorPassingScenario()
-    at_home = door_state((2.5, 0.5), (2.5, 0.5), (0.5, 0.5), (0.5, 0.5))
-    _, reward, success = door_step(game, at_home, [NOOP, NOOP])
-    assert success and reward == pytest.approx(1.0)  # home, far from the wall and from each other
-    far = door_state((0.5, 0.5), (2.5, 0.5), (2.5, 0.5), (0.5, 0.5))
-    _, r_far, success = door_step(game, far, [NOOP, NOOP])
-    assert not success and r_far < 0.6
-    close = door_state((2.5, 0.5), (2.5, 0.5), (2.5, 0.85), (0.5, 0.5))
-    close_but_apart = door_state((2.5, 0.5), (2.5, 0.5), (2.5, 1.5), (0.5, 0.5))
-    assert door_step(game, close, [NOOP, NOOP])[1] < door_step(game, close_but_apart, [NOOP, NOOP])[1]
-    hugging_wall = door_state((1.25, 0.5), (1.25, 0.5), (0.5, 0.5), (0.5, 0.5))
-    away_from_wall = door_state((0.9, 0.5), (0.9, 0.5), (0.2, 1.5), (0.2, 1.5))
-    assert door_step(game, hugging_wall, [NOOP, NOOP])[1] < 1.0 == pytest.approx(
-        door_step(game, away_from_wall, [NOOP, NOOP])[1])
+    s = game.sample_initial_states(np.random.default_rng(0), 400).reshape(-1, 2, 4)
+    assert np.all(s[:, :, [1, 3]] < game.door_row)
+    left, right = s[..., [0, 2]] < game.wall_column, s[..., [0, 2]] > game.wall_column
+    assert left[:, 0, 0].all() and right[:, 0, 1].all() and right[:, 1, 0].all() and left[:, 1, 1].all()
+    assert len({tuple(row) for row in s.reshape(-1, 8)}) > 50
 
 
-def test_door_greedy_distance_following_deadlocks_at_the_wall():
-    """The property the benchmark relies on: following the distance term greedily stalls."""
-    game = DoorPassingScenario(slip_prob=0.0)
-    states = game.sample_initial_states(np.random.default_rng(3), 64)
-    for _ in range(40):
-        best = None
-        for a0 in range(5):
-            for a1 in range(5):
-                _, r, _ = game.dynamics(states, np.tile([a0, a1], (len(states), 1)))
-                best = r[:, None] if best is None else np.hstack([best, r[:, None]])
-        joint = np.argmax(best, axis=1)
-        states, _, _ = game.dynamics(states, np.stack([joint // 5, joint % 5], axis=1))
-    s = states.reshape(-1, 2, 4)
-    crossed = (s[:, 0, 0] > game.width / 2) & (s[:, 1, 0] < game.width / 2)
-    assert crossed.mean() < 0.2
-
-
-def test_door_bad_geometry_is_refused():
-    with pytest.raises(ValueError, match="door_width"):
-        DoorPassingScenario(door_width=0.2)
-    with pytest.raises(ValueError, match="door_center"):
-        DoorPassingScenario(door_center=1.9)
+def test_door_bad_layout_is_refused():
+    with pytest.raises(ValueError, match="side_columns"):
+        DoorPassingScenario(side_columns=1)
+    with pytest.raises(ValueError, match="start_rows"):
+        DoorPassingScenario(rows=3, start_rows=3)
     with pytest.raises(ValueError, match="weights"):
         DoorPassingScenario(weights=(0.5, 0.5, 0.5))
-    with pytest.raises(ValueError, match="step"):
-        DoorPassingScenario(step=-1)
+    with pytest.raises(ValueError, match="shaping"):
+        DoorPassingScenario(shaping=1.0)
+
+
+def test_compiled_door_step_equals_the_numpy_rules():
+    """The numba kernel behind DoorPassingScenario.dynamics is the numpy reference, bit for bit,
+    on random walks of several layouts (blocked moves, collisions in the door, success)."""
+    from qcp_envs.scenarios import door_passing
+
+    if door_passing._compiled_step is None:
+        pytest.skip("numba is not installed: dynamics is the numpy reference itself")
+    rng = np.random.default_rng(0)
+    for kwargs in ({}, {"side_columns": 3, "rows": 4}, {"rows": 2}):
+        game = DoorPassingScenario(**kwargs)
+        states = game.sample_initial_states(rng, 512)
+        for _ in range(60):
+            actions = rng.integers(0, 5, (512, 2))
+            fast, numpy_rules = game.dynamics(states, actions), game.dynamics_numpy(states, actions)
+            for a, b in zip(fast, numpy_rules):
+                np.testing.assert_array_equal(a, b)
+            states = fast[0]
 
 
 @pytest.mark.parametrize("n_agents, grid_size", [(3, 4), (4, 4), (2, 2), (5, 3)])

@@ -60,7 +60,7 @@ def test_every_autoreset_mode_with_successes_and_both_limits(mode):
 
 def test_default_make_vec_is_the_batched_env_and_seeds_like_sync():
     envs = gym.make_vec("qcp/DoorPassing-v0", num_envs=3)  # the vector entry point is the default
-    assert isinstance(envs.unwrapped, TeamVectorEnv) and envs.unwrapped.max_episode_steps == 80
+    assert isinstance(envs.unwrapped, TeamVectorEnv) and envs.unwrapped.max_episode_steps == 40
     first, _ = envs.reset(seed=[4, 5, 6])
     again, _ = envs.reset(seed=4)
     assert np.array_equal(first, again)
@@ -89,7 +89,7 @@ def test_vector_env_renders_one_frame_per_env():
     envs = make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=2, render_mode="rgb_array")
     envs.reset(seed=0)
     frames = envs.render()
-    assert len(frames) == 2 and frames[0].shape == (320, 480, 3) and frames[0].dtype == np.uint8
+    assert len(frames) == 2 and frames[0].shape == (240, 560, 3) and frames[0].dtype == np.uint8
     envs.close()
 
 

@@ -1,186 +1,229 @@
 """DoorPassing: two robots on opposite sides of a wall swap sides through a door that lets one
 robot through at a time (paper Sec. IV-D, "Door Passing").
 
-Positions are continuous; each action moves a robot by a fixed ``step`` (noop, up, down, right,
-left). A move that would make a robot's disc overlap the wall, leave the room or overlap the
-other robot is blocked (the robot stays). State = features = ``[r_x, r_y, t_x, t_y]`` per robot,
-the paper's 8 features.
+The paper formalises the game "by discretizing the continuous state space": here the room is a
+lattice of cells, ``side_columns`` on each side of a one-cell wall whose only opening, the door,
+is one cell of its top row. Each action moves a robot one cell (noop, up, down, right, left);
+a move into the wall or out of the room is blocked, and robots that would end in the same cell
+or swap cells (the door holds one robot) stay where they were. State = features =
+``[r_x, r_y, t_x, t_y]`` per robot in cells, the paper's 8 features.
 
-Starts and targets lie in the lower part of the room and the door in the upper part, so the
-straight line to the target runs into the wall: greedily following the distance term leads to
-the deadlock the paper describes, and the team must first move away from its targets.
+Starts and targets lie below the door, robot 0 left of the wall with its target on the right and
+robot 1 the other way round, so the straight line to a target runs into the wall: a team that
+greedily follows the distance reward ends pressed against the wall (the paper's deadlock), and
+the crossing first moves away from the targets. The reward is the paper's weighted sum of three
+components (nearness to the targets, clearance from the wall, separation of the robots), scaled
+by ``shaping``, and ``1`` when both robots are home (absorbing success): under the paper's
+gamma = 0.8 the crossing is worth more than the deadlock only because of that bonus
+(docs/envs.md gives the measurements behind every default).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from qcp_envs.core import Scenario, check_positive_float
+from qcp_envs.core import Scenario, check_positive_float, check_positive_int, check_probability
+from qcp_envs.kernels import njit
 from qcp_envs.rendering import Canvas, agent_colour
 
-MOVES = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [-1, 0]], dtype=np.float64)
+MOVES = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [-1, 0]], dtype=np.int64)
 
 
 class DoorPassingScenario(Scenario):
-    """Two robots swap sides through a door.
+    """Two robots swap sides through a one-cell door.
 
-    :param width, height: room size in metres (the wall stands at ``x = width / 2``).
-    :param wall_thickness: thickness of the wall in metres.
-    :param door_center, door_width: the door's centre height and width in metres; with the
-        default robot radius 0.15 m the 0.5 m door admits one robot at a time.
-    :param step: distance a move covers, metres.
-    :param robot_radius: robots are discs of this radius.
-    :param goal_tolerance: a robot is home within this distance of its target (default: ``step``,
-        so a target is always reachable on the lattice of positions a start can reach).
-    :param weights: weights of (distance to targets, clearance from the wall, robot separation);
-        non-negative, summing to 1.
-    :param distance_scale: distance term is ``1 / (1 + max(d - goal_tolerance, 0) / distance_scale)``.
-    :param clearance_scale: clearance term is ``min(clearance, clearance_scale) / clearance_scale``;
-        the default 0.1 m is the free half-width of the door, so a robot on the door's centre line
-        is not penalised while one grazing the wall is.
-    :param safe_separation: separation term is ``min(d_robots, safe_separation) / safe_separation``.
-    :param start_band: starts and targets are drawn with ``y`` in the lowest ``start_band`` of the room.
+    :param side_columns: columns of cells on each side of the wall (the room is
+        ``2 * side_columns + 1`` columns wide; the wall is the middle column).
+    :param rows: rows of cells; the door is the wall's cell in the top row.
+    :param start_rows: starts and targets are drawn in the lowest ``start_rows`` rows (below the
+        door, so that the team must move away from its targets to cross).
+    :param weights: weights of (nearness to the targets, clearance from the wall, robot
+        separation); non-negative, summing to 1.
+    :param shaping: the weighted sum is scaled by this factor, in (0, 1); success pays 1.
+    :param distance_scale: a robot's nearness is ``1 / (1 + d / distance_scale)``, ``d`` its
+        Manhattan distance to its target in cells.
+    :param clearance_scale: a robot's clearance is ``min(c - 1, clearance_scale) / clearance_scale``
+        with ``c`` the distance (cells) from its cell to the nearest wall cell: 0 beside the wall.
+    :param safe_separation: separation is ``min(d_robots, safe_separation) / safe_separation``
+        with ``d_robots`` the robots' Manhattan distance in cells.
     """
 
     name = "door_passing"
     action_names = ("noop", "up", "down", "right", "left")
-    default_max_cycles = 80
-    render_size = (480, 320)
+    default_max_cycles = 40
     idle_action = 0
     features_are_state = True
-
-    def __init__(self, *, width: float = 3.0, height: float = 2.0, wall_thickness: float = 0.1,
-                 door_center: float = 1.6, door_width: float = 0.5, step: float = 0.2,
-                 robot_radius: float = 0.15, goal_tolerance: float | None = None,
-                 weights: tuple[float, float, float] = (0.7, 0.15, 0.15), distance_scale: float = 0.5,
-                 clearance_scale: float = 0.1, safe_separation: float = 0.6, start_band: float = 0.6,
-                 slip_prob: float = 0.05, max_cycles: int | None = None) -> None:
-        super().__init__(slip_prob=slip_prob, max_cycles=max_cycles)
-        self.width = check_positive_float("width", width)
-        self.height = check_positive_float("height", height)
-        self.wall_thickness = check_positive_float("wall_thickness", wall_thickness)
-        self.door_width = check_positive_float("door_width", door_width)
-        self.step_size = check_positive_float("step", step)
-        self.robot_radius = check_positive_float("robot_radius", robot_radius)
-        self.goal_tolerance = check_positive_float("goal_tolerance", step if goal_tolerance is None else goal_tolerance)
-        self.distance_scale = check_positive_float("distance_scale", distance_scale)
-        self.clearance_scale = check_positive_float("clearance_scale", clearance_scale)
-        self.safe_separation = check_positive_float("safe_separation", safe_separation)
-        self.door_center = float(door_center)
-        self.start_band = float(start_band)
-        w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (3,) or np.any(~np.isfinite(w)) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
-            raise ValueError(f"weights must be 3 non-negative numbers summing to 1, got {weights!r}")
-        self.weights = w
-        if not 2 * robot_radius < door_width:
-            raise ValueError(f"door_width={door_width} must exceed the robot diameter {2 * robot_radius}")
-        if not (0 < door_center - door_width / 2 and door_center + door_width / 2 < height):
-            raise ValueError(f"door_center={door_center} puts the door outside the wall of height {height}")
-        if not 0 < start_band <= 1:
-            raise ValueError(f"start_band must be in (0, 1], got {start_band!r}")
-        if width / 2 - wall_thickness / 2 < 4 * robot_radius:
-            raise ValueError(f"width={width} leaves no room for a robot beside the wall")
-        self.wall_x = (width / 2 - wall_thickness / 2, width / 2 + wall_thickness / 2)
-        self._moves = MOVES * self.step_size
-        # a disc is inside the room when |centre - room centre| <= room half-size - radius, per axis
-        self._room_centre = (width / 2, height / 2)
-        self._room_reach = (width / 2 - robot_radius, height / 2 - robot_radius)
-        self.door_y = (self.door_center - door_width / 2, self.door_center + door_width / 2)
-
     agent_names = ("robot_0", "robot_1")
     feature_names = tuple(f"robot_{i}_{f}" for i in range(2) for f in ("r_x", "r_y", "t_x", "t_y"))
     state_dim = 8
 
+    def __init__(self, *, side_columns: int = 3, rows: int = 3, start_rows: int | None = None,
+                 weights: tuple[float, float, float] = (0.8, 0.1, 0.1), shaping: float = 0.4,
+                 distance_scale: float = 1.0, clearance_scale: float = 1.0, safe_separation: float = 3.0,
+                 slip_prob: float = 0.05, max_cycles: int | None = None) -> None:
+        super().__init__(slip_prob=slip_prob, max_cycles=max_cycles)
+        self.side_columns = check_positive_int("side_columns", side_columns, minimum=2)
+        self.rows = check_positive_int("rows", rows, minimum=2)
+        self.start_rows = check_positive_int("start_rows", rows - 1 if start_rows is None else start_rows)
+        if self.start_rows >= self.rows:
+            raise ValueError(f"start_rows={start_rows} must be below the door's row: at most rows - 1 = {rows - 1}")
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (3,) or np.any(~np.isfinite(w)) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
+            raise ValueError(f"weights must be 3 non-negative numbers summing to 1, got {weights!r}")
+        self.weights = w
+        self.shaping = check_probability("shaping", shaping)
+        if not 0.0 < self.shaping < 1.0:
+            raise ValueError(f"shaping must lie in (0, 1) so that success pays most, got {shaping!r}")
+        self.distance_scale = check_positive_float("distance_scale", distance_scale)
+        self.clearance_scale = check_positive_float("clearance_scale", clearance_scale)
+        self.safe_separation = check_positive_float("safe_separation", safe_separation)
+        self.columns = 2 * self.side_columns + 1
+        self.wall_column = self.side_columns
+        self.door_row = self.rows - 1
+        # free[x, y]: the cells a robot may occupy (everything but the wall's cells below the door)
+        self.free = np.ones((self.columns, self.rows), dtype=np.bool_)
+        self.free[self.wall_column, : self.door_row] = False
+        walls = np.argwhere(~self.free).astype(np.float64)
+        cells = np.stack(np.meshgrid(np.arange(self.columns), np.arange(self.rows), indexing="ij"), axis=-1)
+        nearest = np.sqrt(((cells[:, :, None, :] - walls[None, None]) ** 2).sum(-1)).min(axis=2)
+        #: each cell's clearance term, (columns, rows)
+        self.clearance = np.minimum(np.maximum(nearest - 1.0, 0.0), self.clearance_scale) / self.clearance_scale
+
+    @property
+    def render_size(self) -> tuple[int, int]:
+        """Square cells of 80 pixels."""
+        return (80 * self.columns, 80 * self.rows)
+
     @property
     def feature_bounds(self):
-        high = np.tile([self.width, self.height], 4)
+        high = np.tile([self.columns - 1.0, self.rows - 1.0], 4)
         return np.zeros(8), high
 
     @property
     def state_resolution(self) -> np.ndarray:
-        return np.full(8, self.step_size)
-
-    # ---------------------------------------------------------------- geometry
-    def _wall_clearance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Distance from points to the wall (both leaves beside the door)."""
-        dx = np.maximum(np.maximum(self.wall_x[0] - x, x - self.wall_x[1]), 0.0)
-        below = np.maximum(y - self.door_y[0], 0.0)  # lower leaf spans y in [0, door_y[0]]
-        above = np.maximum(self.door_y[1] - y, 0.0)  # upper leaf spans y in [door_y[1], height]
-        return np.hypot(dx, np.minimum(below, above))
+        return np.ones(8)  # cells are already discrete
 
     def sample_initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        r, margin = self.robot_radius, self.robot_radius + 0.05
-        y_max = max(r + 0.01, self.start_band * self.height - r)
-        left = (margin, self.wall_x[0] - margin)
-        right = (self.wall_x[1] + margin, self.width - margin)
+        """Robot 0 and robot 1's target on a left cell, robot 1 and robot 0's target on a right
+        cell, all in the lowest ``start_rows`` rows."""
+        def draw(offset):
+            return np.stack([offset + rng.integers(0, self.side_columns, size=n),
+                             rng.integers(0, self.start_rows, size=n)], axis=1).astype(np.float64)
 
-        def draw(x_range):
-            return np.stack([rng.uniform(*x_range, size=n), rng.uniform(margin, y_max, size=n)], axis=1)
-
+        right = self.wall_column + 1
         states = np.empty((n, 2, 4))
-        states[:, 0, :2], states[:, 0, 2:] = draw(left), draw(right)
-        states[:, 1, :2], states[:, 1, 2:] = draw(right), draw(left)
+        states[:, 0, :2], states[:, 0, 2:] = draw(0), draw(right)
+        states[:, 1, :2], states[:, 1, 2:] = draw(right), draw(0)
         return states.reshape(n, 8)
 
-    def dynamics(self, states: np.ndarray, actions: np.ndarray):
-        s = states.reshape(-1, 2, 4)
-        x, y = s[:, :, 0], s[:, :, 1]  # (B, 2) each
-        move = self._moves[actions]
-        nx, ny = x + move[:, :, 0], y + move[:, :, 1]
-        r = self.robot_radius
-        clearance = self._wall_clearance(nx, ny)
-        free = ((np.abs(nx - self._room_centre[0]) <= self._room_reach[0])
-                & (np.abs(ny - self._room_centre[1]) <= self._room_reach[1]) & (clearance >= r))
-        if not free.all():
-            nx, ny = np.where(free, nx, x), np.where(free, ny, y)
-            clearance = self._wall_clearance(nx, ny)
-        # robots may not overlap: the ones that moved go back, first both if both moved
-        gap = np.hypot(nx[:, 0] - nx[:, 1], ny[:, 0] - ny[:, 1])
-        if np.any(gap < 2 * r):
-            moved = (nx != x) | (ny != y)
-            for _ in range(2):
-                back = (gap < 2 * r)[:, None] & moved
-                if not back.any():
-                    break
-                nx, ny = np.where(back, x, nx), np.where(back, y, ny)
-                moved &= ~back
-                gap = np.hypot(nx[:, 0] - nx[:, 1], ny[:, 0] - ny[:, 1])
-            clearance = self._wall_clearance(nx, ny)
-        next_s = s.copy()
-        next_s[:, :, 0], next_s[:, :, 1] = nx, ny
-        reward, success = self._reward(nx, ny, s[:, :, 2], s[:, :, 3], clearance, gap)
-        return next_s.reshape(states.shape), reward, success
+    def _constants(self):
+        w = self.weights * self.shaping
+        return (w[0], w[1], w[2], self.distance_scale, self.safe_separation)
 
-    def _reward(self, x, y, tx, ty, clearance, gap):
-        # two robots: explicit sums of the two columns cost less than numpy reductions
-        distance = np.hypot(x - tx, y - ty)  # (B, 2)
-        reach = self.distance_scale / (self.distance_scale + np.maximum(distance - self.goal_tolerance, 0.0))
-        clear = np.minimum(np.maximum(clearance - self.robot_radius, 0.0), self.clearance_scale)
-        w = self.weights
-        per_robot = (0.5 * w[0]) * reach + (0.5 * w[1] / self.clearance_scale) * clear
-        apart = np.minimum(gap, self.safe_separation)
-        reward = per_robot[:, 0] + per_robot[:, 1] + (w[2] / self.safe_separation) * apart
-        home = distance <= self.goal_tolerance
-        return np.minimum(reward, 1.0), home[:, 0] & home[:, 1]
+    def dynamics(self, states: np.ndarray, actions: np.ndarray):
+        if _compiled_step is not None:  # the same arithmetic as dynamics_numpy, compiled (tested equal)
+            states = np.ascontiguousarray(states, dtype=np.float64)
+            out = np.empty_like(states)
+            reward = np.empty(states.shape[0])
+            success = np.empty(states.shape[0], dtype=np.bool_)
+            _compiled_step(states.reshape(-1, 8), np.ascontiguousarray(actions, dtype=np.int64), MOVES, self.free,
+                           self.clearance, *self._constants(), out.reshape(-1, 8), reward, success)
+            return out, reward, success
+        return self.dynamics_numpy(states, actions)
+
+    def dynamics_numpy(self, states: np.ndarray, actions: np.ndarray):
+        """The game's rules in numpy: the reference every faster path is tested against."""
+        s = np.asarray(states, dtype=np.float64).reshape(-1, 2, 4)
+        old = s[:, :, :2].astype(np.int64)  # (B, 2, 2) cells
+        new = old + MOVES[actions]
+        inside = (new[..., 0] >= 0) & (new[..., 0] < self.columns) & (new[..., 1] >= 0) & (new[..., 1] < self.rows)
+        ok = inside.copy()
+        ok[inside] = self.free[new[..., 0][inside], new[..., 1][inside]]
+        new = np.where(ok[..., None], new, old)
+        # robots that would share a cell or swap cells both stay (two robots: one round suffices,
+        # then a robot sent back may block the other's move into its cell: a second round)
+        for _ in range(2):
+            same = np.all(new[:, 0] == new[:, 1], axis=1)
+            swap = np.all(new[:, 0] == old[:, 1], axis=1) & np.all(new[:, 1] == old[:, 0], axis=1)
+            clash = same | swap
+            if not clash.any():
+                break
+            moved = np.any(new != old, axis=2)  # (B, 2)
+            back = clash[:, None] & moved
+            new = np.where(back[..., None], old, new)
+        next_s = s.copy()
+        next_s[:, :, :2] = new
+        target = s[:, :, 2:]
+        distance = np.abs(new - target).sum(axis=2)  # (B, 2) Manhattan, cells
+        w_near, w_clear, w_apart, d_scale, sep = self._constants()
+        near = d_scale / (d_scale + distance)
+        clear = self.clearance[new[..., 0], new[..., 1]]
+        apart = np.minimum(np.abs(new[:, 0] - new[:, 1]).sum(axis=1), sep) / sep
+        reward = (0.5 * w_near) * (near[:, 0] + near[:, 1]) + (0.5 * w_clear) * (clear[:, 0] + clear[:, 1]) \
+            + w_apart * apart
+        success = (distance[:, 0] == 0) & (distance[:, 1] == 0)
+        return next_s.reshape(np.shape(states)), np.where(success, 1.0, reward), success
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return np.asarray(states, dtype=np.float64).reshape(-1, 8)
 
     def agent_view(self, features: np.ndarray, agent: int) -> np.ndarray:
-        """Robot ``agent``'s offset to its target, its position (where the wall and door are) and
-        the other robot's position relative to it: ``(B, 6)``."""
+        """Robot ``agent``'s offset to its target, its cell (where the wall and door are) and the
+        other robot's cell relative to it: ``(B, 6)``."""
         s = np.asarray(features).reshape(-1, 2, 4)
         own, other = s[:, agent], s[:, 1 - agent]
         return np.concatenate([own[:, 2:] - own[:, :2], own[:, :2], other[:, :2] - own[:, :2]], axis=1)
 
-    def render(self, state: np.ndarray, width: int = 480, height: int = 320) -> np.ndarray:
-        canvas = Canvas(width, height, (0, self.width), (0, self.height))
-        wall = (60, 60, 60)
-        canvas.rect(self.wall_x[0], 0, self.wall_x[1], self.door_y[0], wall)
-        canvas.rect(self.wall_x[0], self.door_y[1], self.wall_x[1], self.height, wall)
+    def render(self, state: np.ndarray, width: int | None = None, height: int | None = None) -> np.ndarray:
+        if width is None or height is None:
+            width, height = self.render_size
+        canvas = Canvas(width, height, (0, self.columns), (0, self.rows))
+        for x, y in np.argwhere(~self.free):
+            canvas.rect(x, y, x + 1, y + 1, (60, 60, 60))
         s = np.asarray(state).reshape(2, 4)
         for i, (rx, ry, tx, ty) in enumerate(s):
-            canvas.ring(tx, ty, self.goal_tolerance, 0.03, agent_colour(i))
+            colour = agent_colour(i)
+            light = (255 - (255 - colour.astype(int)) * 0.35).astype(np.uint8)
+            canvas.rect(tx + 0.06, ty + 0.06, tx + 0.94, ty + 0.94, light)
+        canvas.grid_lines(range(self.columns + 1), range(self.rows + 1), thickness=0.03)
         for i, (rx, ry, tx, ty) in enumerate(s):
-            canvas.circle(rx, ry, self.robot_radius, agent_colour(i))
+            canvas.circle(rx + 0.5, ry + 0.5, 0.3, agent_colour(i))
         return canvas.image
+
+
+@njit
+def _step_kernel(states, actions, moves, free, clearance, w_near, w_clear, w_apart, d_scale, sep, out, reward,
+                 success):
+    """:meth:`DoorPassingScenario.dynamics_numpy` row by row."""
+    columns, rows = free.shape
+    for b in range(states.shape[0]):
+        ox0, oy0 = int(states[b, 0]), int(states[b, 1])
+        ox1, oy1 = int(states[b, 4]), int(states[b, 5])
+        nx0, ny0 = ox0 + moves[actions[b, 0], 0], oy0 + moves[actions[b, 0], 1]
+        nx1, ny1 = ox1 + moves[actions[b, 1], 0], oy1 + moves[actions[b, 1], 1]
+        if not (0 <= nx0 < columns and 0 <= ny0 < rows and free[nx0, ny0]):
+            nx0, ny0 = ox0, oy0
+        if not (0 <= nx1 < columns and 0 <= ny1 < rows and free[nx1, ny1]):
+            nx1, ny1 = ox1, oy1
+        for _ in range(2):
+            same = nx0 == nx1 and ny0 == ny1
+            swap = nx0 == ox1 and ny0 == oy1 and nx1 == ox0 and ny1 == oy0
+            if not (same or swap):
+                break
+            if nx0 != ox0 or ny0 != oy0:
+                nx0, ny0 = ox0, oy0
+            if nx1 != ox1 or ny1 != oy1:
+                nx1, ny1 = ox1, oy1
+        for k in range(8):
+            out[b, k] = states[b, k]
+        out[b, 0], out[b, 1], out[b, 4], out[b, 5] = nx0, ny0, nx1, ny1
+        d0 = abs(nx0 - states[b, 2]) + abs(ny0 - states[b, 3])
+        d1 = abs(nx1 - states[b, 6]) + abs(ny1 - states[b, 7])
+        apart = min(abs(nx0 - nx1) + abs(ny0 - ny1), sep) / sep
+        r = (0.5 * w_near) * (d_scale / (d_scale + d0) + d_scale / (d_scale + d1)) \
+            + (0.5 * w_clear) * (clearance[nx0, ny0] + clearance[nx1, ny1]) + w_apart * apart
+        success[b] = d0 == 0.0 and d1 == 0.0
+        reward[b] = 1.0 if success[b] else r
+
+
+_compiled_step = _step_kernel if getattr(_step_kernel, "compiled", False) else None

@@ -1,0 +1,185 @@
+"""Exact optimal references: value iteration on a game's pure model, slip included.
+
+A game whose states reachable from a start are finite (CoopNav, DoorPassing: robots on cells,
+targets fixed for the episode) is solved exactly. :func:`solve` enumerates the reachable states
+by breadth-first search over every *executed* joint action through :meth:`Scenario.dynamics`
+(one batched call per layer), then iterates the Bellman optimality operator of the game as the
+planners value it:
+
+    Q(s, a) = sum_e P(e | a) W(s, e),   W(s, e) = r(s, e) + gamma V(s')   (s' not a success)
+                                        W(s, e) = r(s, e) / (1 - gamma)    (success is absorbing)
+
+where ``P(e | a)`` is the slip model of :meth:`Scenario.slip`: each agent's action is replaced
+with probability ``slip_prob`` by a uniformly drawn one, independently, so ``P`` factorises over
+agents and is applied axis by axis. :class:`OptimalPolicy` solves lazily, per start, whatever
+states it is asked about, and acts greedily on the exact Q: the "optimal" row of eval's tables.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from qcp_envs.core import Scenario, check_positive_int, check_probability
+
+
+class StateSpaceTooLarge(RuntimeError):
+    """More states are reachable than the solver was allowed to enumerate."""
+
+
+def joint_actions(game: Scenario) -> np.ndarray:
+    """Every joint action ``(n_actions ** n_agents, n_agents)``, agent 0's action most significant."""
+    return np.array(list(itertools.product(range(game.n_actions), repeat=game.n_agents)), dtype=np.int64)
+
+
+def slip_matrix(game: Scenario) -> np.ndarray:
+    """``P[a, e]``: probability that one agent intending ``a`` executes ``e``."""
+    n, p = game.n_actions, game.slip_prob
+    return (1.0 - p) * np.eye(n) + p / n
+
+
+def _row_keys(game: Scenario, states: np.ndarray) -> list[bytes]:
+    return [row.tobytes() for row in np.ascontiguousarray(game.state_keys(states))]
+
+
+@dataclass
+class TabularSolution:
+    """The exact values of every state reachable from one start.
+
+    ``states[i]`` has value ``values[i]``, exact action values ``q[i]`` (over joint actions, in
+    the order of :func:`joint_actions`) and optimal joint action ``policy[i]``."""
+
+    game: Scenario
+    gamma: float
+    states: np.ndarray  # (S, state_dim)
+    index: dict  # state key bytes -> row
+    values: np.ndarray  # (S,)
+    q: np.ndarray  # (S, n_actions ** n_agents)
+    sweeps: int
+
+    @property
+    def policy(self) -> np.ndarray:
+        return joint_actions(self.game)[self.q.argmax(axis=1)]
+
+    def row(self, state: np.ndarray) -> int:
+        key = _row_keys(self.game, np.asarray(state, dtype=np.float64)[None])[0]
+        try:
+            return self.index[key]
+        except KeyError:
+            raise KeyError("state is not reachable from this solution's start") from None
+
+    def value(self, state: np.ndarray) -> float:
+        return float(self.values[self.row(state)])
+
+    def action(self, state: np.ndarray) -> np.ndarray:
+        """The optimal joint action (ties: the lowest joint index, i.e. noop first)."""
+        return joint_actions(self.game)[int(self.q[self.row(state)].argmax())]
+
+
+def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float = 1e-9,
+          max_states: int = 200_000, horizon: int | None = None) -> TabularSolution:
+    """Value iteration over the states reachable from ``start``.
+
+    :param gamma: discount (the planners' default, the paper's 0.8).
+    :param tol: stop when successive values differ by less than this (sup norm).
+    :param max_states: refuse (:class:`StateSpaceTooLarge`) beyond this many reachable states.
+    :param horizon: if given, exactly ``horizon`` Bellman backups from ``V = 0`` (the
+        finite-horizon optimum, what an expectimax of that depth computes) instead of convergence.
+    """
+    gamma = check_probability("gamma", gamma)
+    if gamma >= 1.0:
+        raise ValueError(f"gamma must be < 1 (success is valued r / (1 - gamma)), got {gamma}")
+    check_positive_int("max_states", max_states)
+    start = np.asarray(start, dtype=np.float64).reshape(1, game.state_dim)
+    executed = joint_actions(game)
+    n_joint = len(executed)
+
+    # breadth-first enumeration: rows of `next_row` point at states (-1: a success, not expanded)
+    states = [start]
+    index = {_row_keys(game, start)[0]: 0}
+    next_rows, rewards, successes = [], [], []
+    frontier, count = start, 1
+    while len(frontier):
+        batch = np.repeat(frontier, n_joint, axis=0)
+        nxt, reward, success = game.dynamics(batch, np.tile(executed, (len(frontier), 1)))
+        rows = np.full(len(batch), -1, dtype=np.int64)
+        fresh = []
+        for k, key in enumerate(_row_keys(game, nxt)):
+            if success[k]:
+                continue
+            row = index.get(key)
+            if row is None:
+                row = index[key] = count
+                count += 1
+                fresh.append(k)
+                if count > max_states:
+                    raise StateSpaceTooLarge(f"more than max_states={max_states} states are reachable from this "
+                                             f"start of {type(game).__name__}; raise max_states or use a stated "
+                                             "reference (a large search) instead")
+            rows[k] = row
+        next_rows.append(rows.reshape(-1, n_joint))
+        rewards.append(reward.reshape(-1, n_joint))
+        successes.append(success.reshape(-1, n_joint))
+        frontier = nxt[fresh]
+        states.append(frontier)
+    next_row = np.concatenate(next_rows)
+    reward = np.concatenate(rewards)
+    success = np.concatenate(successes)
+    terminal_value = np.where(success, reward / (1.0 - gamma), 0.0)
+    alive = ~success
+    safe_next = np.where(alive, next_row, 0)
+
+    slip = slip_matrix(game)
+    shape = (len(next_row),) + (game.n_actions,) * game.n_agents
+    values = np.zeros(len(next_row))
+    sweeps = 0
+    while True:
+        w = np.where(alive, reward + gamma * values[safe_next], terminal_value).reshape(shape)
+        for axis in range(1, game.n_agents + 1):  # intended action of each agent: mix its executed one
+            w = np.moveaxis(np.tensordot(w, slip, axes=([axis], [1])), -1, axis)
+        q = w.reshape(len(next_row), n_joint)
+        new_values = q.max(axis=1)
+        sweeps += 1
+        delta = float(np.abs(new_values - values).max())
+        values = new_values
+        if (horizon is not None and sweeps >= horizon) or (horizon is None and delta < tol):
+            break
+    return TabularSolution(game, gamma, np.concatenate(states), index, values, q, sweeps)
+
+
+class OptimalPolicy:
+    """The exact optimal team policy of a game: ``policy(state)`` or ``policy.plan(state)`` gives
+    the joint action that maximises the exact Q (solved on first need for each start's reachable
+    states and kept; a state of a solved start's component is answered at once).
+
+    It has a planner's ``plan`` so that eval scores it over the same episodes as every algorithm.
+    """
+
+    def __init__(self, game: Scenario, *, gamma: float = 0.8, max_states: int = 200_000) -> None:
+        self.game = game
+        self.gamma = gamma
+        self.max_states = max_states
+        self.solutions: list[TabularSolution] = []
+
+    def solution(self, state: np.ndarray) -> TabularSolution:
+        key = _row_keys(self.game, np.asarray(state, dtype=np.float64)[None])[0]
+        for sol in self.solutions:
+            if key in sol.index:
+                return sol
+        sol = solve(self.game, state, gamma=self.gamma, max_states=self.max_states)
+        self.solutions.append(sol)
+        return sol
+
+    def value(self, state: np.ndarray) -> float:
+        return self.solution(state).value(state)
+
+    def __call__(self, state: np.ndarray) -> np.ndarray:
+        return self.solution(state).action(state)
+
+    def plan(self, state: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        return self(state)
+
+
+__all__ = ["solve", "OptimalPolicy", "TabularSolution", "StateSpaceTooLarge", "joint_actions", "slip_matrix"]
