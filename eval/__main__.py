@@ -92,6 +92,7 @@ def _setup(args):
     the only way bad input stops a sweep, and it does so before the first run."""
     import baselines
     from eval.experiment import check_output_dir, check_runs, import_ray, plan_runs
+    from eval.reference import check_reference
 
     config = load_experiment(args.config, quick=args.quick)
     apply_experiment_sets(config, args.set)
@@ -100,6 +101,7 @@ def _setup(args):
             raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
         config["seeds"] = args.seeds
     check_experiment(config, baselines.algorithm_names())
+    check_reference(config, baselines.algorithm_names())
     algos = _algorithms(config, args)
     out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
     if args.command == "paper":
@@ -124,15 +126,17 @@ def _setup(args):
 def _report(config, out, specs, algos, wall, smooth=1):
     from eval.claims import check_claims, write_claims
     from eval.experiment import combine
+    from eval.reference import reference_runs
     from eval.report import per_run, write_report
 
     frame = combine(specs, out)
     labels = {k: g.get("label", k) for k, g in config["games"].items()}
     final = int(config.get("final_iterations", 5))
+    reference = reference_runs(config, out, games=list(dict.fromkeys(frame["game"])))
     results = check_claims(frame, per_run(frame, final), final)
     claims_md = write_claims(results, out)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
-                       claims_md=claims_md, smooth=smooth)
+                       claims_md=claims_md, smooth=smooth, reference=reference)
     atomic = __import__("eval.experiment", fromlist=["atomic_write_text"]).atomic_write_text
     atomic(out / "timing.json", json.dumps(rep["timing"], indent=2) + "\n")
     print()

@@ -17,10 +17,11 @@ Definitions (also in docs/benchmark.md):
 * "**about** x%" thresholds get 5 percentage points of slack (under about 45% -> <= 50%,
   about 60% fewer -> at least 55% fewer).
 
-Door passing success: each run's final greedy policy (``agent.predict(..., deterministic=True)``)
-is played for ``eval_episodes`` episodes and ``info["is_success"]`` (both robots home) is counted;
-the agents' history has no per-iteration success flag, so "fails to pass the door" is decided on
-the reward and, when episodes were played, also on this success rate.
+Door passing success: each planner's final agent acts ``plan_episodes`` full episodes by its
+searches (``agent.plan``, how the team acts) and ``info["is_success"]`` (both robots through the
+door and home) is counted; "fails to pass the door" is decided on that success rate, pooled over
+seeds. The reward over 5- or 10-step iterations does not decide it: on the door the deadlock pays
+more in the first steps than the detour of the crossing (docs/benchmark.md, "DoorPassing").
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ from eval.report import Estimate, bootstrap_interval
 COMPARABLE_RELATIVE = 0.10
 REMARKABLY_FEWER = 0.75
 ABOUT_SLACK = 0.05
+#: "TD-search fails to pass the door": its searches succeed in at most this share of episodes
+TD_FAILS_SUCCESS = 0.20
 
 COOPNAV, HANDOVER, DOOR = "qcp/CoopNav-3-v0", "qcp/YoubotHandover-v0", "qcp/DoorPassing-v0"
 
@@ -70,11 +73,18 @@ class _Game:
         per_it = rows.groupby("iteration")[column].mean().sort_index()
         return per_it[per_it.index > per_it.index.min()] if len(per_it) > 1 else per_it
 
-    def success(self, algo: str) -> float | None:
-        if "eval_success_rate" not in self.runs:
+    def success(self, algo: str, mode: str = "eval") -> float | None:
+        """Success rate of ``algo``'s ``eval`` (greedy policy) or ``plan`` (searches) episodes,
+        pooled over seeds; None when none were played."""
+        rate, count = f"{mode}_success_rate", f"{mode}_episodes"
+        if rate not in self.runs:
             return None
-        v = self.runs.loc[self.runs["algo"] == algo, "eval_success_rate"]
-        return None if v.isna().all() else float(v.mean())
+        r = self.runs[self.runs["algo"] == algo]
+        if r[rate].isna().all():
+            return None
+        if count in r and r[count].notna().all() and r[count].sum() > 0:
+            return float((r[rate] * r[count]).sum() / r[count].sum())
+        return float(r[rate].mean())
 
 
 def comparable(a: tuple, b: tuple) -> bool:
@@ -183,15 +193,11 @@ def _door_claims() -> list[dict[str, Any]]:
                                                  "reduction": round(reduction, 3), "needed": 0.60 - ABOUT_SLACK}
 
     def d2(g):
-        t, q = g.reward("td-search"), g.reward("qcp")
-        by_reward = t[0] < q[0] and not comparable(t, q)
-        st, sq = g.success("td-search"), g.success("qcp")
-        measured = {"td_reward": _r(t), "qcp_reward": _r(q)}
+        st, sq = g.success("td-search", "plan"), g.success("qcp", "plan")
         if st is None or sq is None:
-            measured["success_rate"] = "not measured (eval_episodes = 0): decided on reward"
-            return by_reward, measured
-        measured.update(td_success_rate=st, qcp_success_rate=sq)
-        return by_reward and st <= sq, measured
+            return False, {"reason": "plan_episodes = 0: no episodes acted by the searches to count successes in"}
+        held = st <= TD_FAILS_SUCCESS and st < sq
+        return held, {"td_plan_success_rate": st, "qcp_plan_success_rate": sq, "td_at_most": TD_FAILS_SUCCESS}
 
     G = DOOR
     return [
@@ -200,8 +206,8 @@ def _door_claims() -> list[dict[str, Any]]:
                ">= 0.55",
                ("qcp", "vanilla-uct"), d1),
         _claim(G, "door-td-fails", "TD-search fails to pass the door (no competitive policy)",
-               "TD-search's final reward below Q-CP's and not comparable (10% / CIs), and, when greedy episodes "
-               "were played, its success rate (both robots through the door and home) <= Q-CP's",
+               f"TD-search's searches get both robots through the door and home in <= {TD_FAILS_SUCCESS:.0%} of "
+               "their episodes (success by plan, pooled over seeds), and less often than Q-CP's",
                ("td-search", "qcp"), d2),
     ]
 

@@ -172,10 +172,10 @@ def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False)
 
 #: what an experiment file holds at top level (``quick:`` is merged by --quick and then gone)
 EXPERIMENT_KEYS = ("experiment", "description", "seeds", "final_iterations", "eval_episodes", "plan_episodes",
-                   "algorithms",
+                   "reference", "algorithms",
                    "extra_algorithms", "kinds", "defaults", "games")
 #: what a game of ``games:`` holds besides its layers of hyperparameters
-GAME_KEYS = ("env", "label", "iterations", "eval_episodes", "plan_episodes")
+GAME_KEYS = ("env", "label", "iterations", "eval_episodes", "plan_episodes", "reference")
 #: the budget keys a layer may hold besides hyperparameters
 BUDGET_KEYS = ("iterations", "timesteps_per_iteration", "timesteps")
 

@@ -33,6 +33,7 @@ from eval.experiment import atomic_write_bytes, atomic_write_text
 #: table metrics: column -> (label, how a run's value is taken from its rows)
 METRICS = {
     "final_reward": "final normalized reward",
+    "episode_reward": "episode reward",
     "explored_states": "explored states",
     "simulator_steps": "simulator steps",
     "wall_time": "wall time (s)",
@@ -127,6 +128,16 @@ def success_interval(rates: Sequence[float], episodes: Sequence[float] | None) -
     return wilson_interval(float(np.round(r[keep] * e[keep]).sum()), float(e[keep].sum()))
 
 
+def episode_reward(row: Mapping[str, Any]) -> float:
+    """A run's mean per-step reward over its full evaluation episodes: those its searches acted
+    (``plan_reward``) for a planner, else those of its greedy policy (``eval_reward``)."""
+    for col in ("plan_reward", "eval_reward"):
+        value = row.get(col, math.nan)
+        if value is not None and np.isfinite(value):
+            return float(value)
+    return math.nan
+
+
 def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
     """One row per run: final reward (mean of the last ``final_iterations`` iterations), totals."""
     rows = []
@@ -144,6 +155,7 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
                     "plan_reward", "cpu_time"):
             if col in g:
                 row[col] = float(last[col])
+        row["episode_reward"] = episode_reward(row)
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -192,22 +204,36 @@ SUCCESS_RATES = {"eval_success_rate": ("eval_episodes", "success by predict (gre
 IQM_COLUMNS = ("final_reward", "explored_states")
 
 
+def reference_fractions(summary: pd.DataFrame) -> pd.Series:
+    """Each row's episode reward as a fraction of its game's reference row (optimal or stated)."""
+    from eval.reference import REFERENCE_ALGOS
+
+    ref = summary[summary["algo"].isin(REFERENCE_ALGOS)].groupby("game")["episode_reward_mean"].first()
+    return summary["episode_reward_mean"] / summary["game"].map(ref)
+
+
 def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
-    digits = {"final_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1, "eval_success_rate": 2,
+    digits = {"final_reward": 3, "episode_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1, "eval_success_rate": 2,
               "plan_success_rate": 2}
     metrics = [m for m in digits if f"{m}_mean" in summary]
+    fraction = reference_fractions(summary) if "episode_reward_mean" in summary else None
+    show_fraction = fraction is not None and bool(np.isfinite(fraction).any())
     head = ["game", "algorithm", "seeds"]
     for m in metrics:
         head.append(METRICS.get(m) or SUCCESS_RATES[m][1])
         if m in IQM_COLUMNS:
             head.append("IQM")
+        if m == "episode_reward" and show_fraction:
+            head.append("/ reference")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for _, row in summary.iterrows():
+    for i, row in summary.iterrows():
         cells = [labels.get(row["game"], row["game"]), row["algo"], str(int(row["seeds"]))]
         for m in metrics:
             cells.append(_fmt(row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"], digits[m]))
             if m in IQM_COLUMNS:
                 cells.append(_number(row[f"{m}_iqm"], digits[m]))
+            if m == "episode_reward" and show_fraction:
+                cells.append(_number(fraction[i], 2))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -390,16 +416,25 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
 
 def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence[str], labels: Mapping[str, str],
                  final_iterations: int, sweep_wall: float | None = None, claims_md: str = "",
-                 smooth: int = 1) -> dict[str, Any]:
-    """results.csv, runs_summary.csv, results.md and the figures (``smooth``: see :func:`figures`)."""
+                 smooth: int = 1, reference: pd.DataFrame | None = None) -> dict[str, Any]:
+    """results.csv, runs_summary.csv, results.md and the figures (``smooth``: see :func:`figures`).
+    ``reference``: the games' reference rows (:func:`eval.reference.reference_runs`), listed after
+    the algorithms with every algorithm's final reward as a fraction of theirs."""
+    from eval.reference import REFERENCE_ALGOS
+
     out = pathlib.Path(out)
     frame = order_games(frame, list(labels))
     runs = per_run(frame, final_iterations)
-    summary = summary_table(runs, algo_order)
+    if reference is not None and len(reference):
+        rank = {g: i for i, g in enumerate(labels)}
+        runs = pd.concat([runs, reference.drop(columns=["env", "reference", "reference_hash"], errors="ignore")],
+                         ignore_index=True)
+        runs = runs.iloc[runs["game"].map(lambda g: rank.get(g, len(rank))).argsort(kind="stable")]
+    summary = summary_table(runs, [*algo_order, *REFERENCE_ALGOS])
     atomic_write_text(out / "results.csv", summary.to_csv(index=False))
     atomic_write_text(out / "runs_summary.csv", runs.to_csv(index=False))
     figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth)
-    timing = timing_summary(frame, runs, sweep_wall)
+    timing = timing_summary(frame, runs[~runs["algo"].isin(REFERENCE_ALGOS)], sweep_wall)
     table = markdown_table(summary, labels)
     text = ["# Results", "",
             "Means over seeds with 95% intervals: a percentile bootstrap over seeds (10,000 resamples, fixed "
@@ -407,8 +442,16 @@ def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence
             "the success rate; IQM = interquartile mean over seeds (docs/benchmark.md, \"Intervals\"). "
             f"Final normalized reward = mean over the last {final_iterations} iterations of each run; explored "
             "states and simulator steps at the end of the run; wall time = the run's time in its worker.", "",
-            table, "",
-            "## Figures", ""]
+            table, ""]
+    if reference is not None and len(reference):
+        described = reference.groupby("game", sort=False)["reference"].first()
+        text += ["Reference rows: " + "; ".join(f"{labels.get(g, g)}: {described[g]}" for g in
+                                                 sorted(described.index, key=list(labels).index))
+                 + ". Episode reward = mean per-step reward over full evaluation episodes, those acted by the "
+                 "searches (plan) for a planner, by the greedy policy (predict) for a learner; \"/ reference\" = "
+                 "that reward as a fraction of its game's reference row (docs/benchmark.md, \"Reference rows\").",
+                 ""]
+    text += ["## Figures", ""]
     text += [f"![{p.stem}](figures/{p.name})" for p in figs]
     text += ["", "## Time", "", timing_markdown(timing)]
     if claims_md:

@@ -104,6 +104,28 @@ def test_summary_table_and_markdown():
     assert all(len(r["measured"]) for r in results)
 
 
+def test_reference_rows_close_each_game_with_every_fraction(tmp_path):
+    """The reference row (optimal) joins the table after the algorithms, with each algorithm's
+    episode reward as a fraction of the reference's; write_report keeps it in results.md."""
+    from eval.report import write_report
+
+    frame = synthetic_frame().assign(eval_reward=0.3)
+    reference = pd.DataFrame([dict(game="coopnav", env="qcp/CoopNav-3-v0", algo="optimal", seed=s, final_reward=0.6,
+                                   plan_success_rate=1.0, plan_episodes=5, plan_reward=0.6, episode_reward=0.6,
+                                   reference="exact optimum (value iteration)", reference_hash="x") for s in range(3)])
+    rep = write_report(frame, tmp_path, algo_order=ALGOS, labels={"coopnav": "CoopNav-3"}, final_iterations=3,
+                       reference=reference)
+    lines = rep["table"].splitlines()
+    header = [c.strip() for c in lines[0].split("|")]
+    assert "/ reference" in header and "episode reward" in header
+    rows = [[c.strip() for c in line.split("|")] for line in lines[2:]]
+    assert [r[2] for r in rows] == [*ALGOS, "optimal"]
+    col = header.index("/ reference")
+    assert [r[col] for r in rows] == ["0.50", "0.50", "0.50", "1.00"]
+    assert rows[-1][header.index("explored states")] == "n/a"
+    assert "exact optimum (value iteration)" in (tmp_path / "results.md").read_text()
+
+
 # ---------------------------------------------------------------- figures
 def bar_colours(ax):
     return [tuple(np.round(p.get_facecolor()[:3], 3)) for p in ax.patches]

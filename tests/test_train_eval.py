@@ -224,6 +224,8 @@ EVAL_BAD_INPUT = [
     (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "positive integer"]),
     (["--seeds", "0"], ["--seeds must be >= 1"]),
     (["--workers", "0"], ["--workers must be >= 1"]),
+    (["--set", "games.door.reference=best"], ["games.door.reference", "'optimal', 'none'"]),
+    (["--set", "games.handover.reference.algo=mcts"], ["'mcts' is not a registered algorithm", "vanilla-uct"]),
 ]
 
 

@@ -15,13 +15,14 @@
 # `kinds:` (and a layer under `defaults:` with its budget and hyperparameters).
 #
 # Budgets: the paper's iteration counts (49 / 5 / 29) with searches sized so that the whole full
-# run (120 runs) finishes in under 30 minutes on a 2-core machine (docs/benchmark.md, "Timing").
+# run (150 runs and the reference rows) takes about 30 minutes on a 2-core machine (docs/benchmark.md, "Timing").
 
 experiment: paper
 seeds: 10                 # seeds 0..9; each run's seed is derived from (game, algorithm, seed)
 final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
 eval_episodes: 10         # greedy episodes of the final policy (success by predict; 0 = skip)
 plan_episodes: 5          # episodes acted by a planner's searches (success by plan; default: eval_episodes)
+reference: optimal        # each game's reference row: the exact optimum (value iteration, eval/reference.py)
 algorithms: [qcp, td-search, vanilla-uct, random-uct, qcp-q0]   # qcp-q0: Q-CP's search with Q-hat = 0 (ablation)
 extra_algorithms: [qcp-paper, dqn, ppo, ppo-shared]   # added by --all when registered in baselines
 
@@ -60,6 +61,9 @@ games:
     label: YoubotHandover
     iterations: 5
     plan_episodes: 2       # 100-step episodes that no planner finishes: each costs 100 team searches
+    # continuous joints: no exact DP; the stated reference is vanilla-UCT's untrained search at
+    # 8x the experiment's simulations, on seed 0's evaluation episodes
+    reference: {algo: vanilla-uct, seeds: 1, n_simulations: 256}
     planner:
       n_steps: 10
       n_simulations: 32
@@ -69,8 +73,10 @@ games:
     label: DoorPassing
     iterations: 29
     planner:
-      n_steps: 5
+      n_steps: 10          # T: the crossing takes ~9 team steps; 5-step iterations never teach Q-hat its end
       n_simulations: 32
+    qcp:
+      random_admission: each   # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing")
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).
@@ -90,6 +96,7 @@ quick:
     handover:
       iterations: 2
       planner: {n_steps: 3, n_simulations: 3, rollout_length: 4}
+      reference: {algo: vanilla-uct, seeds: 1, n_simulations: 24}
     door:
       iterations: 3
       planner: {n_steps: 3, n_simulations: 4, rollout_length: 4}
