@@ -1,5 +1,5 @@
 """Env steps per second through the PettingZoo parallel API (random actions) for each game, next to
-mpe2's ``simple_spread_v3.parallel_env(N=3)`` measured in the same run, the batched model's
+mpe2's ``simple_spread_v4.parallel_env(N=3)`` (v3 before mpe2 1.2) measured in the same run, the batched model's
 agent-steps per second, and the Gymnasium vector env (``vectorization_mode="vector_entry_point"``)
 next to Gymnasium's ``SyncVectorEnv`` of the same id.
 
@@ -71,15 +71,26 @@ def vector_env_steps_per_second(env_id: str, mode: str, num_envs: int, seconds: 
     return rate
 
 
+def simple_spread():
+    """mpe2's simple_spread module, the newest version the installed mpe2 has (v4 since mpe2 1.2,
+    v3 before), or None without mpe2."""
+    for version in ("v4", "v3"):
+        try:
+            return importlib.import_module(f"mpe2.simple_spread_{version}")
+        except ImportError:
+            continue
+    return None
+
+
 def run(quick: bool = False) -> list[dict]:
     seconds = 0.5 if quick else 2.0
     rows = []
-    try:
-        from mpe2 import simple_spread_v3
-
-        peer = parallel_steps_per_second(lambda: simple_spread_v3.parallel_env(N=3), seconds)
-        rows.append({"bench": "parallel_api", "env": "mpe2 simple_spread_v3 (N=3)", "steps_per_s": peer, "ratio": 1.0})
-    except ImportError:  # the peer is a benchmark-only dependency (extra "bench")
+    spread = simple_spread()
+    if spread is not None:
+        peer = parallel_steps_per_second(lambda: spread.parallel_env(N=3), seconds)
+        name = spread.__name__.rsplit(".", 1)[-1]
+        rows.append({"bench": "parallel_api", "env": f"mpe2 {name} (N=3)", "steps_per_s": peer, "ratio": 1.0})
+    else:  # the peer is a benchmark-only dependency (extra "bench")
         peer = None
     for env_id, module in qcp_envs.GAMES.items():
         mod = importlib.import_module(module)

@@ -5,7 +5,10 @@ states from the game's start distribution, for each Q-function configuration:
 * **ideal** data: uniform start states, every action of robot 0 labelled with its exact one-step
   reward (the best case for any learner);
 * **Q-CP's own** data: the aggregated dataset after ``iterations`` iterations of Q-CP with the
-  experiment's settings (eval/experiments/paper.yaml), Eq. 1 targets.
+  experiment's settings (eval/experiments/paper.yaml), Eq. 1 targets; scored against the exact
+  best one-step action and, on held-out starts, against robot 0's action in the team's exact
+  *optimal* policy (value iteration, :mod:`qcp_envs.optimal`): whether Q-hat learned the long
+  run (on the door: move away from the target, towards the door) and not only the shaping.
 
 The configurations are the policy's ``inputs`` / ``view`` options (docs/q_functions.md): the
 paper's (one GMR per action over the raw team features) against afterstate inputs seen from each
@@ -38,6 +41,20 @@ def exact_one_step(game, features: np.ndarray, agent: int = 0) -> np.ndarray:
     joint = np.full((len(rows), game.n_agents), game.idle_action, dtype=np.int64)
     joint[:, agent] = np.tile(np.arange(game.n_actions), len(features))
     return game.dynamics(rows, joint)[1].reshape(len(features), game.n_actions)
+
+
+def optimal_first_actions(game, states: np.ndarray, agent: int = 0) -> np.ndarray:
+    """``(B, A)`` bool: the actions of ``agent`` that belong to an exact optimal joint action."""
+    from qcp_envs.optimal import OptimalPolicy
+
+    optimal = OptimalPolicy(game, gamma=0.8)
+    out = np.zeros((len(states), game.n_actions), dtype=bool)
+    for i, state in enumerate(states):
+        sol = optimal.solution(state)
+        q = sol.q[sol.row(state)].reshape((game.n_actions,) * game.n_agents)
+        q = np.moveaxis(q, agent, 0).reshape(game.n_actions, -1).max(axis=1)
+        out[i] = q >= q.max() - 1e-9
+    return out
 
 
 def agreement(q_means: np.ndarray, exact: np.ndarray) -> float:
@@ -81,9 +98,16 @@ def _settings(env_id: str) -> tuple[dict, int]:
     return dict(s["hyperparameters"]), int(s["iterations"])
 
 
-def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, seed: int = 0) -> tuple[float, int]:
+#: held-out starts scored against the exact optimal policy (one value iteration per target layout,
+#: about a second each on CoopNav-3)
+OPTIMAL_STATES = 100
+
+
+def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, optimal: np.ndarray,
+             seed: int = 0) -> tuple[float, float, int]:
     """Agreement of robot 0's Q-hat after ``iterations`` iterations of Q-CP (the experiment's
-    settings, this Q-function configuration), and the size of its aggregated dataset."""
+    settings, this Q-function configuration) with the exact one-step best action and with the
+    optimal policy's action, and the size of its aggregated dataset."""
     import gymnasium as gym
 
     import qcp_envs  # noqa: F401
@@ -95,7 +119,9 @@ def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, seed: 
     hyper["policy_kwargs"] = {**({"max_components": PAPER_K[env_id]} if policy_name == "GMMPolicy" else {}), **kwargs}
     agent = make_agent("qcp", gym.make(env_id), seed=seed, **hyper)
     agent.learn(iterations * agent.n_steps)
-    return agreement(agent.policy.q_values(0, test)[0], exact_one_step(agent.game, test)), len(agent.datasets[0])
+    q = agent.policy.q_values(0, test)[0]
+    vs_optimal = float(optimal[np.arange(len(optimal)), q[:len(optimal)].argmax(axis=1)].mean())
+    return agreement(q, exact_one_step(agent.game, test)), vs_optimal, len(agent.datasets[0])
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -109,11 +135,15 @@ def run(quick: bool = False) -> list[dict]:
         game = qcp_envs.make_model(env_id)
         test = game.features(game.sample_initial_states(np.random.default_rng(12345), 500 if quick else 2000))
         base = chance(exact_one_step(game, test))
+        optimal = optimal_first_actions(game, test[:(20 if quick else OPTIMAL_STATES)])
         for config in CONFIGS:
-            row = {"bench": "ranking", "env": env_id, "q-function": config, "chance": base}
+            row = {"bench": "ranking", "env": env_id, "q-function": config, "chance": base,
+                   "chance vs optimal": float(optimal.mean())}
             for n in sizes:
                 row[f"ideal, {n} states"] = ideal(env_id, config, n, test)
-            row[f"own data, {iterations} it."], row["own samples"] = own_data(env_id, config, iterations, test)
+            own, vs_optimal, samples = own_data(env_id, config, iterations, test, optimal)
+            row[f"own data, {iterations} it."], row["own data vs optimal action"], row["own samples"] = (
+                own, vs_optimal, samples)
             rows.append(row)
             print(row, flush=True)
     return rows
