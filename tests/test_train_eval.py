@@ -91,8 +91,16 @@ def test_quick_pipeline_end_to_end(quick):
                         cells[3].replace("[", " ").replace("]", " ").replace(",", " ").split())
         assert lo <= mean <= hi
     summary = pd.read_csv(quick / "results.csv")
-    assert len(summary) == len(games) * len(algos)
-    assert (summary["final_reward_lo"] <= summary["final_reward_hi"]).all()
+    # one row per game x algorithm, and each game's reference row last: the exact optimum of the
+    # finite games (its searches always succeed), the stated search of the hand-over
+    assert len(summary) == len(games) * len(algos) + len(games)
+    references = summary[~summary["algo"].isin(algos)].set_index("game")["algo"].to_dict()
+    assert references == {"coopnav": "optimal", "door": "optimal", "handover": "reference"}
+    optimal = summary[summary["algo"] == "optimal"]
+    assert (optimal["plan_success_rate_mean"] == 1.0).all() and optimal["explored_states_mean"].isna().all()
+    assert "/ reference" in text and (quick / "reference.csv").is_file()
+    rows_of_algos = summary[summary["algo"].isin(algos)]
+    assert (rows_of_algos["final_reward_lo"] <= rows_of_algos["final_reward_hi"]).all()
 
     # every claim is evaluated, in the file and on stdout
     claims = json.loads((quick / "claims.json").read_text())
@@ -106,7 +114,8 @@ def test_quick_pipeline_end_to_end(quick):
     experiment = json.loads((quick / "experiment.json").read_text())  # what produced the results
     assert experiment["versions"]["gymnasium"] == gym.__version__ and experiment["versions"]["torch"]
     assert "git_commit" in experiment and "python" in experiment
-    assert summary["eval_success_rate_lo"].between(0, 1).all() and summary["eval_success_rate_hi"].between(0, 1).all()
+    assert (rows_of_algos["eval_success_rate_lo"].between(0, 1).all()
+            and rows_of_algos["eval_success_rate_hi"].between(0, 1).all())
 
 
 def test_resume_redoes_only_the_missing_run(quick, tmp_path):
