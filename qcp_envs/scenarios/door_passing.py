@@ -140,17 +140,11 @@ class DoorPassingScenario(Scenario):
         ok = inside.copy()
         ok[inside] = self.free[new[..., 0][inside], new[..., 1][inside]]
         new = np.where(ok[..., None], new, old)
-        # robots that would share a cell or swap cells both stay (two robots: one round suffices,
-        # then a robot sent back may block the other's move into its cell: a second round)
-        for _ in range(2):
-            same = np.all(new[:, 0] == new[:, 1], axis=1)
-            swap = np.all(new[:, 0] == old[:, 1], axis=1) & np.all(new[:, 1] == old[:, 0], axis=1)
-            clash = same | swap
-            if not clash.any():
-                break
-            moved = np.any(new != old, axis=2)  # (B, 2)
-            back = clash[:, None] & moved
-            new = np.where(back[..., None], old, new)
+        # robots that would share a cell or swap cells stay where they were: the one that moved goes
+        # back, and with two robots that leaves both on their own (distinct) cells, so one round is all
+        same = np.all(new[:, 0] == new[:, 1], axis=1)
+        swap = np.all(new[:, 0] == old[:, 1], axis=1) & np.all(new[:, 1] == old[:, 0], axis=1)
+        new = np.where((same | swap)[:, None, None], old, new)
         next_s = s.copy()
         next_s[:, :, :2] = new
         target = s[:, :, 2:]
@@ -205,15 +199,8 @@ def _step_kernel(states, actions, moves, free, clearance, w_near, w_clear, w_apa
             nx0, ny0 = ox0, oy0
         if not (0 <= nx1 < columns and 0 <= ny1 < rows and free[nx1, ny1]):
             nx1, ny1 = ox1, oy1
-        for _ in range(2):
-            same = nx0 == nx1 and ny0 == ny1
-            swap = nx0 == ox1 and ny0 == oy1 and nx1 == ox0 and ny1 == oy0
-            if not (same or swap):
-                break
-            if nx0 != ox0 or ny0 != oy0:
-                nx0, ny0 = ox0, oy0
-            if nx1 != ox1 or ny1 != oy1:
-                nx1, ny1 = ox1, oy1
+        if (nx0 == nx1 and ny0 == ny1) or (nx0 == ox1 and ny0 == oy1 and nx1 == ox0 and ny1 == oy0):
+            nx0, ny0, nx1, ny1 = ox0, oy0, ox1, oy1  # a clash: both stay (see dynamics_numpy)
         for k in range(8):
             out[b, k] = states[b, k]
         out[b, 0], out[b, 1], out[b, 4], out[b, 5] = nx0, ny0, nx1, ny1
