@@ -50,8 +50,8 @@ def optimal_first_actions(game, states: np.ndarray, agent: int = 0) -> np.ndarra
     optimal = OptimalPolicy(game, gamma=0.8)
     out = np.zeros((len(states), game.n_actions), dtype=bool)
     for i, state in enumerate(states):
-        sol = optimal.solution(state)
-        q = sol.q[sol.row(state)].reshape((game.n_actions,) * game.n_agents)
+        sol, row = optimal.locate(state)
+        q = sol.q[row].reshape((game.n_actions,) * game.n_agents)
         q = np.moveaxis(q, agent, 0).reshape(game.n_actions, -1).max(axis=1)
         out[i] = q >= q.max() - 1e-9
     return out

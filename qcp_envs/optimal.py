@@ -58,10 +58,11 @@ class TabularSolution:
     values: np.ndarray  # (S,)
     q: np.ndarray  # (S, n_actions ** n_agents)
     sweeps: int
+    joints: np.ndarray  # (n_actions ** n_agents, n_agents): the joint action of each column of q
 
     @property
     def policy(self) -> np.ndarray:
-        return joint_actions(self.game)[self.q.argmax(axis=1)]
+        return self.joints[self.q.argmax(axis=1)]
 
     def row(self, state: np.ndarray) -> int:
         key = _row_keys(self.game, np.asarray(state, dtype=np.float64)[None])[0]
@@ -75,7 +76,7 @@ class TabularSolution:
 
     def action(self, state: np.ndarray) -> np.ndarray:
         """The optimal joint action (ties: the lowest joint index, i.e. noop first)."""
-        return joint_actions(self.game)[int(self.q[self.row(state)].argmax())]
+        return self.joints[int(self.q[self.row(state)].argmax())]
 
 
 def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float = 1e-9,
@@ -146,7 +147,7 @@ def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float =
         values = new_values
         if (horizon is not None and sweeps >= horizon) or (horizon is None and delta < tol):
             break
-    return TabularSolution(game, gamma, np.concatenate(states), index, values, q, sweeps)
+    return TabularSolution(game, gamma, np.concatenate(states), index, values, q, sweeps, executed)
 
 
 class OptimalPolicy:
@@ -163,20 +164,28 @@ class OptimalPolicy:
         self.max_states = max_states
         self.solutions: list[TabularSolution] = []
 
-    def solution(self, state: np.ndarray) -> TabularSolution:
+    def locate(self, state: np.ndarray) -> tuple[TabularSolution, int]:
+        """The solution whose reachable states hold ``state`` (solved now if none does) and the
+        state's row in it."""
         key = _row_keys(self.game, np.asarray(state, dtype=np.float64)[None])[0]
         for sol in self.solutions:
-            if key in sol.index:
-                return sol
+            row = sol.index.get(key)
+            if row is not None:
+                return sol, row
         sol = solve(self.game, state, gamma=self.gamma, max_states=self.max_states)
         self.solutions.append(sol)
-        return sol
+        return sol, sol.index[key]
+
+    def solution(self, state: np.ndarray) -> TabularSolution:
+        return self.locate(state)[0]
 
     def value(self, state: np.ndarray) -> float:
-        return self.solution(state).value(state)
+        sol, row = self.locate(state)
+        return float(sol.values[row])
 
     def __call__(self, state: np.ndarray) -> np.ndarray:
-        return self.solution(state).action(state)
+        sol, row = self.locate(state)
+        return sol.joints[int(sol.q[row].argmax())]
 
     def plan(self, state: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         return self(state)
