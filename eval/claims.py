@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 
 from eval.experiment import atomic_write_text
-from eval.report import Estimate, bootstrap_interval
+from eval.report import Estimate, bootstrap_interval, success_interval
 
 COMPARABLE_RELATIVE = 0.10
 REMARKABLY_FEWER = 0.75
@@ -82,9 +82,7 @@ class _Game:
         r = self.runs[self.runs["algo"] == algo]
         if r[rate].isna().all():
             return None
-        if count in r and r[count].notna().all() and r[count].sum() > 0:
-            return float((r[rate] * r[count]).sum() / r[count].sum())
-        return float(r[rate].mean())
+        return float(success_interval(r[rate].tolist(), r[count].tolist() if count in r else None)[0])
 
 
 def comparable(a: tuple, b: tuple) -> bool:

@@ -115,7 +115,7 @@ def _hash(definition: Mapping[str, Any]) -> str:
     return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def _agent(definition: Mapping[str, Any], seed: int):
+def _agent(definition: Mapping[str, Any]):
     """What plays the reference's episodes: the optimal policy or the stated search."""
     import gymnasium as gym
 
@@ -130,7 +130,7 @@ def _agent(definition: Mapping[str, Any], seed: int):
     from eval.experiment import derive_seed
 
     kwargs = {**definition["planner"], **{k: v for k, v in ref.items() if k not in ("algo", "seeds")}}
-    return baselines.make_agent(ref["algo"], env, seed=derive_seed("reference", definition["game"], seed), **kwargs)
+    return baselines.make_agent(ref["algo"], env, seed=derive_seed("reference", definition["game"], 0), **kwargs)
 
 
 def iteration_reward(agent: Any, env_id: str, steps: int, seeds: Sequence[int]) -> float:
@@ -182,7 +182,7 @@ def reference_runs(config: Mapping[str, Any], out: pathlib.Path, games: Sequence
         log(f"reference of {game}: {label}")
         from threadpoolctl import threadpool_limits
 
-        agent = _agent(definition, 0)
+        agent = _agent(definition)
         for seed in range(definition["seeds"]):
             seeds = [derive_seed("eval", game, seed, k) for k in range(definition["episodes"])]
             with threadpool_limits(limits=1):

@@ -213,8 +213,8 @@ def reference_fractions(summary: pd.DataFrame) -> pd.Series:
 
 
 def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
-    digits = {"final_reward": 3, "episode_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1, "eval_success_rate": 2,
-              "plan_success_rate": 2}
+    digits = {"final_reward": 3, "episode_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1,
+              "eval_success_rate": 2, "plan_success_rate": 2}
     metrics = [m for m in digits if f"{m}_mean" in summary]
     fraction = reference_fractions(summary) if "episode_reward_mean" in summary else None
     show_fraction = fraction is not None and bool(np.isfinite(fraction).any())
