@@ -66,9 +66,15 @@ class RunSpec:
     tensorboard_dir: str | None = None
     plan_episodes: int = 0  # episodes acted by the searches (planners only; each step runs every agent's search)
 
+    #: how ``run_seed`` is derived; part of ``spec_hash`` so that runs seeded another way are redone
+    SEEDING = "paired"
+
     @property
     def run_seed(self) -> int:
-        return derive_seed(self.game, self.algo, self.seed)
+        """Paired across algorithms: every algorithm's seed ``k`` of a game gets the same seed, so its
+        iterations start from the same states (common random numbers: the per-iteration comparisons
+        of the claims see the algorithms' differences, not different draws of start states)."""
+        return derive_seed(self.game, self.seed)
 
     @property
     def name(self) -> str:
@@ -76,6 +82,7 @@ class RunSpec:
 
     def spec_hash(self) -> str:
         payload = {k: v for k, v in dataclasses.asdict(self).items() if k != "tensorboard_dir"}
+        payload["seeding"] = self.SEEDING
         return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def csv_path(self, out: pathlib.Path) -> pathlib.Path:

@@ -62,6 +62,10 @@ def test_quick_pipeline_end_to_end(quick):
     for key in ("iteration", "timesteps", "normalized_reward", "explored_states", "new_states", "simulator_steps",
                 "iteration_time", "dataset_size", "run_seed", "eval_success_rate"):
         assert key in frame, key
+    # paired seeds: seed k of a game is one run seed for every algorithm, and differs between seeds
+    seeding = frame.groupby(["game", "seed"])["run_seed"].nunique()
+    assert (seeding == 1).all(), seeding
+    assert frame.groupby("game")["run_seed"].nunique().eq(seeds).all()
     for (game, algo, seed), g in frame.groupby(["game", "algo", "seed"]):
         assert list(g["iteration"]) == list(range(1, config["games"][game]["iterations"] + 1))
         assert (np.diff(g["explored_states"]) == g["new_states"].iloc[1:]).all()

@@ -18,7 +18,7 @@
 # run (150 runs and the reference rows) takes about 30 minutes on a 2-core machine (docs/benchmark.md, "Timing").
 
 experiment: paper
-seeds: 10                 # seeds 0..9; each run's seed is derived from (game, algorithm, seed)
+seeds: 10                 # seeds 0..9; seed k of a game is the same for every algorithm (paired: same start states)
 final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
 eval_episodes: 10         # greedy episodes of the final policy (success by predict; 0 = skip)
 plan_episodes: 5          # episodes acted by a planner's searches (success by plan; default: eval_episodes)
