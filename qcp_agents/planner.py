@@ -89,6 +89,9 @@ class UCTPlanner(BaseAlgorithm):
     :param n_simulations: simulations per search.
     :param n_rollouts: M, roll-outs per simulation, run as one batch (paper: 3).
     :param rollout_length: cap on the steps of a roll-out.
+    :param rollout_tail: what a roll-out cut by that cap adds: ``"none"`` nothing; ``"value"``
+        ``gamma^L max_a Q-hat(s_L, a)``, the learned value of the rest of the paper's roll-out
+        "until a terminal state".
     :param exploration: C of Eq. 8 (paper: 0.7).
     :param learning_rate: alpha of the Q-learning update, Eq. 1 (paper: 0.2).
     :param gamma: discount (paper: 0.8).
@@ -126,8 +129,8 @@ class UCTPlanner(BaseAlgorithm):
     policy: QPolicy
 
     def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
-                 n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, exploration: float = 0.7,
-                 learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, tree_epsilon: float = 0.0,
+                 n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, rollout_tail: str = "none",
+                 exploration: float = 0.7, learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, tree_epsilon: float = 0.0,
                  prior_weight: float = 1.0,
                  samples: str = "tried", target: str = "q_learning", relabel: bool = True,
                  execute: str = "search", refit: str = "iteration", learn_values: bool = True,
@@ -156,7 +159,8 @@ class UCTPlanner(BaseAlgorithm):
         self.learn_values = bool(learn_values)
         # validated by SearchConfig
         self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
-                                  rollout_length=rollout_length, exploration=exploration, gamma=gamma,
+                                  rollout_length=rollout_length, rollout_tail=rollout_tail,
+                                  exploration=exploration, gamma=gamma,
                                   epsilon=epsilon, tree_epsilon=tree_epsilon, prior_weight=prior_weight,
                                   samples=samples)
         self.gamma = gamma
@@ -391,15 +395,13 @@ class UCTPlanner(BaseAlgorithm):
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
         """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` with ``G = r + gamma max_a' Q-hat(s',a')``
         (a terminal ``s'`` is absorbing, worth ``r / (1 - gamma)``) or the search's value."""
-        actions = data.actions[rows]
-        q_now, _ = self.policy.q_values(agent, data.features[rows])
-        q_sa = q_now[np.arange(len(actions)), actions]
+        q_sa = self.policy.values(agent, data.features[rows], data.actions[rows])
         if self.target == "search_value":
             ret = data.search_values[rows]
         else:
             reward, terminal = data.rewards[rows], data.next_terminal[rows]
-            q_next, _ = self.policy.q_values(agent, data.next_features[rows])
-            ret = reward + self.gamma * np.where(terminal, reward / (1.0 - self.gamma), q_next.max(axis=1))
+            q_next = self.policy.values(agent, data.next_features[rows]).max(axis=1)
+            ret = reward + self.gamma * np.where(terminal, reward / (1.0 - self.gamma), q_next)
         return q_sa + self.alpha * (ret - q_sa)
 
     # ------------------------------------------------------------------ persistence

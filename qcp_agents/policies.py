@@ -180,6 +180,22 @@ class QPolicy:
                              f"got shape {features.shape}")
         return self._predict(agent, features)
 
+    def values(self, agent: int, features: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """``Q-hat_agent`` means without their variance: of every action, ``(B, A)``, or with
+        ``actions`` of the pairs ``(features[i], actions[i])`` only, ``(B,)`` (with afterstate
+        inputs one input row per pair instead of one per action: what the Eq. 1 relabel needs)."""
+        features = np.asarray(features, dtype=np.float64)
+        q, B, A = self.q_functions[agent], len(features), self.n_actions
+        if actions is None:
+            if self.inputs == "state":
+                return q.predict(self._view(features, agent))[0]
+            # this agent's afterstates only (row b * A + a), not every agent's as the searches need
+            rows, every = np.repeat(features, A, axis=0), np.tile(np.arange(A), B)
+            return q.predict(self.inputs_of(agent, rows, every))[0].reshape(B, A)
+        actions = np.asarray(actions, dtype=np.int64)
+        mean = q.predict(self.inputs_of(agent, features, actions))[0]
+        return mean[:, 0] if self.inputs == "afterstate" else mean[np.arange(len(actions)), actions]
+
     #: cached states at most; the cache is dropped when full or when a Q-function is refit
     cache_size = 50_000  # about 25 MB for 3 agents x 5 actions
 

@@ -836,7 +836,7 @@ class MLPQFunction(QFunction):
                  n_ensemble: int = 5, epochs: int = 30, batch_size: int = 128,
                  lr: float = 5e-3, weight_decay: float = 0.0, max_steps: int = 600,
                  min_steps: int = 200, seed: int | None = None, prior_variance: float = 1.0,
-                 min_variance: float = 1e-6, warm_start: bool = True, warm_steps: int = 50,
+                 min_variance: float = 1e-6, warm_start: bool = True, warm_steps: int = 30,
                  variance: str = "epistemic") -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
         if variance not in ("epistemic", "predictive"):
@@ -916,8 +916,11 @@ class MLPQFunction(QFunction):
                     ys=((y - q_mean) / q_std).astype(np.float32), previous=previous, seed=seed, steps=steps)
 
     def _finish(self, job: dict, a: np.ndarray) -> None:
-        """Keep the trained weights; the residual noise per action from out-of-bag predictions."""
+        """Keep the trained weights; the residual noise per action from out-of-bag predictions (only
+        ``variance="predictive"`` uses it: the epistemic default skips that pass over the data)."""
         self._weights, self.n_steps_, self.final_loss_ = job["weights"], job["steps"], job["loss"]
+        if self.variance != "predictive":
+            return
         xs, ys, counts = job["xs"], job["ys"], job["counts"]
         N, E = xs.shape[0], self.n_ensemble
         out = self._members(xs)[:, np.arange(N), a]                    # (E, N) standardised

@@ -82,3 +82,16 @@ def test_the_answer_cache_survives_being_full(coopnav):
     mean, _ = policy.all_q_values(np.vstack([test[:6], test[6:12], test[:2]]))  # overflows: cleared, all recomputed
     assert np.allclose(mean[:12, 0], expected) and np.allclose(mean[12:, 0], expected[:2])
     assert np.array_equal(policy.greedy(test[:12]), policy.all_q_values(test[:12])[0].argmax(axis=2))
+
+
+@pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (GMMPolicy, {}),
+                                                (GMMPolicy, {"inputs": "state", "view": "team"})])
+def test_values_are_the_means_of_q_values(coopnav, policy_cls, kwargs):
+    """``values`` (what the Eq. 1 relabel asks, without variances) agrees with ``q_values``, for every
+    action and for given pairs."""
+    game, test, _ = coopnav
+    policy = fitted(policy_cls, game, 200, **kwargs)
+    mean, _ = policy.q_values(0, test[:300])
+    np.testing.assert_allclose(policy.values(0, test[:300]), mean, rtol=1e-5, atol=1e-6)
+    actions = np.random.default_rng(0).integers(0, game.n_actions, 300)
+    np.testing.assert_allclose(policy.values(0, test[:300], actions), mean[np.arange(300), actions], rtol=1e-5, atol=1e-6)
