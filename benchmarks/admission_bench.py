@@ -6,7 +6,8 @@ seeds per iteration; the mean and the largest ratio over iterations 2.., iterati
 action while ``Q-hat = 0``), the normalized reward over the last 10 iterations, simulator steps,
 how well ``argmax Q-hat`` ranks (benchmarks.ranking_bench: agreement with robot j's exact best
 one-step action, mean over robots), and the success rates of the final agent's greedy policy
-(``predict``, 20 episodes) and of its searches (``plan``, 6 episodes).
+(``predict``, 20 episodes) and of its searches (``plan``, 6 episodes), and the refit's share of
+the iterations' wall time (two runs share the 2 cores: a rough figure).
 
     python -m benchmarks.admission_bench [--quick]
 """
@@ -29,6 +30,8 @@ CONFIGS = {
     "Q-CP, linear lambda (+0.01 / iteration)": ("qcp", {"lambda_schedule": "linear"}),
     "Q-CP, the paper's lambda * max bar": ("qcp", {"threshold": "max"}),
     "Q-CP, delta from the approximator's variance": ("qcp", {"policy_kwargs": {"action_variance": "approximator"}}),
+    "Q-CP, delta = sigma^2 itself": ("qcp", {"delta": "variance"}),
+    "Q-CP, 50 warm Adam steps per refit": ("qcp", {"policy_kwargs": {"warm_steps": 50}}),
     "Q-CP with Q-hat = 0 (qcp-q0)": ("qcp-q0", {}),
 }
 
@@ -68,7 +71,8 @@ def one_run(job: tuple) -> dict:
                      for j in range(game.n_agents)])
     return {"name": name, "seed": seed, "expanded": [h["expanded_states"] for h in agent.history],
             "reward": [h["normalized_reward"] for h in agent.history], "simulator_steps": agent.simulator_steps,
-            "agreement": float(agree), "predict": _episodes(agent, "predict", 20), "plan": _episodes(agent, "plan", 6)}
+            "agreement": float(agree), "predict": _episodes(agent, "predict", 20), "plan": _episodes(agent, "plan", 6),
+            "refit_share": sum(h["refit_time"] for h in agent.history) / sum(h["iteration_time"] for h in agent.history)}
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -92,6 +96,7 @@ def run(quick: bool = False) -> list[dict]:
             "argmax Q-hat agreement": float(np.mean([r["agreement"] for r in runs])),
             "success by predict": float(np.mean([r["predict"] for r in runs])),
             "success by plan": float(np.mean([r["plan"] for r in runs])),
+            "refit share of an iteration": float(np.mean([r["refit_share"] for r in runs])),
             "ratio by iteration": [round(float(x), 2) for x in ratio],
         })
     return rows

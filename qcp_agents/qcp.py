@@ -32,6 +32,8 @@ class QCP(UCTPlanner):
     :param threshold: ``"range"``: admissible when ``Q-hat >= max - (1 - lambda)(max - min) - delta``
         over the node's actions (scale- and offset-free); ``"max"``: ``Q-hat >= lambda max Q-hat -
         delta``, the paper's formula read literally (see docs/algorithm.md).
+    :param delta: how "delta ~ sigma^2(Q | s, a)" widens the bar: ``"half-normal"``, ``|z| sigma``
+        with ``z ~ N(0, 1)``; ``"variance"``, ``sigma^2`` itself (docs/algorithm.md).
 
     Example::
 
@@ -42,11 +44,11 @@ class QCP(UCTPlanner):
 
     def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
                  lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "range",
-                 lambda_schedule: str = "harmonic", random_admission: str = "one", _init_setup_model: bool = True,
+                 lambda_schedule: str = "harmonic", random_admission: str = "one", delta: str = "half-normal", _init_setup_model: bool = True,
                  **kwargs: Any) -> None:
         self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
                                 eps_admissible=eps_admissible, threshold=threshold,
-                                lambda_schedule=lambda_schedule, random_admission=random_admission)
+                                lambda_schedule=lambda_schedule, random_admission=random_admission, delta=delta)
         QCPAdmissible(**self.rule_kwargs)  # validate before the expensive set-up
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 

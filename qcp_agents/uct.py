@@ -57,6 +57,8 @@ class SearchConfig:
     n_simulations: int = 24  # descents per search, each expanding at most one node
     n_rollouts: int = 3  # M, per expanded successor
     rollout_length: int = 8  # roll-out cap (0: value a leaf by max_a Q-hat instead)
+    rollout_tail: str = "none"  # a roll-out cut by the cap: "none" ends it there, "value" adds
+    # gamma^L max_a Q-hat(s_L, a), the learned estimate of the rest of the paper's "until terminal"
     exploration: float = 0.7  # C in Eq. 8
     gamma: float = 0.8
     epsilon: float = 0.1  # roll-outs: every agent acts epsilon-greedy (the paper's step 2c)
@@ -70,6 +72,9 @@ class SearchConfig:
         check_positive_int("n_simulations", self.n_simulations)
         check_positive_int("n_rollouts", self.n_rollouts)
         check_positive_int("rollout_length", self.rollout_length, minimum=0)
+        if self.rollout_tail not in ("none", "value"):
+            raise ValueError(f"rollout_tail must be 'none' (a capped roll-out ends there) or 'value' (its "
+                             f"tail valued by max_a Q-hat), got {self.rollout_tail!r}")
         check_probability("gamma", self.gamma)
         if self.gamma >= 1.0:
             raise ValueError(f"gamma must be < 1 (success is valued r / (1 - gamma)), got {self.gamma}")
@@ -183,10 +188,12 @@ class OneRandomAction(ExpansionRule):
 class QCPAdmissible(ExpansionRule):
     """Q-CP's rule (Sec. III-B, step 2a): an action is admissible when
 
-        Q-hat(s, a) >= bar_i(s) - delta_a,   delta_a = |z| * sigma(Q | s, a), z ~ N(0, 1),
+        Q-hat(s, a) >= bar_i(s) - delta_a,   delta_a ~ sigma^2(Q | s, a),
 
-    i.e. delta is a half-normal draw whose variance is the predictive variance, so uncertain actions
-    get a wider margin. The paper adds that "an action can be randomly determined to be admissible
+    so uncertain actions get a wider margin. ``delta="half-normal"`` (default) reads "delta ~
+    sigma^2" as a draw: ``delta_a = |z| sigma_a``, ``z ~ N(0, 1)``, a half-normal whose variance is
+    sigma_a^2; ``delta="variance"`` takes the symbol as the margin itself, ``delta_a = sigma_a^2``
+    (smaller than sigma_a while sigma_a < 1: it widens the set less while Q-hat is uncertain). The paper adds that "an action can be randomly determined to be admissible
     with eps_A probability", which reads two ways: ``random_admission="one"`` (default), with
     probability ``eps_admissible`` one uniformly drawn inadmissible action joins the set;
     ``"each"``, every inadmissible action joins with that probability (docs/algorithm.md measures
@@ -209,10 +216,15 @@ class QCPAdmissible(ExpansionRule):
     THRESHOLDS = ("range", "max")
     SCHEDULES = ("harmonic", "quadratic", "linear")
     RANDOM_ADMISSIONS = ("one", "each")
+    DELTAS = ("half-normal", "variance")
 
     def __init__(self, lambda_0: float = 0.5, lambda_growth: float = 0.01, lambda_max: float = 1.0,
                  eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "harmonic",
-                 random_admission: str = "one") -> None:
+                 random_admission: str = "one", delta: str = "half-normal") -> None:
+        if delta not in self.DELTAS:
+            raise ValueError(f"delta must be 'half-normal' (|z| sigma, a draw of variance sigma^2) or 'variance' "
+                             f"(sigma^2 itself), got {delta!r}")
+        self.delta = delta
         if random_admission not in self.RANDOM_ADMISSIONS:
             raise ValueError(f"random_admission must be 'one' (with probability eps_admissible one random action "
                              f"joins) or 'each' (every action joins with that probability), got {random_admission!r}")
@@ -240,7 +252,11 @@ class QCPAdmissible(ExpansionRule):
 
     def admissible(self, mean, variance, rng, iteration):
         lam = self.threshold_multiplier(iteration)
-        delta = np.abs(rng.standard_normal(len(mean))) * np.sqrt(np.maximum(variance, 0.0))
+        variance = np.maximum(variance, 0.0)
+        if self.delta == "variance":
+            delta = variance
+        else:
+            delta = np.abs(rng.standard_normal(len(mean))) * np.sqrt(variance)
         top = mean.max()
         if self.threshold == "range":  # lambda of the way from the node's worst action to its best
             bar = top - (1.0 - lam) * (top - mean.min())
@@ -258,7 +274,7 @@ class QCPAdmissible(ExpansionRule):
         return {"rule": self.name, "lambda_0": self.lambda_0, "lambda_schedule": self.lambda_schedule,
                 "lambda_growth": self.lambda_growth, "lambda_max": self.lambda_max,
                 "eps_admissible": self.eps_admissible, "random_admission": self.random_admission,
-                "threshold": self.threshold}
+                "threshold": self.threshold, "delta": self.delta}
 
 
 class EpsilonGreedySearch(ExpansionRule):
@@ -528,9 +544,14 @@ class UCTSearch:
             discount *= cfg.gamma
             going = ~step.terminated
             if not going.any():
+                alive = alive[:0]
                 break
             alive, states = alive[going], step.states[going]
             features = self.model.features(states)
+        if cfg.rollout_tail == "value" and len(alive):  # cut by the cap: the learned value of the rest
+            owner = np.repeat(np.asarray(agents), m)[alive]
+            q = self._policy.all_q_values(features)[0]
+            total[alive] += discount * q[np.arange(len(alive)), owner].max(axis=1)
         return total.reshape(-1, m).mean(axis=1), steps.reshape(-1, m).sum(axis=1)
 
     # -------------------------------------------------------------- results

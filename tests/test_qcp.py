@@ -244,6 +244,26 @@ def test_qcp_admissible_rule():
     assert 1 in QCPAdmissible(eps_admissible=0.0).admissible(negative, np.zeros(3), rng, 1)
 
 
+def test_delta_read_as_the_variance_itself():
+    """``delta="variance"``: the margin is sigma^2 (deterministic), so a variance below 1 widens the
+    bar less than the half-normal draw |z| sigma would on average."""
+    mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
+    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, lambda_schedule="linear",
+                         delta="variance")
+    rng = np.random.default_rng(0)
+    # bar 0.5: action 2 (0.4) gets in when its margin reaches 0.1 = sigma^2, and then always
+    assert list(rule.admissible(mean, np.full(5, 0.09), rng, 1)) == [0, 1, 4]
+    assert list(rule.admissible(mean, np.full(5, 0.11), rng, 1)) == [0, 1, 2, 4]
+    # sigma^2 = 0.04 < sigma = 0.2: the half-normal draw admits action 2 often, the variance never
+    half = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, lambda_schedule="linear")
+    var = np.full(5, 0.04)
+    assert np.mean([2 in half.admissible(mean, var, rng, 1) for _ in range(500)]) > 0.5
+    assert not any(2 in rule.admissible(mean, var, rng, 1) for _ in range(50))
+    assert rule.describe()["delta"] == "variance" and half.describe()["delta"] == "half-normal"
+    with pytest.raises(ValueError, match="delta must be 'half-normal'.*'variance'.*'sd'"):
+        QCPAdmissible(delta="sd")
+
+
 def test_other_rules():
     rng = np.random.default_rng(0)
     assert list(AllActions().admissible(np.zeros(5), np.zeros(5), rng, 1)) == [0, 1, 2, 3, 4]
@@ -270,6 +290,37 @@ def test_search_finds_the_step_to_the_target(rule):
     assert edge.action == 3 and edge.next_terminal and edge.reward == 1.0
     assert result.simulator_steps >= 60  # (TD-search generates only the state it visits: 1 here)
     assert len(set(result.expanded_keys)) >= (1 if rule.expands_selected_only else 2)
+
+
+def test_rollout_tail_values_the_rest_of_a_capped_rollout_by_q_hat():
+    """``rollout_tail="value"``: a roll-out cut by the cap adds gamma^L max_a Q-hat(s_L, a) of the
+    leaf's agent (here: one that no roll-out ends before the cap)."""
+    from qcp_agents.policies import MlpPolicy
+
+    game = one_robot_game()
+    policy = MlpPolicy(2, 8, 5, seed=0)
+    rng = np.random.default_rng(0)
+    states = game.sample_initial_states(rng, 200)
+    feats = game.features(states)
+    targets = 0.5 + 0.1 * feats[:, 0]  # a Q-hat that differs between states
+    for agent in range(2):
+        policy.fit(agent, feats, rng.integers(0, 5, len(feats)), targets)
+    far = np.array([[0, 0, 3, 3, 3, 0, 0, 3]], dtype=float)   # nobody reaches a target in 3 steps
+    values = {}
+    for tail in ("none", "value"):
+        search = UCTSearch(game, SearchConfig(rollout_length=3, n_rollouts=2, epsilon=0.0, rollout_tail=tail),
+                           AllActions())
+        search._policy, search._rng = policy, np.random.default_rng(1)
+        values[tail] = search._leaf_values(far, game.features(far), [0])[0]
+    # the team's greedy roll-out from `far` never terminates: its tail is gamma^3 max_a Q-hat_0(s_3)
+    search._rng = np.random.default_rng(1)
+    s = far
+    for _ in range(3):
+        s = game.step_batch(s, policy.greedy(game.features(s)), search._rng).states
+    q_end = policy.all_q_values(game.features(s))[0][0, 0].max()
+    assert values["value"][0] == pytest.approx(values["none"][0] + 0.8 ** 3 * q_end)
+    with pytest.raises(ValueError, match="rollout_tail must be 'none'.*'value'"):
+        SearchConfig(rollout_tail="q")
 
 
 def test_search_tree_is_freed_after_the_search():
