@@ -188,12 +188,12 @@ class QPolicy:
         q, B, A = self.q_functions[agent], len(features), self.n_actions
         if actions is None:
             if self.inputs == "state":
-                return q.predict(self._view(features, agent))[0]
+                return _predict_distinct(q, self._view(features, agent))
             # this agent's afterstates only (row b * A + a), not every agent's as the searches need
             rows, every = np.repeat(features, A, axis=0), np.tile(np.arange(A), B)
-            return q.predict(self.inputs_of(agent, rows, every))[0].reshape(B, A)
+            return _predict_distinct(q, self.inputs_of(agent, rows, every)).reshape(B, A)
         actions = np.asarray(actions, dtype=np.int64)
-        mean = q.predict(self.inputs_of(agent, features, actions))[0]
+        mean = _predict_distinct(q, self.inputs_of(agent, features, actions))
         return mean[:, 0] if self.inputs == "afterstate" else mean[np.arange(len(actions)), actions]
 
     #: cached states at most; the cache is dropped when full or when a Q-function is refit
@@ -285,6 +285,18 @@ class QPolicy:
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(n_agents={self.n_agents}, inputs={self.inputs!r}, view={self.view!r}, "
                 f"q_function={self.q_functions[0]!r})")
+
+
+def _predict_distinct(q: QFunction, x: np.ndarray) -> np.ndarray:
+    """``q.predict(x)``'s mean, each distinct input row computed once: an agent's view of a lattice
+    game takes few values (CoopNav-3: 45 distinct rows in 8,000), so the relabel of a whole
+    dataset costs a fraction of a forward pass over it."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    if len(x) < 64:
+        return q.predict(x)[0]
+    rows = x.view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).ravel()
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    return q.predict(x[first])[0][inverse.ravel()]
 
 
 class GMMPolicy(QPolicy):
