@@ -193,8 +193,9 @@ class QCPAdmissible(ExpansionRule):
     so uncertain actions get a wider margin. ``delta="half-normal"`` (default) reads "delta ~
     sigma^2" as a draw: ``delta_a = |z| sigma_a``, ``z ~ N(0, 1)``, a half-normal whose variance is
     sigma_a^2; ``delta="variance"`` takes the symbol as the margin itself, ``delta_a = sigma_a^2``
-    (smaller than sigma_a while sigma_a < 1: it widens the set less while Q-hat is uncertain). The paper adds that "an action can be randomly determined to be admissible
-    with eps_A probability", which reads two ways: ``random_admission="one"`` (default), with
+    (smaller than sigma_a while sigma_a < 1: it widens the set less while Q-hat is uncertain).
+    The paper adds that "an action can be randomly determined to be admissible with eps_A
+    probability", which reads two ways: ``random_admission="one"`` (default), with
     probability ``eps_admissible`` one uniformly drawn inadmissible action joins the set;
     ``"each"``, every inadmissible action joins with that probability (docs/algorithm.md measures
     both). The greedy action always is admissible, so the set is never empty.
