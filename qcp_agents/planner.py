@@ -130,8 +130,8 @@ class UCTPlanner(BaseAlgorithm):
 
     def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
                  n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, rollout_tail: str = "none",
-                 exploration: float = 0.7, learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1, tree_epsilon: float = 0.0,
-                 prior_weight: float = 1.0,
+                 exploration: float = 0.7, learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1,
+                 tree_epsilon: float = 0.0, prior_weight: float = 1.0,
                  samples: str = "tried", target: str = "q_learning", relabel: bool = True,
                  execute: str = "search", refit: str = "iteration", learn_values: bool = True,
                  policy_kwargs: dict[str, Any] | None = None,

@@ -211,6 +211,11 @@ class QPolicy:
             return entries[0][0][None], entries[0][1][None]
         return np.stack([e[0] for e in entries]), np.stack([e[1] for e in entries])
 
+    def all_q_means(self, features: np.ndarray) -> np.ndarray:
+        """:meth:`all_q_values`' means alone, ``(B, n_agents, A)``, from the same cache without
+        computing variances (what a roll-out's tail needs)."""
+        return np.stack([e[0] for e in self._lookup(features, variance=False)])
+
     def _lookup(self, features: np.ndarray, variance: bool = True) -> list[tuple]:
         """``(mean (n, A), variance (n, A), greedy joint action (n,))`` per row, cached; without
         ``variance`` an entry may hold None for it (computed when it is first asked for)."""

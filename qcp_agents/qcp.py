@@ -44,8 +44,8 @@ class QCP(UCTPlanner):
 
     def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
                  lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "range",
-                 lambda_schedule: str = "harmonic", random_admission: str = "one", delta: str = "half-normal", _init_setup_model: bool = True,
-                 **kwargs: Any) -> None:
+                 lambda_schedule: str = "harmonic", random_admission: str = "one", delta: str = "half-normal",
+                 _init_setup_model: bool = True, **kwargs: Any) -> None:
         self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
                                 eps_admissible=eps_admissible, threshold=threshold,
                                 lambda_schedule=lambda_schedule, random_admission=random_admission, delta=delta)

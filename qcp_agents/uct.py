@@ -45,6 +45,8 @@ class TeamPolicy(Protocol):
 
     def all_q_values(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
+    def all_q_means(self, features: np.ndarray) -> np.ndarray: ...
+
     def epsilon_greedy(self, features: np.ndarray, rng: np.random.Generator, epsilon: float) -> np.ndarray: ...
 
 
@@ -528,7 +530,7 @@ class UCTSearch:
         ``rollout_length=0``; and the model steps each leaf's roll-outs took, ``(K,)`` each."""
         cfg = self.config
         if cfg.rollout_length == 0:
-            q = self._policy.all_q_values(features)[0]
+            q = self._policy.all_q_means(features)
             return q[np.arange(len(agents)), agents].max(axis=1), np.zeros(len(agents), dtype=np.int64)
         m = cfg.n_rollouts
         states = np.repeat(states, m, axis=0)
@@ -551,7 +553,7 @@ class UCTSearch:
             features = self.model.features(states)
         if cfg.rollout_tail == "value" and len(alive):  # cut by the cap: the learned value of the rest
             owner = np.repeat(np.asarray(agents), m)[alive]
-            q = self._policy.all_q_values(features)[0]
+            q = self._policy.all_q_means(features)
             total[alive] += discount * q[np.arange(len(alive)), owner].max(axis=1)
         return total.reshape(-1, m).mean(axis=1), steps.reshape(-1, m).sum(axis=1)
 
