@@ -412,11 +412,17 @@ class UCTSearch:
             tree.expanded_keys.append(key)
         return key
 
-    def _expand(self, trees: list[_Tree], nodes: list[SearchNode]) -> list[float]:
+    def _expand(self, trees: list[_Tree], nodes: list[SearchNode],
+                horizon: list[tuple[_Tree, SearchNode]] = ()) -> tuple[list[float], list[float]]:
         """Expand each node for its tree's agent: admit the rule's actions, generate all nodes'
-        admissible successors in one batched model call and value them by M roll-outs each (one
-        batch); returns each node's value (its best action's)."""
+        admissible successors in one batched model call and value them by M roll-outs each, in one
+        batch with the roll-outs of the ``horizon`` leaves (the simulations that reached depth H);
+        returns each node's value (its best action's) and each horizon leaf's."""
         cfg = self.config
+        if not nodes:  # only horizon leaves this simulation
+            node = horizon[0][1]
+            no_rows = np.empty((0,) + node.state.shape), np.empty((0,) + node.features.shape)
+            return [], self._value_leaves(horizon, *no_rows, [])[1]
         mean, var = self._policy.all_q_values(np.stack([node.features for node in nodes]))  # (K, n, A) each
         agents = [tree.agent for tree in trees]
         admissible = []
@@ -437,11 +443,9 @@ class UCTSearch:
         owner = np.repeat(np.arange(len(nodes)), [len(a) for a in expanded])
         returns = np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
         alive = np.flatnonzero(~step.terminated)
-        if len(alive):
-            values, steps = self._leaf_values(step.states[alive], features[alive], [agents[k] for k in owner[alive]])
-            returns[alive] += cfg.gamma * values
-            for k, n in zip(owner[alive], steps):
-                trees[k].steps += int(n)
+        values, horizon_values = self._value_leaves(horizon, step.states[alive], features[alive],
+                                                      [trees[k] for k in owner[alive]])
+        returns[alive] += cfg.gamma * values
         out, row = [], 0
         for tree, node, adm, generated in zip(trees, nodes, admissible, expanded):
             tree.steps += len(generated)
@@ -457,7 +461,24 @@ class UCTSearch:
                 row += 1
             node.admissible = adm  # set last: the node counts as expanded once its children exist
             out.append(float(node.values(cfg.prior_weight)[generated].max()))
-        return out
+        return out, horizon_values
+
+    def _value_leaves(self, horizon: list[tuple[_Tree, SearchNode]], states: np.ndarray, features: np.ndarray,
+                        owners: list[_Tree]) -> tuple[np.ndarray, list[float]]:
+        """Roll out the new successors (``states``, each of the tree in ``owners``) and the horizon
+        leaves as one batch (one model call per roll-out step for the whole simulation), charge each
+        tree its roll-outs' steps; returns the successors' values and the leaves'."""
+        if horizon:
+            states = np.concatenate([states] + [node.state[None] for _, node in horizon])
+            features = np.concatenate([features] + [node.features[None] for _, node in horizon])
+        owners = list(owners) + [tree for tree, _ in horizon]
+        if not owners:
+            return np.zeros(0), []
+        values, steps = self._leaf_values(states, features, [tree.agent for tree in owners])
+        for tree, n in zip(owners, steps):
+            tree.steps += int(n)
+        n = len(owners) - len(horizon)
+        return values[:n], [float(v) for v in values[n:]]
 
     def _outcomes(self, trees: list[_Tree], nodes: list[SearchNode], actions: list[int]) -> list[SearchNode]:
         """Draw the outcome of each node's selected action again (slips, exploring teammates), all
@@ -508,16 +529,11 @@ class UCTSearch:
                     paths[i].append((nodes[i], action, child))
                     nodes[i] = child
             descending = going
-        if expand:
-            for i, value in zip(expand, self._expand([trees[i] for i in expand], [nodes[i] for i in expand])):
+        if expand or horizon:  # every leaf's roll-outs in one batch
+            values, horizon_values = self._expand([trees[i] for i in expand], [nodes[i] for i in expand],
+                                                  [(trees[i], nodes[i]) for i in horizon])
+            for i, value in zip(expand + horizon, values + horizon_values):
                 leaf[i] = value
-        if horizon:
-            values, steps = self._leaf_values(np.stack([nodes[i].state for i in horizon]),
-                                              np.stack([nodes[i].features for i in horizon]),
-                                              [trees[i].agent for i in horizon])
-            for i, value, n in zip(horizon, values, steps):
-                leaf[i] = float(value)
-                trees[i].steps += int(n)
         for path, ret in zip(paths, leaf):
             for parent, action, child in reversed(path):
                 ret = child.reward + cfg.gamma * ret
