@@ -101,7 +101,8 @@ class UCTPlanner(BaseAlgorithm):
     :param prior_weight: ``Q-hat(s, a)`` enters a node's value as this many virtual visits.
     :param samples: what a search teaches ``Q-hat``: ``"best"``, the H edges of its principal
         variation (the paper's "H samples"); ``"tried"``, every action tried at the nodes of that
-        path, so the regression sees the contrast between actions at the same state.
+        path, so the regression sees the contrast between actions at the same state; ``"tree"``,
+        every expanded action of every expanded node (the whole tree's edges: states off the path too).
     :param target: the return in the Eq. 1 update: ``"q_learning"``, ``r + gamma max_a' Q-hat(s', a')``
         as the paper writes it; ``"search_value"``, the search's backed-up estimate of Q(s, a).
     :param relabel: recompute the Eq. 1 targets of the whole aggregated dataset with the current

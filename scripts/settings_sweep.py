@@ -1,0 +1,84 @@
+"""One algorithm on one game of the paper's experiment with some settings changed, on the
+experiment's paired seeds: success by plan, states expanded per iteration, final reward.
+
+    python scripts/settings_sweep.py door qcp --seeds 0-7 --set samples=tree
+    python scripts/settings_sweep.py coopnav qcp --seeds 0-7 --iterations 12 --plan-episodes 0 \
+        --set lambda_schedule=quadratic --against vanilla-uct
+
+Each run is `eval.experiment.run_one` of the spec `python -m eval paper` would make (same run seed,
+same evaluation episodes), with the `--set` hyperparameters merged over the experiment file's.
+`--against ALGO` runs ALGO with the same changes (and seeds) and prints the per-iteration ratio of
+expanded states, mean over seeds of the per-seed ratios. Prints one JSON line per algorithm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from multiprocessing import Pool
+
+import numpy as np
+
+from eval.configs import apply_sets, load_experiment
+from eval.experiment import plan_runs, run_one
+
+
+def seed_list(text: str) -> list[int]:
+    if "-" in text:
+        first, last = (int(t) for t in text.split("-"))
+        return list(range(first, last + 1))
+    return [int(t) for t in text.split(",")]
+
+
+def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: int | None, plan_episodes: int,
+          eval_episodes: int, workers: int) -> dict:
+    config = load_experiment("paper")
+    specs = plan_runs(config, algorithms=[algo], games=[game], seeds=seeds)
+    specs = [dataclasses.replace(s, hyperparameters={**s.hyperparameters, **settings}, plan_episodes=plan_episodes,
+                                 eval_episodes=eval_episodes, iterations=iterations or s.iterations)
+             for s in sorted(specs, key=lambda s: s.seed)]
+    start = time.perf_counter()
+    with Pool(workers) as pool:
+        results = pool.map(run_one, specs)
+    last = [r["records"][-1] for r in results]
+    expanded = np.array([[rec["expanded_states"] for rec in r["records"]] for r in results], dtype=float)
+    reward = np.array([[rec["normalized_reward"] for rec in r["records"]] for r in results])
+    final = int(config.get("final_iterations", 5))
+    return {"game": game, "algo": algo, "settings": settings, "seeds": seeds,
+            "plan_success": float(np.mean([x.get("plan_success_rate", np.nan) for x in last])),
+            "plan_success_by_seed": [x.get("plan_success_rate") for x in last],
+            "greedy_success": float(np.mean([x.get("eval_success_rate", np.nan) for x in last])),
+            "final_reward": float(reward[:, -final:].mean()),
+            "expanded_last": float(expanded[:, -final:].sum(axis=1).mean()),
+            "seconds": round(time.perf_counter() - start), "_expanded": expanded}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("game")
+    parser.add_argument("algo")
+    parser.add_argument("--seeds", default="0-7")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--iterations", type=int)
+    parser.add_argument("--plan-episodes", type=int, default=10)
+    parser.add_argument("--eval-episodes", type=int, default=0)
+    parser.add_argument("--against", metavar="ALGO")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    settings = apply_sets({}, args.set)
+    seeds = seed_list(args.seeds)
+    rows = [sweep(args.game, algo, seeds, settings, args.iterations, args.plan_episodes, args.eval_episodes,
+                  args.workers) for algo in [args.algo] + ([args.against] if args.against else [])]
+    if args.against:
+        ratio = (rows[0]["_expanded"] / rows[1]["_expanded"]).mean(axis=0)
+        rows[0]["ratio_by_iteration"] = ratio.round(3).tolist()
+        rows[0]["ratio_last"] = rows[0]["expanded_last"] / rows[1]["expanded_last"]
+    for row in rows:
+        row.pop("_expanded")
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
