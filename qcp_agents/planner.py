@@ -77,6 +77,62 @@ class AggregatedDataset:
         return len(self.actions)
 
 
+class InputCodes:
+    """One agent's samples as indices into the distinct ``Q-hat`` input rows they use: each
+    sample's ``(s, a)`` row and its ``(s', a')`` rows for every ``a'``. The dataset only grows and
+    the inputs of a sample never change, so new samples are encoded once, as they arrive, and an
+    Eq. 1 relabel of the whole dataset predicts the distinct rows alone (a lattice game's thousands
+    of them instead of a sort of ``6 x`` the dataset's rows at every refit)."""
+
+    def __init__(self) -> None:
+        self.table = np.empty((0, 0))  # the distinct input rows, in order of first use
+        self._new: list[np.ndarray] = []
+        self.index: dict[bytes, int] = {}
+        self.pair = np.empty(0, dtype=np.int64)  # (N,) the row of (s, a)
+        self.after = np.empty((0, 0), dtype=np.int64)  # (N, A) or (N, 1): the rows of s' (every a')
+
+    def __len__(self) -> int:
+        return len(self.pair)
+
+    def _codes(self, x: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        codes = np.empty(len(x), dtype=np.int64)
+        for i, row in enumerate(x):
+            key = row.tobytes()
+            code = self.index.get(key)
+            if code is None:
+                code = self.index[key] = len(self.index)
+                self._new.append(row)
+            codes[i] = code
+        return codes
+
+    def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset, stop: int | None = None) -> None:
+        """Encode the samples of ``data`` not encoded yet (up to ``stop``)."""
+        new = slice(len(self), len(data) if stop is None else stop)
+        features, actions, after = data.features[new], data.actions[new], data.next_features[new]
+        n, A = len(actions), policy.n_actions
+        if policy.inputs == "afterstate":
+            pair = self._codes(policy.inputs_of(agent, features, actions))
+            every = self._codes(policy.inputs_of(agent, np.repeat(after, A, axis=0), np.tile(np.arange(A), n)))
+            every = every.reshape(n, A)
+        else:  # one row per state; the action picks the output column
+            pair = self._codes(policy._view(features, agent))
+            every = self._codes(policy._view(after, agent))[:, None]
+        self.pair = np.concatenate([self.pair, pair])
+        self.after = np.concatenate([self.after.reshape(-1, every.shape[1]), every])
+        if self._new:
+            self.table = np.concatenate([self.table.reshape(-1, len(self._new[0])), np.stack(self._new)])
+            self._new = []
+
+    def values(self, policy: QPolicy, agent: int, data: AggregatedDataset, rows: slice):
+        """``(Q-hat(s, a), max_a' Q-hat(s', a'))`` of the samples ``rows``, from one prediction of
+        the distinct input rows."""
+        q = policy.q_functions[agent].predict(self.table)[0]  # (distinct, 1) or (distinct, A)
+        if policy.inputs == "afterstate":
+            return q[self.pair[rows], 0], q[self.after[rows], 0].max(axis=1)
+        return q[self.pair[rows], data.actions[rows]], q[self.after[rows, 0]].max(axis=1)
+
+
 class UCTPlanner(BaseAlgorithm):
     """An iterative UCT planner that learns action values from its searches (Alg. 1).
 
@@ -212,7 +268,7 @@ class UCTPlanner(BaseAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         excluded = [p for p in super()._excluded_save_params() if p != "policy"]
-        return excluded + ["game", "_search", "rule", "search_config"]
+        return excluded + ["game", "_search", "rule", "search_config", "_input_codes"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [], []  # the approximators pickle themselves (MLP state_dicts included)
@@ -396,12 +452,19 @@ class UCTPlanner(BaseAlgorithm):
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
         """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` with ``G = r + gamma max_a' Q-hat(s',a')``
         (a terminal ``s'`` is absorbing, worth ``r / (1 - gamma)``) or the search's value."""
-        q_sa = self.policy.values(agent, data.features[rows], data.actions[rows])
+        codes = self.__dict__.setdefault("_input_codes", {})
+        if agent not in codes or len(codes[agent]) > len(data):  # new, loaded, or the dataset was replaced
+            codes[agent] = InputCodes()
+            # encoded iteration by iteration, as an uninterrupted run did: the same rows in the same
+            # order, so a resumed run's predictions are bit for bit the uninterrupted run's
+            for start in np.flatnonzero(np.diff(data.iterations)) + 1:
+                codes[agent].extend(self.policy, agent, data, stop=int(start))
+        codes[agent].extend(self.policy, agent, data)
+        q_sa, q_next = codes[agent].values(self.policy, agent, data, rows)
         if self.target == "search_value":
             ret = data.search_values[rows]
         else:
             reward, terminal = data.rewards[rows], data.next_terminal[rows]
-            q_next = self.policy.values(agent, data.next_features[rows]).max(axis=1)
             ret = reward + self.gamma * np.where(terminal, reward / (1.0 - self.gamma), q_next)
         return q_sa + self.alpha * (ret - q_sa)
 
