@@ -78,59 +78,53 @@ class AggregatedDataset:
 
 
 class InputCodes:
-    """One agent's samples as indices into the distinct ``Q-hat`` input rows they use: each
-    sample's ``(s, a)`` row and its ``(s', a')`` rows for every ``a'``. The dataset only grows and
-    the inputs of a sample never change, so new samples are encoded once, as they arrive, and an
-    Eq. 1 relabel of the whole dataset predicts the distinct rows alone (a lattice game's thousands
-    of them instead of a sort of ``6 x`` the dataset's rows at every refit)."""
+    """One agent's samples as indices into the distinct ``Q-hat`` input rows they use
+    (:meth:`QPolicy.value_inputs`): each sample's ``(s, a)`` rows and its ``(s', a')`` rows for
+    every ``a'``. The dataset only grows and the inputs of a sample never change, so new samples
+    are encoded once, as they arrive, and an Eq. 1 relabel of the whole dataset predicts the
+    distinct rows alone (a lattice game's thousands of them instead of a sort of ``6 x`` the
+    dataset's rows at every refit)."""
 
     def __init__(self) -> None:
         self.table = np.empty((0, 0))  # the distinct input rows, in order of first use
-        self._new: list[np.ndarray] = []
         self.index: dict[bytes, int] = {}
-        self.pair = np.empty(0, dtype=np.int64)  # (N,) the row of (s, a)
-        self.after = np.empty((0, 0), dtype=np.int64)  # (N, A) or (N, 1): the rows of s' (every a')
+        self.pair = np.empty((0, 1), dtype=np.int64)  # (N, 1): the row of (s, a)
+        self.after = np.empty((0, 1), dtype=np.int64)  # (N, A) or (N, 1): the rows of s' (every a')
 
     def __len__(self) -> int:
         return len(self.pair)
 
-    def _codes(self, x: np.ndarray) -> np.ndarray:
-        x = np.ascontiguousarray(x, dtype=np.float64)
+    def _codes(self, x: np.ndarray, n: int, new: list[np.ndarray]) -> np.ndarray:
+        """``(n, rows per sample)`` codes of ``x``'s rows; rows not seen before go to ``new``."""
         codes = np.empty(len(x), dtype=np.int64)
-        for i, row in enumerate(x):
+        for i, row in enumerate(np.ascontiguousarray(x, dtype=np.float64)):
             key = row.tobytes()
             code = self.index.get(key)
             if code is None:
                 code = self.index[key] = len(self.index)
-                self._new.append(row)
+                new.append(row)
             codes[i] = code
-        return codes
+        return codes.reshape(n, -1)
 
     def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset, stop: int | None = None) -> None:
         """Encode the samples of ``data`` not encoded yet (up to ``stop``)."""
-        new = slice(len(self), len(data) if stop is None else stop)
-        features, actions, after = data.features[new], data.actions[new], data.next_features[new]
-        n, A = len(actions), policy.n_actions
-        if policy.inputs == "afterstate":
-            pair = self._codes(policy.inputs_of(agent, features, actions))
-            every = self._codes(policy.inputs_of(agent, np.repeat(after, A, axis=0), np.tile(np.arange(A), n)))
-            every = every.reshape(n, A)
-        else:  # one row per state; the action picks the output column
-            pair = self._codes(policy._view(features, agent))
-            every = self._codes(policy._view(after, agent))[:, None]
+        new_samples = slice(len(self), len(data) if stop is None else stop)
+        n, new_rows = len(data.actions[new_samples]), []
+        pair = self._codes(policy.value_inputs(agent, data.features[new_samples], data.actions[new_samples]),
+                           n, new_rows)
+        after = self._codes(policy.value_inputs(agent, data.next_features[new_samples]), n, new_rows)
         self.pair = np.concatenate([self.pair, pair])
-        self.after = np.concatenate([self.after.reshape(-1, every.shape[1]), every])
-        if self._new:
-            self.table = np.concatenate([self.table.reshape(-1, len(self._new[0])), np.stack(self._new)])
-            self._new = []
+        self.after = np.concatenate([self.after.reshape(-1, after.shape[1]), after])
+        if new_rows:
+            self.table = np.concatenate([self.table.reshape(-1, len(new_rows[0])), np.stack(new_rows)])
 
     def values(self, policy: QPolicy, agent: int, data: AggregatedDataset, rows: slice):
         """``(Q-hat(s, a), max_a' Q-hat(s', a'))`` of the samples ``rows``, from one prediction of
         the distinct input rows."""
         q = policy.q_functions[agent].predict(self.table)[0]  # (distinct, 1) or (distinct, A)
-        if policy.inputs == "afterstate":
-            return q[self.pair[rows], 0], q[self.after[rows], 0].max(axis=1)
-        return q[self.pair[rows], data.actions[rows]], q[self.after[rows, 0]].max(axis=1)
+        q_sa = policy.values_from(q[self.pair[rows, 0]], data.actions[rows])
+        q_next = policy.values_from(q[self.after[rows].ravel()]).reshape(len(q_sa), -1).max(axis=1)
+        return q_sa, q_next
 
 
 class UCTPlanner(BaseAlgorithm):

@@ -180,21 +180,30 @@ class QPolicy:
                              f"got shape {features.shape}")
         return self._predict(agent, features)
 
+    def value_inputs(self, agent: int, features: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """The input rows :meth:`values` predicts: with afterstate inputs one row per pair
+        ``(features[i], actions[i])``, or without ``actions`` one per (state, action) (row
+        ``b * A + a``); with state inputs the state's view (the action picks an output column)."""
+        features = np.asarray(features, dtype=np.float64)
+        if self.inputs == "state":
+            return self._view(features, agent)
+        if actions is None:  # this agent's afterstates only, not every agent's as the searches need
+            B, A = len(features), self.n_actions
+            features, actions = np.repeat(features, A, axis=0), np.tile(np.arange(A), B)
+        return self.inputs_of(agent, features, np.asarray(actions, dtype=np.int64))
+
+    def values_from(self, predicted: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`values`' answer from the predicted means of :meth:`value_inputs`' rows."""
+        if self.inputs == "afterstate":
+            return predicted[:, 0] if actions is not None else predicted[:, 0].reshape(-1, self.n_actions)
+        return predicted if actions is None else predicted[np.arange(len(actions)), actions]
+
     def values(self, agent: int, features: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
         """``Q-hat_agent`` means without their variance: of every action, ``(B, A)``, or with
         ``actions`` of the pairs ``(features[i], actions[i])`` only, ``(B,)`` (with afterstate
-        inputs one input row per pair instead of one per action: what the Eq. 1 relabel needs)."""
-        features = np.asarray(features, dtype=np.float64)
-        q, B, A = self.q_functions[agent], len(features), self.n_actions
-        if actions is None:
-            if self.inputs == "state":
-                return _predict_distinct(q, self._view(features, agent))
-            # this agent's afterstates only (row b * A + a), not every agent's as the searches need
-            rows, every = np.repeat(features, A, axis=0), np.tile(np.arange(A), B)
-            return _predict_distinct(q, self.inputs_of(agent, rows, every)).reshape(B, A)
-        actions = np.asarray(actions, dtype=np.int64)
-        mean = _predict_distinct(q, self.inputs_of(agent, features, actions))
-        return mean[:, 0] if self.inputs == "afterstate" else mean[np.arange(len(actions)), actions]
+        inputs one input row per pair instead of one per action)."""
+        x = self.value_inputs(agent, features, actions)
+        return self.values_from(_predict_distinct(self.q_functions[agent], x), actions)
 
     #: cached states at most; the cache is dropped when full or when a Q-function is refit
     cache_size = 50_000  # about 25 MB for 3 agents x 5 actions

@@ -419,10 +419,6 @@ class UCTSearch:
         batch with the roll-outs of the ``horizon`` leaves (the simulations that reached depth H);
         returns each node's value (its best action's) and each horizon leaf's."""
         cfg = self.config
-        if not nodes:  # only horizon leaves this simulation
-            node = horizon[0][1]
-            no_rows = np.empty((0,) + node.state.shape), np.empty((0,) + node.features.shape)
-            return [], self._value_leaves(horizon, *no_rows, [])[1]
         mean, var = self._policy.all_q_values(np.stack([node.features for node in nodes]))  # (K, n, A) each
         agents = [tree.agent for tree in trees]
         admissible = []
@@ -444,7 +440,7 @@ class UCTSearch:
         returns = np.where(step.terminated, step.rewards * self._terminal_scale, step.rewards)
         alive = np.flatnonzero(~step.terminated)
         values, horizon_values = self._value_leaves(horizon, step.states[alive], features[alive],
-                                                      [trees[k] for k in owner[alive]])
+                                                    [trees[k] for k in owner[alive]])
         returns[alive] += cfg.gamma * values
         out, row = [], 0
         for tree, node, adm, generated in zip(trees, nodes, admissible, expanded):
@@ -463,17 +459,19 @@ class UCTSearch:
             out.append(float(node.values(cfg.prior_weight)[generated].max()))
         return out, horizon_values
 
-    def _value_leaves(self, horizon: list[tuple[_Tree, SearchNode]], states: np.ndarray, features: np.ndarray,
-                        owners: list[_Tree]) -> tuple[np.ndarray, list[float]]:
+    def _value_leaves(self, horizon: list[tuple[_Tree, SearchNode]], states: np.ndarray | None = None,
+                      features: np.ndarray | None = None, owners: list[_Tree] = ()) -> tuple[np.ndarray, list[float]]:
         """Roll out the new successors (``states``, each of the tree in ``owners``) and the horizon
         leaves as one batch (one model call per roll-out step for the whole simulation), charge each
         tree its roll-outs' steps; returns the successors' values and the leaves'."""
-        if horizon:
-            states = np.concatenate([states] + [node.state[None] for _, node in horizon])
-            features = np.concatenate([features] + [node.features[None] for _, node in horizon])
         owners = list(owners) + [tree for tree, _ in horizon]
         if not owners:
             return np.zeros(0), []
+        if horizon:
+            leaf_states = np.stack([node.state for _, node in horizon])
+            leaf_features = np.stack([node.features for _, node in horizon])
+            states = leaf_states if states is None else np.concatenate([states, leaf_states])
+            features = leaf_features if features is None else np.concatenate([features, leaf_features])
         values, steps = self._leaf_values(states, features, [tree.agent for tree in owners])
         for tree, n in zip(owners, steps):
             tree.steps += int(n)
@@ -529,11 +527,13 @@ class UCTSearch:
                     paths[i].append((nodes[i], action, child))
                     nodes[i] = child
             descending = going
-        if expand or horizon:  # every leaf's roll-outs in one batch
-            values, horizon_values = self._expand([trees[i] for i in expand], [nodes[i] for i in expand],
-                                                  [(trees[i], nodes[i]) for i in horizon])
-            for i, value in zip(expand + horizon, values + horizon_values):
-                leaf[i] = value
+        leaves = [(trees[i], nodes[i]) for i in horizon]
+        if expand:  # every leaf's roll-outs in one batch, with the expansions' successors
+            values, horizon_values = self._expand([trees[i] for i in expand], [nodes[i] for i in expand], leaves)
+        else:
+            values, horizon_values = [], self._value_leaves(leaves)[1]
+        for i, value in zip(expand + horizon, values + horizon_values):
+            leaf[i] = value
         for path, ret in zip(paths, leaf):
             for parent, action, child in reversed(path):
                 ret = child.reward + cfg.gamma * ret

@@ -55,8 +55,7 @@ def _expansions(name: str, **overrides) -> list[tuple[int, int, int]]:
     def spy_expand(trees, nodes, horizon=()):
         calls.clear()
         values = uct.UCTSearch._expand(search, trees, nodes, horizon)
-        if nodes:
-            seen.extend((node, calls[0]) for node in nodes)  # one search: one node per expansion
+        seen.extend((node, calls[0]) for node in nodes)  # one search: one node per expansion
         return values
 
     search.model.step_batch, search._expand = spy_step, spy_expand
