@@ -106,17 +106,24 @@ class InputCodes:
             codes[i] = code
         return codes.reshape(n, -1)
 
-    def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset, stop: int | None = None) -> None:
-        """Encode the samples of ``data`` not encoded yet (up to ``stop``)."""
-        new_samples = slice(len(self), len(data) if stop is None else stop)
-        n, new_rows = len(data.actions[new_samples]), []
-        pair = self._codes(policy.value_inputs(agent, data.features[new_samples], data.actions[new_samples]),
-                           n, new_rows)
-        after = self._codes(policy.value_inputs(agent, data.next_features[new_samples]), n, new_rows)
-        self.pair = np.concatenate([self.pair, pair])
-        self.after = np.concatenate([self.after.reshape(-1, after.shape[1]), after])
+    def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset) -> None:
+        """Encode the samples of ``data`` not encoded yet, sample by sample (its ``(s, a)`` row,
+        then its ``s'`` rows): the table is the same however the samples arrived in batches, so a
+        reloaded dataset, encoded at once, predicts bit for bit as the run that collected it."""
+        new_samples = slice(len(self), len(data))
+        n = len(data.actions[new_samples])
+        if n == 0:
+            return
+        pair = policy.value_inputs(agent, data.features[new_samples], data.actions[new_samples])
+        after = policy.value_inputs(agent, data.next_features[new_samples])
+        width = pair.shape[1]
+        rows = np.concatenate([pair.reshape(n, -1, width), after.reshape(n, -1, width)], axis=1)
+        new_rows: list[np.ndarray] = []
+        codes = self._codes(rows.reshape(-1, width), n, new_rows)
+        self.pair = np.concatenate([self.pair, codes[:, :1]])
+        self.after = np.concatenate([self.after.reshape(-1, codes.shape[1] - 1), codes[:, 1:]])
         if new_rows:
-            self.table = np.concatenate([self.table.reshape(-1, len(new_rows[0])), np.stack(new_rows)])
+            self.table = np.concatenate([self.table.reshape(-1, width), np.stack(new_rows)])
 
     def values(self, policy: QPolicy, agent: int, data: AggregatedDataset, rows: slice):
         """``(Q-hat(s, a), max_a' Q-hat(s', a'))`` of the samples ``rows``, from one prediction of
@@ -162,8 +169,11 @@ class UCTPlanner(BaseAlgorithm):
         agent's search recommends (UCT guided by ``Q-hat^{i-1}``: the planner acting); ``"policy"``,
         the greedy ``pi^{i-1}`` alone (Alg. 1 read literally).
     :param refit: ``"iteration"`` refits ``Q-hat`` once per iteration; ``"search"`` after every search,
-        as Alg. 1 is written (T x n fits per iteration; the agent then changes inside an iteration, so
-        an interrupted ``learn`` keeps a partly done one and resuming is no longer exact).
+        as Alg. 1 is written (T x n fits per iteration); ``"step"`` after every team step, every
+        agent's ``Q-hat`` on its own new samples (Alg. 1's T refits per agent, but the agents'
+        searches of one step share one ``Q-hat`` and so run in lockstep, batched). With ``"search"``
+        or ``"step"`` the agent changes inside an iteration, so an interrupted ``learn`` keeps a
+        partly done one.
     :param learn_values: fit ``Q-hat`` on the aggregated samples (default). False keeps ``Q-hat = 0``
         (the paper's ``Q^0``) for the whole run: the same searches with untrained values in the
         prior, the teammates and the roll-outs, the ablation that shows what learning adds.
@@ -197,8 +207,9 @@ class UCTPlanner(BaseAlgorithm):
                          support_multi_env=False, supported_action_spaces=(spaces.MultiDiscrete,))
         self.n_steps = check_positive_int("n_steps", n_steps)
         self.alpha = check_probability("learning_rate", learning_rate)
-        if refit not in ("iteration", "search"):
-            raise ValueError(f"refit must be 'iteration' or 'search', got {refit!r}")
+        if refit not in ("iteration", "step", "search"):
+            raise ValueError(f"refit must be 'iteration' (once per iteration), 'step' (after every team step) or "
+                             f"'search' (after every search, Alg. 1 as written), got {refit!r}")
         self.refit = refit
         if target not in ("q_learning", "search_value"):
             raise ValueError(f"target must be 'q_learning' or 'search_value', got {target!r}")
@@ -364,7 +375,7 @@ class UCTPlanner(BaseAlgorithm):
             planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
             if self.refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
                 results = (self._search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
-            else:  # Q-hat is fixed during the iteration: the agents' searches run in lockstep
+            else:  # Q-hat is fixed during the team step: the agents' searches run in lockstep
                 results = self._search.run_team(state, self.policy, rng, iteration)
             for agent, result in enumerate(results):
                 planned[agent] = result.root_action
@@ -376,6 +387,9 @@ class UCTPlanner(BaseAlgorithm):
                 if self.refit == "search":
                     refit_time += self._commit_samples({agent: samples[agent]}, iteration)
                     samples[agent] = []
+            if self.refit == "step":
+                refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
+                samples = [[] for _ in range(n_agents)]
             if self.execute == "search":
                 joint = planned[None]
             else:
@@ -449,10 +463,6 @@ class UCTPlanner(BaseAlgorithm):
         codes = self.__dict__.setdefault("_input_codes", {})
         if agent not in codes or len(codes[agent]) > len(data):  # new, loaded, or the dataset was replaced
             codes[agent] = InputCodes()
-            # encoded iteration by iteration, as an uninterrupted run did: the same rows in the same
-            # order, so a resumed run's predictions are bit for bit the uninterrupted run's
-            for start in np.flatnonzero(np.diff(data.iterations)) + 1:
-                codes[agent].extend(self.policy, agent, data, stop=int(start))
         codes[agent].extend(self.policy, agent, data)
         q_sa, q_next = codes[agent].values(self.policy, agent, data, rows)
         if self.target == "search_value":

@@ -119,3 +119,8 @@ def test_the_relabel_s_encoded_inputs_give_the_policy_s_values(coopnav, policy_c
             q_sa, q_next = codes.values(policy, 0, data, rows)
             np.testing.assert_allclose(q_sa, policy.values(0, data.features[rows], data.actions[rows]), rtol=1e-5, atol=1e-6)
             np.testing.assert_allclose(q_next, policy.values(0, data.next_features[rows]).max(axis=1), rtol=1e-5, atol=1e-6)
+    at_once = InputCodes()  # a reloaded dataset, encoded in one go: the same table, row for row
+    at_once.extend(policy, 0, data)
+    np.testing.assert_array_equal(at_once.table, codes.table)
+    np.testing.assert_array_equal(at_once.pair, codes.pair)
+    np.testing.assert_array_equal(at_once.after, codes.after)

@@ -366,6 +366,18 @@ def test_refit_after_every_search_as_alg_1_is_written():
         small_qcp(refit="never")
 
 
+def test_refit_after_every_team_step():
+    model = small_qcp(refit="step")
+    fits, lockstep = [], []
+    original_fit, original_team = model.policy.fit_all, model._search.run_team
+    model.policy.fit_all = lambda jobs: (fits.append(sorted(job[0] for job in jobs)), original_fit(jobs))
+    model._search.run_team = lambda *args: (lockstep.append(1), original_team(*args))[1]
+    model.learn(3)
+    assert fits == [[0, 1, 2]] * 3  # one refit of every agent after each of the T team steps
+    assert len(lockstep) == 3  # the agents' searches of a step still run together
+    assert len(model.datasets[0]) > 0 and model.history[-1]["refit_time"] > 0
+
+
 def test_plan_acts_with_the_searches():
     from qcp_envs import coop_nav_3_v0
 
