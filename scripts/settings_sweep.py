@@ -52,6 +52,7 @@ def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: in
             "greedy_success": float(np.mean([x.get("eval_success_rate", np.nan) for x in last])),
             "final_reward": float(reward[:, -final:].mean()),
             "expanded_last": float(expanded[:, -final:].sum(axis=1).mean()),
+            "expanded_by_seed": expanded.astype(int).tolist(),
             "seconds": round(time.perf_counter() - start), "_expanded": expanded}
 
 
