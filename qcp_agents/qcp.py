@@ -21,8 +21,9 @@ class QCP(UCTPlanner):
 
     :param lambda_0: initial admissibility threshold multiplier (paper: 0.5).
     :param lambda_schedule: how lambda "increases with the number of iterations" (the paper does not
-        say): ``"harmonic"``, ``lambda_max - (lambda_max - lambda_0) / i``; ``"linear"``, by
-        ``lambda_growth`` per iteration up to ``lambda_max``.
+        say): ``"quadratic"`` (default), ``lambda_max - (lambda_max - lambda_0) / i**2``;
+        ``"harmonic"``, the same with ``i``; ``"linear"``, by ``lambda_growth`` per iteration up to
+        ``lambda_max``.
     :param lambda_growth: the linear schedule's step per iteration.
     :param lambda_max: the value lambda grows towards.
     :param eps_admissible: the paper's eps_A (0.3): the probability of a random admission.
@@ -44,7 +45,7 @@ class QCP(UCTPlanner):
 
     def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
                  lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "range",
-                 lambda_schedule: str = "harmonic", random_admission: str = "one", delta: str = "half-normal",
+                 lambda_schedule: str = "quadratic", random_admission: str = "one", delta: str = "half-normal",
                  _init_setup_model: bool = True, **kwargs: Any) -> None:
         self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
                                 eps_admissible=eps_admissible, threshold=threshold,

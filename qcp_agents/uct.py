@@ -209,9 +209,9 @@ class QCPAdmissible(ExpansionRule):
     over-prunes when they are negative (the two agree when the worst action is worth 0).
 
     lambda starts at ``lambda_0`` and grows with the iteration ``i`` towards ``lambda_max``:
-    ``lambda_schedule="harmonic"`` (default) ``lambda_max - (lambda_max - lambda_0) / i``
-    (0.5, 0.75, 0.83, ... 0.99 at i = 49), ``"quadratic"`` the same with ``i**2`` (0.5, 0.875,
-    0.94, ...), ``"linear"`` ``min(lambda_max, lambda_0 + lambda_growth * (i - 1))``. The measured
+    ``lambda_schedule="quadratic"`` (default) ``lambda_max - (lambda_max - lambda_0) / i**2``
+    (0.5, 0.875, 0.94, 0.97, ...), ``"harmonic"`` the same with ``i`` (0.5, 0.75, 0.83, ... 0.99
+    at i = 49), ``"linear"`` ``min(lambda_max, lambda_0 + lambda_growth * (i - 1))``. The measured
     effect of each is in docs/algorithm.md.
     """
 
@@ -222,7 +222,7 @@ class QCPAdmissible(ExpansionRule):
     DELTAS = ("half-normal", "variance")
 
     def __init__(self, lambda_0: float = 0.5, lambda_growth: float = 0.01, lambda_max: float = 1.0,
-                 eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "harmonic",
+                 eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "quadratic",
                  random_admission: str = "one", delta: str = "half-normal") -> None:
         if delta not in self.DELTAS:
             raise ValueError(f"delta must be 'half-normal' (|z| sigma, a draw of variance sigma^2) or 'variance' "

@@ -220,9 +220,12 @@ def test_qcp_admissible_rule():
     zero_var = np.zeros(5)
     assert list(rule.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
     assert rule.threshold_multiplier(3) == pytest.approx(0.7) and rule.threshold_multiplier(50) == 0.9
-    harmonic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0)  # the default schedule: 1 - 0.5 / i
+    quadratic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0)  # the default schedule: 1 - 0.5 / i^2
+    assert [quadratic.threshold_multiplier(i) for i in (1, 2, 4, 50)] == pytest.approx([0.5, 0.875, 0.96875, 0.9998])
+    assert list(quadratic.admissible(mean, zero_var, rng, iteration=2)) == [0]
+    harmonic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0, lambda_schedule="harmonic")  # 1 - 0.5 / i
     assert [harmonic.threshold_multiplier(i) for i in (1, 2, 4, 50)] == pytest.approx([0.5, 0.75, 0.875, 0.99])
-    assert list(harmonic.admissible(mean, zero_var, rng, iteration=2)) == [0]
+    assert list(harmonic.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
     with pytest.raises(ValueError, match="lambda_schedule"):
         QCPAdmissible(lambda_schedule="cosine")
     assert list(rule.admissible(mean, zero_var, rng, iteration=3)) == [0]
