@@ -38,6 +38,7 @@ defaults:
   qcp:
     lambda_0: 0.5
     eps_admissible: 0.3
+    lambda_schedule: quadratic   # lambda_i = 1 - 0.5 / i^2 (the class default; docs/algorithm.md)
   learner:
     # A learner's "iteration" is a logging window of env steps. Budget: compute-matched, i.e.
     # the same number of windows as the planners' iterations, each sized so that a learner's run
@@ -67,6 +68,8 @@ games:
     planner:
       n_steps: 10
       n_simulations: 32
+      samples: tree        # every expanded edge teaches Q-hat: 5 iterations give few executed steps
+      refit: step          # Q-hat refit after every team step (Alg. 1's T refits): it prunes from iteration 2
     qcp-paper: {policy_kwargs: {max_components: 5}}
   door:
     env: qcp/DoorPassing-v0
