@@ -79,6 +79,8 @@ games:
       n_steps: 10          # T: the crossing takes ~9 team steps; 5-step iterations never teach Q-hat its end
       n_simulations: 32
       samples: tree        # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
+      refit: step          # Q-hat refit after every team step (Alg. 1's refits within the iteration): the crossing's
+                           # value reaches the start in 29 iterations (docs/benchmark.md, "DoorPassing")
     qcp:
       random_admission: each   # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing")
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
