@@ -35,6 +35,7 @@ defaults:
   planner:                # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults
     n_steps: 5
     n_simulations: 32
+    refit: step            # Q-hat refit after every team step, as Alg. 1 refits within the iteration (docs/algorithm.md)
   qcp:
     lambda_0: 0.5
     eps_admissible: 0.3
@@ -69,7 +70,6 @@ games:
       n_steps: 10
       n_simulations: 32
       samples: tree        # every expanded edge teaches Q-hat: 5 iterations give few executed steps
-      refit: step          # Q-hat refit after every team step (Alg. 1's T refits): it prunes from iteration 2
     qcp-paper: {policy_kwargs: {max_components: 5}}
   door:
     env: qcp/DoorPassing-v0
@@ -79,8 +79,6 @@ games:
       n_steps: 10          # T: the crossing takes ~9 team steps; 5-step iterations never teach Q-hat its end
       n_simulations: 32
       samples: tree        # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
-      refit: step          # Q-hat refit after every team step (Alg. 1's refits within the iteration): the crossing's
-                           # value reaches the start in 29 iterations (docs/benchmark.md, "DoorPassing")
     qcp:
       random_admission: each   # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing")
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
