@@ -226,6 +226,7 @@ def test_qcp_admissible_rule():
     harmonic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0, lambda_schedule="harmonic")  # 1 - 0.5 / i
     assert [harmonic.threshold_multiplier(i) for i in (1, 2, 4, 50)] == pytest.approx([0.5, 0.75, 0.875, 0.99])
     assert list(harmonic.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
+    assert list(harmonic.admissible(mean, zero_var, rng, iteration=2)) == [0]
     with pytest.raises(ValueError, match="lambda_schedule"):
         QCPAdmissible(lambda_schedule="cosine")
     assert list(rule.admissible(mean, zero_var, rng, iteration=3)) == [0]
