@@ -4,11 +4,15 @@ experiment's paired seeds: success by plan, states expanded per iteration, final
     python scripts/settings_sweep.py door qcp --seeds 0-7 --set samples=tree
     python scripts/settings_sweep.py coopnav qcp --seeds 0-7 --iterations 12 --plan-episodes 0 \
         --set lambda_schedule=quadratic --against vanilla-uct
+    python scripts/settings_sweep.py door td-search --seeds 0-9 --env start_rows=2 --set n_steps=10
 
 Each run is `eval.experiment.run_one` of the spec `python -m eval paper` would make (same run seed,
 same evaluation episodes), with the `--set` hyperparameters merged over the experiment file's.
 `--against ALGO` runs ALGO with the same changes (and seeds) and prints the per-iteration ratio of
-expanded states, mean over seeds of the per-seed ratios. Prints one JSON line per algorithm.
+expanded states, mean over seeds of the per-seed ratios. `--env KEY=VALUE` plays a variant of the
+game: its scenario built with those keywords (e.g. the door's `start_rows`, `rows`, `side_columns`),
+registered under a new gymnasium id that the (forked) workers inherit. Prints one JSON line per
+algorithm.
 """
 
 from __future__ import annotations
@@ -32,12 +36,29 @@ def seed_list(text: str) -> list[int]:
     return [int(t) for t in text.split(",")]
 
 
+def variant_env(env_id: str, env_kwargs: dict) -> str:
+    """``env_id`` with its scenario keywords changed, registered under a new id (``...Variant-v0``)."""
+    import gymnasium as gym
+
+    import qcp_envs  # noqa: F401  (registers the games)
+
+    base = gym.spec(env_id)
+    variant = f"{base.namespace}/{base.name}Variant-v{base.version}"
+    if variant not in gym.registry:  # a second algorithm of the same invocation plays the same variant
+        gym.register(variant, entry_point=base.entry_point, max_episode_steps=base.max_episode_steps,
+                     kwargs={**base.kwargs, **env_kwargs})
+    gym.make(variant).close()  # a misspelt keyword fails here, before any run
+    return variant
+
+
 def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: int | None, plan_episodes: int,
-          eval_episodes: int, workers: int) -> dict:
+          eval_episodes: int, workers: int, env_kwargs: dict | None = None) -> dict:
     config = load_experiment("paper")
     specs = plan_runs(config, algorithms=[algo], games=[game], seeds=seeds)
-    specs = [dataclasses.replace(s, hyperparameters={**s.hyperparameters, **settings}, plan_episodes=plan_episodes,
-                                 eval_episodes=eval_episodes, iterations=iterations or s.iterations)
+    env = variant_env(specs[0].env, env_kwargs) if env_kwargs else specs[0].env
+    specs = [dataclasses.replace(s, env=env, hyperparameters={**s.hyperparameters, **settings},
+                                 plan_episodes=plan_episodes, eval_episodes=eval_episodes,
+                                 iterations=iterations or s.iterations)
              for s in sorted(specs, key=lambda s: s.seed)]
     start = time.perf_counter()
     with Pool(workers) as pool:
@@ -46,7 +67,7 @@ def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: in
     expanded = np.array([[rec["expanded_states"] for rec in r["records"]] for r in results], dtype=float)
     reward = np.array([[rec["normalized_reward"] for rec in r["records"]] for r in results])
     final = int(config.get("final_iterations", 5))
-    return {"game": game, "algo": algo, "settings": settings, "seeds": seeds,
+    return {"game": game, "algo": algo, "settings": settings, "env_kwargs": env_kwargs or {}, "seeds": seeds,
             "plan_success": float(np.mean([x.get("plan_success_rate", np.nan) for x in last])),
             "plan_success_by_seed": [x.get("plan_success_rate") for x in last],
             "greedy_success": float(np.mean([x.get("eval_success_rate", np.nan) for x in last])),
@@ -62,6 +83,8 @@ def main(argv=None) -> None:
     parser.add_argument("algo")
     parser.add_argument("--seeds", default="0-7")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                        help="a scenario keyword of the game's variant (repeatable)")
     parser.add_argument("--iterations", type=int)
     parser.add_argument("--plan-episodes", type=int, default=10)
     parser.add_argument("--eval-episodes", type=int, default=0)
@@ -69,9 +92,10 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     settings = apply_sets({}, args.set)
+    env_kwargs = apply_sets({}, args.env)
     seeds = seed_list(args.seeds)
     rows = [sweep(args.game, algo, seeds, settings, args.iterations, args.plan_episodes, args.eval_episodes,
-                  args.workers) for algo in [args.algo] + ([args.against] if args.against else [])]
+                  args.workers, env_kwargs) for algo in [args.algo] + ([args.against] if args.against else [])]
     if args.against:
         ratio = (rows[0]["_expanded"] / rows[1]["_expanded"]).mean(axis=0)
         rows[0]["ratio_by_iteration"] = ratio.round(3).tolist()
