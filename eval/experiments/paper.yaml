@@ -76,7 +76,7 @@ games:
     label: DoorPassing
     iterations: 29
     planner:
-      n_steps: 10          # T: the crossing takes ~9 team steps; 5-step iterations never teach Q-hat its end
+      n_steps: 14          # T: the optimal crossing takes ~11 team steps; shorter iterations rarely teach Q-hat its end
       n_simulations: 32
       samples: tree        # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
     qcp:

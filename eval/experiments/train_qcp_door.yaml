@@ -1,7 +1,12 @@
 # Hyperparameters for `python -m train --algo qcp --env qcp/DoorPassing-v0 --config train_qcp_door`
 # (a flat mapping: every key is a keyword argument of baselines.make_agent; --set overrides them).
-n_steps: 10
+# The door's settings of the paper experiment (eval/experiments/paper.yaml, games.door), with
+# half its simulations per search for a quicker first run.
+n_steps: 14              # T: the optimal crossing takes 11.2 team steps (docs/envs.md)
 n_simulations: 16
+refit: step              # Q-hat refit after every team step (docs/algorithm.md)
+samples: tree            # every expanded edge of every search teaches Q-hat
 lambda_0: 0.5
 eps_admissible: 0.3
+random_admission: each   # each inadmissible action admitted w.p. eps_admissible
 # the paper's approximator instead of the default MLP: --set policy=GMMPolicy --set policy_kwargs.max_components=6
