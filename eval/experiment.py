@@ -7,13 +7,16 @@ agent through ``baselines.make_agent``, trains it for its budget, evaluates the 
 a few greedy episodes and returns its per-iteration history as records; the driver
 (:func:`run_sweep`) writes each run's CSV as its result arrives (temp file + ``os.replace``), so
 an interrupted sweep loses at most the runs in flight and a rerun redoes only what is missing.
-A run's CSV carries a hash of its spec: a CSV from another configuration is not taken as done.
+A run's CSV carries a hash of its spec and of the game itself (:func:`game_fingerprint`): a CSV
+from another configuration, or from an earlier version of the game under the same id, is not
+taken as done.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import functools
 import hashlib
 import json
 import multiprocessing
@@ -42,6 +45,29 @@ def is_timing_column(name: str) -> bool:
     base = re.sub(r"_(mean|lo|hi|std|iqm)$", "", name)
     return base in TIMING_COLUMNS or base.endswith("_time") or base.endswith("_seconds")
 RUN_COLUMNS = ["game", "env", "algo", "seed", "run_seed", "spec_hash"]
+
+
+@functools.lru_cache(maxsize=None)
+def game_fingerprint(env_id: str) -> str:
+    """A digest of the game itself (starts and a few steps of its model): a game changed under the
+    same id (another release, an edited scenario, re-registered keywords) gets a new digest, so its
+    runs and reference rows are redone rather than resumed. One model build per id and process."""
+    import numpy as np
+
+    from qcp_envs import make_model
+
+    game = make_model(env_id)
+    try:
+        rng = np.random.default_rng(0)
+        starts = game.sample_initial_states(rng, 4)
+        actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
+        nxt, reward, success = game.dynamics(starts, actions)
+    finally:
+        game.close()
+    digest = hashlib.sha1()
+    for part in (starts, nxt, reward, success.astype(np.int8)):
+        digest.update(np.ascontiguousarray(part).tobytes())
+    return digest.hexdigest()[:12]
 
 
 def derive_seed(*parts: Any) -> int:
@@ -83,6 +109,7 @@ class RunSpec:
     def spec_hash(self) -> str:
         payload = {k: v for k, v in dataclasses.asdict(self).items() if k != "tensorboard_dir"}
         payload["seeding"] = self.SEEDING
+        payload["game_fingerprint"] = game_fingerprint(self.env)  # a changed game under the same id
         return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def csv_path(self, out: pathlib.Path) -> pathlib.Path:

@@ -91,27 +91,10 @@ def _definition(config: Mapping[str, Any], game: str) -> dict[str, Any] | None:
             "planner": {k: v for k, v in planner.items() if k not in ("policy_kwargs",)}}
 
 
-def _game_fingerprint(env_id: str) -> str:
-    """A digest of the game itself (starts and a few steps of its model): a changed game is a new
-    reference even where the experiment file did not change."""
-    import numpy as np
-
-    from qcp_envs import make_model
-
-    game = make_model(env_id)
-    rng = np.random.default_rng(0)
-    starts = game.sample_initial_states(rng, 4)
-    actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
-    nxt, reward, success = game.dynamics(starts, actions)
-    game.close()
-    digest = hashlib.sha1()
-    for part in (starts, nxt, reward, success.astype(np.int8)):
-        digest.update(np.ascontiguousarray(part).tobytes())
-    return digest.hexdigest()[:12]
-
-
 def _hash(definition: Mapping[str, Any]) -> str:
-    key = {**definition, "game_fingerprint": _game_fingerprint(definition["env"])}
+    from eval.experiment import game_fingerprint
+
+    key = {**definition, "game_fingerprint": game_fingerprint(definition["env"])}
     return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
