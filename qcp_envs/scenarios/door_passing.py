@@ -37,7 +37,8 @@ class DoorPassingScenario(Scenario):
     :param rows: rows of cells; the door is the wall's cell in the top row.
     :param start_rows: starts and targets are drawn in the lowest ``start_rows`` rows (below the
         door, so that the team must move away from its targets to cross). Default 1: every start is
-        the paper's case "the door is far from the robot" (docs/envs.md measures the alternatives).
+        the paper's case "the door is far from the robot" (docs/envs.md measures the alternatives);
+        ``None``: every row below the door's.
     :param weights: weights of (nearness to the targets, clearance from the wall, robot
         separation); non-negative, summing to 1.
     :param shaping: the weighted sum is scaled by this factor, in (0, 1); success pays 1.
@@ -58,14 +59,14 @@ class DoorPassingScenario(Scenario):
     feature_names = tuple(f"robot_{i}_{f}" for i in range(2) for f in ("r_x", "r_y", "t_x", "t_y"))
     state_dim = 8
 
-    def __init__(self, *, side_columns: int = 3, rows: int = 3, start_rows: int = 1,
+    def __init__(self, *, side_columns: int = 3, rows: int = 3, start_rows: int | None = 1,
                  weights: tuple[float, float, float] = (0.8, 0.1, 0.1), shaping: float = 0.4,
                  distance_scale: float = 1.0, clearance_scale: float = 1.0, safe_separation: float = 3.0,
                  slip_prob: float = 0.05, max_cycles: int | None = None) -> None:
         super().__init__(slip_prob=slip_prob, max_cycles=max_cycles)
         self.side_columns = check_positive_int("side_columns", side_columns, minimum=2)
         self.rows = check_positive_int("rows", rows, minimum=2)
-        self.start_rows = check_positive_int("start_rows", start_rows)
+        self.start_rows = check_positive_int("start_rows", rows - 1 if start_rows is None else start_rows)
         if self.start_rows >= self.rows:
             raise ValueError(f"start_rows={start_rows} must be below the door's row: at most rows - 1 = {rows - 1}")
         w = np.asarray(weights, dtype=np.float64)
