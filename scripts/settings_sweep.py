@@ -44,9 +44,9 @@ def variant_env(env_id: str, env_kwargs: dict) -> str:
 
     base = gym.spec(env_id)
     variant = f"{base.namespace}/{base.name}Variant-v{base.version}"
-    if variant not in gym.registry:  # a second algorithm of the same invocation plays the same variant
-        gym.register(variant, entry_point=base.entry_point, max_episode_steps=base.max_episode_steps,
-                     kwargs={**base.kwargs, **env_kwargs})
+    gym.registry.pop(variant, None)  # a later call with other keywords must not play the earlier variant
+    gym.register(variant, entry_point=base.entry_point, max_episode_steps=base.max_episode_steps,
+                 kwargs={**base.kwargs, **env_kwargs})
     gym.make(variant).close()  # a misspelt keyword fails here, before any run
     return variant
 
