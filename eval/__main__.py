@@ -1,10 +1,12 @@
 """``python -m eval`` / ``qcp-eval``: the paper's experiment and its report.
 
     python -m eval paper --quick --out results/quick      # CI-sized, < 2 minutes on 2 cores
-    python -m eval paper --out results/paper               # the full run: 3 games x 4 planners x 10 seeds
+    python -m eval paper --out results/paper               # the run of record: 20 evaluation seeds
+    python -m eval paper --seed-set tuning --out results/t # the same on the tuning seeds
     python -m eval paper --all --workers 2                 # + the model-free learners (dqn, ppo)
     python -m eval paper --backend ray --address auto      # on a running Ray cluster
     python -m eval report --out results/paper              # figures / tables / claims from existing CSVs
+    python -m eval publish --out results/paper             # its small outputs into docs/results/
     python -m eval list                                    # games and algorithms
 
 An interrupted sweep resumes where it stopped when run again with the same arguments.
@@ -22,8 +24,9 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one thread per run
     os.environ.setdefault(_var, "1")
 
-from eval.configs import (PAPER_CONFIG, ConfigError, apply_experiment_sets, check_experiment,  # noqa: E402
-                          load_experiment, packaged_configs)
+from eval.configs import (PAPER_CONFIG, SEED_SETS, ConfigError, apply_experiment_sets,  # noqa: E402
+                          check_experiment, describe_seeds, limit_seeds, load_experiment, packaged_configs,
+                          run_seed_set, run_seeds)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -43,7 +46,11 @@ def _parser() -> argparse.ArgumentParser:
                             "--set games.coopnav.planner.n_simulations=16 (repeatable)")
         q.add_argument("--games", nargs="+", default=None, help="only these games (keys of the config's games:)")
         q.add_argument("--algos", nargs="+", default=None, help="only these algorithms")
-        q.add_argument("--seeds", type=int, default=None, help="number of seeds (default: the config's)")
+        q.add_argument("--seed-set", choices=SEED_SETS, default=None,
+                       help="the experiment file's seed set to run: evaluation (the run of record, the default) "
+                            "or tuning (the seeds settings are chosen on)")
+        q.add_argument("--seeds", type=int, default=None, metavar="N",
+                       help="only the first N seeds of the set (default: all of them)")
         q.add_argument("--smooth", type=_iterations, default=1, metavar="K",
                        help="figures: average each seed's reward curve over its last K iterations (default 1: none)")
 
@@ -59,6 +66,11 @@ def _parser() -> argparse.ArgumentParser:
 
     report = sub.add_parser("report", help="figures, table and claims from the CSVs of an earlier run")
     common(report)
+    publish = sub.add_parser("publish", help="copy a finished run's small outputs (tables, claims, per-seed table, "
+                             "figures, experiment.json) into a folder of record, e.g. docs/results, and render its "
+                             "results.md and claims.md from them")
+    publish.add_argument("--out", required=True, help="the finished run's folder (python -m eval paper --out ...)")
+    publish.add_argument("--to", default="docs/results", help="the folder of record (default: docs/results)")
     sub.add_parser("list", help="the games and algorithms")
     return p
 
@@ -96,11 +108,13 @@ def _setup(args):
 
     config = load_experiment(args.config, quick=args.quick)
     apply_experiment_sets(config, args.set)
+    if args.seed_set is not None:
+        config["seed_set"] = args.seed_set
+    check_experiment(config, baselines.algorithm_names())
     if args.seeds is not None:
         if args.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
-        config["seeds"] = args.seeds
-    check_experiment(config, baselines.algorithm_names())
+        limit_seeds(config, args.seeds)
     check_reference(config, baselines.algorithm_names())
     algos = _algorithms(config, args)
     out = pathlib.Path(args.out or ("results/quick" if args.quick else "results/paper"))
@@ -123,8 +137,8 @@ def _setup(args):
     return config, out, algos, specs
 
 
-def _report(config, out, specs, algos, wall, smooth=1):
-    from eval.claims import check_claims, write_claims
+def _report(config, out, specs, algos, wall, smooth=1, runs_done=None):
+    from eval.claims import check_claims
     from eval.experiment import combine
     from eval.reference import reference_runs
     from eval.report import per_run, write_report
@@ -134,18 +148,39 @@ def _report(config, out, specs, algos, wall, smooth=1):
     final = int(config.get("final_iterations", 5))
     reference = reference_runs(config, out, games=list(dict.fromkeys(frame["game"])))
     results = check_claims(frame, per_run(frame, final), final)
-    claims_md = write_claims(results, out)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
-                       claims_md=claims_md, smooth=smooth, reference=reference)
-    atomic = __import__("eval.experiment", fromlist=["atomic_write_text"]).atomic_write_text
-    atomic(out / "timing.json", json.dumps(rep["timing"], indent=2) + "\n")
+                       claims=results, smooth=smooth, reference=reference, runs_done=runs_done)
     print()
     print(rep["table"])
     for r in results:
         print(f"[{r['verdict']:>13}] {r.get('game', r['env'])}: {r['claim']}")
-    print(f"\nwrote {out}/metrics.csv, {out}/results.md, {out}/claims.md, {out}/claims.json, "
+    print(f"\nwrote {out}/metrics.csv, {out}/results.md, {out}/claims.md, {out}/claims.json, {out}/per_seed.csv, "
           f"{len(rep['figures'])} figures in {out}/figures/")
     return results
+
+
+def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Path) -> int:
+    """Copy the small outputs of the run in ``out`` into ``to`` (replacing what was there) and
+    render results.md and claims.md from them, so every table in the folder of record is one the
+    run wrote (eval.report.render_report)."""
+    from eval.experiment import atomic_write_bytes
+    from eval.report import SMALL_OUTPUTS, render_report
+
+    missing = [name for name in SMALL_OUTPUTS if not (out / name).is_file()]
+    if missing:
+        parser.error(f"--out {str(out)!r} is not a finished run: it has no {', '.join(missing)} "
+                     "(python -m eval paper --out ... writes them)")
+    if json.loads((out / "experiment.json").read_text()).get("quick"):
+        print(f"note: {out} is a --quick run; its reports say so in their first line", file=sys.stderr)
+    figures = sorted((out / "figures").glob("*.png"))
+    if to.exists():
+        for old in [*(to / name for name in (*SMALL_OUTPUTS, "results.md", "claims.md")), *(to / "figures").glob("*.png")]:
+            old.unlink(missing_ok=True)
+    for path in [*(out / name for name in SMALL_OUTPUTS), *figures]:
+        atomic_write_bytes(to / path.relative_to(out), path.read_bytes())
+    render_report(to)
+    print(f"published {out} -> {to}: {', '.join(SMALL_OUTPUTS)}, results.md, claims.md, {len(figures)} figures")
+    return 0
 
 
 def _iterations(text: str) -> int:
@@ -159,7 +194,8 @@ def _experiment_record(config, algos, specs, quick) -> dict:
     """experiment.json: the resolved experiment and what produced it (package versions, git commit)."""
     from eval.experiment import provenance
 
-    return {"config": config, "algorithms": algos, "runs": len(specs), "quick": quick, **provenance()}
+    return {"config": config, "algorithms": algos, "runs": len(specs), "quick": quick,
+            "seed_set": run_seed_set(config), "run_seeds": run_seeds(config), **provenance()}
 
 
 def _terminate_on_sigterm() -> None:
@@ -188,11 +224,13 @@ def main(argv: list[str] | None = None) -> int:
         print("gymnasium ids:", ", ".join(qcp_envs.GAMES))
         print("packaged configs (--config NAME):", ", ".join(packaged_configs()))
         return 0
+    if args.command == "publish":
+        return _publish(parser, pathlib.Path(args.out), pathlib.Path(args.to))
     try:
         config, out, algos, specs = _setup(args)
     except ConfigError as exc:
         parser.error(str(exc))
-    wall = None
+    wall = runs_done = None
     if args.command == "paper":
         from eval.experiment import atomic_write_text, run_sweep
 
@@ -200,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
             _experiment_record(config, algos, specs, args.quick), indent=2,
             default=str) + "\n")
         print(f"{len(specs)} runs ({len({s.game for s in specs})} games x {len(algos)} algorithms x "
-              f"{len({s.seed for s in specs})} seeds) -> {out}  [backend {args.backend}, {args.workers} workers]")
+              f"{len({s.seed for s in specs})} {run_seed_set(config)} seeds {describe_seeds(run_seeds(config))}) "
+              f"-> {out}  [backend {args.backend}, {args.workers} workers]")
         t0 = time.perf_counter()
         previous = _terminate_on_sigterm()
         try:
@@ -213,11 +252,12 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(signal.SIGTERM, previous)
         wall = time.perf_counter() - t0
         print(f"ran {len(sweep['done'])} runs, skipped {len(sweep['skipped'])} complete ones, in {wall:.1f} s")
+        runs_done = len(sweep["done"])
     else:
         from eval.experiment import remove_stale_temp_files
 
         remove_stale_temp_files(out)  # of a report that was killed
-    _report(config, out, specs, algos, wall, smooth=args.smooth)
+    _report(config, out, specs, algos, wall, smooth=args.smooth, runs_done=runs_done)
     return 0
 
 

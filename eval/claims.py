@@ -1,40 +1,51 @@
-"""The paper's claims (Sec. IV-B to IV-D) checked against the measured runs.
+"""The paper's claims (Sec. IV-B to IV-D), decided by paired statistics over seeds.
 
-Definitions (also in docs/benchmark.md):
+Seed k of a game gives every algorithm the same start states and evaluation episodes, so each
+claim is a statement about quantities computed **per seed** (a reward difference, a ratio of
+expanded states, a success rate) and averaged over the seeds every algorithm it names has run.
+Its interval is a **paired percentile bootstrap over seeds**: each of 10,000 resamples draws n of
+the n seeds with replacement and recomputes the statistic from the resampled seeds of every
+algorithm at once (fixed seed 0, so the same CSVs always give the same verdicts).
+
+A claim is one or more one-sided tests ``statistic <= threshold`` (or ``>=``, ``<``, ``>``), each:
+
+* **HELD** when the whole 95 % interval lies on the claimed side of the threshold;
+* **NOT HELD** when the whole interval lies on the other side;
+* **INCONCLUSIVE** when it straddles the threshold (or there is one seed: no interval).
+
+A claim of several tests is NOT HELD when any test is, HELD when every test is, INCONCLUSIVE
+otherwise. Definitions (also in docs/benchmark.md, "The claims"):
 
 * a run's **final reward** is its normalized reward averaged over the last ``final_iterations``
-  iterations; an algorithm's is the mean over seeds, with a 95% percentile-bootstrap interval over
-  seeds (:func:`eval.report.bootstrap_interval`);
-* **explored states** of a planner's run: the states its searches expanded (each expanded node's
-  distinct successors, summed), in total at its last iteration; where a claim speaks of
-  iterations ("since first iterations", "during last iterations") the states expanded *in* each
-  iteration (``expanded_states``), from the second iteration on (in the first, ``Q-hat = 0``
-  and every planner that ranks by it admits every action); algorithms are compared by their
-  means over seeds;
-* reward A is **comparable** to reward B when ``|A - B| <= 10% of B`` or their 95% CIs overlap;
-* **remarkably fewer** states: at most 75% of the other's (25% fewer or more);
-* **poor** reward: below every other planner's mean and not comparable to Q-CP's;
-* "**about** x%" thresholds get 5 percentage points of slack (under about 45% -> <= 50%,
-  about 60% fewer -> at least 55% fewer).
-
-Door passing success: each planner's final agent acts ``plan_episodes`` full episodes by its
-searches (``agent.plan``, how the team acts) and ``info["is_success"]`` (both robots through the
-door and home) is counted; "fails to pass the door" is decided on that success rate, pooled over
-seeds. The reward over 5- or 10-step iterations does not decide it: on the door the deadlock pays
-more in the first steps than the detour of the crossing (docs/benchmark.md, "DoorPassing").
+  iterations;
+* **states expanded per iteration** (``expanded_states``) from the second iteration on (in the
+  first, Q-hat = 0 and every planner that ranks by it admits every action); a per-seed **ratio**
+  is the two algorithms' sums over the same iterations;
+* A's reward is **comparable** to (competitive with) B's when A is not worse than B by more than
+  10 % of B's mean: ``(mean(A - B)) / mean(B) >= -0.10`` (a non-inferiority test);
+* **remarkably fewer** states: a ratio of at most 0.75;
+* **poor** / **lower** reward: below by more than 10 % of the other's mean / below;
+* "**about** x %" thresholds get 5 percentage points of slack (under about 45 % -> <= 0.50,
+  about 60 % fewer -> at least 0.55 fewer);
+* door passing is counted on the episodes acted by the searches (``plan_success_rate`` per seed):
+  the reward of a T-step iteration cannot decide it (the deadlock pays more in the first steps
+  than the crossing's detour; docs/benchmark.md, "DoorPassing").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
+import operator
 import pathlib
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
 from eval.experiment import atomic_write_text
-from eval.report import Estimate, bootstrap_interval, success_interval
+from eval.report import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
 COMPARABLE_RELATIVE = 0.10
 REMARKABLY_FEWER = 0.75
@@ -43,10 +54,81 @@ ABOUT_SLACK = 0.05
 TD_FAILS_SUCCESS = 0.20
 
 COOPNAV, HANDOVER, DOOR = "qcp/CoopNav-3-v0", "qcp/YoubotHandover-v0", "qcp/DoorPassing-v0"
+HELD, NOT_HELD, INCONCLUSIVE, NOT_EVALUATED = "HELD", "NOT HELD", "INCONCLUSIVE", "NOT EVALUATED"
+VERDICTS = (HELD, NOT_HELD, INCONCLUSIVE, NOT_EVALUATED)
+_SIDES = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}
 
 
+# ---------------------------------------------------------------------- paired statistics
+def paired_bootstrap(per_seed: Mapping[str, np.ndarray], statistic: Callable[[Mapping[str, np.ndarray]], Any],
+                     confidence: float = CONFIDENCE, resamples: int = BOOTSTRAP_RESAMPLES,
+                     seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float, int]:
+    """``statistic`` of the per-seed quantities and its paired percentile bootstrap interval.
+
+    ``per_seed`` maps names to arrays whose first axis is the seed (the same seeds, in the same
+    order, for every name); ``statistic`` receives the **means over seeds** of each array, with a
+    leading resample axis in the bootstrap (shape ``(resamples, ...)``) and without it for the
+    point estimate, and returns a float (or an array over the resamples). Every resample draws one
+    set of seed indices for all names: the pairing. Returns ``(point, lo, hi, n_seeds)``; no
+    interval (NaN) for one seed."""
+    arrays = {k: np.asarray(v, dtype=float) for k, v in per_seed.items()}
+    n = {len(a) for a in arrays.values()}
+    if len(n) != 1:
+        raise ValueError(f"every quantity needs one value per seed, got lengths {sorted(n)}")
+    n_seeds = n.pop()
+    if n_seeds == 0:
+        return math.nan, math.nan, math.nan, 0
+    point = float(statistic({k: a.mean(axis=0) for k, a in arrays.items()}))
+    if n_seeds == 1:
+        return point, math.nan, math.nan, 1
+    idx = np.random.default_rng(seed).integers(0, n_seeds, size=(resamples, n_seeds))
+    stats = np.asarray(statistic({k: a[idx].mean(axis=1) for k, a in arrays.items()}), dtype=float)
+    lo, hi = np.quantile(stats, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return point, float(lo), float(hi), n_seeds
+
+
+def one_sided_verdict(lo: float, hi: float, side: str, threshold: float) -> str:
+    """HELD when the interval ``[lo, hi]`` lies wholly on the claimed ``side`` of ``threshold``
+    (``statistic <side> threshold``), NOT HELD when it lies wholly on the other, else INCONCLUSIVE."""
+    holds = _SIDES[side]
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return INCONCLUSIVE
+    if holds(hi, threshold) and holds(lo, threshold):
+        return HELD
+    if not holds(hi, threshold) and not holds(lo, threshold):
+        return NOT_HELD
+    return INCONCLUSIVE
+
+
+def combine_verdicts(verdicts: Sequence[str]) -> str:
+    """A conjunction: NOT HELD if any part is, HELD if every part is, else INCONCLUSIVE."""
+    if NOT_HELD in verdicts:
+        return NOT_HELD
+    if verdicts and all(v == HELD for v in verdicts):
+        return HELD
+    return INCONCLUSIVE
+
+
+@dataclasses.dataclass(frozen=True)
+class Test:
+    """One one-sided test of a claim: ``statistic(means) <side> threshold`` (see :func:`paired_bootstrap`)."""
+
+    name: str  # what the statistic is, e.g. "Q-CP / vanilla-UCT explored states"
+    quantities: Callable[["_Game", Sequence[int]], dict[str, np.ndarray]]  # per-seed arrays on the given seeds
+    statistic: Callable[[Mapping[str, np.ndarray]], Any]
+    side: str
+    threshold: float
+
+    def run(self, game: "_Game", seeds: Sequence[int]) -> dict[str, Any]:
+        point, lo, hi, n = paired_bootstrap(self.quantities(game, seeds), self.statistic)
+        return {"test": f"{self.name} {self.side} {_num(self.threshold)}", "statistic": self.name, "side": self.side,
+                "threshold": self.threshold, "estimate": point, "ci95": [lo, hi], "seeds": n,
+                "verdict": one_sided_verdict(lo, hi, self.side, self.threshold)}
+
+
+# ---------------------------------------------------------------------- per-seed quantities
 class _Game:
-    """Per-algorithm statistics of one game's runs."""
+    """Per-seed quantities of one game's runs (``frame``: per iteration; ``runs``: per run)."""
 
     def __init__(self, frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int) -> None:
         self.frame, self.runs, self.k = frame, runs, final_iterations
@@ -54,187 +136,176 @@ class _Game:
     def has(self, *algos: str) -> bool:
         return all(a in set(self.runs["algo"]) for a in algos)
 
-    def reward(self, algo: str) -> Estimate:
-        return bootstrap_interval(self.runs.loc[self.runs["algo"] == algo, "final_reward"].tolist())
+    def seeds(self, *algos: str) -> list[int]:
+        """The seeds every one of ``algos`` has run (the pairs)."""
+        sets = [set(self.runs.loc[self.runs["algo"] == a, "seed"]) for a in algos]
+        return sorted(set.intersection(*sets)) if sets else []
 
-    def states(self, algo: str) -> float:
-        return float(self.runs.loc[self.runs["algo"] == algo, "explored_states"].mean())
+    def run_value(self, algo: str, column: str, seeds: Sequence[int]) -> np.ndarray:
+        r = self.runs[self.runs["algo"] == algo].drop_duplicates("seed").set_index("seed")
+        return r[column].reindex(list(seeds)).to_numpy(dtype=float)
 
-    def states_last(self, algo: str) -> float:
-        """Mean states expanded per iteration over the last ``k`` iterations (means over seeds)."""
-        per_it = self.states_by_iteration(algo)
-        return float(per_it.iloc[-max(1, min(self.k, len(per_it))):].mean())
-
-    def states_by_iteration(self, algo: str) -> pd.Series:
-        """States expanded in each iteration after the first, mean over seeds (``expanded_states``;
-        the new states of the iteration for results written before that column existed)."""
+    def expanded(self, algo: str, seeds: Sequence[int]) -> np.ndarray:
+        """States expanded in each iteration after the first, shape ``(seeds, iterations - 1)``."""
         rows = self.frame[self.frame["algo"] == algo]
         column = "expanded_states" if "expanded_states" in rows and rows["expanded_states"].notna().all() else "new_states"
-        per_it = rows.groupby("iteration")[column].mean().sort_index()
-        return per_it[per_it.index > per_it.index.min()] if len(per_it) > 1 else per_it
-
-    def success(self, algo: str, mode: str = "eval") -> float | None:
-        """Success rate of ``algo``'s ``eval`` (greedy policy) or ``plan`` (searches) episodes,
-        pooled over seeds; None when none were played."""
-        rate, count = f"{mode}_success_rate", f"{mode}_episodes"
-        if rate not in self.runs:
-            return None
-        r = self.runs[self.runs["algo"] == algo]
-        if r[rate].isna().all():
-            return None
-        return float(success_interval(r[rate].tolist(), r[count].tolist() if count in r else None)[0])
+        table = rows.pivot_table(index="seed", columns="iteration", values=column, aggfunc="first").sort_index(axis=1)
+        table = table.reindex(list(seeds))
+        return table.to_numpy(dtype=float)[:, 1:] if table.shape[1] > 1 else table.to_numpy(dtype=float)
 
 
-def comparable(a: tuple, b: tuple) -> bool:
-    """Reward ``a`` comparable to ``b`` (``(mean, lo, hi, n)``): within 10% of b or CIs overlap."""
-    (ma, la, ha, _), (mb, lb, hb, _) = a, b
-    if not (np.isfinite(ma) and np.isfinite(mb)):
-        return False
-    return bool(abs(ma - mb) <= COMPARABLE_RELATIVE * abs(mb) or (la <= hb and lb <= ha))
+def _reward(algo: str) -> Callable[[_Game, Sequence[int]], np.ndarray]:
+    return lambda g, seeds: g.run_value(algo, "final_reward", seeds)
 
 
-def _r(t: tuple) -> dict[str, float]:
-    return {"mean": round(t[0], 4), "ci95": [round(t[1], 4), round(t[2], 4)], "seeds": t[3]}
+def _relative_difference(a: str, b: str, name: str, side: str, threshold: float) -> Test:
+    """``mean(A - B) / mean(B)`` of the final rewards, per seed paired."""
+    return Test(name, lambda g, s: {"a": _reward(a)(g, s), "b": _reward(b)(g, s)},
+                lambda m: (m["a"] - m["b"]) / m["b"], side, threshold)
 
 
-def _claim(game: str, cid: str, text: str, definition: str, needs: tuple[str, ...],
-           check: Callable[["_Game"], tuple[bool, dict[str, Any]]]) -> dict[str, Any]:
-    return {"game": game, "id": cid, "claim": text, "definition": definition, "needs": needs, "check": check}
+def _difference(a: str, b: str, column: str, name: str, side: str, threshold: float = 0.0) -> Test:
+    return Test(name, lambda g, s: {"d": g.run_value(a, column, s) - g.run_value(b, column, s)},
+                lambda m: m["d"], side, threshold)
 
 
-def _coopnav_claims() -> list[dict[str, Any]]:
-    def c1(g):
-        q, v = g.reward("qcp"), g.reward("vanilla-uct")
-        return comparable(q, v), {"qcp_reward": _r(q), "vanilla_reward": _r(v)}
+def _states_ratio(a: str, b: str, name: str, side: str, threshold: float, last: bool = False) -> Test:
+    """Mean over seeds of each seed's ratio of states expanded (after the first iteration; over the
+    last ``final_iterations`` iterations with ``last``)."""
+    def quantities(g, seeds):
+        qa, qb = g.expanded(a, seeds), g.expanded(b, seeds)
+        if last:
+            k = max(1, min(g.k, qa.shape[1]))
+            qa, qb = qa[:, -k:], qb[:, -k:]
+        return {"r": qa.sum(axis=1) / qb.sum(axis=1)}
+    return Test(name, quantities, lambda m: m["r"], side, threshold)
 
-    def c2(g):
-        q, v = g.states("qcp"), g.states("vanilla-uct")
-        return q <= REMARKABLY_FEWER * v, {"qcp_states": q, "vanilla_states": v, "ratio": round(q / v, 3)}
 
-    def c3(g):
-        t, q = g.states("td-search"), g.states("qcp")
-        return t < q, {"td_states": t, "qcp_states": q, "ratio": round(t / q, 3)}
+def _fewer_states_total(a: str, b: str, name: str, side: str, threshold: float) -> Test:
+    """Mean over seeds of each seed's ratio of total explored states at the end of the run."""
+    return Test(name, lambda g, s: {"r": g.run_value(a, "explored_states", s) / g.run_value(b, "explored_states", s)},
+                lambda m: m["r"], side, threshold)
 
-    def c4(g):
-        t, q = g.reward("td-search"), g.reward("qcp")
-        return comparable(t, q), {"td_reward": _r(t), "qcp_reward": _r(q)}
 
-    def c5(g):
-        r, v = g.states("random-uct"), g.states("vanilla-uct")
-        return r < v, {"random_states": r, "vanilla_states": v, "ratio": round(r / v, 3)}
+def _worst_iteration_ratio(a: str, b: str, name: str, side: str, threshold: float) -> Test:
+    """The largest, over the iterations after the first, of the mean over seeds of each seed's
+    ratio of states expanded in that iteration."""
+    return Test(name, lambda g, s: {"r": g.expanded(a, s) / g.expanded(b, s)},
+                lambda m: np.max(m["r"], axis=-1), side, threshold)
 
-    def c6(g):
-        r = g.reward("random-uct")
-        others = {a: g.reward(a) for a in ("qcp", "vanilla-uct", "td-search") if g.has(a)}
-        held = all(r[0] < o[0] for o in others.values()) and not comparable(r, g.reward("qcp"))
-        return held, {"random_reward": _r(r), **{f"{a}_reward": _r(o) for a, o in others.items()}}
 
-    G = COOPNAV
+def _success(algo: str, name: str, side: str, threshold: float) -> Test:
+    return Test(name, lambda g, s: {"p": g.run_value(algo, "plan_success_rate", s)}, lambda m: m["p"], side, threshold)
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    game: str  # gymnasium id
+    id: str
+    claim: str  # the paper's words
+    definition: str
+    needs: tuple[str, ...]
+    tests: tuple[Test, ...]
+
+
+def _coopnav_claims() -> list[Claim]:
+    G, m = COOPNAV, -COMPARABLE_RELATIVE
     return [
-        _claim(G, "coopnav-qcp-reward-comparable-to-vanilla", "Q-CP's reward is comparable to vanilla-UCT's",
-               "final reward within 10% of vanilla-UCT's or 95% CIs overlap", ("qcp", "vanilla-uct"), c1),
-        _claim(G, "coopnav-qcp-fewer-states-than-vanilla", "Q-CP explores remarkably fewer states than vanilla-UCT",
-               "Q-CP's total explored states <= 75% of vanilla-UCT's", ("qcp", "vanilla-uct"), c2),
-        _claim(G, "coopnav-td-fewer-states-than-qcp", "TD-search explores fewer states than Q-CP",
-               "TD-search's total explored states < Q-CP's", ("td-search", "qcp"), c3),
-        _claim(G, "coopnav-td-reward-comparable-to-qcp", "TD-search's reward is comparable to Q-CP's",
-               "final reward within 10% of Q-CP's or 95% CIs overlap", ("td-search", "qcp"), c4),
-        _claim(G, "coopnav-random-few-states", "random-UCT explores a low number of states",
-               "random-UCT's total explored states < vanilla-UCT's", ("random-uct", "vanilla-uct"), c5),
-        _claim(G, "coopnav-random-poor-reward", "random-UCT performs poorly",
-               "random-UCT's final reward below every other planner's and not comparable to Q-CP's",
-               ("random-uct", "qcp"), c6),
+        Claim(G, "coopnav-qcp-reward-comparable-to-vanilla", "Q-CP's reward is comparable to vanilla-UCT's",
+              "(Q-CP - vanilla-UCT) final reward / vanilla-UCT's >= -0.10", ("qcp", "vanilla-uct"),
+              (_relative_difference("qcp", "vanilla-uct", "(Q-CP - vanilla-UCT) / vanilla-UCT reward", ">=", m),)),
+        Claim(G, "coopnav-qcp-fewer-states-than-vanilla", "Q-CP explores remarkably fewer states than vanilla-UCT",
+              "Q-CP / vanilla-UCT explored states (per seed, at the end of the run) <= 0.75", ("qcp", "vanilla-uct"),
+              (_fewer_states_total("qcp", "vanilla-uct", "Q-CP / vanilla-UCT explored states", "<=",
+                                   REMARKABLY_FEWER),)),
+        Claim(G, "coopnav-td-fewer-states-than-qcp", "TD-search explores fewer states than Q-CP",
+              "TD-search / Q-CP explored states < 1", ("td-search", "qcp"),
+              (_fewer_states_total("td-search", "qcp", "TD-search / Q-CP explored states", "<", 1.0),)),
+        Claim(G, "coopnav-td-reward-comparable-to-qcp", "TD-search's reward is comparable to Q-CP's",
+              "(TD-search - Q-CP) final reward / Q-CP's >= -0.10", ("td-search", "qcp"),
+              (_relative_difference("td-search", "qcp", "(TD-search - Q-CP) / Q-CP reward", ">=", m),)),
+        Claim(G, "coopnav-random-few-states", "random-UCT explores a low number of states",
+              "random-UCT / vanilla-UCT explored states < 1", ("random-uct", "vanilla-uct"),
+              (_fewer_states_total("random-uct", "vanilla-uct", "random-UCT / vanilla-UCT explored states", "<",
+                                   1.0),)),
+        Claim(G, "coopnav-random-poor-reward", "random-UCT performs poorly",
+              "(random-UCT - X) final reward / X's < -0.10 for X = Q-CP, vanilla-UCT, TD-search",
+              ("random-uct", "qcp", "vanilla-uct", "td-search"),
+              tuple(_relative_difference("random-uct", x, f"(random-UCT - {label}) / {label} reward", "<", m)
+                    for x, label in (("qcp", "Q-CP"), ("vanilla-uct", "vanilla-UCT"), ("td-search", "TD-search")))),
     ]
 
 
-def _handover_claims() -> list[dict[str, Any]]:
-    def h1(g):
-        v, q = g.reward("vanilla-uct"), g.reward("qcp")
-        return v[0] >= q[0] or comparable(v, q), {"vanilla_reward": _r(v), "qcp_reward": _r(q)}
-
-    def h2(g):
-        q, v = g.states_by_iteration("qcp"), g.states_by_iteration("vanilla-uct")
-        ratio = (q / v).dropna()
-        limit = 0.45 + ABOUT_SLACK
-        return bool(len(ratio) and (ratio <= limit).all()), {
-            "ratio_by_iteration": [round(float(x), 3) for x in ratio], "limit": limit}
-
-    def lower(algo):
-        def h(g):
-            a, q, v = g.reward(algo), g.reward("qcp"), g.reward("vanilla-uct")
-            return a[0] < q[0] and a[0] < v[0], {f"{algo}_reward": _r(a), "qcp_reward": _r(q),
-                                                  "vanilla_reward": _r(v)}
-        return h
-
+def _handover_claims() -> list[Claim]:
     G = HANDOVER
+
+    def lower(algo: str, label: str) -> tuple[Test, ...]:
+        return tuple(_difference(algo, x, "final_reward", f"{label} - {xl} final reward", "<")
+                     for x, xl in (("qcp", "Q-CP"), ("vanilla-uct", "vanilla-UCT")))
+
     return [
-        _claim(G, "handover-vanilla-competitive", "vanilla-UCT has competitive reward values",
-               "vanilla-UCT's final reward >= Q-CP's or comparable (within 10% / CIs overlap)",
-               ("vanilla-uct", "qcp"), h1),
-        _claim(G, "handover-qcp-under-45pct-states", "Q-CP expands under about 45% of vanilla-UCT's nodes since "
-               "the first iterations", "Q-CP / vanilla-UCT states expanded per iteration (means over seeds) <= 0.50 "
-               "in every iteration after the first", ("qcp", "vanilla-uct"), h2),
-        _claim(G, "handover-td-lower-reward", "TD-search reports a lower reward",
-               "TD-search's final reward below Q-CP's and vanilla-UCT's", ("td-search", "qcp", "vanilla-uct"),
-               lower("td-search")),
-        _claim(G, "handover-random-lower-reward", "random-UCT reports a lower reward",
-               "random-UCT's final reward below Q-CP's and vanilla-UCT's", ("random-uct", "qcp", "vanilla-uct"),
-               lower("random-uct")),
+        Claim(G, "handover-vanilla-competitive", "vanilla-UCT has competitive reward values",
+              "(vanilla-UCT - Q-CP) final reward / Q-CP's >= -0.10", ("vanilla-uct", "qcp"),
+              (_relative_difference("vanilla-uct", "qcp", "(vanilla-UCT - Q-CP) / Q-CP reward", ">=",
+                                    -COMPARABLE_RELATIVE),)),
+        Claim(G, "handover-qcp-under-45pct-states", "Q-CP expands under about 45% of vanilla-UCT's nodes since "
+              "the first iterations", "the largest over iterations 2.. of Q-CP / vanilla-UCT states expanded in the "
+              "iteration (mean over seeds of the per-seed ratios) <= 0.50", ("qcp", "vanilla-uct"),
+              (_worst_iteration_ratio("qcp", "vanilla-uct", "worst iteration's Q-CP / vanilla-UCT expanded states",
+                                      "<=", 0.45 + ABOUT_SLACK),)),
+        Claim(G, "handover-td-lower-reward", "TD-search reports a lower reward",
+              "TD-search - Q-CP and TD-search - vanilla-UCT final reward < 0", ("td-search", "qcp", "vanilla-uct"),
+              lower("td-search", "TD-search")),
+        Claim(G, "handover-random-lower-reward", "random-UCT reports a lower reward",
+              "random-UCT - Q-CP and random-UCT - vanilla-UCT final reward < 0", ("random-uct", "qcp", "vanilla-uct"),
+              lower("random-uct", "random-UCT")),
     ]
 
 
-def _door_claims() -> list[dict[str, Any]]:
-    def d1(g):
-        q, v = g.states_last("qcp"), g.states_last("vanilla-uct")
-        reduction = 1 - q / v
-        return reduction >= 0.60 - ABOUT_SLACK, {"qcp_states_last": q, "vanilla_states_last": v,
-                                                 "reduction": round(reduction, 3), "needed": 0.60 - ABOUT_SLACK}
-
-    def d2(g):
-        st, sq = g.success("td-search", "plan"), g.success("qcp", "plan")
-        if st is None or sq is None:
-            return False, {"reason": "plan_episodes = 0: no episodes acted by the searches to count successes in"}
-        held = st <= TD_FAILS_SUCCESS and st < sq
-        return held, {"td_plan_success_rate": st, "qcp_plan_success_rate": sq, "td_at_most": TD_FAILS_SUCCESS}
-
+def _door_claims() -> list[Claim]:
     G = DOOR
     return [
-        _claim(G, "door-qcp-60pct-fewer-states", "Q-CP explores about 60% fewer states than vanilla-UCT in the last "
-               "iterations", "1 - Q-CP / vanilla-UCT states expanded per iteration (mean over the last iterations) "
-               ">= 0.55",
-               ("qcp", "vanilla-uct"), d1),
-        _claim(G, "door-td-fails", "TD-search fails to pass the door (no competitive policy)",
-               f"TD-search's searches get both robots through the door and home in <= {TD_FAILS_SUCCESS:.0%} of "
-               "their episodes (success by plan, pooled over seeds), and less often than Q-CP's",
-               ("td-search", "qcp"), d2),
+        Claim(G, "door-qcp-60pct-fewer-states", "Q-CP explores about 60% fewer states than vanilla-UCT in the last "
+              "iterations", "Q-CP / vanilla-UCT states expanded over the last iterations (per seed) <= 0.45, i.e. "
+              "at least 55 % fewer", ("qcp", "vanilla-uct"),
+              (_states_ratio("qcp", "vanilla-uct", "Q-CP / vanilla-UCT expanded states, last iterations", "<=",
+                             1 - (0.60 - ABOUT_SLACK), last=True),)),
+        Claim(G, "door-td-fails", "TD-search fails to pass the door (no competitive policy)",
+              f"TD-search's searches get both robots through the door and home in <= {TD_FAILS_SUCCESS:.0%} of "
+              "their episodes (mean over seeds of the per-seed success by plan), and less often than Q-CP's",
+              ("td-search", "qcp"),
+              (_success("td-search", "TD-search success by plan", "<=", TD_FAILS_SUCCESS),
+               _difference("qcp", "td-search", "plan_success_rate", "Q-CP - TD-search success by plan", ">"))),
     ]
 
 
-def all_claims() -> list[dict[str, Any]]:
+def all_claims() -> list[Claim]:
     return _coopnav_claims() + _handover_claims() + _door_claims()
 
 
 def check_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int) -> list[dict[str, Any]]:
-    """Evaluate every claim whose game was run: HELD / NOT HELD with the measured numbers, or
-    NOT EVALUATED when the game or an algorithm it needs is missing."""
+    """Evaluate every claim whose game was run: a three-way verdict with each test's estimate,
+    paired 95 % interval and number of seeds, or NOT EVALUATED when the game or an algorithm it
+    needs is missing."""
     env_of_game = frame.groupby("game")["env"].first().to_dict()
     results = []
     for c in all_claims():
-        games = [g for g, e in env_of_game.items() if e == c["game"]]
-        out = {k: c[k] for k in ("id", "claim", "definition")}
-        out["env"] = c["game"]
+        games = [g for g, e in env_of_game.items() if e == c.game]
+        out = {"id": c.id, "claim": c.claim, "definition": c.definition, "env": c.game}
         if not games:
-            results.append({**out, "verdict": "NOT EVALUATED", "measured": {"reason": "game not run"}})
+            results.append({**out, "verdict": NOT_EVALUATED, "reason": "game not run", "tests": []})
             continue
         gk = games[0]
         g = _Game(frame[frame["game"] == gk], runs[runs["game"] == gk], final_iterations)
-        missing = [a for a in c["needs"] if not g.has(a)]
+        missing = [a for a in c.needs if not g.has(a)]
         if missing:
-            results.append({**out, "game": gk, "verdict": "NOT EVALUATED",
-                            "measured": {"reason": f"algorithms not run: {missing}"}})
+            results.append({**out, "game": gk, "verdict": NOT_EVALUATED, "reason": f"algorithms not run: {missing}",
+                            "tests": []})
             continue
-        held, measured = c["check"](g)
-        results.append({**out, "game": gk, "verdict": "HELD" if held else "NOT HELD", "measured": _plain(measured)})
+        seeds = g.seeds(*c.needs)
+        tests = [t.run(g, seeds) for t in c.tests]
+        results.append({**out, "game": gk, "verdict": combine_verdicts([t["verdict"] for t in tests]),
+                        "seeds": len(seeds), "tests": _plain(tests)})
     return results
 
 
@@ -244,40 +315,52 @@ def _plain(x: Any) -> Any:
     if isinstance(x, (list, tuple)):
         return [_plain(v) for v in x]
     if isinstance(x, (np.floating, float)):
-        return round(float(x), 4)
+        return None if not np.isfinite(x) else round(float(x), 4)
     if isinstance(x, np.integer):
         return int(x)
     return x
 
 
-def _measured_text(m: Mapping[str, Any]) -> str:
-    parts = []
-    for k, v in m.items():
-        if isinstance(v, dict) and "mean" in v:
-            parts.append(f"{k} {v['mean']:.3f} [{v['ci95'][0]:.3f}, {v['ci95'][1]:.3f}]")
-        elif isinstance(v, float):
-            parts.append(f"{k} {v:,.3f}" if abs(v) < 100 else f"{k} {v:,.0f}")
-        else:
-            parts.append(f"{k} {v}")
-    return "; ".join(parts)
+def _num(value: float | None) -> str:
+    """The claims' one rounding rule (the table's for rewards and rates): 3 decimals, or a whole
+    number with thousands separators from 100 up."""
+    if value is None or not np.isfinite(value):
+        return "n/a"
+    return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3f}"
 
 
-def claims_markdown(results: list[dict[str, Any]]) -> str:
-    held = sum(r["verdict"] == "HELD" for r in results)
-    lines = ["## The paper's claims", "",
-             f"{held} of {len(results)} claims HELD (definitions: docs/benchmark.md, eval/claims.py).", "",
-             "| game | claim | verdict | test | measured |", "|---|---|---|---|---|"]
+def _test_text(t: Mapping[str, Any]) -> str:
+    lo, hi = t["ci95"]
+    interval = f"[{_num(lo)}, {_num(hi)}]" if lo is not None and hi is not None else "(no interval)"
+    return f"{t['statistic']} {_num(t['estimate'])} {interval} ({t['verdict']}: {t['side']} {_num(t['threshold'])})"
+
+
+def verdict_counts(results: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    return {v: sum(r["verdict"] == v for r in results) for v in VERDICTS if any(r["verdict"] == v for r in results)}
+
+
+def claims_markdown(results: list[dict[str, Any]], header: str = "") -> str:
+    counts = verdict_counts(results)
+    summary = ", ".join(f"{n} {v}" for v, n in counts.items())
+    lines = ([header, ""] if header else []) + [
+        "## The paper's claims", "",
+        f"{len(results)} claims: {summary}. Each test is a paired 95 % bootstrap interval over the seeds "
+        "(HELD: the interval is on the claimed side of the threshold; NOT HELD: on the other; INCONCLUSIVE: "
+        "it straddles it; definitions: docs/benchmark.md, eval/claims.py).", "",
+        "| game | claim | verdict | seeds | test | measured (estimate [95 % interval]) |", "|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r.get('game', r['env'])} | {r['claim']} | **{r['verdict']}** | {r['definition']} | "
-                     f"{_measured_text(r['measured'])} |")
+        measured = "; ".join(_test_text(t) for t in r["tests"]) or r.get("reason", "")
+        lines.append(f"| {r.get('game', r['env'])} | {r['claim']} | **{r['verdict']}** | {r.get('seeds', '')} | "
+                     f"{r['definition']} | {measured} |")
     return "\n".join(lines) + "\n"
 
 
-def write_claims(results: list[dict[str, Any]], out: pathlib.Path) -> str:
-    text = claims_markdown(results)
+def write_claims(results: list[dict[str, Any]], out: pathlib.Path, header: str = "") -> str:
+    text = claims_markdown(results, header)
     atomic_write_text(pathlib.Path(out) / "claims.md", text)
     atomic_write_text(pathlib.Path(out) / "claims.json", json.dumps(results, indent=2) + "\n")
     return text
 
 
-__all__ = ["check_claims", "write_claims", "claims_markdown", "comparable", "all_claims"]
+__all__ = ["check_claims", "write_claims", "claims_markdown", "all_claims", "paired_bootstrap", "one_sided_verdict",
+           "combine_verdicts", "verdict_counts", "HELD", "NOT_HELD", "INCONCLUSIVE", "NOT_EVALUATED", "VERDICTS"]

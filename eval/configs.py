@@ -171,13 +171,98 @@ def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False)
 
 
 #: what an experiment file holds at top level (``quick:`` is merged by --quick and then gone)
-EXPERIMENT_KEYS = ("experiment", "description", "seeds", "final_iterations", "eval_episodes", "plan_episodes",
-                   "reference", "algorithms",
+EXPERIMENT_KEYS = ("experiment", "description", "seeds", "seed_set", "final_iterations", "eval_episodes",
+                   "plan_episodes", "reference", "algorithms",
                    "extra_algorithms", "kinds", "defaults", "games")
 #: what a game of ``games:`` holds besides its layers of hyperparameters
 GAME_KEYS = ("env", "label", "iterations", "eval_episodes", "plan_episodes", "reference")
 #: the budget keys a layer may hold besides hyperparameters
 BUDGET_KEYS = ("iterations", "timesteps_per_iteration", "timesteps")
+
+
+#: the seed sets of an experiment: tuning seeds for sweeps and the choice of settings, evaluation
+#: seeds for the run of record (docs/benchmark.md, "Seeds: tuning and evaluation")
+SEED_SETS = ("tuning", "evaluation")
+DEFAULT_SEED_SET = "evaluation"
+
+
+def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
+    """Seed indices from ``"100-119"`` (inclusive range), ``"0,3,5"``, ``[0, 3, 5]`` or a count ``N``
+    (the indices 0..N-1); a ConfigError naming ``where`` otherwise. Sorted, no repeats."""
+    if isinstance(value, bool):
+        raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices, got {value!r}")
+    if isinstance(value, int):
+        return list(range(_count(where, value)))
+    items: list[Any] = [value]
+    if isinstance(value, str):
+        text = value.replace(" ", "")
+        match = re.fullmatch(r"(\d+)-(\d+)", text)
+        if match:
+            first, last = int(match.group(1)), int(match.group(2))
+            if last < first:
+                raise ConfigError(f"{where}: the range {value!r} ends before it starts")
+            return list(range(first, last + 1))
+        if re.fullmatch(r"\d+(,\d+)*", text):
+            items = [int(t) for t in text.split(",")]
+    elif isinstance(value, (list, tuple)):
+        items = list(value)
+    if not items or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in items):
+        raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices >= 0, "
+                          f"got {value!r}")
+    if len(set(items)) != len(items):
+        raise ConfigError(f"{where} names a seed twice: {value!r}")
+    return sorted(items)
+
+
+def seed_sets(config: Mapping[str, Any]) -> dict[str, list[int]]:
+    """The experiment's seed sets: ``seeds: {tuning: 0-19, evaluation: 100-119}`` gives both (they
+    must be disjoint); a plain ``seeds: N`` (or a range or list) is one set used for everything,
+    for experiments that keep no tuning seeds apart."""
+    seeds = config.get("seeds", 10)
+    if not isinstance(seeds, Mapping):
+        one = parse_seeds(seeds)
+        return {name: one for name in SEED_SETS}
+    reject_unknown(seeds, SEED_SETS, "seed set {key!r} in seeds", ConfigError)
+    missing = [name for name in SEED_SETS if name not in seeds]
+    if missing:
+        raise ConfigError(f"seeds must name both sets, {' and '.join(SEED_SETS)}; missing: {missing}")
+    sets = {name: parse_seeds(seeds[name], f"seeds.{name}") for name in SEED_SETS}
+    shared = sorted(set(sets["tuning"]) & set(sets["evaluation"]))
+    if shared:
+        raise ConfigError(f"seeds.tuning and seeds.evaluation must be disjoint; both name {shared}")
+    return sets
+
+
+def run_seed_set(config: Mapping[str, Any]) -> str:
+    """The seed set this experiment runs (``seed_set:``, default the evaluation seeds)."""
+    name = config.get("seed_set", DEFAULT_SEED_SET)
+    if name not in SEED_SETS:
+        raise ConfigError(f"seed_set must be one of {', '.join(SEED_SETS)}, got {name!r}")
+    return name
+
+
+def run_seeds(config: Mapping[str, Any]) -> list[int]:
+    """The seed indices the experiment runs: those of its ``seed_set``."""
+    return seed_sets(config)[run_seed_set(config)]
+
+
+def limit_seeds(config: dict[str, Any], count: int) -> dict[str, Any]:
+    """Keep the first ``count`` seeds of the set the experiment runs (``--seeds N``)."""
+    count = _count("--seeds", count)
+    name, sets = run_seed_set(config), seed_sets(config)
+    if not isinstance(config.get("seeds", 10), Mapping):
+        config["seeds"] = sets[name][:count]
+    else:
+        config["seeds"] = {**config["seeds"], name: sets[name][:count]}
+    return config
+
+
+def describe_seeds(seeds: Iterable[int]) -> str:
+    """``[100, ..., 119]`` -> ``"100-119"``; other lists comma-separated."""
+    seeds = sorted(seeds)
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ", ".join(map(str, seeds))
 
 
 def _count(key: str, value: Any, minimum: int = 1) -> int:
@@ -205,9 +290,10 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
     registered names (each may name a layer). Hyperparameters inside the layers are checked by
     building the agents (:func:`eval.experiment.check_runs`)."""
     reject_unknown(config, EXPERIMENT_KEYS, "key {key!r} in the experiment", ConfigError)
-    for key, minimum in (("seeds", 1), ("final_iterations", 1), ("eval_episodes", 0), ("plan_episodes", 0)):
+    for key, minimum in (("final_iterations", 1), ("eval_episodes", 0), ("plan_episodes", 0)):
         if key in config:
             _count(key, config[key], minimum)
+    run_seeds(config)  # both sets parse and are disjoint, the set to run exists
     for key in ("algorithms", "extra_algorithms"):
         if not isinstance(config.get(key, []), list) or not all(isinstance(a, str) for a in config.get(key, [])):
             raise ConfigError(f"{key} must be a list of algorithm names, got {config[key]!r}")
@@ -287,4 +373,5 @@ def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[
 
 __all__ = ["ConfigError", "packaged_configs", "resolve_config", "load_config", "parse_value", "parse_set", "set_dotted",
            "apply_sets", "deep_merge", "load_experiment", "apply_experiment_sets", "check_experiment", "game_key",
-           "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS"]
+           "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS",
+           "SEED_SETS", "parse_seeds", "seed_sets", "run_seed_set", "run_seeds", "limit_seeds", "describe_seeds"]

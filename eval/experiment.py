@@ -29,7 +29,7 @@ import sys
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-from eval.configs import ConfigError, algorithm_settings
+from eval.configs import ConfigError, algorithm_settings, run_seeds
 
 #: history keys every algorithm provides (agent.history), in CSV column order
 HISTORY_KEYS = ["iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
@@ -118,12 +118,13 @@ class RunSpec:
 
 def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Sequence[str] | None = None,
               seeds: Sequence[int] | None = None, tensorboard_root: pathlib.Path | None = None) -> list[RunSpec]:
-    """The runs of an experiment: every game x algorithm x seed, longest games first."""
+    """The runs of an experiment: every game x algorithm x seed (default: the seeds of the set the
+    experiment runs, :func:`eval.configs.run_seeds`), longest games first."""
     game_keys = list(games) if games else list(config["games"])
     for g in game_keys:
         if g not in config["games"]:
             raise ConfigError(f"unknown game {g!r}; the config has {list(config['games'])}")
-    seeds = list(seeds) if seeds is not None else list(range(int(config.get("seeds", 10))))
+    seeds = list(seeds) if seeds is not None else run_seeds(config)
     specs = []
     for g in game_keys:
         env_id = config["games"][g].get("env", g)

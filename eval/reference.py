@@ -20,7 +20,7 @@ Experiment keys (per game, or at top level for all games)::
     reference: none                        # no reference row
     reference: {algo: vanilla-uct, seeds: 2, n_simulations: 1024}   # a stated reference: the
         # untrained agent's searches (hyperparameters over the game's planner layer), over the
-        # evaluation episodes of the first `seeds` seeds
+        # evaluation episodes of the first `seeds` seeds of the set the experiment runs
 
 The rows are cached in ``<out>/reference.csv`` under a hash of what defines them, so ``eval
 report`` and a resumed sweep do not recompute them.
@@ -33,7 +33,7 @@ import json
 import pathlib
 from typing import Any, Mapping, Sequence
 
-from eval.configs import ConfigError, algorithm_settings
+from eval.configs import ConfigError, algorithm_settings, run_seeds
 
 #: algorithm names of the reference rows (the table lists them after the algorithms)
 OPTIMAL, STATED = "optimal", "reference"
@@ -84,9 +84,9 @@ def _definition(config: Mapping[str, Any], game: str) -> dict[str, Any] | None:
     if ref is None:
         return None
     planner = _planner_settings(config, game, ref["algo"])
-    seeds = int(config.get("seeds", 1))
+    seeds = run_seeds(config)
     return {"game": game, "env": config["games"][game]["env"], "reference": ref,
-            "seeds": min(seeds, int(ref.get("seeds", seeds))), "episodes": _episodes(config, game),
+            "seeds": seeds[:int(ref.get("seeds", len(seeds)))], "episodes": _episodes(config, game),
             "window": int(planner.get("n_steps", 5)), "gamma": float(planner.get("gamma", 0.8)),
             "planner": {k: v for k, v in planner.items() if k not in ("policy_kwargs",)}}
 
@@ -166,7 +166,7 @@ def reference_runs(config: Mapping[str, Any], out: pathlib.Path, games: Sequence
         from threadpoolctl import threadpool_limits
 
         agent = _agent(definition)
-        for seed in range(definition["seeds"]):
+        for seed in definition["seeds"]:
             seeds = [derive_seed("eval", game, seed, k) for k in range(definition["episodes"])]
             with threadpool_limits(limits=1):
                 scores = evaluate_policy_episodes(agent, definition["env"], definition["episodes"], seeds, mode="plan")

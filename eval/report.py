@@ -8,18 +8,22 @@ Per game (PNG, matplotlib Agg):
 * ``<game>_states.png``: bars of the total explored states after each iteration (mean over seeds),
   one bar per algorithm per iteration: the states known before the iteration in the algorithm's
   colour, the states new in it as a light top of the same colour (Figs. 2b-4b);
-* ``<game>_reward_vs_states.png``: normalized reward against explored states (the trade-off).
+* ``<game>_reward_vs_states.png``: normalized reward against explored states (the trade-off);
+* ``<game>_per_seed.png``: every seed's success rate and states ratio to vanilla-UCT as dots, so a
+  bimodal result (runs that always pass and runs that never do) reads as one.
 
 ``results.md`` / ``results.csv``: per game and algorithm, over seeds, the mean, the interquartile
-mean (IQM) and a 95% interval that respects the metric (docs/benchmark.md, "Intervals"): a
-percentile bootstrap over seeds (fixed seed) for the final normalized reward (mean over the last
-``final_iterations`` iterations of each run), explored states, simulator steps and wall time; a
-Wilson score interval over the pooled greedy episodes for the success rate.
+mean (IQM) and a 95% percentile bootstrap interval over seeds (fixed seed; docs/benchmark.md,
+"Intervals") of the final normalized reward (mean over the last ``final_iterations`` iterations of
+each run), explored states, simulator steps, wall time and the success rates (the seed is the
+unit: the episodes of one seed share its Q-hat, so they are not independent), and how many runs
+never succeeded. ``per_seed.csv``: one row per run with its success and states ratio.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import math
 import pathlib
 from statistics import NormalDist
@@ -39,7 +43,8 @@ METRICS = {
     "wall_time": "wall time (s)",
 }
 PALETTE = {"qcp": "tab:red", "td-search": "tab:green", "vanilla-uct": "tab:blue", "random-uct": "tab:orange",
-           "dqn": "tab:purple", "ppo": "tab:brown"}
+           "qcp-q0": "tab:pink", "qcp-paper": "tab:cyan", "dqn": "tab:purple", "ppo": "tab:brown",
+           "ppo-shared": "tab:olive"}
 
 
 def _colour(algo: str, i: int) -> str:
@@ -117,15 +122,18 @@ def wilson_interval(successes: float, trials: float, confidence: float = CONFIDE
 
 
 def success_interval(rates: Sequence[float], episodes: Sequence[float] | None) -> Estimate:
-    """The greedy success rate of an algorithm: the episodes of all seeds pooled (``rate x
-    episodes`` successes of each seed), with its Wilson interval; without episode counts, the
-    mean of the per-seed rates with a bootstrap interval over seeds."""
-    r = np.asarray(rates, dtype=float)
-    if episodes is None or not np.all(np.isfinite(np.asarray(episodes, dtype=float))):
+    """A success rate over seeds: the mean of the per-seed rates with a percentile bootstrap over
+    seeds (a seed's episodes share its learned values, so the seed is the unit: a bimodal
+    algorithm, whose runs pass always or never, gets the wide interval it deserves). One seed: the
+    Wilson interval over its ``episodes`` (when counted), the only spread there is."""
+    r = _finite(rates)
+    if len(r) != 1 or episodes is None:
         return bootstrap_interval(r)
     e = np.asarray(episodes, dtype=float)
-    keep = np.isfinite(r)
-    return wilson_interval(float(np.round(r[keep] * e[keep]).sum()), float(e[keep].sum()))
+    e = e[np.isfinite(np.asarray(rates, dtype=float))]
+    if not np.isfinite(e).all():
+        return bootstrap_interval(r)
+    return wilson_interval(float(np.round(r * e).sum()), float(e.sum()))
 
 
 def episode_reward(row: Mapping[str, Any]) -> float:
@@ -156,8 +164,41 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
             if col in g:
                 row[col] = float(last[col])
         row["episode_reward"] = episode_reward(row)
+        row["success"], row["success_by"] = run_success(row)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def run_success(row: Mapping[str, Any]) -> tuple[float, str]:
+    """A run's success rate and how it was acted: by its searches (``plan``) for a planner, else
+    by its greedy policy (``predict``); NaN when neither was played."""
+    for col, how in (("plan_success_rate", "plan"), ("eval_success_rate", "predict")):
+        value = row.get(col, math.nan)
+        if value is not None and np.isfinite(value):
+            return float(value), how
+    return math.nan, ""
+
+
+#: the algorithm every planner's states are compared with, seed by seed
+STATES_BASELINE = "vanilla-uct"
+
+
+def per_seed_table(frame: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+    """One row per run: its final reward, episode reward, success (and how it was acted), total
+    explored states and ``states_ratio``: the states its searches expanded after the first
+    iteration over vanilla-UCT's on the same seed (planners; NaN for learners and references)."""
+    keep = ["game", "algo", "seed", "final_reward", "episode_reward", "success", "success_by", "plan_success_rate",
+            "eval_success_rate", "explored_states"]
+    table = runs[[c for c in keep if c in runs]].copy()
+    expanded = pd.Series(dtype=float)
+    if "expanded_states" in frame:
+        later = frame[frame["iteration"] > frame.groupby(["game", "algo", "seed"])["iteration"].transform("min")]
+        expanded = later.groupby(["game", "algo", "seed"])["expanded_states"].sum(min_count=1)
+    base = {(g, s): v for (g, a, s), v in expanded.items() if a == STATES_BASELINE}
+    table["states_ratio"] = [expanded.get((g, a, s), math.nan) / base.get((g, s), math.nan)
+                             if (g, s) in base else math.nan
+                             for g, a, s in zip(table["game"], table["algo"], table["seed"])]
+    return table.reset_index(drop=True)
 
 
 def summary_table(runs: pd.DataFrame, algo_order: Sequence[str]) -> pd.DataFrame:
@@ -169,6 +210,8 @@ def summary_table(runs: pd.DataFrame, algo_order: Sequence[str]) -> pd.DataFrame
         for algo in [a for a in algo_order if a in set(g["algo"])]:
             r = g[g["algo"] == algo]
             row: dict[str, Any] = {"game": game, "algo": algo, "seeds": len(r)}
+            if "success" in r and r["success"].notna().any():
+                row["never_succeeded"] = int((r["success"] == 0).sum())
             for m in metrics:
                 if m in SUCCESS_RATES:
                     if r[m].isna().all():  # e.g. a learner has no searches to score
@@ -225,6 +268,9 @@ def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
             head.append("IQM")
         if m == "episode_reward" and show_fraction:
             head.append("/ reference")
+    never = "never_succeeded" in summary
+    if never:
+        head.append("runs that never succeed")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i, row in summary.iterrows():
         cells = [labels.get(row["game"], row["game"]), row["algo"], str(int(row["seeds"]))]
@@ -234,6 +280,9 @@ def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
                 cells.append(_number(row[f"{m}_iqm"], digits[m]))
             if m == "episode_reward" and show_fraction:
                 cells.append(_number(fraction[i], 2))
+        if never:
+            count = row["never_succeeded"]
+            cells.append(f"{int(count)} of {int(row['seeds'])}" if np.isfinite(count) else "n/a")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -343,10 +392,32 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
     ax.grid(alpha=0.3)
 
 
+def plot_per_seed(axes, seeds: pd.DataFrame, algos: Sequence[str]) -> None:
+    """Two dot plots of one game's runs, one dot per seed (jittered sideways), a bar at the mean:
+    the success rate (by plan for planners, by predict for learners) and the ratio of states
+    expanded to vanilla-UCT's on the same seed."""
+    rng = np.random.default_rng(0)  # the jitter: the same figure from the same CSVs
+    panels = [("success", "success per seed (plan / predict)", (-0.05, 1.05)), ("states_ratio", "expanded states / vanilla-UCT's", None)]
+    for ax, (column, label, limits) in zip(axes, panels):
+        shown = [a for a in algos if column in seeds and seeds.loc[seeds["algo"] == a, column].notna().any()]
+        for x, algo in enumerate(shown):
+            values = seeds.loc[seeds["algo"] == algo, column].dropna().to_numpy(dtype=float)
+            c = _colour(algo, algos.index(algo))
+            ax.scatter(x + rng.uniform(-0.18, 0.18, len(values)), values, s=16, color=c, alpha=0.75, lw=0)
+            ax.hlines(values.mean(), x - 0.3, x + 0.3, color=c, lw=2)
+        ax.set_xticks(range(len(shown)), shown, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(label)
+        if limits:
+            ax.set_ylim(*limits)
+        if column == "states_ratio" and shown:
+            ax.axhline(1.0, color="0.5", lw=0.8, ls="--")
+        ax.grid(alpha=0.3, axis="y")
+
+
 def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], labels: Mapping[str, str],
-            smooth: int = 1) -> list[pathlib.Path]:
-    """The three figures of every game (module docstring); ``smooth``: iterations each seed's
-    reward curve is averaged over (1: none)."""
+            smooth: int = 1, seeds: pd.DataFrame | None = None) -> list[pathlib.Path]:
+    """The figures of every game (module docstring); ``smooth``: iterations each seed's reward
+    curve is averaged over (1: none); ``seeds``: :func:`per_seed_table`, for the per-seed figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -371,6 +442,13 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
             draw(ax)
             ax.set_title(title)
             paths.append(out / f"{game}_{kind}.png")
+            _save(fig, paths[-1])
+            plt.close(fig)
+        if seeds is not None and len(seeds[seeds["game"] == game]):
+            fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+            plot_per_seed(axes, seeds[seeds["game"] == game], algos)
+            fig.suptitle(f"{label}: each seed's run (dots; bar: mean over {n_seeds} seeds)")
+            paths.append(out / f"{game}_per_seed.png")
             _save(fig, paths[-1])
             plt.close(fig)
     return paths
@@ -399,11 +477,18 @@ def timing_markdown(t: Mapping[str, Any]) -> str:
     for r in t["by_game_algo"]:
         lines.append(f"| {r['game']} | {r['algo']} | {r['runs']} | {r['mean_per_run_s']:.1f} | "
                      f"{r['mean_cpu_per_run_s']:.1f} | {r['total_s']:.1f} |")
-    wall = t.get("sweep_wall_time_s_this_invocation")
     lines.append("")
-    lines.append(f"Sum of run times: {t['total_run_time_s']:.1f} s wall, {t['total_cpu_time_s']:.1f} s CPU (learning {t['learning_time_s']:.1f} s, the rest "
-                 "is set-up and the greedy evaluation episodes)"
-                 + (f"; wall time of this invocation: {wall:.1f} s." if wall is not None else "."))
+    invocations = t.get("invocations") or []
+    if len(invocations) > 1:
+        sweep = (f"; the sweeps' wall time over its {len(invocations)} invocations (resumed): "
+                 f"{t['sweep_wall_time_s_all_invocations']:.1f} s ("
+                 + ", ".join(f"{i['wall_time_s']:.0f} s for {i['runs']} runs" for i in invocations) + ").")
+    elif invocations:
+        sweep = f"; the sweep's wall time: {invocations[0]['wall_time_s']:.1f} s for {invocations[0]['runs']} runs."
+    else:
+        sweep = "."
+    lines.append(f"Sum of run times: {t['total_run_time_s']:.1f} s wall, {t['total_cpu_time_s']:.1f} s CPU (learning "
+                 f"{t['learning_time_s']:.1f} s, the rest is set-up and the evaluation episodes){sweep}")
     return "\n".join(lines) + "\n"
 
 
@@ -414,12 +499,22 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
     return frame.assign(_g=key).sort_values(["_g", "algo", "seed", "iteration"], kind="stable").drop(columns="_g")
 
 
+#: the small outputs of a run that describe it whole (committed for the run of record under
+#: docs/results/, from which :func:`render_report` writes results.md and claims.md again)
+SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json")
+#: the figures of a game, in the order results.md shows them
+FIGURE_KINDS = ("reward", "states", "reward_vs_states", "per_seed")
+
+
 def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence[str], labels: Mapping[str, str],
-                 final_iterations: int, sweep_wall: float | None = None, claims_md: str = "",
-                 smooth: int = 1, reference: pd.DataFrame | None = None) -> dict[str, Any]:
-    """results.csv, runs_summary.csv, results.md and the figures (``smooth``: see :func:`figures`).
-    ``reference``: the games' reference rows (:func:`eval.reference.reference_runs`), listed after
-    the algorithms with every algorithm's final reward as a fraction of theirs."""
+                 final_iterations: int, sweep_wall: float | None = None, claims: Sequence[Mapping] | None = None,
+                 smooth: int = 1, reference: pd.DataFrame | None = None, runs_done: int | None = None) -> dict[str, Any]:
+    """results.csv, runs_summary.csv, per_seed.csv, timing.json, claims.json, the figures (``smooth``:
+    see :func:`figures`), then results.md and claims.md rendered from those files
+    (:func:`render_report`). ``reference``: the games' reference rows
+    (:func:`eval.reference.reference_runs`), listed after the algorithms with every algorithm's
+    episode reward as a fraction of theirs. ``sweep_wall`` / ``runs_done``: this invocation's wall
+    time and runs, appended to timing.json's invocations (a run of record made in parts adds up)."""
     from eval.reference import REFERENCE_ALGOS
 
     out = pathlib.Path(out)
@@ -427,38 +522,144 @@ def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence
     runs = per_run(frame, final_iterations)
     if reference is not None and len(reference):
         rank = {g: i for i, g in enumerate(labels)}
-        runs = pd.concat([runs, reference.drop(columns=["env", "reference", "reference_hash"], errors="ignore")],
+        runs = pd.concat([runs, reference.drop(columns=["env", "reference_hash"], errors="ignore")],
                          ignore_index=True)
         runs = runs.iloc[runs["game"].map(lambda g: rank.get(g, len(rank))).argsort(kind="stable")]
+        runs[["success", "success_by"]] = [run_success(row) for row in runs.to_dict("records")]
     summary = summary_table(runs, [*algo_order, *REFERENCE_ALGOS])
+    summary.insert(1, "label", summary["game"].map(lambda g: labels.get(g, g)))
+    if "reference" in runs:  # what each reference row is, for the table's note
+        described = runs.dropna(subset=["reference"]).groupby("game")["reference"].first()
+        summary["reference"] = [described.get(g) if a in REFERENCE_ALGOS else None
+                                for g, a in zip(summary["game"], summary["algo"])]
+    order = {a: i for i, a in enumerate([*algo_order, *REFERENCE_ALGOS])}
+    seeds = per_seed_table(frame, runs)
+    seeds = seeds.iloc[np.lexsort((seeds["seed"], seeds["algo"].map(lambda a: order.get(a, len(order))),
+                                   seeds["game"].map(lambda g: list(labels).index(g) if g in labels else len(labels))))]
     atomic_write_text(out / "results.csv", summary.to_csv(index=False))
-    atomic_write_text(out / "runs_summary.csv", runs.to_csv(index=False))
-    figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth)
+    atomic_write_text(out / "runs_summary.csv", runs.drop(columns=["reference"], errors="ignore").to_csv(index=False))
+    atomic_write_text(out / "per_seed.csv", seeds.to_csv(index=False))
+    figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth, seeds=seeds)
     timing = timing_summary(frame, runs[~runs["algo"].isin(REFERENCE_ALGOS)], sweep_wall)
-    table = markdown_table(summary, labels)
-    text = ["# Results", "",
-            "Means over seeds with 95% intervals: a percentile bootstrap over seeds (10,000 resamples, fixed "
-            "seed) for rewards, counts and times, a Wilson score interval over the pooled greedy episodes for "
-            "the success rate; IQM = interquartile mean over seeds (docs/benchmark.md, \"Intervals\"). "
-            f"Final normalized reward = mean over the last {final_iterations} iterations of each run; explored "
-            "states and simulator steps at the end of the run; wall time = the run's time in its worker.", "",
-            table, ""]
-    if reference is not None and len(reference):
-        described = reference.groupby("game", sort=False)["reference"].first()
-        text += ["Reference rows: " + "; ".join(f"{labels.get(g, g)}: {described[g]}" for g in
-                                                 sorted(described.index, key=list(labels).index))
+    timing["invocations"] = _previous_invocations(out)
+    if sweep_wall is not None:
+        timing["invocations"].append({"runs": runs_done, "wall_time_s": round(float(sweep_wall), 1)})
+    timing["sweep_wall_time_s_all_invocations"] = round(sum(i["wall_time_s"] for i in timing["invocations"]), 1)
+    atomic_write_text(out / "timing.json", json.dumps(timing, indent=2) + "\n")
+    if claims is not None:
+        atomic_write_text(out / "claims.json", json.dumps(list(claims), indent=2) + "\n")
+    render_report(out)
+    return {"summary": summary, "runs": runs, "seeds": seeds, "figures": figs, "timing": timing,
+            "table": markdown_table(summary, labels)}
+
+
+def _previous_invocations(out: pathlib.Path) -> list[dict[str, Any]]:
+    try:
+        return list(json.loads((out / "timing.json").read_text()).get("invocations", []))
+    except (OSError, ValueError, AttributeError):
+        return []
+
+
+def run_header(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
+    """The first line of results.md and claims.md: what kind of run this is, on which seeds."""
+    from eval.configs import describe_seeds, run_seed_set, seed_sets
+
+    config = experiment.get("config") or {}
+    shown = describe_seeds(sorted(set(seeds["seed"].astype(int)))) if len(seeds) else "none"
+    n = seeds["seed"].nunique() if len(seeds) else 0
+    if experiment.get("quick"):
+        return (f"**Quick smoke run** (`--quick`, CI-sized: {n} seeds, 2-3 iterations, small searches). It checks "
+                "that the pipeline runs end to end; its numbers and verdicts are not a reproduction of the paper.")
+    if not config:
+        return f"Seeds {shown} ({n} seeds)."
+    try:
+        name, sets = run_seed_set(config), seed_sets(config)
+    except ValueError:
+        return f"Seeds {shown} ({n} seeds)."
+    other = "tuning" if name == "evaluation" else "evaluation"
+    if sets[name] == sets[other]:
+        return f"Seeds {shown} ({n} seeds; the experiment keeps no tuning seeds apart)."
+    commit = experiment.get("git_commit")
+    made = f", made at commit {commit[:10]}" if commit else ""
+    if name == "evaluation":
+        return (f"**Evaluation seeds** {shown} ({n} seeds){made}. Every setting was chosen on the tuning seeds "
+                f"{describe_seeds(sets['tuning'])}; these verdicts are reported as they came.")
+    return (f"**Tuning seeds** {shown} ({n} seeds){made}: the seeds settings are chosen on, not the run of "
+            f"record (evaluation seeds {describe_seeds(sets['evaluation'])}).")
+
+
+def per_seed_markdown(seeds: pd.DataFrame, labels: Mapping[str, str]) -> str:
+    """Per game and algorithm, every seed's success and states ratio, in seed order."""
+    def cells(values: pd.Series, digits: int) -> str:
+        return " ".join("-" if not np.isfinite(v) else f"{v:.{digits}f}".rstrip("0").rstrip(".") or "0"
+                        for v in values.to_numpy(dtype=float))
+
+    lines = []
+    for game, g in seeds.groupby("game", sort=False):
+        order = list(dict.fromkeys(g["algo"]))
+        first = g.sort_values("seed")["seed"].astype(int)
+        lines += [f"**{labels.get(game, game)}** (seeds {first.min()}..{first.max()} in order)", "",
+                  "| algorithm | success by | success per seed | runs that never succeed | states / vanilla-UCT's per seed |",
+                  "|---|---|---|---|---|"]
+        for algo in order:
+            r = g[g["algo"] == algo].sort_values("seed")
+            how = next((h for h in r["success_by"].dropna() if h), "") if "success_by" in r else ""
+            never = int((r["success"] == 0).sum()) if r["success"].notna().any() else None
+            ratio = r["states_ratio"] if r["states_ratio"].notna().any() else None
+            lines.append(f"| {algo} | {how or 'n/a'} | {cells(r['success'], 2) if r['success'].notna().any() else 'n/a'} | "
+                         f"{'n/a' if never is None else f'{never} of {len(r)}'} | "
+                         f"{'n/a' if ratio is None else cells(ratio, 2)} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def render_report(folder: pathlib.Path) -> str:
+    """results.md and claims.md of a run folder, written from its small outputs alone
+    (:data:`SMALL_OUTPUTS` and ``figures/``): the same files give the same text, so a committed
+    run of record (docs/results/) can be checked against its data. Returns results.md's text."""
+    from eval.claims import claims_markdown
+
+    folder = pathlib.Path(folder)
+    summary = pd.read_csv(folder / "results.csv")
+    seeds = pd.read_csv(folder / "per_seed.csv")
+    timing = json.loads((folder / "timing.json").read_text())
+    claims = json.loads((folder / "claims.json").read_text()) if (folder / "claims.json").is_file() else []
+    experiment = json.loads((folder / "experiment.json").read_text()) if (folder / "experiment.json").is_file() else {}
+    labels = dict(zip(summary["game"], summary["label"])) if "label" in summary else {}
+    header = run_header(experiment, seeds)
+    claims_md = claims_markdown(claims, header) if claims else ""
+    if claims_md:
+        atomic_write_text(folder / "claims.md", claims_md)
+    text = ["# Results", "", header, "",
+            "Means over seeds with 95 % percentile bootstrap intervals over seeds (10,000 resamples, fixed seed; "
+            "the seed is the unit, success rates included); IQM = interquartile mean over seeds "
+            "(docs/benchmark.md, \"Intervals\"). Final normalized reward = mean over the last iterations of each run; "
+            "explored states and simulator steps at the end of the run; wall time = the run's time in its worker; "
+            "success by plan = the episodes acted by a planner's searches, by predict = by the greedy policy.", "",
+            markdown_table(summary, labels), ""]
+    if "reference" in summary and summary["reference"].notna().any():
+        described = summary.dropna(subset=["reference"])
+        text += ["Reference rows: " + "; ".join(f"{labels.get(g, g)}: {d}" for g, d in
+                                                 zip(described["game"], described["reference"]))
                  + ". Episode reward = mean per-step reward over full evaluation episodes, those acted by the "
                  "searches (plan) for a planner, by the greedy policy (predict) for a learner; \"/ reference\" = "
                  "that reward as a fraction of its game's reference row (docs/benchmark.md, \"Reference rows\").",
                  ""]
-    text += ["## Figures", ""]
-    text += [f"![{p.stem}](figures/{p.name})" for p in figs]
+    text += ["## Per seed", "", "Each run's success rate (by plan for planners, by predict for learners) and the states "
+             "its searches expanded after the first iteration over vanilla-UCT's on the same seed (per_seed.csv).", "",
+             per_seed_markdown(seeds, labels)]
+    games = list(dict.fromkeys(summary["game"]))
+    figs = [f"{g}_{k}.png" for g in games for k in FIGURE_KINDS if (folder / "figures" / f"{g}_{k}.png").is_file()]
+    text += ["## Figures", ""] + [f"![{name[:-4]}](figures/{name})" for name in figs]
     text += ["", "## Time", "", timing_markdown(timing)]
     if claims_md:
-        text += ["", claims_md]
-    atomic_write_text(out / "results.md", "\n".join(text) + "\n")
-    return {"summary": summary, "runs": runs, "figures": figs, "timing": timing, "table": table}
+        text += ["", claims_md.split("\n", 2)[2] if claims_md.startswith(header) else claims_md]
+    result = "\n".join(text) + "\n"
+    atomic_write_text(folder / "results.md", result)
+    return result
 
 
-__all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table", "markdown_table",
-           "figures", "plot_reward", "plot_states", "plot_reward_vs_states", "smoothed", "write_report", "timing_summary"]
+__all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table",
+           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs_states", "plot_per_seed", "smoothed",
+           "write_report", "render_report", "run_header", "per_seed_table", "run_success", "timing_summary",
+           "SMALL_OUTPUTS", "FIGURE_KINDS"]

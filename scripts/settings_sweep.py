@@ -1,6 +1,7 @@
 """One algorithm on one game of the paper's experiment with some settings changed, on the
-experiment's paired seeds: success by plan, states expanded per iteration, final reward.
+experiment's paired **tuning** seeds: success by plan, states expanded per iteration, final reward.
 
+    python scripts/settings_sweep.py door qcp --set samples=tree          # every tuning seed (0-19)
     python scripts/settings_sweep.py door qcp --seeds 0-7 --set samples=tree
     python scripts/settings_sweep.py coopnav qcp --seeds 0-7 --iterations 12 --plan-episodes 0 \
         --set lambda_schedule=quadratic --against vanilla-uct
@@ -13,6 +14,9 @@ expanded states, mean over seeds of the per-seed ratios. `--env KEY=VALUE` plays
 game: its scenario built with those keywords (e.g. the door's `start_rows`, `rows`, `side_columns`),
 registered under a new gymnasium id that the (forked) workers inherit. Prints one JSON line per
 algorithm.
+
+Settings are chosen on tuning seeds only: a seed of the experiment's evaluation set is refused
+(docs/benchmark.md, "Seeds: tuning and evaluation").
 """
 
 from __future__ import annotations
@@ -25,15 +29,19 @@ from multiprocessing import Pool
 
 import numpy as np
 
-from eval.configs import apply_sets, load_experiment
+from eval.configs import ConfigError, apply_sets, describe_seeds, load_experiment, parse_seeds, seed_sets
 from eval.experiment import plan_runs, run_one
 
 
-def seed_list(text: str) -> list[int]:
-    if "-" in text:
-        first, last = (int(t) for t in text.split("-"))
-        return list(range(first, last + 1))
-    return [int(t) for t in text.split(",")]
+def tuning_seeds(text: str | None) -> list[int]:
+    """The seeds to sweep: ``text`` (``"0-7"``, ``"0,3"``) or every tuning seed; never an evaluation seed."""
+    sets = seed_sets(load_experiment("paper"))
+    seeds = parse_seeds(text, "--seeds") if text else sets["tuning"]
+    held_out = sorted(set(seeds) & set(sets["evaluation"]))
+    if held_out:
+        raise ConfigError(f"--seeds {text}: {held_out} are evaluation seeds, kept for the run of record; sweep the "
+                          f"tuning seeds {describe_seeds(sets['tuning'])}")
+    return seeds
 
 
 def variant_env(env_id: str, env_kwargs: dict) -> str:
@@ -81,7 +89,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("game")
     parser.add_argument("algo")
-    parser.add_argument("--seeds", default="0-7")
+    parser.add_argument("--seeds", default=None, help="tuning seeds to sweep, e.g. 0-7 (default: all of them)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="a scenario keyword of the game's variant (repeatable)")
@@ -93,7 +101,10 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     settings = apply_sets({}, args.set)
     env_kwargs = apply_sets({}, args.env)
-    seeds = seed_list(args.seeds)
+    try:
+        seeds = tuning_seeds(args.seeds)
+    except ConfigError as exc:
+        parser.error(str(exc))
     rows = [sweep(args.game, algo, seeds, settings, args.iterations, args.plan_episodes, args.eval_episodes,
                   args.workers, env_kwargs) for algo in [args.algo] + ([args.against] if args.against else [])]
     if args.against:

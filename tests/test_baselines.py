@@ -1,4 +1,6 @@
-"""The UCT baselines through the one factory, and the paper's door-passing claim about TD-search."""
+"""The UCT baselines through the one factory: names, metrics, save and load, and the expansion
+rules' state counts. (The door-passing claim about TD-search is an outcome of learning over seeds:
+the run of record decides it with a paired interval, eval/claims.py.)"""
 
 from __future__ import annotations
 
@@ -10,7 +12,6 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import qcp_envs  # noqa: F401
 from baselines import algorithm_names, load_agent, make_agent
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
-from qcp_envs.scenarios.door_passing import DoorPassingScenario
 
 PLANNERS = ["qcp", "vanilla-uct", "random-uct", "td-search"]
 SMALL = dict(n_steps=2, n_simulations=4, rollout_length=2)
@@ -102,32 +103,3 @@ def test_pruning_saves_expanded_states_and_simulator_steps():
     assert qcp.root_action == 3 and qcp.expanded_states <= qcp.nodes_expanded + 3
     assert qcp.expanded_states < 0.4 * vanilla.expanded_states
     assert qcp.simulator_steps < 0.5 * vanilla.simulator_steps
-
-
-def _door_episodes(name: str, starts: np.ndarray, train_iterations: int, **kwargs) -> int:
-    """Episodes (of ``starts``) in which the planner's searches get both robots through the door
-    and home, after ``train_iterations`` iterations of 10 team steps."""
-    env = gym.make("qcp/DoorPassing-v0")
-    agent = make_agent(name, env, seed=0, n_steps=10, n_simulations=32, **kwargs)
-    agent.learn(total_timesteps=10 * train_iterations)
-    game, rng, passed = env.unwrapped.model, np.random.default_rng(0), 0
-    for state in starts:
-        for _ in range(game.max_cycles):
-            step = game.step_batch(state[None], agent.plan(state, rng)[None], rng)
-            state = step.states[0]
-            if step.terminated[0]:
-                passed += 1
-                break
-    return passed
-
-
-@pytest.mark.slow
-def test_q_cp_passes_the_door_where_td_search_stalls():
-    """The paper (Sec. IV-B, IV-D): greedily following the value estimate deadlocks at the wall,
-    Q-CP's optimistic search passes. At the experiment's door settings (eval/experiments/paper.yaml;
-    29 iterations there, 12 here) on 8 starts, recorded: TD-search 0, Q-CP 3 (docs/benchmark.md
-    has the 10-seed rates: Q-CP passes in about half the episodes, not the issue's 80 %)."""
-    starts = DoorPassingScenario().sample_initial_states(np.random.default_rng(7), 8)
-    td = _door_episodes("td-search", starts, 12)
-    qcp = _door_episodes("qcp", starts, 12, random_admission="each")
-    assert td <= 1 and qcp >= td + 2

@@ -132,12 +132,12 @@ def test_too_many_states_is_a_clear_error():
 
 
 def test_reference_rows_are_reproducible_and_cached(tmp_path):
-    from eval.configs import load_experiment
+    from eval.configs import load_experiment, run_seeds
     from eval.reference import reference_runs
 
     config = load_experiment("paper", quick=True)
     first = reference_runs(config, tmp_path, games=["door", "coopnav"], log=lambda *_: None)
-    assert set(first["algo"]) == {"optimal"} and len(first) == 2 * config["seeds"]
+    assert set(first["algo"]) == {"optimal"} and len(first) == 2 * len(run_seeds(config))
     assert (first.loc[first["game"] == "door", "plan_success_rate"] == 1.0).all()
     again = reference_runs(config, tmp_path / "other", games=["door", "coopnav"], log=lambda *_: None)
     cols = ["game", "seed", "final_reward", "plan_success_rate", "plan_reward"]

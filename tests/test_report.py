@@ -80,12 +80,16 @@ def test_bootstrap_edge_cases():
         bootstrap_interval([1, 2], "median")
 
 
-def test_success_rate_pools_the_episodes_of_all_seeds():
-    est = success_interval([0.9, 1.0, 0.7], [10, 10, 10])
-    assert est.mean == pytest.approx(26 / 30) and est.n == 30
-    assert (est.lo, est.hi) == pytest.approx(tuple(stats.binomtest(26, 30).proportion_ci(method="wilson")))
-    no_counts = success_interval([0.9, 1.0, 0.7], None)  # old CSVs: seeds as the unit
-    assert 0.7 <= no_counts.lo <= no_counts.hi <= 1.0
+def test_success_rate_takes_the_seed_as_the_unit():
+    # a seed's episodes share its learned values: a bimodal algorithm (always / never) gets the
+    # interval of its seeds, not of 30 independent episodes
+    est = success_interval([1.0, 0.0, 1.0], [10, 10, 10])
+    assert est == bootstrap_interval([1.0, 0.0, 1.0]) and est.n == 3
+    assert est.lo == 0.0 and est.hi == 1.0
+    # one seed: the Wilson interval over its episodes is the only spread there is
+    one = success_interval([0.9], [10])
+    assert one.mean == pytest.approx(0.9) and one.n == 10
+    assert (one.lo, one.hi) == pytest.approx(tuple(stats.binomtest(9, 10).proportion_ci(method="wilson")))
 
 
 def test_summary_table_and_markdown():
@@ -94,14 +98,14 @@ def test_summary_table_and_markdown():
     for m in ("final_reward", "explored_states", "simulator_steps", "wall_time", "eval_success_rate"):
         assert (summary[f"{m}_lo"] <= summary[f"{m}_mean"]).all() and (summary[f"{m}_mean"] <= summary[f"{m}_hi"]).all()
         assert summary[f"{m}_iqm"].notna().all()
-    assert summary["eval_success_rate_hi"].max() <= 1 and (summary["eval_success_rate_episodes"] == 30).all()
+    assert summary["eval_success_rate_hi"].max() <= 1 and (summary["eval_success_rate_episodes"] == 3).all()
     table = markdown_table(summary, {"coopnav": "CoopNav-3"})
     header = table.splitlines()[0]
     assert header.count("IQM") == 2 and "success by predict (greedy policy)" in header
     row = table.splitlines()[2].split("|")
     assert "[" in row[4] and "[" not in row[5]  # mean [lo, hi], then the IQM
     results = check_claims(synthetic_frame(), runs, 3)
-    assert all(len(r["measured"]) for r in results)
+    assert all(r["tests"] or r["verdict"] == "NOT EVALUATED" for r in results)
 
 
 def test_reference_rows_close_each_game_with_every_fraction(tmp_path):

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eval.configs import ConfigError, load_experiment, parse_set
+from eval.configs import ConfigError, load_experiment, parse_set, run_seeds
 from eval.experiment import is_timing_column
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -35,10 +35,15 @@ def _run(args, timeout=240, **kw):
     return proc
 
 
-def _metrics(out: pathlib.Path) -> pd.DataFrame:
+def _metrics(out: pathlib.Path, keep=None) -> pd.DataFrame:
+    """metrics.csv without its timing columns, in a fixed row and column order (``keep``: a row
+    filter); the columns are those some kept row has (metrics.csv holds the union of all runs')."""
     frame = pd.read_csv(out / "metrics.csv")
-    return frame.drop(columns=[c for c in frame if is_timing_column(c)]).sort_values(
-        ["game", "algo", "seed", "iteration"]).reset_index(drop=True)
+    frame = frame[keep(frame)] if keep is not None else frame
+    frame = frame.drop(columns=[c for c in frame if is_timing_column(c)]).dropna(axis=1, how="all")
+    numbers = frame.select_dtypes("number").columns  # a column NaN for the runs left out was read as float
+    frame = frame.astype({c: float for c in numbers})
+    return frame[sorted(frame.columns)].sort_values(["game", "algo", "seed", "iteration"]).reset_index(drop=True)
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +58,7 @@ def quick(tmp_path_factory) -> pathlib.Path:
 # ---------------------------------------------------------------------------------------- eval
 def test_quick_pipeline_end_to_end(quick):
     config = load_experiment(quick=True)
-    games, algos, seeds = list(config["games"]), config["algorithms"], config["seeds"]
+    games, algos, seeds = list(config["games"]), config["algorithms"], len(run_seeds(config))
     runs = sorted((quick / "runs").rglob("*.csv"))
     assert len(runs) == len(games) * len(algos) * seeds
     assert not list(quick.rglob("*.tmp")), "a temp file was left behind"
@@ -67,7 +72,11 @@ def test_quick_pipeline_end_to_end(quick):
     assert (seeding == 1).all(), seeding
     assert frame.groupby("game")["run_seed"].nunique().eq(seeds).all()
     for (game, algo, seed), g in frame.groupby(["game", "algo", "seed"]):
-        assert list(g["iteration"]) == list(range(1, config["games"][game]["iterations"] + 1))
+        iterations = list(range(1, config["games"][game]["iterations"] + 1))
+        if algo in config["kinds"]:  # a learner's windows: PPO's whole rollouts may overshoot the budget
+            assert list(g["iteration"])[:len(iterations)] == iterations
+        else:
+            assert list(g["iteration"]) == iterations
         assert (np.diff(g["explored_states"]) == g["new_states"].iloc[1:]).all()
     assert frame["normalized_reward"].between(0, 1).all()
 
@@ -109,10 +118,25 @@ def test_quick_pipeline_end_to_end(quick):
     # every claim is evaluated, in the file and on stdout
     claims = json.loads((quick / "claims.json").read_text())
     assert len(claims) == 12
-    assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD"}
-    assert all(c["measured"] for c in claims)
+    assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "INCONCLUSIVE"}
+    for claim in claims:  # every test has its estimate, paired interval and number of seeds
+        assert claim["tests"] and claim["seeds"] == seeds
+        for t in claim["tests"]:
+            lo, hi = t["ci95"]
+            assert lo <= hi and t["seeds"] == seeds and t["verdict"] in ("HELD", "NOT HELD", "INCONCLUSIVE")
     stdout = (quick / "_stdout.txt").read_text()
-    assert stdout.count("HELD]") == 12
+    assert sum(stdout.count(f"{v}]") for v in ("HELD", "INCONCLUSIVE")) == 12
+    # a quick run says what it is in the first line of its reports
+    for name in ("results.md", "claims.md"):
+        text_lines = [line for line in (quick / name).read_text().splitlines() if line.strip()]
+        assert text_lines[0 if name == "claims.md" else 1].startswith("**Quick smoke run**"), name
+    # per-seed results: a row per run, and a dot plot per game
+    per_seed = pd.read_csv(quick / "per_seed.csv")
+    assert len(per_seed[per_seed["algo"].isin(algos)]) == len(games) * len(algos) * seeds
+    assert per_seed.loc[per_seed["algo"] == "vanilla-uct", "states_ratio"].eq(1.0).all()
+    assert "runs that never succeed" in text
+    for game in games:
+        assert (quick / "figures" / f"{game}_per_seed.png").read_bytes()[:8] == PNG_SIGNATURE
     assert "claims" in (quick / "claims.md").read_text()
     assert json.loads((quick / "timing.json").read_text())["total_run_time_s"] > 0
     experiment = json.loads((quick / "experiment.json").read_text())  # what produced the results
@@ -125,7 +149,7 @@ def test_quick_pipeline_end_to_end(quick):
 def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     out = tmp_path / "results"
     shutil.copytree(quick, out)
-    victim = out / "runs" / "door" / "qcp" / "seed1.csv"
+    victim = out / "runs" / "door" / "qcp" / "seed101.csv"
     victim.unlink()
     stale = out / "figures" / ".door_reward.png.0123456789ab.tmp"  # a figure write that was killed
     stale.write_bytes(b"\x89PNG")
@@ -191,11 +215,10 @@ def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
     rerun = _run(args)
     assert f"{len(finished)} of 4 runs already complete" in rerun.stdout
     assert all(p.stat().st_mtime_ns == m for p, m in finished.items())
-    sliced = _metrics(quick)
-    sliced = sliced[(sliced["game"] == "handover") & sliced["algo"].isin(["random-uct", "td-search"])]
-    pd.testing.assert_frame_equal(_metrics(out), sliced.reset_index(drop=True))
+    sliced = _metrics(quick, lambda f: (f["game"] == "handover") & f["algo"].isin(["random-uct", "td-search"]))
+    pd.testing.assert_frame_equal(_metrics(out), sliced)
     claims = json.loads((out / "claims.json").read_text())
-    assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "NOT EVALUATED"}
+    assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "INCONCLUSIVE", "NOT EVALUATED"}
 
 
 def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
@@ -212,9 +235,8 @@ def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
     finally:
         ray.shutdown()
     assert marker.exists(), "no worker was killed: the retry path was not exercised"
-    sliced = _metrics(quick)
-    sliced = sliced[(sliced["game"] == "handover") & sliced["algo"].isin(["random-uct", "td-search"])]
-    pd.testing.assert_frame_equal(_metrics(out), sliced.reset_index(drop=True))  # same numbers as local
+    sliced = _metrics(quick, lambda f: (f["game"] == "handover") & f["algo"].isin(["random-uct", "td-search"]))
+    pd.testing.assert_frame_equal(_metrics(out), sliced)  # same numbers as local
 
 
 def _unwritable_dir(tmp_path: pathlib.Path) -> pathlib.Path:
@@ -250,8 +272,10 @@ EVAL_BAD_INPUT = [
     (["--set", "games.door.qcp.policy_kwargs.warm_step=6"], ["'warm_step'", "'warm_steps'"]),
     (["--set", "games.coopnav.iterations=-1"], ["games.coopnav.iterations must be an integer >= 1", "-1"]),
     (["--set", "defaults.planner.horizon=0"], ["horizon must be an integer >= 1", "got 0"]),
-    (["--set", "seeds=abc"], ["seeds must be an integer >= 1", "'abc'"]),
-    (["--set", "seedz=3"], ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
+    (["--set", "seeds=abc"], ["seeds must be a count, a range 'FIRST-LAST' or a list", "'abc'"]),
+    (["--set", "seeds.evaluation=0-3"], ["seeds.tuning and seeds.evaluation must be disjoint", "both name [0, 1"]),
+    (["--set", "seeds.validation=0-3"], ["unknown seed set 'validation'", "evaluation, tuning"]),
+    (["--set", "seedz=3"], ["unknown key 'seedz'", "Did you mean 'seeds'"]),
     (["--set", "games.nope.x=1"], ["unknown game 'nope'", "coopnav, door, handover"]),
     (["--set", "games.coopnav.plannr.n_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
     (["--set", "games.coopnav.n_steps=2"], ["'n_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
@@ -446,7 +470,7 @@ def test_train_bad_arguments_are_named(capsys, tmp_path):
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.warm_step=6"],
          ["Did you mean 'warm_steps'"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(bad_experiment)],
-         ["unknown key 'seedz'", "Did you mean 'seeds'?"]),
+         ["unknown key 'seedz'", "Did you mean 'seeds'"]),
         (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
     )
     for argv, words in cases:
@@ -535,7 +559,8 @@ def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
 
     config = load_experiment(quick=True)
     specs = plan_runs(config, algorithms=config["algorithms"])
-    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015, "qcp-q0": 0.025}  # s per cost
+    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015, "qcp-q0": 0.025,  # s per cost
+            "dqn": 0.004, "ppo": 0.002, "ppo-shared": 0.003}
     progress = SweepProgress(specs, workers=2, disable=True)
     assert progress.seconds_left() is None, "no estimate before a run has finished"
     for i, spec in enumerate(specs):

@@ -1,8 +1,11 @@
-# The paper's experiment (Sec. IV, Figs. 2-4): 3 games x 4 planners x 10 seeds.
+# The paper's experiment (Sec. IV, Figs. 2-4): 3 games x the paper's 4 planners, the Q-hat = 0
+# ablation and the SB3 learners, on 20 evaluation seeds, with each game's exact optimum (or stated
+# reference) beside them.
 #
-#   python -m eval paper --out results/            # this file as it is (full run)
+#   python -m eval paper --out results/            # this file as it is: the run of record
+#   python -m eval paper --seed-set tuning ...     # the same on the tuning seeds
 #   python -m eval paper --quick --out results/q   # with the `quick:` section merged over it
-#   python -m eval paper --all ...                 # adds `extra_algorithms` (dqn, ppo) when registered
+#   python -m eval paper --all ...                 # adds `extra_algorithms` (qcp-paper) when registered
 #
 # Hyperparameters of one (game, algorithm) are merged from these layers, later wins:
 #   defaults.all, defaults.<kind>, defaults.<algo>, games.<g>.all, games.<g>.<kind>, games.<g>.<algo>
@@ -18,13 +21,21 @@
 # run (150 runs and the reference rows) takes about 30 minutes on a 2-core machine (docs/benchmark.md, "Timing").
 
 experiment: paper
-seeds: 10                 # seeds 0..9; seed k of a game is the same for every algorithm (paired: same start states)
+# Two disjoint sets of seed indices. Seed k of a game is the same for every algorithm (paired: the
+# same start states and evaluation episodes). Every setting below was chosen on tuning seeds
+# (scripts/settings_sweep.py refuses evaluation seeds); the run of record uses only evaluation
+# seeds, and what they give is reported as it comes (docs/benchmark.md, "Seeds").
+seeds:
+  tuning: 0-19            # seeds 0-9 were the run of record until 2026-12-17 and 10-19 were swept: both tuned on
+  evaluation: 100-119     # never looked at before the run of record of 2026-12-17
+seed_set: evaluation      # the set `eval paper` runs (--seed-set tuning for the other)
 final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
 eval_episodes: 10         # greedy episodes of the final policy (success by predict; 0 = skip)
 plan_episodes: 5          # episodes acted by a planner's searches (success by plan; default: eval_episodes)
 reference: optimal        # each game's reference row: the exact optimum (value iteration, eval/reference.py)
-algorithms: [qcp, td-search, vanilla-uct, random-uct, qcp-q0]   # qcp-q0: Q-CP's search with Q-hat = 0 (ablation)
-extra_algorithms: [qcp-paper, dqn, ppo, ppo-shared]   # added by --all when registered in baselines
+# qcp-q0: Q-CP's search with Q-hat = 0 (ablation); dqn, ppo, ppo-shared: SB3 on a compute-matched budget
+algorithms: [qcp, td-search, vanilla-uct, random-uct, qcp-q0, dqn, ppo, ppo-shared]
+extra_algorithms: [qcp-paper]   # added by --all when registered in baselines
 
 kinds:
   dqn: learner
@@ -62,9 +73,9 @@ games:
     env: qcp/YoubotHandover-v0
     label: YoubotHandover
     iterations: 5
-    plan_episodes: 2       # 100-step episodes that no planner finishes: each costs 100 team searches
+    plan_episodes: 5       # 100-step episodes: each costs up to 100 team searches
     # continuous joints: no exact DP; the stated reference is vanilla-UCT's untrained search at
-    # 8x the experiment's simulations, on seed 0's evaluation episodes
+    # 8x the experiment's simulations, on the first seed's evaluation episodes
     reference: {algo: vanilla-uct, seeds: 1, n_simulations: 256}
     planner:
       n_steps: 10
@@ -85,7 +96,7 @@ games:
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).
 quick:
-  seeds: 2
+  seeds: {tuning: 0-1, evaluation: 100-101}
   final_iterations: 2
   eval_episodes: 2
   plan_episodes: 2
