@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from qcp_envs.core import check_file_name, check_seed
+
 
 @dataclass(frozen=True)
 class AlgorithmSpec:
@@ -25,7 +27,9 @@ _REGISTRY: dict[str, AlgorithmSpec] = {}
 
 def register(name: str, builder: Callable[..., Any], agent_class: type, description: str = "",
              **defaults: Any) -> None:
-    """Add an algorithm to the factory (``defaults`` are overridable keyword arguments)."""
+    """Add an algorithm to the factory (``defaults`` are overridable keyword arguments). The name
+    becomes a folder of the experiment's outputs, so it must be a plain file name."""
+    check_file_name("an algorithm name", name)
     if name in _REGISTRY:
         raise ValueError(f"algorithm {name!r} is already registered")
     _REGISTRY[name] = AlgorithmSpec(name, builder, agent_class, description, dict(defaults))
@@ -48,7 +52,7 @@ def make_agent(name: str, env, seed: int | None = None, tensorboard_log: str | N
     kwargs = {**spec.defaults, **overrides}
     if isinstance(spec.defaults.get("policy_kwargs"), dict) and isinstance(overrides.get("policy_kwargs"), dict):
         kwargs["policy_kwargs"] = {**spec.defaults["policy_kwargs"], **overrides["policy_kwargs"]}  # e.g. K on top
-    return spec.builder(env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
+    return spec.builder(env, seed=check_seed(seed), tensorboard_log=tensorboard_log, **kwargs)
 
 
 def load_agent(name: str, path, env=None):

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import copy
 import errno
+import inspect
 import io
 import pathlib
 import time
@@ -63,6 +64,14 @@ SelfAgent = TypeVar("SelfAgent", bound="BenchAgentMixin")
 
 #: team steps per logged "iteration" of a learner (see :class:`BenchMetricsCallback`).
 DEFAULT_LOG_EVERY = 500
+#: the format tag of a learner's model file (SB3's zip, read without unpickling: :meth:`BenchAgentMixin.load`)
+BENCH_FORMAT = "qcp-bench/sb3-learner/1"
+#: serialized entries of an SB3 zip that are rebuilt (or reset) on load instead of unpickled
+_REBUILT_ON_LOAD = ("_last_obs", "_last_episode_starts", "_last_original_obs", "ep_info_buffer",
+                    "ep_success_buffer", "lr_schedule", "exploration_schedule", "replay_buffer_class",
+                    "rollout_buffer_class", "action_noise")
+#: serialized entries that SB3 converts from a plain value at set-up: that value is kept at construction
+_SCHEDULES = ("train_freq", "clip_range", "clip_range_vf")
 
 #: keys of every entry of ``agent.history``, the same as the planners'.
 HISTORY_KEYS = ("iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
@@ -466,6 +475,11 @@ class BenchAgentMixin:
         vec = self._bench_init(env, log_every, n_envs, absorbing_success)
         super().__init__(policy, vec, **kwargs)  # the SB3 class, next in the MRO
         self._attach_absorbing(self.env)
+        # what load() needs to rebuild, in plain JSON, so that the file need not be unpickled
+        self.bench_format = BENCH_FORMAT
+        self.bench_policy = policy if isinstance(policy, str) else None
+        signature = inspect.signature(self.sb3_class.__init__).parameters
+        self.bench_schedules = {k: kwargs.get(k, signature[k].default) for k in _SCHEDULES if k in signature}
 
     def _bench_init(self, env: Any, log_every: int, n_envs: int, absorbing_success: bool = True) -> Any:
         self.absorbing_success = bool(absorbing_success)
@@ -476,6 +490,7 @@ class BenchAgentMixin:
         self.iteration = 0
         self.simulator_steps = 0
         self.game = None
+        self.bench_env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
         if env is None:
             return None
         vec = self.make_env(env, self.bench_n_envs)
@@ -504,7 +519,15 @@ class BenchAgentMixin:
         raise NotImplementedError
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["game"]  # type: ignore[misc]
+        return super()._excluded_save_params() + ["game", "explored"]  # type: ignore[misc]
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save`` (a zip SB3 reads too), with the explored states as plain JSON (hex keys)."""
+        self.bench_explored = [row.tobytes().hex() for row in self.explored.key_array()]
+        try:
+            super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
+        finally:
+            del self.bench_explored
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         """Like SB3's, but ``env`` may be a team env or a game id (it is wrapped as by ``__init__``)."""
@@ -522,7 +545,8 @@ class BenchAgentMixin:
             raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
         given = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
         callbacks = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in given]
-        callbacks.append(BenchMetricsCallback(self.log_every, verbose=self.verbose))  # type: ignore[attr-defined]
+        # first: a window that closes at a step is in the history before a checkpoint callback saves it
+        callbacks.insert(0, BenchMetricsCallback(self.log_every, verbose=self.verbose))  # type: ignore[attr-defined]
         kwargs = dict(callback=callbacks, log_interval=log_interval, reset_num_timesteps=reset_num_timesteps,
                       progress_bar=progress_bar, tb_log_name=tb_log_name or self.default_tb_log_name)
         return super().learn(total_timesteps * self.rows_per_team_step, **kwargs)  # type: ignore[misc]
@@ -548,15 +572,102 @@ class BenchAgentMixin:
     def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: Any = None, device: Any = "auto",
              custom_objects: dict | None = None, print_system_info: bool = False, force_reset: bool = True,
              n_envs: int = 1, **kwargs: Any):
-        """SB3's ``load``; ``env`` may be a team env or a game id (``n_envs`` copies of it)."""
+        """SB3's ``load``, without unpickling: the zip's ``data`` is read as JSON first, its format
+        tag checked, and every entry SB3 would unpickle is rebuilt from plain values instead (the
+        spaces from the env, the policy class from its name, schedules from the values given at
+        construction, episode buffers and the last observation reset); an entry it cannot rebuild
+        is refused (ValueError naming it). ``env`` may be a team env or a game id (``n_envs``
+        copies of it); default: the game the agent was saved with."""
         if model_file_missing(path):
             raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
-        vec = cls.make_env(env, n_envs) if env is not None else None
-        model = super().load(path, env=vec, device=device, custom_objects=custom_objects,  # type: ignore[misc]
+        raw = _read_zip_data(path)
+        name = getattr(path, "name", path)
+        if raw.get("bench_format") != BENCH_FORMAT:
+            raise ValueError(f"cannot load {name!r}: it has no qcp-bench learner format tag (found "
+                             f"{raw.get('bench_format')!r}; this version reads {BENCH_FORMAT!r}), so it was not saved by "
+                             "qcp-bench's SB3 agents of this version, and qcp-bench does not unpickle model files")
+        if env is None:
+            env = raw.get("bench_env_id")
+            if not env:
+                raise ValueError(f"cannot load {name!r} without env=: it records no game id")
+        vec = cls.make_env(env, n_envs)
+        rebuilt = cls._safe_objects(raw, vec, name)
+        rebuilt.update(custom_objects or {})
+        if hasattr(path, "seek"):
+            path.seek(0)
+        model = super().load(path, env=vec, device=device, custom_objects=rebuilt,  # type: ignore[misc]
                              print_system_info=print_system_info, force_reset=force_reset, **kwargs)
-        if vec is not None:
-            model._set_game(model.env, env)
+        model._set_game(model.env, env)
+        model.explored = ExploredStates()
+        model.explored.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
+        model.__dict__.pop("bench_explored", None)
         return model
+
+    @classmethod
+    def _safe_objects(cls, raw: dict, vec: VecEnv, name: Any) -> dict[str, Any]:
+        """A plain replacement for every serialized entry of ``raw`` (SB3's ``custom_objects``)."""
+        policy = raw.get("bench_policy")
+        aliases = getattr(cls, "policy_aliases", {})
+        if policy not in aliases:
+            raise ValueError(f"cannot load {name!r}: its policy {policy!r} is not one of {sorted(aliases)}")
+        known = {"observation_space": vec.observation_space, "action_space": vec.action_space,
+                 "policy_class": aliases[policy], **dict.fromkeys(_REBUILT_ON_LOAD),
+                 **(raw.get("bench_schedules") or {})}
+        out = {}
+        for key, value in raw.items():
+            if not (isinstance(value, dict) and ":serialized:" in value):
+                continue
+            if key == "policy_kwargs":
+                out[key] = _plain_policy_kwargs(value, name)
+            elif key in known:
+                out[key] = known[key]
+            else:
+                raise ValueError(f"cannot load {name!r}: its entry {key!r} holds a pickled Python object, which "
+                                 "qcp-bench does not unpickle (docs/reliability.md)")
+        return out
+
+
+def _read_zip_data(path: Any) -> dict:
+    """The JSON of an SB3 zip's ``data`` entry, parsed as JSON only (nothing is unpickled)."""
+    import json
+    import zipfile
+
+    name = getattr(path, "name", path)
+    try:
+        if hasattr(path, "read"):
+            archive = zipfile.ZipFile(io.BytesIO(path.read()))
+        else:
+            target = pathlib.Path(path)
+            archive = zipfile.ZipFile(target if target.is_file() else pathlib.Path(f"{target}.zip"))
+        with archive:
+            data = json.loads(archive.read("data").decode("utf-8"))
+    except (zipfile.BadZipFile, KeyError, ValueError, UnicodeDecodeError, OSError) as exc:
+        raise ValueError(f"cannot load {name!r}: not a readable qcp-bench learner file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"cannot load {name!r}: its data is not a mapping")
+    return data
+
+
+def _plain_policy_kwargs(value: dict, name: Any) -> dict:
+    """``policy_kwargs`` that SB3 pickled (it holds a class, e.g. ``activation_fn``) rebuilt from the
+    readable copy SB3 writes beside the pickle: plain values, and torch.nn module classes by name."""
+    import re
+
+    import torch
+
+    out = {}
+    for key, item in value.items():
+        if key.startswith(":"):
+            continue
+        match = re.fullmatch(r"<class 'torch\.nn\.modules\.[a-z_.]+\.([A-Za-z0-9_]+)'>", item) if isinstance(item, str) else None
+        cls = getattr(torch.nn, match.group(1), None) if match else None
+        if isinstance(cls, type) and issubclass(cls, torch.nn.Module):
+            out[key] = cls
+        elif match is None and not (isinstance(item, str) and item.startswith("<")):
+            out[key] = item
+        else:
+            raise ValueError(f"cannot load {name!r}: policy_kwargs[{key!r}] is {item}, which qcp-bench will not unpickle")
+    return out
 
 
 class BenchDQN(BenchAgentMixin, DQN):

@@ -44,6 +44,26 @@ class ExploredStates:
     def __contains__(self, key: bytes) -> bool:
         return key in self._seen
 
+    def key_array(self) -> np.ndarray:
+        """The states as a ``(n, key bytes)`` uint8 array, sorted (a game's keys share one width):
+        what a model file stores (no pickle)."""
+        keys = sorted(self._seen)
+        widths = {len(k) for k in keys}
+        if len(widths) > 1:
+            raise ValueError(f"state keys of different widths {sorted(widths)} cannot be stored as one array")
+        width = widths.pop() if widths else 0
+        return np.frombuffer(b"".join(keys), dtype=np.uint8).reshape(len(keys), width).copy()
+
+    @classmethod
+    def from_key_array(cls, keys: np.ndarray) -> "ExploredStates":
+        """The inverse of :meth:`key_array`."""
+        keys = np.asarray(keys)
+        if keys.dtype != np.uint8 or keys.ndim != 2:
+            raise ValueError(f"explored states must be a 2-d uint8 array of keys, got {keys.dtype} {keys.shape}")
+        explored = cls()
+        explored._seen = {row.tobytes() for row in keys}
+        return explored
+
 
 def log_iteration(logger: Logger, metrics: dict, step: int) -> None:
     """Record one iteration's metrics under :data:`TAGS` and the reward-vs-explored-states curve,

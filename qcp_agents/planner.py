@@ -29,20 +29,29 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
 
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
-from qcp_agents.q_functions import QFunction
+from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
 from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
-from qcp_envs.core import Scenario, check_positive_int, check_probability
+from qcp_envs.core import Scenario, check_positive_int, check_probability, check_seed
 from qcp_envs.registration import make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
-FORMAT_TAG = "qcp-bench/uct-planner/1"
+#: the model file format: 2 is data only (qcp_agents.serialization); 1, SB3's pickling zip, is refused
+FORMAT_TAG = "qcp-bench/uct-planner/2"
+
+
+def _subclasses(cls: type) -> list[type]:
+    """``cls`` and every class derived from it (the classes a model file may name)."""
+    found = [cls]
+    for sub in cls.__subclasses__():
+        found += _subclasses(sub)
+    return found
 
 
 def model_file_missing(path) -> bool:
@@ -202,6 +211,7 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"unknown policy {policy!r}; {type(self).__name__} takes {sorted(self.policy_aliases)}")
         if isinstance(env, str):  # a game id, built-in or third-party: made here for a clear error
             env = make_team_env(env)
+        seed = check_seed(seed)
         super().__init__(policy, env, learning_rate=learning_rate, policy_kwargs=policy_kwargs,
                          tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed,
                          support_multi_env=False, supported_action_spaces=(spaces.MultiDiscrete,))
@@ -243,12 +253,13 @@ class UCTPlanner(BaseAlgorithm):
         self.search_config = SearchConfig(**self.search_kwargs)
         self.rule = self._make_rule()
         self.game = self._game_of(self.env) if self.env is not None else None
-        if getattr(self, "policy", None) is None:
-            n_agents = len(self.action_space.nvec)
-            n_actions = int(self.action_space.nvec[0])
-            n_features = int(np.prod(self.observation_space.shape))
+        n_agents = len(self.action_space.nvec)
+        n_actions = int(self.action_space.nvec[0])
+        n_features = int(np.prod(self.observation_space.shape))
+        if getattr(self, "policy", None) is None:  # a fresh agent, or a loaded one (its Q-hat comes next)
             self.policy = self.policy_class(n_agents, n_features, n_actions, seed=self._base_seed % 2**31, game=self.game,
                                             **self.policy_kwargs)
+        if not hasattr(self, "datasets"):  # a fresh agent: nothing learned yet
             self.datasets = [AggregatedDataset(n_features) for _ in range(n_agents)]
             self.explored = ExploredStates()
             self.expanded_total = 0
@@ -293,6 +304,8 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"observation must be finite with shape ({n_features},) or (n_envs, {n_features}), "
                              f"got shape {obs.shape}")
         batch = obs.reshape(-1, n_features)
+        if len(batch) == 0:  # an empty batch of observations: an empty batch of joint actions
+            return np.empty((0, self.policy.n_agents), dtype=np.int64), state
         if deterministic:
             actions = self.policy.greedy(batch)
         else:
@@ -473,39 +486,103 @@ class UCTPlanner(BaseAlgorithm):
         return q_sa + self.alpha * (ret - q_sa)
 
     # ------------------------------------------------------------------ persistence
+    #: attributes that are rebuilt on load, never saved: the game and the search (from the env),
+    #: what SB3 excludes, and what is saved in a form of its own (policy, datasets, states)
+    _NOT_SAVED = ("game", "_search", "rule", "search_config", "_input_codes", "env", "_logger", "_custom_logger",
+                  "device", "_vec_normalize_env", "replay_buffer", "rollout_buffer", "_episode_storage", "lr_schedule",
+                  "policy", "policy_class", "observation_space", "action_space", "datasets", "explored")
+
     def save(self, path, exclude=None, include=None) -> None:
-        """SB3's ``save`` without torch state dicts: the Q-functions are pickled with the policy
-        (numpy arrays, which torch's weights-only loader refuses as ``.pth`` parameters)."""
-        self._format = FORMAT_TAG
-        data = self.__dict__.copy()
-        exclude = set(exclude or ()).union(self._excluded_save_params())
-        for name in exclude.difference(include or ()):
-            data.pop(name, None)
-        save_to_zip_file(path, data=data)
+        """Write the agent as a model file of data (qcp_agents.serialization: one JSON document and
+        one ``.npz`` of arrays, no pickle): its settings, counters and history, every agent's
+        aggregated dataset and fitted ``Q-hat``, and the explored states. ``exclude`` / ``include``
+        as in SB3 (attributes to leave out, or to keep that would be left out)."""
+        skip = set(self._NOT_SAVED).union(exclude or ()).difference(include or ())
+        arrays: dict[str, np.ndarray] = {}
+        attributes = {k: v for k, v in vars(self).items() if k not in skip}
+        document = {
+            "format": FORMAT_TAG,
+            "class": type(self).__name__,
+            "policy": self.policy_class.__name__,
+            "env_id": self._env_id(),
+            "observation_space": encode({"low": self.observation_space.low, "high": self.observation_space.high},
+                                        arrays, "observation_space"),
+            "action_nvec": [int(n) for n in self.action_space.nvec],
+            "attributes": encode(attributes, arrays, "attributes"),
+            "q_functions": encode(self.policy.state_dict(), arrays, "q_functions"),
+            "datasets": encode([vars(d) for d in self.datasets], arrays, "datasets"),
+            "explored": encode(self.explored.key_array(), arrays, "explored"),
+        }
+        write_model_file(path, document, arrays)
+
+    def _env_id(self) -> str | None:
+        """The gymnasium id of the agent's game (None when it was made without one)."""
+        if self.env is None:
+            return getattr(self, "_saved_env_id", None)
+        try:
+            spec = self.env.get_attr("spec")[0]
+        except AttributeError:
+            spec = None
+        return getattr(spec, "id", None) or getattr(self, "_saved_env_id", None)
 
     @classmethod
     def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
              custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
-        """Load an agent saved with :meth:`save`. A file that is not such an agent (truncated,
-        corrupted, another library's) gets a ValueError that names it."""
-        if model_file_missing(path):
-            raise ValueError(f"cannot load {os.fspath(path)!r}: no such file")
+        """Load an agent written by :meth:`save`. The file is read as data only (its format tag
+        first, arrays without pickle): a file that is not such an agent (truncated, corrupted,
+        another library's, the pickled format 1) gets a ValueError that names it and why.
+        ``env``: the team env (or its id) to act and learn in; by default the game the agent was
+        saved with. ``kwargs`` override saved attributes, as SB3's ``load`` does."""
+        document, arrays = read_model_file(path, (FORMAT_TAG,), what="planner")
         name = getattr(path, "name", path)
-        try:
-            data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects)
-        except Exception as exc:
-            raise ValueError(f"cannot load {name!r}: not a readable {cls.__name__} model file ({exc})") from exc
-        if data is None or data.get("_format") != FORMAT_TAG:
-            raise ValueError(f"cannot load {name!r}: it was not saved by a qcp-bench planner")
-        saved = data.get("policy_class")
-        if not (isinstance(saved, type) and issubclass(saved, QPolicy)):
-            raise ValueError(f"cannot load {name!r}: its policy {saved!r} is not a qcp-bench QPolicy")
-        if hasattr(path, "seek"):
-            path.seek(0)
-        if isinstance(env, str):  # a game id, as the constructor takes
+        saved_class = document.get("class")
+        known = {c.__name__: c for c in _subclasses(UCTPlanner)}
+        if saved_class not in known or not issubclass(known[saved_class], cls):
+            raise ModelFileError(f"cannot load {name!r} as a {cls.__name__}: it holds a {saved_class!r}")
+        policies = {c.__name__: c for c in _subclasses(QPolicy)}
+        if document.get("policy") not in policies:
+            raise ModelFileError(f"cannot load {name!r}: its policy {document.get('policy')!r} is not a qcp-bench "
+                                 f"QPolicy ({', '.join(sorted(policies))})")
+        if env is None:
+            if not document.get("env_id"):
+                raise ModelFileError(f"cannot load {name!r} without env=: it records no game id")
+            try:
+                env = make_team_env(document["env_id"])
+            except Exception as exc:
+                raise ModelFileError(f"cannot load {name!r} without env=: its game {document['env_id']!r} cannot be "
+                                     f"made here ({exc}); pass env=") from None
+        elif isinstance(env, str):  # a game id, as the constructor takes
             env = make_team_env(env)
-        return super().load(path, env=env, device=device, custom_objects=custom_objects,
-                            print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        try:
+            model = known[saved_class](policies[document["policy"]], None, _init_setup_model=False)
+            model.__dict__.update(decode(document["attributes"], arrays))
+            model.__dict__.update(kwargs)
+            q_states = decode(document["q_functions"], arrays)
+            datasets = decode(document["datasets"], arrays)
+            explored = decode(document["explored"], arrays)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} ({exc})") from None
+        bounds = decode(document["observation_space"], arrays)
+        model._saved_env_id = document.get("env_id")
+        model.policy_class = policies[document["policy"]]
+        model.observation_space = spaces.Box(bounds["low"], bounds["high"], dtype=bounds["low"].dtype)
+        model.action_space = spaces.MultiDiscrete(document["action_nvec"])
+        model.device = get_device(device)
+        n_features = int(np.prod(model.observation_space.shape))
+        model.datasets = []
+        for columns in datasets:
+            dataset = AggregatedDataset(n_features)
+            dataset.__dict__.update(columns)
+            model.datasets.append(dataset)
+        model.explored = ExploredStates.from_key_array(explored)
+        try:  # SB3's set_env: the env's spaces must be the saved ones
+            BaseAlgorithm.set_env(model, env, force_reset=force_reset)
+        except ValueError as exc:
+            raise ModelFileError(f"cannot load {name!r} into this env: {exc}") from None
+        model.policy = None
+        model._setup_model()  # the search and the game from the env, the policy from its settings
+        model.policy.load_state_dict(q_states)
+        return model
 
     # ------------------------------------------------------------------ parameters (SB3's surface)
     def get_parameters(self) -> dict[str, dict]:

@@ -178,6 +178,9 @@ class QPolicy:
         if features.ndim != 2 or features.shape[1] != self.n_features or not np.isfinite(features).all():
             raise ValueError(f"features must be finite team features of shape (B, {self.n_features}), "
                              f"got shape {features.shape}")
+        if len(features) == 0:  # an empty batch has empty answers
+            empty = np.empty((0, self.n_actions))
+            return empty, empty.copy()
         return self._predict(agent, features)
 
     def value_inputs(self, agent: int, features: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:

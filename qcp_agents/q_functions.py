@@ -26,6 +26,11 @@ import time
 import numpy as np
 
 from . import gmr as _gmr
+from .serialization import data_class
+
+# a fitted GMR keeps its mixtures and BIC selections: data a model file may hold
+data_class(_gmr.Mixture)
+data_class(_gmr.BICSelection)
 
 __all__ = ["QFunction", "GMRQFunction", "MLPQFunction"]
 

@@ -21,6 +21,7 @@ import abc
 import difflib
 import functools
 import inspect
+import re
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -194,7 +195,11 @@ class Scenario(abc.ABC):
         joint action is validated; the result holds arrays with a leading batch axis of 1.
         """
         actions = self.check_joint_actions(joint_action)
-        return self.step_batch(np.asarray(state, dtype=np.float64)[None], actions[None], rng)
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.state_dim,) or not np.isfinite(state).all():
+            raise ValueError(f"state must be a finite raw state of shape ({self.state_dim},), got shape {state.shape}"
+                             + ("" if state.shape != (self.state_dim,) else " with a NaN or infinite value"))
+        return self.step_batch(state[None], actions[None], rng)
 
     def observations(self, states: np.ndarray) -> np.ndarray:
         """Per-agent observations ``(B, n_agents, observation_dim)`` float32: every agent sees the
@@ -301,6 +306,28 @@ def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_file_name(what: str, value: Any) -> str:
+    """``value`` as a name that can be one path component (a game key, an algorithm name, a run
+    name): letters, digits, ``.``, ``_`` and ``-``, not starting with ``.``; so a path built from it
+    stays in the folder it is joined to. A ValueError naming ``what`` otherwise."""
+    if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
+        raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
+                         f"at most 128 characters), got {value!r}")
+    return value
+
+
+def check_seed(seed: Any) -> int | None:
+    """A seed as a Python int (numpy integers included) or None; a ValueError for anything else."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+    return int(seed)
 
 
 def check_positive_float(name: str, value: Any) -> float:

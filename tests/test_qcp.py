@@ -16,6 +16,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import qcp_envs  # noqa: F401  (registers the games)
+from baselines import VanillaUCT
 from qcp_agents import QCP, AllActions, OneRandomAction, QCPAdmissible, SearchConfig, UCTSearch
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
 from qcp_agents.policies import GMMPolicy
@@ -172,8 +173,12 @@ def test_corrupted_or_foreign_files_are_refused_by_name(tmp_path):
         QCP.load(garbage, env=env)
     foreign = tmp_path / "dqn.zip"
     DQN("MlpPolicy", "CartPole-v1", learning_starts=0, buffer_size=100).save(foreign)
-    with pytest.raises(ValueError, match="dqn.zip.*not saved by a qcp-bench planner"):
+    with pytest.raises(ValueError, match="dqn.zip.*Stable-Baselines3-style zip.*no longer unpickles"):
         QCP.load(foreign, env=env)
+    vanilla = tmp_path / "vanilla.zip"  # another planner's file is not a QCP
+    VanillaUCT("GMMPolicy", env, seed=0, n_steps=2, n_simulations=3, rollout_length=2).save(vanilla)
+    with pytest.raises(ValueError, match="vanilla.zip.*as a QCP: it holds a 'VanillaUCT'"):
+        QCP.load(vanilla, env=env)
     assert zipfile.is_zipfile(tmp_path / "good.zip")
 
 def test_a_missing_file_is_named_as_given(tmp_path):
