@@ -15,6 +15,7 @@ An interrupted sweep resumes where it stopped when run again with the same argum
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import pathlib
@@ -106,6 +107,8 @@ def _setup(args):
     from eval.experiment import check_output_dir, check_runs, import_ray, plan_runs
     from eval.reference import check_reference
 
+    if args.command == "report":
+        return _setup_report(args)
     config = load_experiment(args.config, quick=args.quick)
     apply_experiment_sets(config, args.set)
     if args.seed_set is not None:
@@ -130,10 +133,38 @@ def _setup(args):
         specs = plan_runs(config, algorithms=algos, games=args.games, tensorboard_root=tb)
         check_runs(specs)
         check_output_dir(out, "--out")
-    else:
-        specs = plan_runs(config, algorithms=algos, games=args.games)
-        if not out.is_dir():
-            raise ConfigError(f"--out {str(out)!r} is not a folder of an earlier run (python -m eval paper --out ...)")
+    return config, out, algos, specs
+
+
+#: report options that would describe another experiment than the folder's own
+_EXPERIMENT_OPTIONS = ("config", "quick", "all", "set", "games", "algos", "seed_set", "seeds")
+
+
+def _setup_report(args):
+    """``eval report`` reports the run in ``--out``: its experiment is the one its sweep recorded in
+    experiment.json (quick or not, seed sets, algorithms), never rebuilt from the command line."""
+    import baselines
+    from eval.experiment import plan_runs
+
+    out = pathlib.Path(args.out or "results/paper")
+    record_path = out / "experiment.json"
+    if not record_path.is_file():
+        raise ConfigError(f"--out {str(out)!r} holds no experiment.json, so it is not the folder of a sweep "
+                          "(python -m eval paper --out DIR writes one)")
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+        config, algos = record["config"], list(record["algorithms"])
+        check_experiment(config, baselines.algorithm_names())
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"--out {str(out)!r}: its experiment.json is damaged or of another version ({exc})") from None
+    given = [f"--{o.replace('_', '-')}" for o in _EXPERIMENT_OPTIONS if getattr(args, o, None) not in (None, False, [])
+             and not (o == "config" and args.config == "paper")]
+    if given:
+        print(f"note: eval report reads the experiment from {record_path}; ignoring {' '.join(given)}",
+              file=sys.stderr)
+    specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()])
+    if not any(s.csv_path(out).is_file() for s in specs):
+        raise ConfigError(f"--out {str(out)!r} has no run CSVs under runs/ yet (its sweep wrote none)")
     return config, out, algos, specs
 
 
@@ -143,10 +174,13 @@ def _report(config, out, specs, algos, wall, smooth=1, runs_done=None):
     from eval.reference import reference_runs
     from eval.report import per_run, write_report
 
+    print(f"report: reading the CSVs of {len(specs)} runs", flush=True)
     frame = combine(specs, out)
     labels = {k: g.get("label", k) for k, g in config["games"].items()}
     final = int(config.get("final_iterations", 5))
+    print("report: the games' reference rows", flush=True)
     reference = reference_runs(config, out, games=list(dict.fromkeys(frame["game"])))
+    print("report: claims, tables and figures", flush=True)
     results = check_claims(frame, per_run(frame, final), final)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
                        claims=results, smooth=smooth, reference=reference, runs_done=runs_done)
@@ -230,10 +264,30 @@ def main(argv: list[str] | None = None) -> int:
         config, out, algos, specs = _setup(args)
     except ConfigError as exc:
         parser.error(str(exc))
+    from eval.experiment import FolderLock
+
+    try:
+        with FolderLock(out, "sweep" if args.command == "paper" else "report"):
+            return _run(args, config, out, algos, specs)
+    except ConfigError as exc:  # the folder is another sweep's
+        parser.error(str(exc))
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished runs are kept in {out}; run the same command again to resume",
+              file=sys.stderr)
+        return 130
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):  # atomic writes: nothing was left half-written
+            print(f"python -m eval: error: no space left on the device writing {exc.filename or 'a file'}; "
+                  "free some space and run the same command again (finished runs are kept)", file=sys.stderr)
+            return 2
+        raise
+
+
+def _run(args, config, out, algos, specs) -> int:
+    from eval.experiment import atomic_write_text, remove_stale_temp_files, run_sweep
+
     wall = runs_done = None
     if args.command == "paper":
-        from eval.experiment import atomic_write_text, run_sweep
-
         atomic_write_text(out / "experiment.json", json.dumps(
             _experiment_record(config, algos, specs, args.quick), indent=2,
             default=str) + "\n")
@@ -254,8 +308,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ran {len(sweep['done'])} runs, skipped {len(sweep['skipped'])} complete ones, in {wall:.1f} s")
         runs_done = len(sweep["done"])
     else:
-        from eval.experiment import remove_stale_temp_files
-
         remove_stale_temp_files(out)  # of a report that was killed
     _report(config, out, specs, algos, wall, smooth=args.smooth, runs_done=runs_done)
     return 0

@@ -19,7 +19,7 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
-from qcp_envs.core import check_positive_int, reject_unknown
+from qcp_envs.core import check_file_name, check_positive_int, reject_unknown
 
 #: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "experiments"
@@ -310,6 +310,11 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
     games = config["games"]
     if not isinstance(games, dict) or not games:
         raise ConfigError(f"games must be a mapping of game name to its settings, got {games!r}")
+    for name in [*games, *config["algorithms"], *config.get("extra_algorithms", [])]:
+        try:  # each becomes a folder under --out: ../x would write outside it
+            check_file_name(f"the game or algorithm name {name!r} (a folder of the outputs)", name)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     for g, game in games.items():
         if not isinstance(game, dict):
             raise ConfigError(f"games.{g} must be a mapping (env, iterations, layers), got {game!r}")

@@ -18,6 +18,7 @@ import concurrent.futures as cf
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import multiprocessing
 import os
@@ -30,6 +31,7 @@ import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from eval.configs import ConfigError, algorithm_settings, run_seeds
+from qcp_envs.core import check_file_name
 
 #: history keys every algorithm provides (agent.history), in CSV column order
 HISTORY_KEYS = ["iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
@@ -302,8 +304,13 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 
     run_seed = spec.run_seed
     set_random_seed(run_seed)
-    if spec.tensorboard_dir:
-        shutil.rmtree(spec.tensorboard_dir, ignore_errors=True)  # an interrupted attempt's partial logs
+    if spec.tensorboard_dir:  # an interrupted attempt's partial logs; only ever a run's own folder
+        tb = pathlib.Path(spec.tensorboard_dir)
+        check_file_name("a game name", spec.game)
+        check_file_name("an algorithm name", spec.algo)
+        if tb.name != f"{spec.algo}_seed{spec.seed}" or tb.parent.name != spec.game:
+            raise ConfigError(f"{spec.name}: refusing to clear {tb}: not the run's own TensorBoard folder")
+        shutil.rmtree(tb, ignore_errors=True)
     env = gym.make(spec.env)
     agent = baselines.make_agent(spec.algo, env, seed=run_seed, tensorboard_log=spec.tensorboard_dir,
                                  **dict(spec.hyperparameters))
@@ -433,29 +440,144 @@ def atomic_write_text(path: pathlib.Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+#: columns every run CSV has, with a value in every row (the learners have no dataset_size)
+REQUIRED_COLUMNS = [*RUN_COLUMNS, "iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
+                    "simulator_steps", "iteration_time", "wall_time", "run_time", "cpu_time", "timesteps_budget",
+                    "n_iterations"]
+#: evaluation columns of the final row, each with a value when its episodes were played
+EPISODE_COLUMNS = {"eval": ["eval_success_rate", "eval_episodes", "eval_reward", "eval_length"],
+                   "plan": ["plan_success_rate", "plan_episodes", "plan_reward", "plan_length"]}
+
+
+class DamagedRunFile(ValueError):
+    """A run CSV that does not verify (:func:`verify_run_csv`): the message says what is wrong."""
+
+
+def checksum_path(path: pathlib.Path) -> pathlib.Path:
+    """The file beside a run CSV that records its SHA-256 and row count (``seed3.csv.sha256``)."""
+    return path.with_name(path.name + ".sha256")
+
+
 def write_run_csv(path: pathlib.Path, records: list[dict[str, Any]]) -> None:
+    """The run's CSV, then its checksum record (SHA-256 of the bytes, and the row count), each
+    written atomically: a reader that finds them disagree knows the CSV is not the one recorded."""
     import pandas as pd
 
-    frame = pd.DataFrame.from_records(records)
-    atomic_write_text(path, frame.to_csv(index=False))
+    text = pd.DataFrame.from_records(records).to_csv(index=False)
+    atomic_write_text(path, text)
+    atomic_write_text(checksum_path(path), f"{hashlib.sha256(text.encode('utf-8')).hexdigest()}  {len(records)}\n")
+
+
+def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
+    """The run CSV at ``path`` as a DataFrame, or a :class:`DamagedRunFile` that names what is
+    wrong: bytes that disagree with the checksum record beside it (when there is one: CSVs written
+    before 2026-12-17 have none and are checked by their contents alone), bytes that are not a CSV,
+    a missing column, a missing value, iterations that are not ``1..n_iterations``, a
+    ``spec_hash`` of another spec, or a final row without the evaluation its spec asked for."""
+    import pandas as pd
+
+    path = pathlib.Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DamagedRunFile(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    record = checksum_path(path)
+    if record.is_file():
+        try:
+            digest, rows = record.read_text(encoding="utf-8").split()
+            int(rows)
+        except (ValueError, UnicodeDecodeError):
+            raise DamagedRunFile(f"{path}: its checksum record {record.name} is damaged") from None
+        if hashlib.sha256(raw).hexdigest() != digest:
+            raise DamagedRunFile(f"{path}: its bytes do not match its checksum record (changed or cut)")
+    try:
+        frame = pd.read_csv(io.StringIO(raw.decode("utf-8")))
+    except (UnicodeDecodeError, ValueError, pd.errors.ParserError) as exc:
+        raise DamagedRunFile(f"{path}: not a readable CSV ({type(exc).__name__}: {str(exc)[:80]})") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in frame]
+    if frame.empty or missing:
+        raise DamagedRunFile(f"{path}: {'no rows' if frame.empty else f'no column {missing[0]!r}'}")
+    empty = [c for c in REQUIRED_COLUMNS if frame[c].isna().any()]
+    if empty:
+        raise DamagedRunFile(f"{path}: a missing value in column {empty[0]!r} (a cut row?)")
+    n = frame["n_iterations"].iloc[0]
+    if not (frame["n_iterations"] == n).all() or list(frame["iteration"]) != list(range(1, int(n) + 1)):
+        raise DamagedRunFile(f"{path}: its iterations are not 1..{int(n)}")
+    if spec is not None:
+        if not (frame["spec_hash"].astype(str) == spec.spec_hash()).all():
+            raise DamagedRunFile(f"{path}: made from another configuration (spec_hash)")
+        # every agent plays greedy episodes; only planners play searched ones (their columns exist then)
+        wanted = (EPISODE_COLUMNS["eval"] if spec.eval_episodes > 0 else []) + (
+            EPISODE_COLUMNS["plan"] if spec.plan_episodes > 0 and "plan_success_rate" in frame else [])
+        last = frame.iloc[-1]
+        if any(c not in frame or pd.isna(last[c]) for c in wanted):
+            raise DamagedRunFile(f"{path}: its final row lacks the evaluation episodes its spec asks for")
+    return frame
 
 
 def run_is_complete(spec: RunSpec, out: pathlib.Path) -> bool:
-    """A run is done when its CSV exists, parses, was made from this very spec and holds every
-    iteration it announces."""
-    import pandas as pd
+    """A run is done when its CSV exists and verifies against this very spec (:func:`verify_run_csv`)."""
+    return run_problem(spec, out) is None
 
+
+def run_problem(spec: RunSpec, out: pathlib.Path) -> str | None:
+    """Why the run's CSV does not count as done (``"missing"`` or what is damaged), else None."""
     path = spec.csv_path(out)
     if not path.is_file():
-        return False
+        return "missing"
     try:
-        frame = pd.read_csv(path)
-    except Exception:
+        verify_run_csv(path, spec)
+    except DamagedRunFile as exc:
+        return str(exc)
+    return None
+
+
+class FolderLock:
+    """One sweep (or report) per output folder: ``.qcp-bench.lock`` holds the owner's pid, created
+    exclusively; a second process refuses with a ConfigError that names the first. A lock whose
+    process is gone (killed) is stale and taken over."""
+
+    NAME = ".qcp-bench.lock"
+
+    def __init__(self, folder: pathlib.Path, what: str = "sweep") -> None:
+        self.path, self.what = pathlib.Path(folder) / self.NAME, what
+
+    def __enter__(self) -> "FolderLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+            except FileExistsError:
+                owner = self._owner()
+                if owner is not None and owner != os.getpid() and _alive(owner):
+                    raise ConfigError(f"--out {str(self.path.parent)!r} is in use by another {self.what} (pid {owner}); "
+                                      "wait for it to end, or stop it, then run again") from None
+                self.path.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            with os.fdopen(fd, "w") as fh:
+                fh.write(f"{os.getpid()}\n")
+            return self
+        raise ConfigError(f"--out {str(self.path.parent)!r}: cannot take its lock {self.NAME}")
+
+    def _owner(self) -> int | None:
+        try:
+            return int(self.path.read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._owner() == os.getpid():
+            self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
         return False
-    if frame.empty or "spec_hash" not in frame or "n_iterations" not in frame:
-        return False
-    return bool((frame["spec_hash"].astype(str) == spec.spec_hash()).all()
-                and len(frame) == int(frame["n_iterations"].iloc[0]))
+    except PermissionError:  # another user's live process
+        return True
+    return True
 
 
 # ---------------------------------------------------------------------- backends
@@ -486,6 +608,11 @@ class SweepProgress:
         self.pending = {s.name: s for s in specs}
         self.workers = max(1, workers)
         self.spent: dict[tuple, list[float]] = {}  # (game, algo) / (algo,) / () -> [seconds, cost]
+        # a log file or a pipe gets a line every 5 % of the runs; a bar's carriage returns are for terminals
+        self.total, self.finished = len(specs), 0
+        self.lines = not disable and not sys.stderr.isatty()
+        if self.lines:
+            disable = True
         try:
             from tqdm import tqdm
 
@@ -513,6 +640,13 @@ class SweepProgress:
             spent = self.spent.setdefault(key, [0.0, 0.0])
             spent[0] += run_time
             spent[1] += run_cost(spec)
+        self.finished += 1
+        if self.lines and (20 * self.finished // self.total > 20 * (self.finished - 1) // self.total
+                           or self.finished == self.total):
+            left = self.seconds_left() if self.pending else 0.0
+            print(f"runs: {self.finished}/{self.total} ({100 * self.finished / self.total:.0f}%), last {spec.name}"
+                  + (f", about {time.strftime('%H:%M:%S', time.gmtime(left))} left" if self.pending and left else ""),
+                  file=sys.stderr, flush=True)
         if self.bar is not None:
             left = self.seconds_left()
             self.bar.set_postfix_str(f"about {self.bar.format_interval(left)} left" if self.pending else "",
@@ -588,8 +722,12 @@ def run_sweep(specs: list[RunSpec], out: pathlib.Path, *, backend: str = "local"
     Returns ``{"done": [...names run now], "skipped": [...], "wall_time": s}``."""
     out = pathlib.Path(out)
     remove_stale_temp_files(out)  # of writes that were killed: a run's CSV is redone, the report rewritten
-    todo = [s for s in specs if not run_is_complete(s, out)]
+    problems = {s.name: run_problem(s, out) for s in specs}
+    todo = [s for s in specs if problems[s.name] is not None]
     skipped = [s.name for s in specs if s not in todo]
+    for s in todo:
+        if problems[s.name] != "missing" and "another configuration" not in problems[s.name]:
+            log(f"redoing {s.name}: {problems[s.name]}")
     if skipped:
         log(f"{len(skipped)} of {len(specs)} runs already complete in {out}; running the other {len(todo)}")
     done: list[str] = []
@@ -620,7 +758,13 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
     """All runs' CSVs as one DataFrame (written atomically to ``out/metrics.csv``)."""
     import pandas as pd
 
-    frames = [pd.read_csv(s.csv_path(out)) for s in specs if s.csv_path(out).is_file()]
+    frames = []
+    for s in specs:
+        if s.csv_path(out).is_file():
+            try:
+                frames.append(verify_run_csv(s.csv_path(out), s))
+            except DamagedRunFile as exc:  # never counted: the next sweep redoes it
+                print(f"warning: left out of the report: {exc}", file=sys.stderr)
     if not frames:
         raise RuntimeError(f"no run CSVs under {out / 'runs'}")
     frame = pd.concat(frames, ignore_index=True)
@@ -630,4 +774,4 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
 
 __all__ = ["RunSpec", "plan_runs", "run_cost", "SweepProgress", "check_runs", "check_output_dir", "run_one",
            "run_sweep", "combine", "derive_seed", "atomic_write_text", "atomic_write_bytes", "remove_stale_temp_files",
-           "run_is_complete", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]
+           "run_is_complete", "run_problem", "FolderLock", "verify_run_csv", "DamagedRunFile", "write_run_csv", "checksum_path", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]

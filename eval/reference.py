@@ -149,16 +149,27 @@ def reference_runs(config: Mapping[str, Any], out: pathlib.Path, games: Sequence
     from eval.experiment import atomic_write_text, derive_seed, evaluate_policy_episodes
 
     path = pathlib.Path(out) / "reference.csv"
-    cached = pd.read_csv(path) if path.is_file() else pd.DataFrame()
+    cached = pd.DataFrame()
+    if path.is_file():
+        try:
+            cached = pd.read_csv(path)
+        except (UnicodeDecodeError, ValueError, pd.errors.ParserError) as exc:
+            log(f"reference.csv is damaged ({type(exc).__name__}); recomputing the reference rows")
     rows, keep = [], []
     for game in games or list(config["games"]):
         definition = _definition(config, game)
         if definition is None or definition["episodes"] == 0:
             continue
         key = _hash(definition)
-        if len(cached) and "reference_hash" in cached and (cached["reference_hash"] == key).any():
-            keep.append(cached[cached["reference_hash"] == key])
-            continue
+        mine = cached[cached["reference_hash"] == key] if len(cached) and "reference_hash" in cached else pd.DataFrame()
+        if len(mine):
+            numbers = mine[["final_reward", "plan_success_rate", "plan_reward"]] if all(
+                c in mine for c in ("final_reward", "plan_success_rate", "plan_reward")) else None
+            if (numbers is not None and sorted(mine["seed"].tolist()) == sorted(definition["seeds"])
+                    and numbers.notna().all().all()):
+                keep.append(mine)
+                continue
+            log(f"reference rows of {game} in reference.csv are incomplete or damaged; recomputing them")
         algo = OPTIMAL if definition["reference"]["algo"] == OPTIMAL else STATED
         label = ("exact optimum (value iteration)" if algo == OPTIMAL else
                  "stated reference: " + ", ".join(f"{k}={v}" for k, v in definition["reference"].items()))

@@ -50,7 +50,7 @@ def _metrics(out: pathlib.Path, keep=None) -> pd.DataFrame:
 def quick(tmp_path_factory) -> pathlib.Path:
     out = tmp_path_factory.mktemp("quick") / "results"
     start = time.perf_counter()
-    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"])
+    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"], timeout=900)
     (out / "_stdout.txt").write_text(proc.stdout)
     return out
 
@@ -160,6 +160,74 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     assert victim.is_file() and not stale.exists()
     assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
     pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
+
+
+def _damage(path: pathlib.Path, how: str) -> None:
+    """Damage a run CSV the ways a crash, a disk or a hand edit does."""
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    if how == "last row cut after spec_hash":
+        cells = lines[-1].split(",")
+        lines[-1] = ",".join(cells[:6]) + "\n"
+        path.write_text("".join(lines))
+    elif how == "renamed column":
+        path.write_text(text.replace("normalized_reward", "normalised_reward", 1))
+    elif how == "cut inside the first row":
+        path.write_text(lines[0] + lines[1][: len(lines[1]) // 2])
+    elif how == "garbled bytes":
+        path.write_bytes(path.read_bytes()[:200] + b"\xff\xfe\x00garbage" + path.read_bytes()[220:])
+    elif how == "one digit changed":
+        row = lines[-1]
+        i = row.rindex(",", 0, len(row) - 2) - 1  # a digit of the second-to-last cell
+        while not row[i].isdigit():
+            i -= 1
+        lines[-1] = row[:i] + str((int(row[i]) + 1) % 10) + row[i + 1:]
+        path.write_text("".join(lines))
+
+
+DAMAGE = ["last row cut after spec_hash", "renamed column", "cut inside the first row", "garbled bytes",
+          "one digit changed"]
+
+
+@pytest.mark.parametrize("how", DAMAGE)
+@pytest.mark.parametrize("with_record", [True, False], ids=["checksum", "contents-only"])
+def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
+    from eval.experiment import DamagedRunFile, checksum_path, plan_runs, verify_run_csv
+
+    config = load_experiment(quick=True)
+    spec = next(s for s in plan_runs(config, algorithms=["qcp"], games=["door"]) if s.seed == 101)
+    path = tmp_path / "seed101.csv"
+    shutil.copy(spec.csv_path(quick), path)
+    shutil.copy(checksum_path(spec.csv_path(quick)), checksum_path(path))
+    assert len(verify_run_csv(path, spec)) == config["games"]["door"]["iterations"]
+    if not with_record:  # a CSV written before the checksum records: its contents alone decide
+        checksum_path(path).unlink()
+    _damage(path, how)
+    if how == "one digit changed" and not with_record:
+        verify_run_csv(path, spec)  # a plausible number: only the checksum can tell
+        return
+    with pytest.raises(DamagedRunFile, match="seed101.csv"):
+        verify_run_csv(path, spec)
+
+
+def test_damaged_runs_are_redone_and_named(quick, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(quick, out)
+    victims = {how: out / "runs" / game / algo / "seed100.csv"
+               for how, (game, algo) in zip(DAMAGE, [("door", "qcp"), ("coopnav", "vanilla-uct"), ("handover", "qcp"),
+                                                     ("door", "td-search"), ("coopnav", "qcp")])}
+    for how, path in victims.items():
+        _damage(path, how)
+    (out / "reference.csv").write_text("".join((out / "reference.csv").read_text().splitlines(True)[:-1]))
+    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"], timeout=900)
+    assert f"ran {len(victims)} runs" in proc.stdout, proc.stdout
+    for path in victims.values():
+        name = "/".join(path.parts[-3:-1]) + "/seed100"
+        assert f"redoing {name}:" in proc.stdout, name
+    assert "reference rows of" in proc.stdout and "recomputing" in proc.stdout
+    pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))
+    assert pd.read_csv(out / "reference.csv").drop(columns=["reference_hash"]).equals(
+        pd.read_csv(quick / "reference.csv").drop(columns=["reference_hash"]))
 
 
 def test_a_game_changed_under_the_same_id_is_not_resumed(tmp_path):
@@ -602,3 +670,18 @@ def test_train_imports_a_game_module_given_as_module_colon_id(tmp_path, monkeypa
     run_dir = tmp_path / "runs" / "random-uct_Nav-v0_s0"
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["env"] == "tinygames:tiny/Nav-v0"
     assert (run_dir / "model.zip").is_file()
+
+
+def test_sweep_progress_is_lines_when_not_on_a_terminal(capsys):
+    from eval.experiment import SweepProgress, plan_runs, run_cost
+
+    config = load_experiment(quick=True)
+    specs = plan_runs(config, algorithms=["qcp", "random-uct"], games=["coopnav"])  # 4 runs
+    progress = SweepProgress(specs, workers=2)  # pytest's stderr is no terminal
+    for spec in specs:
+        progress.update(spec, run_cost(spec) * 0.01)
+    progress.close()
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    lines = err.strip().splitlines()
+    assert lines[0].startswith("runs: 1/4 (25%)") and lines[-1].startswith("runs: 4/4 (100%)") and len(lines) == 4
