@@ -191,3 +191,51 @@ def test_memory_grows_only_with_the_aggregated_dataset_and_explored_states():
         tracemalloc.stop()
     explained = (data1 - data0) + 250 * (explored1 - explored0)  # a set entry: key bytes + slot
     assert heap1 - heap0 < explained + 300_000, (heap1 - heap0, explained)
+
+
+def test_smaller_inputs(tmp_path):
+    """Numpy seeds, empty batches, NaN states, a damaged TensorBoard record, a resume without logs."""
+    from baselines import make_agent
+    from qcp_envs import make_model
+    from train.__main__ import _damaged_inside, truncate_tensorboard
+
+    small = dict(n_steps=2, n_simulations=3, rollout_length=2)
+    agent = QCP("GMMPolicy", "qcp/CoopNav-3-v0", seed=np.int64(3), **small).learn(2)
+    assert agent.seed == 3 and type(agent.seed) is int
+    assert make_agent("random-uct", "qcp/CoopNav-3-v0", seed=np.int32(4), **small).seed == 4
+    for bad in (1.5, -1, True, "3"):
+        with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+            QCP("GMMPolicy", "qcp/CoopNav-3-v0", seed=bad, **small)
+    joint, _ = agent.predict(np.zeros((0, 12)), deterministic=True)
+    assert joint.shape == (0, 3)
+    mean, var = agent.q_function(0).predict(np.zeros((0, 12)))
+    assert mean.shape == var.shape == (0, 5)
+    game = make_model("qcp/DoorPassing-v0")
+    state = game.sample_initial_states(np.random.default_rng(0), 1)[0]
+    state[0] = np.nan
+    with pytest.raises(ValueError, match="state must be a finite raw state.*NaN"):
+        game.step(state, np.zeros(game.n_agents, dtype=int), np.random.default_rng(0))
+
+    # an event file damaged in its middle is left whole; one cut at its end is cut to its last record
+    from tensorboard.summary.writer.event_file_writer import EventFileWriter
+    from tensorboard.compat.proto import event_pb2, summary_pb2
+
+    folder = tmp_path / "tb"
+    writer = EventFileWriter(str(folder))
+    for step in range(1, 6):
+        value = summary_pb2.Summary.Value(tag="bench/normalized_reward", simple_value=0.1 * step)
+        writer.add_event(event_pb2.Event(step=step, summary=summary_pb2.Summary(value=[value])))
+    writer.close()
+    path = next(folder.glob("events.out.tfevents.*"))
+    whole = path.read_bytes()
+    damaged = bytearray(whole)
+    damaged[len(whole) // 2] ^= 0xFF
+    path.write_bytes(bytes(damaged))
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+
+    assert _damaged_inside(path, list(RawEventFileLoader(str(path)).Load()))
+    agent.history, agent.num_timesteps = [], 2
+    truncate_tensorboard(folder, agent)
+    assert path.read_bytes() == bytes(damaged)  # not cut where the damage is
+    path.write_bytes(whole[:-7])  # a write killed in its last record
+    assert not _damaged_inside(path, list(RawEventFileLoader(str(path)).Load()))

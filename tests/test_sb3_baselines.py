@@ -152,3 +152,23 @@ def test_bad_env_is_a_clear_error():
         make_agent("ppo-shared", gym.make("CartPole-v1"))
     with pytest.raises(ValueError, match="unknown hyperparameter 'n_step'"):
         make_agent("ppo-shared", "qcp/CoopNav-3-v0", n_step=8)
+
+
+def test_a_learner_checkpoint_holds_its_closed_window_and_resume_restores_what_the_docs_promise(tmp_path):
+    """A checkpoint at a window's last step holds that window; a resumed DQN gets back its weights,
+    optimizer, counters, exploration schedule, history and explored states (docs/baselines.md,
+    "Resume"), and not its replay buffer, so what follows is a continuation, not a replay."""
+    from train.checkpoints import Checkpoints
+
+    agent = make_agent("dqn", "qcp/CoopNav-3-v0", seed=3, learning_starts=50, log_every=100)
+    agent.learn(200, callback=Checkpoints(100, tmp_path, "dqn"))
+    saved = load_agent("dqn", tmp_path / "dqn_200_steps.zip")
+    assert [(h["iteration"], h["timesteps"]) for h in saved.history] == [(1, 100), (2, 200)]
+    assert saved.num_timesteps == agent.num_timesteps == 200 and saved._n_updates == agent._n_updates
+    assert saved.exploration_rate == agent.exploration_rate and len(saved.explored) == len(agent.explored)
+    for a, b in zip(agent.policy.state_dict().values(), saved.policy.state_dict().values()):
+        assert torch.equal(a, b)
+    assert saved.policy.optimizer.state_dict()["state"].keys() == agent.policy.optimizer.state_dict()["state"].keys()
+    assert saved.replay_buffer.size() == 0 < agent.replay_buffer.size()  # documented: not restored
+    saved.learn(100, reset_num_timesteps=False)
+    assert [h["iteration"] for h in saved.history] == [1, 2, 3] and saved.history[-1]["timesteps"] == 300

@@ -8,8 +8,10 @@
 
 Everything of a run lives in ``LOGDIR/NAME/`` (NAME defaults to ``ALGO_GAME_sSEED``):
 ``config.yaml`` (the resolved hyperparameters), TensorBoard logs (``ALGO_1/``; ``tensorboard
---logdir LOGDIR``), ``checkpoints/ALGO_<steps>_steps.zip`` (every ``--checkpoint-freq`` timesteps)
-and the final ``model.zip``, whose path is printed at the end.
+--logdir LOGDIR``), ``checkpoints/ALGO_<steps>_steps.zip`` (every ``--checkpoint-freq`` timesteps,
+the newest ``--keep-checkpoints`` kept) and the final ``model.zip``, whose path is printed at the end.
+Ctrl-C saves the agent at its last completed iteration and prints the ``--resume`` command (exit
+130); a folder that already holds a run is refused unless ``--resume`` or ``--overwrite``.
 
 ``--config`` takes either a flat mapping of hyperparameters (``--config train_qcp_door``, the packaged
 ``eval/experiments/train_qcp_door.yaml``) or an experiment file such as ``--config paper``, from which
@@ -21,19 +23,20 @@ packaged config is named without its folder, any other file by its path. ``--set
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import io
 import json
 import pathlib
 import re
+import shutil
 import sys
 import time
 from typing import Any
 
-from stable_baselines3.common.callbacks import BaseCallback
-
 from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, deep_merge, game_key,
                           load_config, load_experiment)
+from qcp_envs.core import check_file_name
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -56,6 +59,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-freq", type=int, default=None,
                    help="save a checkpoint every N timesteps (default: a tenth of the budget)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint of this run")
+    p.add_argument("--overwrite", action="store_true", help="start afresh in a run folder that holds a run "
+                   "(its checkpoints, model and TensorBoard logs are deleted); without it such a folder is refused")
+    p.add_argument("--keep-checkpoints", type=int, default=5, metavar="K",
+                   help="keep the newest K checkpoints of the run, delete older ones (default 5)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (on a terminal) or progress lines "
                    "(every 5%% of the budget, when the output is a file or a pipe)")
     p.add_argument("--verbose", type=int, default=0)
@@ -89,95 +96,11 @@ def resolve_hyperparameters(args, algorithms: list[str] = ()) -> tuple[dict[str,
     return hyper, timesteps
 
 
-def _checkpoint_steps(path: pathlib.Path) -> int:
-    m = re.search(r"_(\d+)_steps\.zip$", path.name)
-    return int(m.group(1)) if m else -1
-
-
-def save_agent(agent, path: pathlib.Path) -> None:
-    """``agent.save`` written atomically (:func:`~eval.experiment.atomic_write_bytes`): killed at any
-    moment, ``path`` is the old file or the new one, never a truncated one."""
-    from eval.experiment import atomic_write_bytes
-
-    buf = io.BytesIO()
-    agent.save(buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def team_timesteps(agent) -> int:
-    """The agent's timesteps in team steps, the unit of --timesteps (per-robot PPO's SB3 counter
-    counts a transition per robot)."""
-    return agent.num_timesteps // getattr(agent, "rows_per_team_step", 1)
-
-
-class _AtCommittedMultiples(BaseCallback):
-    """Calls :meth:`_at` whenever the agent's timesteps pass a multiple of ``every``, at a point
-    where the agent holds exactly that many: for a planner (an agent that commits its work at
-    iteration ends, ``_completed_timesteps``) the end of an iteration, for an SB3 learner any step."""
-
-    def __init__(self, every: int) -> None:
-        super().__init__()
-        self.every, self.last = every, 0
-
-    def _on_training_start(self) -> None:
-        self.last = team_timesteps(self.model)
-
-    def _on_step(self) -> bool:
-        self._check()
-        return True
-
-    def _on_rollout_end(self) -> None:
-        self._check()
-
-    def _check(self) -> None:
-        n = team_timesteps(self.model)
-        if n // self.every > self.last // self.every and n == getattr(self.model, "_completed_timesteps", n):
-            self.last = n
-            self._at(n)
-
-    def _at(self, timesteps: int) -> None:
-        raise NotImplementedError
-
-
-class Checkpoints(_AtCommittedMultiples):
-    """Saves the agent as ``PREFIX_<N>_steps.zip`` (atomically) every ``every`` timesteps, so that a
-    checkpoint holds exactly the N timesteps its name says (SB3's ``CheckpointCallback`` saves a
-    planner inside an iteration it has not committed)."""
-
-    def __init__(self, every: int, folder: pathlib.Path, prefix: str) -> None:
-        super().__init__(every)
-        self.folder, self.prefix = pathlib.Path(folder), prefix
-
-    def _at(self, timesteps: int) -> None:
-        save_agent(self.model, self.folder / f"{self.prefix}_{timesteps}_steps.zip")
-
-
-class ProgressLines(_AtCommittedMultiples):
-    """One line on stdout (flushed) every ``every`` timesteps: what a progress bar shows, for an
-    output that is not a terminal (a log file, a pipe, a batch job)."""
-
-    def __init__(self, every: int, total: int, name: str) -> None:
-        super().__init__(every)
-        self.total, self.name = total, name
-
-    def _on_training_start(self) -> None:
-        super()._on_training_start()
-        self.first, self.start = team_timesteps(self.model), time.perf_counter()
-
-    def _at(self, timesteps: int) -> None:
-        elapsed = time.perf_counter() - self.start
-        left = elapsed * (self.total - timesteps) / max(timesteps - self.first, 1)
-        history = getattr(self.model, "history", None) or []
-        last = (f", {len(history)} iterations, normalized reward {history[-1]['normalized_reward']:.3f}"
-                if history else "")
-        print(f"{self.name}: {timesteps}/{self.total} timesteps ({100 * timesteps / self.total:.0f}%){last}, "
-              f"{elapsed:.1f} s, about {left:.0f} s left", flush=True)
-
-
 def load_latest(algo: str, run_dir: pathlib.Path, env) -> tuple[Any, pathlib.Path] | None:
     """(agent, path) of the run's most advanced file that loads: its newest checkpoint that loads
     (a damaged one is reported and skipped) or ``model.zip``, whichever holds more timesteps."""
     import baselines
+    from train.checkpoints import checkpoint_steps
 
     def load(path):
         try:
@@ -187,7 +110,7 @@ def load_latest(algo: str, run_dir: pathlib.Path, env) -> tuple[Any, pathlib.Pat
             return None
 
     found = None
-    for path in sorted((run_dir / "checkpoints").glob("*_steps.zip"), key=_checkpoint_steps, reverse=True):
+    for path in sorted((run_dir / "checkpoints").glob("*_steps.zip"), key=checkpoint_steps, reverse=True):
         agent = load(path)
         if agent is not None:
             found = (agent, path)
@@ -217,6 +140,8 @@ def truncate_tensorboard(folder: pathlib.Path, agent) -> int:
     from eval.experiment import atomic_write_bytes
     from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
 
+    from train.checkpoints import team_timesteps
+
     history = (getattr(agent, "history", None) or []) if agent is not None else []
     team = team_timesteps(agent) if agent is not None else 0
     counter = agent.num_timesteps if agent is not None else 0
@@ -234,9 +159,14 @@ def truncate_tensorboard(folder: pathlib.Path, agent) -> int:
 
     dropped = 0
     for path in sorted(pathlib.Path(folder).rglob("events.out.tfevents.*")):  # in the order they were written
+        records = list(RawEventFileLoader(str(path)).Load())
+        if _damaged_inside(path, records):  # the loader stops at a bad record: rewriting would lose what follows
+            print(f"warning: {path} has a damaged record before its end; left as it is (its curves may show "
+                  "steps twice after this resume)", file=sys.stderr)
+            continue
         buf = io.BytesIO()
         writer, before = RecordWriter(buf), dropped
-        for raw in RawEventFileLoader(str(path)).Load():
+        for raw in records:
             event = Event.FromString(raw)
             values = list(event.summary.value)
             if values:
@@ -254,15 +184,71 @@ def truncate_tensorboard(folder: pathlib.Path, agent) -> int:
     return dropped
 
 
+def _damaged_inside(path: pathlib.Path, records: list[bytes]) -> bool:
+    """True when the event file has bytes after its last readable record that are not one cut
+    record (what a kill in the middle of a write leaves, and what a resume may drop), i.e. a
+    damaged record with more behind it."""
+    import struct
+
+    size = path.stat().st_size
+    consumed = sum(len(r) + 16 for r in records)  # TFRecord framing: length 8, crc 4, data, crc 4
+    rest = size - consumed
+    if rest <= 0:
+        return False
+    if rest < 12:
+        return False  # not even a whole length header: a cut write
+    with open(path, "rb") as fh:
+        fh.seek(consumed)
+        (length,) = struct.unpack("<Q", fh.read(8))
+    return rest >= length + 16  # the next record is all there, so it was not cut: it is damaged
+
+
 def _fail(parser: argparse.ArgumentParser, message: str) -> None:
     parser.error(message)
 
 
+def _save_interrupted(agent, last, ckpt_dir: pathlib.Path, args, argv) -> int:
+    """Ctrl-C: save the agent at its last committed point as a checkpoint, say how to resume, 130."""
+    from eval.experiment import atomic_write_bytes
+    from train.checkpoints import save_agent, team_timesteps
+
+    if getattr(agent, "_completed_timesteps", None) is None:  # an SB3 learner: every step is committed
+        steps, path = team_timesteps(agent), ckpt_dir / f"{args.algo}_{team_timesteps(agent)}_steps.zip"
+        save_agent(agent, path)
+    elif last.saved is not None:  # a planner: its last completed iteration
+        steps, data = last.saved
+        path = ckpt_dir / f"{args.algo}_{steps}_steps.zip"
+        atomic_write_bytes(path, data)
+    else:
+        steps, path = 0, None
+    given = list(sys.argv[1:] if argv is None else argv)
+    command = " ".join(["python -m train", *[a for a in given if a not in ("--resume", "--overwrite")], "--resume"])
+    where = f"saved {path} ({steps} timesteps)" if path else "no iteration had completed, nothing to save"
+    print(f"interrupted: {where}; continue with: {command}", file=sys.stderr)
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before training started (training's own Ctrl-C saves and returns 130)
+        print("interrupted before training started; nothing was saved", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):  # what was being written was left as it was
+            print(f"python -m train: error: no space left on the device writing {exc.filename or 'a file'}; "
+                  "free some space and run again with --resume", file=sys.stderr)
+            return 2
+        raise
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
 
     import gymnasium as gym
+
+    from train.checkpoints import Checkpoints, LastCommitted, ProgressLines, save_agent, team_timesteps
 
     import baselines
     import qcp_envs
@@ -292,7 +278,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint_freq is not None and args.checkpoint_freq < 1:
         _fail(parser, f"--checkpoint-freq must be >= 1, got {args.checkpoint_freq}")
 
+    if args.keep_checkpoints < 1:
+        _fail(parser, f"--keep-checkpoints must be >= 1, got {args.keep_checkpoints}")
+    if args.resume and args.overwrite:
+        _fail(parser, "--resume continues the run in the folder and --overwrite deletes it: give one of them")
     name = args.name or f"{args.algo}_{_slug(args.env)}_s{args.seed}"
+    try:
+        check_file_name("--name", name)
+    except ValueError as exc:
+        _fail(parser, str(exc))
     run_dir = pathlib.Path(args.logdir) / name
     ckpt_dir = run_dir / "checkpoints"
     model_path = run_dir / "model.zip"
@@ -303,7 +297,19 @@ def main(argv: list[str] | None = None) -> int:
         check_output_dir(run_dir, "the run folder (--logdir/--name)")
     except ConfigError as exc:
         _fail(parser, str(exc))
+    used = [p for p in (model_path, *ckpt_dir.glob("*_steps.zip"), *run_dir.glob(f"{args.algo}_*")) if p.exists()]
+    if used and not args.resume:
+        if not args.overwrite:
+            _fail(parser, f"the run folder {str(run_dir)!r} already holds a run ({used[0].name}); --resume to continue "
+                          "it, --overwrite to start afresh, or another --name")
+        for path in used:  # only this run's own files, inside its folder
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
     env = gym.make(args.env)
+    from qcp_envs.core import Scenario
+
+    if not isinstance(getattr(env.unwrapped, "model", None), Scenario):
+        _fail(parser, f"--env {args.env!r} is not a qcp game: every agent of the benchmark needs the game's model "
+                      f"(a game of your own enters with qcp_envs.register_game); the qcp games are {list(qcp_envs.GAMES)}")
 
     agent = None
     if args.resume:
@@ -340,16 +346,24 @@ def main(argv: list[str] | None = None) -> int:
     else:
         agent.tensorboard_log = str(run_dir)  # the same TensorBoard run continues
 
-    callbacks = [Checkpoints(args.checkpoint_freq or max(1, timesteps // 10), ckpt_dir, args.algo)]
+    last = LastCommitted()
+    callbacks = [Checkpoints(args.checkpoint_freq or max(1, timesteps // 10), ckpt_dir, args.algo,
+                             args.keep_checkpoints), last]
     bar = not args.no_progress and sys.stdout.isatty()
     if not args.no_progress and not bar:  # a log file sees a line every 5% (a bar would show nothing until the end)
         callbacks.append(ProgressLines(max(1, timesteps // 20), timesteps, name))
     start = time.perf_counter()
     done = team_timesteps(agent)
     if done < timesteps:
-        # resumed (even from scratch): continue the run's TensorBoard folder ALGO_1, not a new ALGO_2
-        agent.learn(total_timesteps=timesteps - done, callback=callbacks, tb_log_name=args.algo,
-                    reset_num_timesteps=not args.resume, progress_bar=bar)
+        # resumed (even from scratch): continue the run's TensorBoard folder ALGO_1, not a new ALGO_2;
+        # SB3 continues the newest ALGO_<n> there is, so one must exist (a kill before learn leaves none)
+        if args.resume and not any(run_dir.glob(f"{args.algo}_[0-9]*")):
+            (run_dir / f"{args.algo}_1").mkdir(parents=True, exist_ok=True)
+        try:
+            agent.learn(total_timesteps=timesteps - done, callback=callbacks, tb_log_name=args.algo,
+                        reset_num_timesteps=not args.resume, progress_bar=bar)
+        except KeyboardInterrupt:
+            return _save_interrupted(agent, last, ckpt_dir, args, argv)
     else:
         print(f"{name} already has {done} >= {timesteps} timesteps; nothing to do")
     elapsed = time.perf_counter() - start
