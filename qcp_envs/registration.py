@@ -19,6 +19,10 @@ BUILTIN_GAMES = {
 HOW_TO_REGISTER = "a game of your own is found once the module that registers it is imported (docs/planning_model.md)"
 
 
+#: what a game module must define for :func:`register_game`'s entry points
+GAME_ENTRY_POINTS = ("team_env", "vector_env", "parallel_env", "env")
+
+
 def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
     """Register the game module ``module`` (one made with
     :func:`~qcp_envs.parallel_env.game_constructors` and
@@ -29,11 +33,26 @@ def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
         pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=max_episode_steps)
         pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=max_episode_steps)
 
-    (an id already registered is left as it is, so re-importing the module is harmless).
+    (an id already registered is left as it is, so re-importing the module is harmless). The
+    module is checked at the call: a ValueError names what it lacks.
     """
+    import importlib
+
     import pettingzoo
 
     steps = check_positive_int("max_episode_steps", max_episode_steps)
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"env_id must be a gymnasium id such as 'my/Game-v0', got {env_id!r}")
+    try:  # what the entry points will name must be there now, not at the first make()
+        game = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"register_game({env_id!r}, {module!r}): cannot import the module {module!r} ({exc})") from None
+    missing = [name for name in GAME_ENTRY_POINTS if not callable(getattr(game, name, None))]
+    if missing:
+        raise ValueError(f"register_game({env_id!r}, {module!r}): the module has no {', '.join(missing)}; a game "
+                         "module defines env, parallel_env and team_env (qcp_envs.parallel_env.game_constructors) "
+                         "and vector_env (qcp_envs.vector_env.vector_constructor) before it calls register_game "
+                         "(docs/planning_model.md)")
     if env_id not in gymnasium.registry:
         gymnasium.register(id=env_id, entry_point=f"{module}:team_env", vector_entry_point=f"{module}:vector_env",
                            max_episode_steps=steps)

@@ -1,5 +1,6 @@
-"""What several test modules share: the Python blocks of the docs, game modules written from them,
-and the step-for-step comparison of a game's vector env with Gymnasium's SyncVectorEnv."""
+"""What several test modules share: the Python blocks of the docs and game modules written from
+them. (The step-for-step comparison of a game's vector env with Gymnasium's SyncVectorEnv is the
+package's own, :func:`qcp_envs.testing.vector_matches_sync`.)"""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ import textwrap
 from dataclasses import dataclass
 
 import gymnasium as gym
-import numpy as np
-from gymnasium.vector import AutoresetMode
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -65,49 +64,3 @@ def forget(module_names=(), env_ids=()) -> None:
     for name in module_names:
         sys.modules.pop(name, None)
     importlib.invalidate_caches()
-
-
-def assert_same_info(a: dict, b: dict, where) -> None:
-    assert a.keys() == b.keys(), (where, a.keys(), b.keys())
-    for key in a:
-        if key == "final_obs":
-            assert all((x is None and y is None) or np.array_equal(x, y) for x, y in zip(a[key], b[key])), where
-        elif isinstance(a[key], dict):
-            assert_same_info(a[key], b[key], (where, key))
-        else:
-            assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), (where, key)
-
-
-def vector_and_sync_agree(env_id: str, mode: AutoresetMode, steps: int, seed: int, num_envs: int = 4,
-                          **kwargs) -> int:
-    """Step ``gym.make_vec(env_id)``'s vector entry point and Gymnasium's SyncVectorEnv with the
-    same seeds and actions, asserting identical results; return the episode ends seen."""
-    from qcp_envs.vector_env import TeamVectorEnv
-
-    vec = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode=mode,
-                       **kwargs)
-    sync = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
-                        vector_kwargs={"autoreset_mode": mode}, **kwargs)
-    assert isinstance(vec.unwrapped, TeamVectorEnv) and vec.metadata["autoreset_mode"] is mode
-    assert vec.single_observation_space == sync.single_observation_space
-    assert vec.single_action_space == sync.single_action_space
-    obs_v, info_v = vec.reset(seed=seed)
-    obs_s, info_s = sync.reset(seed=seed)
-    assert np.array_equal(obs_v, obs_s) and info_v == info_s == {}
-    vec.action_space.seed(seed)
-    ends = 0
-    for t in range(steps):
-        actions = vec.action_space.sample()
-        out_v, out_s = vec.step(actions), sync.step(actions)
-        for name, x, y in zip(("obs", "rewards", "terminations", "truncations"), out_v[:4], out_s[:4]):
-            assert x.dtype == y.dtype and np.array_equal(x, y), (t, name, x, y)
-        assert_same_info(out_v[4], out_s[4], t)
-        ended = out_v[2] | out_v[3]
-        ends += int(ended.sum())
-        if mode is AutoresetMode.DISABLED and ended.any():
-            obs_v, _ = vec.reset(options={"reset_mask": ended.copy()})
-            obs_s, _ = sync.reset(options={"reset_mask": ended.copy()})
-            assert np.array_equal(obs_v, obs_s)
-    vec.close()
-    sync.close()
-    return ends

@@ -25,6 +25,8 @@ CHEAP = {
     "docs/algorithm.md": [("total_timesteps=490", "total_timesteps=20")],
     "docs/baselines.md": [("agent.learn(30_000", "agent.learn(300"), ("agent.learn(200)", "agent.learn(20)")],
     "docs/envs.md": [("learn(1_024)", "learn(512)")],
+    # tests/test_third_party_game.py runs the whole check on this game
+    "docs/planning_model.md": [('check_game("my/Rendezvous-v0")', 'check_game("my/Rendezvous-v0", smoke=False)')],
 }
 
 

@@ -26,7 +26,8 @@ import baselines
 import qcp_envs
 from qcp_agents.planner import UCTPlanner
 
-from helpers import ROOT, forget, vector_and_sync_agree, write_module_blocks
+from helpers import ROOT, forget, write_module_blocks
+from qcp_envs.testing import check_game, vector_matches_sync as vector_and_sync_agree
 
 DOC = ROOT / "docs" / "planning_model.md"
 GAME_ID, MODULE = "my/Rendezvous-v0", "rendezvous_v0"
@@ -174,3 +175,32 @@ def test_train_pipeline_in_a_fresh_process(game_dir, tmp_path):
     assert done.returncode == 0, done.stderr
     run_dir = tmp_path / "qcp_Rendezvous-v0_s0"
     assert (run_dir / "model.zip").exists() and list(run_dir.rglob("events.out.tfevents.*"))
+
+
+def test_register_game_checks_the_module_at_the_call():
+    import sys
+    import types
+
+    import gymnasium as gym
+
+    from qcp_envs import register_game
+
+    half = types.ModuleType("half_game_module")
+    half.team_env = half.parallel_env = lambda **kw: None  # no vector_env, no env
+    sys.modules[half.__name__] = half
+    try:
+        with pytest.raises(ValueError, match="the module has no vector_env, env"):
+            register_game("my/Half-v0", half.__name__, max_episode_steps=10)
+        with pytest.raises(ValueError, match="cannot import the module 'no_such_game_module'"):
+            register_game("my/None-v0", "no_such_game_module", max_episode_steps=10)
+        assert "my/Half-v0" not in gym.registry and "my/None-v0" not in gym.registry
+    finally:
+        del sys.modules[half.__name__]
+
+
+def test_check_game_runs_every_check_on_a_third_party_game(game):
+    passed = check_game(GAME_ID)
+    assert passed[0] == "gymnasium check_env" and passed[-1] == "a planner and a learner train, save and load"
+    assert len(passed) == 11
+    with pytest.raises(ValueError, match="not a qcp game"):
+        check_game("CartPole-v1")

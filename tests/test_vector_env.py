@@ -14,7 +14,7 @@ import qcp_envs
 from baselines.sb3 import SB3VecEnv
 from qcp_envs.vector_env import TeamVectorEnv
 
-from helpers import vector_and_sync_agree
+from qcp_envs.testing import vector_matches_sync as vector_and_sync_agree
 
 GAME_IDS = list(qcp_envs.GAMES)
 #: a CoopNav with one robot on a 2x2 grid ends often (success or the 6-step limit): every branch runs
