@@ -323,9 +323,16 @@ def _light(colour: str, amount: float = 0.6) -> tuple[float, float, float]:
     return tuple(c + (1.0 - c) * amount for c in to_rgb(colour))
 
 
-def plot_reward(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1) -> None:
-    """Normalized reward per iteration: mean over seeds (dotted) and a +-1 std band clipped to the
-    reward's range [0, 1]; each seed's curve first averaged over ``smooth`` iterations."""
+def _legend_outside(ax, *args, **kwargs) -> None:
+    """The legend right of the axes, where it covers no data."""
+    ax.legend(*args, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
+
+
+def plot_reward(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1,
+                reference: tuple[str, float] | None = None) -> None:
+    """Normalized reward per iteration: mean over seeds (dotted) and a light +-1 std band clipped
+    to the reward's range [0, 1]; each seed's curve first averaged over ``smooth`` iterations;
+    ``reference``: ``(label, value)`` of the game's reference row, drawn as a dashed line."""
     from matplotlib.ticker import MaxNLocator
 
     g = g.assign(normalized_reward=smoothed(g, "normalized_reward", smooth)) if smooth > 1 else g
@@ -334,10 +341,12 @@ def plot_reward(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1) -> N
         c = _colour(algo, i)
         ax.plot(s.index, s["mean"], ":", color=c, lw=2, label=algo, marker="." if len(s) < 15 else None)
         ax.fill_between(s.index, (s["mean"] - s["std"]).clip(0, 1), (s["mean"] + s["std"]).clip(0, 1), color=c,
-                        alpha=0.18, lw=0)
+                        alpha=0.10, lw=0)
+    if reference is not None and np.isfinite(reference[1]):
+        ax.axhline(reference[1], color="0.15", ls="--", lw=1.2, label=reference[0])
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set(xlabel="iteration", ylabel="normalized reward")
-    ax.legend(fontsize=8, ncol=min(len(algos), 3))
+    _legend_outside(ax)
     ax.grid(alpha=0.3)
 
 
@@ -361,7 +370,7 @@ def plot_states(ax, g: pd.DataFrame, algos: Sequence[str]) -> None:
     names.append("light top: new in the iteration")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set(xlabel="iteration", ylabel="explored states")
-    ax.legend(handles, names, fontsize=8, ncol=min(len(algos) + 1, 3))
+    _legend_outside(ax, handles, names)
     ax.grid(alpha=0.3, axis="y")
 
 
@@ -376,7 +385,11 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
         a = g[g["algo"] == algo]
         r = _by_iteration(a, "normalized_reward")
         st = _by_iteration(a, "explored_states")
-        ax.plot(st["mean"], r["mean"], "-o", ms=3, color=_colour(algo, i), label=algo)
+        c = _colour(algo, i)
+        ax.plot(st["mean"], r["mean"], "-o", ms=3, color=c, label=algo)
+        # the direction of the curve: an open circle at the first iteration, a filled diamond at the last
+        ax.plot(st["mean"].iloc[:1], r["mean"].iloc[:1], "o", ms=8, mfc="none", mec=c, mew=1.5)
+        ax.plot(st["mean"].iloc[-1:], r["mean"].iloc[-1:], "D", ms=7, color=c)
         lows.append(st["mean"].min())
         highs.append(st["mean"].max())
     low, high = (min(lows), max(highs)) if lows else (1.0, 1.0)
@@ -387,8 +400,8 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
     else:
         ax.xaxis.set_major_locator(MaxNLocator(nbins=6))
     ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}"))
-    ax.set(xlabel="explored states", ylabel="normalized reward")
-    ax.legend(fontsize=8)
+    ax.set(xlabel="explored states (open circle: first iteration, diamond: last)", ylabel="normalized reward")
+    _legend_outside(ax)
     ax.grid(alpha=0.3)
 
 
@@ -415,9 +428,11 @@ def plot_per_seed(axes, seeds: pd.DataFrame, algos: Sequence[str]) -> None:
 
 
 def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], labels: Mapping[str, str],
-            smooth: int = 1, seeds: pd.DataFrame | None = None) -> list[pathlib.Path]:
+            smooth: int = 1, seeds: pd.DataFrame | None = None,
+            references: Mapping[str, tuple[str, float]] | None = None) -> list[pathlib.Path]:
     """The figures of every game (module docstring); ``smooth``: iterations each seed's reward
-    curve is averaged over (1: none); ``seeds``: :func:`per_seed_table`, for the per-seed figure."""
+    curve is averaged over (1: none); ``seeds``: :func:`per_seed_table`, for the per-seed figure;
+    ``references``: per game ``(label, final reward)`` of its reference row, a line on the reward figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -427,14 +442,18 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
     paths = []
     for game, g in frame.groupby("game", sort=False):
         algos = [a for a in algo_order if a in set(g["algo"])]
+        # the paper's bars are the planners' (states their searches expanded); a learner's window
+        # of env steps has no expanded states, and its visited states dwarf the searches' counts
+        expanded = g.groupby("algo")["expanded_states"].apply(lambda x: x.notna().any()) if "expanded_states" in g else {}
+        planners = [a for a in algos if bool(expanded.get(a, True))]
         label = labels.get(game, game)
         n_seeds = g.groupby("algo")["seed"].nunique().max()
         panels = [
-            ("reward", (7, 3.6), lambda ax: plot_reward(ax, g, algos, smooth),
+            ("reward", (8.5, 3.6), lambda ax: plot_reward(ax, g, algos, smooth, (references or {}).get(game)),
              f"{label}: normalized reward (mean +- std over {n_seeds} seeds{smoothing})"),
-            ("states", (min(16, max(7, 0.08 * g["iteration"].nunique() * len(algos))), 3.8),
-             lambda ax: plot_states(ax, g, algos), f"{label}: explored states (mean over seeds)"),
-            ("reward_vs_states", (7, 3.6), lambda ax: plot_reward_vs_states(ax, g, algos, smooth),
+            ("states", (min(16, max(8.5, 0.08 * g["iteration"].nunique() * len(planners))), 3.8),
+             lambda ax: plot_states(ax, g, planners), f"{label}: explored states of the planners (mean over seeds)"),
+            ("reward_vs_states", (8.5, 3.6), lambda ax: plot_reward_vs_states(ax, g, algos, smooth),
              f"{label}: reward against explored states{smoothing}"),
         ]
         for kind, size, draw, title in panels:
@@ -539,7 +558,12 @@ def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence
     atomic_write_text(out / "results.csv", summary.to_csv(index=False))
     atomic_write_text(out / "runs_summary.csv", runs.drop(columns=["reference"], errors="ignore").to_csv(index=False))
     atomic_write_text(out / "per_seed.csv", seeds.to_csv(index=False))
-    figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth, seeds=seeds)
+    references = {}
+    if reference is not None and len(reference):
+        for game, r in reference.groupby("game"):
+            name = "exact optimum" if (r["algo"] == "optimal").all() else "stated reference"
+            references[game] = (name, float(r["final_reward"].mean()))
+    figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth, seeds=seeds, references=references)
     timing = timing_summary(frame, runs[~runs["algo"].isin(REFERENCE_ALGOS)], sweep_wall)
     timing["invocations"] = _previous_invocations(out)
     if sweep_wall is not None:
@@ -628,8 +652,6 @@ def render_report(folder: pathlib.Path) -> str:
     labels = dict(zip(summary["game"], summary["label"])) if "label" in summary else {}
     header = run_header(experiment, seeds)
     claims_md = claims_markdown(claims, header) if claims else ""
-    if claims_md:
-        atomic_write_text(folder / "claims.md", claims_md)
     text = ["# Results", "", header, "",
             "Means over seeds with 95 % percentile bootstrap intervals over seeds (10,000 resamples, fixed seed; "
             "the seed is the unit, success rates included); IQM = interquartile mean over seeds "
@@ -655,7 +677,14 @@ def render_report(folder: pathlib.Path) -> str:
     if claims_md:
         text += ["", claims_md.split("\n", 2)[2] if claims_md.startswith(header) else claims_md]
     result = "\n".join(text) + "\n"
-    atomic_write_text(folder / "results.md", result)
+    try:  # the two reports of one run, or neither (a full disk must not leave new claims beside old results)
+        atomic_write_text(folder / "results.md", result)
+        if claims_md:
+            atomic_write_text(folder / "claims.md", claims_md)
+    except OSError:
+        for name in ("results.md", "claims.md"):
+            (folder / name).unlink(missing_ok=True)
+        raise
     return result
 
 
