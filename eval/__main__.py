@@ -162,7 +162,8 @@ def _setup_report(args):
     if given:
         print(f"note: eval report reads the experiment from {record_path}; ignoring {' '.join(given)}",
               file=sys.stderr)
-    specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()])
+    specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()],
+                      games=record.get("games"))  # older records name no games: all of them
     if not any(s.csv_path(out).is_file() for s in specs):
         raise ConfigError(f"--out {str(out)!r} has no run CSVs under runs/ yet (its sweep wrote none)")
     return config, out, algos, specs
@@ -228,7 +229,8 @@ def _experiment_record(config, algos, specs, quick) -> dict:
     """experiment.json: the resolved experiment and what produced it (package versions, git commit)."""
     from eval.experiment import provenance
 
-    return {"config": config, "algorithms": algos, "runs": len(specs), "quick": quick,
+    return {"config": config, "algorithms": algos, "games": list(dict.fromkeys(s.game for s in specs)),
+            "runs": len(specs), "quick": quick,
             "seed_set": run_seed_set(config), "run_seeds": run_seeds(config), **provenance()}
 
 

@@ -121,7 +121,8 @@ class RunSpec:
 def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Sequence[str] | None = None,
               seeds: Sequence[int] | None = None, tensorboard_root: pathlib.Path | None = None) -> list[RunSpec]:
     """The runs of an experiment: every game x algorithm x seed (default: the seeds of the set the
-    experiment runs, :func:`eval.configs.run_seeds`), longest games first."""
+    experiment runs, :func:`eval.configs.run_seeds`), seed by seed and the longest runs of a seed
+    first: a sweep stopped early holds whole seeds (every game and algorithm paired) plus part of one."""
     game_keys = list(games) if games else list(config["games"])
     for g in game_keys:
         if g not in config["games"]:
@@ -142,13 +143,14 @@ def plan_runs(config: Mapping[str, Any], *, algorithms: Sequence[str], games: Se
                 specs.append(RunSpec(g, env_id, algo, int(seed), s["iterations"], s["timesteps_per_iteration"],
                                      s["timesteps"], s["hyperparameters"], episodes, tb, plan_episodes))
 
-    return sorted(specs, key=run_cost, reverse=True)
+    order = {seed: i for i, seed in enumerate(seeds)}
+    return sorted(specs, key=lambda spec: (order[spec.seed], -run_cost(spec)))
 
 
 def run_cost(spec: RunSpec) -> float:
     """A run's planned cost in its own unit: timesteps x simulations per search (1 for a learner).
     Runs of one algorithm on one game cost about the same seconds per unit; across algorithms and
-    games the rate differs (see :class:`SweepProgress`). The longest runs are started first."""
+    games the rate differs (see :class:`SweepProgress`). The longest runs of a seed are started first."""
     h = spec.hyperparameters
     per_iteration = spec.timesteps_per_iteration or h.get("n_steps", 1)
     timesteps = spec.timesteps or (spec.iterations or 1) * float(per_iteration)

@@ -162,6 +162,8 @@ def reference_runs(config: Mapping[str, Any], out: pathlib.Path, games: Sequence
             continue
         key = _hash(definition)
         mine = cached[cached["reference_hash"] == key] if len(cached) and "reference_hash" in cached else pd.DataFrame()
+        if not len(mine) and len(cached):
+            log(f"reference rows of {game} are not in reference.csv; recomputing them")
         if len(mine):
             numbers = mine[["final_reward", "plan_success_rate", "plan_reward"]] if all(
                 c in mine for c in ("final_reward", "plan_success_rate", "plan_reward")) else None

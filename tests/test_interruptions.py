@@ -4,6 +4,7 @@ try to leave the output folder, and ``eval report`` on a folder of another exper
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pathlib
@@ -174,6 +175,18 @@ def tiny_disk(tmp_path):
     subprocess.run(["umount", str(mount)], capture_output=True)
 
 
+def _fill_leaving(path: pathlib.Path, room: int) -> None:
+    """Fill the file system of ``path`` to the last block, then give back ``room`` bytes (file sizes
+    do not add up to the blocks a file system uses, so the filler is measured by the file system)."""
+    with open(path, "wb", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"\0" * 4096)
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC, exc
+    os.truncate(path, max(path.stat().st_size - room, 0))
+
+
 def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(small_sweep, tiny_disk):
     trained = run([*TRAIN, "--timesteps", "200", "--logdir", str(tiny_disk / "runs")])
     assert trained.returncode == 2, trained.stderr
@@ -189,8 +202,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(small_sweep, ti
     for name in ("experiment.json",):
         shutil.copy(small_sweep / name, out / name)
     shutil.copytree(small_sweep / "runs", out / "runs")
-    (tiny_disk / "filler").write_bytes(b"\0" * (96 * 1024 - sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-                                              - 24 * 1024))
+    _fill_leaving(tiny_disk / "filler", 24 * 1024)
     report = run(["-m", "eval", "report", "--out", str(out)])
     assert report.returncode == 2 and "no space left on the device" in report.stderr, report.stderr
     assert not list(out.rglob("*.tmp"))

@@ -164,6 +164,7 @@ def test_a_learner_checkpoint_holds_its_closed_window_and_resume_restores_what_t
     agent.learn(200, callback=Checkpoints(100, tmp_path, "dqn"))
     saved = load_agent("dqn", tmp_path / "dqn_200_steps.zip")
     assert [(h["iteration"], h["timesteps"]) for h in saved.history] == [(1, 100), (2, 200)]
+    # saved after the gradient step that follows step 200's rollout, not where SB3 calls back for step 200
     assert saved.num_timesteps == agent.num_timesteps == 200 and saved._n_updates == agent._n_updates
     assert saved.exploration_rate == agent.exploration_rate and len(saved.explored) == len(agent.explored)
     for a, b in zip(agent.policy.state_dict().values(), saved.policy.state_dict().values()):

@@ -45,11 +45,25 @@ class _AtCommittedMultiples(BaseCallback):
     def _on_training_start(self) -> None:
         self.last = team_timesteps(self.model)
 
+    def _trains_after_rollout(self) -> bool:
+        """An off-policy SB3 learner (DQN) makes its gradient steps after each rollout, outside any
+        callback: it holds all of step N's work only when the next rollout starts, or training ends."""
+        return hasattr(self.model, "train_freq")
+
     def _on_step(self) -> bool:
-        self._check()
+        if not self._trains_after_rollout():
+            self._check()
         return True
 
     def _on_rollout_end(self) -> None:
+        if not self._trains_after_rollout():
+            self._check()
+
+    def _on_rollout_start(self) -> None:
+        if self._trains_after_rollout():
+            self._check()
+
+    def _on_training_end(self) -> None:
         self._check()
 
     def _check(self) -> None:

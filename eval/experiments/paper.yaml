@@ -73,7 +73,7 @@ games:
     env: qcp/YoubotHandover-v0
     label: YoubotHandover
     iterations: 5
-    plan_episodes: 5       # 100-step episodes: each costs up to 100 team searches
+    plan_episodes: 2       # 100-step episodes: each costs up to 100 team searches (2: the issue's floor, to fit 20 seeds in ~2.5 h)
     # continuous joints: no exact DP; the stated reference is vanilla-UCT's untrained search at
     # 8x the experiment's simulations, on the first seed's evaluation episodes
     reference: {algo: vanilla-uct, seeds: 1, n_simulations: 256}
