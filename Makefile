@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench setup clean
+.PHONY: demo test test-slow test-all bench setup clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,7 +18,15 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) -m eval paper --quick --out results/quick
 
+# the default tier (under 5 minutes on 2 cores); the slow tier (tests over ~20 s: whole sweeps,
+# training runs, PettingZoo's and SB3's suites on every game, a Ray cluster) runs in CI too
 test: setup
+	$(PY) -m pytest -q -m "not slow"
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
+
+test-all: setup
 	$(PY) -m pytest -q
 
 bench: setup

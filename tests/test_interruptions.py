@@ -32,6 +32,7 @@ def error_lines(proc) -> list[str]:
     return [line for line in proc.stderr.splitlines() if line.strip()]
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_the_last_iteration_and_says_how_to_resume(tmp_path):
     logdir = tmp_path / "runs"
     args = [*TRAIN, "--timesteps", "40", "--checkpoint-freq", "1000", "--logdir", str(logdir)]
@@ -64,6 +65,7 @@ def test_ctrl_c_saves_the_last_iteration_and_says_how_to_resume(tmp_path):
     assert untimed == [{k: v for k, v in h.items() if not k.endswith("_time")} for h in b.history]
 
 
+@pytest.mark.slow
 def test_a_used_run_folder_needs_resume_or_overwrite_and_old_checkpoints_are_pruned(tmp_path):
     logdir = tmp_path / "runs"
     first = run([*TRAIN, "--timesteps", "12", "--checkpoint-freq", "2", "--keep-checkpoints", "2",
@@ -86,6 +88,7 @@ def test_a_used_run_folder_needs_resume_or_overwrite_and_old_checkpoints_are_pru
     (["--env", "CartPole-v1"], ["'CartPole-v1' is not a qcp game"]),
     (["--keep-checkpoints", "0"], ["--keep-checkpoints must be >= 1"]),
 ])
+@pytest.mark.slow
 def test_train_names_and_games_are_checked(tmp_path, argv, words):
     args = [*TRAIN, "--timesteps", "2", "--logdir", str(tmp_path / "runs")]
     if "--env" in argv:
@@ -99,6 +102,7 @@ def test_train_names_and_games_are_checked(tmp_path, argv, words):
     assert not (tmp_path / "escaped").exists() and not any(tmp_path.glob("*/escaped"))
 
 
+@pytest.mark.slow
 def test_a_game_key_cannot_leave_the_output_folder(tmp_path):
     config = tmp_path / "exp.yaml"
     config.write_text("experiment: x\nseeds: 1\nalgorithms: [random-uct]\n"
@@ -122,6 +126,7 @@ def small_sweep(tmp_path_factory) -> pathlib.Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_second_sweep_on_the_same_folder_is_refused(small_sweep, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(small_sweep, out)
@@ -144,6 +149,7 @@ def test_a_second_sweep_on_the_same_folder_is_refused(small_sweep, tmp_path):
     assert run(args).returncode == 0 and not lock.exists()
 
 
+@pytest.mark.slow
 def test_eval_report_reports_the_run_in_the_folder(small_sweep, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(small_sweep, out)
@@ -187,6 +193,7 @@ def _fill_leaving(path: pathlib.Path, room: int) -> None:
     os.truncate(path, max(path.stat().st_size - room, 0))
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(small_sweep, tiny_disk):
     trained = run([*TRAIN, "--timesteps", "200", "--logdir", str(tiny_disk / "runs")])
     assert trained.returncode == 2, trained.stderr
@@ -215,6 +222,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(small_sweep, ti
         json.loads((out / "claims.json").read_text())
 
 
+@pytest.mark.slow
 def test_a_resume_after_a_kill_before_learning_logs_to_algo_1(tmp_path):
     folder = tmp_path / "runs" / "qcp_CoopNav-3-v0_s2"
     folder.mkdir(parents=True)

@@ -20,6 +20,7 @@ from baselines import VanillaUCT
 from qcp_agents import QCP, AllActions, OneRandomAction, QCPAdmissible, SearchConfig, UCTSearch
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
 from qcp_agents.policies import GMMPolicy
+from qcp_agents.q_functions import QFunction
 from qcp_agents.uct import EpsilonGreedySearch, ucb_scores
 
 SMALL = dict(n_steps=3, n_simulations=6, rollout_length=3)
@@ -280,6 +281,15 @@ def test_other_rules():
     assert all(len(p) == 1 for p in picks) and len({int(p[0]) for p in picks}) == 5
 
 
+class _PrefersRight(QFunction):
+    """Q-hat(s, a) = 1 for "right" (3), 0 otherwise, in every state."""
+
+    def _predict(self, x):
+        mean = np.zeros((len(x), self.n_actions))
+        mean[:, 3] = 1.0
+        return mean, np.full(mean.shape, 1e-6)
+
+
 def one_robot_game():
     from qcp_envs import coop_nav_3_v0
 
@@ -292,9 +302,15 @@ def test_search_finds_the_step_to_the_target(rule):
     # robot 0 at (0,0) with target (1,0): "right" (3) finishes its part; robot 1 is already home
     state = np.array([0, 0, 1, 0, 3, 3, 3, 3], dtype=float)
     policy = GMMPolicy(2, 8, 5, seed=0)
+    if isinstance(rule, EpsilonGreedySearch):
+        # with epsilon 0 TD-search follows Q-hat alone (an unfitted Q-hat is a tie that a draw
+        # breaks): a Q-hat that ranks "right" first must be followed, whatever the generator
+        for q in policy.q_functions:
+            q.__class__, q.n_samples_fitted = _PrefersRight, 1
     search = UCTSearch(game, SearchConfig(n_simulations=60, rollout_length=2, epsilon=0.0), rule)
-    result = search.run(state, agent=0, policy=policy, rng=np.random.default_rng(1))
-    assert result.root_action == 3
+    for seed in range(4):
+        result = search.run(state, agent=0, policy=policy, rng=np.random.default_rng(seed))
+        assert result.root_action == 3, seed
     edge = result.principal_variation[0]
     assert edge.action == 3 and edge.next_terminal and edge.reward == 1.0
     assert result.simulator_steps >= 60  # (TD-search generates only the state it visits: 1 here)

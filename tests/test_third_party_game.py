@@ -151,6 +151,7 @@ def test_unknown_and_foreign_ids_are_clear_errors(game):
         baselines.make_agent("qcp", "my/Nothing-v0")
 
 
+@pytest.mark.slow
 def test_train_command_line(game_dir, tmp_path):
     """``python -m train --env MODULE:ID``, the form gym.make accepts, imports the game module."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(game_dir), str(ROOT)]))
@@ -164,6 +165,7 @@ def test_train_command_line(game_dir, tmp_path):
     assert (tmp_path / "qcp_Rendezvous-v0_s0" / "model.zip").exists()
 
 
+@pytest.mark.slow
 def test_train_pipeline_in_a_fresh_process(game_dir, tmp_path):
     """train's main on the game, in a new interpreter that imports the game module first."""
     code = ("import sys, rendezvous_v0\nfrom train.__main__ import main\n"

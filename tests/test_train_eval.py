@@ -56,6 +56,7 @@ def quick(tmp_path_factory) -> pathlib.Path:
 
 
 # ---------------------------------------------------------------------------------------- eval
+@pytest.mark.slow
 def test_quick_pipeline_end_to_end(quick):
     config = load_experiment(quick=True)
     games, algos, seeds = list(config["games"]), config["algorithms"], len(run_seeds(config))
@@ -146,6 +147,7 @@ def test_quick_pipeline_end_to_end(quick):
             and rows_of_algos["eval_success_rate_hi"].between(0, 1).all())
 
 
+@pytest.mark.slow
 def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     out = tmp_path / "results"
     shutil.copytree(quick, out)
@@ -189,6 +191,7 @@ DAMAGE = ["last row cut after spec_hash", "renamed column", "cut inside the firs
           "one digit changed"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", DAMAGE)
 @pytest.mark.parametrize("with_record", [True, False], ids=["checksum", "contents-only"])
 def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
@@ -210,6 +213,7 @@ def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
         verify_run_csv(path, spec)
 
 
+@pytest.mark.slow
 def test_damaged_runs_are_redone_and_named(quick, tmp_path):
     out = tmp_path / "results"
     shutil.copytree(quick, out)
@@ -230,6 +234,7 @@ def test_damaged_runs_are_redone_and_named(quick, tmp_path):
         pd.read_csv(quick / "reference.csv").drop(columns=["reference_hash"]))
 
 
+@pytest.mark.slow
 def test_a_game_changed_under_the_same_id_is_not_resumed(tmp_path):
     """A run's CSV records the game's fingerprint: after the game behind an id changes (a new release,
     an edited scenario), its finished runs are redone, not mixed into the new results."""
@@ -252,6 +257,7 @@ def test_a_game_changed_under_the_same_id_is_not_resumed(tmp_path):
         game_fingerprint.cache_clear()
 
 
+@pytest.mark.slow
 def test_report_smooths_the_reward_curves_on_request(quick, tmp_path):
     out = tmp_path / "results"
     shutil.copytree(quick, out)
@@ -264,6 +270,7 @@ def test_report_smooths_the_reward_curves_on_request(quick, tmp_path):
     assert bad.returncode == 2 and "--smooth: must be a whole number of iterations >= 1, got '0'" in bad.stderr
 
 
+@pytest.mark.slow
 def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
     out = tmp_path / "results"
     args = ["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress", *SLICE]
@@ -289,6 +296,7 @@ def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
     assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "INCONCLUSIVE", "NOT EVALUATED"}
 
 
+@pytest.mark.slow
 def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
     ray = pytest.importorskip("ray")
     from eval.__main__ import main
@@ -469,6 +477,7 @@ def trained(tmp_path_factory) -> tuple[pathlib.Path, str]:
     return logdir / "qcp_DoorPassing-v0_s3", proc.stdout
 
 
+@pytest.mark.slow
 def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
     from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
 
@@ -504,6 +513,7 @@ def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
     assert [s for s, _ in scalars[REWARD_VS_EXPLORED_TAG]] == [h["explored_states"] for h in straight.history]
 
 
+@pytest.mark.slow
 def test_train_resume_falls_back_to_the_newest_checkpoint_that_loads(trained, tmp_path):
     source, _ = trained
     run_dir = tmp_path / source.name
@@ -585,6 +595,7 @@ def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatc
     assert "unknown key 'seedz'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
     """ppo-shared without SuperSuit: eval --all and train --algo ppo-shared say what to install."""
     script = (
@@ -609,6 +620,7 @@ def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
     assert not out.exists(), "eval started the sweep"
 
 
+@pytest.mark.slow
 def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path):
     proc = subprocess.Popen([sys.executable, *_train_args(tmp_path, "--timesteps", "15")], cwd=REPO, env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
