@@ -232,6 +232,7 @@ def test_killed_training_resumes_to_the_model_of_an_uninterrupted_run(train_refe
     print(f"train: {TRIALS} trials, kills (what, process alive): {kills}")
 
 
+@pytest.mark.slow
 def test_files_follow_the_umask(sweep_reference, train_reference):
     for folder in (sweep_reference[0], train_reference[0]):
         modes = _modes(folder)
