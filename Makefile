@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-slow test-all bench setup clean
+.PHONY: demo test test-slow test-all docs bench setup clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ test-slow: setup
 
 test-all: setup
 	$(PY) -m pytest -q
+
+# the docs site (Sphinx + MyST + furo) in build/docs/, warnings as errors
+docs: setup
+	$(PY) -m sphinx -W --keep-going -q -b html docs build/docs
+	@echo "open build/docs/index.html"
 
 bench: setup
 	$(PY) -m benchmarks --quick

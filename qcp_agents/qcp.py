@@ -17,7 +17,7 @@ class QCP(UCTPlanner):
     paper is a keyword argument whose default is the paper's value (Sec. IV-A), the others are
     documented in docs/algorithm.md. See :class:`~qcp_agents.planner.UCTPlanner` for the shared
     ones (``n_steps`` T, ``horizon`` H=4, ``n_rollouts`` M=3, ``exploration`` C=0.7,
-    ``learning_rate`` alpha=0.2, ``gamma``=0.8, ...).
+    ``learning_rate`` alpha=0.2, ``gamma`` = 0.8, ...).
 
     :param lambda_0: initial admissibility threshold multiplier (paper: 0.5).
     :param lambda_schedule: how lambda "increases with the number of iterations" (the paper does not
