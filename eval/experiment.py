@@ -264,7 +264,11 @@ def provenance() -> dict[str, Any]:
     in_checkout = top is not None and pathlib.Path(top).resolve() == source  # not a site-packages inside a repo
     commit = git("rev-parse", "HEAD") if in_checkout else None
     dirty = bool(git("status", "--porcelain", "--untracked-files=no")) if commit else None
-    return {"python": platform.python_version(), "versions": versions, "git_commit": commit, "git_dirty": dirty}
+    record = {"python": platform.python_version(), "versions": versions, "git_commit": commit, "git_dirty": dirty}
+    if commit is None:
+        record["git_commit_note"] = ("qcp-bench was not run from a git checkout (e.g. installed from a wheel): "
+                                     "versions['qcp-bench'] names the release")
+    return record
 
 
 FAULT_ENV = "QCP_EVAL_FAULT_ONCE"

@@ -85,7 +85,7 @@ def test_installed_wheel_imports_without_the_checkout(dists, tmp_path):
     done = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr
-    assert '"git_commit": null' in done.stdout
+    assert '"git_commit": null' in done.stdout and "not run from a git checkout" in done.stdout  # and says why
 
 
 def test_benchmarks_run_from_a_checkout():
