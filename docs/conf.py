@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import inspect
+import json
 import pathlib
 import sys
 
@@ -84,12 +85,21 @@ def env_card(env_id: str, module_name: str, game_key: str, results: dict) -> str
     return "\n".join(lines)
 
 
+def _game_keys() -> dict[str, str]:
+    """Gymnasium id -> the run of record's game key, from its experiment.json."""
+    path = DOCS / "results" / "experiment.json"
+    if not path.is_file():
+        return {}
+    games = json.loads(path.read_text())["config"]["games"]
+    return {game.get("env", key): key for key, game in games.items()}
+
+
 def write_env_cards() -> None:
     """docs/games/<game>.md for every built-in game (generated, not committed)."""
-    import qcp_envs
+    import qcp_envs  # noqa: F401  (registers the ids that env_card makes)
     from qcp_envs.registration import BUILTIN_GAMES
 
-    keys = {"qcp/CoopNav-3-v0": "coopnav", "qcp/YoubotHandover-v0": "handover", "qcp/DoorPassing-v0": "door"}
+    keys = _game_keys()
     results = _results_rows()
     folder = DOCS / "games"
     folder.mkdir(exist_ok=True)
@@ -98,7 +108,6 @@ def write_env_cards() -> None:
         name = module_name.rsplit(".", 1)[1].removesuffix("_v0")
         (folder / f"{name}.md").write_text(env_card(env_id, module_name, keys.get(env_id, name), results))
         names.append(name)
-    del qcp_envs
     toc = "\n".join(names)
     (folder / "index.md").write_text(
         "# The games\n\nOne card per built-in game, written from the registered game itself at every build.\n\n"

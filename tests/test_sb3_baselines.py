@@ -16,7 +16,6 @@ from baselines import get_spec, load_agent, make_agent
 from baselines.sb3 import HISTORY_KEYS, BenchDQN, BenchPPO, SharedPPO
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
 
-torch.set_num_threads(1)
 
 GAMES = ["qcp/CoopNav-3-v0", "qcp/DoorPassing-v0"]
 ALGOS = ["dqn", "ppo", "ppo-shared"]
