@@ -17,7 +17,7 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 
 from qcp_envs.core import Scenario, StepResult
-from qcp_envs.registration import BUILTIN_GAMES, make_model, make_team_env, register_game
+from qcp_envs.registration import BUILTIN_GAMES, make_model, make_team_env, register_builtin_games, register_game
 
 try:
     __version__ = version("qcp-bench")
@@ -27,7 +27,17 @@ except PackageNotFoundError:  # running from a source tree that was not installe
 #: Gymnasium / PettingZoo id -> module of the built-in games.
 GAMES = dict(BUILTIN_GAMES)
 
-# each game module registers its id on import, as a third-party game module does
-from qcp_envs import coop_nav_3_v0, door_passing_v0, youbot_handover_v0  # noqa: E402,F401
+# the ids are registered now, the game modules (numba kernels, pybullet) imported by their first make()
+# or by name: ``from qcp_envs import door_passing_v0`` or ``qcp_envs.door_passing_v0``
+register_builtin_games()
+_GAME_MODULES = {module.rsplit(".", 1)[1] for module in BUILTIN_GAMES.values()}
+
+
+def __getattr__(name: str):
+    if name in _GAME_MODULES:
+        import importlib
+
+        return importlib.import_module(f"qcp_envs.{name}")
+    raise AttributeError(f"module 'qcp_envs' has no attribute {name!r}")
 
 __all__ = ["GAMES", "Scenario", "StepResult", "make_model", "make_team_env", "register_game", "__version__"]

@@ -15,6 +15,10 @@ BUILTIN_GAMES = {
     "qcp/YoubotHandover-v0": "qcp_envs.youbot_handover_v0",
     "qcp/DoorPassing-v0": "qcp_envs.door_passing_v0",
 }
+#: their episode caps (each scenario's ``default_max_cycles``; tests/test_envs.py checks they agree), so
+#: that ``import qcp_envs`` registers the ids without importing the games (numba, pybullet): a module is
+#: imported by the first ``make`` of its id
+BUILTIN_EPISODE_STEPS = {"qcp/CoopNav-3-v0": 50, "qcp/YoubotHandover-v0": 100, "qcp/DoorPassing-v0": 40}
 
 HOW_TO_REGISTER = "a game of your own is found once the module that registers it is imported (docs/planning_model.md)"
 
@@ -38,8 +42,6 @@ def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
     """
     import importlib
 
-    import pettingzoo
-
     steps = check_positive_int("max_episode_steps", max_episode_steps)
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"env_id must be a gymnasium id such as 'my/Game-v0', got {env_id!r}")
@@ -53,6 +55,13 @@ def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
                          "module defines env, parallel_env and team_env (qcp_envs.parallel_env.game_constructors) "
                          "and vector_env (qcp_envs.vector_env.vector_constructor) before it calls register_game "
                          "(docs/planning_model.md)")
+    _register_ids(env_id, module, steps)
+
+
+def _register_ids(env_id: str, module: str, steps: int) -> None:
+    """The registry entries of :func:`register_game`, by name only (nothing is imported)."""
+    import pettingzoo
+
     if env_id not in gymnasium.registry:
         gymnasium.register(id=env_id, entry_point=f"{module}:team_env", vector_entry_point=f"{module}:vector_env",
                            max_episode_steps=steps)
@@ -60,6 +69,12 @@ def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
         pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=steps)
     if env_id not in pettingzoo.aec_registry:
         pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=steps)
+
+
+def register_builtin_games() -> None:
+    """Register the built-in games' ids; their modules are imported when first made."""
+    for env_id, module in BUILTIN_GAMES.items():
+        _register_ids(env_id, module, BUILTIN_EPISODE_STEPS[env_id])
 
 
 def make_team_env(env_id: str, **kwargs: Any) -> gymnasium.Env:

@@ -46,6 +46,21 @@ def test_paper_dimensions(env_id):
     env.close()
 
 
+def test_ids_registered_without_importing_the_games(env_id):
+    """``import qcp_envs`` registers every id by name (no game module, numba or pybullet imported, so
+    a CLI's ``--help`` is fast); the episode cap registered is the scenario's own."""
+    code = ("import sys, gymnasium, pettingzoo, qcp_envs; "
+            "print(sorted(m for m in sys.modules if m.startswith(('qcp_envs.scenarios', 'numba', 'pybullet')) "
+            "or m in qcp_envs._GAME_MODULES or m.endswith(tuple(qcp_envs._GAME_MODULES))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    model = qcp_envs.make_model(env_id)
+    assert gym.spec(env_id).max_episode_steps == type(model).default_max_cycles
+    assert pettingzoo.parallel_registry[env_id].max_cycles == type(model).default_max_cycles
+    assert pettingzoo.aec_registry[env_id].max_cycles == type(model).default_max_cycles
+    assert getattr(qcp_envs, game_module(env_id).__name__.rsplit(".", 1)[1]) is game_module(env_id)
+
+
 # ---------------------------------------------------------------- PettingZoo's own tests
 def test_pettingzoo_parallel_api(env_id):
     parallel_api_test(game_module(env_id).parallel_env(), num_cycles=200)

@@ -92,3 +92,56 @@ def test_benchmarks_run_from_a_checkout():
     done = subprocess.run([sys.executable, "-m", "benchmarks", "--help"], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0 and "benchmark suite" in done.stdout
+
+
+@pytest.fixture(scope="module")
+def installed(dists, tmp_path_factory):
+    """The wheel installed with pip into a folder of its own (its console scripts in ``bin/``)."""
+    wheel, _ = dists
+    site = tmp_path_factory.mktemp("site")
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site),
+                    str(wheel)], check=True, capture_output=True, timeout=300)
+    return site
+
+
+def _outside(site, *extra):
+    """An environment whose imports come from the installed wheel (and ``extra`` folders), never the checkout."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *map(str, extra)]), PYTHONSAFEPATH="1")
+
+
+@pytest.mark.slow
+def test_check_game_from_the_installed_wheel_on_a_third_party_game(installed, tmp_path):
+    """docs/planning_model.md's game, in a folder of its own, checked by the installed package's
+    ``qcp_envs.testing.check_game`` (no file of the checkout, no test of ours on the path)."""
+    from helpers import write_module_blocks
+
+    game = tmp_path / "game"
+    game.mkdir()
+    assert "rendezvous_v0" in write_module_blocks(ROOT / "docs" / "planning_model.md", game)
+    code = ("import rendezvous_v0, qcp_envs\n"
+            "from qcp_envs.testing import check_game\n"
+            "assert qcp_envs.__file__.startswith(%r), qcp_envs.__file__\n"
+            "print(len(check_game('my/Rendezvous-v0')), 'checks passed')" % str(installed))
+    done = subprocess.run([sys.executable, "-c", code], env=_outside(installed, game), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().endswith("11 checks passed")
+
+
+@pytest.mark.parametrize("script", ["qcp-train", "qcp-eval"])
+def test_console_scripts_of_the_wheel_explain_themselves_without_loading_the_games(installed, tmp_path, script):
+    """``qcp-train --help`` / ``qcp-eval --help`` from the installed wheel, in a folder holding a
+    user's own ``train.py`` and ``eval.py`` (which ``python -m train`` would run): the package's
+    parser answers, and no game, numba, torch or SB3 is imported before the arguments are parsed."""
+    for name in ("train.py", "eval.py"):
+        (tmp_path / name).write_text("raise SystemExit('the user file ran')\n")
+    # run as the shell runs it (the script's folder first on sys.path, not the working directory);
+    # -X importtime lists every module imported
+    done = subprocess.run([sys.executable, "-X", "importtime", str(installed / "bin" / script), "--help"],
+                          env=_outside(installed), cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "usage:" in done.stdout and "the user file ran" not in done.stdout + done.stderr
+    imported = {line.rsplit("|", 1)[1].strip() for line in done.stderr.splitlines() if line.startswith("import time:")}
+    heavy = sorted(m for m in imported if m.split(".")[0] in ("torch", "numba", "stable_baselines3", "pybullet",
+                                                                 "sklearn", "ray") or m.startswith("qcp_envs.scenarios"))
+    assert heavy == [], f"{script} --help imports {heavy[:8]}"

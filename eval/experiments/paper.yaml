@@ -17,8 +17,8 @@
 # A new algorithm enters with `baselines.register(...)` and, if it is not a planner, one line in
 # `kinds:` (and a layer under `defaults:` with its budget and hyperparameters).
 #
-# Budgets: the paper's iteration counts (49 / 5 / 29) with searches sized so that the whole full
-# run (150 runs and the reference rows) takes about 30 minutes on a 2-core machine (docs/benchmark.md, "Timing").
+# Budgets: the paper's iteration counts (49 / 5 / 29) with 32 simulations per search; the whole run
+# (480 runs and the reference rows) took 2.5 h on a 2-core machine (docs/benchmark.md, "The run of record").
 
 experiment: paper
 # Two disjoint sets of seed indices. Seed k of a game is the same for every algorithm (paired: the
