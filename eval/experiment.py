@@ -289,36 +289,14 @@ def _fault_once() -> None:
     os._exit(17)
 
 
-def run_one(spec: RunSpec) -> dict[str, Any]:
-    """Train one agent for its budget; return ``{"name", "records", "run_time"}`` (no files written
-    except TensorBoard logs when ``spec.tensorboard_dir`` is set)."""
-    _limit_threads()
-    import gymnasium as gym
-    import numpy as np
+def train_agent(spec: RunSpec, env: Any) -> tuple[Any, int]:
+    """The run's agent, made by the factory on ``env`` and trained for the run's budget (seeded by
+    ``spec.run_seed``, as :func:`run_one` trains it); returns ``(agent, total timesteps)``."""
+    import baselines
     from stable_baselines3.common.utils import set_random_seed
 
-    import baselines
-    import qcp_envs  # noqa: F401  (registers the games)
-
-    try:  # imported by the first mixture fit: a one-off cost of the worker (1.3 s), not of its first run
-        import sklearn.mixture  # noqa: F401
-    except ImportError:  # pragma: no cover
-        pass
-    _fault_once()
-    start = time.perf_counter()  # the run's time, without the worker's one-off imports
-    cpu_start = time.process_time()
-
-    run_seed = spec.run_seed
-    set_random_seed(run_seed)
-    if spec.tensorboard_dir:  # an interrupted attempt's partial logs; only ever a run's own folder
-        tb = pathlib.Path(spec.tensorboard_dir)
-        check_file_name("a game name", spec.game)
-        check_file_name("an algorithm name", spec.algo)
-        if tb.name != f"{spec.algo}_seed{spec.seed}" or tb.parent.name != spec.game:
-            raise ConfigError(f"{spec.name}: refusing to clear {tb}: not the run's own TensorBoard folder")
-        shutil.rmtree(tb, ignore_errors=True)
-    env = gym.make(spec.env)
-    agent = baselines.make_agent(spec.algo, env, seed=run_seed, tensorboard_log=spec.tensorboard_dir,
+    set_random_seed(spec.run_seed)
+    agent = baselines.make_agent(spec.algo, env, seed=spec.run_seed, tensorboard_log=spec.tensorboard_dir,
                                  **dict(spec.hyperparameters))
     total = budget_of(spec, agent)
     try:
@@ -330,11 +308,46 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             agent.learn(total_timesteps=total, tb_log_name=spec.algo)
     else:  # pragma: no cover
         agent.learn(total_timesteps=total, tb_log_name=spec.algo)
+    return agent, total
+
+
+def plan_episode_seeds(spec: RunSpec) -> list[int]:
+    """The seeds of a run's evaluation episodes (greedy and searched alike): the same for every algorithm."""
+    return [derive_seed("eval", spec.game, spec.seed, k) for k in range(max(spec.eval_episodes, spec.plan_episodes))]
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """Train one agent for its budget; return ``{"name", "records", "run_time"}`` (no files written
+    except TensorBoard logs when ``spec.tensorboard_dir`` is set)."""
+    _limit_threads()
+    import gymnasium as gym
+    import numpy as np
+
+    import qcp_envs  # noqa: F401  (registers the games)
+
+    try:  # imported by the first mixture fit: a one-off cost of the worker (1.3 s), not of its first run
+        import sklearn.mixture  # noqa: F401
+    except ImportError:  # pragma: no cover
+        pass
+    _fault_once()
+    start = time.perf_counter()  # the run's time, without the worker's one-off imports
+    cpu_start = time.process_time()
+
+    run_seed = spec.run_seed  # train_agent seeds everything with it
+    if spec.tensorboard_dir:  # an interrupted attempt's partial logs; only ever a run's own folder
+        tb = pathlib.Path(spec.tensorboard_dir)
+        check_file_name("a game name", spec.game)
+        check_file_name("an algorithm name", spec.algo)
+        if tb.name != f"{spec.algo}_seed{spec.seed}" or tb.parent.name != spec.game:
+            raise ConfigError(f"{spec.name}: refusing to clear {tb}: not the run's own TensorBoard folder")
+        shutil.rmtree(tb, ignore_errors=True)
+    env = gym.make(spec.env)
+    agent, total = train_agent(spec, env)
     history = list(getattr(agent, "history", []))
     if not history:
         raise RuntimeError(f"{spec.name}: the agent logged no history (agent.history is empty)")
     extra: dict[str, float] = {}
-    eval_seeds = [derive_seed("eval", spec.game, spec.seed, k) for k in range(max(spec.eval_episodes, spec.plan_episodes))]
+    eval_seeds = plan_episode_seeds(spec)
     if spec.eval_episodes > 0:
         extra = evaluate_policy_episodes(agent, spec.env, spec.eval_episodes, eval_seeds)
     if spec.plan_episodes > 0 and callable(getattr(agent, "plan", None)):  # a planner is also scored by its searches

@@ -316,6 +316,12 @@ class UCTPlanner(BaseAlgorithm):
         """The joint action the agents' searches recommend at a raw model state (e.g.
         ``env.unwrapped.state``): how the planner acts, and what ``learn`` executes with
         ``execute="search"``. Slower than :meth:`predict`, and usually much better (docs/algorithm.md)."""
+        return np.array([result.root_action for result in self.search(state, rng)], dtype=np.int64)
+
+    def search(self, state: np.ndarray, rng: np.random.Generator | None = None) -> list:
+        """Every agent's search from a raw model state, as :meth:`plan` runs them: one
+        :class:`~qcp_agents.uct.SearchResult` per agent (its recommended ``root_action``, what its
+        root admitted, valued and modelled in ``root``, its expanded-state counts)."""
         if self.game is None:
             raise ValueError("plan() searches with the game's model: load the agent with env= first")
         state = np.asarray(state, dtype=np.float64)
@@ -323,8 +329,7 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"state must be a finite raw model state of shape ({self.game.state_dim},), "
                              f"got shape {state.shape}")
         rng = np.random.default_rng() if rng is None else rng
-        results = self._search.run_team(state, self.policy, rng, self.iteration + 1)
-        return np.array([result.root_action for result in results], dtype=np.int64)
+        return self._search.run_team(state, self.policy, rng, self.iteration + 1)
 
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
@@ -582,6 +587,8 @@ class UCTPlanner(BaseAlgorithm):
         model.policy = None
         model._setup_model()  # the search and the game from the env, the policy from its settings
         model.policy.load_state_dict(q_states)
+        for agent, dataset in enumerate(model.datasets):  # where Q-hat has data (support_radius), from the data
+            model.policy.update_support(agent, dataset.features, dataset.actions)
         return model
 
     # ------------------------------------------------------------------ parameters (SB3's surface)

@@ -64,6 +64,12 @@ class QPolicy:
         of ``a``'s value minus the greedy action's at the same state, i.e. how uncertain it is
         that ``a`` is worse (a common offset of all actions does not count); ``"approximator"``,
         the approximator's own variance of ``Q-hat(s, a)`` (GMR: Eq. 4's conditional variance).
+    :param support_radius: None (default) or a distance ``r``: an action whose input row (its
+        afterstate's view, or the state's for state inputs with that action) lies farther than ``r``
+        from every input ``Q-hat_j`` was fitted on reports an **infinite** variance, per dimension
+        in standard deviations of those inputs. Its value there is extrapolation, and Q-CP's margin
+        (``delta ~ sigma^2``) then admits it; once expanded it is a sample, and within ``r`` of it
+        the fitted value is trusted (docs/algorithm.md, "Admission where Q-hat has no data").
     :param q_function_kwargs: keyword arguments of the approximator class.
     """
 
@@ -71,7 +77,11 @@ class QPolicy:
 
     def __init__(self, n_agents: int, n_features: int, n_actions: int, seed: int | None = None,
                  game: Any = None, inputs: str = "auto", view: str = "agent", action_variance: str = "gap",
-                 **q_function_kwargs: Any) -> None:
+                 support_radius: float | None = None, **q_function_kwargs: Any) -> None:
+        if support_radius is not None and not (np.isfinite(support_radius) and support_radius > 0):
+            raise ValueError(f"support_radius must be None or a positive number, got {support_radius!r}")
+        self.support_radius = None if support_radius is None else float(support_radius)
+        self._support: dict[int, tuple] = {}
         if action_variance not in ("gap", "approximator"):
             raise ValueError(f"action_variance must be 'gap' or 'approximator', got {action_variance!r}")
         self.action_variance = action_variance
@@ -170,7 +180,13 @@ class QPolicy:
         else:
             pairs = [self._predict(j, features, after) for j in agents]
         mean = np.stack([m for m, _ in pairs], axis=1)
-        return mean, (np.stack([v for _, v in pairs], axis=1) if variance else None)
+        if not variance:
+            return mean, None
+        var = np.stack([v for _, v in pairs], axis=1)
+        if self.support_radius is not None:
+            for j in agents:
+                var[:, j] = np.where(self.unsupported(j, features, after), np.inf, var[:, j])
+        return mean, var
 
     def q_values(self, agent: int, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of ``Q-hat_agent(s, .)`` for a batch of team features, each ``(B, A)``."""
@@ -181,7 +197,10 @@ class QPolicy:
         if len(features) == 0:  # an empty batch has empty answers
             empty = np.empty((0, self.n_actions))
             return empty, empty.copy()
-        return self._predict(agent, features)
+        mean, var = self._predict(agent, features)
+        if self.support_radius is not None:
+            var = np.where(self.unsupported(agent, features), np.inf, var)
+        return mean, var
 
     def value_inputs(self, agent: int, features: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
         """The input rows :meth:`values` predicts: with afterstate inputs one row per pair
@@ -283,6 +302,45 @@ class QPolicy:
             self.q_functions[int(key.rsplit(".", 1)[1])].load_state_dict(q_state)
         self.__dict__.pop("_cache", None)
 
+    # ------------------------------------------------------------------ data support
+    def update_support(self, agent: int, features: np.ndarray, actions: np.ndarray) -> None:
+        """Remember where ``Q-hat_agent`` has data: the inputs of the pairs ``(features[i],
+        actions[i])`` it is fitted on (:meth:`fit_all` calls this; a loaded planner calls it with
+        its datasets). Only with ``support_radius``."""
+        if self.support_radius is None or len(features) == 0:
+            return
+        from sklearn.neighbors import KDTree
+
+        actions = np.asarray(actions, dtype=np.int64)
+        x = self.inputs_of(agent, np.asarray(features, dtype=np.float64), actions)
+        scale = x.std(axis=0)
+        scale = np.where(scale > 1e-9, scale, 1.0)
+        groups = range(self.n_actions) if self.inputs == "state" else [None]
+        trees = {}
+        for a in groups:  # state inputs: one regression per action, so the support of each action apart
+            rows = x if a is None else x[actions == a]
+            trees[a] = KDTree(np.unique(rows / scale, axis=0)) if len(rows) else None
+        self._support[agent] = (scale, trees)
+
+    def unsupported(self, agent: int, features: np.ndarray, after: np.ndarray | None = None) -> np.ndarray:
+        """``(B, A)`` bool: the actions whose input row is farther than ``support_radius`` from
+        ``Q-hat_agent``'s data (all False without ``support_radius`` or before any data)."""
+        B = len(features)
+        if self.support_radius is None or agent not in self._support:
+            return np.zeros((B, self.n_actions), dtype=bool)
+        scale, trees = self._support[agent]
+        if self.inputs == "state":
+            x = self._view(features, agent) / scale
+            out = np.ones((B, self.n_actions), dtype=bool)
+            for a, tree in trees.items():
+                if tree is not None:
+                    out[:, a] = tree.query(x, k=1)[0][:, 0] > self.support_radius
+            return out
+        if after is None:
+            after = self._afterstates(features)
+        x = self._inputs(agent, features, after) / scale
+        return (trees[None].query(x, k=1)[0][:, 0] > self.support_radius).reshape(B, self.n_actions)
+
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
         """Fit ``Q-hat_agent`` on the pairs ``(features[i], actions[i])`` with ``targets[i]``."""
         self.fit_all([(agent, features, actions, targets)])
@@ -297,6 +355,8 @@ class QPolicy:
             work.append((self.q_functions[agent], x, actions if self.inputs == "state" else np.zeros_like(actions),
                          targets))
         self.q_function_class.fit_many(work)
+        for agent, features, actions, _ in jobs:
+            self.update_support(agent, features, actions)
         self.__dict__.pop("_cache", None)
 
     def __repr__(self) -> str:

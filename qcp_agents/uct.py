@@ -260,6 +260,7 @@ class QCPAdmissible(ExpansionRule):
             delta = variance
         else:
             delta = np.abs(rng.standard_normal(len(mean))) * np.sqrt(variance)
+        delta = np.where(np.isinf(variance), np.inf, delta)  # no data for the action (support_radius): admitted
         top = mean.max()
         if self.threshold == "range":  # lambda of the way from the node's worst action to its best
             bar = top - (1.0 - lam) * (top - mean.min())
@@ -328,6 +329,18 @@ class SearchResult:
     simulator_steps: int = 0  # model transitions: expansions, outcome draws and roll-outs
     nodes_expanded: int = 0
     root_action: int = 0  # the action the search recommends at the root
+    root: "RootSummary | None" = None  # what the root saw (admission, values, teammates): for diagnosis
+
+
+@dataclass
+class RootSummary:
+    """The root of a finished search, as the diagnosis of a run reads it (benchmarks.failure_bench)."""
+
+    admissible: np.ndarray  # the actions the rule admitted
+    prior: np.ndarray  # Q-hat(s, .) of the searching agent, (A,)
+    counts: np.ndarray  # visits of each action, (A,)
+    values: np.ndarray  # each action's value: Q-hat prior refined by the backed-up returns, (A,)
+    team_greedy: np.ndarray  # the action the search modelled for every agent (teammates: greedy on Q-hat)
 
 
 class _Tree:
@@ -375,8 +388,11 @@ class UCTSearch:
             pv, samples = self._principal_variation(tree.root)
             if self.config.samples == "tree":
                 samples = self._tree_edges(tree.root)
+            root = tree.root
+            summary = RootSummary(root.admissible, root.prior, root.counts, root.values(self.config.prior_weight),
+                                  root.team_greedy)
             results.append(SearchResult(pv, samples, len(tree.expanded_keys), tree.expanded_keys, tree.steps,
-                                        tree.expansions, self._best_action(tree.root)))
+                                        tree.expansions, self._best_action(root), summary))
         self._policy = None  # the trees are freed with the last references to their roots
         return results
 

@@ -124,3 +124,57 @@ def test_the_relabel_s_encoded_inputs_give_the_policy_s_values(coopnav, policy_c
     np.testing.assert_array_equal(at_once.table, codes.table)
     np.testing.assert_array_equal(at_once.pair, codes.pair)
     np.testing.assert_array_equal(at_once.after, codes.after)
+
+
+@pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (GMMPolicy, {"inputs": "state", "view": "team"})])
+def test_support_radius_marks_only_the_actions_whose_inputs_the_data_lacks(coopnav, policy_cls, kwargs):
+    """With ``support_radius`` an (s, a) whose input row is far from every fitted input reports an
+    infinite variance (Q-CP's margin admits it), one inside the data a finite one; the
+    answer does not depend on the cache, and without the option nothing changes."""
+    game, test, _ = coopnav
+    rng = np.random.default_rng(3)
+    features = game.features(game.sample_initial_states(rng, 40))
+    actions = np.zeros(len(features), dtype=np.int64)  # robot 0 only ever tried action 0
+    targets = rng.random(len(features))
+    policy = policy_cls(game.n_agents, game.n_features, game.n_actions, seed=0, game=game, support_radius=1e-6,
+                        **kwargs)
+    policy.fit(0, features, actions, targets)
+    _, var = policy.q_values(0, features)
+    assert np.isfinite(var[:, 0]).all()  # the pairs it was fitted on are supported
+    unsupported = policy.unsupported(0, features)
+    assert not unsupported[:, 0].any() and unsupported[:, 1:].any()
+    assert np.isinf(var[unsupported]).all()
+    team_var = policy.all_q_values(features)[1][:, 0]
+    np.testing.assert_array_equal(np.isinf(team_var), unsupported)
+    plain = policy_cls(game.n_agents, game.n_features, game.n_actions, seed=0, game=game, **kwargs)
+    plain.fit(0, features, actions, targets)
+    assert np.isfinite(plain.q_values(0, features)[1]).all() and not plain.unsupported(0, features).any()
+    with pytest.raises(ValueError, match="support_radius must be None or a positive number"):
+        policy_cls(game.n_agents, game.n_features, game.n_actions, game=game, support_radius=0)
+
+
+def test_q_cp_admits_every_action_it_has_no_data_for():
+    """At a node whose every other action is unsupported the rule admits them all, whatever lambda."""
+    from qcp_agents.uct import QCPAdmissible
+
+    rule = QCPAdmissible(lambda_0=1.0, eps_admissible=0.0)
+    mean = np.array([1.0, 0.0, -5.0, 0.5])
+    rng = np.random.default_rng(0)
+    assert rule.admissible(mean, np.array([1e-4, 1e-4, 1e-4, 1e-4]), rng, 9).tolist() == [0]
+    assert rule.admissible(mean, np.array([1e-4, np.inf, np.inf, 1e-4]), rng, 9).tolist() == [0, 1, 2]
+
+
+def test_a_loaded_planner_knows_where_its_q_hat_has_data(tmp_path):
+    """The support is rebuilt from the saved datasets: the loaded planner admits as the saved one."""
+    from qcp_agents import QCP
+
+    agent = QCP("MlpPolicy", "qcp/DoorPassing-v0", n_steps=3, n_simulations=4, rollout_length=2, seed=0,
+                policy_kwargs={"support_radius": 0.5}).learn(6)
+    agent.save(tmp_path / "agent")
+    loaded = QCP.load(tmp_path / "agent")
+    game = agent.game
+    features = game.features(game.sample_initial_states(np.random.default_rng(4), 30))
+    features = np.concatenate([features, agent.datasets[0].features[:30]])
+    for j in range(game.n_agents):
+        np.testing.assert_array_equal(loaded.policy.unsupported(j, features), agent.policy.unsupported(j, features))
+    assert agent.policy.unsupported(0, features).any() and not agent.policy.unsupported(0, features).all()

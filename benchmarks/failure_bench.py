@@ -1,0 +1,258 @@
+"""Where does a planner's search lose the task? A diagnosis of its searched episodes, step by step.
+
+For each seed the run is trained exactly as ``python -m eval paper`` trains it (the experiment's
+settings, the run's seed), then its searched evaluation episodes are replayed (the same episode
+seeds and search draws, so the same actions and the same success as the run's ``plan_success``).
+At every team step and for every robot ``j`` it records, against a **reference** action set:
+
+* ``admitted``: the root admitted a reference action of robot ``j`` (else the rule pruned it);
+* ``rank``: Q-hat's rank of robot ``j``'s best-ranked reference action at the root (1 = its greedy);
+* ``teammates``: the search modelled every teammate ``k`` with one of ``k``'s reference actions;
+* ``chosen``: the search recommended a reference action.
+
+A step whose choice misses the reference is put down to the first cause that applies: **pruned**
+(no reference action admitted), **teammates** (a teammate modelled off its reference), **values**
+(admitted, teammates right, yet the backed-up values preferred another action: the roll-outs and
+the prior).
+
+References: CoopNav-3 and DoorPassing, the exact optimum (:mod:`qcp_envs.optimal`; a robot's
+reference actions are those of any optimal joint action); the hand-over (continuous joints, no
+exact solution), the experiment's stated reference: an untrained vanilla-UCT search with the
+reference's simulations (``reference:`` in eval/experiments/paper.yaml, 256 = 8x), whose actions
+visited at least half as often as its most visited one are robot ``j``'s reference set.
+
+    python -m benchmarks.failure_bench --game handover --seeds 0-3            # tuning seeds
+    python -m benchmarks.failure_bench --game door --algo vanilla-uct --seeds 0-9
+    python -m benchmarks.failure_bench --game door --set games.door.qcp.eps_admissible=0.5
+    python -m benchmarks.failure_bench --game door --seed-set evaluation --seeds 100-119 --out d.json
+
+Evaluation seeds are for reporting a setting chosen elsewhere, never for choosing one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+#: a reference-search action is a reference action when visited at least this share of the most visited's
+REFERENCE_SHARE = 0.5
+CAUSES = ("ok", "pruned", "teammates", "values")
+
+
+class ExactReference:
+    """Robot ``j``'s actions in any optimal joint action at a state (value iteration)."""
+
+    name = "exact optimum"
+
+    def __init__(self, game, gamma: float) -> None:
+        from qcp_envs.optimal import OptimalPolicy
+
+        self.game = game
+        self.optimal = OptimalPolicy(game, gamma=gamma)
+
+    def actions(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        n, a = self.game.n_agents, self.game.n_actions
+        sol, row = self.optimal.locate(state)
+        q = sol.q[row].reshape((a,) * n)
+        out = np.zeros((n, a), dtype=bool)
+        for agent in range(n):
+            best = np.moveaxis(q, agent, 0).reshape(a, -1).max(axis=1)
+            out[agent] = best >= q.max() - 1e-9
+        return out
+
+
+class SearchReference:
+    """The actions an untrained high-budget search visits most (the hand-over's stated reference)."""
+
+    def __init__(self, agent) -> None:
+        self.agent = agent
+        self.name = (f"untrained {agent.rule.name} search, {agent.search_config.n_simulations} simulations "
+                     f"(actions visited >= {REFERENCE_SHARE:g} x the most visited)")
+
+    def actions(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        results = self.agent.search(state, rng)
+        out = np.zeros((len(results), self.agent.policy.n_actions), dtype=bool)
+        for agent, result in enumerate(results):
+            counts = result.root.counts
+            out[agent] = counts >= REFERENCE_SHARE * counts.max()
+        return out
+
+
+def make_reference(config: dict, game_key: str, model):
+    from eval.reference import OPTIMAL, _agent, _definition
+
+    definition = _definition(config, game_key)
+    if definition is None:
+        raise SystemExit(f"game {game_key!r} has no reference in the experiment (reference: in its config)")
+    if definition["reference"]["algo"] == OPTIMAL:
+        return ExactReference(model, definition["gamma"])
+    return SearchReference(_agent(definition))
+
+
+class DataSupport:
+    """How far a state is from what each robot's Q-hat was fitted on: the distance from its team
+    features to the nearest state of the robot's aggregated dataset, in units of the game's state
+    resolution (the key cell: 1 = the next cell over; 0 = a state the data holds)."""
+
+    def __init__(self, agent) -> None:
+        from sklearn.neighbors import KDTree
+
+        self.scale = np.asarray(agent.game.state_resolution, dtype=np.float64)
+        self.trees = [KDTree(np.unique(d.features / self.scale, axis=0)) if len(d) else None for d in agent.datasets]
+
+    def distance(self, features: np.ndarray) -> np.ndarray:
+        x = (np.asarray(features, dtype=np.float64) / self.scale)[None]
+        return np.array([tree.query(x, k=1)[0][0, 0] if tree is not None else np.inf for tree in self.trees])
+
+
+def diagnose_step(results, reference: np.ndarray) -> list[dict[str, Any]]:
+    """One record per robot: what its search did at the root against the reference sets."""
+    records = []
+    for agent, result in enumerate(results):
+        root = result.root
+        ref = reference[agent]
+        admitted = bool(ref[root.admissible].any())
+        order = np.argsort(-root.prior, kind="stable")  # Q-hat's ranking, ties to the lower index
+        rank = int(np.flatnonzero(ref[order])[0]) + 1
+        mates = [k for k in range(len(results)) if k != agent]
+        teammates = bool(all(reference[k][int(root.team_greedy[k])] for k in mates))
+        chosen = bool(ref[result.root_action])
+        cause = "ok" if chosen else "pruned" if not admitted else "teammates" if not teammates else "values"
+        records.append({"agent": agent, "admitted": admitted, "n_admissible": int(len(root.admissible)),
+                        "rank": rank, "teammates": teammates, "chosen": chosen, "cause": cause,
+                        "action": int(result.root_action), "reference": np.flatnonzero(ref).tolist(),
+                        "admissible": root.admissible.tolist(), "prior": np.round(root.prior, 4).tolist(),
+                        "modelled": [int(a) for a in root.team_greedy]})
+    return records
+
+
+def diagnose_run(spec, reference, episodes: int | None = None) -> dict[str, Any]:
+    """Train ``spec``'s agent as the sweep does, replay its searched episodes; per-step records and a summary."""
+    import gymnasium as gym
+
+    from eval.experiment import _limit_threads, plan_episode_seeds, train_agent
+
+    _limit_threads()
+    start = time.perf_counter()
+    env = gym.make(spec.env)
+    agent, _ = train_agent(spec, env)
+    trained = time.perf_counter() - start
+    support = DataSupport(agent)
+    play = gym.make(spec.env)
+    steps, successes = [], []
+    n_episodes = spec.plan_episodes if episodes is None else episodes
+    for episode, seed in zip(range(n_episodes), plan_episode_seeds(spec)):
+        obs, _ = play.reset(seed=int(seed))
+        episode_rng = np.random.default_rng([int(seed), 1])  # the searches' draws, as evaluate_policy_episodes
+        reference_rng = np.random.default_rng([int(seed), 2])  # the reference's own
+        done, success, t = False, False, 0
+        while not done:
+            state = play.unwrapped.state
+            results = agent.search(state, episode_rng)
+            distance = support.distance(agent.game.features(state[None])[0])
+            for record in diagnose_step(results, reference.actions(state, reference_rng)):
+                steps.append({"episode": episode, "t": t, "data_distance": float(distance[record["agent"]]),
+                              **record})
+            joint = np.array([r.root_action for r in results], dtype=np.int64)
+            obs, reward, terminated, truncated, info = play.step(joint)
+            steps[-1]["reward"] = float(reward)  # the team's, on the step's last robot record
+            success = success or bool(info.get("is_success", terminated))
+            done = terminated or truncated
+            t += 1
+        successes.append(success)
+    play.close()
+    env.close()
+    return {"seed": spec.seed, "algo": spec.algo, "game": spec.game, "plan_success": float(np.mean(successes)),
+            "episodes": len(successes), "train_s": trained, "total_s": time.perf_counter() - start,
+            "summary": summarize(steps), "steps": steps}
+
+
+def summarize(steps: list[dict]) -> dict[str, float]:
+    """Shares over a run's robot-steps: reference admitted, Q-hat's greedy a reference action,
+    teammates modelled right, reference chosen, and each cause of a miss."""
+    if not steps:
+        return {}
+    out = {"robot_steps": len(steps),
+           "admitted": float(np.mean([s["admitted"] for s in steps])),
+           "qhat_greedy_ref": float(np.mean([s["rank"] == 1 for s in steps])),
+           "mean_rank": float(np.mean([s["rank"] for s in steps])),
+           "teammates_right": float(np.mean([s["teammates"] for s in steps])),
+           "chosen_ref": float(np.mean([s["chosen"] for s in steps])),
+           "mean_admissible": float(np.mean([s["n_admissible"] for s in steps]))}
+    for cause in CAUSES[1:]:
+        out[f"miss_{cause}"] = float(np.mean([s["cause"] == cause for s in steps]))
+    return out
+
+
+COLUMNS = ("seed", "plan_success", "robot_steps", "chosen_ref", "admitted", "qhat_greedy_ref", "mean_rank",
+           "teammates_right", "mean_admissible", "miss_pruned", "miss_teammates", "miss_values")
+
+
+def print_table(runs: list[dict], file=sys.stdout) -> None:
+    print("| " + " | ".join(COLUMNS) + " |", file=file)
+    print("|" + "---|" * len(COLUMNS), file=file)
+    for run in runs + ([aggregate(runs)] if len(runs) > 1 else []):
+        row = {"seed": run["seed"], "plan_success": run["plan_success"], **run["summary"]}
+        cells = [f"{row[c]:.2f}" if isinstance(row.get(c), float) else str(row.get(c, "")) for c in COLUMNS]
+        print("| " + " | ".join(cells) + " |", file=file)
+
+
+def aggregate(runs: list[dict]) -> dict:
+    """The mean over seeds (each seed weighs the same, as the claims weigh them)."""
+    keys = [k for k in runs[0]["summary"]]
+    return {"seed": "mean", "plan_success": float(np.mean([r["plan_success"] for r in runs])),
+            "summary": {k: float(np.mean([r["summary"][k] for r in runs])) for k in keys}}
+
+
+def main(argv=None) -> None:
+    from eval.configs import (PAPER_CONFIG, apply_experiment_sets, load_experiment, parse_seeds, seed_sets)
+    from eval.experiment import plan_runs
+
+    p = argparse.ArgumentParser(prog="python -m benchmarks.failure_bench", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--game", required=True, help="game key of the experiment (coopnav, handover, door)")
+    p.add_argument("--algo", default="qcp", help="a planner of the experiment (default qcp)")
+    p.add_argument("--config", default=PAPER_CONFIG, help="experiment file (default: the packaged paper.yaml)")
+    p.add_argument("--seed-set", default="tuning", choices=("tuning", "evaluation"))
+    p.add_argument("--seeds", default=None, help="seed indices of that set, e.g. 0-3 or 0,5 (default: its first 4)")
+    p.add_argument("--episodes", type=int, default=None, help="searched episodes per seed (default: the run's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override the experiment, "
+                   "e.g. --set games.door.qcp.eps_admissible=0.5 (repeatable)")
+    p.add_argument("--out", default=None, help="write every record (steps included) to this JSON file")
+    args = p.parse_args(argv)
+
+    import qcp_envs  # noqa: F401
+
+    config = apply_experiment_sets(load_experiment(args.config), args.set)
+    allowed = seed_sets(config)[args.seed_set]
+    seeds = parse_seeds(args.seeds, "--seeds") if args.seeds is not None else allowed[:4]
+    if not set(seeds) <= set(allowed):
+        raise SystemExit(f"--seeds {args.seeds}: not all in the {args.seed_set} set {allowed[0]}-{allowed[-1]}")
+    if args.game not in config["games"]:
+        raise SystemExit(f"unknown game {args.game!r}; the experiment has {list(config['games'])}")
+    specs = plan_runs(config, algorithms=[args.algo], games=[args.game], seeds=seeds)
+    specs.sort(key=lambda s: s.seed)
+    reference = make_reference(config, args.game, qcp_envs.make_model(config["games"][args.game]["env"]))
+    print(f"{args.algo} on {args.game}, {args.seed_set} seeds {seeds}; reference: {reference.name}"
+          + (f"; --set {args.set}" if args.set else ""), flush=True)
+    runs = []
+    for spec in specs:
+        run = diagnose_run(spec, reference, args.episodes)
+        runs.append(run)
+        print(f"seed {spec.seed}: plan success {run['plan_success']:.2f}, {run['summary']}, "
+              f"{run['total_s']:.0f} s", flush=True)
+    print()
+    print_table(runs)
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps({"game": args.game, "algo": args.algo, "sets": args.set,
+                                                       "seed_set": args.seed_set, "runs": runs}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

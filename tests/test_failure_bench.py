@@ -1,0 +1,53 @@
+"""The diagnosis of a run's searched episodes (benchmarks.failure_bench): it replays the run's own
+episodes (the same success as the sweep's plan_success_rate) and its per-step verdicts follow from
+what the search's root recorded."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks import failure_bench
+from eval.configs import load_experiment
+from eval.experiment import plan_runs, run_one
+
+
+@pytest.fixture(scope="module")
+def quick_door():
+    config = load_experiment("paper", quick=True)
+    (spec,) = plan_runs(config, algorithms=["qcp"], games=["door"], seeds=[0])
+    return config, spec
+
+
+def test_the_diagnosis_replays_the_runs_searched_episodes(quick_door):
+    config, spec = quick_door
+    import qcp_envs
+
+    reference = failure_bench.make_reference(config, "door", qcp_envs.make_model(spec.env))
+    run = failure_bench.diagnose_run(spec, reference)
+    swept = run_one(spec)["records"][-1]
+    assert run["episodes"] == spec.plan_episodes and run["plan_success"] == swept["plan_success_rate"]
+    steps = run["steps"]
+    assert len(steps) == 2 * sum(1 for s in steps if s["agent"] == 0)  # a record per robot per step
+    for s in steps:
+        assert s["admitted"] == bool(set(s["reference"]) & set(s["admissible"]))
+        assert s["chosen"] == (s["action"] in s["reference"]) and (s["cause"] == "ok") == s["chosen"]
+        assert s["cause"] != "pruned" or not s["admitted"]
+        assert 1 <= s["rank"] <= 5 and s["data_distance"] >= 0
+    summary = run["summary"]
+    assert summary["robot_steps"] == len(steps)
+    np.testing.assert_allclose(summary["chosen_ref"] + sum(summary[f"miss_{c}"] for c in ("pruned", "teammates",
+                                                                                          "values")), 1.0)
+
+
+def test_the_exact_reference_is_the_optimal_joint_actions_robot_by_robot():
+    import qcp_envs
+    from benchmarks.ranking_bench import optimal_first_actions
+
+    game = qcp_envs.make_model("qcp/DoorPassing-v0")
+    reference = failure_bench.ExactReference(game, gamma=0.8)
+    states = game.sample_initial_states(np.random.default_rng(0), 3)
+    for state in states:
+        sets = reference.actions(state, np.random.default_rng(0))
+        assert sets.shape == (game.n_agents, game.n_actions) and sets.any(axis=1).all()
+        np.testing.assert_array_equal(sets[1], optimal_first_actions(game, state[None], agent=1)[0])
