@@ -29,7 +29,7 @@ from multiprocessing import Pool
 
 import numpy as np
 
-from eval.configs import ConfigError, apply_sets, describe_seeds, load_experiment, parse_seeds, seed_sets
+from eval.configs import ConfigError, apply_sets, deep_merge, describe_seeds, load_experiment, parse_seeds, seed_sets
 from eval.experiment import plan_runs, run_one
 
 
@@ -64,7 +64,7 @@ def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: in
     config = load_experiment("paper")
     specs = plan_runs(config, algorithms=[algo], games=[game], seeds=seeds)
     env = variant_env(specs[0].env, env_kwargs) if env_kwargs else specs[0].env
-    specs = [dataclasses.replace(s, env=env, hyperparameters={**s.hyperparameters, **settings},
+    specs = [dataclasses.replace(s, env=env, hyperparameters=deep_merge(s.hyperparameters, settings),  # nested keys kept
                                  plan_episodes=plan_episodes, eval_episodes=eval_episodes,
                                  iterations=iterations or s.iterations)
              for s in sorted(specs, key=lambda s: s.seed)]
