@@ -57,14 +57,10 @@ class ExactReference:
         self.optimal = OptimalPolicy(game, gamma=gamma)
 
     def actions(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        n, a = self.game.n_agents, self.game.n_actions
-        sol, row = self.optimal.locate(state)
-        q = sol.q[row].reshape((a,) * n)
-        out = np.zeros((n, a), dtype=bool)
-        for agent in range(n):
-            best = np.moveaxis(q, agent, 0).reshape(a, -1).max(axis=1)
-            out[agent] = best >= q.max() - 1e-9
-        return out
+        from benchmarks.ranking_bench import optimal_first_actions
+
+        return np.concatenate([optimal_first_actions(self.game, state[None], agent, self.optimal)
+                               for agent in range(self.game.n_agents)])
 
 
 class SearchReference:

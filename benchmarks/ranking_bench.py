@@ -43,11 +43,12 @@ def exact_one_step(game, features: np.ndarray, agent: int = 0) -> np.ndarray:
     return game.dynamics(rows, joint)[1].reshape(len(features), game.n_actions)
 
 
-def optimal_first_actions(game, states: np.ndarray, agent: int = 0) -> np.ndarray:
-    """``(B, A)`` bool: the actions of ``agent`` that belong to an exact optimal joint action."""
+def optimal_first_actions(game, states: np.ndarray, agent: int = 0, optimal=None) -> np.ndarray:
+    """``(B, A)`` bool: the actions of ``agent`` that belong to an exact optimal joint action
+    (``optimal``: a :class:`~qcp_envs.optimal.OptimalPolicy` to reuse, gamma = 0.8 by default)."""
     from qcp_envs.optimal import OptimalPolicy
 
-    optimal = OptimalPolicy(game, gamma=0.8)
+    optimal = OptimalPolicy(game, gamma=0.8) if optimal is None else optimal
     out = np.zeros((len(states), game.n_actions), dtype=bool)
     for i, state in enumerate(states):
         sol, row = optimal.locate(state)

@@ -40,14 +40,14 @@ def test_the_diagnosis_replays_the_runs_searched_episodes(quick_door):
                                                                                           "values")), 1.0)
 
 
-def test_the_exact_reference_is_the_optimal_joint_actions_robot_by_robot():
+def test_the_exact_reference_holds_each_robots_part_of_the_optimal_joint_action():
     import qcp_envs
-    from benchmarks.ranking_bench import optimal_first_actions
 
     game = qcp_envs.make_model("qcp/DoorPassing-v0")
     reference = failure_bench.ExactReference(game, gamma=0.8)
-    states = game.sample_initial_states(np.random.default_rng(0), 3)
-    for state in states:
+    for state in game.sample_initial_states(np.random.default_rng(0), 5):
         sets = reference.actions(state, np.random.default_rng(0))
-        assert sets.shape == (game.n_agents, game.n_actions) and sets.any(axis=1).all()
-        np.testing.assert_array_equal(sets[1], optimal_first_actions(game, state[None], agent=1)[0])
+        joint = reference.optimal(state)  # the optimal policy's own joint action
+        assert sets.shape == (game.n_agents, game.n_actions)
+        assert all(sets[j, joint[j]] for j in range(game.n_agents))
+        assert not sets.all()  # the door's starts have actions that are not optimal
