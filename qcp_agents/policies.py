@@ -69,7 +69,7 @@ class QPolicy:
         from every input ``Q-hat_j`` was fitted on reports an **infinite** variance, per dimension
         in standard deviations of those inputs. Its value there is extrapolation, and Q-CP's margin
         (``delta ~ sigma^2``) then admits it; once expanded it is a sample, and within ``r`` of it
-        the fitted value is trusted (docs/algorithm.md, "Admission where Q-hat has no data").
+        the fitted value is trusted (docs/algorithm.md, "Where Q-CP's searches lose the task").
     :param q_function_kwargs: keyword arguments of the approximator class.
     """
 
@@ -197,9 +197,10 @@ class QPolicy:
         if len(features) == 0:  # an empty batch has empty answers
             empty = np.empty((0, self.n_actions))
             return empty, empty.copy()
-        mean, var = self._predict(agent, features)
+        after = self._afterstates(features) if self.inputs == "afterstate" else None  # once, for both
+        mean, var = self._predict(agent, features, after)
         if self.support_radius is not None:
-            var = np.where(self.unsupported(agent, features), np.inf, var)
+            var = np.where(self.unsupported(agent, features, after), np.inf, var)
         return mean, var
 
     def value_inputs(self, agent: int, features: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
