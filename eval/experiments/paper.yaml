@@ -81,6 +81,11 @@ games:
       n_steps: 10
       n_simulations: 32
       samples: tree        # every expanded edge teaches Q-hat: 5 iterations give few executed steps
+    qcp:
+      # the searched episodes run 15-26 cells from Q-hat's data: an action whose afterstate lies
+      # farther than 0.3 std from every fitted input is admitted, not pruned on extrapolation
+      # (docs/algorithm.md, "Where Q-CP's searches lose the task"; tuning seeds 0-7)
+      policy_kwargs: {support_radius: 0.3}
     qcp-paper: {policy_kwargs: {max_components: 5}}
   door:
     env: qcp/DoorPassing-v0
