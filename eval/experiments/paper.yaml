@@ -97,6 +97,12 @@ games:
       samples: tree        # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
     qcp:
       random_admission: each   # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing")
+      # Q-hat is flat on the door's own data (values within 1 %): the paper's literal bar
+      # lambda * max Q-hat admits what the range bar pruned on noise; eps_A = 0.2 (not 0.3) brings
+      # the last iterations under 0.45 of vanilla-UCT's states (docs/algorithm.md, "Where Q-CP's
+      # searches lose the task"; tuning seeds 0-7)
+      threshold: max
+      eps_admissible: 0.2
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).
