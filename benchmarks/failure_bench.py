@@ -72,12 +72,14 @@ class SearchReference:
                      f"(actions visited >= {REFERENCE_SHARE:g} x the most visited)")
 
     def actions(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.search(state, rng)[0]
+
+    def search(self, state: np.ndarray, rng: np.random.Generator):
+        """``(sets (n_agents, A) bool, the search's results)``: each robot's reference actions and
+        the searches that chose them (whose root actions play the reference's own episode)."""
         results = self.agent.search(state, rng)
-        out = np.zeros((len(results), self.agent.policy.n_actions), dtype=bool)
-        for agent, result in enumerate(results):
-            counts = result.root.counts
-            out[agent] = counts >= REFERENCE_SHARE * counts.max()
-        return out
+        counts = np.stack([result.root.counts for result in results])
+        return counts >= REFERENCE_SHARE * counts.max(axis=1, keepdims=True), results
 
 
 def make_reference(config: dict, game_key: str, model):

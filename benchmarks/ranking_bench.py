@@ -10,9 +10,17 @@ states from the game's start distribution, for each Q-function configuration:
   *optimal* policy (value iteration, :mod:`qcp_envs.optimal`): whether Q-hat learned the long
   run (on the door: move away from the target, towards the door) and not only the shaping.
 
+The hand-over has continuous joints (no exact optimum) and no idle action (no one-step contrast
+with the teammates idle): its Q-hat after the experiment's 5 iterations is scored against the
+experiment's stated reference, an untrained vanilla-UCT search with 8x the simulations, on the
+states of that search's own episodes from held-out starts; robot 0's reference actions there are
+those its search visited at least half as often as its most visited one (as
+:mod:`benchmarks.failure_bench` reads it).
+
 The configurations are the policy's ``inputs`` / ``view`` options (docs/q_functions.md): the
 paper's (one GMR per action over the raw team features) against afterstate inputs seen from each
-robot, with GMR and with the MLP ensemble. Chance is the mean share of tied-best actions.
+robot, with GMR and with the MLP ensemble. Chance is the mean share of tied-best (or reference)
+actions.
 
     python -m benchmarks.ranking_bench [--quick]
 """
@@ -24,15 +32,21 @@ import numpy as np
 from benchmarks._cli import bench_main
 
 GAMES = {"qcp/CoopNav-3-v0": "coopnav", "qcp/DoorPassing-v0": "door"}
+#: games scored against the experiment's stated reference search instead of an exact optimum
+REFERENCE_GAMES = {"qcp/YoubotHandover-v0": "handover"}
 #: the paper's number of mixture components per game (Sec. IV-A)
-PAPER_K = {"qcp/CoopNav-3-v0": 5, "qcp/DoorPassing-v0": 6}
+PAPER_K = {"qcp/CoopNav-3-v0": 5, "qcp/DoorPassing-v0": 6, "qcp/YoubotHandover-v0": 5}
 #: name -> (policy, policy_kwargs)
 CONFIGS = {
     "paper: GMR per action, team features": ("GMMPolicy", {"inputs": "state", "view": "team"}),
     "GMR afterstate, agent view": ("GMMPolicy", {"inputs": "afterstate", "view": "agent"}),
     "MLP per action, team features": ("MlpPolicy", {"inputs": "state", "view": "team"}),
     "MLP afterstate, agent view (default)": ("MlpPolicy", {"inputs": "afterstate", "view": "agent"}),
+    "MLP state, agent view (the default where a game has no afterstates)": ("MlpPolicy",
+                                                                            {"inputs": "state", "view": "agent"}),
 }
+#: the configurations a game without afterstates can use
+STATE_CONFIGS = [name for name, (_, kwargs) in CONFIGS.items() if kwargs["inputs"] == "state"]
 
 
 def exact_one_step(game, features: np.ndarray, agent: int = 0) -> np.ndarray:
@@ -95,20 +109,19 @@ def _settings(env_id: str) -> tuple[dict, int]:
     from eval.configs import PAPER_CONFIG, algorithm_settings, load_experiment
 
     config = load_experiment(PAPER_CONFIG)
-    s = algorithm_settings(config, GAMES[env_id], "qcp")
+    s = algorithm_settings(config, {**GAMES, **REFERENCE_GAMES}[env_id], "qcp")
     return dict(s["hyperparameters"]), int(s["iterations"])
 
 
 #: held-out starts scored against the exact optimal policy (one value iteration per target layout,
 #: about a second each on CoopNav-3)
 OPTIMAL_STATES = 100
+#: held-out starts whose reference episodes give the hand-over's scored states
+REFERENCE_EPISODES = 2
 
 
-def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, optimal: np.ndarray,
-             seed: int = 0) -> tuple[float, float, int]:
-    """Agreement of robot 0's Q-hat after ``iterations`` iterations of Q-CP (the experiment's
-    settings, this Q-function configuration) with the exact one-step best action and with the
-    optimal policy's action, and the size of its aggregated dataset."""
+def trained_agent(env_id: str, config: str, iterations: int, seed: int = 0):
+    """Q-CP after ``iterations`` iterations of the experiment's settings, with this Q-function configuration."""
     import gymnasium as gym
 
     import qcp_envs  # noqa: F401
@@ -117,12 +130,57 @@ def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, optima
     hyper, _ = _settings(env_id)
     policy_name, kwargs = CONFIGS[config]
     hyper["policy"] = policy_name
-    hyper["policy_kwargs"] = {**({"max_components": PAPER_K[env_id]} if policy_name == "GMMPolicy" else {}), **kwargs}
+    hyper["policy_kwargs"] = {**hyper.get("policy_kwargs", {}),  # the experiment's (e.g. the hand-over's support)
+                              **({"max_components": PAPER_K[env_id]} if policy_name == "GMMPolicy" else {}), **kwargs}
     agent = make_agent("qcp", gym.make(env_id), seed=seed, **hyper)
     agent.learn(iterations * agent.n_steps)
+    return agent
+
+
+def share_in(reference: np.ndarray, q_means: np.ndarray) -> float:
+    """Share of rows whose argmax of ``q_means`` is in that row's ``reference`` set ``(B, A)`` bool."""
+    return float(reference[np.arange(len(reference)), q_means.argmax(axis=1)].mean())
+
+
+def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, optimal: np.ndarray,
+             seed: int = 0) -> tuple[float, float, int]:
+    """Agreement of robot 0's Q-hat after ``iterations`` iterations of Q-CP (the experiment's
+    settings, this Q-function configuration) with the exact one-step best action and with the
+    optimal policy's action (on the first ``len(optimal)`` rows of ``test``), and the size of its
+    aggregated dataset."""
+    agent = trained_agent(env_id, config, iterations, seed)
     q = agent.policy.q_values(0, test)[0]
-    vs_optimal = float(optimal[np.arange(len(optimal)), q[:len(optimal)].argmax(axis=1)].mean())
-    return agreement(q, exact_one_step(agent.game, test)), vs_optimal, len(agent.datasets[0])
+    return agreement(q, exact_one_step(agent.game, test)), share_in(optimal, q[:len(optimal)]), len(agent.datasets[0])
+
+
+def reference_states(env_id: str, episodes: int, max_steps: int | None = None, seed: int = 12345):
+    """``(features (B, F), reference (B, A) bool, name)``: the states of the experiment's stated
+    reference search's own episodes from ``episodes`` held-out starts (at most ``max_steps`` each),
+    with robot 0's reference actions at each."""
+    import gymnasium as gym
+
+    import qcp_envs
+    from benchmarks.failure_bench import make_reference
+    from eval.configs import PAPER_CONFIG, load_experiment
+
+    config = load_experiment(PAPER_CONFIG)
+    game = qcp_envs.make_model(env_id)
+    reference = make_reference(config, REFERENCE_GAMES[env_id], game)
+    env = gym.make(env_id)
+    rng = np.random.default_rng([seed, 2])
+    features, sets = [], []
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        done, t = False, 0
+        while not done and (max_steps is None or t < max_steps):
+            state = env.unwrapped.state
+            robots, results = reference.search(state, rng)
+            sets.append(robots[0])
+            features.append(game.features(state[None])[0])
+            _, _, terminated, truncated, _ = env.step(np.array([r.root_action for r in results], dtype=np.int64))
+            done, t = terminated or truncated, t + 1
+    env.close()
+    return np.array(features), np.array(sets), reference.name
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -145,6 +203,22 @@ def run(quick: bool = False) -> list[dict]:
             own, vs_optimal, samples = own_data(env_id, config, iterations, test, optimal)
             row[f"own data, {iterations} it."], row["own data vs optimal action"], row["own samples"] = (
                 own, vs_optimal, samples)
+            rows.append(row)
+            print(row, flush=True)
+    for env_id in ([] if quick else list(REFERENCE_GAMES)):
+        _, iterations_of_record = _settings(env_id)
+        features, reference, name = reference_states(env_id, episodes=REFERENCE_EPISODES)
+        for config in STATE_CONFIGS:  # no afterstates on the hand-over's continuous joints
+            agent = trained_agent(env_id, config, min(iterations, iterations_of_record))
+            q = agent.policy.q_values(0, features)[0]
+            sharp = reference.mean(axis=1) <= 0.5  # states where the reference rules out half the actions
+            row = {"bench": "ranking against the stated reference", "env": env_id, "q-function": config,
+                   "reference": name, "states": len(features), "chance": float(reference.mean()),
+                   "iterations": agent.iteration, "own data vs reference": share_in(reference, q),
+                   "sharp states": int(sharp.sum()),
+                   "chance, sharp states": float(reference[sharp].mean()) if sharp.any() else float("nan"),
+                   "own data vs reference, sharp states": share_in(reference[sharp], q[sharp]) if sharp.any()
+                   else float("nan"), "own samples": len(agent.datasets[0])}
             rows.append(row)
             print(row, flush=True)
     return rows

@@ -51,3 +51,19 @@ def test_the_exact_reference_holds_each_robots_part_of_the_optimal_joint_action(
         assert sets.shape == (game.n_agents, game.n_actions)
         assert all(sets[j, joint[j]] for j in range(game.n_agents))
         assert not sets.all()  # the door's starts have actions that are not optimal
+
+
+def test_the_hand_overs_ranking_is_scored_on_the_reference_searchs_own_episode():
+    """benchmarks.ranking_bench scores the hand-over (no exact optimum) on the states the stated
+    reference search visits, each with the actions that search visited most."""
+    from benchmarks import ranking_bench
+
+    features, sets, name = ranking_bench.reference_states("qcp/YoubotHandover-v0", episodes=1, max_steps=3)
+    assert features.shape == (3, 5) and sets.shape == (3, 10) and "256 simulations" in name
+    assert sets.any(axis=1).all()  # the most visited action is always in the set
+    q = np.where(sets, 1.0, 0.0) + 0.01 * np.arange(10)  # greedy on a reference action at every state
+    off = np.where(sets, 0.0, 1.0)  # greedy off the set wherever an action lies outside it
+    assert ranking_bench.share_in(sets, q) == 1.0
+    assert ranking_bench.share_in(sets, off) == sets.all(axis=1).mean()
+    again = ranking_bench.reference_states("qcp/YoubotHandover-v0", episodes=1, max_steps=3)
+    np.testing.assert_array_equal(again[1], sets)  # the same seed, the same states and sets
