@@ -7,6 +7,7 @@ n_simulations: 16
 refit: step              # Q-hat refit after every team step (docs/algorithm.md)
 samples: tree            # every expanded edge of every search teaches Q-hat
 lambda_0: 0.5
-eps_admissible: 0.3
+eps_admissible: 0.2      # the paper's 0.3 keeps more states with the literal bar (docs/algorithm.md)
 random_admission: each   # each inadmissible action admitted w.p. eps_admissible
+threshold: max           # the paper's lambda * max Q-hat: Q-hat is flat on the door's own data
 # the paper's approximator instead of the default MLP: --set policy=GMMPolicy --set policy_kwargs.max_components=6
