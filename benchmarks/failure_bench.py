@@ -40,57 +40,9 @@ from typing import Any
 
 import numpy as np
 
-#: a reference-search action is a reference action when visited at least this share of the most visited's
-REFERENCE_SHARE = 0.5
+from benchmarks.references import make_reference
+
 CAUSES = ("ok", "pruned", "teammates", "values")
-
-
-class ExactReference:
-    """Robot ``j``'s actions in any optimal joint action at a state (value iteration)."""
-
-    name = "exact optimum"
-
-    def __init__(self, game, gamma: float) -> None:
-        from qcp_envs.optimal import OptimalPolicy
-
-        self.game = game
-        self.optimal = OptimalPolicy(game, gamma=gamma)
-
-    def actions(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        from benchmarks.ranking_bench import optimal_first_actions
-
-        return np.concatenate([optimal_first_actions(self.game, state[None], agent, self.optimal)
-                               for agent in range(self.game.n_agents)])
-
-
-class SearchReference:
-    """The actions an untrained high-budget search visits most (the hand-over's stated reference)."""
-
-    def __init__(self, agent) -> None:
-        self.agent = agent
-        self.name = (f"untrained {agent.rule.name} search, {agent.search_config.n_simulations} simulations "
-                     f"(actions visited >= {REFERENCE_SHARE:g} x the most visited)")
-
-    def actions(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return self.search(state, rng)[0]
-
-    def search(self, state: np.ndarray, rng: np.random.Generator):
-        """``(sets (n_agents, A) bool, the search's results)``: each robot's reference actions and
-        the searches that chose them (whose root actions play the reference's own episode)."""
-        results = self.agent.search(state, rng)
-        counts = np.stack([result.root.counts for result in results])
-        return counts >= REFERENCE_SHARE * counts.max(axis=1, keepdims=True), results
-
-
-def make_reference(config: dict, game_key: str, model):
-    from eval.reference import OPTIMAL, _agent, _definition
-
-    definition = _definition(config, game_key)
-    if definition is None:
-        raise SystemExit(f"game {game_key!r} has no reference in the experiment (reference: in its config)")
-    if definition["reference"]["algo"] == OPTIMAL:
-        return ExactReference(model, definition["gamma"])
-    return SearchReference(_agent(definition))
 
 
 class DataSupport:

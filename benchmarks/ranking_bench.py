@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks._cli import bench_main
+from benchmarks.references import make_reference, optimal_first_actions
 
 GAMES = {"qcp/CoopNav-3-v0": "coopnav", "qcp/DoorPassing-v0": "door"}
 #: games scored against the experiment's stated reference search instead of an exact optimum
@@ -55,21 +56,6 @@ def exact_one_step(game, features: np.ndarray, agent: int = 0) -> np.ndarray:
     joint = np.full((len(rows), game.n_agents), game.idle_action, dtype=np.int64)
     joint[:, agent] = np.tile(np.arange(game.n_actions), len(features))
     return game.dynamics(rows, joint)[1].reshape(len(features), game.n_actions)
-
-
-def optimal_first_actions(game, states: np.ndarray, agent: int = 0, optimal=None) -> np.ndarray:
-    """``(B, A)`` bool: the actions of ``agent`` that belong to an exact optimal joint action
-    (``optimal``: a :class:`~qcp_envs.optimal.OptimalPolicy` to reuse, gamma = 0.8 by default)."""
-    from qcp_envs.optimal import OptimalPolicy
-
-    optimal = OptimalPolicy(game, gamma=0.8) if optimal is None else optimal
-    out = np.zeros((len(states), game.n_actions), dtype=bool)
-    for i, state in enumerate(states):
-        sol, row = optimal.locate(state)
-        q = sol.q[row].reshape((game.n_actions,) * game.n_agents)
-        q = np.moveaxis(q, agent, 0).reshape(game.n_actions, -1).max(axis=1)
-        out[i] = q >= q.max() - 1e-9
-    return out
 
 
 def agreement(q_means: np.ndarray, exact: np.ndarray) -> float:
@@ -160,7 +146,6 @@ def reference_states(env_id: str, episodes: int, max_steps: int | None = None, s
     import gymnasium as gym
 
     import qcp_envs
-    from benchmarks.failure_bench import make_reference
     from eval.configs import PAPER_CONFIG, load_experiment
 
     config = load_experiment(PAPER_CONFIG)

@@ -45,7 +45,7 @@ import numpy as np
 import pandas as pd
 
 from eval.experiment import atomic_write_text
-from eval.report import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
+from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
 COMPARABLE_RELATIVE = 0.10
 REMARKABLY_FEWER = 0.75

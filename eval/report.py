@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from eval.experiment import atomic_write_bytes, atomic_write_text
+from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
 #: table metrics: column -> (label, how a run's value is taken from its rows)
 METRICS = {
@@ -51,11 +52,6 @@ def _colour(algo: str, i: int) -> str:
     return PALETTE.get(algo, f"C{i % 10}")
 
 
-#: the intervals: confidence, and the percentile bootstrap's resamples and fixed seed (the same
-#: CSVs always give the same table)
-CONFIDENCE = 0.95
-BOOTSTRAP_RESAMPLES = 10_000
-BOOTSTRAP_SEED = 0
 
 
 class Estimate(NamedTuple):

@@ -12,16 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from qcp_envs.core import Scenario
-from qcp_envs.rendering import Renderer
-
-RENDER_MODES = ("human", "rgb_array")
-RENDER_FPS = 10
-
-
-def check_render_mode(render_mode: str | None) -> str | None:
-    if render_mode is not None and render_mode not in RENDER_MODES:
-        raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got {render_mode!r}")
-    return render_mode
+from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
 
 class CooperativeParallelEnv(ParallelEnv, EzPickle):

@@ -10,8 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from qcp_envs.core import Scenario
-from qcp_envs.parallel_env import RENDER_FPS, RENDER_MODES, check_render_mode
-from qcp_envs.rendering import Renderer
+from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
 
 class TeamEnv(gym.Env):

@@ -17,8 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from qcp_envs.core import Scenario, check_positive_int
-from qcp_envs.parallel_env import RENDER_FPS
-from qcp_envs.rendering import Renderer
+from qcp_envs.rendering import RENDER_FPS, Renderer
 
 VECTOR_RENDER_MODES = ("rgb_array",)
 

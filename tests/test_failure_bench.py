@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks import failure_bench
+from benchmarks import failure_bench, references
 from eval.configs import load_experiment
 from eval.experiment import plan_runs, run_one
 
@@ -44,7 +44,7 @@ def test_the_exact_reference_holds_each_robots_part_of_the_optimal_joint_action(
     import qcp_envs
 
     game = qcp_envs.make_model("qcp/DoorPassing-v0")
-    reference = failure_bench.ExactReference(game, gamma=0.8)
+    reference = references.ExactReference(game, gamma=0.8)
     for state in game.sample_initial_states(np.random.default_rng(0), 5):
         sets = reference.actions(state, np.random.default_rng(0))
         joint = reference.optimal(state)  # the optimal policy's own joint action

@@ -37,7 +37,7 @@ import math
 import numpy as np
 from numba import njit
 
-from qcp_envs.scenarios.youbot_handover import (
+from qcp_envs.scenarios._youbot_geometry import (
     A1,
     A2,
     A3,
