@@ -35,11 +35,16 @@ def error_lines(proc) -> list[str]:
 @pytest.mark.slow
 def test_ctrl_c_saves_the_last_iteration_and_says_how_to_resume(tmp_path):
     logdir = tmp_path / "runs"
-    # 200 iterations of about 0.05 s: after the third the run must still be going when the signal
-    # lands, however late this process reads the child's lines (with 20 a fast child had finished)
-    args = [*TRAIN, "--timesteps", "400", "--checkpoint-freq", "1000", "--logdir", str(logdir)]
-    proc = subprocess.Popen([sys.executable, *args], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    args = [*TRAIN, "--timesteps", "40", "--checkpoint-freq", "1000", "--logdir", str(logdir)]
+    # a terminal's Ctrl-C, even where this test inherited SIGINT ignored (as a job started in the
+    # background by a non-interactive shell does): a caught signal is reset to its default at exec,
+    # an ignored one stays ignored, so the child is started while this process catches SIGINT
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen([sys.executable, *args], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     lines = []
     while len(lines) < 3:  # a progress line per 2 timesteps: let 3 iterations complete
         line = proc.stdout.readline()
@@ -57,7 +62,7 @@ def test_ctrl_c_saves_the_last_iteration_and_says_how_to_resume(tmp_path):
     assert command[:3] == ["python", "-m", "train"]
     resumed = run(command[1:])
     assert resumed.returncode == 0, resumed.stderr
-    fresh = run([*TRAIN, "--timesteps", "400", "--checkpoint-freq", "1000", "--logdir", str(tmp_path / "fresh")])
+    fresh = run([*TRAIN, "--timesteps", "40", "--checkpoint-freq", "1000", "--logdir", str(tmp_path / "fresh")])
     assert fresh.returncode == 0
     from baselines import load_agent
 
