@@ -14,8 +14,8 @@ The hand-over has continuous joints (no exact optimum) and no idle action (no on
 with the teammates idle): its Q-hat after the experiment's 5 iterations is scored against the
 experiment's stated reference, an untrained vanilla-UCT search with 8x the simulations, on the
 states of that search's own episodes from held-out starts; robot 0's reference actions there are
-those its search visited at least half as often as its most visited one (as
-:mod:`benchmarks.failure_bench` reads it).
+those its search visited at least half as often as its most visited one
+(:class:`benchmarks.references.SearchReference`, as :mod:`benchmarks.failure_bench` reads it).
 
 The configurations are the policy's ``inputs`` / ``view`` options (docs/q_functions.md): the
 paper's (one GMR per action over the raw team features) against afterstate inputs seen from each
@@ -60,8 +60,12 @@ def exact_one_step(game, features: np.ndarray, agent: int = 0) -> np.ndarray:
 
 def agreement(q_means: np.ndarray, exact: np.ndarray) -> float:
     """Share of rows whose argmax of ``q_means`` is one of the exact best actions."""
-    best = exact >= exact.max(axis=1, keepdims=True) - 1e-12
-    return float(best[np.arange(len(exact)), q_means.argmax(axis=1)].mean())
+    return share_in(exact >= exact.max(axis=1, keepdims=True) - 1e-12, q_means)
+
+
+def share_in(reference: np.ndarray, q_means: np.ndarray) -> float:
+    """Share of rows whose argmax of ``q_means`` is in that row's ``reference`` set ``(B, A)`` bool."""
+    return float(reference[np.arange(len(reference)), q_means.argmax(axis=1)].mean())
 
 
 def chance(exact: np.ndarray) -> float:
@@ -121,11 +125,6 @@ def trained_agent(env_id: str, config: str, iterations: int, seed: int = 0):
     agent = make_agent("qcp", gym.make(env_id), seed=seed, **hyper)
     agent.learn(iterations * agent.n_steps)
     return agent
-
-
-def share_in(reference: np.ndarray, q_means: np.ndarray) -> float:
-    """Share of rows whose argmax of ``q_means`` is in that row's ``reference`` set ``(B, A)`` bool."""
-    return float(reference[np.arange(len(reference)), q_means.argmax(axis=1)].mean())
 
 
 def own_data(env_id: str, config: str, iterations: int, test: np.ndarray, optimal: np.ndarray,
@@ -193,10 +192,10 @@ def run(quick: bool = False) -> list[dict]:
     for env_id in ([] if quick else list(REFERENCE_GAMES)):
         _, iterations_of_record = _settings(env_id)
         features, reference, name = reference_states(env_id, episodes=REFERENCE_EPISODES)
+        sharp = reference.mean(axis=1) <= 0.5  # states where the reference rules out half the actions
         for config in STATE_CONFIGS:  # no afterstates on the hand-over's continuous joints
             agent = trained_agent(env_id, config, min(iterations, iterations_of_record))
             q = agent.policy.q_values(0, features)[0]
-            sharp = reference.mean(axis=1) <= 0.5  # states where the reference rules out half the actions
             row = {"bench": "ranking against the stated reference", "env": env_id, "q-function": config,
                    "reference": name, "states": len(features), "chance": float(reference.mean()),
                    "iterations": agent.iteration, "own data vs reference": share_in(reference, q),

@@ -52,8 +52,6 @@ def _colour(algo: str, i: int) -> str:
     return PALETTE.get(algo, f"C{i % 10}")
 
 
-
-
 class Estimate(NamedTuple):
     """A statistic over seeds and its interval; ``lo = hi = NaN`` when there is no interval."""
 

@@ -18,7 +18,7 @@ import pathlib
 import numpy as np
 import pandas as pd
 
-from eval.claims import (HELD, INCONCLUSIVE, NOT_HELD, Test, _difference, _Game, _states_ratio, _success,
+from eval.claims import (HELD, INCONCLUSIVE, NOT_HELD, Test, _difference, _Game, _num, _states_ratio, _success,
                          _worst_iteration_ratio)
 from eval.report import per_run
 
@@ -70,10 +70,6 @@ def evaluate(folder: pathlib.Path) -> list[dict]:
                     "success_by_seed": {a: np.round(v, 3).tolist() for a, v in success.items()},
                     "tests": [t.run(g, seeds) for t in targets(env)]})
     return out
-
-
-def _num(x) -> str:
-    return "n/a" if x is None or not np.isfinite(x) else f"{x:.3f}"
 
 
 def main(argv=None) -> None:
