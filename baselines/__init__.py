@@ -15,7 +15,7 @@ from baselines.registry import algorithm_names, get_spec, load_agent, make_agent
 from baselines.uct_baselines import RandomUCT, TDSearch, VanillaUCT
 from qcp_agents import QCP
 from qcp_agents.planner import UCTPlanner
-from qcp_envs.core import accepted_params, reject_unknown
+from qcp_envs.checks import accepted_params, reject_unknown
 
 
 def _planner(name, cls):

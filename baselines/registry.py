@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from qcp_envs.core import check_file_name, check_seed
+from qcp_envs.checks import check_file_name, check_seed
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,8 @@ import qcp_envs  # noqa: F401  (registers the games)
 from baselines.registry import register
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.planner import model_file_missing
-from qcp_envs.core import Scenario, accepted_params, check_positive_int, reject_unknown
+from qcp_envs.core import Scenario
+from qcp_envs.checks import accepted_params, check_positive_int, reject_unknown
 from qcp_envs.parallel_env import CooperativeParallelEnv
 from qcp_envs.team_env import FlattenJointAction, TeamEnv
 

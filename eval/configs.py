@@ -19,7 +19,7 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
-from qcp_envs.core import check_file_name, check_positive_int, reject_unknown
+from qcp_envs.checks import check_file_name, check_positive_int, reject_unknown
 
 #: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "experiments"

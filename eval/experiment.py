@@ -31,7 +31,7 @@ import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from eval.configs import ConfigError, algorithm_settings, run_seeds
-from qcp_envs.core import check_file_name
+from qcp_envs.checks import check_file_name
 
 #: history keys every algorithm provides (agent.history), in CSV column order
 HISTORY_KEYS = ["iteration", "timesteps", "normalized_reward", "explored_states", "new_states",

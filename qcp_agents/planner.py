@@ -37,7 +37,8 @@ from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
 from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
-from qcp_envs.core import Scenario, check_positive_int, check_probability, check_seed
+from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_int, check_probability, check_seed
 from qcp_envs.registration import make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")

@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from qcp_envs.checks import check_positive_float, check_positive_int, check_seed
+
 from . import gmr as _gmr
 from .serialization import data_class
 
@@ -38,31 +40,6 @@ __all__ = ["QFunction", "GMRQFunction", "MLPQFunction"]
 # --------------------------------------------------------------------------------------------
 # Base class and validation
 # --------------------------------------------------------------------------------------------
-
-
-def _check_positive_int(value, name: str, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _check_positive_float(value, name: str, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite float, got {value!r}") from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be a finite float {bound}, got {value!r}")
-    return v
-
-
-def _check_seed(seed):
-    if seed is None:
-        return None
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be None or a non-negative int, got {seed!r}")
-    return int(seed)
 
 
 #: a BLAS call with m*n*k at most this many multiply-adds stays single-threaded in OpenBLAS
@@ -108,10 +85,10 @@ class QFunction:
 
     def __init__(self, n_features: int, n_actions: int, seed: int | None = None,
                  prior_variance: float = 1.0) -> None:
-        self.n_features = _check_positive_int(n_features, "n_features")
-        self.n_actions = _check_positive_int(n_actions, "n_actions")
-        self.seed = _check_seed(seed)
-        self.prior_variance = _check_positive_float(prior_variance, "prior_variance")
+        self.n_features = check_positive_int("n_features", n_features)
+        self.n_actions = check_positive_int("n_actions", n_actions)
+        self.seed = check_seed(seed)
+        self.prior_variance = check_positive_float("prior_variance", prior_variance)
         self.n_samples_fitted = 0
         self.fit_seconds_ = 0.0
         self.samples_per_action_ = np.zeros(self.n_actions, dtype=np.int64)
@@ -354,35 +331,32 @@ class GMRQFunction(QFunction):
                  max_fit_samples: int | None = None) -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
         self.warm_start = bool(warm_start)
-        self.reselect_every = None if reselect_every is None else _check_positive_int(
-            reselect_every, "reselect_every", minimum=0)
+        self.reselect_every = None if reselect_every is None else check_positive_int("reselect_every", reselect_every, minimum=0)
         if reselect_growth is not None:
-            g = _check_positive_float(reselect_growth, "reselect_growth", allow_zero=True)
+            g = check_positive_float("reselect_growth", reselect_growth, allow_zero=True)
             if 0 < g <= 1:
                 raise ValueError(f"reselect_growth must be None, 0 (off) or > 1, "
                                  f"got {reselect_growth!r}")
             reselect_growth = g
         self.reselect_growth = reselect_growth
-        self.max_fit_samples = None if max_fit_samples is None else _check_positive_int(
-            max_fit_samples, "max_fit_samples", minimum=2)
+        self.max_fit_samples = None if max_fit_samples is None else check_positive_int("max_fit_samples", max_fit_samples, minimum=2)
         if criterion not in ("bic", "nll"):
             raise ValueError(f"criterion must be 'bic' or 'nll', got {criterion!r}")
         self.criterion = criterion
-        self.fit_threads = None if fit_threads is None else _check_positive_int(
-            fit_threads, "fit_threads")
-        self.max_components = _check_positive_int(max_components, "max_components")
+        self.fit_threads = None if fit_threads is None else check_positive_int("fit_threads", fit_threads)
+        self.max_components = check_positive_int("max_components", max_components)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {self.MODES}, got {mode!r}")
         self.mode = mode
-        hf = _check_positive_float(held_out_fraction, "held_out_fraction", allow_zero=True)
+        hf = check_positive_float("held_out_fraction", held_out_fraction, allow_zero=True)
         if hf >= 1.0:
             raise ValueError(f"held_out_fraction must be in [0, 1), got {held_out_fraction!r}")
         self.held_out_fraction = hf
-        self.reg_covar = _check_positive_float(reg_covar, "reg_covar")
-        self.max_iter = _check_positive_int(max_iter, "max_iter")
-        self.tol = _check_positive_float(tol, "tol")
+        self.reg_covar = check_positive_float("reg_covar", reg_covar)
+        self.max_iter = check_positive_int("max_iter", max_iter)
+        self.tol = check_positive_float("tol", tol)
         self.refit = bool(refit)
-        self.min_split_samples = _check_positive_int(min_split_samples, "min_split_samples")
+        self.min_split_samples = check_positive_int("min_split_samples", min_split_samples)
         # fitted state (plain numpy: pickles small and fast)
         self.n_components_: int | np.ndarray | None = None
         self.bic_: dict | list | None = None
@@ -847,17 +821,17 @@ class MLPQFunction(QFunction):
         if variance not in ("epistemic", "predictive"):
             raise ValueError(f"variance must be 'epistemic' or 'predictive', got {variance!r}")
         self.variance = variance
-        self.hidden = tuple(_check_positive_int(h, "hidden[i]") for h in hidden)
-        self.n_ensemble = _check_positive_int(n_ensemble, "n_ensemble")
-        self.epochs = _check_positive_int(epochs, "epochs")
-        self.batch_size = _check_positive_int(batch_size, "batch_size")
-        self.lr = _check_positive_float(lr, "lr")
-        self.weight_decay = _check_positive_float(weight_decay, "weight_decay", allow_zero=True)
-        self.max_steps = _check_positive_int(max_steps, "max_steps")
-        self.min_steps = _check_positive_int(min_steps, "min_steps", minimum=0)
-        self.min_variance = _check_positive_float(min_variance, "min_variance")
+        self.hidden = tuple(check_positive_int("hidden[i]", h) for h in hidden)
+        self.n_ensemble = check_positive_int("n_ensemble", n_ensemble)
+        self.epochs = check_positive_int("epochs", epochs)
+        self.batch_size = check_positive_int("batch_size", batch_size)
+        self.lr = check_positive_float("lr", lr)
+        self.weight_decay = check_positive_float("weight_decay", weight_decay, allow_zero=True)
+        self.max_steps = check_positive_int("max_steps", max_steps)
+        self.min_steps = check_positive_int("min_steps", min_steps, minimum=0)
+        self.min_variance = check_positive_float("min_variance", min_variance)
         self.warm_start = bool(warm_start)
-        self.warm_steps = _check_positive_int(warm_steps, "warm_steps")
+        self.warm_steps = check_positive_int("warm_steps", warm_steps)
         self._n_fits = 0               # fits done (each draws its own bootstrap and mini-batches)
         self._weights: list = []       # [(W (E, in, out), b (E, 1, out)) ...] float32 numpy
         self._scaling: dict = {}

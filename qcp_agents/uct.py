@@ -32,7 +32,8 @@ from typing import Protocol
 
 import numpy as np
 
-from qcp_envs.core import Scenario, check_positive_int, check_probability
+from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_int, check_probability
 
 
 class TeamPolicy(Protocol):

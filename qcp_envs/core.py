@@ -18,14 +18,13 @@ explored-states count, input validation) is generic and lives here.
 from __future__ import annotations
 
 import abc
-import difflib
 import functools
-import inspect
-import re
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
+
+from qcp_envs.checks import check_positive_int, check_probability
 
 DEFAULT_SLIP_PROB = 0.05
 
@@ -290,69 +289,3 @@ class Scenario(abc.ABC):
         return int(value)
 
 
-def check_probability(name: str, value: Any) -> float:
-    """``value`` as a float in [0, 1] or a ValueError naming ``name``."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}") from None
-    if not 0.0 <= number <= 1.0:
-        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
-    return number
-
-
-def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
-    """``value`` as an int >= ``minimum`` or a ValueError naming ``name``."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
-_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
-
-
-def check_file_name(what: str, value: Any) -> str:
-    """``value`` as a name that can be one path component (a game key, an algorithm name, a run
-    name): letters, digits, ``.``, ``_`` and ``-``, not starting with ``.``; so a path built from it
-    stays in the folder it is joined to. A ValueError naming ``what`` otherwise."""
-    if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
-        raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
-                         f"at most 128 characters), got {value!r}")
-    return value
-
-
-def check_seed(seed: Any) -> int | None:
-    """A seed as a Python int (numpy integers included) or None; a ValueError for anything else."""
-    if seed is None:
-        return None
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
-    return int(seed)
-
-
-def check_positive_float(name: str, value: Any) -> float:
-    """``value`` as a finite float > 0 or a ValueError naming ``name``."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if not np.isfinite(number) or number <= 0:
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return number
-
-
-def accepted_params(func: Callable, skip: Iterable[str] = ()) -> set[str]:
-    """The keyword parameters of ``func`` (without ``self``, ``*args``, ``**kwargs`` and ``skip``)."""
-    return {p for p in inspect.signature(func).parameters if p not in set(skip) | {"self", "args", "kwargs"}}
-
-
-def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str,
-                   error: type[Exception] = ValueError) -> None:
-    """``error`` for the first key not in ``accepted``: "unknown ``what``" (formatted with ``key``),
-    the close matches and everything accepted."""
-    accepted = sorted(accepted)
-    for key in keys:
-        if key not in accepted:
-            close = difflib.get_close_matches(key, accepted, n=3)
-            hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
-            raise error(f"unknown {what.format(key=key)}.{hint} Accepted: {', '.join(accepted)}")

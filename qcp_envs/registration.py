@@ -7,7 +7,8 @@ from typing import Any
 
 import gymnasium
 
-from qcp_envs.core import Scenario, check_positive_int
+from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_int
 
 #: the built-in games: Gymnasium / PettingZoo id -> module (each module registers itself on import)
 BUILTIN_GAMES = {

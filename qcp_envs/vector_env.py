@@ -16,7 +16,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from qcp_envs.core import Scenario, check_positive_int
+from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_int
 from qcp_envs.rendering import RENDER_FPS, Renderer
 
 VECTOR_RENDER_MODES = ("rgb_array",)

@@ -36,7 +36,7 @@ from typing import Any
 
 from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, deep_merge, game_key,
                           load_config, load_experiment)
-from qcp_envs.core import check_file_name
+from qcp_envs.checks import check_file_name
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from qcp_envs.core import Scenario, check_positive_float, check_positive_int, check_probability
+from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_float, check_positive_int, check_probability
 from qcp_envs.kernels import njit
 from qcp_envs.rendering import Canvas, agent_colour
 

@@ -38,7 +38,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from qcp_envs.core import Scenario, check_positive_float, check_positive_int, check_probability
+from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_float, check_positive_int, check_probability, check_range
 from qcp_envs.scenarios._youbot_geometry import (  # noqa: F401  (the scenario's public constants)
     CHASSIS_HALF_X, CHASSIS_HALF_Y, CHASSIS_BOTTOM, CHASSIS_TOP, WHEEL_RADIUS, MOUNT_X, MOUNT_Z, D1, A1, A2,
     A3, D5, WRIST_TO_J5, COLUMN_RADIUS, COLUMN_TOP, ARM_RADIUS, MIN_ARM_HEIGHT, FINGER_OPENING, JOINT_LOWER,
@@ -160,26 +161,6 @@ def _pair_collision(base0, pts0, base1, pts1) -> np.ndarray:
     return bases_overlap_np(base0, base1) | _arm_hits_other(*pts0, base1) | _arm_hits_other(*pts1, base0)
 
 
-def _check_range(name: str, value: Any, low_min: float) -> tuple[float, float]:
-    try:
-        low, high = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (low, high) of numbers, got {value!r}") from None
-    if not (np.isfinite(low) and np.isfinite(high) and low_min <= low <= high):
-        raise ValueError(f"{name} must be a pair (low, high) with {low_min} <= low <= high, got {value!r}")
-    return low, high
-
-
-def _check_nonneg_float(name: str, value: Any) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a non-negative number, got {value!r}") from None
-    if not np.isfinite(number) or number < 0:
-        raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-    return number
-
-
 @functools.cache
 def _compiled():
     """The compiled loops (:mod:`qcp_envs.scenarios._youbot_kernel`), or None (with a warning,
@@ -276,9 +257,9 @@ class YoubotHandoverScenario(Scenario):
             raise ValueError(f"max_joint_step must be below pi/2 rad, got {max_joint_step!r}")
         self.arena_half_size = check_positive_float("arena_half_size", arena_half_size)
         min_distance = 2 * CHASSIS_HALF_X + 1e-3  # facing robots must not start in collision
-        self.initial_distance = _check_range("initial_distance", initial_distance, min_distance)
-        self.initial_lateral = _check_nonneg_float("initial_lateral", initial_lateral)
-        self.initial_yaw = _check_nonneg_float("initial_yaw", initial_yaw)
+        self.initial_distance = check_range("initial_distance", initial_distance, min_distance)
+        self.initial_lateral = check_positive_float("initial_lateral", initial_lateral, allow_zero=True)
+        self.initial_yaw = check_positive_float("initial_yaw", initial_yaw, allow_zero=True)
         if self.initial_yaw > math.radians(30.0) + 1e-12:
             raise ValueError(f"initial_yaw must be at most 30 degrees (0.5236 rad), got {initial_yaw!r}")
         if self.initial_distance[1] / 2 + self.initial_lateral / 2 >= self.arena_half_size:

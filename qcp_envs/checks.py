@@ -1,0 +1,107 @@
+"""Every argument validator of the packages, in one place.
+
+Each returns the value in its canonical type or raises a ValueError that names the argument, what
+it got and what is allowed, so a bad keyword never surfaces as a crash deep inside numpy, torch or
+pybullet.
+"""
+
+from __future__ import annotations
+
+import difflib
+import inspect
+import re
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+
+def _number(name: str, value: Any, what: str) -> float:
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {what}, got {value!r}") from None
+
+
+def check_probability(name: str, value: Any) -> float:
+    """``value`` as a float in [0, 1]."""
+    number = _number(name, value, "a probability in [0, 1]")
+    if not 0.0 <= number <= 1.0:
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
+    return number
+
+
+def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    """``value`` as an int >= ``minimum`` (numpy integers included, bools not)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_positive_float(name: str, value: Any, allow_zero: bool = False) -> float:
+    """``value`` as a finite float > 0 (>= 0 with ``allow_zero``)."""
+    what = "a non-negative number" if allow_zero else "a positive number"
+    number = _number(name, value, what)
+    if not np.isfinite(number) or number < 0 or (number == 0 and not allow_zero):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return number
+
+
+def check_range(name: str, value: Any, low_min: float) -> tuple[float, float]:
+    """``value`` as a pair ``(low, high)`` of finite floats with ``low_min <= low <= high``."""
+    try:
+        low, high = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high) of numbers, got {value!r}") from None
+    if not (np.isfinite(low) and np.isfinite(high) and low_min <= low <= high):
+        raise ValueError(f"{name} must be a pair (low, high) with {low_min} <= low <= high, got {value!r}")
+    return low, high
+
+
+def check_choice(name: str, value: Any, allowed: Iterable[Any], meanings: dict[Any, str] | None = None) -> Any:
+    """``value`` if it is one of ``allowed``; the error lists them (with ``meanings`` if given)."""
+    allowed = tuple(allowed)
+    if value not in allowed:
+        listed = ", ".join(f"{a!r} ({meanings[a]})" if meanings and a in meanings else repr(a) for a in allowed)
+        raise ValueError(f"{name} must be one of {listed}; got {value!r}")
+    return value
+
+
+def check_seed(seed: Any) -> int | None:
+    """A seed as a Python int (numpy integers included) or None."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+    return int(seed)
+
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_file_name(what: str, value: Any) -> str:
+    """``value`` as a name that can be one path component (a game key, an algorithm name, a run
+    name): letters, digits, ``.``, ``_`` and ``-``, not starting with ``.``; so a path built from it
+    stays in the folder it is joined to."""
+    if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
+        raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
+                         f"at most 128 characters), got {value!r}")
+    return value
+
+
+def accepted_params(func: Callable, skip: Iterable[str] = ()) -> set[str]:
+    """The keyword parameters of ``func`` (without ``self``, ``*args``, ``**kwargs`` and ``skip``)."""
+    return {p for p in inspect.signature(func).parameters if p not in set(skip) | {"self", "args", "kwargs"}}
+
+
+def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str,
+                   error: type[Exception] = ValueError) -> None:
+    """``error`` for the first key not in ``accepted``: "unknown ``what``" (formatted with ``key``),
+    the close matches and everything accepted."""
+    accepted = sorted(accepted)
+    for key in keys:
+        if key not in accepted:
+            close = difflib.get_close_matches(key, accepted, n=3)
+            hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
+            raise error(f"unknown {what.format(key=key)}.{hint} Accepted: {', '.join(accepted)}")
