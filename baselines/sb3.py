@@ -54,7 +54,7 @@ from stable_baselines3.common.monitor import Monitor
 
 import qcp_envs  # noqa: F401  (registers the games)
 from baselines.registry import register
-from qcp_agents.metrics import ExploredStates, log_iteration
+from qcp_agents.metrics import HISTORY_KEYS, ExploredStates, log_iteration
 from qcp_agents.planner import model_file_missing
 from qcp_envs.core import Scenario
 from qcp_envs.checks import accepted_params, check_positive_int, reject_unknown
@@ -74,9 +74,6 @@ _REBUILT_ON_LOAD = ("_last_obs", "_last_episode_starts", "_last_original_obs", "
 #: serialized entries that SB3 converts from a plain value at set-up: that value is kept at construction
 _SCHEDULES = ("train_freq", "clip_range", "clip_range_vf")
 
-#: keys of every entry of ``agent.history``, the same as the planners'.
-HISTORY_KEYS = ("iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
-                "simulator_steps", "iteration_time")
 
 
 # ---------------------------------------------------------------------------------------------- envs
@@ -832,5 +829,5 @@ register("ppo-shared", build_ppo_shared, SharedPPO,
          "SB3 PPO per robot with shared parameters on the PettingZoo parallel env (SuperSuit)", **SHARED_PPO_DEFAULTS)
 
 __all__ = ["BenchDQN", "BenchPPO", "SharedPPO", "BenchMetricsCallback", "BenchAgentMixin", "DEFAULT_LOG_EVERY",
-           "HISTORY_KEYS", "SB3VecEnv", "make_team_vec_env", "make_shared_vec_env", "find_game", "check_overrides", "build_dqn",
+           "SB3VecEnv", "make_team_vec_env", "make_shared_vec_env", "find_game", "check_overrides", "build_dqn",
            "build_ppo", "build_ppo_shared"]

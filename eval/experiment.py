@@ -31,11 +31,9 @@ import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from eval.configs import ConfigError, algorithm_settings, run_seeds
+from qcp_agents.metrics import HISTORY_KEYS
 from qcp_envs.checks import check_file_name
 
-#: history keys every algorithm provides (agent.history), in CSV column order
-HISTORY_KEYS = ["iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
-                "simulator_steps", "iteration_time", "dataset_size"]
 #: columns that are measured times, so differ between two runs of the same spec
 TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time"]
 
@@ -793,4 +791,4 @@ def combine(specs: list[RunSpec], out: pathlib.Path) -> "Any":
 
 __all__ = ["RunSpec", "plan_runs", "run_cost", "SweepProgress", "check_runs", "check_output_dir", "run_one",
            "run_sweep", "combine", "derive_seed", "atomic_write_text", "atomic_write_bytes", "remove_stale_temp_files",
-           "run_is_complete", "run_problem", "FolderLock", "verify_run_csv", "DamagedRunFile", "write_run_csv", "checksum_path", "budget_of", "HISTORY_KEYS", "TIMING_COLUMNS", "is_timing_column"]
+           "run_is_complete", "run_problem", "FolderLock", "verify_run_csv", "DamagedRunFile", "write_run_csv", "checksum_path", "budget_of", "TIMING_COLUMNS", "is_timing_column"]

@@ -8,6 +8,11 @@ from typing import Iterable
 import numpy as np
 from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
 
+#: keys of every entry of ``agent.history``, planners' and learners' alike (a planner adds its own
+#: after them: ``dataset_size``, ``nodes_expanded``, ...); the run CSVs' columns in this order.
+HISTORY_KEYS = ("iteration", "timesteps", "normalized_reward", "explored_states", "new_states",
+                "simulator_steps", "iteration_time")
+
 #: metric name -> TensorBoard tag, identical for every algorithm.
 TAGS = {
     "normalized_reward": "bench/normalized_reward",

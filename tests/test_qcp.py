@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import qcp_envs  # noqa: F401  (registers the games)
 from baselines import VanillaUCT
+from qcp_agents.metrics import HISTORY_KEYS
 from qcp_agents import QCP, AllActions, OneRandomAction, QCPAdmissible, SearchConfig, UCTSearch
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
 from qcp_agents.policies import GMMPolicy
@@ -103,6 +104,7 @@ def test_same_seed_same_agent_and_different_seed_differs():
     probe = a.datasets[0].features
     assert np.array_equal(a.policy.q_values(0, probe)[0], b.policy.q_values(0, probe)[0])
     assert a.history[-1]["explored_states"] == b.history[-1]["explored_states"]
+    assert set(HISTORY_KEYS) <= set(a.history[-1])  # the keys the learners write too
     assert not np.array_equal(a.datasets[1].features, c.datasets[1].features)
 
 

@@ -13,7 +13,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import baselines
 import qcp_envs  # noqa: F401  (registers the games)
 from baselines import get_spec, load_agent, make_agent
-from baselines.sb3 import HISTORY_KEYS, BenchDQN, BenchPPO, SharedPPO
+from baselines.sb3 import BenchDQN, BenchPPO, SharedPPO
+from qcp_agents.metrics import HISTORY_KEYS
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
 
 
