@@ -14,7 +14,7 @@ from __future__ import annotations
 from baselines.registry import algorithm_names, get_spec, load_agent, make_agent, register
 from baselines.uct_baselines import RandomUCT, TDSearch, VanillaUCT
 from qcp_agents import QCP
-from qcp_agents.planner import UCTPlanner
+from qcp_agents.planner import MOVED_KEYWORDS, REMOVED_KEYWORDS, UCTPlanner, moved_keywords_message
 from qcp_envs.checks import accepted_params, reject_unknown
 
 
@@ -23,6 +23,9 @@ def _planner(name, cls):
                                   for k in cls.__mro__ if issubclass(k, UCTPlanner)))
 
     def build(env, seed=None, tensorboard_log=None, policy="MlpPolicy", **kwargs):
+        moved = {k: v for k, v in kwargs.items() if k in MOVED_KEYWORDS or k in REMOVED_KEYWORDS}
+        if moved:  # an earlier release's keyword: say where it went
+            raise ValueError(f"hyperparameters for {name!r}: {moved_keywords_message(cls, moved)}")
         reject_unknown(kwargs, accepted, f"hyperparameter {{key!r}} for {name!r}")
         policy_kwargs = kwargs.get("policy_kwargs") or {}
         if not isinstance(policy_kwargs, dict):
@@ -41,11 +44,11 @@ def _planner(name, cls):
 
 register("qcp", _planner("qcp", QCP), QCP, "Q-CP: UCT with admissible actions from learned Q-values")
 register("qcp-q0", _planner("qcp-q0", QCP), QCP, "ablation: Q-CP's search with untrained values (Q-hat = 0)",
-         learn_values=False)
+         learning={"learn_values": False})
 register("qcp-paper", _planner("qcp-paper", QCP), QCP, "Q-CP read literally: the paper's GMR per action over the "
          "team features, the lambda * max bar, each action admitted at random with eps_A",
-         policy="GMMPolicy", policy_kwargs={"inputs": "state", "view": "team"}, threshold="max",
-         lambda_schedule="linear", random_admission="each")
+         policy="GMMPolicy", policy_kwargs={"inputs": "state", "view": "team"},
+         admission={"threshold": "max", "lambda_schedule": "linear", "random_admission": "each"})
 register("vanilla-uct", _planner("vanilla-uct", VanillaUCT), VanillaUCT, "UCT expanding every action")
 register("random-uct", _planner("random-uct", RandomUCT), RandomUCT, "UCT expanding one random action per node")
 register("td-search", _planner("td-search", TDSearch), TDSearch, "TD-search: epsilon-greedy simulations, no UCB")

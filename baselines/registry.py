@@ -47,11 +47,12 @@ def get_spec(name: str) -> AlgorithmSpec:
 
 def make_agent(name: str, env, seed: int | None = None, tensorboard_log: str | None = None, **overrides: Any):
     """Build algorithm ``name`` on ``env`` (a qcp team env or its id) with its registered defaults,
-    updated by ``overrides`` (a ``policy_kwargs`` override updates the registered one)."""
+    updated by ``overrides`` (a dict override, ``policy_kwargs``, ``learning``, ..., updates the registered dict)."""
     spec = get_spec(name)
     kwargs = {**spec.defaults, **overrides}
-    if isinstance(spec.defaults.get("policy_kwargs"), dict) and isinstance(overrides.get("policy_kwargs"), dict):
-        kwargs["policy_kwargs"] = {**spec.defaults["policy_kwargs"], **overrides["policy_kwargs"]}  # e.g. K on top
+    for key, registered in spec.defaults.items():  # a dict override updates the registered dict (e.g. K on top)
+        if isinstance(registered, dict) and isinstance(overrides.get(key), dict):
+            kwargs[key] = {**registered, **overrides[key]}
     return spec.builder(env, seed=check_seed(seed), tensorboard_log=tensorboard_log, **kwargs)
 
 

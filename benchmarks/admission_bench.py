@@ -26,11 +26,11 @@ GAME = "qcp/CoopNav-3-v0"
 CONFIGS = {
     "vanilla-UCT": ("vanilla-uct", {}),
     "Q-CP (defaults)": ("qcp", {}),
-    "Q-CP, each action admitted at random": ("qcp", {"random_admission": "each"}),
-    "Q-CP, linear lambda (+0.01 / iteration)": ("qcp", {"lambda_schedule": "linear"}),
-    "Q-CP, the paper's lambda * max bar": ("qcp", {"threshold": "max"}),
+    "Q-CP, each action admitted at random": ("qcp", {"admission": {"random_admission": "each"}}),
+    "Q-CP, linear lambda (+0.01 / iteration)": ("qcp", {"admission": {"lambda_schedule": "linear"}}),
+    "Q-CP, the paper's lambda * max bar": ("qcp", {"admission": {"threshold": "max"}}),
     "Q-CP, delta from the approximator's variance": ("qcp", {"policy_kwargs": {"action_variance": "approximator"}}),
-    "Q-CP, delta = sigma^2 itself": ("qcp", {"delta": "variance"}),
+    "Q-CP, delta = sigma^2 itself": ("qcp", {"admission": {"delta": "variance"}}),
     "Q-CP, 50 warm Adam steps per refit": ("qcp", {"policy_kwargs": {"warm_steps": 50}}),
     "Q-CP with Q-hat = 0 (qcp-q0)": ("qcp-q0", {}),
 }
@@ -63,13 +63,15 @@ def one_run(job: tuple) -> dict:
     from benchmarks.ranking_bench import agreement, exact_one_step
 
     algo, overrides = CONFIGS[name]
-    agent = make_agent(algo, gym.make(GAME), seed=seed, n_steps=5, n_simulations=n_simulations, **overrides)
-    agent.learn(agent.n_steps * iterations)
+    # one refit per iteration: the cadence of the measurements in docs/ (the class default until issue 25)
+    agent = make_agent(algo, gym.make(GAME), seed=seed, policy_steps=5, n_simulations=n_simulations,
+                       **{"learning": {"refit": "iteration"}, **overrides})
+    agent.learn(agent.policy_steps * iterations)
     game = agent.game
     test = game.features(game.sample_initial_states(np.random.default_rng(3), 1000))
     agree = np.mean([agreement(agent.policy.q_values(j, test)[0], exact_one_step(game, test, j))
                      for j in range(game.n_agents)])
-    return {"name": name, "seed": seed, "expanded": [h["expanded_states"] for h in agent.history],
+    return {"name": name, "seed": seed, "expanded": [h["new_states"] for h in agent.history],
             "reward": [h["normalized_reward"] for h in agent.history], "simulator_steps": agent.simulator_steps,
             "agreement": float(agree), "predict": _episodes(agent, "predict", 20), "plan": _episodes(agent, "plan", 6),
             "refit_share": sum(h["refit_time"] for h in agent.history) / sum(h["iteration_time"] for h in agent.history)}

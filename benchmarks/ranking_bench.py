@@ -123,7 +123,7 @@ def trained_agent(env_id: str, config: str, iterations: int, seed: int = 0):
     hyper["policy_kwargs"] = {**hyper.get("policy_kwargs", {}),  # the experiment's (e.g. the hand-over's support)
                               **({"max_components": PAPER_K[env_id]} if policy_name == "GMMPolicy" else {}), **kwargs}
     agent = make_agent("qcp", gym.make(env_id), seed=seed, **hyper)
-    agent.learn(iterations * agent.n_steps)
+    agent.learn(iterations * agent.policy_steps)
     return agent
 
 

@@ -36,8 +36,10 @@ def trained(algo: str, iterations: int, n_simulations: int, seed: int = 0, **ove
     """An agent after ``iterations`` iterations of the experiment's CoopNav-3 settings."""
     from baselines import make_agent
 
-    agent = make_agent(algo, gym.make(GAME), seed=seed, n_steps=5, n_simulations=n_simulations, **overrides)
-    agent.learn(agent.n_steps * iterations)
+    # one refit per iteration: the cadence of the measurements in docs/ (the class default until issue 25)
+    agent = make_agent(algo, gym.make(GAME), seed=seed, policy_steps=5, n_simulations=n_simulations,
+                       **{"learning": {"refit": "iteration"}, **overrides})
+    agent.learn(agent.policy_steps * iterations)
     return agent
 
 
@@ -137,7 +139,7 @@ def iteration_rows(quick: bool) -> list[dict]:
         steps = agent.simulator_steps
         for _ in range(measured):
             start = time.perf_counter()
-            agent.learn(agent.n_steps, reset_num_timesteps=False)
+            agent.learn(agent.policy_steps, reset_num_timesteps=False)
             wall += time.perf_counter() - start
             refit += agent.history[-1]["refit_time"]
         del model.step_batch, policy._predict_team
@@ -148,7 +150,7 @@ def iteration_rows(quick: bool) -> list[dict]:
                      "refit": refit / wall, "model_steps": step_clock.seconds / wall,
                      "q_hat_predictions": predict_clock.seconds / wall, "tree": tree / wall,
                      "simulator_steps_per_iteration": (agent.simulator_steps - steps) / measured,
-                     "expanded_states_per_iteration": np.mean([h["expanded_states"] for h in agent.history[-measured:]])})
+                     "expanded_states_per_iteration": np.mean([h["new_states"] for h in agent.history[-measured:]])})
     for row in rows:
         vanilla = next(r for r in rows if r["algo"] == "vanilla-uct" and r["simulations"] == row["simulations"])
         row["time_vs_vanilla"] = row["s_per_iteration"] / vanilla["s_per_iteration"]

@@ -150,7 +150,7 @@ def run_cost(spec: RunSpec) -> float:
     Runs of one algorithm on one game cost about the same seconds per unit; across algorithms and
     games the rate differs (see :class:`SweepProgress`). The longest runs of a seed are started first."""
     h = spec.hyperparameters
-    per_iteration = spec.timesteps_per_iteration or h.get("n_steps", 1)
+    per_iteration = spec.timesteps_per_iteration or h.get("policy_steps", 1)
     timesteps = spec.timesteps or (spec.iterations or 1) * float(per_iteration)
     return float(timesteps) * float(h.get("n_simulations", 1))
 
@@ -170,13 +170,13 @@ def _limit_threads() -> None:
 
 def budget_of(spec: RunSpec, agent: Any) -> int:
     """Total timesteps of a run: explicit ``timesteps``, else iterations x (``timesteps_per_iteration``
-    or the agent's ``n_steps``, its executed steps per iteration)."""
+    or the planner's ``policy_steps``, its executed steps per iteration)."""
     if spec.timesteps is not None:
         return int(spec.timesteps)
-    per = spec.timesteps_per_iteration or getattr(agent, "n_steps", None)
+    per = spec.timesteps_per_iteration or getattr(agent, "policy_steps", None)
     if not per:
         raise ConfigError(f"{spec.name}: set timesteps_per_iteration (or timesteps) in the config: the agent has "
-                          "no n_steps to size an iteration")
+                          "no policy_steps to size an iteration")
     return int(spec.iterations) * int(per)
 
 

@@ -7,7 +7,7 @@ optimal policy of value iteration on the game's pure model, slip included
 larger budget, labelled as such. Either is played over the same evaluation episodes as every
 algorithm (the seeds of :func:`eval.experiment.run_one`), and scored like them:
 
-* ``final_reward``: what one planner iteration scores, the mean reward of ``n_steps`` (T) team
+* ``final_reward``: what one planner iteration scores, the mean reward of ``policy_steps`` (T) team
   steps from a start drawn from Delta (after a success the env starts anew, as in an iteration),
   from the start of each evaluation episode: the table's main column;
 * ``plan_success_rate`` / ``plan_reward`` (= ``episode_reward``): success and mean reward over
@@ -75,7 +75,7 @@ def _episodes(config: Mapping[str, Any], game: str) -> int:
 
 def _planner_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[str, Any]:
     """The hyperparameters the experiment gives ``algo`` on ``game`` (for the optimum: those of a
-    planner without an algorithm layer of its own, for its ``n_steps`` and ``gamma``)."""
+    planner without an algorithm layer of its own, for its ``policy_steps`` and ``gamma``)."""
     return algorithm_settings(config, game, "vanilla-uct" if algo == OPTIMAL else algo)["hyperparameters"]
 
 
@@ -87,7 +87,7 @@ def _definition(config: Mapping[str, Any], game: str) -> dict[str, Any] | None:
     seeds = run_seeds(config)
     return {"game": game, "env": config["games"][game]["env"], "reference": ref,
             "seeds": seeds[:int(ref.get("seeds", len(seeds)))], "episodes": _episodes(config, game),
-            "window": int(planner.get("n_steps", 5)), "gamma": float(planner.get("gamma", 0.8)),
+            "window": int(planner.get("policy_steps", 5)), "gamma": float(planner.get("gamma", 0.8)),
             "planner": {k: v for k, v in planner.items() if k not in ("policy_kwargs",)}}
 
 

@@ -177,6 +177,17 @@ def run_success(row: Mapping[str, Any]) -> tuple[float, str]:
 STATES_BASELINE = "vanilla-uct"
 
 
+def searched_states(frame: pd.DataFrame) -> pd.Series | None:
+    """The states a planner's searches expanded in each iteration (the paper's count), NaN on a
+    learner's rows: ``new_states`` where the row is a planner's (it has ``nodes_expanded``); run
+    files from before issue 25 carry the same values as ``expanded_states``."""
+    if "expanded_states" in frame:
+        return frame["expanded_states"]
+    if "nodes_expanded" in frame:
+        return frame["new_states"].where(frame["nodes_expanded"].notna())
+    return None
+
+
 def per_seed_table(frame: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     """One row per run: its final reward, episode reward, success (and how it was acted), total
     explored states and ``states_ratio``: the states its searches expanded after the first
@@ -185,9 +196,10 @@ def per_seed_table(frame: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
             "eval_success_rate", "explored_states"]
     table = runs[[c for c in keep if c in runs]].copy()
     expanded = pd.Series(dtype=float)
-    if "expanded_states" in frame:
-        later = frame[frame["iteration"] > frame.groupby(["game", "algo", "seed"])["iteration"].transform("min")]
-        expanded = later.groupby(["game", "algo", "seed"])["expanded_states"].sum(min_count=1)
+    searched = searched_states(frame)
+    if searched is not None:
+        later = frame["iteration"] > frame.groupby(["game", "algo", "seed"])["iteration"].transform("min")
+        expanded = searched[later].groupby([frame["game"], frame["algo"], frame["seed"]]).sum(min_count=1)
     base = {(g, s): v for (g, a, s), v in expanded.items() if a == STATES_BASELINE}
     table["states_ratio"] = [expanded.get((g, a, s), math.nan) / base.get((g, s), math.nan)
                              if (g, s) in base else math.nan
@@ -438,7 +450,8 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
         algos = [a for a in algo_order if a in set(g["algo"])]
         # the paper's bars are the planners' (states their searches expanded); a learner's window
         # of env steps has no expanded states, and its visited states dwarf the searches' counts
-        expanded = g.groupby("algo")["expanded_states"].apply(lambda x: x.notna().any()) if "expanded_states" in g else {}
+        searched = searched_states(g)
+        expanded = searched.groupby(g["algo"]).apply(lambda x: x.notna().any()) if searched is not None else {}
         planners = [a for a in algos if bool(expanded.get(a, True))]
         label = labels.get(game, game)
         n_seeds = g.groupby("algo")["seed"].nunique().max()

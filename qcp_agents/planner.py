@@ -5,9 +5,9 @@ the loop plus an :class:`~qcp_agents.uct.ExpansionRule` (:class:`~qcp_agents.qcp
 Q-CP's admissible actions; the baselines plug in theirs). One iteration ``i``:
 
 1. ``s_0 ~ Delta``: the environment is reset (seeded from the run's seed and ``i``);
-2. for ``t = 0 .. T-1``: at the current state every agent ``j`` runs its UCT search (the
-   principal variation gives H transitions); the team then executes ``pi^{i-1}`` (greedy on
-   ``Q-hat^{i-1}``) for one step — a "timestep" of ``learn``;
+2. for ``t = 0 .. T-1``: at the current state every agent ``j`` runs its UCT search, guided by
+   ``Q-hat^{i-1}`` (its tried edges become samples); the team then executes the searches'
+   recommended joint action for one step — a "timestep" of ``learn``;
 3. every transition becomes a sample ``(s, a_j, Q^i_j(s, a_j))`` with the Q-learning target of
    Eq. 1, computed with ``Q-hat^{i-1}``, and joins agent ``j``'s aggregated dataset ``D_j^{0:i}``;
 4. ``Q-hat^i_j`` is refit on all of ``D_j^{0:i}``; ``pi^i_j = argmax_a Q-hat^i_j(s, a)``.
@@ -33,6 +33,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
 
+from qcp_agents.config import LearningConfig, RolloutConfig
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
@@ -43,8 +44,45 @@ from qcp_envs.registration import make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
-#: the model file format: 2 is data only (qcp_agents.serialization); 1, SB3's pickling zip, is refused
-FORMAT_TAG = "qcp-bench/uct-planner/2"
+#: the model file format: 3 is data only (qcp_agents.serialization) with the settings of issue 25;
+#: 2 (the same data, the earlier keywords) loads with the behaviour it was saved with or is refused
+#: when it used a removed knob; 1, SB3's pickling zip, is refused
+FORMAT_TAG = "qcp-bench/uct-planner/3"
+FORMAT_V2 = "qcp-bench/uct-planner/2"
+
+#: keywords of earlier releases -> where the setting is now
+MOVED_KEYWORDS = {
+    "n_steps": "policy_steps", "learning_rate": "alpha",
+    "rollout_length": "rollout={'length': ...}", "rollout_tail": "rollout={'tail': ...}",
+    "samples": "learning={'samples': ...}", "target": "learning={'target': ...}",
+    "refit": "learning={'refit': ...}", "learn_values": "learning={'learn_values': ...}",
+    **{key: f"admission={{{key!r}: ...}}" for key in
+       ("threshold", "lambda_schedule", "lambda_growth", "lambda_max", "random_admission", "delta")},
+}
+#: knobs removed because no measurement supported them (CHANGELOG.md): keyword -> its fixed value
+REMOVED_KEYWORDS = {"tree_epsilon": 0.0, "prior_weight": 1.0, "relabel": True, "execute": "search"}
+
+
+def moved_keywords_message(cls: type, keywords: dict[str, Any]) -> str:
+    """The TypeError's message for keywords a planner does not take: where a moved one went, that a
+    removed one is gone (and its fixed value), close matches for the rest."""
+    import difflib
+    import inspect
+
+    accepted = sorted(p for k in cls.__mro__ if issubclass(k, UCTPlanner) and "__init__" in vars(k)
+                      for p in inspect.signature(k.__init__).parameters
+                      if p not in ("self", "kwargs", "_init_setup_model", "policy", "env"))
+    lines = []
+    for key in keywords:
+        if key in MOVED_KEYWORDS:
+            lines.append(f"{key!r} is now {MOVED_KEYWORDS[key]}")
+        elif key in REMOVED_KEYWORDS:
+            lines.append(f"{key!r} was removed (no measurement supported another value than "
+                         f"{REMOVED_KEYWORDS[key]!r}, which is now fixed; CHANGELOG.md)")
+        else:
+            close = difflib.get_close_matches(key, accepted, n=3)
+            lines.append(f"unknown keyword {key!r}" + (f" (did you mean {', '.join(map(repr, close))}?)" if close else ""))
+    return f"{cls.__name__}: {'; '.join(lines)}. Accepted: {', '.join(dict.fromkeys(accepted))}"
 
 
 def _subclasses(cls: type) -> list[type]:
@@ -151,42 +189,19 @@ class UCTPlanner(BaseAlgorithm):
         paper's) or ``"MlpPolicy"`` (a small torch Q-network ensemble), or a :class:`QPolicy` class.
     :param env: a qcp game's Gymnasium team env (``gym.make("qcp/...")``) or its id; the planner
         searches with the game's pure model ``env.unwrapped.model``.
-    :param n_steps: T, team steps executed (and searched from) per iteration.
+    :param policy_steps: T, the paper's "policy execution timesteps": team steps executed (and
+        searched from) per iteration.
     :param horizon: H, the UCT horizon (paper: 4).
-    :param n_simulations: simulations per search.
-    :param n_rollouts: M, roll-outs per simulation, run as one batch (paper: 3).
-    :param rollout_length: cap on the steps of a roll-out.
-    :param rollout_tail: what a roll-out cut by that cap adds: ``"none"`` nothing; ``"value"``
-        ``gamma^L max_a Q-hat(s_L, a)``, the learned value of the rest of the paper's roll-out
-        "until a terminal state".
+    :param n_simulations: simulations (descents) per search; not given by the paper.
+    :param n_rollouts: M, roll-outs per expanded successor, run as one batch (paper: 3).
     :param exploration: C of Eq. 8 (paper: 0.7).
-    :param learning_rate: alpha of the Q-learning update, Eq. 1 (paper: 0.2).
+    :param alpha: the learning rate of the Q-learning update, Eq. 1 (paper: 0.2).
     :param gamma: discount (paper: 0.8).
     :param epsilon: in roll-outs every agent follows its policy epsilon-greedy (the paper's step 2c).
-    :param tree_epsilon: inside the tree teammates follow their policies ``pi^{i-1}``, epsilon-greedy
-        with this rate (default 0: greedy, so only slips branch a node's outcomes).
-    :param prior_weight: ``Q-hat(s, a)`` enters a node's value as this many virtual visits.
-    :param samples: what a search teaches ``Q-hat``: ``"best"``, the H edges of its principal
-        variation (the paper's "H samples"); ``"tried"``, every action tried at the nodes of that
-        path, so the regression sees the contrast between actions at the same state; ``"tree"``,
-        every expanded action of every expanded node (the whole tree's edges: states off the path too).
-    :param target: the return in the Eq. 1 update: ``"q_learning"``, ``r + gamma max_a' Q-hat(s', a')``
-        as the paper writes it; ``"search_value"``, the search's backed-up estimate of Q(s, a).
-    :param relabel: recompute the Eq. 1 targets of the whole aggregated dataset with the current
-        ``Q-hat`` before each refit (the samples keep their ``r`` and ``s'``), instead of keeping the
-        targets computed when each sample was collected.
-    :param execute: what the team executes at each of the T steps: ``"search"``, the action each
-        agent's search recommends (UCT guided by ``Q-hat^{i-1}``: the planner acting); ``"policy"``,
-        the greedy ``pi^{i-1}`` alone (Alg. 1 read literally).
-    :param refit: ``"iteration"`` refits ``Q-hat`` once per iteration; ``"search"`` after every search,
-        as Alg. 1 is written (T x n fits per iteration); ``"step"`` after every team step, every
-        agent's ``Q-hat`` on its own new samples (Alg. 1's T refits per agent, but the agents'
-        searches of one step share one ``Q-hat`` and so run in lockstep, batched). With ``"search"``
-        or ``"step"`` the agent changes inside an iteration, so an interrupted ``learn`` keeps a
-        partly done one.
-    :param learn_values: fit ``Q-hat`` on the aggregated samples (default). False keeps ``Q-hat = 0``
-        (the paper's ``Q^0``) for the whole run: the same searches with untrained values in the
-        prior, the teammates and the roll-outs, the ablation that shows what learning adds.
+    :param rollout: :class:`~qcp_agents.config.RolloutConfig` (or a dict of its fields): the
+        roll-outs' cap and what a capped one adds.
+    :param learning: :class:`~qcp_agents.config.LearningConfig` (or a dict): which edges become
+        samples, Eq. 1's target, when ``Q-hat`` is refit, and the ``Q-hat = 0`` ablation.
     :param policy_kwargs: keyword arguments of the approximator (e.g. ``max_components``, or
         ``inputs`` / ``view``, see :mod:`qcp_agents.policies`).
     :param tensorboard_log: folder for TensorBoard logs (None: no TensorBoard); as in SB3 a run is
@@ -199,45 +214,34 @@ class UCTPlanner(BaseAlgorithm):
     policy_aliases: ClassVar[dict[str, type]] = {"GMMPolicy": GMMPolicy, "MlpPolicy": MlpPolicy}
     policy: QPolicy
 
-    def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
-                 n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, rollout_tail: str = "none",
-                 exploration: float = 0.7, learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1,
-                 tree_epsilon: float = 0.0, prior_weight: float = 1.0,
-                 samples: str = "tried", target: str = "q_learning", relabel: bool = True,
-                 execute: str = "search", refit: str = "iteration", learn_values: bool = True,
+    def __init__(self, policy: str | type[QPolicy], env, *, policy_steps: int = 10, horizon: int = 4,
+                 n_simulations: int = 32, n_rollouts: int = 3, exploration: float = 0.7, alpha: float = 0.2,
+                 gamma: float = 0.8, epsilon: float = 0.1,
+                 rollout: RolloutConfig | dict[str, Any] | None = None,
+                 learning: LearningConfig | dict[str, Any] | None = None,
                  policy_kwargs: dict[str, Any] | None = None,
                  tensorboard_log: str | None = None, verbose: int = 0, seed: int | None = None,
-                 device: str = "auto", _init_setup_model: bool = True) -> None:
+                 device: str = "auto", _init_setup_model: bool = True, **kwargs: Any) -> None:
+        if kwargs:
+            raise TypeError(moved_keywords_message(type(self), kwargs))
         if isinstance(policy, str) and policy not in self.policy_aliases:
             raise ValueError(f"unknown policy {policy!r}; {type(self).__name__} takes {sorted(self.policy_aliases)}")
         if isinstance(env, str):  # a game id, built-in or third-party: made here for a clear error
             env = make_team_env(env)
         seed = check_seed(seed)
-        super().__init__(policy, env, learning_rate=learning_rate, policy_kwargs=policy_kwargs,
+        # SB3's learning_rate is an optimiser's; the planners have none (alpha is Eq. 1's)
+        super().__init__(policy, env, learning_rate=alpha, policy_kwargs=policy_kwargs,
                          tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed,
                          support_multi_env=False, supported_action_spaces=(spaces.MultiDiscrete,))
-        self.n_steps = check_positive_int("n_steps", n_steps)
-        self.alpha = check_probability("learning_rate", learning_rate)
-        if refit not in ("iteration", "step", "search"):
-            raise ValueError(f"refit must be 'iteration' (once per iteration), 'step' (after every team step) or "
-                             f"'search' (after every search, Alg. 1 as written), got {refit!r}")
-        self.refit = refit
-        if target not in ("q_learning", "search_value"):
-            raise ValueError(f"target must be 'q_learning' or 'search_value', got {target!r}")
-        self.target = target
-        self.relabel = bool(relabel)
-        if execute not in ("search", "policy"):
-            raise ValueError(f"execute must be 'search' or 'policy', got {execute!r}")
-        self.execute = execute
-        self.learn_values = bool(learn_values)
-        # validated by SearchConfig
-        self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
-                                  rollout_length=rollout_length, rollout_tail=rollout_tail,
-                                  exploration=exploration, gamma=gamma,
-                                  epsilon=epsilon, tree_epsilon=tree_epsilon, prior_weight=prior_weight,
-                                  samples=samples)
+        self.policy_steps = check_positive_int("policy_steps", policy_steps)
+        self.alpha = check_probability("alpha", alpha)
+        self.rollout = RolloutConfig.of(rollout, "rollout")
+        self.learning = LearningConfig.of(learning, "learning")
         self.gamma = gamma
         self.epsilon = epsilon
+        # validated by SearchConfig
+        self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
+                                  exploration=exploration, gamma=gamma, epsilon=epsilon)
         if _init_setup_model:
             self._setup_model()
 
@@ -251,7 +255,8 @@ class UCTPlanner(BaseAlgorithm):
         if not hasattr(self, "_base_seed"):
             self._base_seed = int(self.seed) if self.seed is not None else int(np.random.SeedSequence().entropy % 2**63)
         self.set_random_seed(self.seed)
-        self.search_config = SearchConfig(**self.search_kwargs)
+        self.search_config = SearchConfig(**self.search_kwargs, rollout_length=self.rollout.length,
+                                          rollout_tail=self.rollout.tail, samples=self.learning.samples)
         self.rule = self._make_rule()
         self.game = self._game_of(self.env) if self.env is not None else None
         n_agents = len(self.action_space.nvec)
@@ -315,8 +320,7 @@ class UCTPlanner(BaseAlgorithm):
 
     def plan(self, state: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """The joint action the agents' searches recommend at a raw model state (e.g.
-        ``env.unwrapped.state``): how the planner acts, and what ``learn`` executes with
-        ``execute="search"``. Slower than :meth:`predict`, and usually much better (docs/algorithm.md)."""
+        ``env.unwrapped.state``): how the planner acts, and what ``learn`` executes. Slower than :meth:`predict`, and usually much better (docs/algorithm.md)."""
         return np.array([result.root_action for result in self.search(state, rng)], dtype=np.int64)
 
     def search(self, state: np.ndarray, rng: np.random.Generator | None = None) -> list:
@@ -389,10 +393,10 @@ class UCTPlanner(BaseAlgorithm):
         successes = 0
         samples: list[list] = [[] for _ in range(n_agents)]
         keep_going = True
-        for _ in range(self.n_steps):
+        for _ in range(self.policy_steps):
             state = self.env.get_attr("state")[0]
             planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
-            if self.refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
+            if self.learning.refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
                 results = (self._search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
             else:  # Q-hat is fixed during the team step: the agents' searches run in lockstep
                 results = self._search.run_team(state, self.policy, rng, iteration)
@@ -403,16 +407,13 @@ class UCTPlanner(BaseAlgorithm):
                 expansions += result.nodes_expanded
                 steps += result.simulator_steps
                 samples[agent].extend(result.samples)
-                if self.refit == "search":
+                if self.learning.refit == "search":
                     refit_time += self._commit_samples({agent: samples[agent]}, iteration)
                     samples[agent] = []
-            if self.refit == "step":
+            if self.learning.refit == "step":
                 refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
                 samples = [[] for _ in range(n_agents)]
-            if self.execute == "search":
-                joint = planned[None]
-            else:
-                joint = self.policy.greedy(self._last_obs.astype(np.float64), rng)
+            joint = planned[None]  # the team acts as the planner does
             new_obs, rewards, dones, infos = self.env.step(joint)  # SB3's names: callbacks read them
             steps += 1
             self.num_timesteps += 1
@@ -436,7 +437,6 @@ class UCTPlanner(BaseAlgorithm):
             "normalized_reward": float(np.mean(executed_rewards)),
             "explored_states": self.expanded_total,  # the paper's count, accumulated over iterations
             "new_states": expanded,  # states expanded in this iteration (the figures' grey tops)
-            "expanded_states": expanded,
             "distinct_states": len(self.explored),  # distinct states the searches generated, all iterations
             "simulator_steps": self.simulator_steps,
             "iteration_time": time.perf_counter() - start,
@@ -467,10 +467,10 @@ class UCTPlanner(BaseAlgorithm):
                 search_values=np.array([e.value for e in edges]),
                 targets=np.zeros(len(edges)),
             )
-            if not self.learn_values:  # the ablation: Q-hat stays the paper's Q^0 = 0
+            if not self.learning.learn_values:  # the ablation: Q-hat stays the paper's Q^0 = 0
                 continue
-            fresh = slice(None) if self.relabel else slice(len(data) - len(edges), None)
-            data.targets[fresh] = self._q_targets(agent, data, fresh)
+            # Eq. 1 relabelled: every sample's target with the current Q-hat (the samples keep r and s')
+            data.targets[:] = self._q_targets(agent, data, slice(None))
             jobs.append((agent, data.features, data.actions, data.targets))
         if jobs:
             self.policy.fit_all(jobs)
@@ -484,7 +484,7 @@ class UCTPlanner(BaseAlgorithm):
             codes[agent] = InputCodes()
         codes[agent].extend(self.policy, agent, data)
         q_sa, q_next = codes[agent].values(self.policy, agent, data, rows)
-        if self.target == "search_value":
+        if self.learning.target == "search_value":
             ret = data.search_values[rows]
         else:
             reward, terminal = data.rewards[rows], data.next_terminal[rows]
@@ -539,7 +539,7 @@ class UCTPlanner(BaseAlgorithm):
         another library's, the pickled format 1) gets a ValueError that names it and why.
         ``env``: the team env (or its id) to act and learn in; by default the game the agent was
         saved with. ``kwargs`` override saved attributes, as SB3's ``load`` does."""
-        document, arrays = read_model_file(path, (FORMAT_TAG,), what="planner")
+        document, arrays = read_model_file(path, (FORMAT_TAG, FORMAT_V2), what="planner")
         name = getattr(path, "name", path)
         saved_class = document.get("class")
         known = {c.__name__: c for c in _subclasses(UCTPlanner)}
@@ -561,7 +561,10 @@ class UCTPlanner(BaseAlgorithm):
             env = make_team_env(env)
         try:
             model = known[saved_class](policies[document["policy"]], None, _init_setup_model=False)
-            model.__dict__.update(decode(document["attributes"], arrays))
+            attributes = decode(document["attributes"], arrays)
+            if document["format"] == FORMAT_V2:
+                attributes = known[saved_class]._from_format_2(attributes, name)
+            model.__dict__.update(attributes)
             model.__dict__.update(kwargs)
             q_states = decode(document["q_functions"], arrays)
             datasets = decode(document["datasets"], arrays)
@@ -591,6 +594,32 @@ class UCTPlanner(BaseAlgorithm):
         for agent, dataset in enumerate(model.datasets):  # where Q-hat has data (support_radius), from the data
             model.policy.update_support(agent, dataset.features, dataset.actions)
         return model
+
+    @classmethod
+    def _from_format_2(cls, attributes: dict[str, Any], name: Any) -> dict[str, Any]:
+        """A format-2 file's attributes in today's settings, with the behaviour they were saved
+        with; a ModelFileError when the file used a knob that is gone (the format names it)."""
+        attributes = dict(attributes)
+        search = dict(attributes.pop("search_kwargs"))
+        used = {"tree_epsilon": search.pop("tree_epsilon", 0.0), "prior_weight": search.pop("prior_weight", 1.0),
+                "relabel": attributes.pop("relabel", True), "execute": attributes.pop("execute", "search")}
+        used.update({"samples": search.get("samples"), "rollout_length": search.get("rollout_length")})
+        gone = {k: v for k, v in used.items() if k in REMOVED_KEYWORDS and v != REMOVED_KEYWORDS[k]}
+        if used["samples"] == "best":
+            gone["samples"] = "best"
+        if used["rollout_length"] == 0:
+            gone["rollout_length"] = 0
+        if gone:
+            raise ModelFileError(f"cannot load {name!r}: it is a format-2 planner ({FORMAT_V2}) saved with "
+                                 f"{', '.join(f'{k}={v!r}' for k, v in gone.items())}, a setting format 3 "
+                                 f"({FORMAT_TAG}) no longer has (CHANGELOG.md); qcp-bench 0.1.0 loads it")
+        attributes["policy_steps"] = attributes.pop("n_steps")
+        attributes["rollout"] = RolloutConfig(length=search.pop("rollout_length"), tail=search.pop("rollout_tail"))
+        attributes["learning"] = LearningConfig(samples=search.pop("samples"), target=attributes.pop("target"),
+                                                refit=attributes.pop("refit"),
+                                                learn_values=bool(attributes.pop("learn_values")))
+        attributes["search_kwargs"] = search
+        return attributes
 
     # ------------------------------------------------------------------ parameters (SB3's surface)
     def get_parameters(self) -> dict[str, dict]:

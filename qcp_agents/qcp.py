@@ -5,36 +5,28 @@ from __future__ import annotations
 
 from typing import Any
 
+from qcp_agents.config import AdmissionConfig
 from qcp_agents.planner import UCTPlanner
 from qcp_agents.policies import QPolicy
 from qcp_agents.uct import ExpansionRule, QCPAdmissible
+from qcp_envs.checks import check_probability
 
 
 class QCP(UCTPlanner):
     """Q-value based Cooperative Planning.
 
     ``QCP("GMMPolicy", env)`` runs Alg. 1 with the paper's parameters; every parameter of the
-    paper is a keyword argument whose default is the paper's value (Sec. IV-A), the others are
-    documented in docs/algorithm.md. See :class:`~qcp_agents.planner.UCTPlanner` for the shared
-    ones (``n_steps`` T, ``horizon`` H=4, ``n_rollouts`` M=3, ``exploration`` C=0.7,
-    ``learning_rate`` alpha=0.2, ``gamma`` = 0.8, ...).
+    paper is a flat keyword whose default is the paper's value (Sec. IV-A); the settings the paper
+    does not name are typed objects (docs/algorithm.md, "The planner's parameters"). See
+    :class:`~qcp_agents.planner.UCTPlanner` for the shared ones (``policy_steps`` T, ``horizon``
+    H=4, ``n_rollouts`` M=3, ``exploration`` C=0.7, ``alpha`` = 0.2, ``gamma`` = 0.8, ``epsilon``,
+    ``rollout``, ``learning``).
 
     :param lambda_0: initial admissibility threshold multiplier (paper: 0.5).
-    :param lambda_schedule: how lambda "increases with the number of iterations" (the paper does not
-        say): ``"quadratic"`` (default), ``lambda_max - (lambda_max - lambda_0) / i**2``;
-        ``"harmonic"``, the same with ``i``; ``"linear"``, by ``lambda_growth`` per iteration up to
-        ``lambda_max``.
-    :param lambda_growth: the linear schedule's step per iteration.
-    :param lambda_max: the value lambda grows towards.
     :param eps_admissible: the paper's eps_A (0.3): the probability of a random admission.
-    :param random_admission: ``"one"``: with probability ``eps_admissible`` one random inadmissible
-        action is admitted at a node; ``"each"``: each inadmissible action is, with that probability
-        (the paper's sentence allows both; docs/algorithm.md).
-    :param threshold: ``"range"``: admissible when ``Q-hat >= max - (1 - lambda)(max - min) - delta``
-        over the node's actions (scale- and offset-free); ``"max"``: ``Q-hat >= lambda max Q-hat -
-        delta``, the paper's formula read literally (see docs/algorithm.md).
-    :param delta: how "delta ~ sigma^2(Q | s, a)" widens the bar: ``"half-normal"``, ``|z| sigma``
-        with ``z ~ N(0, 1)``; ``"variance"``, ``sigma^2`` itself (docs/algorithm.md).
+    :param admission: :class:`~qcp_agents.config.AdmissionConfig` (or a dict of its fields): the
+        bar (``threshold``), how lambda grows (``lambda_schedule``, ``lambda_growth``,
+        ``lambda_max``), how eps_A admits (``random_admission``) and how delta is drawn (``delta``).
 
     Example::
 
@@ -43,15 +35,21 @@ class QCP(UCTPlanner):
         action, _ = model.predict(obs, deterministic=True)
     """
 
-    def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, lambda_growth: float = 0.01,
-                 lambda_max: float = 1.0, eps_admissible: float = 0.3, threshold: str = "range",
-                 lambda_schedule: str = "quadratic", random_admission: str = "one", delta: str = "half-normal",
-                 _init_setup_model: bool = True, **kwargs: Any) -> None:
-        self.rule_kwargs = dict(lambda_0=lambda_0, lambda_growth=lambda_growth, lambda_max=lambda_max,
-                                eps_admissible=eps_admissible, threshold=threshold,
-                                lambda_schedule=lambda_schedule, random_admission=random_admission, delta=delta)
-        QCPAdmissible(**self.rule_kwargs)  # validate before the expensive set-up
+    def __init__(self, policy: str | type[QPolicy], env, *, lambda_0: float = 0.5, eps_admissible: float = 0.3,
+                 admission: AdmissionConfig | dict[str, Any] | None = None, _init_setup_model: bool = True,
+                 **kwargs: Any) -> None:
+        self.lambda_0 = check_probability("lambda_0", lambda_0)
+        self.eps_admissible = check_probability("eps_admissible", eps_admissible)
+        self.admission = AdmissionConfig.of(admission, "admission")  # validated before the expensive set-up
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 
     def _make_rule(self) -> ExpansionRule:
-        return QCPAdmissible(**self.rule_kwargs)
+        return QCPAdmissible(lambda_0=self.lambda_0, eps_admissible=self.eps_admissible, **self.admission.to_dict())
+
+    @classmethod
+    def _from_format_2(cls, attributes: dict[str, Any], name: Any) -> dict[str, Any]:
+        attributes = super()._from_format_2(attributes, name)
+        rule = dict(attributes.pop("rule_kwargs"))
+        attributes["lambda_0"], attributes["eps_admissible"] = rule.pop("lambda_0"), rule.pop("eps_admissible")
+        attributes["admission"] = AdmissionConfig(**rule)
+        return attributes

@@ -81,7 +81,7 @@ def _smoke(env_id: str) -> None:
 
     obs = np.stack([gym.make(env_id).reset(seed=s)[0] for s in range(3)])
     with tempfile.TemporaryDirectory() as folder:
-        for name, kwargs, steps in (("vanilla-uct", dict(n_steps=2, n_simulations=4, rollout_length=2), 4),
+        for name, kwargs, steps in (("vanilla-uct", dict(policy_steps=2, n_simulations=4, rollout={"length": 2}), 4),
                                     ("ppo", dict(n_envs=2, n_steps=16, batch_size=32, n_epochs=1, log_every=30), 60)):
             agent = baselines.make_agent(name, env_id, seed=0, **kwargs)
             agent.learn(steps)

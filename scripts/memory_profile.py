@@ -23,7 +23,7 @@ def dataset_bytes(agent) -> int:
 
 
 def main(iterations: int = 12) -> None:
-    agent = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, n_steps=10, n_simulations=16)
+    agent = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, policy_steps=10, n_simulations=16)
     agent.learn(10)
     gc.collect()
     tracemalloc.start()

@@ -1,11 +1,11 @@
 """One algorithm on one game of the paper's experiment with some settings changed, on the
 experiment's paired **tuning** seeds: success by plan, states expanded per iteration, final reward.
 
-    python scripts/settings_sweep.py door qcp --set samples=tree          # every tuning seed (0-19)
-    python scripts/settings_sweep.py door qcp --seeds 0-7 --set samples=tree
+    python scripts/settings_sweep.py door qcp --set learning.samples=tree          # every tuning seed (0-19)
+    python scripts/settings_sweep.py door qcp --seeds 0-7 --set learning.samples=tree
     python scripts/settings_sweep.py coopnav qcp --seeds 0-7 --iterations 12 --plan-episodes 0 \
-        --set lambda_schedule=quadratic --against vanilla-uct
-    python scripts/settings_sweep.py door td-search --seeds 0-9 --env start_rows=2 --set n_steps=10
+        --set admission.lambda_schedule=quadratic --against vanilla-uct
+    python scripts/settings_sweep.py door td-search --seeds 0-9 --env start_rows=2 --set policy_steps=10
 
 Each run is `eval.experiment.run_one` of the spec `python -m eval paper` would make (same run seed,
 same evaluation episodes), with the `--set` hyperparameters merged over the experiment file's.
@@ -72,7 +72,7 @@ def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: in
     with Pool(workers) as pool:
         results = pool.map(run_one, specs)
     last = [r["records"][-1] for r in results]
-    expanded = np.array([[rec["expanded_states"] for rec in r["records"]] for r in results], dtype=float)
+    expanded = np.array([[rec["new_states"] for rec in r["records"]] for r in results], dtype=float)
     reward = np.array([[rec["normalized_reward"] for rec in r["records"]] for r in results])
     final = int(config.get("final_iterations", 5))
     return {"game": game, "algo": algo, "settings": settings, "env_kwargs": env_kwargs or {}, "seeds": seeds,

@@ -14,7 +14,7 @@ from baselines import algorithm_names, load_agent, make_agent
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
 
 PLANNERS = ["qcp", "vanilla-uct", "random-uct", "td-search"]
-SMALL = dict(n_steps=2, n_simulations=4, rollout_length=2)
+SMALL = dict(policy_steps=2, n_simulations=4, rollout={"length": 2})
 
 
 def test_every_name_of_the_issue_is_registered():

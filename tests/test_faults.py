@@ -31,7 +31,7 @@ SWEEP = ["-m", "eval", "paper", "--quick", "--games", "coopnav", "--algos", "qcp
          "--workers", "2", "--no-progress"]
 #: 5 iterations of 3 steps, a checkpoint after each
 TRAIN = ["-m", "train", "--algo", "qcp", "--env", "qcp/CoopNav-3-v0", "--seed", "1", "--timesteps", "15",
-         "--checkpoint-freq", "3", "--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
+         "--checkpoint-freq", "3", "--set", "policy_steps=3", "--set", "n_simulations=3", "--set", "rollout.length=3",
          "--no-progress"]
 RUN_NAME = "qcp_CoopNav-3-v0_s1"
 

@@ -19,8 +19,8 @@ import pytest
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-TRAIN = ["-m", "train", "--algo", "qcp", "--env", "qcp/CoopNav-3-v0", "--seed", "2", "--set", "n_steps=2",
-         "--set", "n_simulations=3", "--set", "rollout_length=2"]
+TRAIN = ["-m", "train", "--algo", "qcp", "--env", "qcp/CoopNav-3-v0", "--seed", "2", "--set", "policy_steps=2",
+         "--set", "n_simulations=3", "--set", "rollout.length=2"]
 
 
 def run(args, timeout=300, **kw):
@@ -113,7 +113,7 @@ def test_train_names_and_games_are_checked(tmp_path, argv, words):
 def test_a_game_key_cannot_leave_the_output_folder(tmp_path):
     config = tmp_path / "exp.yaml"
     config.write_text("experiment: x\nseeds: 1\nalgorithms: [random-uct]\n"
-                      "games: {'../../victim': {env: qcp/CoopNav-3-v0, iterations: 1, planner: {n_steps: 1, "
+                      "games: {'../../victim': {env: qcp/CoopNav-3-v0, iterations: 1, planner: {policy_steps: 1, "
                       "n_simulations: 2}}}\n")
     victim = tmp_path / "victim"
     victim.mkdir()

@@ -24,7 +24,7 @@ from qcp_agents.policies import GMMPolicy
 from qcp_agents.q_functions import QFunction
 from qcp_agents.uct import EpsilonGreedySearch, ucb_scores
 
-SMALL = dict(n_steps=3, n_simulations=6, rollout_length=3)
+SMALL = dict(policy_steps=3, n_simulations=6, rollout={"length": 3})
 
 
 def small_qcp(env_id="qcp/CoopNav-3-v0", seed=0, **kwargs):
@@ -88,7 +88,7 @@ def test_sb3_callbacks_and_evaluate_policy(tmp_path):
 def test_callback_can_stop_learning():
     from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
 
-    model = small_qcp(env_id="qcp/CoopNav-3-v0", n_steps=50)
+    model = small_qcp(env_id="qcp/CoopNav-3-v0", policy_steps=50)
     env_steps_cap = StopTrainingOnMaxEpisodes(max_episodes=1)
     model.env.envs[0].unwrapped.max_cycles = 4
     model.learn(100, callback=env_steps_cap)
@@ -179,7 +179,7 @@ def test_corrupted_or_foreign_files_are_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="dqn.zip.*Stable-Baselines3-style zip.*no longer unpickles"):
         QCP.load(foreign, env=env)
     vanilla = tmp_path / "vanilla.zip"  # another planner's file is not a QCP
-    VanillaUCT("GMMPolicy", env, seed=0, n_steps=2, n_simulations=3, rollout_length=2).save(vanilla)
+    VanillaUCT("GMMPolicy", env, seed=0, policy_steps=2, n_simulations=3, rollout={"length": 2}).save(vanilla)
     with pytest.raises(ValueError, match="vanilla.zip.*as a QCP: it holds a 'VanillaUCT'"):
         QCP.load(vanilla, env=env)
     assert zipfile.is_zipfile(tmp_path / "good.zip")
@@ -382,7 +382,7 @@ def test_range_threshold_is_scale_and_offset_free():
 
 
 def test_refit_after_every_search_as_alg_1_is_written():
-    model = small_qcp(refit="search")
+    model = small_qcp(learning={"refit": "search"})
     fits = []
     original = model.policy.fit_all
     model.policy.fit_all = lambda jobs: (fits.extend(job[0] for job in jobs), original(jobs))
@@ -390,11 +390,11 @@ def test_refit_after_every_search_as_alg_1_is_written():
     assert fits == [0, 1, 2] * 3  # T x n searches, one refit each
     assert model.history[-1]["refit_time"] > 0
     with pytest.raises(ValueError, match="refit"):
-        small_qcp(refit="never")
+        small_qcp(learning={"refit": "never"})
 
 
 def test_refit_after_every_team_step():
-    model = small_qcp(refit="step")
+    model = small_qcp(learning={"refit": "step"})
     fits, lockstep = [], []
     original_fit, original_team = model.policy.fit_all, model._search.run_team
     model.policy.fit_all = lambda jobs: (fits.append(sorted(job[0] for job in jobs)), original_fit(jobs))
@@ -409,7 +409,7 @@ def test_plan_acts_with_the_searches():
     from qcp_envs import coop_nav_3_v0
 
     env = coop_nav_3_v0.team_env(n_agents=2, grid_size=4, slip_prob=0.0)
-    model = QCP("GMMPolicy", env, seed=0, n_simulations=60, rollout_length=2, epsilon=0.0)
+    model = QCP("GMMPolicy", env, seed=0, n_simulations=60, rollout={"length": 2}, epsilon=0.0)
     # robot 0 one step left of its target, robot 1 one step below its target
     joint = model.plan(np.array([0, 0, 1, 0, 3, 2, 3, 3], dtype=float), rng=np.random.default_rng(0))
     assert list(joint) == [3, 1]  # right, up

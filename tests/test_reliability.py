@@ -115,7 +115,7 @@ def test_hundreds_of_youbot_envs_leak_no_physics_clients():
 
 
 # ---------------------------------------------------------------- agents
-SMALL = dict(n_steps=3, n_simulations=5, rollout_length=3)
+SMALL = dict(policy_steps=3, n_simulations=5, rollout={"length": 3})
 
 
 class InterruptAfter:
@@ -138,9 +138,12 @@ class InterruptAfter:
 
 
 def test_keyboard_interrupt_loses_at_most_the_iteration_in_progress():
-    straight = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **SMALL)
+    """With one refit per iteration the agent changes only when an iteration completes (the
+    default refits after every step and keeps the steps done; docs/algorithm.md)."""
+    once = dict(SMALL, learning={"refit": "iteration"})
+    straight = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **once)
     straight.learn(9)
-    model = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **SMALL)
+    model = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=2, **once)
     interrupt = InterruptAfter(model, calls=2 * 3 + 1)  # two iterations (3 steps each) and a bit
     with pytest.raises(KeyboardInterrupt):
         model.learn(9)
@@ -160,7 +163,7 @@ def test_degenerate_data_never_crashes_learning():
     from qcp_envs import coop_nav_3_v0
 
     env = coop_nav_3_v0.team_env(n_agents=2, grid_size=2)
-    model = QCP("GMMPolicy", env, seed=0, n_steps=1, n_simulations=2, rollout_length=1, horizon=1,
+    model = QCP("GMMPolicy", env, seed=0, policy_steps=1, n_simulations=2, rollout={"length": 1}, horizon=1,
                 policy_kwargs=dict(max_components=5))
     model.learn(6)
     mean, var = model.policy.q_values(0, np.zeros((3, 8)))
@@ -172,7 +175,7 @@ def test_memory_grows_only_with_the_aggregated_dataset_and_explored_states():
     import pickle
     import tracemalloc
 
-    agent = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, n_steps=4, n_simulations=8)
+    agent = QCP("GMMPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, policy_steps=4, n_simulations=8)
     agent.learn(4)
 
     def footprint():
@@ -199,7 +202,7 @@ def test_smaller_inputs(tmp_path):
     from qcp_envs import make_model
     from train.__main__ import _damaged_inside, truncate_tensorboard
 
-    small = dict(n_steps=2, n_simulations=3, rollout_length=2)
+    small = dict(policy_steps=2, n_simulations=3, rollout={"length": 2})
     agent = QCP("GMMPolicy", "qcp/CoopNav-3-v0", seed=np.int64(3), **small).learn(2)
     assert agent.seed == 3 and type(agent.seed) is int
     assert make_agent("random-uct", "qcp/CoopNav-3-v0", seed=np.int32(4), **small).seed == 4

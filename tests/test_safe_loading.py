@@ -25,7 +25,7 @@ from qcp_agents import QCP
 from qcp_agents.serialization import ARRAYS, DOCUMENT, ModelFileError
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-SMALL = dict(n_steps=2, n_simulations=3, rollout_length=2)
+SMALL = dict(policy_steps=2, n_simulations=3, rollout={"length": 2})
 
 
 class _Payload:
@@ -147,7 +147,7 @@ def test_train_resume_never_unpickles_a_planted_checkpoint(tmp_path):
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     args = [sys.executable, "-m", "train", "--algo", "qcp", "--env", "qcp/CoopNav-3-v0", "--seed", "1",
             "--logdir", str(tmp_path / "runs"), "--checkpoint-freq", "2", "--no-progress",
-            "--set", "n_steps=2", "--set", "n_simulations=3", "--set", "rollout_length=2"]
+            "--set", "policy_steps=2", "--set", "n_simulations=3", "--set", "rollout.length=2"]
     done = subprocess.run([*args, "--timesteps", "4"], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     run = tmp_path / "runs" / "qcp_CoopNav-3-v0_s1"

@@ -15,7 +15,7 @@ from qcp_agents import QCP
 from qcp_agents.metrics import TAGS
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction
 
-SMALL = dict(n_steps=3, n_simulations=6, rollout_length=3)
+SMALL = dict(policy_steps=3, n_simulations=6, rollout={"length": 3})
 GAME = "qcp/CoopNav-3-v0"
 
 

@@ -34,7 +34,7 @@ GAME_ID, MODULE = "my/Rendezvous-v0", "rendezvous_v0"
 
 #: a few team steps of every algorithm, with real updates
 TINY = {
-    "planner": dict(n_steps=2, n_simulations=4, rollout_length=2),
+    "planner": dict(policy_steps=2, n_simulations=4, rollout={"length": 2}),
     "dqn": dict(learning_starts=20, buffer_size=200, batch_size=16, target_update_interval=20, log_every=30),
     "ppo": dict(n_envs=2, n_steps=16, batch_size=32, n_epochs=1, log_every=30),
     "ppo-shared": dict(n_envs=2, n_steps=16, batch_size=32, n_epochs=1, log_every=30),
@@ -156,7 +156,7 @@ def test_train_command_line(game_dir, tmp_path):
     """``python -m train --env MODULE:ID``, the form gym.make accepts, imports the game module."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(game_dir), str(ROOT)]))
     done = subprocess.run([sys.executable, "-m", "train", "--algo", "qcp", "--env", f"{MODULE}:{GAME_ID}",
-                           "--timesteps", "4", "--set", "n_steps=2", "--set", "n_simulations=4", "--logdir",
+                           "--timesteps", "4", "--set", "policy_steps=2", "--set", "n_simulations=4", "--logdir",
                            str(tmp_path), "--no-progress"], env=env, capture_output=True, text=True, timeout=300,
                           cwd=tmp_path)
     if done.returncode != 0 and "unknown env" in done.stderr and "MODULE:ID" not in done.stderr:
@@ -172,7 +172,7 @@ def test_train_pipeline_in_a_fresh_process(game_dir, tmp_path):
             "sys.exit(main(sys.argv[1:]))")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(game_dir), str(ROOT)]))
     done = subprocess.run([sys.executable, "-c", code, "--algo", "qcp", "--env", GAME_ID, "--timesteps", "4",
-                           "--set", "n_steps=2", "--set", "n_simulations=4", "--logdir", str(tmp_path),
+                           "--set", "policy_steps=2", "--set", "n_simulations=4", "--logdir", str(tmp_path),
                            "--no-progress"], env=env, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     run_dir = tmp_path / "qcp_Rendezvous-v0_s0"

@@ -245,7 +245,7 @@ def test_a_game_changed_under_the_same_id_is_not_resumed(tmp_path):
     try:
         gym.register(game_id, entry_point=base.entry_point, kwargs={"start_rows": 1})
         spec = RunSpec("door", game_id, "vanilla-uct", 0, 1, None, None,
-                       {"n_steps": 1, "n_simulations": 1, "rollout_length": 1})
+                       {"policy_steps": 1, "n_simulations": 1, "rollout": {"length": 1}})
         write_run_csv(spec.csv_path(tmp_path), run_one(spec)["records"])
         assert run_is_complete(spec, tmp_path)
         gym.registry.pop(game_id)
@@ -353,8 +353,8 @@ EVAL_BAD_INPUT = [
     (["--set", "seeds.validation=0-3"], ["unknown seed set 'validation'", "evaluation, tuning"]),
     (["--set", "seedz=3"], ["unknown key 'seedz'", "Did you mean 'seeds'"]),
     (["--set", "games.nope.x=1"], ["unknown game 'nope'", "coopnav, door, handover"]),
-    (["--set", "games.coopnav.plannr.n_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
-    (["--set", "games.coopnav.n_steps=2"], ["'n_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
+    (["--set", "games.coopnav.plannr.policy_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
+    (["--set", "games.coopnav.policy_steps=2"], ["'policy_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
     (["--set", "games.door.env=qcp/Door-v0"], ["qcp/Door-v0", "qcp/DoorPassing-v0"]),
     (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "positive integer"]),
     (["--seeds", "0"], ["--seeds must be >= 1"]),
@@ -425,7 +425,7 @@ def test_set_values_are_literals():
 
 
 # ---------------------------------------------------------------------------------------- train
-TRAIN_SMALL = ["--set", "n_steps=3", "--set", "n_simulations=3", "--set", "rollout_length=3",
+TRAIN_SMALL = ["--set", "policy_steps=3", "--set", "n_simulations=3", "--set", "rollout.length=3",
                "--set", "policy_kwargs.warm_steps=20"]
 
 
@@ -440,8 +440,8 @@ def _straight(timesteps):
 
     import baselines
 
-    agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, n_steps=3, n_simulations=3,
-                                 rollout_length=3, policy_kwargs={"warm_steps": 20})
+    agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, policy_steps=3, n_simulations=3,
+                                 rollout={"length": 3}, policy_kwargs={"warm_steps": 20})
     return agent.learn(timesteps)
 
 
@@ -565,12 +565,12 @@ def test_train_takes_the_experiment_config(tmp_path):
     config = tmp_path / "exp.yaml"
     config.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text())
     assert main(["--algo", "qcp-paper", "--env", "qcp/YoubotHandover-v0", "--config", str(config),
-                 "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "4", "--logdir", str(tmp_path),
+                 "--set", "policy_steps=2", "--set", "n_simulations=2", "--timesteps", "4", "--logdir", str(tmp_path),
                  "--no-progress"]) == 0
     import yaml
 
     saved = yaml.safe_load((tmp_path / "qcp-paper_YoubotHandover-v0_s0" / "config.yaml").read_text())
-    assert saved["hyperparameters"]["n_steps"] == 2 and saved["hyperparameters"]["policy_kwargs"] == {
+    assert saved["hyperparameters"]["policy_steps"] == 2 and saved["hyperparameters"]["policy_kwargs"] == {
         "max_components": 5}  # the game's qcp-paper layer
 
 
@@ -586,7 +586,7 @@ def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatc
     with pytest.raises(ConfigError, match="the packaged configs are paper, train_qcp_door"):
         load_config("eval/experiments/paper.yaml")
     assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door",
-                       "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",
+                       "--set", "policy_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",
                        "--no-progress"]) == 0
     saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v0_s0" / "config.yaml").read_text())
     assert saved["hyperparameters"]["lambda_0"] == 0.5 and saved["hyperparameters"]["n_simulations"] == 2
@@ -667,7 +667,7 @@ def test_train_imports_a_game_module_given_as_module_colon_id(tmp_path, monkeypa
         "from qcp_envs import coop_nav_3_v0\n"
         "gym.register('tiny/Nav-v0', entry_point=lambda **kw: coop_nav_3_v0.team_env(n_agents=2, grid_size=3, **kw))\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    argv = ["--algo", "random-uct", "--timesteps", "4", "--set", "n_steps=2", "--set", "n_simulations=2",
+    argv = ["--algo", "random-uct", "--timesteps", "4", "--set", "policy_steps=2", "--set", "n_simulations=2",
             "--logdir", str(tmp_path / "runs"), "--no-progress"]
     try:
         with pytest.raises(SystemExit):  # not imported: the error says how to import it

@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                    "imports MODULE first, e.g. a game of your own: --env mygames.tiny:my/Tiny-v0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timesteps", type=int, default=None,
-                   help="total timesteps (planners: executed team steps; iterations = timesteps / n_steps); "
+                   help="total timesteps (planners: executed team steps; iterations = timesteps / policy_steps); "
                         "default: the budget of an experiment --config")
     p.add_argument("--logdir", default="runs", help="root of the run folders (default: runs/)")
     p.add_argument("--name", default=None, help="run folder name (default: ALGO_GAME_sSEED)")
@@ -88,7 +88,7 @@ def resolve_hyperparameters(args, algorithms: list[str] = ()) -> tuple[dict[str,
             if s["timesteps"] is not None:
                 timesteps = s["timesteps"]
             elif s["iterations"] is not None:
-                per = s["timesteps_per_iteration"] or hyper.get("n_steps")
+                per = s["timesteps_per_iteration"] or hyper.get("policy_steps")
                 timesteps = None if per is None else int(s["iterations"]) * int(per)
         else:
             hyper = deep_merge({}, data)

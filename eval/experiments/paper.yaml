@@ -12,7 +12,7 @@
 # where <kind> is `kinds.<algo>` (planner when not listed). Everything in a layer is passed to
 # baselines.make_agent(algo, env, seed=..., **hyperparameters) except the budget keys:
 #   iterations               number of iterations (planners) / logging windows (learners)
-#   timesteps_per_iteration  env steps per iteration; default: the built agent's `n_steps`
+#   timesteps_per_iteration  env steps per iteration; default: the built planner's `policy_steps` (T)
 #   timesteps                an explicit total budget (overrides the two above)
 # A new algorithm enters with `baselines.register(...)` and, if it is not a planner, one line in
 # `kinds:` (and a layer under `defaults:` with its budget and hyperparameters).
@@ -43,14 +43,11 @@ kinds:
   ppo-shared: learner
 
 defaults:
-  planner:                # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults
-    n_steps: 5
-    n_simulations: 32
-    refit: step            # Q-hat refit after every team step, as Alg. 1 refits within the iteration (docs/algorithm.md)
+  planner:                # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults; so are
+    policy_steps: 5        # 32 simulations per search and a Q-hat refit after every team step (docs/algorithm.md)
   qcp:
     lambda_0: 0.5
-    eps_admissible: 0.3
-    lambda_schedule: quadratic   # lambda_i = 1 - 0.5 / i^2 (the class default; docs/algorithm.md)
+    eps_admissible: 0.3    # lambda_i = 1 - 0.5 / i^2, the class default (docs/algorithm.md)
   learner:
     # A learner's "iteration" is a logging window of env steps. Budget: compute-matched, i.e.
     # the same number of windows as the planners' iterations, each sized so that a learner's run
@@ -66,8 +63,7 @@ games:
     label: CoopNav-3
     iterations: 49
     planner:
-      n_steps: 5
-      n_simulations: 32
+      policy_steps: 5
     qcp-paper: {policy_kwargs: {max_components: 5}}   # the paper's K
   handover:
     env: qcp/YoubotHandover-v0
@@ -78,9 +74,8 @@ games:
     # 8x the experiment's simulations, on the first seed's evaluation episodes
     reference: {algo: vanilla-uct, seeds: 1, n_simulations: 256}
     planner:
-      n_steps: 10
-      n_simulations: 32
-      samples: tree        # every expanded edge teaches Q-hat: 5 iterations give few executed steps
+      policy_steps: 10
+      learning: {samples: tree}   # every expanded edge teaches Q-hat: 5 iterations give few executed steps
     qcp:
       # the searched episodes run 15-26 cells from Q-hat's data: an action whose afterstate lies
       # farther than 0.3 std from every fitted input is admitted, not pruned on extrapolation
@@ -92,16 +87,15 @@ games:
     label: DoorPassing
     iterations: 29
     planner:
-      n_steps: 14          # T: the optimal crossing takes ~11 team steps; shorter iterations rarely teach Q-hat its end
-      n_simulations: 32
-      samples: tree        # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
+      policy_steps: 14     # T: the optimal crossing takes ~11 team steps; shorter iterations rarely teach Q-hat its end
+      learning: {samples: tree}   # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
     qcp:
-      random_admission: each   # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing")
+      # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing");
       # Q-hat is flat on the door's own data (values within 1 %): the paper's literal bar
       # lambda * max Q-hat admits what the range bar pruned on noise; eps_A = 0.2 (not 0.3) brings
       # the last iterations under 0.45 of vanilla-UCT's states (docs/algorithm.md, "Where Q-CP's
       # searches lose the task"; tuning seeds 0-7)
-      threshold: max
+      admission: {random_admission: each, threshold: max}
       eps_admissible: 0.2
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
 
@@ -118,11 +112,11 @@ quick:
   games:
     coopnav:
       iterations: 3
-      planner: {n_steps: 3, n_simulations: 4, rollout_length: 4}
+      planner: {policy_steps: 3, n_simulations: 4, rollout: {length: 4}}
     handover:
       iterations: 2
-      planner: {n_steps: 3, n_simulations: 3, rollout_length: 4}
+      planner: {policy_steps: 3, n_simulations: 3, rollout: {length: 4}}
       reference: {algo: vanilla-uct, seeds: 1, n_simulations: 24}
     door:
       iterations: 3
-      planner: {n_steps: 3, n_simulations: 4, rollout_length: 4}
+      planner: {policy_steps: 3, n_simulations: 4, rollout: {length: 4}}

@@ -1,0 +1,104 @@
+"""The planner's surface (qcp_agents.planner, qcp_agents.config): the paper's parameters as flat
+keywords, the rest as typed settings, clear errors for earlier releases' keywords, and model files
+of the earlier format loaded with the behaviour they were saved with (or refused)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import qcp_envs  # noqa: F401
+from baselines import make_agent
+from qcp_agents import QCP
+from qcp_agents.config import AdmissionConfig, LearningConfig, RolloutConfig
+from qcp_agents.serialization import ModelFileError
+
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+def test_the_paper_s_parameters_are_flat_keywords_with_the_paper_s_values():
+    agent = QCP("MlpPolicy", "qcp/CoopNav-3-v0", seed=0)
+    cfg = agent.search_config
+    assert (cfg.horizon, cfg.n_rollouts, cfg.exploration, cfg.gamma) == (4, 3, 0.7, 0.8)  # H, M, C, gamma
+    assert (agent.alpha, agent.lambda_0, agent.eps_admissible) == (0.2, 0.5, 0.3)
+    # the settings the paper does not name default to the experiment's (docs/algorithm.md)
+    assert cfg.n_simulations == 32 and agent.learning.refit == "step"
+
+
+def test_settings_objects_come_as_objects_or_dicts_and_reach_the_search():
+    agent = QCP("MlpPolicy", "qcp/CoopNav-3-v0", seed=0, rollout={"length": 5, "tail": "value"},
+                learning=LearningConfig(samples="tree"), admission={"threshold": "max"})
+    assert agent.rollout == RolloutConfig(length=5, tail="value") and agent.learning.samples == "tree"
+    assert (agent.search_config.rollout_length, agent.search_config.rollout_tail) == (5, "value")
+    assert agent.search_config.samples == "tree" and agent.rule.threshold == "max"
+    assert agent.admission == AdmissionConfig(threshold="max")
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"n_steps": 3}, "'n_steps' is now policy_steps"),
+    ({"learning_rate": 0.1}, "'learning_rate' is now alpha"),
+    ({"threshold": "max"}, r"'threshold' is now admission=\{'threshold': ...\}"),
+    ({"refit": "step"}, r"'refit' is now learning=\{'refit': ...\}"),
+    ({"tree_epsilon": 0.1}, "'tree_epsilon' was removed .* 0.0, which is now fixed"),
+    ({"horizn": 3}, "'horizn'.*[Dd]id you mean 'horizon'"),
+])
+def test_an_earlier_keyword_says_where_it_went(kwargs, message):
+    with pytest.raises(TypeError, match=message):
+        QCP("MlpPolicy", "qcp/CoopNav-3-v0", **kwargs)
+    with pytest.raises(ValueError, match=message):  # the factory (YAML configs, --set) says the same
+        make_agent("qcp", "qcp/CoopNav-3-v0", **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"learning": {"refit": "never"}}, "refit must be one of 'step'"),
+    ({"learning": {"samples": "best"}}, "samples must be one of 'tried', 'tree'"),
+    ({"rollout": {"length": 0}}, "rollout length must be an integer >= 1"),
+    ({"admission": {"treshold": "max"}}, "unknown admission field 'treshold'. Did you mean 'threshold'"),
+    ({"admission": "max"}, "admission must be a AdmissionConfig or a dict of its fields"),
+])
+def test_bad_settings_name_what_is_allowed(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        QCP("MlpPolicy", "qcp/CoopNav-3-v0", **kwargs)
+
+
+def test_a_registered_dict_is_updated_not_replaced_by_an_override():
+    agent = make_agent("qcp-q0", "qcp/CoopNav-3-v0", learning={"refit": "iteration"})
+    assert agent.learning == LearningConfig(refit="iteration", learn_values=False)
+
+
+def test_a_format_2_file_loads_with_the_behaviour_it_was_saved_with():
+    """tests/data/qcp_format2.zip was written by the format-2 code (commit 19a6189) with
+    ``n_steps=2, rollout_length=2, refit="step", samples="tree", threshold="max"``; the JSON beside
+    it holds what that agent predicted and planned."""
+    expected = json.loads((DATA / "qcp_format2.json").read_text())
+    agent = QCP.load(DATA / "qcp_format2.zip")
+    assert agent.policy_steps == 2 and agent.rollout == RolloutConfig(length=2)
+    assert agent.learning == LearningConfig(samples="tree", refit="step")
+    assert agent.admission.threshold == "max" and agent.eps_admissible == 0.2
+    assert agent.num_timesteps == expected["num_timesteps"]
+    probe = np.array(expected["probe_features"])
+    np.testing.assert_allclose(agent.policy.q_values(0, probe)[0], expected["q_values_agent0"], rtol=1e-12)
+    action = agent.plan(np.array(expected["plan_state"]), np.random.default_rng(7))
+    assert action.tolist() == expected["plan_action"]
+    agent.learn(2, reset_num_timesteps=False)  # and it goes on learning in today's format
+    assert agent.num_timesteps == expected["num_timesteps"] + 2
+
+
+def test_a_format_2_file_that_used_a_removed_knob_is_refused_with_the_format():
+    with pytest.raises(ModelFileError, match=r"format-2 planner .* tree_epsilon=0.1.* format 3"):
+        QCP.load(DATA / "qcp_format2_tree_epsilon.zip")
+
+
+def test_today_s_file_round_trips_its_settings(tmp_path):
+    agent = QCP("MlpPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, policy_steps=2, n_simulations=3,
+                rollout={"length": 2}, learning={"samples": "tree"}, admission={"delta": "variance"},
+                policy_kwargs={"max_steps": 20, "min_steps": 5})
+    agent.learn(2)
+    agent.save(tmp_path / "agent.zip")
+    loaded = QCP.load(tmp_path / "agent.zip")
+    assert (loaded.rollout, loaded.learning, loaded.admission) == (agent.rollout, agent.learning, agent.admission)
+    assert loaded.search_config == agent.search_config
