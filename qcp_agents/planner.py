@@ -19,6 +19,7 @@ from a checkpoint reproduces an uninterrupted run exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 import pathlib
@@ -34,6 +35,7 @@ from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecEnv
 
 from qcp_agents.config import LearningConfig, RolloutConfig
+from qcp_agents.dataset import AggregatedDataset, InputCodes, q_learning_targets
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
@@ -101,85 +103,23 @@ def model_file_missing(path) -> bool:
     return not (os.path.isfile(path) or os.path.isfile(f"{os.fspath(path)}.zip"))
 
 
-class AggregatedDataset:
-    """``D_j^{0:i}``: one agent's samples of all iterations: ``(s, a_j, Q^i_j(s, a_j))`` with the
-    reward ``r`` and successor ``s'`` they came from (so targets can be recomputed)."""
+@dataclasses.dataclass
+class _IterationTally:
+    """What one iteration's searches and steps add up to, until the iteration is closed."""
 
-    def __init__(self, n_features: int) -> None:
-        self.features = np.empty((0, n_features))
-        self.actions = np.empty(0, dtype=np.int64)
-        self.targets = np.empty(0)
-        self.rewards = np.empty(0)
-        self.next_features = np.empty((0, n_features))
-        self.next_terminal = np.empty(0, dtype=bool)
-        self.search_values = np.empty(0)
-        self.iterations = np.empty(0, dtype=np.int64)
+    expanded_keys: list = dataclasses.field(default_factory=list)
+    expanded: int = 0  # the paper's count: each expanded node's distinct successors
+    expansions: int = 0
+    steps: int = 0  # simulator steps: the searches' and the executed ones
+    refit_time: float = 0.0
+    rewards: list = dataclasses.field(default_factory=list)
+    successes: int = 0
 
-    def extend(self, iteration: int, **columns: np.ndarray) -> None:
-        n = len(columns["actions"])
-        columns["iterations"] = np.full(n, iteration, dtype=np.int64)
-        for name, value in columns.items():
-            setattr(self, name, np.concatenate([getattr(self, name), value]))
-
-    def __len__(self) -> int:
-        return len(self.actions)
-
-
-class InputCodes:
-    """One agent's samples as indices into the distinct ``Q-hat`` input rows they use
-    (:meth:`QPolicy.value_inputs`): each sample's ``(s, a)`` rows and its ``(s', a')`` rows for
-    every ``a'``. The dataset only grows and the inputs of a sample never change, so new samples
-    are encoded once, as they arrive, and an Eq. 1 relabel of the whole dataset predicts the
-    distinct rows alone (a lattice game's thousands of them instead of a sort of ``6 x`` the
-    dataset's rows at every refit)."""
-
-    def __init__(self) -> None:
-        self.table = np.empty((0, 0))  # the distinct input rows, in order of first use
-        self.index: dict[bytes, int] = {}
-        self.pair = np.empty((0, 1), dtype=np.int64)  # (N, 1): the row of (s, a)
-        self.after = np.empty((0, 1), dtype=np.int64)  # (N, A) or (N, 1): the rows of s' (every a')
-
-    def __len__(self) -> int:
-        return len(self.pair)
-
-    def _codes(self, x: np.ndarray, n: int, new: list[np.ndarray]) -> np.ndarray:
-        """``(n, rows per sample)`` codes of ``x``'s rows; rows not seen before go to ``new``."""
-        codes = np.empty(len(x), dtype=np.int64)
-        for i, row in enumerate(np.ascontiguousarray(x, dtype=np.float64)):
-            key = row.tobytes()
-            code = self.index.get(key)
-            if code is None:
-                code = self.index[key] = len(self.index)
-                new.append(row)
-            codes[i] = code
-        return codes.reshape(n, -1)
-
-    def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset) -> None:
-        """Encode the samples of ``data`` not encoded yet, sample by sample (its ``(s, a)`` row,
-        then its ``s'`` rows): the table is the same however the samples arrived in batches, so a
-        reloaded dataset, encoded at once, predicts bit for bit as the run that collected it."""
-        new_samples = slice(len(self), len(data))
-        n = len(data.actions[new_samples])
-        if n == 0:
-            return
-        pair = policy.value_inputs(agent, data.features[new_samples], data.actions[new_samples])
-        after = policy.value_inputs(agent, data.next_features[new_samples])
-        width = pair.shape[1]
-        rows = np.concatenate([pair.reshape(n, -1, width), after.reshape(n, -1, width)], axis=1)
-        new_rows: list[np.ndarray] = []
-        codes = self._codes(rows.reshape(-1, width), n, new_rows)
-        self.pair = np.concatenate([self.pair, codes[:, :1]])
-        self.after = np.concatenate([self.after.reshape(-1, codes.shape[1] - 1), codes[:, 1:]])
-        if new_rows:
-            self.table = np.concatenate([self.table.reshape(-1, width), np.stack(new_rows)])
-
-    def values(self, policy: QPolicy, agent: int, data: AggregatedDataset, rows: slice):
-        """``(Q-hat(s, a), max_a' Q-hat(s', a'))`` of the samples ``rows``, from one prediction of
-        the distinct input rows."""
-        q = policy.q_functions[agent].predict(self.table)[0]  # (distinct, 1) or (distinct, A)
-        q_sa = policy.values_from(q[self.pair[rows, 0]], data.actions[rows])
-        q_next = policy.values_from(q[self.after[rows].ravel()]).reshape(len(q_sa), -1).max(axis=1)
-        return q_sa, q_next
+    def add(self, result) -> None:
+        self.expanded_keys.extend(result.expanded_keys)
+        self.expanded += result.expanded_states
+        self.expansions += result.nodes_expanded
+        self.steps += result.simulator_steps
 
 
 class UCTPlanner(BaseAlgorithm):
@@ -274,6 +214,7 @@ class UCTPlanner(BaseAlgorithm):
             self.history: list[dict[str, float]] = []
             self._completed_timesteps = 0
         self._search = UCTSearch(self.game, self.search_config, self.rule) if self.game is not None else None
+        self._input_codes: dict[int, InputCodes] = {}  # derived from the datasets, rebuilt as they are used
 
     @staticmethod
     def _game_of(env: VecEnv) -> Scenario:
@@ -377,75 +318,78 @@ class UCTPlanner(BaseAlgorithm):
         return np.random.default_rng([self._base_seed, iteration])
 
     def _run_iteration(self, callback: BaseCallback) -> bool:
-        """One iteration of Alg. 1; the agent changes only when it completes. Returns False when a
-        callback asked to stop."""
+        """One iteration of Alg. 1 (T team steps, each searched by every agent, then executed).
+        Returns False when a callback asked to stop."""
         start = time.perf_counter()
         iteration = self.iteration + 1
         rng = self._iteration_rng(iteration)
-        n_agents = self.policy.n_agents
         self.env.seed(int(rng.integers(2**31)))
         self._last_obs = self.env.reset()
-        expanded_keys: list[bytes] = []
-        expanded = expansions = 0
-        steps = 0
-        refit_time = 0.0
-        executed_rewards = []
-        successes = 0
-        samples: list[list] = [[] for _ in range(n_agents)]
+        tally = _IterationTally()
+        samples: list[list] = [[] for _ in range(self.policy.n_agents)]
         keep_going = True
         for _ in range(self.policy_steps):
-            state = self.env.get_attr("state")[0]
-            planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
-            if self.learning.refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
-                results = (self._search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
-            else:  # Q-hat is fixed during the team step: the agents' searches run in lockstep
-                results = self._search.run_team(state, self.policy, rng, iteration)
-            for agent, result in enumerate(results):
-                planned[agent] = result.root_action
-                expanded_keys.extend(result.expanded_keys)
-                expanded += result.expanded_states
-                expansions += result.nodes_expanded
-                steps += result.simulator_steps
-                samples[agent].extend(result.samples)
-                if self.learning.refit == "search":
-                    refit_time += self._commit_samples({agent: samples[agent]}, iteration)
-                    samples[agent] = []
-            if self.learning.refit == "step":
-                refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
-                samples = [[] for _ in range(n_agents)]
-            joint = planned[None]  # the team acts as the planner does
-            new_obs, rewards, dones, infos = self.env.step(joint)  # SB3's names: callbacks read them
-            steps += 1
+            joint = self._search_step(self.env.get_attr("state")[0], rng, iteration, samples, tally)
+            new_obs, rewards, dones, infos = self.env.step(joint[None])  # SB3's names: callbacks read them
+            tally.steps += 1
             self.num_timesteps += 1
-            executed_rewards.append(float(rewards[0]))
-            successes += int(bool(dones[0]) and bool(infos[0].get("is_success", False)))
+            tally.rewards.append(float(rewards[0]))
+            tally.successes += int(bool(dones[0]) and bool(infos[0].get("is_success", False)))
             self._update_info_buffer(infos, dones)
             self._last_obs = new_obs
             callback.update_locals(locals())
             if not callback.on_step():
                 keep_going = False
                 break
-        refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
-        self.explored.add(expanded_keys)
-        self.expanded_total += expanded
-        self.simulator_steps += steps
+        tally.refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
+        self._close_iteration(iteration, tally, time.perf_counter() - start)
+        return keep_going
+
+    def _search_step(self, state: np.ndarray, rng: np.random.Generator, iteration: int, samples: list[list],
+                     tally: "_IterationTally") -> np.ndarray:
+        """Every agent's search from ``state``; their edges join ``samples`` (and are committed
+        as ``learning.refit`` says). Returns the joint action the searches recommend."""
+        refit = self.learning.refit
+        n_agents = self.policy.n_agents
+        planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
+        if refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
+            results = (self._search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
+        else:  # Q-hat is fixed during the team step: the agents' searches run in lockstep
+            results = self._search.run_team(state, self.policy, rng, iteration)
+        for agent, result in enumerate(results):
+            planned[agent] = result.root_action
+            tally.add(result)
+            samples[agent].extend(result.samples)
+            if refit == "search":
+                tally.refit_time += self._commit_samples({agent: samples[agent]}, iteration)
+                samples[agent].clear()
+        if refit == "step":
+            tally.refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
+            for agent_samples in samples:
+                agent_samples.clear()
+        return planned
+
+    def _close_iteration(self, iteration: int, tally: "_IterationTally", seconds: float) -> None:
+        """Count the iteration's states and steps and append its history entry."""
+        self.explored.add(tally.expanded_keys)
+        self.expanded_total += tally.expanded
+        self.simulator_steps += tally.steps
         self.iteration = iteration
         self._completed_timesteps = self.num_timesteps
         self.history.append({
             "iteration": iteration,
             "timesteps": self.num_timesteps,
-            "normalized_reward": float(np.mean(executed_rewards)),
+            "normalized_reward": float(np.mean(tally.rewards)),
             "explored_states": self.expanded_total,  # the paper's count, accumulated over iterations
-            "new_states": expanded,  # states expanded in this iteration (the figures' grey tops)
+            "new_states": tally.expanded,  # states expanded in this iteration (the figures' grey tops)
             "distinct_states": len(self.explored),  # distinct states the searches generated, all iterations
             "simulator_steps": self.simulator_steps,
-            "iteration_time": time.perf_counter() - start,
+            "iteration_time": seconds,
             "dataset_size": len(self.datasets[0]),
-            "nodes_expanded": expansions,
-            "successes": successes,
-            "refit_time": refit_time,
+            "nodes_expanded": tally.expansions,
+            "successes": tally.successes,
+            "refit_time": tally.refit_time,
         })
-        return keep_going
 
     def _commit_samples(self, samples: dict[int, list], iteration: int) -> float:
         """Eq. 1 targets for each agent's searched transitions (with the current ``Q-hat``),
@@ -477,19 +421,13 @@ class UCTPlanner(BaseAlgorithm):
         return time.perf_counter() - start
 
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
-        """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` with ``G = r + gamma max_a' Q-hat(s',a')``
-        (a terminal ``s'`` is absorbing, worth ``r / (1 - gamma)``) or the search's value."""
-        codes = self.__dict__.setdefault("_input_codes", {})
+        """Eq. 1 for ``rows`` of agent ``agent``'s dataset with the current ``Q-hat``."""
+        codes = self._input_codes
         if agent not in codes or len(codes[agent]) > len(data):  # new, loaded, or the dataset was replaced
             codes[agent] = InputCodes()
         codes[agent].extend(self.policy, agent, data)
         q_sa, q_next = codes[agent].values(self.policy, agent, data, rows)
-        if self.learning.target == "search_value":
-            ret = data.search_values[rows]
-        else:
-            reward, terminal = data.rewards[rows], data.next_terminal[rows]
-            ret = reward + self.gamma * np.where(terminal, reward / (1.0 - self.gamma), q_next)
-        return q_sa + self.alpha * (ret - q_sa)
+        return q_learning_targets(data, rows, q_sa, q_next, self.alpha, self.gamma, self.learning.target)
 
     # ------------------------------------------------------------------ persistence
     #: attributes that are rebuilt on load, never saved: the game and the search (from the env),

@@ -100,8 +100,8 @@ def test_values_are_the_means_of_q_values(coopnav, policy_cls, kwargs):
 @pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (GMMPolicy, {"inputs": "state", "view": "team"})])
 def test_the_relabel_s_encoded_inputs_give_the_policy_s_values(coopnav, policy_cls, kwargs):
     """The Eq. 1 relabel predicts each distinct input row once, from codes kept as the dataset grows
-    (qcp_agents.planner.InputCodes): the same Q-hat(s, a) and max_a' Q-hat(s', a') as ``values``."""
-    from qcp_agents.planner import AggregatedDataset, InputCodes
+    (qcp_agents.dataset.InputCodes): the same Q-hat(s, a) and max_a' Q-hat(s', a') as ``values``."""
+    from qcp_agents.dataset import AggregatedDataset, InputCodes
 
     game, test, _ = coopnav
     policy = fitted(policy_cls, game, 200, **kwargs)

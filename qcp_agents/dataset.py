@@ -1,0 +1,105 @@
+"""Alg. 1's data: each agent's aggregated dataset ``D_j^{0:i}``, its samples' ``Q-hat`` inputs as
+codes into the distinct rows they use, and the Eq. 1 targets recomputed from them at every refit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qcp_agents.policies import QPolicy
+
+
+class AggregatedDataset:
+    """``D_j^{0:i}``: one agent's samples of all iterations: ``(s, a_j, Q^i_j(s, a_j))`` with the
+    reward ``r`` and successor ``s'`` they came from (so targets can be recomputed)."""
+
+    def __init__(self, n_features: int) -> None:
+        self.features = np.empty((0, n_features))
+        self.actions = np.empty(0, dtype=np.int64)
+        self.targets = np.empty(0)
+        self.rewards = np.empty(0)
+        self.next_features = np.empty((0, n_features))
+        self.next_terminal = np.empty(0, dtype=bool)
+        self.search_values = np.empty(0)
+        self.iterations = np.empty(0, dtype=np.int64)
+
+    def extend(self, iteration: int, **columns: np.ndarray) -> None:
+        n = len(columns["actions"])
+        columns["iterations"] = np.full(n, iteration, dtype=np.int64)
+        for name, value in columns.items():
+            setattr(self, name, np.concatenate([getattr(self, name), value]))
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+class InputCodes:
+    """One agent's samples as indices into the distinct ``Q-hat`` input rows they use
+    (:meth:`QPolicy.value_inputs`): each sample's ``(s, a)`` rows and its ``(s', a')`` rows for
+    every ``a'``. The dataset only grows and the inputs of a sample never change, so new samples
+    are encoded once, as they arrive, and an Eq. 1 relabel of the whole dataset predicts the
+    distinct rows alone (a lattice game's thousands of them instead of a sort of ``6 x`` the
+    dataset's rows at every refit)."""
+
+    def __init__(self) -> None:
+        self.table = np.empty((0, 0))  # the distinct input rows, in order of first use
+        self.index: dict[bytes, int] = {}
+        self.pair = np.empty((0, 1), dtype=np.int64)  # (N, 1): the row of (s, a)
+        self.after = np.empty((0, 1), dtype=np.int64)  # (N, A) or (N, 1): the rows of s' (every a')
+
+    def __len__(self) -> int:
+        return len(self.pair)
+
+    def _codes(self, x: np.ndarray, n: int, new: list[np.ndarray]) -> np.ndarray:
+        """``(n, rows per sample)`` codes of ``x``'s rows; rows not seen before go to ``new``."""
+        codes = np.empty(len(x), dtype=np.int64)
+        for i, row in enumerate(np.ascontiguousarray(x, dtype=np.float64)):
+            key = row.tobytes()
+            code = self.index.get(key)
+            if code is None:
+                code = self.index[key] = len(self.index)
+                new.append(row)
+            codes[i] = code
+        return codes.reshape(n, -1)
+
+    def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset) -> None:
+        """Encode the samples of ``data`` not encoded yet, sample by sample (its ``(s, a)`` row,
+        then its ``s'`` rows): the table is the same however the samples arrived in batches, so a
+        reloaded dataset, encoded at once, predicts bit for bit as the run that collected it."""
+        new_samples = slice(len(self), len(data))
+        n = len(data.actions[new_samples])
+        if n == 0:
+            return
+        pair = policy.value_inputs(agent, data.features[new_samples], data.actions[new_samples])
+        after = policy.value_inputs(agent, data.next_features[new_samples])
+        width = pair.shape[1]
+        rows = np.concatenate([pair.reshape(n, -1, width), after.reshape(n, -1, width)], axis=1)
+        new_rows: list[np.ndarray] = []
+        codes = self._codes(rows.reshape(-1, width), n, new_rows)
+        self.pair = np.concatenate([self.pair, codes[:, :1]])
+        self.after = np.concatenate([self.after.reshape(-1, codes.shape[1] - 1), codes[:, 1:]])
+        if new_rows:
+            self.table = np.concatenate([self.table.reshape(-1, width), np.stack(new_rows)])
+
+    def values(self, policy: QPolicy, agent: int, data: AggregatedDataset, rows: slice):
+        """``(Q-hat(s, a), max_a' Q-hat(s', a'))`` of the samples ``rows``, from one prediction of
+        the distinct input rows."""
+        q = policy.q_functions[agent].predict(self.table)[0]  # (distinct, 1) or (distinct, A)
+        q_sa = policy.values_from(q[self.pair[rows, 0]], data.actions[rows])
+        q_next = policy.values_from(q[self.after[rows].ravel()]).reshape(len(q_sa), -1).max(axis=1)
+        return q_sa, q_next
+
+
+def q_learning_targets(data: AggregatedDataset, rows: slice, q_sa: np.ndarray, q_next: np.ndarray, alpha: float,
+                       gamma: float, target: str = "q_learning") -> np.ndarray:
+    """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` for ``rows`` of ``data``, with ``G = r + gamma
+    max_a' Q-hat(s',a')`` (a terminal ``s'`` is absorbing, worth ``r / (1 - gamma)``) or, with
+    ``target="search_value"``, the search's backed-up value of ``(s, a)``."""
+    if target == "search_value":
+        ret = data.search_values[rows]
+    else:
+        reward, terminal = data.rewards[rows], data.next_terminal[rows]
+        ret = reward + gamma * np.where(terminal, reward / (1.0 - gamma), q_next)
+    return q_sa + alpha * (ret - q_sa)
+
+
+__all__ = ["AggregatedDataset", "InputCodes", "q_learning_targets"]
