@@ -82,6 +82,7 @@ class QPolicy:
             raise ValueError(f"support_radius must be None or a positive number, got {support_radius!r}")
         self.support_radius = None if support_radius is None else float(support_radius)
         self._support: dict[int, tuple] = {}
+        self._cache: dict[bytes, tuple] = {}  # features row -> (means, variances, greedy action); see _lookup
         if action_variance not in ("gap", "approximator"):
             raise ValueError(f"action_variance must be 'gap' or 'approximator', got {action_variance!r}")
         self.action_variance = action_variance
@@ -252,7 +253,7 @@ class QPolicy:
         """``(mean (n, A), variance (n, A), greedy joint action (n,))`` per row, cached; without
         ``variance`` an entry may hold None for it (computed when it is first asked for)."""
         features = np.ascontiguousarray(features, dtype=np.float64)
-        cache = self.__dict__.setdefault("_cache", {})
+        cache = self._cache
         keys = [row.tobytes() for row in features]
         missing = [i for i, k in enumerate(keys) if k not in cache or (variance and cache[k][1] is None)]
         if missing:
@@ -268,7 +269,7 @@ class QPolicy:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        state.pop("_cache", None)  # derived, rebuilt on demand
+        state["_cache"] = {}  # derived, rebuilt on demand
         return state
 
     def greedy(self, features: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -301,7 +302,7 @@ class QPolicy:
                              f"missing {missing if strict else []}")
         for key, q_state in state.items():
             self.q_functions[int(key.rsplit(".", 1)[1])].load_state_dict(q_state)
-        self.__dict__.pop("_cache", None)
+        self._cache.clear()
 
     # ------------------------------------------------------------------ data support
     def update_support(self, agent: int, features: np.ndarray, actions: np.ndarray) -> None:
@@ -358,7 +359,7 @@ class QPolicy:
         self.q_function_class.fit_many(work)
         for agent, features, actions, _ in jobs:
             self.update_support(agent, features, actions)
-        self.__dict__.pop("_cache", None)
+        self._cache.clear()
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(n_agents={self.n_agents}, inputs={self.inputs!r}, view={self.view!r}, "

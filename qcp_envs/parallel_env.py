@@ -12,6 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from qcp_envs.core import Scenario
+from qcp_envs.episode import Episode
 from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
 
@@ -40,8 +41,7 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         f_low, f_high = scenario.feature_bounds
         self.state_space = spaces.Box(f_low.astype(np.float32), f_high.astype(np.float32), dtype=np.float32)
         self._rng = np.random.default_rng()
-        self._state: np.ndarray | None = None
-        self._cycles = 0
+        self._episode = Episode(scenario)
         self._renderer = Renderer(scenario, self.render_mode, self.metadata["name"], RENDER_FPS)
 
     # spaces are built once so that repeated calls return the same object (PettingZoo checks identity)
@@ -59,25 +59,17 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self._state = self.model.initial_state(self._rng)
+        state = self._episode.start(self._rng)
         self.agents = self.possible_agents[:]
-        self._cycles = 0
-        obs = self.model.observations(self._state[None])[0]
+        obs = self.model.observations(state[None])[0]
         if self.render_mode == "human":
             self.render()
         return {a: obs[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
-        if self._state is None:
-            raise RuntimeError("step() called before reset(); call reset() to start an episode")
-        if not self.agents:
-            raise RuntimeError("step() called after the episode ended; call reset() to start a new one")
+        self._episode.check_running()
         joint = self.model.check_action_dict(actions, self.agents)
-        result = self.model.step_batch(self._state[None], joint[None], self._rng)
-        self._state = result.states[0]
-        self._cycles += 1
-        terminated = bool(result.terminated[0])
-        truncated = not terminated and self._cycles >= self.max_cycles
+        result, terminated, truncated = self._episode.advance(joint, self._rng)
         reward = float(result.rewards[0])
         obs = self.model.observations(result.states)[0]
         agents = self.agents
@@ -95,12 +87,12 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
 
     def state(self) -> np.ndarray:
         """The global state: the team's feature vector (float32)."""
-        if self._state is None:
+        if self._episode.state is None:
             raise RuntimeError("state() called before reset()")
-        return self.model.features(self._state[None])[0].astype(np.float32)
+        return self.model.features(self._episode.state[None])[0].astype(np.float32)
 
     def render(self):
-        return self._renderer.render(self._state)
+        return self._renderer.render(self._episode.state)
 
     def close(self) -> None:
         self._renderer.close()

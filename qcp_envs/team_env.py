@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from qcp_envs.core import Scenario
+from qcp_envs.episode import Episode
 from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
 
@@ -35,37 +36,26 @@ class TeamEnv(gym.Env):
         self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.action_space = spaces.MultiDiscrete(np.full(scenario.n_agents, scenario.n_actions, dtype=np.int64))
         self.max_cycles = scenario.max_cycles
-        self._state: np.ndarray | None = None
-        self._done = False
-        self._cycles = 0
+        self._episode = Episode(scenario)
         self._renderer = Renderer(scenario, self.render_mode, type(scenario).__name__, RENDER_FPS)
 
     @property
     def state(self) -> np.ndarray | None:
         """The current raw model state (a copy), e.g. to start a planner's search from it."""
-        return None if self._state is None else self._state.copy()
+        state = self._episode.state
+        return None if state is None else state.copy()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self._state = self.model.initial_state(self.np_random)
-        self._done = False
-        self._cycles = 0
+        self._episode.start(self.np_random)
         if self.render_mode == "human":
             self.render()
         return self._observe(), {}
 
     def step(self, action):
-        if self._state is None:
-            raise RuntimeError("step() called before reset(); call reset() to start an episode")
-        if self._done:
-            raise RuntimeError("step() called after the episode ended; call reset() to start a new one")
+        self._episode.check_running()
         joint = self.model.check_joint_actions(action)
-        result = self.model.step_batch(self._state[None], joint[None], self.np_random)
-        self._state = result.states[0]
-        self._cycles += 1
-        terminated = bool(result.terminated[0])
-        truncated = not terminated and self._cycles >= self.max_cycles
-        self._done = terminated or truncated
+        result, terminated, truncated = self._episode.advance(joint, self.np_random)
         info = {"slipped": result.slipped[0].copy(), "executed_action": result.executed[0].copy(),
                 "is_success": terminated}
         if self.render_mode == "human":
@@ -73,10 +63,10 @@ class TeamEnv(gym.Env):
         return self._observe(), float(result.rewards[0]), terminated, truncated, info
 
     def _observe(self) -> np.ndarray:
-        return self.model.features(self._state[None])[0].astype(np.float32)
+        return self.model.features(self._episode.state[None])[0].astype(np.float32)
 
     def render(self):
-        return self._renderer.render(self._state)
+        return self._renderer.render(self._episode.state)
 
     def close(self) -> None:
         self._renderer.close()

@@ -17,6 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from qcp_envs.core import Scenario
+from qcp_envs.episode import truncated as episode_truncated
 from qcp_envs.checks import check_positive_int
 from qcp_envs.rendering import RENDER_FPS, Renderer
 
@@ -141,7 +142,7 @@ class TeamVectorEnv(VectorEnv):
             self.states[rows] = next_states
             self._cycles[rows] += 1
             rewards[rows], terminated[rows] = r, success
-            truncated[rows] = ~success & (self._cycles[rows] >= self.max_cycles)  # the shell's limit
+            truncated[rows] = episode_truncated(self._cycles[rows], success, self.max_cycles)  # the game's limit
             if self.max_episode_steps is not None:  # TimeLimit's: truncates a success at the limit too
                 truncated[rows] |= self._cycles[rows] >= self.max_episode_steps
         ended = terminated | truncated

@@ -44,7 +44,7 @@ def parallel_envs():
 def test_fuzzed_parallel_actions_are_valid_or_refused(parallel_envs, env_id, values, extra):
     env = parallel_envs[env_id]
     env.reset(seed=0)
-    before = env.model.features(env._state[None]).copy()
+    before = env.model.features(env._episode.state[None]).copy()
     actions = dict(zip(env.agents, values))
     if extra:
         actions["intruder"] = 0
@@ -57,7 +57,7 @@ def test_fuzzed_parallel_actions_are_valid_or_refused(parallel_envs, env_id, val
     else:
         with pytest.raises(ValueError):
             env.step(actions)
-        assert np.array_equal(env.model.features(env._state[None]), before), "a refused step changed the state"
+        assert np.array_equal(env.model.features(env._episode.state[None]), before), "a refused step changed the state"
 
 
 def _is_valid_action(value, n):
@@ -179,7 +179,7 @@ def test_memory_grows_only_with_the_aggregated_dataset_and_explored_states():
     agent.learn(4)
 
     def footprint():
-        agent.policy.__dict__.pop("_cache", None)  # bounded (cache_size), not growth
+        agent.policy._cache.clear()  # bounded (cache_size), not growth
         gc.collect()
         data = sum(sum(v.nbytes for v in vars(d).values() if isinstance(v, np.ndarray)) for d in agent.datasets)
         model = len(pickle.dumps(agent.policy))  # the fitted mixtures: their size follows K, not N
