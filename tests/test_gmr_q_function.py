@@ -1,4 +1,6 @@
-"""Tests of qcp_agents.gmr and qcp_agents.q_functions (GMR and MLP Q-functions)."""
+"""Tests of qcp_agents.q_functions.gmr_q: GMRQFunction (the fast prediction against the mixture math
+and the gmr package, the BIC's choice of K, degenerate data, determinism) and its incremental
+refits (warm_start, reselect_every, reselect_growth, max_fit_samples)."""
 
 from __future__ import annotations
 
@@ -9,60 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from q_function_data import MODES, assert_sane, degenerate_cases, random_mixture, simple_data, simple_q
 
 from qcp_agents import gmr as G
-from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
-
-MODES = ("joint", "per_action")
-
-
-def random_spd(rng, d, scale=1.0):
-    a = rng.normal(size=(d, d))
-    return scale * (a @ a.T / d + 0.3 * np.eye(d))
-
-
-def random_mixture(rng, k, d):
-    w = rng.dirichlet(np.ones(k) * 2)
-    means = rng.normal(0, 2, (k, d))
-    covs = np.stack([random_spd(rng, d) for _ in range(k)])
-    return G.Mixture(w, means, covs)
-
-
-def simple_q(x, a):
-    return np.sin(2 * x[:, 0]) * (a - 1.5) + 0.5 * a + 0.3 * x[:, 1]
-
-
-def simple_data(n, f=3, n_actions=4, seed=0, noise=0.02):
-    rng = np.random.default_rng(seed)
-    x = rng.uniform(-1, 1, (n, f))
-    a = rng.integers(0, n_actions, n)
-    return x, a, simple_q(x, a) + noise * rng.normal(size=n)
-
-
-def assert_sane(mean, var, shape):
-    assert mean.shape == shape and var.shape == shape
-    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var))
-    assert np.all(var > 0)
-
-
-# ------------------------------------------------------------------------------------------
-# Pure Gaussian-mixture math
-# ------------------------------------------------------------------------------------------
-
-
-def test_single_gaussian_conditional_matches_closed_form():
-    rng = np.random.default_rng(0)
-    d = 6
-    mu = rng.normal(size=d)
-    S = random_spd(rng, d)
-    mix = G.Mixture(np.ones(1), mu[None], S[None])
-    X = rng.normal(size=(50, d - 1)) * 3
-    mean, var = G.gmr_predict(mix, X)
-    Sxx, Sxy, Syy = S[:-1, :-1], S[:-1, -1], S[-1, -1]
-    expected = mu[-1] + (X - mu[:-1]) @ np.linalg.solve(Sxx, Sxy)
-    expected_var = Syy - Sxy @ np.linalg.solve(Sxx, Sxy)
-    np.testing.assert_allclose(mean, expected, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(var, expected_var, rtol=1e-12)
+from qcp_agents.q_functions import GMRQFunction
 
 
 def test_gmrqfunction_k1_matches_closed_form_of_its_gaussian():
@@ -76,21 +28,6 @@ def test_gmrqfunction_k1_matches_closed_form_of_its_gaussian():
     mean, var = q.predict_actions(x[:20], a[:20])
     np.testing.assert_allclose(mean, expected, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(var, Syy - Sxy @ np.linalg.solve(Sxx, Sxy), rtol=1e-10)
-
-
-def test_gmr_matches_gmr_package_mean_and_variance():
-    gmr = pytest.importorskip("gmr")
-    rng = np.random.default_rng(1)
-    k, d = 4, 5
-    mix = random_mixture(rng, k, d)
-    g = gmr.GMM(n_components=k, priors=mix.weights, means=mix.means, covariances=mix.covariances)
-    X = rng.normal(0, 2, (40, d - 1))
-    mean, var = G.gmr_predict(mix, X)
-    np.testing.assert_allclose(mean, g.predict(np.arange(d - 1), X)[:, 0], rtol=1e-9, atol=1e-9)
-    for i in range(0, 40, 7):  # variance: gmr's conditional mixture collapsed to one Gaussian
-        cond = g.condition(np.arange(d - 1), X[i]).to_mvn()
-        np.testing.assert_allclose(mean[i], cond.mean[0], rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(var[i], cond.covariance[0, 0], rtol=1e-8, atol=1e-10)
 
 
 def test_fast_path_matches_gmr_package_on_fitted_joint_mixture():
@@ -151,35 +88,6 @@ def test_far_away_inputs_do_not_give_nan():
         assert_sane(*q.predict(np.array([[1e6, -1e6, 1e6], [1e200, 0.0, -1e200]])), (2, 4))
 
 
-def test_log_likelihood_matches_scipy():
-    from scipy.stats import multivariate_normal
-
-    rng = np.random.default_rng(4)
-    mix = random_mixture(rng, 3, 3)
-    X = rng.normal(size=(20, 3))
-    dens = sum(w * multivariate_normal(m, c).pdf(X)
-               for w, m, c in zip(mix.weights, mix.means, mix.covariances))
-    np.testing.assert_allclose(G.log_likelihood(mix, X), np.log(dens), rtol=1e-10)
-
-
-def test_bic_picks_one_component_on_gaussian_data():
-    rng = np.random.default_rng(5)
-    X = rng.multivariate_normal(np.zeros(3), random_spd(rng, 3), size=2000)
-    sel = G.fit_gmm_bic(X, max_components=5, seed=0)
-    assert sel.n_components == 1
-    assert sel.held_out and sel.refit and sel.n_test == 500
-    assert set(sel.bic) == {1, 2, 3, 4, 5}
-
-
-def test_bic_picks_several_components_on_multimodal_data():
-    rng = np.random.default_rng(6)
-    centres = np.array([[0, 0, 0], [6, 0, 0], [0, 6, 6]], dtype=float)
-    X = centres[rng.integers(0, 3, 2000)] + rng.normal(0, 0.5, (2000, 3))
-    sel = G.fit_gmm_bic(X, max_components=5, seed=0)
-    assert sel.n_components == 3
-    assert min(sel.bic, key=sel.bic.get) == 3
-
-
 def test_gmrqfunction_bic_k1_on_linear_gaussian_and_k_gt_1_on_clusters():
     rng = np.random.default_rng(7)
     x = rng.normal(size=(1500, 2))
@@ -195,23 +103,6 @@ def test_gmrqfunction_bic_k1_on_linear_gaussian_and_k_gt_1_on_clusters():
     xc = centres[comp] + 0.3 * rng.normal(size=(1500, 2))
     qc = GMRQFunction(2, 2, mode="per_action", seed=0).fit(xc, a, comp + 0.1 * a)
     assert np.all(qc.n_components_ > 1)
-
-
-# ------------------------------------------------------------------------------------------
-# GMRQFunction behaviour
-# ------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
-def test_prior_before_fit(cls):
-    q = cls(3, 4, prior_variance=2.5)
-    assert isinstance(q, QFunction) and not q.is_fitted and q.n_samples_fitted == 0
-    mean, var = q.predict(np.zeros((2, 3)))
-    np.testing.assert_array_equal(mean, np.zeros((2, 4)))
-    np.testing.assert_array_equal(var, np.full((2, 4), 2.5))
-    m, v = q.predict_actions(np.zeros((3, 3)), [0, 1, 3])
-    np.testing.assert_array_equal(m, 0.0)
-    np.testing.assert_array_equal(v, 2.5)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -253,32 +144,10 @@ def test_gmr_pickle_round_trip(mode):
     assert pickle.loads(pickle.dumps(GMRQFunction(3, 4))).predict(x[:1])[0].sum() == 0
 
 
-def _degenerate_cases():
-    rng = np.random.default_rng(13)
-    x = rng.normal(size=(40, 3))
-    a = rng.integers(0, 4, 40)
-    y = rng.normal(size=40)
-    collinear = np.column_stack([x[:, 0], 2 * x[:, 0] + 1, -x[:, 0]])
-    return {
-        "one_sample": (x[:1], a[:1], y[:1]),
-        "two_samples": (x[:2], a[:2], y[:2]),
-        "fewer_than_components": (x[:4], a[:4], y[:4]),
-        "constant_q": (x, a, np.full(40, 3.25)),
-        "constant_feature": (np.column_stack([x[:, :2], np.full(40, 7.0)]), a, y),
-        "all_features_constant": (np.full((40, 3), -1.0), a, y),
-        "collinear_features": (collinear, a, y),
-        "identical_states": (np.repeat(x[:1], 40, axis=0), a, y),
-        "identical_samples": (np.repeat(x[:1], 40, axis=0), np.zeros(40, int), np.ones(40)),
-        "one_action_only": (x, np.full(40, 2), y),
-        "huge_scale": (x * 1e6, a, y * 1e5),
-        "tiny_scale": (x * 1e-8, a, y * 1e-9),
-    }
-
-
 @pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("case", list(_degenerate_cases()))
+@pytest.mark.parametrize("case", list(degenerate_cases()))
 def test_gmr_degenerate_data_never_nan(mode, case):
-    x, a, y = _degenerate_cases()[case]
+    x, a, y = degenerate_cases()[case]
     q = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0).fit(x, a, y)
     assert q.is_fitted
     rng = np.random.default_rng(0)
@@ -336,67 +205,13 @@ def test_gmr_never_nan_property(data, acts, mode, round_to):
     assert_sane(*q.predict(probe), (probe.shape[0], 3))
 
 
-# ------------------------------------------------------------------------------------------
-# Validation
-# ------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
-def test_validation_errors_name_the_argument(cls):
-    q = cls(3, 4)
-    x, a, y = simple_data(10)
-    cases = [
-        ((x[:, :2], a, y), "features"),
-        ((x[0], a, y), "features"),
-        ((np.where(np.arange(30).reshape(10, 3) == 4, np.nan, x), a, y), "features"),
-        ((np.where(np.arange(30).reshape(10, 3) == 4, np.inf, x), a, y), "features"),
-        ((x, a[:9], y), "actions"),
-        ((x, np.r_[a[:9], 4], y), "actions"),
-        ((x, np.r_[a[:9], -1], y), "actions"),
-        ((x, a + 0.5, y), "actions"),
-        ((x, a.astype(str), y), "actions"),
-        ((x, a, y[:8]), "targets"),
-        ((x, a, np.r_[y[:9], np.nan]), "targets"),
-        ((x, a, y[:, None]), "targets"),
-        ((x[:0], a[:0], y[:0]), "features"),
-    ]
-    for args, name in cases:
-        with pytest.raises(ValueError, match=name):
-            q.fit(*args)
-    q.fit(x, a.astype(float), y)  # integral floats are accepted
-    with pytest.raises(ValueError, match=r"features.*\(B, n_features=3\)"):
-        q.predict(np.zeros((2, 4)))
-    with pytest.raises(ValueError, match="features must be finite"):
-        q.predict(np.array([[0.0, np.nan, 1.0]]))
-    with pytest.raises(ValueError, match="actions"):
-        q.predict_actions(np.zeros((2, 3)), [0, 7])
-    with pytest.raises(ValueError, match="actions"):
-        q.predict_actions(np.zeros((2, 3)), [0])
-
-
-def test_constructor_validation():
-    with pytest.raises(ValueError, match="mode"):
-        GMRQFunction(3, 4, mode="shared")
-    with pytest.raises(ValueError, match="n_actions"):
-        GMRQFunction(3, 0)
-    with pytest.raises(ValueError, match="max_components"):
-        GMRQFunction(3, 4, max_components=0)
-    with pytest.raises(ValueError, match="held_out_fraction"):
-        GMRQFunction(3, 4, held_out_fraction=1.0)
-    with pytest.raises(ValueError, match="prior_variance"):
-        MLPQFunction(3, 4, prior_variance=0.0)
-    with pytest.raises(ValueError, match="seed"):
-        MLPQFunction(3, 4, seed=-1)
-    with pytest.raises(ValueError, match="criterion"):
-        GMRQFunction(3, 4, criterion="aic")
-
-
 def test_fit_does_not_leave_thread_limits_changed():
     from threadpoolctl import threadpool_info
 
     before = [i["num_threads"] for i in threadpool_info()]
     GMRQFunction(3, 4, seed=0).fit(*simple_data(200))
     assert [i["num_threads"] for i in threadpool_info()] == before
+
 
 
 # ------------------------------------------------------------------------------------------
@@ -436,26 +251,6 @@ def _grow(qs, x, a, y, sizes):
     for n in sizes:
         for q in qs:
             q.fit(x[:n], a[:n], y[:n])
-
-
-def test_em_from_matches_sklearn_em_with_the_same_initialisation():
-    from sklearn.mixture import GaussianMixture
-
-    rng = np.random.default_rng(0)
-    X = np.vstack([rng.normal(m, 1.0, (300, 3)) for m in (-3.0, 0.0, 3.0)])
-    init = random_mixture(rng, 3, 3)
-    ours, n_iter = G.em_from(X, init, reg_covar=1e-4, max_iter=7, tol=1e-12)
-    gm = GaussianMixture(3, covariance_type="full", reg_covar=1e-4, max_iter=7, tol=1e-12,
-                         weights_init=init.weights, means_init=init.means,
-                         precisions_init=np.linalg.inv(init.covariances), random_state=0)
-    import warnings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        gm.fit(X)
-    assert n_iter == 7
-    np.testing.assert_allclose(ours.weights, gm.weights_, rtol=1e-8)
-    np.testing.assert_allclose(ours.means, gm.means_, rtol=1e-8, atol=1e-10)
-    np.testing.assert_allclose(ours.covariances, gm.covariances_, rtol=1e-7, atol=1e-10)
 
 
 def test_previous_mixture_is_mapped_into_the_new_standardisation():
@@ -598,7 +393,7 @@ def test_incremental_options_on_degenerate_data_never_crash(mode, opt):
     rng = np.random.default_rng(0)
     q = GMRQFunction(3, 4, max_components=5, mode=mode, seed=0, **INCREMENTAL[opt])
     q.fit(x, a, y)
-    for case, (xd, ad, yd) in _degenerate_cases().items():
+    for case, (xd, ad, yd) in degenerate_cases().items():
         for i, data in enumerate(((xd, ad, yd),
                                   (np.vstack([x, xd]), np.r_[a, ad], np.r_[y, yd]))):
             q.fit(*data)
@@ -646,75 +441,3 @@ def test_incremental_constructor_validation():
                          (dict(max_fit_samples=True), "max_fit_samples")):
         with pytest.raises(ValueError, match=name):
             GMRQFunction(3, 4, **kwargs)
-
-
-# ------------------------------------------------------------------------------------------
-# MLPQFunction
-# ------------------------------------------------------------------------------------------
-
-
-def test_mlp_fits_a_simple_q_function():  # its fit time is measured by benchmarks/, not asserted here
-    x, a, y = simple_data(3000, seed=20)
-    q = MLPQFunction(3, 4, seed=0)
-    q.fit(x, a, y)
-    xt, at, _ = simple_data(1000, seed=21)
-    mean, var = q.predict_actions(xt, at)
-    truth = simple_q(xt, at)
-    assert np.sqrt(np.mean((mean - truth) ** 2)) < 0.15 * truth.std()
-    assert np.all(var > 0)
-    # predictive variance grows away from the data
-    far = q.predict(xt * 8)[1].mean()
-    assert far > 2 * var.mean()
-
-
-def test_mlp_deterministic_and_seed_dependent():
-    x, a, y = simple_data(400, seed=22)
-    kw = dict(epochs=5, min_steps=30)
-    q1 = MLPQFunction(3, 4, seed=7, **kw).fit(x, a, y)
-    q2 = MLPQFunction(3, 4, seed=7, **kw).fit(x, a, y)
-    q3 = MLPQFunction(3, 4, seed=8, **kw).fit(x, a, y)
-    for r1, r2 in zip(q1.predict(x), q2.predict(x)):
-        np.testing.assert_array_equal(r1, r2)
-    assert not np.array_equal(q1.predict(x)[0], q3.predict(x)[0])
-
-
-def test_mlp_does_not_touch_global_torch_state():
-    import torch
-
-    threads = torch.get_num_threads()
-    rng_state = torch.get_rng_state().clone()
-    MLPQFunction(3, 4, seed=0, epochs=2, min_steps=10).fit(*simple_data(100))
-    assert torch.get_num_threads() == threads
-    assert torch.equal(torch.get_rng_state(), rng_state)
-
-
-def test_mlp_pickle_round_trip():
-    x, a, y = simple_data(300, seed=23)
-    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=60).fit(x, a, y)
-    blob = pickle.dumps(q)
-    q2 = pickle.loads(blob)
-    for r1, r2 in zip(q.predict(x), q2.predict(x)):
-        np.testing.assert_array_equal(r1, r2)
-    assert b"torch" not in blob  # plain numpy weights
-
-
-@pytest.mark.parametrize("case", ["one_sample", "constant_q", "identical_states",
-                                  "all_features_constant", "one_action_only", "huge_scale"])
-def test_mlp_degenerate_data(case):
-    x, a, y = _degenerate_cases()[case]
-    # constant_q: enough gradient steps to converge (60 left seed 0 at 0.082 of a 0.1 tolerance)
-    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=600 if case == "constant_q" else 60).fit(x, a, y)
-    probe = np.vstack([x[:3], np.full((1, 3), 1e4)])
-    mean, var = q.predict(probe)
-    assert_sane(mean, var, (probe.shape[0], 4))
-    if case == "constant_q":
-        np.testing.assert_allclose(mean[:3], 3.25, atol=0.1)
-    unseen = q.samples_per_action_ == 0
-    np.testing.assert_array_equal(mean[:, unseen], 0.0)
-    np.testing.assert_array_equal(var[:, unseen], q.prior_variance)
-
-
-def test_mlp_single_member_ensemble():
-    x, a, y = simple_data(200, seed=24)
-    q = MLPQFunction(3, 4, n_ensemble=1, seed=0, epochs=3, min_steps=20).fit(x, a, y)
-    assert_sane(*q.predict(x[:5]), (5, 4))

@@ -1,0 +1,221 @@
+"""What every Q-function approximator shares: the :class:`QFunction` base class (input checks, the
+prior before the first fit, ``fit`` / ``fit_many`` / ``predict`` / ``state_dict``) and two small
+numerics, :func:`blocked_matmul` (big batches in single-threaded BLAS blocks) and
+:func:`standardiser` (column means and scales)."""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+
+from qcp_envs.checks import check_positive_float, check_positive_int, check_seed
+
+#: a BLAS call with m*n*k at most this many multiply-adds stays single-threaded in OpenBLAS
+#: (SMP_THRESHOLD_MIN * GEMM_MULTITHREAD_THRESHOLD); keeping big batches in such blocks avoids the
+#: 5-30x slow-downs of multithreaded GEMM on small matrices when other processes load the cores.
+_BLOCK_MNK = 65536 * 4
+
+
+def blocked_matmul(u: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``u @ W`` for a 2-D ``W``, computed in row blocks small enough for one BLAS thread."""
+    rows = max(64, _BLOCK_MNK // (W.shape[0] * W.shape[1]))
+    B = u.shape[0]
+    if B <= rows:
+        return u @ W
+    out = np.empty((B, W.shape[1]), dtype=np.result_type(u, W))
+    for i in range(0, B, rows):
+        np.matmul(u[i:i + rows], W, out=out[i:i + rows])
+    return out
+
+
+
+def standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column means and scales; a (near-)constant column gets scale 1 so nothing divides by 0."""
+    mean = x.mean(axis=0)
+    std = x.std(axis=0)
+    tiny = 1e-12 * np.maximum(1.0, np.abs(mean))
+    std = np.where(std > tiny, std, 1.0)
+    return mean, std
+
+
+class QFunction:
+    """Base class of Q-CP's action-value approximators.
+
+    Subclasses implement :meth:`_fit` and :meth:`_predict` (and may override
+    :meth:`_predict_actions`); the base class validates every input, answers the prior before
+    the first fit and keeps the bookkeeping.
+
+    :param n_features: F, length of a state's feature vector.
+    :param n_actions: A, number of discrete actions of the agent.
+    :param seed: None or an int; the same data and seed give bit-identical predictions.
+    :param prior_variance: predictive variance returned before any fit (mean is ``Q^0 = 0``),
+        and for an action that has no sample at all.
+    """
+
+    def __init__(self, n_features: int, n_actions: int, seed: int | None = None,
+                 prior_variance: float = 1.0) -> None:
+        self.n_features = check_positive_int("n_features", n_features)
+        self.n_actions = check_positive_int("n_actions", n_actions)
+        self.seed = check_seed(seed)
+        self.prior_variance = check_positive_float("prior_variance", prior_variance)
+        self.n_samples_fitted = 0
+        self.fit_seconds_ = 0.0
+        self.samples_per_action_ = np.zeros(self.n_actions, dtype=np.int64)
+
+    # -- validation ---------------------------------------------------------------------------
+
+    def _check_features(self, features, name: str = "features") -> np.ndarray:
+        try:
+            x = np.asarray(features, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a numeric array of shape (B, {self.n_features}), "
+                             f"got {type(features).__name__}") from None
+        if x.ndim != 2 or x.shape[1] != self.n_features:
+            raise ValueError(f"{name} must have shape (B, n_features={self.n_features}), "
+                             f"got shape {x.shape}")
+        if not np.isfinite(x).all():
+            bad = np.argwhere(~np.isfinite(x))[0]
+            raise ValueError(f"{name} must be finite, got {x[tuple(bad)]} at index "
+                             f"{tuple(int(i) for i in bad)}")
+        return x
+
+    def _check_actions(self, actions, n_rows: int, name: str = "actions") -> np.ndarray:
+        a = np.asarray(actions)
+        if a.ndim != 1 or a.shape[0] != n_rows:
+            raise ValueError(f"{name} must have shape ({n_rows},) to match the features, "
+                             f"got shape {a.shape}")
+        if a.dtype.kind in "iu":
+            ai = a.astype(np.int64, copy=False)
+        elif a.dtype.kind == "f":
+            if not np.isfinite(a).all() or np.any(a != np.round(a)):
+                raise ValueError(f"{name} must hold integers in [0, {self.n_actions}), got "
+                                 f"non-integer values such as {a[a != np.round(a)][:3]}")
+            ai = a.astype(np.int64)
+        else:
+            raise ValueError(f"{name} must be an integer array, got dtype {a.dtype}")
+        if ai.size and (ai.min() < 0 or ai.max() >= self.n_actions):
+            bad = ai[(ai < 0) | (ai >= self.n_actions)][0]
+            raise ValueError(f"{name} must lie in [0, n_actions={self.n_actions}), got {bad}")
+        return ai
+
+    def _check_targets(self, targets, n_rows: int) -> np.ndarray:
+        try:
+            y = np.asarray(targets, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError("targets must be a numeric array of shape (N,)") from None
+        if y.ndim != 1 or y.shape[0] != n_rows:
+            raise ValueError(f"targets must have shape ({n_rows},) to match the features, "
+                             f"got shape {y.shape}")
+        if not np.isfinite(y).all():
+            i = int(np.flatnonzero(~np.isfinite(y))[0])
+            raise ValueError(f"targets must be finite, got {y[i]} at index {i}")
+        return y
+
+    # -- public API ---------------------------------------------------------------------------
+
+    @property
+    def is_fitted(self) -> bool:
+        """True once :meth:`fit` has succeeded."""
+        return self.n_samples_fitted > 0
+
+    def fit(self, features, actions, targets) -> "QFunction":
+        """Fit on the whole dataset: from scratch, unless the subclass was built with an
+        incremental option (GMRQFunction's ``warm_start`` / ``reselect_every`` /
+        ``reselect_growth``, MLPQFunction's ``warm_start``), which reuse the previous fit.
+
+        :param features: ``(N, F)`` finite floats, N >= 1.
+        :param actions: ``(N,)`` integers in ``[0, n_actions)``.
+        :param targets: ``(N,)`` finite floats (the Q-learning targets of Eq. 1).
+        :return: self.
+        """
+        type(self).fit_many([(self, features, actions, targets)])
+        return self
+
+    @classmethod
+    def fit_many(cls, jobs: list) -> None:
+        """Fit several approximators of this class, each on its own ``(q, features, actions,
+        targets)``: what :meth:`fit` does for each, in one go where the subclass can batch the
+        work (MLPQFunction trains all their ensembles in one loop)."""
+        checked = []
+        for q, features, actions, targets in jobs:
+            x = q._check_features(features)
+            if x.shape[0] == 0:
+                raise ValueError("features must contain at least one sample, got shape "
+                                 f"{x.shape}")
+            checked.append((q, x, q._check_actions(actions, x.shape[0]), q._check_targets(targets, x.shape[0])))
+        start = time.perf_counter()
+        cls._fit_many(checked)
+        seconds = (time.perf_counter() - start) / max(len(checked), 1)
+        for q, x, a, _ in checked:
+            q.fit_seconds_ = seconds
+            q.n_samples_fitted = int(x.shape[0])
+            q.samples_per_action_ = np.bincount(a, minlength=q.n_actions).astype(np.int64)
+
+    @classmethod
+    def _fit_many(cls, checked: list) -> None:
+        for q, x, a, y in checked:
+            q._fit(x, a, y)
+
+    def predict(self, features) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of Q for every action.
+
+        :param features: ``(B, F)``.
+        :return: ``mean (B, A)``, ``variance (B, A)`` (variance > 0).
+        """
+        x = self._check_features(features)
+        if not self.n_samples_fitted:
+            shape = (x.shape[0], self.n_actions)
+            return np.zeros(shape), np.full(shape, self.prior_variance)
+        return self._predict(x)
+
+    def predict_actions(self, features, actions) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of Q for one given action per row.
+
+        :param features: ``(B, F)``.  :param actions: ``(B,)`` integers in ``[0, A)``.
+        :return: ``mean (B,)``, ``variance (B,)``.
+        """
+        x = self._check_features(features)
+        a = self._check_actions(actions, x.shape[0])
+        if not self.n_samples_fitted:
+            return np.zeros(x.shape[0]), np.full(x.shape[0], self.prior_variance)
+        return self._predict_actions(x, a)
+
+    def __call__(self, features) -> tuple[np.ndarray, np.ndarray]:
+        return self.predict(features)
+
+    def state_dict(self) -> dict:
+        """Everything the approximator holds, settings and fitted state (numpy arrays and plain
+        values, a deep copy), tagged with its class: what :meth:`load_state_dict` takes back."""
+        return {"q_function_class": type(self).__name__, **copy.deepcopy(vars(self))}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Become the approximator :meth:`state_dict` described (same class and sizes)."""
+        if not isinstance(state, dict) or "q_function_class" not in state:
+            raise ValueError(f"a {type(self).__name__} state must be a dict from state_dict(), got {type(state).__name__}")
+        got = (state["q_function_class"], state.get("n_features"), state.get("n_actions"))
+        want = (type(self).__name__, self.n_features, self.n_actions)
+        if got != want:
+            raise ValueError(f"cannot load a {got[0]}(n_features={got[1]}, n_actions={got[2]}) state into a "
+                             f"{want[0]}(n_features={want[1]}, n_actions={want[2]})")
+        fresh = copy.deepcopy({k: v for k, v in state.items() if k != "q_function_class"})
+        self.__dict__.clear()
+        self.__dict__.update(fresh)
+
+    # -- to implement -------------------------------------------------------------------------
+
+    def _fit(self, x: np.ndarray, a: np.ndarray, y: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _predict(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def _predict_actions(self, x: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mean, var = self._predict(x)
+        rows = np.arange(x.shape[0])
+        return mean[rows, a], var[rows, a]
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(n_features={self.n_features}, n_actions={self.n_actions}, "
+                f"fitted={self.is_fitted}, n_samples={self.n_samples_fitted})")

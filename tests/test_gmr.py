@@ -1,0 +1,89 @@
+"""Tests of qcp_agents.gmr, the pure Gaussian-mixture math (conditionals, likelihood, the held-out
+BIC selection, EM from a given start)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from q_function_data import random_mixture, random_spd
+
+from qcp_agents import gmr as G
+
+
+def test_single_gaussian_conditional_matches_closed_form():
+    rng = np.random.default_rng(0)
+    d = 6
+    mu = rng.normal(size=d)
+    S = random_spd(rng, d)
+    mix = G.Mixture(np.ones(1), mu[None], S[None])
+    X = rng.normal(size=(50, d - 1)) * 3
+    mean, var = G.gmr_predict(mix, X)
+    Sxx, Sxy, Syy = S[:-1, :-1], S[:-1, -1], S[-1, -1]
+    expected = mu[-1] + (X - mu[:-1]) @ np.linalg.solve(Sxx, Sxy)
+    expected_var = Syy - Sxy @ np.linalg.solve(Sxx, Sxy)
+    np.testing.assert_allclose(mean, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(var, expected_var, rtol=1e-12)
+
+
+def test_gmr_matches_gmr_package_mean_and_variance():
+    gmr = pytest.importorskip("gmr")
+    rng = np.random.default_rng(1)
+    k, d = 4, 5
+    mix = random_mixture(rng, k, d)
+    g = gmr.GMM(n_components=k, priors=mix.weights, means=mix.means, covariances=mix.covariances)
+    X = rng.normal(0, 2, (40, d - 1))
+    mean, var = G.gmr_predict(mix, X)
+    np.testing.assert_allclose(mean, g.predict(np.arange(d - 1), X)[:, 0], rtol=1e-9, atol=1e-9)
+    for i in range(0, 40, 7):  # variance: gmr's conditional mixture collapsed to one Gaussian
+        cond = g.condition(np.arange(d - 1), X[i]).to_mvn()
+        np.testing.assert_allclose(mean[i], cond.mean[0], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(var[i], cond.covariance[0, 0], rtol=1e-8, atol=1e-10)
+
+
+def test_log_likelihood_matches_scipy():
+    from scipy.stats import multivariate_normal
+
+    rng = np.random.default_rng(4)
+    mix = random_mixture(rng, 3, 3)
+    X = rng.normal(size=(20, 3))
+    dens = sum(w * multivariate_normal(m, c).pdf(X)
+               for w, m, c in zip(mix.weights, mix.means, mix.covariances))
+    np.testing.assert_allclose(G.log_likelihood(mix, X), np.log(dens), rtol=1e-10)
+
+
+def test_bic_picks_one_component_on_gaussian_data():
+    rng = np.random.default_rng(5)
+    X = rng.multivariate_normal(np.zeros(3), random_spd(rng, 3), size=2000)
+    sel = G.fit_gmm_bic(X, max_components=5, seed=0)
+    assert sel.n_components == 1
+    assert sel.held_out and sel.refit and sel.n_test == 500
+    assert set(sel.bic) == {1, 2, 3, 4, 5}
+
+
+def test_bic_picks_several_components_on_multimodal_data():
+    rng = np.random.default_rng(6)
+    centres = np.array([[0, 0, 0], [6, 0, 0], [0, 6, 6]], dtype=float)
+    X = centres[rng.integers(0, 3, 2000)] + rng.normal(0, 0.5, (2000, 3))
+    sel = G.fit_gmm_bic(X, max_components=5, seed=0)
+    assert sel.n_components == 3
+    assert min(sel.bic, key=sel.bic.get) == 3
+
+
+def test_em_from_matches_sklearn_em_with_the_same_initialisation():
+    from sklearn.mixture import GaussianMixture
+
+    rng = np.random.default_rng(0)
+    X = np.vstack([rng.normal(m, 1.0, (300, 3)) for m in (-3.0, 0.0, 3.0)])
+    init = random_mixture(rng, 3, 3)
+    ours, n_iter = G.em_from(X, init, reg_covar=1e-4, max_iter=7, tol=1e-12)
+    gm = GaussianMixture(3, covariance_type="full", reg_covar=1e-4, max_iter=7, tol=1e-12,
+                         weights_init=init.weights, means_init=init.means,
+                         precisions_init=np.linalg.inv(init.covariances), random_state=0)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gm.fit(X)
+    assert n_iter == 7
+    np.testing.assert_allclose(ours.weights, gm.weights_, rtol=1e-8)
+    np.testing.assert_allclose(ours.means, gm.means_, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(ours.covariances, gm.covariances_, rtol=1e-7, atol=1e-10)

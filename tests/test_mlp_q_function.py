@@ -1,0 +1,78 @@
+"""Tests of qcp_agents.q_functions.mlp: MLPQFunction, the bootstrap ensemble of torch Q-networks."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+from q_function_data import assert_sane, degenerate_cases, simple_data, simple_q
+
+from qcp_agents.q_functions import MLPQFunction
+
+
+def test_mlp_fits_a_simple_q_function():  # its fit time is measured by benchmarks/, not asserted here
+    x, a, y = simple_data(3000, seed=20)
+    q = MLPQFunction(3, 4, seed=0)
+    q.fit(x, a, y)
+    xt, at, _ = simple_data(1000, seed=21)
+    mean, var = q.predict_actions(xt, at)
+    truth = simple_q(xt, at)
+    assert np.sqrt(np.mean((mean - truth) ** 2)) < 0.15 * truth.std()
+    assert np.all(var > 0)
+    # predictive variance grows away from the data
+    far = q.predict(xt * 8)[1].mean()
+    assert far > 2 * var.mean()
+
+
+def test_mlp_deterministic_and_seed_dependent():
+    x, a, y = simple_data(400, seed=22)
+    kw = dict(epochs=5, min_steps=30)
+    q1 = MLPQFunction(3, 4, seed=7, **kw).fit(x, a, y)
+    q2 = MLPQFunction(3, 4, seed=7, **kw).fit(x, a, y)
+    q3 = MLPQFunction(3, 4, seed=8, **kw).fit(x, a, y)
+    for r1, r2 in zip(q1.predict(x), q2.predict(x)):
+        np.testing.assert_array_equal(r1, r2)
+    assert not np.array_equal(q1.predict(x)[0], q3.predict(x)[0])
+
+
+def test_mlp_does_not_touch_global_torch_state():
+    import torch
+
+    threads = torch.get_num_threads()
+    rng_state = torch.get_rng_state().clone()
+    MLPQFunction(3, 4, seed=0, epochs=2, min_steps=10).fit(*simple_data(100))
+    assert torch.get_num_threads() == threads
+    assert torch.equal(torch.get_rng_state(), rng_state)
+
+
+def test_mlp_pickle_round_trip():
+    x, a, y = simple_data(300, seed=23)
+    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=60).fit(x, a, y)
+    blob = pickle.dumps(q)
+    q2 = pickle.loads(blob)
+    for r1, r2 in zip(q.predict(x), q2.predict(x)):
+        np.testing.assert_array_equal(r1, r2)
+    assert b"torch" not in blob  # plain numpy weights
+
+
+@pytest.mark.parametrize("case", ["one_sample", "constant_q", "identical_states",
+                                  "all_features_constant", "one_action_only", "huge_scale"])
+def test_mlp_degenerate_data(case):
+    x, a, y = degenerate_cases()[case]
+    # constant_q: enough gradient steps to converge (60 left seed 0 at 0.082 of a 0.1 tolerance)
+    q = MLPQFunction(3, 4, seed=0, epochs=3, min_steps=600 if case == "constant_q" else 60).fit(x, a, y)
+    probe = np.vstack([x[:3], np.full((1, 3), 1e4)])
+    mean, var = q.predict(probe)
+    assert_sane(mean, var, (probe.shape[0], 4))
+    if case == "constant_q":
+        np.testing.assert_allclose(mean[:3], 3.25, atol=0.1)
+    unseen = q.samples_per_action_ == 0
+    np.testing.assert_array_equal(mean[:, unseen], 0.0)
+    np.testing.assert_array_equal(var[:, unseen], q.prior_variance)
+
+
+def test_mlp_single_member_ensemble():
+    x, a, y = simple_data(200, seed=24)
+    q = MLPQFunction(3, 4, n_ensemble=1, seed=0, epochs=3, min_steps=20).fit(x, a, y)
+    assert_sane(*q.predict(x[:5]), (5, 4))
