@@ -20,6 +20,13 @@ from .base import QFunction, blocked_matmul, standardiser
 data_class(_gmr.Mixture)
 data_class(_gmr.BICSelection)
 
+#: BLAS/OpenMP threads during a fit: EM + k-means with 2 threads on a loaded machine took 1.3-2.4 s
+#: instead of 0.06 s for 1,000 samples (docs/q_functions.md)
+FIT_THREADS = 1
+#: below this many samples a mixture's BIC is computed on its training data (a held-out quarter
+#: would be under 5 rows)
+MIN_SPLIT_SAMPLES = 20
+
 
 class GMRQFunction(QFunction):
     """The paper's Q-function: Gaussian Mixture Regression over the aggregated dataset.
@@ -40,20 +47,16 @@ class GMRQFunction(QFunction):
         on categorical actions, see docs/q_functions.md) or ``"joint"`` (the paper's single
         mixture over (s, a, Q) with the action index as one scalar input dimension).
     :param held_out_fraction: share of the samples on which the BIC is computed (0 = on the
-        training data itself). Datasets under ``min_split_samples`` are never split.
+        training data itself). A mixture with fewer than :data:`MIN_SPLIT_SAMPLES` (20) samples
+        is never split.
     :param reg_covar: variance added to every covariance diagonal, in standardised units.
     :param seed: None or int (split, k-means and EM are seeded from it).
     :param prior_variance: variance before any fit and for an action with no sample.
     :param max_iter: EM iterations per K.
     :param tol: EM convergence tolerance on the mean log-likelihood.
     :param refit: refit the chosen K on all data (True) or keep the training-split fit.
-    :param min_split_samples: below this many samples (per mixture) the BIC is computed on the
-        training data instead of a held-out split.
     :param criterion: ``"bic"`` (the paper: held-out BIC) or ``"nll"`` (held-out negative
         log-likelihood, no parameter penalty).
-    :param fit_threads: BLAS/OpenMP threads during :meth:`fit` (``threadpoolctl``, restored
-        afterwards); None leaves them alone. 1 is the default because EM/k-means on a loaded
-        machine ran 20-40x slower with 2 threads than with 1 (see docs/q_functions.md).
 
     Incremental refits (all off by default: every :meth:`fit` is the paper's from-scratch BIC
     selection; measured trade-offs in docs/performance.md). A mixture's K is *re-selected* (the
@@ -91,8 +94,7 @@ class GMRQFunction(QFunction):
                  mode: str = "per_action", held_out_fraction: float = 0.25,
                  reg_covar: float = 1e-4, seed: int | None = None, prior_variance: float = 1.0,
                  max_iter: int = 100, tol: float = 1e-3, refit: bool = True,
-                 min_split_samples: int = 20, criterion: str = "bic",
-                 fit_threads: int | None = 1, warm_start: bool = False,
+                 criterion: str = "bic", warm_start: bool = False,
                  reselect_every: int | None = None, reselect_growth: float | None = None,
                  max_fit_samples: int | None = None) -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
@@ -109,7 +111,6 @@ class GMRQFunction(QFunction):
         if criterion not in ("bic", "nll"):
             raise ValueError(f"criterion must be 'bic' or 'nll', got {criterion!r}")
         self.criterion = criterion
-        self.fit_threads = None if fit_threads is None else check_positive_int("fit_threads", fit_threads)
         self.max_components = check_positive_int("max_components", max_components)
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {self.MODES}, got {mode!r}")
@@ -122,7 +123,6 @@ class GMRQFunction(QFunction):
         self.max_iter = check_positive_int("max_iter", max_iter)
         self.tol = check_positive_float("tol", tol)
         self.refit = bool(refit)
-        self.min_split_samples = check_positive_int("min_split_samples", min_split_samples)
         # fitted state (plain numpy: pickles small and fast)
         self.n_components_: int | np.ndarray | None = None
         self.bic_: dict | list | None = None
@@ -144,16 +144,14 @@ class GMRQFunction(QFunction):
         return _gmr.fit_gmm_bic(
             data, max_components=self.max_components, held_out_fraction=self.held_out_fraction,
             reg_covar=self.reg_covar, seed=self._seed_for(i), max_iter=self.max_iter,
-            tol=self.tol, refit=self.refit, min_split_samples=self.min_split_samples,
+            tol=self.tol, refit=self.refit, min_split_samples=MIN_SPLIT_SAMPLES,
             criterion=self.criterion)
 
     def _fit(self, x, a, y):
-        if self.fit_threads is None:
-            return self._fit_unlimited(x, a, y)
         from threadpoolctl import threadpool_limits
 
-        with threadpool_limits(limits=self.fit_threads):
-            return self._fit_unlimited(x, a, y)
+        with threadpool_limits(limits=FIT_THREADS):  # restored afterwards
+            self._fit_mixtures(x, a, y)
 
     # -- incremental refits --------------------------------------------------------------------
 
@@ -233,7 +231,7 @@ class GMRQFunction(QFunction):
         self._selected_at[slot] = n_rows
         return sel
 
-    def _fit_unlimited(self, x, a, y):
+    def _fit_mixtures(self, x, a, y):
         F, A = self.n_features, self.n_actions
         every, _ = self._effective_schedule()
         old_scaling = self._scaling if self.n_samples_fitted else {}
