@@ -417,19 +417,32 @@ def test_default_is_the_paper_from_scratch_refit():
     assert q.n_components_.tolist() == fresh.n_components_.tolist()
 
 
-def test_old_pickles_without_the_new_options_still_load_and_fit():
+def test_a_state_without_the_incremental_options_is_refused():
+    """Objects saved before the incremental options existed loaded through class-level defaults
+    (one ``_selected_at`` list shared by every instance among them); a state without them is now
+    refused, naming what it lacks, instead of silently defaulted."""
     x, a, y = clustered_data(500, seed=15)
     q = GMRQFunction(3, 4, seed=0).fit(x, a, y)
-    state = dict(q.__dict__)
+    state = q.state_dict()
     for k in ("warm_start", "reselect_every", "reselect_growth", "max_fit_samples",
               "_n_fits", "_selected_at"):
         state.pop(k)
-    old = GMRQFunction.__new__(GMRQFunction)
-    old.__dict__.update(state)
-    old = pickle.loads(pickle.dumps(old))
-    np.testing.assert_array_equal(old.predict(x[:5])[0], q.predict(x[:5])[0])
-    old.fit(x, a, y)
-    assert {s.how for s in old.selection_} == {"bic"}
+    with pytest.raises(ValueError, match=r"it lacks \['_n_fits', '_selected_at', 'max_fit_samples', "
+                                         r"'reselect_every', 'reselect_growth', 'warm_start'\]"):
+        GMRQFunction(3, 4).load_state_dict(state)
+
+
+@pytest.mark.parametrize("setting, saved", [("fit_threads", None), ("fit_threads", 2), ("min_split_samples", 10)])
+def test_a_version_1_state_with_another_value_of_a_removed_setting_is_refused(setting, saved):
+    """Version 1 held fit_threads and min_split_samples; with their now-fixed values (1, 20) it loads
+    as saved (tests/test_q_function_base.py), with another one it would fit differently here."""
+    q = GMRQFunction(3, 4, seed=0).fit(*simple_data(200))
+    state = {k: v for k, v in q.state_dict().items() if k != "state_version"}
+    state.update(fit_threads=1, min_split_samples=20)
+    state[setting] = saved
+    with pytest.raises(ValueError, match=rf"version 1 saved with {setting}={saved!r}: "
+                                         rf"version 2 has no {setting} and always uses"):
+        GMRQFunction(3, 4).load_state_dict(state)
 
 
 def test_incremental_constructor_validation():

@@ -3,11 +3,15 @@ input checks, the constructors' checks, state_dict / load_state_dict), for both 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from q_function_data import simple_data
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
+from qcp_agents.q_functions.base import STATE_VERSION
+from qcp_agents.serialization import decode, encode
 
 
 @pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
@@ -70,3 +74,83 @@ def test_constructor_validation():
         MLPQFunction(3, 4, seed=-1)
     with pytest.raises(ValueError, match="criterion"):
         GMRQFunction(3, 4, criterion="aic")
+
+
+# ------------------------------------------------------------------------------------------
+# state_dict / load_state_dict and the state's version
+# ------------------------------------------------------------------------------------------
+
+
+def fitted(cls, seed=0):
+    x, a, y = simple_data(300, seed=seed)
+    kwargs = dict(epochs=3, min_steps=30) if cls is MLPQFunction else {}
+    return cls(3, 4, seed=0, **kwargs).fit(x, a, y), x, a, y
+
+
+def as_version_1(state):
+    """The state as qcp-bench wrote it before the version tag: untagged, and with GMRQFunction's two
+    settings that are fixed constants since."""
+    old = {k: v for k, v in state.items() if k != "state_version"}
+    if state["q_function_class"] == "GMRQFunction":
+        old.update(fit_threads=1, min_split_samples=20)
+    return old
+
+
+def assert_same_q(q1, q2, x):
+    for r1, r2 in zip(q1.predict(x), q2.predict(x)):
+        np.testing.assert_array_equal(r1, r2)
+
+
+@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
+def test_state_round_trips_at_the_current_version(cls):
+    q, x, a, y = fitted(cls)
+    state = q.state_dict()
+    assert state["state_version"] == STATE_VERSION == 2
+    arrays = {}
+    saved = decode(json.loads(json.dumps(encode(state, arrays))), arrays)   # as a model file holds it
+    other = cls(3, 4)
+    other.load_state_dict(saved)
+    assert_same_q(q, other, x)
+    assert_same_q(q.fit(x[:200], a[:200], y[:200]), other.fit(x[:200], a[:200], y[:200]), x)   # and refits alike
+
+
+@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
+def test_a_version_1_state_loads_as_saved(cls):
+    q, x, a, y = fitted(cls)
+    other = cls(3, 4)
+    other.load_state_dict(as_version_1(q.state_dict()))
+    assert_same_q(q, other, x)
+    assert other.state_dict().keys() == q.state_dict().keys()   # now a version-2 state
+    assert_same_q(q.fit(x[:200], a[:200], y[:200]), other.fit(x[:200], a[:200], y[:200]), x)
+
+
+@pytest.mark.parametrize("cls", [GMRQFunction, MLPQFunction])
+@pytest.mark.parametrize("version", [0, 3, "2"])
+def test_an_unknown_state_version_is_refused_with_both_versions(cls, version):
+    q, x, _, _ = fitted(cls)
+    state = {**q.state_dict(), "state_version": version}
+    other = cls(3, 4)
+    with pytest.raises(ValueError, match=rf"state of version {version!r}: this qcp-bench reads version 2"):
+        other.load_state_dict(state)
+    assert not other.is_fitted   # nothing half-loaded
+
+
+def test_a_state_without_an_attribute_is_refused_not_defaulted():
+    """MLP states written before warm_steps existed (2026-12-14) loaded through a class-level 50 that
+    differed from the constructor's 30; now such a state is refused, naming what it lacks."""
+    q, _, _, _ = fitted(MLPQFunction)
+    state = as_version_1(q.state_dict())
+    del state["warm_steps"]
+    with pytest.raises(ValueError, match=r"version 1 as version 2: it lacks \['warm_steps'\]"):
+        MLPQFunction(3, 4).load_state_dict(state)
+    with pytest.raises(ValueError, match=r"has \['extra'\] besides"):
+        MLPQFunction(3, 4).load_state_dict({**q.state_dict(), "extra": 1})
+
+
+@pytest.mark.parametrize("cls", [QFunction, GMRQFunction, MLPQFunction])
+def test_no_class_level_state(cls):
+    """Every attribute an instance holds is its own: none shadows a class attribute (a class-level
+    ``_selected_at = []`` was one list shared by every instance)."""
+    q = cls(3, 4)
+    class_attributes = {name for klass in cls.__mro__ for name in vars(klass)}
+    assert not set(vars(q)) & class_attributes

@@ -12,6 +12,10 @@ import numpy as np
 
 from qcp_envs.checks import check_positive_float, check_positive_int, check_seed
 
+#: the layout of :meth:`QFunction.state_dict`, saved in it as ``"state_version"``. Version 1 is a
+#: state without the tag: what qcp-bench wrote before it (model files of format 2 up to issue 25),
+#: each class's ``_from_version_1`` says what it meant.
+STATE_VERSION = 2
 #: a BLAS call with m*n*k at most this many multiply-adds stays single-threaded in OpenBLAS
 #: (SMP_THRESHOLD_MIN * GEMM_MULTITHREAD_THRESHOLD); keeping big batches in such blocks avoids the
 #: 5-30x slow-downs of multithreaded GEMM on small matrices when other processes load the cores.
@@ -187,21 +191,42 @@ class QFunction:
 
     def state_dict(self) -> dict:
         """Everything the approximator holds, settings and fitted state (numpy arrays and plain
-        values, a deep copy), tagged with its class: what :meth:`load_state_dict` takes back."""
-        return {"q_function_class": type(self).__name__, **copy.deepcopy(vars(self))}
+        values, a deep copy), tagged with its class and :data:`STATE_VERSION`: what
+        :meth:`load_state_dict` takes back."""
+        return {"q_function_class": type(self).__name__, "state_version": STATE_VERSION,
+                **copy.deepcopy(vars(self))}
 
     def load_state_dict(self, state: dict) -> None:
-        """Become the approximator :meth:`state_dict` described (same class and sizes)."""
+        """Become the approximator :meth:`state_dict` described (same class and sizes). A version-1
+        state loads as it was saved or is refused (``_from_version_1``); any other version than
+        these two, or a state without every attribute this class holds, is a ValueError."""
+        name = type(self).__name__
         if not isinstance(state, dict) or "q_function_class" not in state:
-            raise ValueError(f"a {type(self).__name__} state must be a dict from state_dict(), got {type(state).__name__}")
+            raise ValueError(f"a {name} state must be a dict from state_dict(), got {type(state).__name__}")
         got = (state["q_function_class"], state.get("n_features"), state.get("n_actions"))
-        want = (type(self).__name__, self.n_features, self.n_actions)
+        want = (name, self.n_features, self.n_actions)
         if got != want:
             raise ValueError(f"cannot load a {got[0]}(n_features={got[1]}, n_actions={got[2]}) state into a "
                              f"{want[0]}(n_features={want[1]}, n_actions={want[2]})")
-        fresh = copy.deepcopy({k: v for k, v in state.items() if k != "q_function_class"})
+        version = state.get("state_version", 1)
+        fields = {k: v for k, v in state.items() if k not in ("q_function_class", "state_version")}
+        if version == 1:
+            fields = self._from_version_1(fields)
+        elif version != STATE_VERSION:
+            raise ValueError(f"cannot load a {name} state of version {version!r}: this qcp-bench reads version "
+                             f"{STATE_VERSION} (and 1, the untagged states written before it)")
+        missing, unexpected = sorted(vars(self).keys() - fields.keys()), sorted(fields.keys() - vars(self).keys())
+        if missing or unexpected:
+            raise ValueError(f"cannot load this {name} state of version {version!r} as version {STATE_VERSION}: "
+                             f"it lacks {missing} and has {unexpected} besides")
+        fresh = copy.deepcopy(fields)
         self.__dict__.clear()
         self.__dict__.update(fresh)
+
+    def _from_version_1(self, fields: dict) -> dict:
+        """A version-1 state's attributes as this version's: version 1 differed only in
+        GMRQFunction's settings (its override)."""
+        return fields
 
     # -- to implement -------------------------------------------------------------------------
 

@@ -14,7 +14,7 @@ from qcp_envs.checks import check_positive_float, check_positive_int
 
 from .. import gmr as _gmr
 from ..serialization import data_class
-from .base import QFunction, blocked_matmul, standardiser
+from .base import STATE_VERSION, QFunction, blocked_matmul, standardiser
 
 # a fitted GMR keeps its mixtures and BIC selections: data a model file may hold
 data_class(_gmr.Mixture)
@@ -82,13 +82,6 @@ class GMRQFunction(QFunction):
     """
 
     MODES = ("per_action", "joint")
-    # class-level defaults, so that objects pickled before these options existed still load
-    warm_start = False
-    reselect_every = None
-    reselect_growth = None
-    max_fit_samples = None
-    _n_fits = 0
-    _selected_at: list = []
 
     def __init__(self, n_features: int, n_actions: int, max_components: int = 5,
                  mode: str = "per_action", held_out_fraction: float = 0.25,
@@ -132,6 +125,18 @@ class GMRQFunction(QFunction):
         self._tables: dict = {}
         self._n_fits = 0                # fits done by this object (the reselect_every clock)
         self._selected_at = []          # per mixture: its sample count at its last selection
+
+    def _from_version_1(self, fields: dict) -> dict:
+        """Version 1 also held the settings ``fit_threads`` and ``min_split_samples``, now the fixed
+        :data:`FIT_THREADS` and :data:`MIN_SPLIT_SAMPLES`: a state saved with those values loads as
+        saved; one saved with another value would fit differently here, so it is refused."""
+        fields = dict(fields)
+        for setting, fixed in (("fit_threads", FIT_THREADS), ("min_split_samples", MIN_SPLIT_SAMPLES)):
+            saved = fields.pop(setting, None)
+            if saved != fixed:
+                raise ValueError(f"cannot load a GMRQFunction state of version 1 saved with {setting}={saved!r}: "
+                                 f"version {STATE_VERSION} has no {setting} and always uses {fixed}")
+        return fields
 
     # -- fitting ------------------------------------------------------------------------------
 

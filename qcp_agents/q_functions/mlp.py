@@ -66,11 +66,6 @@ class MLPQFunction(QFunction):
         it (docs/algorithm.md measures both).
     """
 
-    warm_start = False  # class defaults: objects pickled before these options existed still load
-    warm_steps = 50
-    variance = "predictive"
-    _n_fits = 0
-
     def __init__(self, n_features: int, n_actions: int, hidden: tuple = (32, 32),
                  n_ensemble: int = 5, epochs: int = 30, batch_size: int = 128,
                  lr: float = 5e-3, weight_decay: float = 0.0, max_steps: int = 600,
