@@ -16,6 +16,7 @@ from qcp_envs.checks import check_positive_float, check_positive_int, check_seed
 #: state without the tag: what qcp-bench wrote before it (model files of format 2 up to issue 25),
 #: each class's ``_from_version_1`` says what it meant.
 STATE_VERSION = 2
+
 #: a BLAS call with m*n*k at most this many multiply-adds stays single-threaded in OpenBLAS
 #: (SMP_THRESHOLD_MIN * GEMM_MULTITHREAD_THRESHOLD); keeping big batches in such blocks avoids the
 #: 5-30x slow-downs of multithreaded GEMM on small matrices when other processes load the cores.
@@ -32,7 +33,6 @@ def blocked_matmul(u: np.ndarray, W: np.ndarray) -> np.ndarray:
     for i in range(0, B, rows):
         np.matmul(u[i:i + rows], W, out=out[i:i + rows])
     return out
-
 
 
 def standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -116,7 +116,7 @@ class GMRQFunction(QFunction):
         self.max_iter = check_positive_int("max_iter", max_iter)
         self.tol = check_positive_float("tol", tol)
         self.refit = bool(refit)
-        # fitted state (plain numpy: pickles small and fast)
+        # fitted state (plain numpy: a model file holds it as arrays)
         self.n_components_: int | np.ndarray | None = None
         self.bic_: dict | list | None = None
         self.selection_: list = []
