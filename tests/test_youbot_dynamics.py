@@ -184,7 +184,9 @@ def test_without_numba_the_numpy_model_runs(monkeypatch):
     sc = YoubotHandoverScenario(slip_prob=0.0)
     states = varied_states(sc, seed=7, n=20)
     actions = np.random.default_rng(8).integers(0, N_ACTIONS, size=(len(states), 2))
-    monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
+    import qcp_envs.kernels
+
+    monkeypatch.setattr(qcp_envs.kernels, "numba", None)  # what `import numba` failing leaves
     monkeypatch.delitem(sys.modules, "qcp_envs.scenarios._youbot_kernel", raising=False)
     monkeypatch.delattr(qcp_envs.scenarios, "_youbot_kernel", raising=False)
     yh._compiled.cache_clear()

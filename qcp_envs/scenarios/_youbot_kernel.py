@@ -35,7 +35,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from qcp_envs.kernels import njit
 
 from qcp_envs.scenarios._youbot_geometry import (
     A1,
@@ -92,7 +93,7 @@ _THIRD = 1.0 / 3.0
 _INV_TWO_A2_A3 = 1.0 / _TWO_A2_A3
 
 
-@njit(cache=True)
+@njit
 def _wrap(angle):
     """``_wrap``: ``(angle + pi) % (2 pi) - pi`` as numpy computes it, without the remainder in the
     usual ranges (there ``x - 2 pi`` is exact, Sterbenz, and numpy's ``fmod(x, 2 pi)`` is ``x``)."""
@@ -106,26 +107,26 @@ def _wrap(angle):
     return x % _TWO_PI - _PI
 
 
-@njit(cache=True)
+@njit
 def _dist_2pi(angle):
     """Distance of ``angle`` to the nearest multiple of 2 pi (no remainder for |angle| <= pi)."""
     a = abs(angle)
     return a if a <= _PI else abs(_wrap(angle))
 
 
-@njit(cache=True)
+@njit
 def _hits_own_box(x, y, z):
     """Below the floor clearance or inside the own chassis grown by the link radius."""
     return z < MIN_ARM_HEIGHT or (z < _OWN_BOX_TOP and abs(x) < _OWN_BOX_X and abs(y) < _OWN_BOX_Y)
 
 
-@njit(cache=True)
+@njit
 def _in_own_column(x, y, z):
     mx = x - MOUNT_X
     return z < _OWN_COLUMN_TOP and mx * mx + y * y < _COLUMN_R2
 
 
-@njit(cache=True)
+@njit
 def _split_bound(o, m, sign):
     """``min D**2 + (o - D)**2 / 2`` over ``D`` with ``sign * D >= m`` (any ``D`` for sign 0): the
     least cost of a pitch change ``o`` shared by q3 (``D``) and q2 + q4 (the rest, split evenly)."""
@@ -136,7 +137,7 @@ def _split_bound(o, m, sign):
     return d * d + (o - d) * (o - d) * 0.5
 
 
-@njit(cache=True)
+@njit
 def _elbow_bound(g, cq, q3c, o, max_step):
     """A lower bound of ``dq3**2 + (o - dq3)**2 / 2`` over both elbow branches of a pitch change
     ``o`` (|o| <= 0.5) whose ``cos(q3)`` is ``g`` to :data:`_COS_SLACK`, without its ``acos``;
@@ -162,7 +163,7 @@ def _elbow_bound(g, cq, q3c, o, max_step):
     return bound
 
 
-@njit(cache=True)
+@njit
 def solve_arm_step(q1c, q2c, q3c, q4c, s2, c2, s3_, c3_, s4, c4, c1c, s1c, tx, ty, tz, max_step):
     """One row of ``YoubotHandoverScenario.solve_arm_step``: joints ``q1c..q4c`` (with the sines
     and cosines of q2, q2 + q3, q2 + q3 + q4, q1 the caller has already computed), base-frame
@@ -306,7 +307,7 @@ CUR, PROP = 0, 1  #: the configurations in the arm-point arrays
 # The arm points of the two configurations (current, proposed) of the two robots live in one
 # array ``pts[configuration, robot, x / y / z, point]``; the helpers index it instead of taking
 # views of it (a view costs two atomic reference-count updates, a tenth of the run time).
-@njit(cache=True)
+@njit
 def _arm_points(c1, s1, s2, c2, s3, c3, s4, c4, pts, cfg, i):
     """``arm_points_base`` of one configuration (the sines and cosines of q1, q2, q2 + q3,
     q2 + q3 + q4) into ``pts[cfg, i]``."""
@@ -325,7 +326,7 @@ def _arm_points(c1, s1, s2, c2, s3, c3, s4, c4, pts, cfg, i):
     pts[cfg, i, 0, 4], pts[cfg, i, 1, 4], pts[cfg, i, 2, 4] = MOUNT_X + r4 * c1, r4 * s1, MOUNT_Z + h4
 
 
-@njit(cache=True)
+@njit
 def _copy_current(pts, i):
     """``pts[CUR, i]`` into ``pts[PROP, i]``: robot ``i`` keeps its arm."""
     for c in range(3):
@@ -333,7 +334,7 @@ def _copy_current(pts, i):
             pts[1, i, c, k] = pts[0, i, c, k]
 
 
-@njit(cache=True)
+@njit
 def _to_world(bx, by, c, s, arm, world, cfg, i):
     """``_to_world``: base-frame points ``arm[cfg, i]`` of a robot at ``(bx, by)`` with heading
     (cos, sin) ``(c, s)`` into ``world[cfg, i]``."""
@@ -344,7 +345,7 @@ def _to_world(bx, by, c, s, arm, world, cfg, i):
         world[cfg, i, 2, k] = arm[cfg, i, 2, k]
 
 
-@njit(cache=True)
+@njit
 def _arm_hits_other(world, cfg, i, ox, oy, c, s):
     """``_arm_hits_other``: the world arm points ``world[cfg, i]`` inside the chassis or arm column
     of the robot at ``(ox, oy)`` with heading (cos, sin) ``(c, s)``, both grown by the link radius."""
@@ -360,7 +361,7 @@ def _arm_hits_other(world, cfg, i, ox, oy, c, s):
     return False
 
 
-@njit(cache=True)
+@njit
 def _bases_overlap(x0, y0, c0, s0, x1, y1, c1, s1):
     """``base_separation(...) < 0``: the separating-axis test of the two chassis rectangles."""
     dx, dy = x1 - x0, y1 - y0
@@ -376,7 +377,7 @@ def _bases_overlap(x0, y0, c0, s0, x1, y1, c1, s1):
     return gap < 0.0
 
 
-@njit(cache=True)
+@njit
 def _pair_collision(world, x0, y0, cfg0, x1, y1, cfg1, c0, s0, c1, s1):
     """``_pair_collision`` of robot_0 at ``(x0, y0)`` in configuration ``cfg0`` and robot_1 at
     ``(x1, y1)`` in ``cfg1`` (headings (cos, sin) ``(c0, s0)``, ``(c1, s1)``)."""
@@ -385,7 +386,7 @@ def _pair_collision(world, x0, y0, cfg0, x1, y1, cfg1, c0, s0, c1, s1):
             or _arm_hits_other(world, cfg1, 1, x0, y0, c0, s0))
 
 
-@njit(cache=True)
+@njit
 def dynamics(states, actions, base_dirs, arm_dirs, arena_half_size, max_step, base_weight, ee_weight,
              desired_base_distance, base_scale, ee_scale, handover_distance, base_tolerance,
              next_states, rewards, success):
@@ -474,7 +475,7 @@ def dynamics(states, actions, base_dirs, arm_dirs, arena_half_size, max_step, ba
         success[b] = d_ee <= handover_distance and abs(d_base - desired_base_distance) <= base_tolerance
 
 
-@njit(cache=True)
+@njit
 def features(states, out):
     """``YoubotHandoverScenario._features_numpy`` of C-contiguous ``states`` ``(B, 16)`` into
     ``out`` ``(B, 5)``: relative base position and relative grasp point (``ee_base`` in the world)."""

@@ -163,13 +163,14 @@ def _pair_collision(base0, pts0, base1, pts1) -> np.ndarray:
 
 @functools.cache
 def _compiled():
-    """The compiled loops (:mod:`qcp_envs.scenarios._youbot_kernel`), or None (with a warning,
-    once) when numba is not installed."""
-    try:
-        from qcp_envs.scenarios import _youbot_kernel
-    except ImportError as exc:
-        warnings.warn(f"YoubotHandover runs its numpy model, {exc}: install numba for the compiled one "
-                      "(pip install numba)", RuntimeWarning, stacklevel=3)
+    """The compiled loops (:mod:`qcp_envs.scenarios._youbot_kernel`, built with
+    :func:`qcp_envs.kernels.njit` as every game's kernel), or None (with a warning, once) when
+    numba is not installed and the numpy model runs instead."""
+    from qcp_envs.scenarios import _youbot_kernel
+
+    if not _youbot_kernel.dynamics.compiled:
+        warnings.warn("YoubotHandover runs its numpy model: install numba for the compiled one (pip install numba)",
+                      RuntimeWarning, stacklevel=3)
         return None
     return _youbot_kernel
 
