@@ -6,7 +6,7 @@ from typing import Any
 
 from qcp_agents.planner import UCTPlanner
 from qcp_agents.policies import QPolicy
-from qcp_agents.uct import AllActions, EpsilonGreedySearch, ExpansionRule, OneRandomAction
+from qcp_agents.expansion import AllActions, EpsilonGreedySearch, ExpansionRule, OneRandomAction
 
 
 class VanillaUCT(UCTPlanner):

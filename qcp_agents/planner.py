@@ -163,13 +163,10 @@ class UCTPlanner(BaseAlgorithm):
     :param learning_rate: alpha of the Q-learning update, Eq. 1 (paper: 0.2).
     :param gamma: discount (paper: 0.8).
     :param epsilon: in roll-outs every agent follows its policy epsilon-greedy (the paper's step 2c).
-    :param tree_epsilon: inside the tree teammates follow their policies ``pi^{i-1}``, epsilon-greedy
-        with this rate (default 0: greedy, so only slips branch a node's outcomes).
-    :param prior_weight: ``Q-hat(s, a)`` enters a node's value as this many virtual visits.
-    :param samples: what a search teaches ``Q-hat``: ``"best"``, the H edges of its principal
-        variation (the paper's "H samples"); ``"tried"``, every action tried at the nodes of that
-        path, so the regression sees the contrast between actions at the same state; ``"tree"``,
-        every expanded action of every expanded node (the whole tree's edges: states off the path too).
+    :param samples: what a search teaches ``Q-hat``: ``"tried"``, every action tried at the nodes
+        of its principal variation, so the regression sees the contrast between actions at the same
+        state; ``"tree"``, every expanded action of every expanded node (the whole tree's edges:
+        states off the path too).
     :param target: the return in the Eq. 1 update: ``"q_learning"``, ``r + gamma max_a' Q-hat(s', a')``
         as the paper writes it; ``"search_value"``, the search's backed-up estimate of Q(s, a).
     :param relabel: recompute the Eq. 1 targets of the whole aggregated dataset with the current
@@ -202,7 +199,6 @@ class UCTPlanner(BaseAlgorithm):
     def __init__(self, policy: str | type[QPolicy], env, *, n_steps: int = 10, horizon: int = 4,
                  n_simulations: int = 24, n_rollouts: int = 3, rollout_length: int = 8, rollout_tail: str = "none",
                  exploration: float = 0.7, learning_rate: float = 0.2, gamma: float = 0.8, epsilon: float = 0.1,
-                 tree_epsilon: float = 0.0, prior_weight: float = 1.0,
                  samples: str = "tried", target: str = "q_learning", relabel: bool = True,
                  execute: str = "search", refit: str = "iteration", learn_values: bool = True,
                  policy_kwargs: dict[str, Any] | None = None,
@@ -234,8 +230,7 @@ class UCTPlanner(BaseAlgorithm):
         self.search_kwargs = dict(horizon=horizon, n_simulations=n_simulations, n_rollouts=n_rollouts,
                                   rollout_length=rollout_length, rollout_tail=rollout_tail,
                                   exploration=exploration, gamma=gamma,
-                                  epsilon=epsilon, tree_epsilon=tree_epsilon, prior_weight=prior_weight,
-                                  samples=samples)
+                                  epsilon=epsilon, samples=samples)
         self.gamma = gamma
         self.epsilon = epsilon
         if _init_setup_model:

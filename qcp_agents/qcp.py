@@ -7,7 +7,7 @@ from typing import Any
 
 from qcp_agents.planner import UCTPlanner
 from qcp_agents.policies import QPolicy
-from qcp_agents.uct import ExpansionRule, QCPAdmissible
+from qcp_agents.expansion import ExpansionRule, QCPAdmissible
 
 
 class QCP(UCTPlanner):

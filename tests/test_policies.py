@@ -155,7 +155,7 @@ def test_support_radius_marks_only_the_actions_whose_inputs_the_data_lacks(coopn
 
 def test_q_cp_admits_every_action_it_has_no_data_for():
     """At a node whose every other action is unsupported the rule admits them all, whatever lambda."""
-    from qcp_agents.uct import QCPAdmissible
+    from qcp_agents.expansion import QCPAdmissible
 
     rule = QCPAdmissible(lambda_0=1.0, eps_admissible=0.0)
     mean = np.array([1.0, 0.0, -5.0, 0.5])

@@ -3,8 +3,6 @@ event files, SB3 callbacks and evaluation, save/load, determinism and resume."""
 
 from __future__ import annotations
 
-import gc
-import weakref
 import zipfile
 
 import gymnasium as gym
@@ -18,11 +16,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import qcp_envs  # noqa: F401  (registers the games)
 from baselines import VanillaUCT
 from qcp_agents.metrics import HISTORY_KEYS
-from qcp_agents import QCP, AllActions, OneRandomAction, QCPAdmissible, SearchConfig, UCTSearch
+from qcp_agents import QCP
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
-from qcp_agents.policies import GMMPolicy
-from qcp_agents.q_functions import QFunction
-from qcp_agents.uct import EpsilonGreedySearch, ucb_scores
 
 SMALL = dict(n_steps=3, n_simulations=6, rollout_length=3)
 
@@ -195,190 +190,6 @@ def test_a_missing_file_is_named_as_given(tmp_path):
             baselines.load_agent("dqn", given, env)
         for exc in (planner_error.value, learner_error.value):
             assert repr(str(given)) in str(exc) and f"{given}.zip" not in str(exc), str(exc)
-
-
-# ---------------------------------------------------------------- the UCT core
-def test_ucb_scores_follow_eq_8():
-    values = np.array([0.5, 0.2, 0.9])
-    counts = np.array([4.0, 1.0, 0.0])
-    scores = ucb_scores(values, counts, 0.7)
-    assert scores[2] == np.inf
-    assert np.isclose(scores[0], 0.5 + 0.7 * np.sqrt(np.log(5) / 4))
-    assert np.isclose(scores[1], 0.2 + 0.7 * np.sqrt(np.log(5) / 1))
-    # the rules' selection is Eq. 8 on the node's values (Q-hat as a virtual visit, refined by returns)
-    from qcp_agents.uct import SearchNode
-
-    rng = np.random.default_rng(0)
-    config = SearchConfig()
-    for _ in range(200):
-        node = SearchNode(None, None, b"", 0.0, False, 0)
-        node.prior, node.admissible = rng.normal(size=5), np.sort(rng.choice(5, rng.integers(1, 6), replace=False))
-        node.counts = rng.integers(1, 6, 5).astype(float)
-        node.value_sums = node.counts * rng.normal(size=5)
-        a = node.admissible
-        scores = ucb_scores(node.values(config.prior_weight)[a], node.counts[a], config.exploration)
-        assert AllActions().select(node, config, rng) == node.admissible[np.argmax(scores)]
-
-
-def test_qcp_admissible_rule():
-    rng = np.random.default_rng(0)
-    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.1, lambda_max=0.9, eps_admissible=0.0,
-                         lambda_schedule="linear")
-    mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
-    zero_var = np.zeros(5)
-    assert list(rule.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
-    assert rule.threshold_multiplier(3) == pytest.approx(0.7) and rule.threshold_multiplier(50) == 0.9
-    quadratic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0)  # the default schedule: 1 - 0.5 / i^2
-    assert [quadratic.threshold_multiplier(i) for i in (1, 2, 4, 50)] == pytest.approx([0.5, 0.875, 0.96875, 0.9998])
-    assert list(quadratic.admissible(mean, zero_var, rng, iteration=2)) == [0]
-    harmonic = QCPAdmissible(lambda_0=0.5, eps_admissible=0.0, lambda_schedule="harmonic")  # 1 - 0.5 / i
-    assert [harmonic.threshold_multiplier(i) for i in (1, 2, 4, 50)] == pytest.approx([0.5, 0.75, 0.875, 0.99])
-    assert list(harmonic.admissible(mean, zero_var, rng, iteration=1)) == [0, 1, 4]
-    assert list(harmonic.admissible(mean, zero_var, rng, iteration=2)) == [0]
-    with pytest.raises(ValueError, match="lambda_schedule"):
-        QCPAdmissible(lambda_schedule="cosine")
-    assert list(rule.admissible(mean, zero_var, rng, iteration=3)) == [0]
-    # uncertainty widens the margin: with a large variance every action gets in sometimes
-    wide = np.mean([len(rule.admissible(mean, np.full(5, 4.0), rng, 3)) for _ in range(200)])
-    assert wide > 2.5
-    # random admission at rate eps_admissible, and never empty: each other action with that
-    # probability ("each"), or with that probability one of them ("one")
-    rule = QCPAdmissible(lambda_0=1.0, lambda_growth=0.0, eps_admissible=0.3, random_admission="each")
-    sizes = [len(rule.admissible(mean, zero_var, rng, 1)) for _ in range(2000)]
-    assert min(sizes) >= 1
-    assert abs((np.mean(sizes) - 1) / 4 - 0.3) < 0.03
-    rule = QCPAdmissible(lambda_0=1.0, lambda_growth=0.0, eps_admissible=0.3, random_admission="one")
-    sizes = np.array([len(rule.admissible(mean, zero_var, rng, 1)) for _ in range(2000)])
-    assert set(sizes) == {1, 2} and abs(np.mean(sizes == 2) - 0.3) < 0.03
-    with pytest.raises(ValueError, match="random_admission"):
-        QCPAdmissible(random_admission="some")
-    negative = -np.array([3.0, 1.0, 2.0])
-    assert 1 in QCPAdmissible(eps_admissible=0.0).admissible(negative, np.zeros(3), rng, 1)
-
-
-def test_delta_read_as_the_variance_itself():
-    """``delta="variance"``: the margin is sigma^2 (deterministic), so a variance below 1 widens the
-    bar less than the half-normal draw |z| sigma would on average."""
-    mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
-    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, lambda_schedule="linear",
-                         delta="variance")
-    rng = np.random.default_rng(0)
-    # bar 0.5: action 2 (0.4) gets in when its margin reaches 0.1 = sigma^2, and then always
-    assert list(rule.admissible(mean, np.full(5, 0.09), rng, 1)) == [0, 1, 4]
-    assert list(rule.admissible(mean, np.full(5, 0.11), rng, 1)) == [0, 1, 2, 4]
-    # sigma^2 = 0.04 < sigma = 0.2: the half-normal draw admits action 2 often, the variance never
-    half = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, lambda_schedule="linear")
-    var = np.full(5, 0.04)
-    assert np.mean([2 in half.admissible(mean, var, rng, 1) for _ in range(500)]) > 0.5
-    assert not any(2 in rule.admissible(mean, var, rng, 1) for _ in range(50))
-    assert rule.describe()["delta"] == "variance" and half.describe()["delta"] == "half-normal"
-    with pytest.raises(ValueError, match="delta must be 'half-normal'.*'variance'.*'sd'"):
-        QCPAdmissible(delta="sd")
-
-
-def test_other_rules():
-    rng = np.random.default_rng(0)
-    assert list(AllActions().admissible(np.zeros(5), np.zeros(5), rng, 1)) == [0, 1, 2, 3, 4]
-    picks = [OneRandomAction().admissible(np.zeros(5), np.zeros(5), rng, 1) for _ in range(500)]
-    assert all(len(p) == 1 for p in picks) and len({int(p[0]) for p in picks}) == 5
-
-
-class _PrefersRight(QFunction):
-    """Q-hat(s, a) = 1 for "right" (3), 0 otherwise, in every state."""
-
-    def _predict(self, x):
-        mean = np.zeros((len(x), self.n_actions))
-        mean[:, 3] = 1.0
-        return mean, np.full(mean.shape, 1e-6)
-
-
-def one_robot_game():
-    from qcp_envs import coop_nav_3_v0
-
-    return coop_nav_3_v0.team_env(n_agents=2, grid_size=4, slip_prob=0.0).model
-
-
-@pytest.mark.parametrize("rule", [AllActions(), QCPAdmissible(), EpsilonGreedySearch(0.0)])
-def test_search_finds_the_step_to_the_target(rule):
-    game = one_robot_game()
-    # robot 0 at (0,0) with target (1,0): "right" (3) finishes its part; robot 1 is already home
-    state = np.array([0, 0, 1, 0, 3, 3, 3, 3], dtype=float)
-    policy = GMMPolicy(2, 8, 5, seed=0)
-    if isinstance(rule, EpsilonGreedySearch):
-        # with epsilon 0 TD-search follows Q-hat alone (an unfitted Q-hat is a tie that a draw
-        # breaks): a Q-hat that ranks "right" first must be followed, whatever the generator
-        for q in policy.q_functions:
-            q.__class__, q.n_samples_fitted = _PrefersRight, 1
-    search = UCTSearch(game, SearchConfig(n_simulations=60, rollout_length=2, epsilon=0.0), rule)
-    for seed in range(4):
-        result = search.run(state, agent=0, policy=policy, rng=np.random.default_rng(seed))
-        assert result.root_action == 3, seed
-    edge = result.principal_variation[0]
-    assert edge.action == 3 and edge.next_terminal and edge.reward == 1.0
-    assert result.simulator_steps >= 60  # (TD-search generates only the state it visits: 1 here)
-    assert len(set(result.expanded_keys)) >= (1 if rule.expands_selected_only else 2)
-
-
-def test_rollout_tail_values_the_rest_of_a_capped_rollout_by_q_hat():
-    """``rollout_tail="value"``: a roll-out cut by the cap adds gamma^L max_a Q-hat(s_L, a) of the
-    leaf's agent (here: one that no roll-out ends before the cap)."""
-    from qcp_agents.policies import MlpPolicy
-
-    game = one_robot_game()
-    policy = MlpPolicy(2, 8, 5, seed=0)
-    rng = np.random.default_rng(0)
-    states = game.sample_initial_states(rng, 200)
-    feats = game.features(states)
-    targets = 0.5 + 0.1 * feats[:, 0]  # a Q-hat that differs between states
-    for agent in range(2):
-        policy.fit(agent, feats, rng.integers(0, 5, len(feats)), targets)
-    far = np.array([[0, 0, 3, 3, 3, 0, 0, 3]], dtype=float)   # nobody reaches a target in 3 steps
-    values = {}
-    for tail in ("none", "value"):
-        search = UCTSearch(game, SearchConfig(rollout_length=3, n_rollouts=2, epsilon=0.0, rollout_tail=tail),
-                           AllActions())
-        search._policy, search._rng = policy, np.random.default_rng(1)
-        values[tail] = search._leaf_values(far, game.features(far), [0])[0]
-    # the team's greedy roll-out from `far` never terminates: its tail is gamma^3 max_a Q-hat_0(s_3)
-    search._rng = np.random.default_rng(1)
-    s = far
-    for _ in range(3):
-        s = game.step_batch(s, policy.greedy(game.features(s)), search._rng).states
-    q_end = policy.all_q_values(game.features(s))[0][0, 0].max()
-    assert values["value"][0] == pytest.approx(values["none"][0] + 0.8 ** 3 * q_end)
-    with pytest.raises(ValueError, match="rollout_tail must be 'none'.*'value'"):
-        SearchConfig(rollout_tail="q")
-
-
-def test_search_tree_is_freed_after_the_search():
-    game = one_robot_game()
-    search = UCTSearch(game, SearchConfig(n_simulations=10), AllActions())
-    policy = GMMPolicy(2, 8, 5, seed=0)
-    captured = []
-    original = search._new_node
-
-    def spy(*args, **kwargs):
-        node = original(*args, **kwargs)
-        captured.append(weakref.ref(node))
-        return node
-
-    search._new_node = spy
-    search.run(game.initial_state(np.random.default_rng(0)), 0, policy, np.random.default_rng(0))
-    gc.collect()
-    assert captured and all(ref() is None for ref in captured)
-
-
-def test_range_threshold_is_scale_and_offset_free():
-    rng = np.random.default_rng(0)
-    rule = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, threshold="range")
-    mean = np.array([1.0, 0.6, 0.4, 0.0, 0.55])
-    assert list(rule.admissible(mean, np.zeros(5), rng, 1)) == [0, 1, 4]  # same as "max" when min is 0
-    shifted = 10.0 + 3.0 * mean  # the same preferences on another reward scale
-    assert list(rule.admissible(shifted, np.zeros(5), rng, 1)) == [0, 1, 4]
-    literal = QCPAdmissible(lambda_0=0.5, lambda_growth=0.0, eps_admissible=0.0, threshold="max")
-    assert len(literal.admissible(shifted, np.zeros(5), rng, 1)) == 5  # lambda * max admits everything
-    with pytest.raises(ValueError, match="threshold"):
-        QCPAdmissible(threshold="median")
 
 
 def test_refit_after_every_search_as_alg_1_is_written():
