@@ -563,6 +563,9 @@ class UCTPlanner(BaseAlgorithm):
             explored = decode(document["explored"], arrays)
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} ({exc})") from None
+        for key, fixed in (("tree_epsilon", 0.0), ("prior_weight", 1.0)):  # search knobs removed on 2026-12-18
+            if model.search_kwargs.pop(key, fixed) != fixed:
+                raise ModelFileError(f"cannot load {name!r}: it was saved with {key} != {fixed}, a setting since removed")
         bounds = decode(document["observation_space"], arrays)
         model._saved_env_id = document.get("env_id")
         model.policy_class = policies[document["policy"]]

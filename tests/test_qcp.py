@@ -3,6 +3,7 @@ event files, SB3 callbacks and evaluation, save/load, determinism and resume."""
 
 from __future__ import annotations
 
+import json
 import zipfile
 
 import gymnasium as gym
@@ -18,6 +19,7 @@ from baselines import VanillaUCT
 from qcp_agents.metrics import HISTORY_KEYS
 from qcp_agents import QCP
 from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+from qcp_agents.serialization import ARRAYS, DOCUMENT, ModelFileError
 
 SMALL = dict(n_steps=3, n_simulations=6, rollout_length=3)
 
@@ -178,6 +180,28 @@ def test_corrupted_or_foreign_files_are_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="vanilla.zip.*as a QCP: it holds a 'VanillaUCT'"):
         QCP.load(vanilla, env=env)
     assert zipfile.is_zipfile(tmp_path / "good.zip")
+
+def test_a_file_saved_with_the_removed_search_knobs_loads_at_their_fixed_values(tmp_path):
+    """Files saved before 2026-12-18 hold ``tree_epsilon`` and ``prior_weight`` in their search
+    settings: at the values the search now fixes they are dropped, any other value is refused."""
+    model = small_qcp()
+    model.save(tmp_path / "agent")
+    with zipfile.ZipFile(tmp_path / "agent.zip") as archive:
+        files = {name: archive.read(name) for name in archive.namelist()}
+    for tree_epsilon, loads in ((0.0, True), (0.1, False)):
+        document = json.loads(files[DOCUMENT])
+        document["attributes"]["search_kwargs"].update(tree_epsilon=tree_epsilon, prior_weight=1.0)
+        old = tmp_path / f"old_{tree_epsilon}.zip"
+        with zipfile.ZipFile(old, "w") as archive:
+            archive.writestr(DOCUMENT, json.dumps(document))
+            archive.writestr(ARRAYS, files[ARRAYS])
+        if loads:
+            loaded = QCP.load(old, env=gym.make("qcp/CoopNav-3-v0"))
+            assert loaded.search_kwargs == model.search_kwargs
+        else:
+            with pytest.raises(ModelFileError, match="saved with tree_epsilon != 0.0, a setting since removed"):
+                QCP.load(old, env=gym.make("qcp/CoopNav-3-v0"))
+
 
 def test_a_missing_file_is_named_as_given(tmp_path):
     import baselines
