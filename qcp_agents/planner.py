@@ -507,6 +507,8 @@ class UCTPlanner(BaseAlgorithm):
             q_states = decode(document["q_functions"], arrays)
             datasets = decode(document["datasets"], arrays)
             explored = decode(document["explored"], arrays)
+        except ModelFileError:
+            raise
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} ({exc})") from None
         bounds = decode(document["observation_space"], arrays)

@@ -8,7 +8,7 @@ from typing import Any
 from qcp_agents.config import AdmissionConfig
 from qcp_agents.planner import UCTPlanner
 from qcp_agents.policies import QPolicy
-from qcp_agents.uct import ExpansionRule, QCPAdmissible
+from qcp_agents.expansion import ExpansionRule, QCPAdmissible
 from qcp_envs.checks import check_probability
 
 

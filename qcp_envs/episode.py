@@ -19,6 +19,7 @@ class Episode:
 
     def __init__(self, model: Scenario) -> None:
         self.model = model
+        self.max_cycles = model.max_cycles  # the shell's limit; a user may lower it on a made env
         self.state: np.ndarray | None = None  # the raw model state; None before the first reset
         self.cycles = 0
         self.done = False
@@ -43,6 +44,6 @@ class Episode:
         self.state = result.states[0]
         self.cycles += 1
         terminated = bool(result.terminated[0])
-        cut = bool(truncated(self.cycles, terminated, self.model.max_cycles))
+        cut = bool(truncated(self.cycles, terminated, self.max_cycles))
         self.done = terminated or cut
         return result, terminated, cut

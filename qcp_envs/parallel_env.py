@@ -12,6 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_int
 from qcp_envs.episode import Episode
 from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
@@ -34,7 +35,6 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         self.metadata = dict(self.metadata, name=name or scenario.name)
         self.possible_agents = list(scenario.agent_names)
         self.agents: list[str] = []
-        self.max_cycles = scenario.max_cycles
         low, high = scenario.observation_bounds
         self.observation_spaces = {a: spaces.Box(low, high, dtype=np.float32) for a in self.possible_agents}
         self.action_spaces = {a: spaces.Discrete(scenario.n_actions) for a in self.possible_agents}
@@ -43,6 +43,15 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         self._rng = np.random.default_rng()
         self._episode = Episode(scenario)
         self._renderer = Renderer(scenario, self.render_mode, self.metadata["name"], RENDER_FPS)
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps after which an episode is truncated (the game's ``max_cycles``; may be lowered)."""
+        return self._episode.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._episode.max_cycles = check_positive_int("max_cycles", value)
 
     # spaces are built once so that repeated calls return the same object (PettingZoo checks identity)
     def observation_space(self, agent: str) -> spaces.Box:

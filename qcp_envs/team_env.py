@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from qcp_envs.core import Scenario
+from qcp_envs.checks import check_positive_int
 from qcp_envs.episode import Episode
 from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
@@ -35,9 +36,17 @@ class TeamEnv(gym.Env):
         low, high = scenario.feature_bounds
         self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.action_space = spaces.MultiDiscrete(np.full(scenario.n_agents, scenario.n_actions, dtype=np.int64))
-        self.max_cycles = scenario.max_cycles
         self._episode = Episode(scenario)
         self._renderer = Renderer(scenario, self.render_mode, type(scenario).__name__, RENDER_FPS)
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps after which an episode is truncated (the game's ``max_cycles``; may be lowered)."""
+        return self._episode.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._episode.max_cycles = check_positive_int("max_cycles", value)
 
     @property
     def state(self) -> np.ndarray | None:
