@@ -1,0 +1,266 @@
+"""What turns an SB3 algorithm into a benchmark agent: :class:`BenchAgentMixin`, the base of the
+three learners of :mod:`baselines.sb3`, with the pickle-free ``load`` of their files.
+
+The agent *is* the SB3 model (a thin subclass): ``learn``, ``predict``, ``save``, ``Cls.load(path,
+env=...)``, callbacks and ``evaluate_policy`` work as in SB3. What the mixin adds:
+
+* the env may be a qcp team env or its gym id (``"qcp/CoopNav-3-v0"``); the right wrapping
+  (flattening, vectorising, the PettingZoo conversion: :mod:`baselines.vec_envs`) is done by
+  ``__init__``, ``set_env`` and ``load``;
+* :class:`~baselines.callbacks.BenchMetricsCallback` is attached by ``learn``: every ``log_every``
+  team steps (one "iteration" of a learner) it writes the benchmark's shared TensorBoard tags
+  (:data:`qcp_agents.metrics.TAGS`) and appends a dict with the planners' keys to ``agent.history``;
+* :meth:`~BenchAgentMixin.predict_joint` maps team observations to joint actions of the team env,
+  for every agent the same way (``predict`` keeps SB3's meaning: actions of the agent's own env);
+* for every algorithm of the benchmark a "timestep" is one team step: a per-robot learner's
+  ``learn`` counts team steps, although SB3 inside it counts one transition per robot;
+* ``save`` writes SB3's zip plus plain-JSON entries, and ``load`` reads it without unpickling.
+"""
+
+from __future__ import annotations
+
+import errno
+import inspect
+import io
+import pathlib
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
+from baselines.vec_envs import _absorbing_wrapper, find_game
+from qcp_agents.metrics import ExploredStates
+from qcp_agents.planner import model_file_missing
+from qcp_envs.checks import check_positive_int
+
+SelfAgent = TypeVar("SelfAgent", bound="BenchAgentMixin")
+
+#: the format tag of a learner's model file (SB3's zip, read without unpickling: :meth:`BenchAgentMixin.load`)
+BENCH_FORMAT = "qcp-bench/sb3-learner/1"
+#: serialized entries of an SB3 zip that are rebuilt (or reset) on load instead of unpickled
+_REBUILT_ON_LOAD = ("_last_obs", "_last_episode_starts", "_last_original_obs", "ep_info_buffer",
+                    "ep_success_buffer", "lr_schedule", "exploration_schedule", "replay_buffer_class",
+                    "rollout_buffer_class", "action_noise")
+#: serialized entries that SB3 converts from a plain value at set-up: that value is kept at construction
+_SCHEDULES = ("train_freq", "clip_range", "clip_range_vf")
+
+
+class BenchAgentMixin:
+    """What the three SB3 agents add to their SB3 class (see the module docstring).
+
+    :param log_every: team steps per logged iteration (:class:`BenchMetricsCallback`).
+    :param n_envs: parallel copies of the game to collect from.
+    """
+
+    #: extra constructor arguments (not SB3's)
+    bench_params: ClassVar[tuple[str, ...]] = ("log_every", "n_envs", "absorbing_success")
+    #: SB3 class the agent extends
+    sb3_class: ClassVar[type]
+    #: rows of the VecEnv per team step (n_agents for per-robot learners)
+    rows_per_team_step: int = 1
+
+    def __init__(self, policy: Any, env: Any, *, log_every: int = DEFAULT_LOG_EVERY, n_envs: int = 1,
+                 absorbing_success: bool = True, **kwargs: Any) -> None:
+        vec = self._bench_init(env, log_every, n_envs, absorbing_success)
+        super().__init__(policy, vec, **kwargs)  # the SB3 class, next in the MRO
+        self._attach_absorbing(self.env)
+        # what load() needs to rebuild, in plain JSON, so that the file need not be unpickled
+        self.bench_format = BENCH_FORMAT
+        self.bench_policy = policy if isinstance(policy, str) else None
+        signature = inspect.signature(self.sb3_class.__init__).parameters
+        self.bench_schedules = {k: kwargs.get(k, signature[k].default) for k in _SCHEDULES if k in signature}
+
+    def _bench_init(self, env: Any, log_every: int, n_envs: int, absorbing_success: bool = True) -> Any:
+        self.absorbing_success = bool(absorbing_success)
+        self.log_every = check_positive_int("log_every", log_every)
+        self.bench_n_envs = check_positive_int("n_envs", n_envs)
+        self.history: list[dict[str, float]] = []
+        self.explored = ExploredStates()
+        self.iteration = 0
+        self.simulator_steps = 0
+        self.game = None
+        self.bench_env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
+        if env is None:
+            return None
+        vec = self.make_env(env, self.bench_n_envs)
+        self._set_game(vec, env)
+        return vec
+
+    def _set_game(self, vec: Any, original: Any = None) -> None:
+        game = find_game(vec)
+        if game is None and original is not None:
+            game = find_game(original)
+        if game is None:
+            raise ValueError(f"{type(self).__name__} needs a qcp game env (e.g. 'qcp/CoopNav-3-v0'), got {original!r}")
+        self.game = game
+        self.n_agents, self.n_actions, self.n_features = game.n_agents, game.n_actions, game.n_features
+        self._attach_absorbing(vec)
+
+    def _attach_absorbing(self, vec: Any) -> None:
+        """Give the env's :class:`VecAbsorbingSuccess` this agent's switch and discount."""
+        wrapper = _absorbing_wrapper(vec)
+        if wrapper is not None:
+            wrapper.enabled = bool(getattr(self, "absorbing_success", True))
+            wrapper.gamma = float(getattr(self, "gamma", wrapper.gamma))
+
+    @classmethod
+    def make_env(cls, env: Any, n_envs: int = 1) -> VecEnv:  # pragma: no cover - per class
+        raise NotImplementedError
+
+    def _excluded_save_params(self) -> list[str]:
+        return super()._excluded_save_params() + ["game", "explored"]  # type: ignore[misc]
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save`` (a zip SB3 reads too), with the explored states as plain JSON (hex keys)."""
+        self.bench_explored = [row.tobytes().hex() for row in self.explored.key_array()]
+        try:
+            super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
+        finally:
+            del self.bench_explored
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        """Like SB3's, but ``env`` may be a team env or a game id (it is wrapped as by ``__init__``)."""
+        vec = self.make_env(env, getattr(self, "n_envs", 1) if not isinstance(env, VecEnv) else 1)
+        super().set_env(vec, force_reset)  # type: ignore[misc]
+        self._set_game(vec, env)
+
+    def learn(self: SelfAgent, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
+              tb_log_name: str | None = None, reset_num_timesteps: bool = True,
+              progress_bar: bool = False) -> SelfAgent:
+        """SB3's ``learn`` with :class:`BenchMetricsCallback` attached (after the given callbacks).
+        ``total_timesteps`` counts team steps."""
+        check_positive_int("total_timesteps", total_timesteps)
+        if self.env is None or self.game is None:  # type: ignore[attr-defined]
+            raise ValueError("this agent has no environment: pass env= to load() or call set_env() before learn()")
+        given = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
+        callbacks = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in given]
+        # first: a window that closes at a step is in the history before a checkpoint callback saves it
+        callbacks.insert(0, BenchMetricsCallback(self.log_every, verbose=self.verbose))  # type: ignore[attr-defined]
+        kwargs = dict(callback=callbacks, log_interval=log_interval, reset_num_timesteps=reset_num_timesteps,
+                      progress_bar=progress_bar, tb_log_name=tb_log_name or self.default_tb_log_name)
+        return super().learn(total_timesteps * self.rows_per_team_step, **kwargs)  # type: ignore[misc]
+
+    #: TensorBoard run name when learn() gets none (SB3 names runs after the algorithm: DQN_1, PPO_1)
+    default_tb_log_name: ClassVar[str]
+
+    def predict_joint(self, observation: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Joint action(s) for the team env from team observation(s) (the feature vector),
+        ``(n_agents,)`` for one observation, ``(B, n_agents)`` for ``(B, n_features)``."""
+        obs = np.asarray(observation, dtype=np.float32)
+        if obs.ndim not in (1, 2) or obs.shape[-1] != self.n_features:
+            raise ValueError(f"team observation must have shape ({self.n_features},) or (B, {self.n_features}), "
+                             f"got {obs.shape}")
+        joint = self._joint_actions(obs.reshape(-1, self.n_features), deterministic)
+        return joint[0] if obs.ndim == 1 else joint
+
+    def _joint_actions(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        actions, _ = self.predict(obs, deterministic=deterministic)  # type: ignore[attr-defined]
+        return np.asarray(actions, dtype=np.int64).reshape(len(obs), self.n_agents)
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path | io.BufferedIOBase, env: Any = None, device: Any = "auto",
+             custom_objects: dict | None = None, print_system_info: bool = False, force_reset: bool = True,
+             n_envs: int = 1, **kwargs: Any):
+        """SB3's ``load``, without unpickling: the zip's ``data`` is read as JSON first, its format
+        tag checked, and every entry SB3 would unpickle is rebuilt from plain values instead (the
+        spaces from the env, the policy class from its name, schedules from the values given at
+        construction, episode buffers and the last observation reset); an entry it cannot rebuild
+        is refused (ValueError naming it). ``env`` may be a team env or a game id (``n_envs``
+        copies of it); default: the game the agent was saved with."""
+        if model_file_missing(path):
+            raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
+        raw = _read_zip_data(path)
+        name = getattr(path, "name", path)
+        if raw.get("bench_format") != BENCH_FORMAT:
+            raise ValueError(f"cannot load {name!r}: it has no qcp-bench learner format tag (found "
+                             f"{raw.get('bench_format')!r}; this version reads {BENCH_FORMAT!r}), so it was not saved by "
+                             "qcp-bench's SB3 agents of this version, and qcp-bench does not unpickle model files")
+        if env is None:
+            env = raw.get("bench_env_id")
+            if not env:
+                raise ValueError(f"cannot load {name!r} without env=: it records no game id")
+        vec = cls.make_env(env, n_envs)
+        rebuilt = cls._safe_objects(raw, vec, name)
+        rebuilt.update(custom_objects or {})
+        if hasattr(path, "seek"):
+            path.seek(0)
+        model = super().load(path, env=vec, device=device, custom_objects=rebuilt,  # type: ignore[misc]
+                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        model._set_game(model.env, env)
+        model.explored = ExploredStates()
+        model.explored.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
+        model.__dict__.pop("bench_explored", None)
+        return model
+
+    @classmethod
+    def _safe_objects(cls, raw: dict, vec: VecEnv, name: Any) -> dict[str, Any]:
+        """A plain replacement for every serialized entry of ``raw`` (SB3's ``custom_objects``)."""
+        policy = raw.get("bench_policy")
+        aliases = getattr(cls, "policy_aliases", {})
+        if policy not in aliases:
+            raise ValueError(f"cannot load {name!r}: its policy {policy!r} is not one of {sorted(aliases)}")
+        known = {"observation_space": vec.observation_space, "action_space": vec.action_space,
+                 "policy_class": aliases[policy], **dict.fromkeys(_REBUILT_ON_LOAD),
+                 **(raw.get("bench_schedules") or {})}
+        out = {}
+        for key, value in raw.items():
+            if not (isinstance(value, dict) and ":serialized:" in value):
+                continue
+            if key == "policy_kwargs":
+                out[key] = _plain_policy_kwargs(value, name)
+            elif key in known:
+                out[key] = known[key]
+            else:
+                raise ValueError(f"cannot load {name!r}: its entry {key!r} holds a pickled Python object, which "
+                                 "qcp-bench does not unpickle (docs/reliability.md)")
+        return out
+
+
+def _read_zip_data(path: Any) -> dict:
+    """The JSON of an SB3 zip's ``data`` entry, parsed as JSON only (nothing is unpickled)."""
+    import json
+    import zipfile
+
+    name = getattr(path, "name", path)
+    try:
+        if hasattr(path, "read"):
+            archive = zipfile.ZipFile(io.BytesIO(path.read()))
+        else:
+            target = pathlib.Path(path)
+            archive = zipfile.ZipFile(target if target.is_file() else pathlib.Path(f"{target}.zip"))
+        with archive:
+            data = json.loads(archive.read("data").decode("utf-8"))
+    except (zipfile.BadZipFile, KeyError, ValueError, UnicodeDecodeError, OSError) as exc:
+        raise ValueError(f"cannot load {name!r}: not a readable qcp-bench learner file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"cannot load {name!r}: its data is not a mapping")
+    return data
+
+
+def _plain_policy_kwargs(value: dict, name: Any) -> dict:
+    """``policy_kwargs`` that SB3 pickled (it holds a class, e.g. ``activation_fn``) rebuilt from the
+    readable copy SB3 writes beside the pickle: plain values, and torch.nn module classes by name."""
+    import re
+
+    import torch
+
+    out = {}
+    for key, item in value.items():
+        if key.startswith(":"):
+            continue
+        match = re.fullmatch(r"<class 'torch\.nn\.modules\.[a-z_.]+\.([A-Za-z0-9_]+)'>", item) if isinstance(item, str) else None
+        cls = getattr(torch.nn, match.group(1), None) if match else None
+        if isinstance(cls, type) and issubclass(cls, torch.nn.Module):
+            out[key] = cls
+        elif match is None and not (isinstance(item, str) and item.startswith("<")):
+            out[key] = item
+        else:
+            raise ValueError(f"cannot load {name!r}: policy_kwargs[{key!r}] is {item}, which qcp-bench will not unpickle")
+    return out
+
+
+
+__all__ = ["BenchAgentMixin", "BENCH_FORMAT"]
