@@ -31,7 +31,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
-from baselines.vec_envs import _absorbing_wrapper, find_game
+from baselines.vec_envs import absorbing_wrapper, find_game
 from qcp_agents.metrics import ExploredStates
 from qcp_agents.planner import model_file_missing
 from qcp_envs.checks import check_positive_int
@@ -101,7 +101,7 @@ class BenchAgentMixin:
 
     def _attach_absorbing(self, vec: Any) -> None:
         """Give the env's :class:`VecAbsorbingSuccess` this agent's switch and discount."""
-        wrapper = _absorbing_wrapper(vec)
+        wrapper = absorbing_wrapper(vec)
         if wrapper is not None:
             wrapper.enabled = bool(getattr(self, "absorbing_success", True))
             wrapper.gamma = float(getattr(self, "gamma", wrapper.gamma))

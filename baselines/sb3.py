@@ -30,7 +30,7 @@ from baselines.bench_agent import BenchAgentMixin
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback  # noqa: F401  (importable here, as before)
 from baselines.registry import register
 from baselines.vec_envs import SB3VecEnv, find_game  # noqa: F401  (importable here, as before)
-from baselines.vec_envs import _concat_env, make_shared_vec_env, make_team_vec_env
+from baselines.vec_envs import concat_vec_env, make_shared_vec_env, make_team_vec_env
 from qcp_envs.checks import accepted_params, reject_unknown
 
 
@@ -99,7 +99,7 @@ class SharedPPO(BenchAgentMixin, PPO):
         return make_shared_vec_env(env, n_envs)
 
     def set_random_seed(self, seed: int | None = None) -> None:
-        concat = _concat_env(self.env) if self.env is not None else None
+        concat = concat_vec_env(self.env)
         if seed is None:
             if concat is not None:  # the copies were cloned with one generator: tell them apart
                 concat.reset(seed=int(np.random.SeedSequence().entropy % 2**31))

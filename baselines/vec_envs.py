@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import copy
 import warnings
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -27,12 +27,6 @@ from qcp_envs.checks import check_positive_int
 from qcp_envs.core import Scenario
 from qcp_envs.parallel_env import CooperativeParallelEnv
 from qcp_envs.team_env import FlattenJointAction, TeamEnv
-
-
-def _make_team_env(env_id: str) -> gym.Env:
-    if not isinstance(env_id, str):
-        raise ValueError(f"env must be a qcp team env or a game id, got {env_id!r}")
-    return qcp_envs.make_team_env(env_id)  # any registered qcp game, built-in or not
 
 
 def find_game(env: Any) -> Scenario | None:
@@ -62,7 +56,7 @@ def find_game(env: Any) -> Scenario | None:
 def _team_env_of(env: Any) -> gym.Env:
     """A Gymnasium team env from a game id or a team env (possibly wrapped)."""
     if isinstance(env, str):
-        return _make_team_env(env)
+        return qcp_envs.make_team_env(env)  # any registered qcp game, built-in or not
     if isinstance(env, gym.Env) and isinstance(env.unwrapped, TeamEnv):
         return env
     raise ValueError(
@@ -75,7 +69,7 @@ def _copies(env: Any, n_envs: int) -> list[Callable[[], gym.Env]]:
     """``n_envs`` independent env factories: the id is made afresh, an instance is used as the first
     env and deep-copied (or rebuilt on its game model if it cannot be copied) for the others."""
     if isinstance(env, str):
-        _make_team_env(env)  # validate once, clearly
+        qcp_envs.make_team_env(env)  # validate once, clearly
         return [lambda: gym.make(env) for _ in range(n_envs)]
     first = _team_env_of(env)
 
@@ -281,23 +275,21 @@ class VecAbsorbingSuccess(VecEnvWrapper):
         return obs, rewards, dones, infos
 
 
-def _absorbing_wrapper(env: Any) -> VecAbsorbingSuccess | None:
-    obj = env
-    while obj is not None:
-        if isinstance(obj, VecAbsorbingSuccess):
-            return obj
-        obj = getattr(obj, "venv", None)
-    return None
+def _stack(venv: Any) -> Iterator[Any]:
+    """``venv`` and every VecEnv it wraps, outermost first."""
+    while venv is not None:
+        yield venv
+        venv = getattr(venv, "venv", None)
 
 
-def _concat_env(env: Any):
-    """SuperSuit's ConcatVecEnv under ``env`` (what can be reset with a seed)."""
-    obj = env
-    while obj is not None:
-        if hasattr(obj, "vec_envs"):
-            return obj
-        obj = getattr(obj, "venv", None)
-    return None
+def absorbing_wrapper(venv: Any) -> VecAbsorbingSuccess | None:
+    """The :class:`VecAbsorbingSuccess` in ``venv``'s stack (None if there is none)."""
+    return next((v for v in _stack(venv) if isinstance(v, VecAbsorbingSuccess)), None)
+
+
+def concat_vec_env(venv: Any) -> Any:
+    """SuperSuit's ConcatVecEnv in ``venv``'s stack (what can be reset with a seed), or None."""
+    return next((v for v in _stack(venv) if hasattr(v, "vec_envs")), None)
 
 
 __all__ = ["make_team_vec_env", "make_shared_vec_env", "VecAbsorbingSuccess", "SB3VecEnv", "find_game"]
