@@ -31,7 +31,7 @@ from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback  # noqa:
 from baselines.registry import register
 from baselines.vec_envs import SB3VecEnv, find_game  # noqa: F401  (importable here, as before)
 from baselines.vec_envs import concat_vec_env, make_shared_vec_env, make_team_vec_env
-from qcp_envs.checks import accepted_params, reject_unknown
+from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability, reject_unknown
 
 
 class BenchDQN(BenchAgentMixin, DQN):
@@ -147,18 +147,16 @@ def check_overrides(name: str, cls: type[BenchAgentMixin], overrides: dict[str, 
         reject_unknown(policy_kwargs, allowed, f"policy_kwargs entry {{key!r}} for {name!r} ({policy_cls.__name__})")
     for key in ("gamma", "gae_lambda", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
                 "tau"):
-        if key in overrides and not (isinstance(overrides[key], (int, float)) and 0 <= overrides[key] <= 1):
-            raise ValueError(f"{key} for {name!r} must be a number in [0, 1], got {overrides[key]!r}")
+        if key in overrides:
+            check_probability(f"{key} for {name!r}", overrides[key])
     lr = overrides.get("learning_rate")
-    if lr is not None and not callable(lr) and not (isinstance(lr, (int, float)) and lr > 0):
-        raise ValueError(f"learning_rate for {name!r} must be a positive number or a schedule, got {lr!r}")
+    if lr is not None and not callable(lr):  # a schedule is SB3's to call
+        check_positive_float(f"learning_rate for {name!r}", lr)
     for key in ("n_steps", "batch_size", "n_epochs", "buffer_size", "gradient_steps", "target_update_interval",
                 "log_every", "n_envs"):
-        if key in overrides:
-            value = overrides[key]
-            integer = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-            if not integer or not (value >= 1 or (key == "gradient_steps" and value == -1)):
-                raise ValueError(f"{key} for {name!r} must be a positive integer, got {value!r}")
+        value = overrides.get(key)
+        if key in overrides and not (key == "gradient_steps" and isinstance(value, (int, np.integer)) and value == -1):
+            check_positive_int(f"{key} for {name!r}", value)  # gradient_steps=-1: as many as the env steps
 
 
 def _builder(name: str, cls: type[BenchAgentMixin]) -> Callable[..., BenchAgentMixin]:

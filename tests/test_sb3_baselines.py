@@ -124,6 +124,7 @@ def test_factory_with_a_gym_id_and_registered_names():
     shared = make_agent("ppo-shared", "qcp/DoorPassing-v0", seed=0, n_envs=1, batch_size=64)
     assert isinstance(shared, SharedPPO) and shared.env.num_envs == 2  # one row per robot
     assert make_agent("ppo", "qcp/CoopNav-3-v0", gamma=0.5, n_envs=1, batch_size=64).gamma == 0.5
+    assert make_agent("dqn", "qcp/CoopNav-3-v0", gradient_steps=-1).gradient_steps == -1  # SB3's "as many as steps"
 
 
 def test_absorbing_success_matches_the_planners_terminal_value():
@@ -139,6 +140,8 @@ def test_absorbing_success_matches_the_planners_terminal_value():
     (dict(gamma=1.5), "gamma .* in \\[0, 1\\]"),
     (dict(learning_rate=-1), "learning_rate"),
     (dict(log_every=0), "log_every"),
+    (dict(gradient_steps=0), "gradient_steps for 'dqn' must be an integer >= 1, got 0"),
+    (dict(batch_size=True), "batch_size for 'dqn' must be an integer >= 1, got True"),
 ])
 def test_bad_override_is_a_clear_error(overrides, match):
     with pytest.raises(ValueError, match=match):

@@ -356,7 +356,7 @@ EVAL_BAD_INPUT = [
     (["--set", "games.coopnav.plannr.n_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
     (["--set", "games.coopnav.n_steps=2"], ["'n_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
     (["--set", "games.door.env=qcp/Door-v0"], ["qcp/Door-v0", "qcp/DoorPassing-v0"]),
-    (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "positive integer"]),
+    (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "must be an integer >= 1", "got 0"]),
     (["--seeds", "0"], ["--seeds must be >= 1"]),
     (["--workers", "0"], ["--workers must be >= 1"]),
     (["--set", "games.door.reference=best"], ["games.door.reference", "'optimal', 'none'"]),
