@@ -11,11 +11,11 @@ model-free learners registered in :mod:`baselines.sb3`.
 
 from __future__ import annotations
 
-from baselines.registry import algorithm_names, get_spec, load_agent, make_agent, register
+from baselines.registry import algorithm_names, check_hyperparameter_names, get_spec, load_agent, make_agent, register
 from baselines.uct_baselines import RandomUCT, TDSearch, VanillaUCT
 from qcp_agents import QCP
 from qcp_agents.planner import UCTPlanner
-from qcp_envs.checks import accepted_params, reject_unknown
+from qcp_envs.checks import accepted_params
 
 
 def _planner(name, cls):
@@ -23,16 +23,13 @@ def _planner(name, cls):
                                   for k in cls.__mro__ if issubclass(k, UCTPlanner)))
 
     def build(env, seed=None, tensorboard_log=None, policy="MlpPolicy", **kwargs):
-        reject_unknown(kwargs, accepted, f"hyperparameter {{key!r}} for {name!r}")
-        policy_kwargs = kwargs.get("policy_kwargs") or {}
-        if not isinstance(policy_kwargs, dict):
-            raise ValueError(f"policy_kwargs for {name!r} must be a dict, got {policy_kwargs!r}")
         policy_class = cls.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
         q_function = getattr(policy_class, "q_function_class", None)
+        options = None
         if q_function is not None:  # the policy's own options (inputs, view) and its approximator's
             options = accepted_params(q_function.__init__, ("n_features", "n_actions", "seed")) | accepted_params(
                 policy_class.__init__, ("n_agents", "n_features", "n_actions", "seed", "game", "q_function_kwargs"))
-            reject_unknown(policy_kwargs, options, f"policy_kwargs entry {{key!r}} for {name!r} ({q_function.__name__})")
+        check_hyperparameter_names(name, kwargs, accepted, options, getattr(q_function, "__name__", ""))
         return cls(policy, env, seed=seed, tensorboard_log=tensorboard_log, **kwargs)
 
     build.__doc__ = f"Build a {cls.__name__} (keyword arguments: see its class)."

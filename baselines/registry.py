@@ -8,9 +8,9 @@ and logs the shared tags of :mod:`qcp_agents.metrics`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
-from qcp_envs.checks import check_file_name, check_seed
+from qcp_envs.checks import check_file_name, check_seed, reject_unknown
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,19 @@ def register(name: str, builder: Callable[..., Any], agent_class: type, descript
     if name in _REGISTRY:
         raise ValueError(f"algorithm {name!r} is already registered")
     _REGISTRY[name] = AlgorithmSpec(name, builder, agent_class, description, dict(defaults))
+
+
+def check_hyperparameter_names(name: str, overrides: dict[str, Any], accepted: Iterable[str],
+                               policy_options: Iterable[str] | None = None, policy_label: str = "") -> None:
+    """A ValueError for a builder's keyword that algorithm ``name`` does not take (with the close
+    matches), a ``policy_kwargs`` that is not a dict, or, when ``policy_options`` is given, a
+    ``policy_kwargs`` entry not among them (``policy_label`` names what takes them)."""
+    reject_unknown(overrides, accepted, f"hyperparameter {{key!r}} for {name!r}")
+    policy_kwargs = overrides.get("policy_kwargs") or {}
+    if not isinstance(policy_kwargs, dict):
+        raise ValueError(f"policy_kwargs for {name!r} must be a dict, got {policy_kwargs!r}")
+    if policy_options is not None:
+        reject_unknown(policy_kwargs, policy_options, f"policy_kwargs entry {{key!r}} for {name!r} ({policy_label})")
 
 
 def algorithm_names() -> list[str]:

@@ -28,10 +28,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from baselines.bench_agent import BenchAgentMixin
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback  # noqa: F401  (importable here, as before)
-from baselines.registry import register
+from baselines.registry import check_hyperparameter_names, register
 from baselines.vec_envs import SB3VecEnv, find_game  # noqa: F401  (importable here, as before)
 from baselines.vec_envs import concat_vec_env, make_shared_vec_env, make_team_vec_env
-from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability, reject_unknown
+from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
 
 
 class BenchDQN(BenchAgentMixin, DQN):
@@ -137,14 +137,11 @@ def check_overrides(name: str, cls: type[BenchAgentMixin], overrides: dict[str, 
     ``policy_kwargs`` entry, or an obviously invalid value, before SB3 sees it."""
     accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model"))
     accepted |= set(cls.bench_params)
-    reject_unknown(overrides, accepted, f"hyperparameter {{key!r}} for {name!r}")
     policy_cls = cls.sb3_class.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
-    policy_kwargs = overrides.get("policy_kwargs") or {}
-    if not isinstance(policy_kwargs, dict):
-        raise ValueError(f"policy_kwargs for {name!r} must be a dict, got {policy_kwargs!r}")
+    options = None
     if isinstance(policy_cls, type):
-        allowed = accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
-        reject_unknown(policy_kwargs, allowed, f"policy_kwargs entry {{key!r}} for {name!r} ({policy_cls.__name__})")
+        options = accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
+    check_hyperparameter_names(name, overrides, accepted, options, getattr(policy_cls, "__name__", ""))
     for key in ("gamma", "gae_lambda", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
                 "tau"):
         if key in overrides:
