@@ -1,6 +1,7 @@
 """What several test modules share: the Python blocks of the docs and game modules written from
-them. (The step-for-step comparison of a game's vector env with Gymnasium's SyncVectorEnv is the
-package's own, :func:`qcp_envs.testing.vector_matches_sync`.)"""
+them; the batched vector env of a game; the SB3 learners at a tiny size. (The step-for-step
+comparison of a game's vector env with Gymnasium's SyncVectorEnv is the package's own,
+:func:`qcp_envs.testing.vector_matches_sync`.)"""
 
 from __future__ import annotations
 
@@ -64,3 +65,33 @@ def forget(module_names=(), env_ids=()) -> None:
     for name in module_names:
         sys.modules.pop(name, None)
     importlib.invalidate_caches()
+
+
+#: a CoopNav with one robot on a 2x2 grid ends often (success or the 6-step limit): every branch runs
+SHORT_COOPNAV = dict(n_agents=1, grid_size=2, max_cycles=6)
+
+
+def make_vec(env_id, mode, num_envs=4, **kwargs):
+    """A game's batched vector env (its vector entry point) in autoreset ``mode``."""
+    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode=mode,
+                        **kwargs)
+
+
+#: the SB3 learners with few steps and small batches: a few hundred team steps with real updates
+TINY_LEARNERS = {
+    "dqn": dict(learning_starts=50, buffer_size=1_000, batch_size=32, target_update_interval=50, log_every=100),
+    "ppo": dict(n_envs=2, n_steps=64, batch_size=64, n_epochs=2, log_every=100),
+    "ppo-shared": dict(n_envs=2, n_steps=32, batch_size=64, n_epochs=2, log_every=100),
+}
+
+
+def tiny_learner(name, env, seed=0, **kwargs):
+    """Learner ``name`` of the factory at the size of :data:`TINY_LEARNERS` (``kwargs`` on top)."""
+    from baselines import make_agent
+
+    return make_agent(name, env, seed=seed, **{**TINY_LEARNERS[name], **kwargs})
+
+
+def policy_params(agent):
+    """A copy of an SB3 agent's policy parameters (to see whether a gradient step was taken)."""
+    return [p.detach().clone() for p in agent.policy.parameters()]

@@ -1,5 +1,6 @@
-"""The Gymnasium side of every game: registered episode lengths, the batched vector env against
-Gymnasium's SyncVectorEnv step for step, and SB3 training on it through the VecEnv adapter."""
+"""The Gymnasium side of every game: registered episode lengths and the batched vector env against
+Gymnasium's SyncVectorEnv step for step. (SB3 on it, through ``baselines.vec_envs.SB3VecEnv``:
+tests/test_vec_envs.py.)"""
 
 from __future__ import annotations
 
@@ -7,28 +8,19 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
-from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 import qcp_envs
-from baselines.sb3 import SB3VecEnv
+from helpers import SHORT_COOPNAV, make_vec
 from qcp_envs.vector_env import TeamVectorEnv
 
 from qcp_envs.testing import vector_matches_sync as vector_and_sync_agree
 
 GAME_IDS = list(qcp_envs.GAMES)
-#: a CoopNav with one robot on a 2x2 grid ends often (success or the 6-step limit): every branch runs
-SHORT = dict(n_agents=1, grid_size=2, max_cycles=6)
 
 
 @pytest.fixture(params=GAME_IDS)
 def env_id(request):
     return request.param
-
-
-def make_vec(env_id, mode, num_envs=4, **kwargs):
-    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode=mode,
-                        **kwargs)
 
 
 def test_every_id_has_its_episode_length(env_id):
@@ -53,7 +45,7 @@ def test_vector_env_equals_sync_vector_env_step_for_step(env_id, mode):
 
 @pytest.mark.parametrize("mode", list(AutoresetMode))
 def test_every_autoreset_mode_with_successes_and_both_limits(mode):
-    assert vector_and_sync_agree("qcp/CoopNav-3-v0", mode, steps=60, seed=11, **SHORT) > 20
+    assert vector_and_sync_agree("qcp/CoopNav-3-v0", mode, steps=60, seed=11, **SHORT_COOPNAV) > 20
     # the TimeLimit below the game's own limit: max_episode_steps truncates, as gym.make's TimeLimit does
     vector_and_sync_agree("qcp/CoopNav-3-v0", mode, steps=40, seed=12, n_agents=1, grid_size=3, max_episode_steps=4)
 
@@ -91,40 +83,3 @@ def test_vector_env_renders_one_frame_per_env():
     frames = envs.render()
     assert len(frames) == 2 and frames[0].shape == (240, 560, 3) and frames[0].dtype == np.uint8
     envs.close()
-
-
-# ---------------------------------------------------------------- SB3 through the adapter
-def test_sb3_adapter_equals_dummy_vec_env():
-    ours = SB3VecEnv(make_vec("qcp/CoopNav-3-v0", AutoresetMode.SAME_STEP, **SHORT))
-    dummy = DummyVecEnv([lambda: gym.make("qcp/CoopNav-3-v0", **SHORT) for _ in range(4)])
-    ours.seed(5)
-    dummy.seed(5)
-    assert np.array_equal(ours.reset(), dummy.reset())
-    rng = np.random.default_rng(1)
-    ends = 0
-    for t in range(40):
-        actions = rng.integers(0, 5, size=(4, 1))
-        a, b = ours.step(actions), dummy.step(actions)
-        for x, y in zip(a[:3], b[:3]):
-            assert x.dtype == y.dtype and np.array_equal(x, y), t
-        for info_a, info_b in zip(a[3], b[3]):
-            assert info_a.keys() == info_b.keys()
-            assert all(np.array_equal(info_a[k], info_b[k]) for k in info_a)
-        ends += int(a[2].sum())
-    assert ends > 20
-    with pytest.raises(ValueError, match="SAME_STEP"):
-        SB3VecEnv(make_vec("qcp/CoopNav-3-v0", AutoresetMode.NEXT_STEP))
-
-
-def test_sb3_ppo_trains_on_the_batched_vector_env():
-    venv = VecMonitor(SB3VecEnv(make_vec("qcp/DoorPassing-v0", AutoresetMode.SAME_STEP, num_envs=8, max_cycles=20)))
-    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=2, seed=0, device="cpu")
-    before = [p.detach().clone() for p in model.policy.parameters()]
-    model.learn(512)
-    assert model.num_timesteps == 512
-    assert len(model.ep_info_buffer) >= 8  # 8 envs x 64 steps, 20-step episodes: the Monitor saw them end
-    assert all(0 <= e["r"] <= 20 for e in model.ep_info_buffer)
-    assert any(not np.array_equal(b, p.detach()) for b, p in zip(before, model.policy.parameters()))
-    actions, _ = model.predict(venv.reset(), deterministic=True)
-    assert actions.shape == (8, 2)
-    venv.close()
