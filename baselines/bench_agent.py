@@ -130,7 +130,7 @@ class BenchAgentMixin:
     def learn(self: SelfAgent, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
               tb_log_name: str | None = None, reset_num_timesteps: bool = True,
               progress_bar: bool = False) -> SelfAgent:
-        """SB3's ``learn`` with :class:`BenchMetricsCallback` attached (after the given callbacks).
+        """SB3's ``learn`` with :class:`BenchMetricsCallback` attached (before the given callbacks).
         ``total_timesteps`` counts team steps."""
         check_positive_int("total_timesteps", total_timesteps)
         if self.env is None or self.game is None:  # type: ignore[attr-defined]
