@@ -16,7 +16,7 @@ import numpy as np
 
 
 def _number(name: str, value: Any, what: str) -> float:
-    if isinstance(value, (bool, np.bool_)):
+    if isinstance(value, (bool, np.bool_, str, bytes)):  # float("0.5") would pass a string through
         raise ValueError(f"{name} must be {what}, got {value!r}")
     try:
         return float(value)
