@@ -86,9 +86,9 @@ def diagnose_run(spec, reference, episodes: int | None = None) -> dict[str, Any]
     """Train ``spec``'s agent as the sweep does, replay its searched episodes; per-step records and a summary."""
     import gymnasium as gym
 
-    from eval.experiment import _limit_threads, plan_episode_seeds, train_agent
+    from eval.runs import limit_threads, plan_episode_seeds, train_agent
 
-    _limit_threads()
+    limit_threads()
     start = time.perf_counter()
     env = gym.make(spec.env)
     agent, _ = train_agent(spec, env)
@@ -162,7 +162,7 @@ def aggregate(runs: list[dict]) -> dict:
 
 def main(argv=None) -> None:
     from eval.configs import (PAPER_CONFIG, apply_experiment_sets, load_experiment, parse_seeds, seed_sets)
-    from eval.experiment import plan_runs
+    from eval.runs import plan_runs
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.failure_bench", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)

@@ -3,6 +3,8 @@ or on Ray, with the paper's figures, a results table and a check of the paper's 
 
     python -m eval paper --quick --out results/quick
 
-Modules: :mod:`eval.configs` (config files, ``--set``), :mod:`eval.experiment` (runs, backends,
-atomic files, resume), :mod:`eval.report` (figures, table, timing), :mod:`eval.claims`.
+Modules: :mod:`eval.configs` (config files, ``--set``), :mod:`eval.runs` (one run: plan, train,
+score), :mod:`eval.sweep` (every run, locally or on Ray, resumed), :mod:`eval.files` (atomic writes,
+the run CSVs and their checks), :mod:`eval.provenance` (versions, commit), :mod:`eval.reference`
+(the games' reference rows), :mod:`eval.report` (figures, table, timing), :mod:`eval.claims`.
 """

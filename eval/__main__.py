@@ -104,7 +104,9 @@ def _setup(args):
     """The experiment, its output folder, algorithms and runs, all checked: a ConfigError here is
     the only way bad input stops a sweep, and it does so before the first run."""
     import baselines
-    from eval.experiment import check_output_dir, check_runs, import_ray, plan_runs
+    from eval.files import check_output_dir
+    from eval.runs import check_runs, plan_runs
+    from eval.sweep import import_ray
     from eval.reference import check_reference
 
     if args.command == "report":
@@ -144,7 +146,7 @@ def _setup_report(args):
     """``eval report`` reports the run in ``--out``: its experiment is the one its sweep recorded in
     experiment.json (quick or not, seed sets, algorithms), never rebuilt from the command line."""
     import baselines
-    from eval.experiment import plan_runs
+    from eval.runs import plan_runs
 
     out = pathlib.Path(args.out or "results/paper")
     record_path = out / "experiment.json"
@@ -171,7 +173,7 @@ def _setup_report(args):
 
 def _report(config, out, specs, algos, wall, smooth=1, runs_done=None):
     from eval.claims import check_claims
-    from eval.experiment import combine
+    from eval.sweep import combine
     from eval.reference import reference_runs
     from eval.report import per_run, write_report
 
@@ -198,7 +200,7 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     """Copy the small outputs of the run in ``out`` into ``to`` (replacing what was there) and
     render results.md and claims.md from them, so every table in the folder of record is one the
     run wrote (eval.report.render_report)."""
-    from eval.experiment import atomic_write_bytes
+    from eval.files import atomic_write_bytes
     from eval.report import SMALL_OUTPUTS, render_report
 
     missing = [name for name in SMALL_OUTPUTS if not (out / name).is_file()]
@@ -227,7 +229,7 @@ def _iterations(text: str) -> int:
 
 def _experiment_record(config, algos, specs, quick) -> dict:
     """experiment.json: the resolved experiment and what produced it (package versions, git commit)."""
-    from eval.experiment import provenance
+    from eval.provenance import provenance
 
     return {"config": config, "algorithms": algos, "games": list(dict.fromkeys(s.game for s in specs)),
             "runs": len(specs), "quick": quick,
@@ -266,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         config, out, algos, specs = _setup(args)
     except ConfigError as exc:
         parser.error(str(exc))
-    from eval.experiment import FolderLock
+    from eval.sweep import FolderLock
 
     try:
         with FolderLock(out, "sweep" if args.command == "paper" else "report"):
@@ -286,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args, config, out, algos, specs) -> int:
-    from eval.experiment import atomic_write_text, remove_stale_temp_files, run_sweep
+    from eval.files import atomic_write_text, remove_stale_temp_files
+    from eval.sweep import run_sweep
 
     wall = runs_done = None
     if args.command == "paper":

@@ -44,7 +44,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from eval.experiment import atomic_write_text
+from eval.files import atomic_write_text
 from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
 COMPARABLE_RELATIVE = 0.10

@@ -288,7 +288,7 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
     that would stop a run later: an unknown key (with the close matches and what is accepted),
     a count that is not a positive integer, a layer that is not a mapping. ``algorithms``: the
     registered names (each may name a layer). Hyperparameters inside the layers are checked by
-    building the agents (:func:`eval.experiment.check_runs`)."""
+    building the agents (:func:`eval.runs.check_runs`)."""
     reject_unknown(config, EXPERIMENT_KEYS, "key {key!r} in the experiment", ConfigError)
     for key, minimum in (("final_iterations", 1), ("eval_episodes", 0), ("plan_episodes", 0)):
         if key in config:

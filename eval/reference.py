@@ -5,7 +5,7 @@ optimal policy of value iteration on the game's pure model, slip included
 (:class:`qcp_envs.optimal.OptimalPolicy`, under the planners' gamma). Where exact DP does not fit
 (YoubotHandover: continuous joints) the experiment states a reference instead, a search with a
 larger budget, labelled as such. Either is played over the same evaluation episodes as every
-algorithm (the seeds of :func:`eval.experiment.run_one`), and scored like them:
+algorithm (the seeds of :func:`eval.runs.run_one`), and scored like them:
 
 * ``final_reward``: what one planner iteration scores, the mean reward of ``n_steps`` (T) team
   steps from a start drawn from Delta (after a success the env starts anew, as in an iteration),
@@ -92,7 +92,7 @@ def _definition(config: Mapping[str, Any], game: str) -> dict[str, Any] | None:
 
 
 def _hash(definition: Mapping[str, Any]) -> str:
-    from eval.experiment import game_fingerprint
+    from eval.runs import game_fingerprint
 
     key = {**definition, "game_fingerprint": game_fingerprint(definition["env"])}
     return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
@@ -110,7 +110,7 @@ def _agent(definition: Mapping[str, Any]):
     if ref["algo"] == OPTIMAL:
         return OptimalPolicy(env.unwrapped.model, gamma=definition["gamma"])
     import baselines
-    from eval.experiment import derive_seed
+    from eval.runs import derive_seed
 
     kwargs = {**definition["planner"], **{k: v for k, v in ref.items() if k not in ("algo", "seeds")}}
     return baselines.make_agent(ref["algo"], env, seed=derive_seed("reference", definition["game"], 0), **kwargs)
@@ -146,7 +146,8 @@ def reference_runs(config: Mapping[str, Any], out: pathlib.Path, games: Sequence
     """One row per (game, seed) of each game's reference (cached in ``out/reference.csv``)."""
     import pandas as pd
 
-    from eval.experiment import atomic_write_text, derive_seed, evaluate_policy_episodes
+    from eval.files import atomic_write_text
+    from eval.runs import derive_seed, evaluate_policy_episodes
 
     path = pathlib.Path(out) / "reference.csv"
     cached = pd.DataFrame()

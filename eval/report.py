@@ -32,7 +32,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
-from eval.experiment import atomic_write_bytes, atomic_write_text
+from eval.files import atomic_write_bytes, atomic_write_text
 from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
 #: table metrics: column -> (label, how a run's value is taken from its rows)

@@ -7,7 +7,7 @@ experiment's paired **tuning** seeds: success by plan, states expanded per itera
         --set lambda_schedule=quadratic --against vanilla-uct
     python scripts/settings_sweep.py door td-search --seeds 0-9 --env start_rows=2 --set n_steps=10
 
-Each run is `eval.experiment.run_one` of the spec `python -m eval paper` would make (same run seed,
+Each run is `eval.runs.run_one` of the spec `python -m eval paper` would make (same run seed,
 same evaluation episodes), with the `--set` hyperparameters merged over the experiment file's.
 `--against ALGO` runs ALGO with the same changes (and seeds) and prints the per-iteration ratio of
 expanded states, mean over seeds of the per-seed ratios. `--env KEY=VALUE` plays a variant of the
@@ -30,7 +30,7 @@ from multiprocessing import Pool
 import numpy as np
 
 from eval.configs import ConfigError, apply_sets, deep_merge, describe_seeds, load_experiment, parse_seeds, seed_sets
-from eval.experiment import plan_runs, run_one
+from eval.runs import plan_runs, run_one
 
 
 def tuning_seeds(text: str | None) -> list[int]:

@@ -1,8 +1,11 @@
 """One BLAS / OpenMP / torch thread in the test process, as in every worker of a sweep
-(eval.experiment._limit_threads) and in the subprocesses the tests start (OMP_NUM_THREADS=1): a
-number compared across processes is then computed the same way on both sides."""
+(eval.runs.limit_threads) and in the subprocesses the tests start (OMP_NUM_THREADS=1): a
+number compared across processes is then computed the same way on both sides. And the quick sweep
+that the slow tests of several modules (resume, damaged files, the Ray backend) compare against."""
 
 import os
+
+import pytest
 
 for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
@@ -13,3 +16,15 @@ except ImportError:  # pragma: no cover - torch is a dependency
     pass
 else:
     torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def quick(tmp_path_factory):
+    """``python -m eval paper --quick`` on 2 workers, once per session (its stdout in _stdout.txt)."""
+    from helpers import run_python
+
+    out = tmp_path_factory.mktemp("quick") / "results"
+    proc = run_python(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"],
+                      timeout=900)
+    (out / "_stdout.txt").write_text(proc.stdout)
+    return out

@@ -1,17 +1,21 @@
 """What several test modules share: the Python blocks of the docs and game modules written from
-them. (The step-for-step comparison of a game's vector env with Gymnasium's SyncVectorEnv is the
-package's own, :func:`qcp_envs.testing.vector_matches_sync`.)"""
+them, and the subprocesses, tables and damaged files of the sweep's tests. (The step-for-step
+comparison of a game's vector env with Gymnasium's SyncVectorEnv is the package's own,
+:func:`qcp_envs.testing.vector_matches_sync`.)"""
 
 from __future__ import annotations
 
 import importlib
+import os
 import pathlib
 import re
+import subprocess
 import sys
 import textwrap
 from dataclasses import dataclass
 
 import gymnasium as gym
+import pandas as pd
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -64,3 +68,59 @@ def forget(module_names=(), env_ids=()) -> None:
     for name in module_names:
         sys.modules.pop(name, None)
     importlib.invalidate_caches()
+
+
+# ---------------------------------------------------------------- the sweep's tests
+#: the environment of the ``python -m eval`` / ``python -m train`` subprocesses the tests start
+SUBPROCESS_ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+#: a small slice of the quick experiment (4 runs), for the interruption and Ray tests
+QUICK_SLICE = ["--games", "handover", "--algos", "random-uct", "td-search", "--seeds", "2"]
+
+
+def run_python(args, timeout=240, **kw) -> subprocess.CompletedProcess:
+    """``python ARGS`` from the checkout; asserts it exits 0 (its output tails in the message)."""
+    proc = subprocess.run([sys.executable, *args], cwd=ROOT, env=SUBPROCESS_ENV, capture_output=True, text=True,
+                          timeout=timeout, **kw)
+    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+def metrics_table(out: pathlib.Path, keep=None) -> pd.DataFrame:
+    """metrics.csv without its timing columns, in a fixed row and column order (``keep``: a row
+    filter); the columns are those some kept row has (metrics.csv holds the union of all runs')."""
+    from eval.files import is_timing_column
+
+    frame = pd.read_csv(out / "metrics.csv")
+    frame = frame[keep(frame)] if keep is not None else frame
+    frame = frame.drop(columns=[c for c in frame if is_timing_column(c)]).dropna(axis=1, how="all")
+    numbers = frame.select_dtypes("number").columns  # a column NaN for the runs left out was read as float
+    frame = frame.astype({c: float for c in numbers})
+    return frame[sorted(frame.columns)].sort_values(["game", "algo", "seed", "iteration"]).reset_index(drop=True)
+
+
+#: the ways a crash, a disk or a hand edit damages a run CSV (:func:`damage_run_csv`)
+RUN_CSV_DAMAGE = ["last row cut after spec_hash", "renamed column", "cut inside the first row", "garbled bytes",
+                  "one digit changed"]
+
+
+def damage_run_csv(path: pathlib.Path, how: str) -> None:
+    """Damage a run CSV in one of the :data:`RUN_CSV_DAMAGE` ways."""
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    if how == "last row cut after spec_hash":
+        cells = lines[-1].split(",")
+        lines[-1] = ",".join(cells[:6]) + "\n"
+        path.write_text("".join(lines))
+    elif how == "renamed column":
+        path.write_text(text.replace("normalized_reward", "normalised_reward", 1))
+    elif how == "cut inside the first row":
+        path.write_text(lines[0] + lines[1][: len(lines[1]) // 2])
+    elif how == "garbled bytes":
+        path.write_bytes(path.read_bytes()[:200] + b"\xff\xfe\x00garbage" + path.read_bytes()[220:])
+    elif how == "one digit changed":
+        row = lines[-1]
+        i = row.rindex(",", 0, len(row) - 2) - 1  # a digit of the second-to-last cell
+        while not row[i].isdigit():
+            i -= 1
+        lines[-1] = row[:i] + str((int(row[i]) + 1) % 10) + row[i + 1:]
+        path.write_text("".join(lines))

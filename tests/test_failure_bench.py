@@ -9,7 +9,7 @@ import pytest
 
 from benchmarks import failure_bench, references
 from eval.configs import load_experiment
-from eval.experiment import plan_runs, run_one
+from eval.runs import plan_runs, run_one
 
 
 @pytest.fixture(scope="module")

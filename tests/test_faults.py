@@ -19,7 +19,7 @@ import time
 import pandas as pd
 import pytest
 
-from eval.experiment import is_timing_column
+from eval.files import is_timing_column
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}

@@ -77,10 +77,10 @@ def test_installed_wheel_imports_without_the_checkout(dists, tmp_path):
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site),
                     str(wheel)], check=True, capture_output=True, timeout=300)
-    code = ("import importlib.util, json, eval.experiment as e, qcp_envs\n"
+    code = ("import importlib.util, json, eval.provenance as p, qcp_envs\n"
             "assert qcp_envs.__file__.startswith(%r)\n"
             "assert importlib.util.find_spec('benchmarks') is None\n"
-            "print(json.dumps(e.provenance()))" % str(site))
+            "print(json.dumps(p.provenance()))" % str(site))
     env = dict(os.environ, PYTHONPATH=str(site))
     done = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
                           timeout=300)

@@ -1,9 +1,7 @@
-"""The statistics of the tables (against scipy, and inside each metric's range), the figures
-(colours, ticks, smoothing read back from the matplotlib artists) and the provenance record."""
+"""The statistics of the tables (against scipy, and inside each metric's range) and the figures
+(colours, ticks, smoothing read back from the matplotlib artists)."""
 
 from __future__ import annotations
-
-import subprocess
 
 import matplotlib
 
@@ -16,11 +14,9 @@ from matplotlib.colors import rgb_to_hsv, to_rgb  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from eval.claims import check_claims  # noqa: E402
-from eval.experiment import provenance  # noqa: E402
 from eval.report import (bootstrap_interval, iqm, markdown_table, per_run, plot_reward, plot_reward_vs_states,  # noqa: E402
                          plot_states, smoothed, success_interval, summary_table, wilson_interval)
 
-from helpers import ROOT  # noqa: E402
 
 ALGOS = ["qcp", "vanilla-uct", "random-uct"]
 
@@ -188,17 +184,3 @@ def test_reward_curves_can_be_smoothed():
         smoothed(g, "normalized_reward", 0)
     plt.close(fig)
 
-
-# ---------------------------------------------------------------- provenance
-def test_provenance_records_versions_and_the_commit():
-    import gymnasium
-    import stable_baselines3
-
-    p = provenance()
-    assert p["versions"]["gymnasium"] == gymnasium.__version__
-    assert p["versions"]["stable-baselines3"] == stable_baselines3.__version__
-    assert set(p["versions"]) == {"qcp-bench", "numpy", "gymnasium", "pettingzoo", "stable-baselines3", "torch",
-                                  "scikit-learn", "pybullet"}
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
-    if head.returncode == 0:  # the tests run from a checkout
-        assert p["git_commit"] == head.stdout.strip() and isinstance(p["git_dirty"], bool)

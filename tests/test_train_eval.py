@@ -1,11 +1,10 @@
-"""train and eval end to end with real processes and a real local Ray cluster (no mocks):
-the quick pipeline, resume after an interruption, the Ray backend (with a worker that dies),
-and ``python -m train`` (model, TensorBoard tags, checkpoints, --resume)."""
+"""train and eval end to end with real processes (no mocks): the quick pipeline, resume after an
+interruption or damage, bad input, and ``python -m train`` (model, TensorBoard tags, checkpoints,
+--resume). The sweep's own tests (the Ray backend with a worker that dies) are in test_sweep.py."""
 
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 import shutil
 import signal
@@ -19,40 +18,10 @@ import pandas as pd
 import pytest
 
 from eval.configs import ConfigError, load_experiment, parse_set, run_seeds
-from eval.experiment import is_timing_column
+from eval.files import is_timing_column
+from helpers import QUICK_SLICE, RUN_CSV_DAMAGE, ROOT, SUBPROCESS_ENV, damage_run_csv, metrics_table, run_python
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
-ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-#: a small slice of the quick experiment, for the interruption and Ray tests
-SLICE = ["--games", "handover", "--algos", "random-uct", "td-search", "--seeds", "2"]
-
-
-def _run(args, timeout=240, **kw):
-    proc = subprocess.run([sys.executable, *args], cwd=REPO, env=ENV, capture_output=True, text=True,
-                          timeout=timeout, **kw)
-    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    return proc
-
-
-def _metrics(out: pathlib.Path, keep=None) -> pd.DataFrame:
-    """metrics.csv without its timing columns, in a fixed row and column order (``keep``: a row
-    filter); the columns are those some kept row has (metrics.csv holds the union of all runs')."""
-    frame = pd.read_csv(out / "metrics.csv")
-    frame = frame[keep(frame)] if keep is not None else frame
-    frame = frame.drop(columns=[c for c in frame if is_timing_column(c)]).dropna(axis=1, how="all")
-    numbers = frame.select_dtypes("number").columns  # a column NaN for the runs left out was read as float
-    frame = frame.astype({c: float for c in numbers})
-    return frame[sorted(frame.columns)].sort_values(["game", "algo", "seed", "iteration"]).reset_index(drop=True)
-
-
-@pytest.fixture(scope="module")
-def quick(tmp_path_factory) -> pathlib.Path:
-    out = tmp_path_factory.mktemp("quick") / "results"
-    start = time.perf_counter()
-    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"], timeout=900)
-    (out / "_stdout.txt").write_text(proc.stdout)
-    return out
 
 
 # ---------------------------------------------------------------------------------------- eval
@@ -156,125 +125,52 @@ def test_resume_redoes_only_the_missing_run(quick, tmp_path):
     stale = out / "figures" / ".door_reward.png.0123456789ab.tmp"  # a figure write that was killed
     stale.write_bytes(b"\x89PNG")
     others = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.csv")}
-    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress"])
+    proc = run_python(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress"])
     runs = len(others) + 1
     assert f"{runs - 1} of {runs} runs already complete" in proc.stdout and "ran 1 runs" in proc.stdout
     assert victim.is_file() and not stale.exists()
     assert all(p.stat().st_mtime_ns == m for p, m in others.items()), "a finished run was redone"
-    pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))  # same numbers as the uninterrupted sweep
-
-
-def _damage(path: pathlib.Path, how: str) -> None:
-    """Damage a run CSV the ways a crash, a disk or a hand edit does."""
-    text = path.read_text()
-    lines = text.splitlines(keepends=True)
-    if how == "last row cut after spec_hash":
-        cells = lines[-1].split(",")
-        lines[-1] = ",".join(cells[:6]) + "\n"
-        path.write_text("".join(lines))
-    elif how == "renamed column":
-        path.write_text(text.replace("normalized_reward", "normalised_reward", 1))
-    elif how == "cut inside the first row":
-        path.write_text(lines[0] + lines[1][: len(lines[1]) // 2])
-    elif how == "garbled bytes":
-        path.write_bytes(path.read_bytes()[:200] + b"\xff\xfe\x00garbage" + path.read_bytes()[220:])
-    elif how == "one digit changed":
-        row = lines[-1]
-        i = row.rindex(",", 0, len(row) - 2) - 1  # a digit of the second-to-last cell
-        while not row[i].isdigit():
-            i -= 1
-        lines[-1] = row[:i] + str((int(row[i]) + 1) % 10) + row[i + 1:]
-        path.write_text("".join(lines))
-
-
-DAMAGE = ["last row cut after spec_hash", "renamed column", "cut inside the first row", "garbled bytes",
-          "one digit changed"]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("how", DAMAGE)
-@pytest.mark.parametrize("with_record", [True, False], ids=["checksum", "contents-only"])
-def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
-    from eval.experiment import DamagedRunFile, checksum_path, plan_runs, verify_run_csv
-
-    config = load_experiment(quick=True)
-    spec = next(s for s in plan_runs(config, algorithms=["qcp"], games=["door"]) if s.seed == 101)
-    path = tmp_path / "seed101.csv"
-    shutil.copy(spec.csv_path(quick), path)
-    shutil.copy(checksum_path(spec.csv_path(quick)), checksum_path(path))
-    assert len(verify_run_csv(path, spec)) == config["games"]["door"]["iterations"]
-    if not with_record:  # a CSV written before the checksum records: its contents alone decide
-        checksum_path(path).unlink()
-    _damage(path, how)
-    if how == "one digit changed" and not with_record:
-        verify_run_csv(path, spec)  # a plausible number: only the checksum can tell
-        return
-    with pytest.raises(DamagedRunFile, match="seed101.csv"):
-        verify_run_csv(path, spec)
+    pd.testing.assert_frame_equal(metrics_table(out), metrics_table(quick))  # same numbers as the uninterrupted sweep
 
 
 @pytest.mark.slow
 def test_damaged_runs_are_redone_and_named(quick, tmp_path):
     out = tmp_path / "results"
     shutil.copytree(quick, out)
-    victims = {how: out / "runs" / game / algo / "seed100.csv"
-               for how, (game, algo) in zip(DAMAGE, [("door", "qcp"), ("coopnav", "vanilla-uct"), ("handover", "qcp"),
-                                                     ("door", "td-search"), ("coopnav", "qcp")])}
+    runs = [("door", "qcp"), ("coopnav", "vanilla-uct"), ("handover", "qcp"), ("door", "td-search"), ("coopnav", "qcp")]
+    victims = {how: out / "runs" / game / algo / "seed100.csv" for how, (game, algo) in zip(RUN_CSV_DAMAGE, runs)}
     for how, path in victims.items():
-        _damage(path, how)
+        damage_run_csv(path, how)
     (out / "reference.csv").write_text("".join((out / "reference.csv").read_text().splitlines(True)[:-1]))
-    proc = _run(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"], timeout=900)
+    proc = run_python(["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"], timeout=900)
     assert f"ran {len(victims)} runs" in proc.stdout, proc.stdout
     for path in victims.values():
         name = "/".join(path.parts[-3:-1]) + "/seed100"
         assert f"redoing {name}:" in proc.stdout, name
     assert "reference rows of" in proc.stdout and "recomputing" in proc.stdout
-    pd.testing.assert_frame_equal(_metrics(out), _metrics(quick))
+    pd.testing.assert_frame_equal(metrics_table(out), metrics_table(quick))
     assert pd.read_csv(out / "reference.csv").drop(columns=["reference_hash"]).equals(
         pd.read_csv(quick / "reference.csv").drop(columns=["reference_hash"]))
-
-
-@pytest.mark.slow
-def test_a_game_changed_under_the_same_id_is_not_resumed(tmp_path):
-    """A run's CSV records the game's fingerprint: after the game behind an id changes (a new release,
-    an edited scenario), its finished runs are redone, not mixed into the new results."""
-    from eval.experiment import RunSpec, game_fingerprint, run_is_complete, run_one, write_run_csv
-
-    game_id = "qcp/DoorPassingFingerprintTest-v0"
-    base = gym.spec("qcp/DoorPassing-v0")
-    try:
-        gym.register(game_id, entry_point=base.entry_point, kwargs={"start_rows": 1})
-        spec = RunSpec("door", game_id, "vanilla-uct", 0, 1, None, None,
-                       {"n_steps": 1, "n_simulations": 1, "rollout_length": 1})
-        write_run_csv(spec.csv_path(tmp_path), run_one(spec)["records"])
-        assert run_is_complete(spec, tmp_path)
-        gym.registry.pop(game_id)
-        gym.register(game_id, entry_point=base.entry_point, kwargs={"start_rows": 2})  # the game changes
-        game_fingerprint.cache_clear()  # (a new process would compute it afresh)
-        assert not run_is_complete(spec, tmp_path)
-    finally:
-        gym.registry.pop(game_id, None)
-        game_fingerprint.cache_clear()
 
 
 @pytest.mark.slow
 def test_report_smooths_the_reward_curves_on_request(quick, tmp_path):
     out = tmp_path / "results"
     shutil.copytree(quick, out)
-    _run(["-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "2"])
+    run_python(["-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "2"])
     for game in load_experiment(quick=True)["games"]:
         assert (out / "figures" / f"{game}_reward.png").read_bytes() != (quick / "figures" / f"{game}_reward.png").read_bytes()
         assert (out / "figures" / f"{game}_states.png").read_bytes() == (quick / "figures" / f"{game}_states.png").read_bytes()
     bad = subprocess.run([sys.executable, "-m", "eval", "report", "--quick", "--out", str(out), "--smooth", "0"],
-                         cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
+                         cwd=ROOT, env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--smooth: must be a whole number of iterations >= 1, got '0'" in bad.stderr
 
 
 @pytest.mark.slow
 def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
     out = tmp_path / "results"
-    args = ["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress", *SLICE]
-    proc = subprocess.Popen([sys.executable, *args], cwd=REPO, env=ENV, stdout=subprocess.DEVNULL,
+    args = ["-m", "eval", "paper", "--quick", "--out", str(out), "--workers", "1", "--no-progress", *QUICK_SLICE]
+    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=SUBPROCESS_ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "runs").rglob("*.csv")):
@@ -287,32 +183,13 @@ def test_killed_sweep_resumes_without_corruption(quick, tmp_path):
     for path in finished:  # what was written is whole
         frame = pd.read_csv(path)
         assert len(frame) == int(frame["n_iterations"].iloc[0])
-    rerun = _run(args)
+    rerun = run_python(args)
     assert f"{len(finished)} of 4 runs already complete" in rerun.stdout
     assert all(p.stat().st_mtime_ns == m for p, m in finished.items())
-    sliced = _metrics(quick, lambda f: (f["game"] == "handover") & f["algo"].isin(["random-uct", "td-search"]))
-    pd.testing.assert_frame_equal(_metrics(out), sliced)
+    sliced = metrics_table(quick, lambda f: (f["game"] == "handover") & f["algo"].isin(["random-uct", "td-search"]))
+    pd.testing.assert_frame_equal(metrics_table(out), sliced)
     claims = json.loads((out / "claims.json").read_text())
     assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "INCONCLUSIVE", "NOT EVALUATED"}
-
-
-@pytest.mark.slow
-def test_ray_backend_on_a_local_cluster_retries_a_lost_worker(quick, tmp_path):
-    ray = pytest.importorskip("ray")
-    from eval.__main__ import main
-    from eval.experiment import FAULT_ENV
-
-    marker = tmp_path / "fault-marker"
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {FAULT_ENV: str(marker), "OMP_NUM_THREADS": "1"}})
-    try:
-        out = tmp_path / "results"
-        assert main(["paper", "--quick", "--out", str(out), "--backend", "ray", "--no-progress", *SLICE]) == 0
-    finally:
-        ray.shutdown()
-    assert marker.exists(), "no worker was killed: the retry path was not exercised"
-    sliced = _metrics(quick, lambda f: (f["game"] == "handover") & f["algo"].isin(["random-uct", "td-search"]))
-    pd.testing.assert_frame_equal(_metrics(out), sliced)  # same numbers as local
 
 
 def _unwritable_dir(tmp_path: pathlib.Path) -> pathlib.Path:
@@ -399,20 +276,6 @@ def test_eval_and_train_refuse_an_output_folder_they_cannot_create(capsys, tmp_p
             assert len(errors) == 1 and str(folder) in errors[0] and words in errors[0], err
 
 
-def test_written_files_follow_the_umask(tmp_path):
-    import stat
-
-    from eval.experiment import atomic_write_text
-
-    for umask, mode in ((0o022, 0o644), (0o027, 0o640), (0o002, 0o664)):
-        old = os.umask(umask)
-        try:
-            atomic_write_text(tmp_path / f"{umask:o}.csv", "a,b\n")
-        finally:
-            os.umask(old)
-        assert stat.S_IMODE((tmp_path / f"{umask:o}.csv").stat().st_mode) == mode, f"umask {umask:o}"
-
-
 def test_set_values_are_literals():
     assert parse_set("n_simulations=32") == ("n_simulations", 32)
     assert parse_set("policy_kwargs.max_components=6") == ("policy_kwargs.max_components", 6)
@@ -473,7 +336,7 @@ def _load(path):
 def trained(tmp_path_factory) -> tuple[pathlib.Path, str]:
     """A 9-step run (3 iterations) with a checkpoint every 3 steps."""
     logdir = tmp_path_factory.mktemp("train")
-    proc = _run(_train_args(logdir, "--timesteps", "9"))
+    proc = run_python(_train_args(logdir, "--timesteps", "9"))
     return logdir / "qcp_DoorPassing-v0_s3", proc.stdout
 
 
@@ -499,7 +362,7 @@ def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
     # killed after the 6-step checkpoint, once iteration 3 was logged: --resume continues from it to 15 steps
     model.unlink()
     ckpts[-1].unlink()
-    proc = _run([*_train_args(tmp_path, "--timesteps", "15", "--resume")])
+    proc = run_python([*_train_args(tmp_path, "--timesteps", "15", "--resume")])
     assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
     resumed = _load(model)
     assert resumed.num_timesteps == 15 and len(resumed.history) == 5
@@ -522,7 +385,7 @@ def test_train_resume_falls_back_to_the_newest_checkpoint_that_loads(trained, tm
     ckpts = run_dir / "checkpoints"
     (ckpts / "qcp_9_steps.zip").write_bytes(b"")  # what a kill during an in-place write leaves
     (ckpts / ".qcp_12_steps.zip.0123abcd.tmp").write_bytes(b"PK\x03\x04")  # ... and during an atomic one
-    proc = _run([*_train_args(tmp_path, "--timesteps", "12", "--resume")])
+    proc = run_python([*_train_args(tmp_path, "--timesteps", "12", "--resume")])
     assert "cannot load" in proc.stderr and "qcp_9_steps.zip" in proc.stderr
     assert "resuming" in proc.stdout and "qcp_6_steps.zip" in proc.stdout
     assert not list(run_dir.rglob("*.tmp"))
@@ -536,7 +399,7 @@ def test_train_bad_arguments_are_named(capsys, tmp_path):
 
     common = ["--timesteps", "3", "--logdir", str(tmp_path)]
     bad_experiment = tmp_path / "exp.yaml"
-    bad_experiment.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text() + "seedz: 3\n")
+    bad_experiment.write_text((ROOT / "eval" / "experiments" / "paper.yaml").read_text() + "seedz: 3\n")
     cases = (
         (["--algo", "nope", "--env", "qcp/DoorPassing-v0"], ["unknown algorithm 'nope'", "qcp", "vanilla-uct"]),
         (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v0"]),
@@ -563,7 +426,7 @@ def test_train_takes_the_experiment_config(tmp_path):
     from train.__main__ import main
 
     config = tmp_path / "exp.yaml"
-    config.write_text((REPO / "eval" / "experiments" / "paper.yaml").read_text())
+    config.write_text((ROOT / "eval" / "experiments" / "paper.yaml").read_text())
     assert main(["--algo", "qcp-paper", "--env", "qcp/YoubotHandover-v0", "--config", str(config),
                  "--set", "n_steps=2", "--set", "n_simulations=2", "--timesteps", "4", "--logdir", str(tmp_path),
                  "--no-progress"]) == 0
@@ -611,7 +474,7 @@ def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
         "        print('exit', exc.code)\n"
     )
     out = tmp_path / "results"
-    proc = subprocess.run([sys.executable, "-c", script, str(out), str(tmp_path / "runs")], cwd=REPO, env=ENV,
+    proc = subprocess.run([sys.executable, "-c", script, str(out), str(tmp_path / "runs")], cwd=ROOT, env=SUBPROCESS_ENV,
                           capture_output=True, text=True, timeout=240)
     assert proc.stdout.split() == ["exit", "2", "exit", "2"], proc.stdout + proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error:" in line]
@@ -622,7 +485,7 @@ def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
 
 @pytest.mark.slow
 def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path):
-    proc = subprocess.Popen([sys.executable, *_train_args(tmp_path, "--timesteps", "15")], cwd=REPO, env=ENV,
+    proc = subprocess.Popen([sys.executable, *_train_args(tmp_path, "--timesteps", "15")], cwd=ROOT, env=SUBPROCESS_ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     first = proc.stdout.readline()  # a pipe, not a terminal: no bar, a line per 5% of the budget
     running = proc.poll() is None
@@ -632,28 +495,6 @@ def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path)
     assert running, "the first progress line came only when train ended"
     lines = [first, *rest.splitlines()]
     assert [line.split()[1] for line in lines[:5]] == ["3/15", "6/15", "9/15", "12/15", "15/15"]
-
-
-def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
-    from eval.experiment import SweepProgress, plan_runs, run_cost
-
-    config = load_experiment(quick=True)
-    specs = plan_runs(config, algorithms=config["algorithms"])
-    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015, "qcp-q0": 0.025,  # s per cost
-            "dqn": 0.004, "ppo": 0.002, "ppo-shared": 0.003}
-    progress = SweepProgress(specs, workers=2, disable=True)
-    assert progress.seconds_left() is None, "no estimate before a run has finished"
-    for i, spec in enumerate(specs):
-        progress.update(spec, run_cost(spec) * rate[spec.algo])
-        rest = specs[i + 1:]
-        if {s.algo for s in rest} <= {s.algo for s in specs[:i + 1]}:  # every algorithm of the rest measured
-            truth = sum(run_cost(s) * rate[s.algo] for s in rest) / min(2, max(len(rest), 1))
-            assert progress.seconds_left() == pytest.approx(truth)
-    # the first estimate: the other runs' planned cost at the first run's rate, over the 2 workers
-    # (tqdm's was the elapsed time, worker start-up included, times 23 runs)
-    progress = SweepProgress(specs, workers=2, disable=True)
-    progress.update(specs[0], run_cost(specs[0]) * rate[specs[0].algo])
-    assert progress.seconds_left() == pytest.approx(sum(map(run_cost, specs[1:])) * rate[specs[0].algo] / 2)
 
 
 def test_train_imports_a_game_module_given_as_module_colon_id(tmp_path, monkeypatch, capsys):
@@ -682,18 +523,3 @@ def test_train_imports_a_game_module_given_as_module_colon_id(tmp_path, monkeypa
     run_dir = tmp_path / "runs" / "random-uct_Nav-v0_s0"
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["env"] == "tinygames:tiny/Nav-v0"
     assert (run_dir / "model.zip").is_file()
-
-
-def test_sweep_progress_is_lines_when_not_on_a_terminal(capsys):
-    from eval.experiment import SweepProgress, plan_runs, run_cost
-
-    config = load_experiment(quick=True)
-    specs = plan_runs(config, algorithms=["qcp", "random-uct"], games=["coopnav"])  # 4 runs
-    progress = SweepProgress(specs, workers=2)  # pytest's stderr is no terminal
-    for spec in specs:
-        progress.update(spec, run_cost(spec) * 0.01)
-    progress.close()
-    err = capsys.readouterr().err
-    assert "\r" not in err
-    lines = err.strip().splitlines()
-    assert lines[0].startswith("runs: 1/4 (25%)") and lines[-1].startswith("runs: 4/4 (100%)") and len(lines) == 4

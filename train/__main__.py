@@ -137,7 +137,7 @@ def truncate_tensorboard(folder: pathlib.Path, agent) -> int:
     from tensorboard.compat.proto.event_pb2 import Event
     from tensorboard.summary.writer.record_writer import RecordWriter
 
-    from eval.experiment import atomic_write_bytes
+    from eval.files import atomic_write_bytes
     from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
 
     from train.checkpoints import team_timesteps
@@ -209,7 +209,7 @@ def _fail(parser: argparse.ArgumentParser, message: str) -> None:
 
 def _save_interrupted(agent, last, ckpt_dir: pathlib.Path, args, argv) -> int:
     """Ctrl-C: save the agent at its last committed point as a checkpoint, say how to resume, 130."""
-    from eval.experiment import atomic_write_bytes
+    from eval.files import atomic_write_bytes
     from train.checkpoints import save_agent, team_timesteps
 
     if getattr(agent, "_completed_timesteps", None) is None:  # an SB3 learner: every step is committed
@@ -290,7 +290,7 @@ def _main(argv: list[str] | None = None) -> int:
     run_dir = pathlib.Path(args.logdir) / name
     ckpt_dir = run_dir / "checkpoints"
     model_path = run_dir / "model.zip"
-    from eval.experiment import atomic_write_text, check_output_dir, remove_stale_temp_files
+    from eval.files import atomic_write_text, check_output_dir, remove_stale_temp_files
 
     try:
         check_output_dir(pathlib.Path(args.logdir), "--logdir")

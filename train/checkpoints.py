@@ -18,9 +18,9 @@ def checkpoint_steps(path: pathlib.Path) -> int:
 
 
 def save_agent(agent, path: pathlib.Path) -> None:
-    """``agent.save`` written atomically (:func:`~eval.experiment.atomic_write_bytes`): killed at any
+    """``agent.save`` written atomically (:func:`~eval.files.atomic_write_bytes`): killed at any
     moment, ``path`` is the old file or the new one, never a truncated one."""
-    from eval.experiment import atomic_write_bytes
+    from eval.files import atomic_write_bytes
 
     buf = io.BytesIO()
     agent.save(buf)

@@ -1,0 +1,45 @@
+"""The files eval and train write (eval.files): modes that follow the umask, and run CSVs that
+do not verify once damaged."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import stat
+
+import pytest
+
+from eval.configs import load_experiment
+from eval.files import DamagedRunFile, atomic_write_text, checksum_path, verify_run_csv
+from eval.runs import plan_runs
+from helpers import RUN_CSV_DAMAGE, damage_run_csv
+
+
+def test_written_files_follow_the_umask(tmp_path):
+    for umask, mode in ((0o022, 0o644), (0o027, 0o640), (0o002, 0o664)):
+        old = os.umask(umask)
+        try:
+            atomic_write_text(tmp_path / f"{umask:o}.csv", "a,b\n")
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE((tmp_path / f"{umask:o}.csv").stat().st_mode) == mode, f"umask {umask:o}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", RUN_CSV_DAMAGE)
+@pytest.mark.parametrize("with_record", [True, False], ids=["checksum", "contents-only"])
+def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
+    config = load_experiment(quick=True)
+    spec = next(s for s in plan_runs(config, algorithms=["qcp"], games=["door"]) if s.seed == 101)
+    path = tmp_path / "seed101.csv"
+    shutil.copy(spec.csv_path(quick), path)
+    shutil.copy(checksum_path(spec.csv_path(quick)), checksum_path(path))
+    assert len(verify_run_csv(path, spec)) == config["games"]["door"]["iterations"]
+    if not with_record:  # a CSV written before the checksum records: its contents alone decide
+        checksum_path(path).unlink()
+    damage_run_csv(path, how)
+    if how == "one digit changed" and not with_record:
+        verify_run_csv(path, spec)  # a plausible number: only the checksum can tell
+        return
+    with pytest.raises(DamagedRunFile, match="seed101.csv"):
+        verify_run_csv(path, spec)
