@@ -1,5 +1,6 @@
 """qcp_agents: Q-CP and the UCT core it shares with the baselines, with the SB3 agent surface."""
 
+from qcp_agents.config import AdmissionConfig, LearningConfig, RolloutConfig
 from qcp_agents.expansion import AllActions, EpsilonGreedySearch, ExpansionRule, OneRandomAction, QCPAdmissible
 from qcp_agents.planner import UCTPlanner
 from qcp_agents.policies import GMMPolicy, MlpPolicy, QPolicy
@@ -9,4 +10,4 @@ from qcp_agents.uct import SearchConfig, UCTSearch
 
 __all__ = ["QCP", "UCTPlanner", "GMMPolicy", "MlpPolicy", "QPolicy", "GMRQFunction", "MLPQFunction", "QFunction",
            "ExpansionRule", "QCPAdmissible", "AllActions", "OneRandomAction", "EpsilonGreedySearch", "SearchConfig",
-           "UCTSearch"]
+           "UCTSearch", "RolloutConfig", "LearningConfig", "AdmissionConfig"]

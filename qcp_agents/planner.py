@@ -1,7 +1,7 @@
 """The iterative planner of Alg. 1 with the Stable-Baselines3 agent surface.
 
 :class:`UCTPlanner` is the loop every UCT-based algorithm of the benchmark shares; an algorithm is
-the loop plus an :class:`~qcp_agents.uct.ExpansionRule` (:class:`~qcp_agents.qcp.QCP` plugs in
+the loop plus an :class:`~qcp_agents.expansion.ExpansionRule` (:class:`~qcp_agents.qcp.QCP` plugs in
 Q-CP's admissible actions; the baselines plug in theirs). One iteration ``i``:
 
 1. ``s_0 ~ Delta``: the environment is reset (seeded from the run's seed and ``i``);
@@ -36,10 +36,11 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from qcp_agents.config import LearningConfig, RolloutConfig
 from qcp_agents.dataset import AggregatedDataset, InputCodes, q_learning_targets
+from qcp_agents.expansion import ExpansionRule
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
-from qcp_agents.uct import ExpansionRule, SearchConfig, UCTSearch
+from qcp_agents.uct import SearchConfig, UCTSearch
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
 from qcp_envs.registration import make_team_env
@@ -63,6 +64,42 @@ MOVED_KEYWORDS = {
 }
 #: knobs removed because no measurement supported them (CHANGELOG.md): keyword -> its fixed value
 REMOVED_KEYWORDS = {"tree_epsilon": 0.0, "prior_weight": 1.0, "relabel": True, "execute": "search"}
+
+
+#: the class defaults that changed with the keywords: an earlier release's planner, built with none
+#: of these given, ran with these values
+EARLIER_DEFAULTS = {"n_simulations": 24, "learning": {"refit": "iteration"}}
+
+
+def upgrade_keywords(keywords: dict[str, Any], pin_earlier_defaults: bool = False) -> dict[str, Any]:
+    """An earlier release's planner keywords (a YAML layer of an old experiment file, say) in
+    today's names, for the same behaviour: ``n_steps`` to ``policy_steps``, ``refit`` into
+    ``learning``, ... ; a removed knob at its fixed value is dropped, at any other value a
+    ValueError. ``pin_earlier_defaults`` adds :data:`EARLIER_DEFAULTS` under them, for the
+    keywords that changed default (for a complete set of a planner's keywords, not one layer)."""
+    upgraded: dict[str, Any] = {}
+    nested = {"rollout_length": ("rollout", "length"), "rollout_tail": ("rollout", "tail"),
+              **{k: ("learning", k) for k in ("samples", "target", "refit", "learn_values")},
+              **{k: ("admission", k) for k in
+                 ("threshold", "lambda_schedule", "lambda_growth", "lambda_max", "random_admission", "delta")}}
+    for key, value in keywords.items():
+        if key in REMOVED_KEYWORDS:
+            if value != REMOVED_KEYWORDS[key]:
+                raise ValueError(f"{key}={value!r}: a removed setting (only {REMOVED_KEYWORDS[key]!r} is left; CHANGELOG.md)")
+        elif key in ("n_steps", "learning_rate"):
+            upgraded[MOVED_KEYWORDS[key]] = value
+        elif key in nested:
+            group, field = nested[key]
+            upgraded.setdefault(group, {})[field] = value
+        else:
+            upgraded[key] = value
+    if pin_earlier_defaults:
+        for key, value in EARLIER_DEFAULTS.items():
+            if isinstance(value, dict):
+                upgraded[key] = {**value, **upgraded.get(key, {})}
+            else:
+                upgraded.setdefault(key, value)
+    return upgraded
 
 
 def moved_keywords_message(cls: type, keywords: dict[str, Any]) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from qcp_envs.checks import check_positive_int
 from qcp_envs.core import Scenario, StepResult
 
 
@@ -47,3 +48,18 @@ class Episode:
         cut = bool(truncated(self.cycles, terminated, self.max_cycles))
         self.done = terminated or cut
         return result, terminated, cut
+
+
+class EpisodeLimit:
+    """The shells' ``max_cycles``: their :class:`Episode`'s limit, which a user may lower on a made env."""
+
+    _episode: Episode
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps after which an episode is truncated (the game's ``max_cycles``; may be lowered)."""
+        return self._episode.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._episode.max_cycles = check_positive_int("max_cycles", value)

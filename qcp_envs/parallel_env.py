@@ -12,12 +12,11 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from qcp_envs.core import Scenario
-from qcp_envs.checks import check_positive_int
-from qcp_envs.episode import Episode
+from qcp_envs.episode import Episode, EpisodeLimit
 from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
 
-class CooperativeParallelEnv(ParallelEnv, EzPickle):
+class CooperativeParallelEnv(EpisodeLimit, ParallelEnv, EzPickle):
     """A fully cooperative game as a PettingZoo ``ParallelEnv``.
 
     Every agent observes the team's features plus a one-hot of its own index, and receives the
@@ -43,15 +42,6 @@ class CooperativeParallelEnv(ParallelEnv, EzPickle):
         self._rng = np.random.default_rng()
         self._episode = Episode(scenario)
         self._renderer = Renderer(scenario, self.render_mode, self.metadata["name"], RENDER_FPS)
-
-    @property
-    def max_cycles(self) -> int:
-        """Steps after which an episode is truncated (the game's ``max_cycles``; may be lowered)."""
-        return self._episode.max_cycles
-
-    @max_cycles.setter
-    def max_cycles(self, value: int) -> None:
-        self._episode.max_cycles = check_positive_int("max_cycles", value)
 
     # spaces are built once so that repeated calls return the same object (PettingZoo checks identity)
     def observation_space(self, agent: str) -> spaces.Box:

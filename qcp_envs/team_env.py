@@ -10,12 +10,11 @@ import numpy as np
 from gymnasium import spaces
 
 from qcp_envs.core import Scenario
-from qcp_envs.checks import check_positive_int
-from qcp_envs.episode import Episode
+from qcp_envs.episode import Episode, EpisodeLimit
 from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
 
 
-class TeamEnv(gym.Env):
+class TeamEnv(EpisodeLimit, gym.Env):
     """A cooperative game as a ``gymnasium.Env``.
 
     * observation: the team's feature vector (the paper's state features), ``Box`` float32;
@@ -38,15 +37,6 @@ class TeamEnv(gym.Env):
         self.action_space = spaces.MultiDiscrete(np.full(scenario.n_agents, scenario.n_actions, dtype=np.int64))
         self._episode = Episode(scenario)
         self._renderer = Renderer(scenario, self.render_mode, type(scenario).__name__, RENDER_FPS)
-
-    @property
-    def max_cycles(self) -> int:
-        """Steps after which an episode is truncated (the game's ``max_cycles``; may be lowered)."""
-        return self._episode.max_cycles
-
-    @max_cycles.setter
-    def max_cycles(self, value: int) -> None:
-        self._episode.max_cycles = check_positive_int("max_cycles", value)
 
     @property
     def state(self) -> np.ndarray | None:
