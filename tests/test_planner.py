@@ -102,3 +102,20 @@ def test_today_s_file_round_trips_its_settings(tmp_path):
     loaded = QCP.load(tmp_path / "agent.zip")
     assert (loaded.rollout, loaded.learning, loaded.admission) == (agent.rollout, agent.learning, agent.admission)
     assert loaded.search_config == agent.search_config
+
+
+def test_an_earlier_release_s_keywords_upgrade_to_the_same_settings():
+    from qcp_agents.planner import upgrade_keywords
+
+    old = {"n_steps": 5, "n_simulations": 32, "refit": "step", "samples": "tree", "rollout_length": 4,
+           "threshold": "max", "tree_epsilon": 0.0, "eps_admissible": 0.2}
+    assert upgrade_keywords(old) == {"policy_steps": 5, "n_simulations": 32, "rollout": {"length": 4},
+                                     "learning": {"refit": "step", "samples": "tree"},
+                                     "admission": {"threshold": "max"}, "eps_admissible": 0.2}
+    # a complete set of an old planner's keywords keeps that release's defaults for what changed
+    assert upgrade_keywords({"n_steps": 5}, pin_earlier_defaults=True) == {
+        "policy_steps": 5, "n_simulations": 24, "learning": {"refit": "iteration"}}
+    with pytest.raises(ValueError, match="tree_epsilon=0.1: a removed setting"):
+        upgrade_keywords({"tree_epsilon": 0.1})
+    agent = QCP("MlpPolicy", "qcp/CoopNav-3-v0", **upgrade_keywords(old))
+    assert agent.learning == LearningConfig(samples="tree", refit="step") and agent.rollout.length == 4
