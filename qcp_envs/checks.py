@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import enum as _enum
 import re
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, TypeVar
 
 import numpy as np
+
+E = TypeVar("E", bound=_enum.Enum)
 
 
 def _number(name: str, value: Any, what: str) -> float:
@@ -66,6 +69,17 @@ def check_choice(name: str, value: Any, allowed: Iterable[Any], meanings: dict[A
         listed = ", ".join(f"{a!r} ({meanings[a]})" if meanings and a in meanings else repr(a) for a in allowed)
         raise ValueError(f"{name} must be one of {listed}; got {value!r}")
     return value
+
+
+def check_enum(name: str, value: Any, enum: type[E]) -> E:
+    """``value`` as a member of ``enum`` (the member itself or its value, e.g. ``"SameStep"``)."""
+    if isinstance(value, enum):
+        return value
+    try:
+        return enum(value)
+    except ValueError:
+        allowed = ", ".join(f"{enum.__name__}.{m.name} ({m.value!r})" for m in enum)
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}") from None
 
 
 def check_seed(seed: Any) -> int | None:

@@ -11,9 +11,10 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
+from qcp_envs.checks import check_choice
 from qcp_envs.core import Scenario
 from qcp_envs.episode import Episode, EpisodeLimit
-from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
+from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer
 
 
 class CooperativeParallelEnv(EpisodeLimit, ParallelEnv, EzPickle):
@@ -30,7 +31,7 @@ class CooperativeParallelEnv(EpisodeLimit, ParallelEnv, EzPickle):
     def __init__(self, scenario: Scenario, render_mode: str | None = None, name: str | None = None) -> None:
         EzPickle.__init__(self, scenario, render_mode, name)
         self.model = scenario
-        self.render_mode = check_render_mode(render_mode)
+        self.render_mode = check_choice("render_mode", render_mode, (*RENDER_MODES, None))
         self.metadata = dict(self.metadata, name=name or scenario.name)
         self.possible_agents = list(scenario.agent_names)
         self.agents: list[str] = []

@@ -13,13 +13,6 @@ RENDER_MODES = ("human", "rgb_array")
 RENDER_FPS = 10
 
 
-def check_render_mode(render_mode: str | None) -> str | None:
-    """``render_mode`` if it is one of :data:`RENDER_MODES` or None, else a ValueError naming them."""
-    if render_mode is not None and render_mode not in RENDER_MODES:
-        raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got {render_mode!r}")
-    return render_mode
-
-
 #: One colour per robot (and its target), as used in the paper's figures.
 AGENT_COLOURS = np.array(
     [[220, 50, 47], [38, 139, 210], [133, 153, 0], [211, 54, 130], [181, 137, 0], [42, 161, 152], [108, 113, 196]],

@@ -9,9 +9,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from qcp_envs.checks import check_choice
 from qcp_envs.core import Scenario
 from qcp_envs.episode import Episode, EpisodeLimit
-from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer, check_render_mode
+from qcp_envs.rendering import RENDER_FPS, RENDER_MODES, Renderer
 
 
 class TeamEnv(EpisodeLimit, gym.Env):
@@ -31,7 +32,7 @@ class TeamEnv(EpisodeLimit, gym.Env):
 
     def __init__(self, scenario: Scenario, render_mode: str | None = None) -> None:
         self.model = scenario
-        self.render_mode = check_render_mode(render_mode)
+        self.render_mode = check_choice("render_mode", render_mode, (*RENDER_MODES, None))
         low, high = scenario.feature_bounds
         self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.action_space = spaces.MultiDiscrete(np.full(scenario.n_agents, scenario.n_actions, dtype=np.int64))

@@ -16,23 +16,12 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from qcp_envs.checks import check_choice, check_enum, check_positive_int
 from qcp_envs.core import Scenario
 from qcp_envs.episode import truncated as episode_truncated
-from qcp_envs.checks import check_positive_int
 from qcp_envs.rendering import RENDER_FPS, Renderer
 
 VECTOR_RENDER_MODES = ("rgb_array",)
-
-
-def check_autoreset_mode(mode: Any) -> AutoresetMode:
-    """``mode`` as an :class:`AutoresetMode` (the enum or its value, e.g. ``"SameStep"``)."""
-    if isinstance(mode, AutoresetMode):
-        return mode
-    try:
-        return AutoresetMode(mode)
-    except ValueError:
-        allowed = ", ".join(f"AutoresetMode.{m.name} ({m.value!r})" for m in AutoresetMode)
-        raise ValueError(f"autoreset_mode must be one of {allowed}, got {mode!r}") from None
 
 
 class TeamVectorEnv(VectorEnv):
@@ -64,11 +53,10 @@ class TeamVectorEnv(VectorEnv):
                  render_mode: str | None = None) -> None:
         if not isinstance(scenario, Scenario):
             raise ValueError(f"TeamVectorEnv needs a qcp_envs Scenario, got {scenario!r}")
-        if render_mode is not None and render_mode not in VECTOR_RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {list(VECTOR_RENDER_MODES)} or None, got {render_mode!r}")
+        check_choice("render_mode", render_mode, (*VECTOR_RENDER_MODES, None))
         self.model = scenario
         self.num_envs = check_positive_int("num_envs", num_envs)
-        self.autoreset_mode = check_autoreset_mode(autoreset_mode)
+        self.autoreset_mode = check_enum("autoreset_mode", autoreset_mode, AutoresetMode)
         self.metadata = dict(self.metadata, autoreset_mode=self.autoreset_mode)
         self.render_mode = render_mode
         self.max_cycles = scenario.max_cycles
@@ -229,4 +217,4 @@ def vector_constructor(scenario_cls: type[Scenario], **defaults: Any) -> Callabl
     return vector_env
 
 
-__all__ = ["TeamVectorEnv", "vector_constructor", "check_autoreset_mode"]
+__all__ = ["TeamVectorEnv", "vector_constructor"]

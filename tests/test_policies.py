@@ -98,35 +98,6 @@ def test_values_are_the_means_of_q_values(coopnav, policy_cls, kwargs):
 
 
 @pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (GMMPolicy, {"inputs": "state", "view": "team"})])
-def test_the_relabel_s_encoded_inputs_give_the_policy_s_values(coopnav, policy_cls, kwargs):
-    """The Eq. 1 relabel predicts each distinct input row once, from codes kept as the dataset grows
-    (qcp_agents.dataset.InputCodes): the same Q-hat(s, a) and max_a' Q-hat(s', a') as ``values``."""
-    from qcp_agents.dataset import AggregatedDataset, InputCodes
-
-    game, test, _ = coopnav
-    policy = fitted(policy_cls, game, 200, **kwargs)
-    rng = np.random.default_rng(3)
-    data, codes = AggregatedDataset(game.n_features), InputCodes()
-    for part in (slice(0, 120), slice(120, 300)):  # two iterations' samples, with repeated states
-        n = part.stop - part.start
-        features = test[rng.integers(0, 150, n)]
-        data.extend(1, features=features, actions=rng.integers(0, game.n_actions, n), rewards=np.zeros(n),
-                    next_features=test[rng.integers(0, 150, n)], next_terminal=np.zeros(n, bool),
-                    search_values=np.zeros(n), targets=np.zeros(n))
-        codes.extend(policy, 0, data)
-        assert len(codes) == len(data) and len(codes.table) <= 2 * 150 * game.n_actions  # each distinct row once
-        for rows in (slice(None), slice(part.start, None)):
-            q_sa, q_next = codes.values(policy, 0, data, rows)
-            np.testing.assert_allclose(q_sa, policy.values(0, data.features[rows], data.actions[rows]), rtol=1e-5, atol=1e-6)
-            np.testing.assert_allclose(q_next, policy.values(0, data.next_features[rows]).max(axis=1), rtol=1e-5, atol=1e-6)
-    at_once = InputCodes()  # a reloaded dataset, encoded in one go: the same table, row for row
-    at_once.extend(policy, 0, data)
-    np.testing.assert_array_equal(at_once.table, codes.table)
-    np.testing.assert_array_equal(at_once.pair, codes.pair)
-    np.testing.assert_array_equal(at_once.after, codes.after)
-
-
-@pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (GMMPolicy, {"inputs": "state", "view": "team"})])
 def test_support_radius_marks_only_the_actions_whose_inputs_the_data_lacks(coopnav, policy_cls, kwargs):
     """With ``support_radius`` an (s, a) whose input row is far from every fitted input reports an
     infinite variance (Q-CP's margin admits it), one inside the data a finite one; the

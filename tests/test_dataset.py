@@ -1,0 +1,71 @@
+"""Alg. 1's data (qcp_agents.dataset): the aggregated datasets, their samples' Q-hat inputs as codes
+into the distinct rows, and Eq. 1's targets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import qcp_envs
+from benchmarks.ranking_bench import exact_one_step
+from qcp_agents.dataset import AggregatedDataset, InputCodes, q_learning_targets
+from qcp_agents.policies import GMMPolicy, MlpPolicy
+from test_policies import fitted
+
+
+@pytest.fixture(scope="module")
+def coopnav():
+    game = qcp_envs.make_model("qcp/CoopNav-3-v0")
+    test = game.features(game.sample_initial_states(np.random.default_rng(2), 1000))
+    return game, test, exact_one_step(game, test)
+
+
+def test_the_dataset_aggregates_every_iteration_s_samples_with_their_iteration():
+    data = AggregatedDataset(2)
+    for iteration, n in ((1, 3), (2, 2)):
+        data.extend(iteration, features=np.ones((n, 2)), actions=np.arange(n), rewards=np.zeros(n),
+                    next_features=np.zeros((n, 2)), next_terminal=np.zeros(n, bool), search_values=np.zeros(n),
+                    targets=np.zeros(n))
+    assert len(data) == 5 and data.iterations.tolist() == [1, 1, 1, 2, 2] and data.features.shape == (5, 2)
+
+
+def test_eq_1_moves_alpha_of_the_way_to_the_return_and_a_success_is_absorbing():
+    data = AggregatedDataset(1)
+    data.extend(1, features=np.zeros((2, 1)), actions=np.zeros(2, dtype=np.int64), rewards=np.array([0.5, 1.0]),
+                next_features=np.zeros((2, 1)), next_terminal=np.array([False, True]), search_values=np.array([2.0, 3.0]),
+                targets=np.zeros(2))
+    q_sa, q_next = np.array([1.0, 1.0]), np.array([2.0, 7.0])
+    got = q_learning_targets(data, slice(None), q_sa, q_next, alpha=0.2, gamma=0.8)
+    # r + gamma max Q(s'); a terminal s' is worth r / (1 - gamma) (q_next unused there)
+    np.testing.assert_allclose(got, [1 + 0.2 * (0.5 + 0.8 * 2.0 - 1), 1 + 0.2 * (1.0 + 0.8 * 1.0 / 0.2 - 1)])
+    searched = q_learning_targets(data, slice(1, None), q_sa[1:], q_next[1:], 0.2, 0.8, target="search_value")
+    np.testing.assert_allclose(searched, [1 + 0.2 * (3.0 - 1)])
+
+
+@pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (GMMPolicy, {"inputs": "state", "view": "team"})])
+def test_the_relabel_s_encoded_inputs_give_the_policy_s_values(coopnav, policy_cls, kwargs):
+    """The Eq. 1 relabel predicts each distinct input row once, from codes kept as the dataset grows
+    (qcp_agents.dataset.InputCodes): the same Q-hat(s, a) and max_a' Q-hat(s', a') as ``values``."""
+    game, test, _ = coopnav
+    policy = fitted(policy_cls, game, 200, **kwargs)
+    rng = np.random.default_rng(3)
+    data, codes = AggregatedDataset(game.n_features), InputCodes()
+    for part in (slice(0, 120), slice(120, 300)):  # two iterations' samples, with repeated states
+        n = part.stop - part.start
+        features = test[rng.integers(0, 150, n)]
+        data.extend(1, features=features, actions=rng.integers(0, game.n_actions, n), rewards=np.zeros(n),
+                    next_features=test[rng.integers(0, 150, n)], next_terminal=np.zeros(n, bool),
+                    search_values=np.zeros(n), targets=np.zeros(n))
+        codes.extend(policy, 0, data)
+        assert len(codes) == len(data) and len(codes.table) <= 2 * 150 * game.n_actions  # each distinct row once
+        for rows in (slice(None), slice(part.start, None)):
+            q_sa, q_next = codes.values(policy, 0, data, rows)
+            np.testing.assert_allclose(q_sa, policy.values(0, data.features[rows], data.actions[rows]), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(q_next, policy.values(0, data.next_features[rows]).max(axis=1), rtol=1e-5, atol=1e-6)
+    at_once = InputCodes()  # a reloaded dataset, encoded in one go: the same table, row for row
+    at_once.extend(policy, 0, data)
+    np.testing.assert_array_equal(at_once.table, codes.table)
+    np.testing.assert_array_equal(at_once.pair, codes.pair)
+    np.testing.assert_array_equal(at_once.after, codes.after)
+
+
