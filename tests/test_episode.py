@@ -39,7 +39,7 @@ def test_a_shell_s_limit_may_be_lowered_and_is_checked():
     team.max_cycles = 3
     team.reset(seed=0)
     ends = [team.step(np.zeros(team.model.n_agents, dtype=np.int64))[2:4] for _ in range(3)]
-    assert ends[-1] == (False, True) or True in ends[-1]  # truncated at the lowered limit (or succeeded)
+    assert any(ends[-1]) and not any(map(any, ends[:-1]))  # it ends at the lowered limit (truncated or a success)
     parallel = coop_nav_3_v0.parallel_env()
     parallel.max_cycles = 3
     parallel.reset(seed=0)
