@@ -14,7 +14,8 @@ from __future__ import annotations
 from baselines.registry import algorithm_names, check_hyperparameter_names, get_spec, load_agent, make_agent, register
 from baselines.uct_baselines import RandomUCT, TDSearch, VanillaUCT
 from qcp_agents import QCP
-from qcp_agents.planner import MOVED_KEYWORDS, REMOVED_KEYWORDS, UCTPlanner, moved_keywords_message
+from qcp_agents.migration import KEYWORD_MOVES, REMOVED_KEYWORDS, moved_keywords_message
+from qcp_agents.planner import UCTPlanner
 from qcp_envs.checks import accepted_params
 
 
@@ -23,9 +24,9 @@ def _planner(name, cls):
                                   for k in cls.__mro__ if issubclass(k, UCTPlanner)))
 
     def build(env, seed=None, tensorboard_log=None, policy="MlpPolicy", **kwargs):
-        moved = {k: v for k, v in kwargs.items() if k in MOVED_KEYWORDS or k in REMOVED_KEYWORDS}
+        moved = [k for k in kwargs if k in KEYWORD_MOVES or k in REMOVED_KEYWORDS]
         if moved:  # an earlier release's keyword: say where it went
-            raise ValueError(f"hyperparameters for {name!r}: {moved_keywords_message(cls, moved)}")
+            raise ValueError(moved_keywords_message(f"hyperparameters for {name!r}", moved, accepted - {"policy"}))
         policy_class = cls.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
         q_function = getattr(policy_class, "q_function_class", None)
         options = None

@@ -64,7 +64,10 @@ def make_agent(name: str, env, seed: int | None = None, tensorboard_log: str | N
     spec = get_spec(name)
     kwargs = {**spec.defaults, **overrides}
     for key, registered in spec.defaults.items():  # a dict override updates the registered dict (e.g. K on top)
-        if isinstance(registered, dict) and isinstance(overrides.get(key), dict):
+        if isinstance(registered, dict) and overrides.get(key) is not None:
+            if not isinstance(overrides[key], dict):  # an object would replace it whole, silently
+                raise ValueError(f"{name!r} registers {key}={registered!r}: pass {key} as a dict of the fields to "
+                                 f"change (got {overrides[key]!r}, which would replace it)")
             kwargs[key] = {**registered, **overrides[key]}
     return spec.builder(env, seed=check_seed(seed), tensorboard_log=tensorboard_log, **kwargs)
 

@@ -18,7 +18,7 @@ otherwise. Definitions (also in docs/benchmark.md, "The claims"):
 
 * a run's **final reward** is its normalized reward averaged over the last ``final_iterations``
   iterations;
-* **states expanded per iteration** (``expanded_states``) from the second iteration on (in the
+* **states expanded per iteration** (``new_states``) from the second iteration on (in the
   first, Q-hat = 0 and every planner that ranks by it admits every action); a per-seed **ratio**
   is the two algorithms' sums over the same iterations;
 * A's reward is **comparable** to (competitive with) B's when A is not worse than B by more than
@@ -148,7 +148,8 @@ class _Game:
     def expanded(self, algo: str, seeds: Sequence[int]) -> np.ndarray:
         """States expanded in each iteration after the first, shape ``(seeds, iterations - 1)``."""
         rows = self.frame[self.frame["algo"] == algo]
-        column = "expanded_states" if "expanded_states" in rows and rows["expanded_states"].notna().all() else "new_states"
+        # run files from before issue 25 carry the same values twice, also as expanded_states
+        column = "new_states"
         table = rows.pivot_table(index="seed", columns="iteration", values=column, aggfunc="first").sort_index(axis=1)
         table = table.reindex(list(seeds))
         return table.to_numpy(dtype=float)[:, 1:] if table.shape[1] > 1 else table.to_numpy(dtype=float)

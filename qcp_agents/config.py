@@ -21,6 +21,20 @@ from typing import Any, TypeVar
 from qcp_agents.serialization import data_class
 from qcp_envs.checks import check_choice, check_positive_float, check_positive_int, check_probability, reject_unknown
 
+#: the options of each setting with what they mean (the one place; the search and the rule use them)
+ROLLOUT_TAILS = {"none": "a capped roll-out ends there", "value": "its rest valued by gamma^L max_a Q-hat"}
+SAMPLES = {"tried": "every expanded action of the principal variation's nodes",
+           "tree": "every expanded action of every expanded node"}
+TARGETS = {"q_learning": "r + gamma max_a' Q-hat(s', a'), Eq. 1 as written", "search_value": "the search's value of (s, a)"}
+REFITS = {"step": "after every team step", "search": "after every search, Alg. 1 as written",
+          "iteration": "once per iteration"}
+THRESHOLDS = {"range": "lambda along the node's [min, max] of Q-hat", "max": "the paper's lambda * max"}
+SCHEDULES = {"quadratic": "lambda_max - (lambda_max - lambda_0) / i^2", "harmonic": "the same with i",
+             "linear": "lambda_0 + lambda_growth (i - 1), up to lambda_max"}
+RANDOM_ADMISSIONS = {"one": "one random inadmissible action joins with probability eps_A",
+                     "each": "every inadmissible action joins with that probability"}
+DELTAS = {"half-normal": "|z| sigma, a draw of variance sigma^2", "variance": "sigma^2 itself"}
+
 Config = TypeVar("Config", bound="_Config")
 
 
@@ -34,7 +48,8 @@ class _Config:
         if isinstance(value, cls):
             return value
         if not isinstance(value, dict):
-            raise ValueError(f"{name} must be a {cls.__name__} or a dict of its fields "
+            article = "an" if cls.__name__[0] in "AEIOU" else "a"
+            raise ValueError(f"{name} must be {article} {cls.__name__} or a dict of its fields "
                              f"({', '.join(f.name for f in dataclasses.fields(cls))}), got {value!r}")
         reject_unknown(value, [f.name for f in dataclasses.fields(cls)], f"{name} field {{key!r}}")
         return cls(**value)
@@ -58,8 +73,7 @@ class RolloutConfig(_Config):
 
     def __post_init__(self) -> None:
         check_positive_int("rollout length", self.length)
-        check_choice("rollout tail", self.tail, ("none", "value"),
-                     {"none": "a capped roll-out ends there", "value": "its rest valued by max_a Q-hat"})
+        check_choice("rollout tail", self.tail, ROLLOUT_TAILS, ROLLOUT_TAILS)
 
 
 @data_class
@@ -86,13 +100,11 @@ class LearningConfig(_Config):
     learn_values: bool = True
 
     def __post_init__(self) -> None:
-        check_choice("samples", self.samples, ("tried", "tree"))
-        check_choice("target", self.target, ("q_learning", "search_value"))
-        check_choice("refit", self.refit, ("step", "search", "iteration"),
-                     {"step": "after every team step", "search": "after every search, Alg. 1 as written",
-                      "iteration": "once per iteration"})
+        check_choice("learning.samples", self.samples, SAMPLES, SAMPLES)
+        check_choice("learning.target", self.target, TARGETS, TARGETS)
+        check_choice("learning.refit", self.refit, REFITS, REFITS)
         if not isinstance(self.learn_values, bool):
-            raise ValueError(f"learn_values must be True or False, got {self.learn_values!r}")
+            raise ValueError(f"learning.learn_values must be True or False, got {self.learn_values!r}")
 
 
 @data_class
@@ -123,16 +135,12 @@ class AdmissionConfig(_Config):
     delta: str = "half-normal"
 
     def __post_init__(self) -> None:
-        check_choice("threshold", self.threshold, ("range", "max"),
-                     {"range": "lambda along the node's [min, max] of Q-hat", "max": "the paper's lambda * max"})
-        check_choice("lambda_schedule", self.lambda_schedule, ("quadratic", "harmonic", "linear"))
+        check_choice("threshold", self.threshold, THRESHOLDS, THRESHOLDS)
+        check_choice("lambda_schedule", self.lambda_schedule, SCHEDULES, SCHEDULES)
         check_positive_float("lambda_growth", self.lambda_growth, allow_zero=True)
         check_probability("lambda_max", self.lambda_max)
-        check_choice("random_admission", self.random_admission, ("one", "each"),
-                     {"one": "one random inadmissible action joins with probability eps_A",
-                      "each": "every inadmissible action joins with that probability"})
-        check_choice("delta", self.delta, ("half-normal", "variance"),
-                     {"half-normal": "|z| sigma, a draw of variance sigma^2", "variance": "sigma^2 itself"})
+        check_choice("random_admission", self.random_admission, RANDOM_ADMISSIONS, RANDOM_ADMISSIONS)
+        check_choice("delta", self.delta, DELTAS, DELTAS)
 
 
 __all__ = ["RolloutConfig", "LearningConfig", "AdmissionConfig"]

@@ -13,12 +13,10 @@ from typing import Protocol
 
 import numpy as np
 
+from qcp_agents.config import ROLLOUT_TAILS
 from qcp_envs.checks import check_choice, check_positive_int, check_probability
 from qcp_envs.core import Scenario
 
-#: what a roll-out cut by its cap adds (``rollout_tail``)
-ROLLOUT_TAILS = {"none": "a capped roll-out ends there",
-                 "value": "its tail valued by gamma^L max_a Q-hat"}
 
 
 class TeamPolicy(Protocol):

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from qcp_agents.config import AdmissionConfig
 from qcp_envs.checks import check_probability
 
 
@@ -108,34 +109,16 @@ class QCPAdmissible(ExpansionRule):
     """
 
     name = "qcp"
-    THRESHOLDS = ("range", "max")
-    SCHEDULES = ("harmonic", "quadratic", "linear")
-    RANDOM_ADMISSIONS = ("one", "each")
-    DELTAS = ("half-normal", "variance")
 
     def __init__(self, lambda_0: float = 0.5, lambda_growth: float = 0.01, lambda_max: float = 1.0,
                  eps_admissible: float = 0.3, threshold: str = "range", lambda_schedule: str = "quadratic",
                  random_admission: str = "one", delta: str = "half-normal") -> None:
-        if delta not in self.DELTAS:
-            raise ValueError(f"delta must be 'half-normal' (|z| sigma, a draw of variance sigma^2) or 'variance' "
-                             f"(sigma^2 itself), got {delta!r}")
-        self.delta = delta
-        if random_admission not in self.RANDOM_ADMISSIONS:
-            raise ValueError(f"random_admission must be 'one' (with probability eps_admissible one random action "
-                             f"joins) or 'each' (every action joins with that probability), got {random_admission!r}")
-        self.random_admission = random_admission
-        if threshold not in self.THRESHOLDS:
-            raise ValueError(f"threshold must be 'range' (lambda along the node's [min, max] of Q-hat) or 'max' "
-                             f"(the paper's lambda * max), got {threshold!r}")
-        if lambda_schedule not in self.SCHEDULES:
-            raise ValueError(f"lambda_schedule must be one of {self.SCHEDULES}, got {lambda_schedule!r}")
-        self.threshold = threshold
-        self.lambda_schedule = lambda_schedule
+        settings = AdmissionConfig(threshold=threshold, lambda_schedule=lambda_schedule, lambda_growth=lambda_growth,
+                                   lambda_max=lambda_max, random_admission=random_admission, delta=delta)  # checked there
+        self.threshold, self.lambda_schedule, self.delta = settings.threshold, settings.lambda_schedule, settings.delta
+        self.random_admission = settings.random_admission
+        self.lambda_growth, self.lambda_max = float(settings.lambda_growth), float(settings.lambda_max)
         self.lambda_0 = check_probability("lambda_0", lambda_0)
-        if not (np.isfinite(lambda_growth) and lambda_growth >= 0):
-            raise ValueError(f"lambda_growth must be a non-negative number, got {lambda_growth!r}")
-        self.lambda_growth = float(lambda_growth)
-        self.lambda_max = check_probability("lambda_max", lambda_max)
         self.eps_admissible = check_probability("eps_admissible", eps_admissible)
 
     def threshold_multiplier(self, iteration: int) -> float:

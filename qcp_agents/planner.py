@@ -8,13 +8,16 @@ Q-CP's admissible actions; the baselines plug in theirs). One iteration ``i``:
 2. for ``t = 0 .. T-1``: at the current state every agent ``j`` runs its UCT search, guided by
    ``Q-hat^{i-1}`` (its tried edges become samples); the team then executes the searches'
    recommended joint action for one step — a "timestep" of ``learn``;
-3. every transition becomes a sample ``(s, a_j, Q^i_j(s, a_j))`` with the Q-learning target of
-   Eq. 1, computed with ``Q-hat^{i-1}``, and joins agent ``j``'s aggregated dataset ``D_j^{0:i}``;
-4. ``Q-hat^i_j`` is refit on all of ``D_j^{0:i}``; ``pi^i_j = argmax_a Q-hat^i_j(s, a)``.
+3. every sampled edge becomes a sample ``(s, a_j, Q^i_j(s, a_j))`` of agent ``j``'s aggregated
+   dataset ``D_j^{0:i}``, with the Q-learning target of Eq. 1;
+4. ``Q-hat_j`` is refit on all of ``D_j^{0:i}`` (after every step by default, ``learning.refit``),
+   every target recomputed with the current ``Q-hat``; ``pi_j = argmax_a Q-hat_j(s, a)``.
 
-An iteration changes the agent only when it completes, so an interrupted ``learn`` loses at most
-the iteration in progress, and every iteration draws from its own seeded generator, so resuming
-from a checkpoint reproduces an uninterrupted run exactly.
+Every iteration draws from its own seeded generator, so resuming from a checkpoint taken at an
+iteration's end (``train``'s) reproduces an uninterrupted run exactly. With
+``learning={"refit": "iteration"}`` the agent also changes only when an iteration completes, so a
+``learn`` interrupted in-process loses at most the iteration in progress; with the default
+``"step"`` it keeps the steps done (their samples and refits).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from qcp_agents.config import LearningConfig, RolloutConfig
 from qcp_agents.dataset import AggregatedDataset, InputCodes, q_learning_targets
 from qcp_agents.expansion import ExpansionRule
 from qcp_agents.metrics import ExploredStates, log_iteration
+from qcp_agents.migration import KEYWORD_MOVES, REMOVED_KEYWORDS, moved_keywords_message, upgrade_keywords
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
 from qcp_agents.uct import SearchConfig, UCTSearch
@@ -53,75 +57,13 @@ SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 FORMAT_TAG = "qcp-bench/uct-planner/3"
 FORMAT_V2 = "qcp-bench/uct-planner/2"
 
-#: keywords of earlier releases -> where the setting is now
-MOVED_KEYWORDS = {
-    "n_steps": "policy_steps", "learning_rate": "alpha",
-    "rollout_length": "rollout={'length': ...}", "rollout_tail": "rollout={'tail': ...}",
-    "samples": "learning={'samples': ...}", "target": "learning={'target': ...}",
-    "refit": "learning={'refit': ...}", "learn_values": "learning={'learn_values': ...}",
-    **{key: f"admission={{{key!r}: ...}}" for key in
-       ("threshold", "lambda_schedule", "lambda_growth", "lambda_max", "random_admission", "delta")},
-}
-#: knobs removed because no measurement supported them (CHANGELOG.md): keyword -> its fixed value
-REMOVED_KEYWORDS = {"tree_epsilon": 0.0, "prior_weight": 1.0, "relabel": True, "execute": "search"}
-
-
-#: the class defaults that changed with the keywords: an earlier release's planner, built with none
-#: of these given, ran with these values
-EARLIER_DEFAULTS = {"n_simulations": 24, "learning": {"refit": "iteration"}}
-
-
-def upgrade_keywords(keywords: dict[str, Any], pin_earlier_defaults: bool = False) -> dict[str, Any]:
-    """An earlier release's planner keywords (a YAML layer of an old experiment file, say) in
-    today's names, for the same behaviour: ``n_steps`` to ``policy_steps``, ``refit`` into
-    ``learning``, ... ; a removed knob at its fixed value is dropped, at any other value a
-    ValueError. ``pin_earlier_defaults`` adds :data:`EARLIER_DEFAULTS` under them, for the
-    keywords that changed default (for a complete set of a planner's keywords, not one layer)."""
-    upgraded: dict[str, Any] = {}
-    nested = {"rollout_length": ("rollout", "length"), "rollout_tail": ("rollout", "tail"),
-              **{k: ("learning", k) for k in ("samples", "target", "refit", "learn_values")},
-              **{k: ("admission", k) for k in
-                 ("threshold", "lambda_schedule", "lambda_growth", "lambda_max", "random_admission", "delta")}}
-    for key, value in keywords.items():
-        if key in REMOVED_KEYWORDS:
-            if value != REMOVED_KEYWORDS[key]:
-                raise ValueError(f"{key}={value!r}: a removed setting (only {REMOVED_KEYWORDS[key]!r} is left; CHANGELOG.md)")
-        elif key in ("n_steps", "learning_rate"):
-            upgraded[MOVED_KEYWORDS[key]] = value
-        elif key in nested:
-            group, field = nested[key]
-            upgraded.setdefault(group, {})[field] = value
-        else:
-            upgraded[key] = value
-    if pin_earlier_defaults:
-        for key, value in EARLIER_DEFAULTS.items():
-            if isinstance(value, dict):
-                upgraded[key] = {**value, **upgraded.get(key, {})}
-            else:
-                upgraded.setdefault(key, value)
-    return upgraded
-
-
-def moved_keywords_message(cls: type, keywords: dict[str, Any]) -> str:
-    """The TypeError's message for keywords a planner does not take: where a moved one went, that a
-    removed one is gone (and its fixed value), close matches for the rest."""
-    import difflib
+def _planner_keywords(cls: type) -> list[str]:
+    """The keywords a planner class takes (its own and its bases' up to UCTPlanner)."""
     import inspect
 
-    accepted = sorted(p for k in cls.__mro__ if issubclass(k, UCTPlanner) and "__init__" in vars(k)
-                      for p in inspect.signature(k.__init__).parameters
-                      if p not in ("self", "kwargs", "_init_setup_model", "policy", "env"))
-    lines = []
-    for key in keywords:
-        if key in MOVED_KEYWORDS:
-            lines.append(f"{key!r} is now {MOVED_KEYWORDS[key]}")
-        elif key in REMOVED_KEYWORDS:
-            lines.append(f"{key!r} was removed (no measurement supported another value than "
-                         f"{REMOVED_KEYWORDS[key]!r}, which is now fixed; CHANGELOG.md)")
-        else:
-            close = difflib.get_close_matches(key, accepted, n=3)
-            lines.append(f"unknown keyword {key!r}" + (f" (did you mean {', '.join(map(repr, close))}?)" if close else ""))
-    return f"{cls.__name__}: {'; '.join(lines)}. Accepted: {', '.join(dict.fromkeys(accepted))}"
+    return [p for k in cls.__mro__ if issubclass(k, UCTPlanner) and "__init__" in vars(k)
+            for p in inspect.signature(k.__init__).parameters
+            if p not in ("self", "kwargs", "_init_setup_model", "policy", "env")]
 
 
 def _subclasses(cls: type) -> list[type]:
@@ -189,6 +131,11 @@ class UCTPlanner(BaseAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type]] = {"GMMPolicy": GMMPolicy, "MlpPolicy": MlpPolicy}
+    #: the settings objects a planner takes, by keyword
+    SETTINGS: ClassVar[dict[str, type]] = {"rollout": RolloutConfig, "learning": LearningConfig}
+    #: the flat keywords that configure the search (SearchConfig)
+    SEARCH_KEYWORDS: ClassVar[tuple[str, ...]] = ("horizon", "n_simulations", "n_rollouts", "exploration", "gamma",
+                                                  "epsilon")
     policy: QPolicy
 
     def __init__(self, policy: str | type[QPolicy], env, *, policy_steps: int = 10, horizon: int = 4,
@@ -200,7 +147,7 @@ class UCTPlanner(BaseAlgorithm):
                  tensorboard_log: str | None = None, verbose: int = 0, seed: int | None = None,
                  device: str = "auto", _init_setup_model: bool = True, **kwargs: Any) -> None:
         if kwargs:
-            raise TypeError(moved_keywords_message(type(self), kwargs))
+            raise TypeError(moved_keywords_message(type(self).__name__, kwargs, _planner_keywords(type(self))))
         if isinstance(policy, str) and policy not in self.policy_aliases:
             raise ValueError(f"unknown policy {policy!r}; {type(self).__name__} takes {sorted(self.policy_aliases)}")
         if isinstance(env, str):  # a game id, built-in or third-party: made here for a clear error
@@ -221,6 +168,12 @@ class UCTPlanner(BaseAlgorithm):
                                   exploration=exploration, gamma=gamma, epsilon=epsilon)
         if _init_setup_model:
             self._setup_model()
+
+    # the paper's search parameters, as given (SearchConfig holds them for the search)
+    horizon = property(lambda self: self.search_kwargs["horizon"], doc="H, the UCT horizon.")
+    n_simulations = property(lambda self: self.search_kwargs["n_simulations"], doc="Simulations per search.")
+    n_rollouts = property(lambda self: self.search_kwargs["n_rollouts"], doc="M, roll-outs per expanded successor.")
+    exploration = property(lambda self: self.search_kwargs["exploration"], doc="C of Eq. 8.")
 
     # ------------------------------------------------------------------ set-up
     def _make_rule(self) -> ExpansionRule:
@@ -267,11 +220,10 @@ class UCTPlanner(BaseAlgorithm):
         return game
 
     def _excluded_save_params(self) -> list[str]:
-        excluded = [p for p in super()._excluded_save_params() if p != "policy"]
-        return excluded + ["game", "_search", "rule", "search_config", "_input_codes"]
+        return list(self._NOT_SAVED)  # SB3's name for them; save() writes everything else as data
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return [], []  # the approximators pickle themselves (MLP state_dicts included)
+        return [], []  # no torch module of SB3's: the Q-functions are saved as their state_dicts
 
     def set_env(self, env, force_reset: bool = True) -> None:
         super().set_env(env, force_reset)
@@ -540,7 +492,6 @@ class UCTPlanner(BaseAlgorithm):
             if document["format"] == FORMAT_V2:
                 attributes = known[saved_class]._from_format_2(attributes, name)
             model.__dict__.update(attributes)
-            model.__dict__.update(kwargs)
             q_states = decode(document["q_functions"], arrays)
             datasets = decode(document["datasets"], arrays)
             explored = decode(document["explored"], arrays)
@@ -548,6 +499,7 @@ class UCTPlanner(BaseAlgorithm):
             raise
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} ({exc})") from None
+        model._override(kwargs)  # the caller's, checked as the constructor's (their errors are the caller's)
         bounds = decode(document["observation_space"], arrays)
         model._saved_env_id = document.get("env_id")
         model.policy_class = policies[document["policy"]]
@@ -575,28 +527,49 @@ class UCTPlanner(BaseAlgorithm):
     @classmethod
     def _from_format_2(cls, attributes: dict[str, Any], name: Any) -> dict[str, Any]:
         """A format-2 file's attributes in today's settings, with the behaviour they were saved
-        with; a ModelFileError when the file used a knob that is gone (the format names it)."""
+        with (its keywords through :func:`~qcp_agents.migration.upgrade_keywords`); a
+        ModelFileError naming the format when the file used a knob that is gone."""
         attributes = dict(attributes)
-        search = dict(attributes.pop("search_kwargs"))
-        used = {"tree_epsilon": search.pop("tree_epsilon", 0.0), "prior_weight": search.pop("prior_weight", 1.0),
-                "relabel": attributes.pop("relabel", True), "execute": attributes.pop("execute", "search")}
-        used.update({"samples": search.get("samples"), "rollout_length": search.get("rollout_length")})
-        gone = {k: v for k, v in used.items() if k in REMOVED_KEYWORDS and v != REMOVED_KEYWORDS[k]}
-        if used["samples"] == "best":
-            gone["samples"] = "best"
-        if used["rollout_length"] == 0:
-            gone["rollout_length"] = 0
-        if gone:
-            raise ModelFileError(f"cannot load {name!r}: it is a format-2 planner ({FORMAT_V2}) saved with "
-                                 f"{', '.join(f'{k}={v!r}' for k, v in gone.items())}, a setting format 3 "
-                                 f"({FORMAT_TAG}) no longer has (CHANGELOG.md); qcp-bench 0.1.0 loads it")
-        attributes["policy_steps"] = attributes.pop("n_steps")
-        attributes["rollout"] = RolloutConfig(length=search.pop("rollout_length"), tail=search.pop("rollout_tail"))
-        attributes["learning"] = LearningConfig(samples=search.pop("samples"), target=attributes.pop("target"),
-                                                refit=attributes.pop("refit"),
-                                                learn_values=bool(attributes.pop("learn_values")))
-        attributes["search_kwargs"] = search
+        earlier = dict(attributes.pop("search_kwargs"))
+        for key in ("n_steps", "target", "refit", "learn_values", "relabel", "execute"):
+            if key in attributes:
+                earlier[key] = attributes.pop(key)
+        settings = cls._upgrade_format_2(earlier, name)
+        attributes["policy_steps"] = settings.pop("policy_steps")
+        attributes["rollout"] = RolloutConfig.of(settings.pop("rollout", None), "rollout")
+        attributes["learning"] = LearningConfig.of(settings.pop("learning", None), "learning")
+        attributes["search_kwargs"] = settings  # horizon, n_simulations, n_rollouts, exploration, gamma, epsilon
         return attributes
+
+    @staticmethod
+    def _upgrade_format_2(earlier: dict[str, Any], name: Any) -> dict[str, Any]:
+        try:
+            return upgrade_keywords(earlier)
+        except ValueError as exc:
+            raise ModelFileError(f"cannot load {name!r}: it is a format-2 planner ({FORMAT_V2}) saved with {exc}: "
+                                 f"format 3 ({FORMAT_TAG}) no longer has it; qcp-bench at commit 69449e6 (before "
+                                 "issue 25's keywords) loads it") from None
+
+    def _override(self, overrides: dict[str, Any]) -> None:
+        """``load``'s keyword overrides, checked as the constructor checks them: a paper parameter
+        or a settings object replaces the saved one; any other name sets that attribute (SB3's
+        ``load(..., **kwargs)``)."""
+        moved = [key for key in overrides if key in KEYWORD_MOVES or key in REMOVED_KEYWORDS]
+        if moved:
+            raise TypeError(moved_keywords_message(f"{type(self).__name__}.load", moved, _planner_keywords(type(self))))
+        for key, value in overrides.items():
+            if key in self.SETTINGS:
+                setattr(self, key, self.SETTINGS[key].of(value, key))
+            elif key in self.SEARCH_KEYWORDS:
+                self.search_kwargs[key] = value  # SearchConfig checks it when the search is rebuilt
+                if key in ("gamma", "epsilon"):
+                    setattr(self, key, value)
+            elif key == "policy_steps":
+                self.policy_steps = check_positive_int("policy_steps", value)
+            elif key in ("alpha", "lambda_0", "eps_admissible"):
+                setattr(self, key, check_probability(key, value))
+            else:
+                setattr(self, key, value)
 
     # ------------------------------------------------------------------ parameters (SB3's surface)
     def get_parameters(self) -> dict[str, dict]:

@@ -3,7 +3,7 @@ Nardi, ICRA 2018), as an agent with the Stable-Baselines3 surface."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 from qcp_agents.config import AdmissionConfig
 from qcp_agents.planner import UCTPlanner
@@ -46,10 +46,12 @@ class QCP(UCTPlanner):
     def _make_rule(self) -> ExpansionRule:
         return QCPAdmissible(lambda_0=self.lambda_0, eps_admissible=self.eps_admissible, **self.admission.to_dict())
 
+    SETTINGS: ClassVar[dict[str, type]] = {**UCTPlanner.SETTINGS, "admission": AdmissionConfig}
+
     @classmethod
     def _from_format_2(cls, attributes: dict[str, Any], name: Any) -> dict[str, Any]:
         attributes = super()._from_format_2(attributes, name)
-        rule = dict(attributes.pop("rule_kwargs"))
-        attributes["lambda_0"], attributes["eps_admissible"] = rule.pop("lambda_0"), rule.pop("eps_admissible")
-        attributes["admission"] = AdmissionConfig(**rule)
+        rule = cls._upgrade_format_2(dict(attributes.pop("rule_kwargs")), name)
+        attributes["lambda_0"], attributes["eps_admissible"] = rule["lambda_0"], rule["eps_admissible"]
+        attributes["admission"] = AdmissionConfig.of(rule.get("admission"), "admission")
         return attributes

@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from qcp_agents.evaluators import ROLLOUT_TAILS, Evaluator, RolloutEvaluator, TeamPolicy
+from qcp_agents.config import ROLLOUT_TAILS, SAMPLES
+from qcp_agents.evaluators import Evaluator, RolloutEvaluator, TeamPolicy
 from qcp_agents.expansion import ExpansionRule
 from qcp_envs.checks import check_choice, check_positive_float, check_positive_int, check_probability
 from qcp_envs.core import Scenario
@@ -42,9 +43,6 @@ from qcp_envs.core import Scenario
 #: backed-up returns refine it. Fixed: no other weight was ever measured.
 PRIOR_WEIGHT = 1.0
 
-#: what a search teaches Q-hat (``SearchConfig.samples``)
-SAMPLES = {"tried": "every expanded action of the principal variation's nodes",
-           "tree": "every expanded action of every expanded node"}
 
 
 @dataclass

@@ -5,7 +5,7 @@ their per-seed numbers with the record's: the check that a redesign kept the res
     python scripts/reproduce_record.py --games coopnav door handover --algos qcp --seeds 1 --out runs/repro
 
 The record's experiment (docs/results/experiment.json, in the keywords of the release that ran it)
-is upgraded to today's keywords with the behaviour it had (`qcp_agents.planner.upgrade_keywords`,
+is upgraded to today's keywords with the behaviour it had (`qcp_agents.migration.upgrade_keywords`,
 with that release's class defaults pinned), written to OUT/record_config.yaml, and run with
 `python -m eval paper --config OUT/record_config.yaml` on the first N evaluation seeds. Then each
 (game, algorithm, seed) row of OUT/per_seed.csv is compared with the record's, column by column
@@ -35,7 +35,7 @@ def upgraded_config(config: dict) -> dict:
     """The record's experiment with every planner layer in today's keywords, that release's class
     defaults pinned under them; the learners' layers are left as they are (their ``n_steps`` and
     ``learning_rate`` are SB3's)."""
-    from qcp_agents.planner import upgrade_keywords
+    from qcp_agents.migration import upgrade_keywords
 
     config = copy.deepcopy(config)
     learners = {algo for algo, kind in (config.get("kinds") or {}).items() if kind != "planner"} | {"learner"}

@@ -97,7 +97,7 @@ def test_delta_read_as_the_variance_itself():
     assert np.mean([2 in half.admissible(mean, var, rng, 1) for _ in range(500)]) > 0.5
     assert not any(2 in rule.admissible(mean, var, rng, 1) for _ in range(50))
     assert rule.describe()["delta"] == "variance" and half.describe()["delta"] == "half-normal"
-    with pytest.raises(ValueError, match="delta must be 'half-normal'.*'variance'.*'sd'"):
+    with pytest.raises(ValueError, match="delta must be one of 'half-normal' .*'variance' .*got 'sd'"):
         QCPAdmissible(delta="sd")
 
 

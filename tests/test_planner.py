@@ -55,10 +55,10 @@ def test_an_earlier_keyword_says_where_it_went(kwargs, message):
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"learning": {"refit": "never"}}, "refit must be one of 'step'"),
-    ({"learning": {"samples": "best"}}, "samples must be one of 'tried', 'tree'"),
+    ({"learning": {"samples": "best"}}, "samples must be one of 'tried' .*'tree' .*got 'best'"),
     ({"rollout": {"length": 0}}, "rollout length must be an integer >= 1"),
     ({"admission": {"treshold": "max"}}, "unknown admission field 'treshold'. Did you mean 'threshold'"),
-    ({"admission": "max"}, "admission must be a AdmissionConfig or a dict of its fields"),
+    ({"admission": "max"}, "admission must be an AdmissionConfig or a dict of its fields"),
 ])
 def test_bad_settings_name_what_is_allowed(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -68,6 +68,21 @@ def test_bad_settings_name_what_is_allowed(kwargs, message):
 def test_a_registered_dict_is_updated_not_replaced_by_an_override():
     agent = make_agent("qcp-q0", "qcp/CoopNav-3-v0", learning={"refit": "iteration"})
     assert agent.learning == LearningConfig(refit="iteration", learn_values=False)
+    with pytest.raises(ValueError, match="'qcp-q0' registers learning=.*pass learning as a dict"):
+        make_agent("qcp-q0", "qcp/CoopNav-3-v0", learning=LearningConfig(refit="search"))  # would lose the ablation
+
+
+def test_load_checks_its_overrides_as_the_constructor_does(tmp_path):
+    agent = QCP("MlpPolicy", gym.make("qcp/CoopNav-3-v0"), seed=0, policy_steps=2, n_simulations=3,
+                policy_kwargs={"max_steps": 20, "min_steps": 5})
+    agent.save(tmp_path / "agent.zip")
+    loaded = QCP.load(tmp_path / "agent.zip", learning={"refit": "iteration"}, horizon=6, gamma=0.5)
+    assert loaded.learning.refit == "iteration" and loaded.horizon == loaded.search_config.horizon == 6
+    assert loaded.gamma == loaded.search_config.gamma == 0.5
+    with pytest.raises(TypeError, match="'n_steps' is now policy_steps"):
+        QCP.load(tmp_path / "agent.zip", n_steps=3)
+    with pytest.raises(ValueError, match="refit must be one of"):
+        QCP.load(tmp_path / "agent.zip", learning={"refit": "never"})
 
 
 def test_a_format_2_file_loads_with_the_behaviour_it_was_saved_with():
@@ -105,7 +120,7 @@ def test_today_s_file_round_trips_its_settings(tmp_path):
 
 
 def test_an_earlier_release_s_keywords_upgrade_to_the_same_settings():
-    from qcp_agents.planner import upgrade_keywords
+    from qcp_agents.migration import upgrade_keywords
 
     old = {"n_steps": 5, "n_simulations": 32, "refit": "step", "samples": "tree", "rollout_length": 4,
            "threshold": "max", "tree_epsilon": 0.0, "eps_admissible": 0.2}

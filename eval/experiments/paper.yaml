@@ -43,11 +43,17 @@ kinds:
   ppo-shared: learner
 
 defaults:
-  planner:                # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults; so are
-    policy_steps: 5        # 32 simulations per search and a Q-hat refit after every team step (docs/algorithm.md)
+  # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults. The settings below
+  # equal today's class defaults too, but are written out: a run's spec_hash is its settings as
+  # written here, so a later change of a class default cannot pass for the same run.
+  planner:
+    policy_steps: 5
+    n_simulations: 32
+    learning: {refit: step}   # Q-hat refit after every team step, as Alg. 1 refits within the iteration
   qcp:
     lambda_0: 0.5
-    eps_admissible: 0.3    # lambda_i = 1 - 0.5 / i^2, the class default (docs/algorithm.md)
+    eps_admissible: 0.3
+    admission: {lambda_schedule: quadratic}   # lambda_i = 1 - 0.5 / i^2 (docs/algorithm.md)
   learner:
     # A learner's "iteration" is a logging window of env steps. Budget: compute-matched, i.e.
     # the same number of windows as the planners' iterations, each sized so that a learner's run
@@ -90,11 +96,11 @@ games:
       policy_steps: 14     # T: the optimal crossing takes ~11 team steps; shorter iterations rarely teach Q-hat its end
       learning: {samples: tree}   # every expanded edge of every search teaches Q-hat (docs/benchmark.md, "DoorPassing")
     qcp:
-      # each inadmissible action admitted w.p. eps_A (docs/benchmark.md, "DoorPassing");
-      # Q-hat is flat on the door's own data (values within 1 %): the paper's literal bar
-      # lambda * max Q-hat admits what the range bar pruned on noise; eps_A = 0.2 (not 0.3) brings
-      # the last iterations under 0.45 of vanilla-UCT's states (docs/algorithm.md, "Where Q-CP's
-      # searches lose the task"; tuning seeds 0-7)
+      # random_admission each: each inadmissible action admitted w.p. eps_A (docs/benchmark.md,
+      # "DoorPassing"). threshold max: Q-hat is flat on the door's own data (values within 1 %),
+      # and the paper's literal bar lambda * max Q-hat admits what the range bar pruned on noise;
+      # eps_A = 0.2 (not 0.3) brings the last iterations under 0.45 of vanilla-UCT's states
+      # (docs/algorithm.md, "Where Q-CP's searches lose the task"; tuning seeds 0-7)
       admission: {random_admission: each, threshold: max}
       eps_admissible: 0.2
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing

@@ -34,7 +34,7 @@ import math
 import warnings
 import weakref
 from importlib import resources
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
