@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
+from qcp_envs.checks import check_choice, check_positive_float
 
 
 INPUTS = ("auto", "afterstate", "state")
@@ -78,18 +79,12 @@ class QPolicy:
     def __init__(self, n_agents: int, n_features: int, n_actions: int, seed: int | None = None,
                  game: Any = None, inputs: str = "auto", view: str = "agent", action_variance: str = "gap",
                  support_radius: float | None = None, **q_function_kwargs: Any) -> None:
-        if support_radius is not None and not (np.isfinite(support_radius) and support_radius > 0):
-            raise ValueError(f"support_radius must be None or a positive number, got {support_radius!r}")
-        self.support_radius = None if support_radius is None else float(support_radius)
+        self.support_radius = None if support_radius is None else check_positive_float("support_radius", support_radius)
         self._support: dict[int, tuple] = {}
         self._cache: dict[bytes, tuple] = {}  # features row -> (means, variances, greedy action); see _lookup
-        if action_variance not in ("gap", "approximator"):
-            raise ValueError(f"action_variance must be 'gap' or 'approximator', got {action_variance!r}")
-        self.action_variance = action_variance
-        if inputs not in INPUTS:
-            raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
-        if view not in VIEWS:
-            raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+        self.action_variance = check_choice("action_variance", action_variance, ("gap", "approximator"))
+        check_choice("inputs", inputs, INPUTS)
+        check_choice("view", view, VIEWS)
         if inputs == "auto":
             inputs = "afterstate" if game is not None and game.has_afterstates else "state"
         if inputs == "afterstate" and (game is None or not game.has_afterstates):

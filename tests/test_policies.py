@@ -120,7 +120,7 @@ def test_support_radius_marks_only_the_actions_whose_inputs_the_data_lacks(coopn
     plain = policy_cls(game.n_agents, game.n_features, game.n_actions, seed=0, game=game, **kwargs)
     plain.fit(0, features, actions, targets)
     assert np.isfinite(plain.q_values(0, features)[1]).all() and not plain.unsupported(0, features).any()
-    with pytest.raises(ValueError, match="support_radius must be None or a positive number"):
+    with pytest.raises(ValueError, match="support_radius must be a positive number"):
         policy_cls(game.n_agents, game.n_features, game.n_actions, game=game, support_radius=0)
 
 

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from qcp_envs.checks import check_positive_float, check_positive_int
+from qcp_envs.checks import check_choice, check_positive_float, check_positive_int
 
 from .base import QFunction, blocked_matmul, standardiser
 
@@ -73,9 +73,7 @@ class MLPQFunction(QFunction):
                  min_variance: float = 1e-6, warm_start: bool = True, warm_steps: int = 30,
                  variance: str = "epistemic") -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
-        if variance not in ("epistemic", "predictive"):
-            raise ValueError(f"variance must be 'epistemic' or 'predictive', got {variance!r}")
-        self.variance = variance
+        self.variance = check_choice("variance", variance, ("epistemic", "predictive"))
         self.hidden = tuple(check_positive_int("hidden[i]", h) for h in hidden)
         self.n_ensemble = check_positive_int("n_ensemble", n_ensemble)
         self.epochs = check_positive_int("epochs", epochs)
