@@ -92,17 +92,24 @@ class LearningConfig(_Config):
         ``"search"`` after every search, as Alg. 1 is written; ``"iteration"`` once per iteration.
     :param learn_values: False keeps ``Q-hat = 0`` (the paper's ``Q^0``) for the whole run: the
         ablation ``qcp-q0`` that shows what learning adds.
+    :param executed_returns: ``n > 0``: every executed team step also becomes a sample of every
+        agent, its action the one it executed, its return the ``n``-step discounted reward along
+        the executed steps (within the episode) bootstrapped by ``max_a' Q-hat`` after them, so the
+        success bonus reaches the states ``n`` steps before it in one relabel; 0 (default): off.
+        Not in the paper (docs/algorithm.md, "Where Q-CP's searches lose the task").
     """
 
     samples: str = "tried"
     target: str = "q_learning"
     refit: str = "step"
     learn_values: bool = True
+    executed_returns: int = 0
 
     def __post_init__(self) -> None:
         check_choice("learning.samples", self.samples, SAMPLES, SAMPLES)
         check_choice("learning.target", self.target, TARGETS, TARGETS)
         check_choice("learning.refit", self.refit, REFITS, REFITS)
+        check_positive_int("learning.executed_returns", self.executed_returns, minimum=0)
         if not isinstance(self.learn_values, bool):
             raise ValueError(f"learning.learn_values must be True or False, got {self.learn_values!r}")
 

@@ -20,16 +20,26 @@ class AggregatedDataset:
         self.next_features = np.empty((0, n_features))
         self.next_terminal = np.empty(0, dtype=bool)
         self.search_values = np.empty(0)
+        self.steps = np.empty(0, dtype=np.int64)  # the steps a sample's reward spans (1: a search's edge)
+        self.last_rewards = np.empty(0)  # the reward of its last step (a terminal end's value)
         self.iterations = np.empty(0, dtype=np.int64)
 
     def extend(self, iteration: int, **columns: np.ndarray) -> None:
         n = len(columns["actions"])
         columns["iterations"] = np.full(n, iteration, dtype=np.int64)
+        columns.setdefault("steps", np.ones(n, dtype=np.int64))  # one-step samples, a search's edges
+        columns.setdefault("last_rewards", columns["rewards"])
         for name, value in columns.items():
             setattr(self, name, np.concatenate([getattr(self, name), value]))
 
     def __len__(self) -> int:
         return len(self.actions)
+
+    def fill_one_step_columns(self) -> None:
+        """A dataset saved before samples could span several steps: every sample spans one."""
+        if len(self.steps) != len(self):
+            self.steps = np.ones(len(self), dtype=np.int64)
+            self.last_rewards = self.rewards.copy()
 
 
 class InputCodes:
@@ -93,12 +103,14 @@ def q_learning_targets(data: AggregatedDataset, rows: slice, q_sa: np.ndarray, q
                        gamma: float, target: str = "q_learning") -> np.ndarray:
     """Eq. 1: ``Q-hat(s,a) + alpha (G - Q-hat(s,a))`` for ``rows`` of ``data``, with ``G = r + gamma
     max_a' Q-hat(s',a')`` (a terminal ``s'`` is absorbing, worth ``r / (1 - gamma)``) or, with
-    ``target="search_value"``, the search's backed-up value of ``(s, a)``."""
+    ``target="search_value"``, the search's backed-up value of ``(s, a)``. A sample spanning ``n``
+    executed steps has ``r`` their discounted rewards and ``gamma^n`` before the bootstrap."""
     if target == "search_value":
         ret = data.search_values[rows]
     else:
         reward, terminal = data.rewards[rows], data.next_terminal[rows]
-        ret = reward + gamma * np.where(terminal, reward / (1.0 - gamma), q_next)
+        discount = np.power(gamma, data.steps[rows])  # gamma for a one-step sample, gamma^n for n steps
+        ret = reward + discount * np.where(terminal, data.last_rewards[rows] / (1.0 - gamma), q_next)
     return q_sa + alpha * (ret - q_sa)
 
 

@@ -44,7 +44,7 @@ from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.migration import KEYWORD_MOVES, REMOVED_KEYWORDS, moved_keywords_message, upgrade_keywords
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
-from qcp_agents.uct import SearchConfig, UCTSearch
+from qcp_agents.uct import Edge, SearchConfig, UCTSearch
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
 from qcp_envs.registration import make_team_env
@@ -316,10 +316,14 @@ class UCTPlanner(BaseAlgorithm):
         self._last_obs = self.env.reset()
         tally = _IterationTally()
         samples: list[list] = [[] for _ in range(self.policy.n_agents)]
+        executed: list[tuple] = []  # (state, executed joint action, reward, episode ended, features after or None)
         keep_going = True
         for _ in range(self.policy_steps):
-            joint = self._search_step(self.env.get_attr("state")[0], rng, iteration, samples, tally)
+            state = self.env.get_attr("state")[0]
+            joint = self._search_step(state, rng, iteration, samples, tally)
             new_obs, rewards, dones, infos = self.env.step(joint[None])  # SB3's names: callbacks read them
+            if self.learning.executed_returns:
+                executed.append(self._executed_step(state, rewards[0], dones[0], infos[0]))
             tally.steps += 1
             self.num_timesteps += 1
             tally.rewards.append(float(rewards[0]))
@@ -330,9 +334,45 @@ class UCTPlanner(BaseAlgorithm):
             if not callback.on_step():
                 keep_going = False
                 break
+        for agent, edges in self._executed_samples(executed).items():
+            samples[agent].extend(edges)
         tally.refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
         self._close_iteration(iteration, tally, time.perf_counter() - start)
         return keep_going
+
+    def _executed_step(self, state: np.ndarray, reward: float, done: bool, info: dict) -> tuple:
+        """What ``learning.executed_returns`` keeps of an executed step: the state, the joint action
+        the robots executed (after slips), the reward, whether the episode ended there, and the
+        features after it (None after a success, which is absorbing; a truncated episode's last
+        observation)."""
+        success = bool(done) and bool(info.get("is_success", False))
+        if not done:
+            after = self.game.features(self.env.get_attr("state")[0][None])[0]
+        else:  # the env was reset: a truncation bootstraps from its last observation
+            after = None if success else np.asarray(info["terminal_observation"], dtype=np.float64)
+        return state, np.asarray(info["executed_action"], dtype=np.int64), float(reward), bool(done), after
+
+    def _executed_samples(self, executed: list[tuple]) -> dict[int, list[Edge]]:
+        """Every agent's sample of every executed step with its ``n``-step return along the executed
+        steps of its episode (``learning.executed_returns = n``)."""
+        n, gamma = self.learning.executed_returns, self.gamma
+        out: dict[int, list[Edge]] = {agent: [] for agent in range(self.policy.n_agents)}
+        for t, (state, joint, _, _, _) in enumerate(executed):
+            ret, k = 0.0, 0
+            for _, _, reward, ended, _ in executed[t:t + n]:
+                ret += gamma**k * reward
+                k += 1
+                if ended:  # the return stays within its episode
+                    break
+            last_reward = executed[t + k - 1][2]
+            after = executed[t + k - 1][4]
+            terminal = after is None
+            features = self.game.features(state[None])[0]
+            after = np.zeros_like(features) if terminal else after
+            for agent in out:
+                out[agent].append(Edge(features, int(joint[agent]), ret, after, terminal, ret, steps=k,
+                                       last_reward=last_reward))
+        return out
 
     def _search_step(self, state: np.ndarray, rng: np.random.Generator, iteration: int, samples: list[list],
                      tally: "_IterationTally") -> np.ndarray:
@@ -398,6 +438,8 @@ class UCTPlanner(BaseAlgorithm):
                 next_features=np.stack([e.next_features for e in edges]),
                 next_terminal=np.array([e.next_terminal for e in edges]),
                 search_values=np.array([e.value for e in edges]),
+                steps=np.array([e.steps for e in edges], dtype=np.int64),
+                last_rewards=np.array([e.reward if e.last_reward is None else e.last_reward for e in edges]),
                 targets=np.zeros(len(edges)),
             )
             if not self.learning.learn_values:  # the ablation: Q-hat stays the paper's Q^0 = 0
@@ -511,6 +553,7 @@ class UCTPlanner(BaseAlgorithm):
         for columns in datasets:
             dataset = AggregatedDataset(n_features)
             dataset.__dict__.update(columns)
+            dataset.fill_one_step_columns()
             model.datasets.append(dataset)
         model.explored = ExploredStates.from_key_array(explored)
         try:  # SB3's set_env: the env's spaces must be the saved ones

@@ -120,6 +120,8 @@ class Edge:
     next_features: np.ndarray
     next_terminal: bool
     value: float  # the search's estimate of Q(s, a): Q-hat prior refined by the backed-up returns
+    steps: int = 1  # the steps ``reward`` spans: >1 for an n-step return along executed steps, whose
+    last_reward: float | None = None  # last step's reward values a terminal end (None: ``reward``)
 
 
 @dataclass

@@ -69,3 +69,18 @@ def test_the_relabel_s_encoded_inputs_give_the_policy_s_values(coopnav, policy_c
     np.testing.assert_array_equal(at_once.after, codes.after)
 
 
+
+
+def test_an_n_step_sample_discounts_its_bootstrap_by_gamma_to_the_n():
+    data = AggregatedDataset(1)
+    data.extend(1, features=np.zeros((2, 1)), actions=np.zeros(2, dtype=np.int64), rewards=np.array([0.9, 1.2]),
+                next_features=np.zeros((2, 1)), next_terminal=np.array([False, True]), search_values=np.zeros(2),
+                steps=np.array([3, 2]), last_rewards=np.array([0.3, 1.0]), targets=np.zeros(2))
+    got = q_learning_targets(data, slice(None), np.zeros(2), np.array([2.0, 9.0]), alpha=1.0, gamma=0.5)
+    # 3 steps, then max Q-hat = 2 at gamma^3; 2 steps ending in a success worth its last reward / (1 - gamma)
+    np.testing.assert_allclose(got, [0.9 + 0.125 * 2.0, 1.2 + 0.25 * 1.0 / 0.5])
+    one_step = AggregatedDataset(1)  # a search's edge: one step, its own reward the terminal's
+    one_step.extend(1, features=np.zeros((1, 1)), actions=np.zeros(1, dtype=np.int64), rewards=np.array([0.5]),
+                    next_features=np.zeros((1, 1)), next_terminal=np.array([True]), search_values=np.zeros(1),
+                    targets=np.zeros(1))
+    assert one_step.steps.tolist() == [1] and one_step.last_rewards.tolist() == [0.5]

@@ -134,3 +134,28 @@ def test_an_earlier_release_s_keywords_upgrade_to_the_same_settings():
         upgrade_keywords({"tree_epsilon": 0.1})
     agent = QCP("MlpPolicy", "qcp/CoopNav-3-v0", **upgrade_keywords(old))
     assert agent.learning == LearningConfig(samples="tree", refit="step") and agent.rollout.length == 4
+
+
+def test_executed_returns_add_every_executed_step_with_its_return_along_the_episode():
+    agent = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v0"), seed=1, policy_steps=4, n_simulations=3,
+                rollout={"length": 2}, learning={"executed_returns": 4}, policy_kwargs={"max_steps": 20, "min_steps": 5})
+    agent.learn(8)
+    checked = 0
+    for data in agent.datasets:
+        for iteration in (1, 2):
+            mine = data.iterations == iteration
+            tail = np.flatnonzero(mine)[-4:]  # an iteration's executed steps come last, in order
+            steps, returns = data.steps[tail], data.rewards[tail]
+            if data.next_terminal[tail].any():  # a crossing in 4 steps (the optimal one takes 11.2 on average)
+                continue
+            assert steps.tolist() == [4, 3, 2, 1]  # Monte-Carlo returns of the iteration's 4 steps
+            assert (data.last_rewards[tail] == returns[-1]).all()  # each return ends with the last step's reward
+            rewards = returns - agent.gamma * np.append(returns[1:], 0.0)  # r_t = G_t - gamma G_{t+1}
+            assert ((rewards >= -1e-9) & (rewards <= 1 + 1e-9)).all()  # each a step's reward of the door, in [0, 1]
+            assert (data.next_features[tail] == data.next_features[tail[-1]]).all()  # one bootstrap state
+            checked += 1
+    assert checked >= 1
+    plain = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v0"), seed=1, policy_steps=4, n_simulations=3,
+                rollout={"length": 2}, policy_kwargs={"max_steps": 20, "min_steps": 5})
+    plain.learn(4)
+    assert (plain.datasets[0].steps == 1).all() and len(plain.datasets[0]) < len(agent.datasets[0])
