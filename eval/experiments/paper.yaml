@@ -103,6 +103,9 @@ games:
       # (docs/algorithm.md, "Where Q-CP's searches lose the task"; tuning seeds 0-7)
       admission: {random_admission: each, threshold: max}
       eps_admissible: 0.2
+      # each executed step also teaches Q-hat its 5-step return along the episode: the crossing's
+      # success reaches the starts sooner (docs/algorithm.md, "Executed n-step returns"; tuning seeds 0-7)
+      learning: {executed_returns: 5}
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).

@@ -4,7 +4,9 @@
 # half its simulations per search for a quicker first run.
 policy_steps: 14         # T: the optimal crossing takes 11.2 team steps (docs/envs.md)
 n_simulations: 16
-learning: {samples: tree}   # every expanded edge of every search teaches Q-hat
+learning:
+  samples: tree            # every expanded edge of every search teaches Q-hat
+  executed_returns: 5      # and every executed step its 5-step return (docs/algorithm.md)
 lambda_0: 0.5
 eps_admissible: 0.2      # the paper's 0.3 keeps more states with the literal bar (docs/algorithm.md)
 admission:
