@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
+from qcp_agents.q_functions.kernels import ensemble_stats
 from qcp_envs.checks import check_choice, check_positive_float
 
 
@@ -141,16 +142,12 @@ class QPolicy:
 
     def _from_members(self, members: np.ndarray, B: int, min_variance: float, variance: bool = True):
         """Mean over an ensemble's members and the gap variance (see ``action_variance``; None
-        without ``variance``)."""
-        members = members.reshape(-1, B, self.n_actions)                     # (E, B, A)
-        mean = members.sum(axis=0)
-        mean /= members.shape[0]
-        if not variance:
-            return mean, None
-        gap = members - members[:, np.arange(B), mean.argmax(axis=1)][:, :, None]
-        spread = np.einsum("ebk,ebk->bk", gap, gap) / members.shape[0]
-        spread -= np.square(gap.sum(axis=0) / members.shape[0])               # E[gap^2] - E[gap]^2
-        return mean, np.maximum(spread, min_variance)
+        without ``variance``), by the compiled search's own arithmetic (:func:`ensemble_stats`)."""
+        members = np.ascontiguousarray(members.reshape(-1, B, self.n_actions))   # (E, B, A)
+        mean = np.empty((B, self.n_actions))
+        var = np.empty((B, self.n_actions)) if variance else mean
+        ensemble_stats(members, float(min_variance), variance, mean, var)
+        return mean, (var if variance else None)
 
     def _predict(self, agent: int, features: np.ndarray, after: np.ndarray | None = None):
         """Mean and variance of ``Q-hat_agent(s, .)``, ``(B, A)`` each."""

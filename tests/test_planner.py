@@ -96,7 +96,8 @@ def test_a_format_2_file_loads_with_the_behaviour_it_was_saved_with():
     assert agent.admission.threshold == "max" and agent.eps_admissible == 0.2
     assert agent.num_timesteps == expected["num_timesteps"]
     probe = np.array(expected["probe_features"])
-    np.testing.assert_allclose(agent.policy.q_values(0, probe)[0], expected["q_values_agent0"], rtol=1e-12)
+    # float32 rounding: since the compiled forward pass (issue 24) every sum runs in index order
+    np.testing.assert_allclose(agent.policy.q_values(0, probe)[0], expected["q_values_agent0"], rtol=1e-6)
     action = agent.plan(np.array(expected["plan_state"]), np.random.default_rng(7))
     assert action.tolist() == expected["plan_action"]
     agent.learn(2, reset_num_timesteps=False)  # and it goes on learning in today's format

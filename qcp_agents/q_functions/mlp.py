@@ -11,7 +11,8 @@ import numpy as np
 
 from qcp_envs.checks import check_choice, check_positive_float, check_positive_int
 
-from .base import QFunction, blocked_matmul, standardiser
+from .base import QFunction, standardiser
+from .kernels import mlp_members
 
 
 @contextlib.contextmanager
@@ -171,22 +172,17 @@ class MLPQFunction(QFunction):
         self.noise_var_ = np.maximum(noise, self.min_variance)
 
     def _members(self, xs: np.ndarray) -> np.ndarray:
-        """Standardised outputs of every member, ``(E, B, A)``, float32.
-
-        One 2-D (BLAS) product per member and layer: numpy's broadcast ``matmul`` over a
-        stack is an order of magnitude slower here.
-        """
-        last = len(self._weights) - 1
+        """Standardised outputs of every member, ``(E, B, A)``, float32: the compiled forward pass
+        (:func:`~qcp_agents.q_functions.kernels.mlp_members`), row by row in a fixed order."""
         out = np.empty((self.n_ensemble, xs.shape[0], self.n_actions), dtype=np.float32)
-        for e in range(self.n_ensemble):
-            h = xs
-            for i, (W, b) in enumerate(self._weights):
-                h = blocked_matmul(h, W[e])
-                h += b[e]
-                if i < last:
-                    np.maximum(h, 0.0, out=h)
-            out[e] = h
+        weights, biases = self.layers()
+        mlp_members(weights, biases, 0, np.ascontiguousarray(xs, dtype=np.float32), out)
         return out
+
+    def layers(self) -> tuple[tuple, tuple]:
+        """The fitted networks as ``(weights, biases)``: layer ``l``'s ``(E, in, out)`` and
+        ``(E, 1, out)`` float32 arrays (what the compiled search reads)."""
+        return tuple(W for W, _ in self._weights), tuple(b for _, b in self._weights)
 
     def predict_members(self, features) -> np.ndarray:
         """Every ensemble member's ``Q-hat(s, a)``, ``(E, B, A)`` in target units (before the first
@@ -195,37 +191,14 @@ class MLPQFunction(QFunction):
 
     @classmethod
     def predict_members_many(cls, qs: list, features: list) -> list[np.ndarray]:
-        """:meth:`predict_members` of several fitted approximators (one input batch each): their
-        members' forward passes as one batched product per layer where they have the same shapes."""
+        """:meth:`predict_members` of several approximators, one input batch each."""
         xs = [q._check_features(f) for q, f in zip(qs, features)]
         if not all(q.n_samples_fitted for q in qs):
             return [q.predict_members(x) if q.n_samples_fitted else np.zeros((1, x.shape[0], q.n_actions))
                     for q, x in zip(qs, xs)]
         scaled = [((x - q._scaling["s_mean"]) / q._scaling["s_std"]).astype(np.float32) for q, x in zip(qs, xs)]
-        same = len({(q._batch_key(), q.n_ensemble, x.shape[0]) for q, x in zip(qs, xs)}) == 1
-        if same and xs[0].shape[0] <= cls._STACKED_ROWS:
-            outs = cls._stacked_members(qs, scaled)
-        else:
-            outs = [q._members(x) for q, x in zip(qs, scaled)]
-        return [q._scaling["q_mean"] + q._scaling["q_std"] * out.astype(np.float64) for q, out in zip(qs, outs)]
-
-    #: up to this many input rows, the members of several approximators run as one stacked product
-    #: (numpy's batched matmul is 4-6x faster than a loop for small batches, slower for large ones)
-    _STACKED_ROWS = 256
-
-    @staticmethod
-    def _stacked_members(qs: list, scaled: list) -> list[np.ndarray]:
-        n, E = len(qs), qs[0].n_ensemble
-        h = np.repeat(np.stack(scaled), E, axis=0)                     # (n E, B, D)
-        last = len(qs[0]._weights) - 1
-        for i in range(last + 1):
-            W = np.concatenate([q._weights[i][0] for q in qs])           # (n E, in, out)
-            b = np.concatenate([q._weights[i][1] for q in qs])
-            h = np.matmul(h, W)
-            h += b
-            if i < last:
-                np.maximum(h, 0.0, out=h)
-        return list(h.reshape(n, E, h.shape[1], h.shape[2]))
+        return [q._scaling["q_mean"] + q._scaling["q_std"] * q._members(x).astype(np.float64)
+                for q, x in zip(qs, scaled)]
 
     def _predict(self, x):
         s = self._scaling
