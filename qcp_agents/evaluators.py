@@ -87,4 +87,8 @@ class RolloutEvaluator(Evaluator):
             owner = np.repeat(np.asarray(agents), m)[alive]
             q = policy.all_q_means(features)
             total[alive] += discount * q[np.arange(len(alive)), owner].max(axis=1)
-        return total.reshape(-1, m).mean(axis=1), steps.reshape(-1, m).sum(axis=1)
+        per_state = total.reshape(-1, m)
+        value = per_state[:, 0].copy()
+        for i in range(1, m):  # in roll-out order, as the compiled search adds them
+            value += per_state[:, i]
+        return value / m, steps.reshape(-1, m).sum(axis=1)

@@ -44,7 +44,8 @@ from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.migration import KEYWORD_MOVES, REMOVED_KEYWORDS, moved_keywords_message, upgrade_keywords
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
-from qcp_agents.uct import Edge, SearchConfig, UCTSearch
+from qcp_agents.compiled_search import CompiledUCTSearch
+from qcp_agents.uct import Edge, SearchConfig
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
 from qcp_envs.registration import make_team_env
@@ -203,7 +204,7 @@ class UCTPlanner(BaseAlgorithm):
             self.simulator_steps = 0
             self.history: list[dict[str, float]] = []
             self._completed_timesteps = 0
-        self._search = UCTSearch(self.game, self.search_config, self.rule) if self.game is not None else None
+        self._search = CompiledUCTSearch(self.game, self.search_config, self.rule) if self.game is not None else None
         self._input_codes: dict[int, InputCodes] = {}  # derived from the datasets, rebuilt as they are used
 
     @staticmethod
@@ -228,7 +229,7 @@ class UCTPlanner(BaseAlgorithm):
     def set_env(self, env, force_reset: bool = True) -> None:
         super().set_env(env, force_reset)
         self.game = self._game_of(self.env)
-        self._search = UCTSearch(self.game, self.search_config, self.rule)
+        self._search = CompiledUCTSearch(self.game, self.search_config, self.rule)
 
     # ------------------------------------------------------------------ acting
     def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = False):

@@ -128,7 +128,7 @@ def _expansions(name: str, **overrides) -> list[tuple[int, int, int]]:
     start; checks that the search's count is the sum of the nodes' distinct successors."""
     agent = make_agent(name, "qcp/CoopNav-3-v0", seed=0, n_simulations=12, **overrides)
     calls, seen = [], []
-    search = agent._search
+    search = UCTSearch(agent.game, agent.search_config, agent.rule)  # the Python reference, spied on
     step_batch = search.model.step_batch
 
     def spy_step(states, actions, rng):

@@ -1,0 +1,893 @@
+"""The UCT search compiled: :class:`CompiledUCTSearch` runs :class:`~qcp_agents.uct.UCTSearch`'s
+algorithm as one numba call per team step, on trees held as preallocated arrays (node x action:
+visits, value sums, children; node: state, depth, reward), mctx's layout.
+
+It is the same search, not an approximation of it: every step of :mod:`qcp_agents.uct` is done
+in the same order, every random number is drawn from the same ``numpy.random.Generator`` in the
+same order and shape (numba's Generator is numpy's bit stream), the game's dynamics are the
+game's own compiled kernel, and ``Q-hat`` comes from the same compiled forward pass and ensemble
+statistics as the team policy's (:mod:`qcp_agents.q_functions.kernels`). So on the same seed the
+compiled search and the Python one build the same trees and return the same results
+(tests/test_compiled_search.py checks visits, values, samples and counts on fixed seeds). The
+Python :class:`~qcp_agents.uct.UCTSearch` stays the readable reference, and the fallback.
+
+What compiles (anything else runs the Python search, with the same results):
+
+* games that give a kernel description (:func:`game_kernel`): CoopNav and DoorPassing;
+* the team policy ``MlpPolicy`` with ``action_variance="gap"`` and no ``support_radius``, every
+  agent's network either unfitted (``Q-hat = 0``) or fitted with samples of every output;
+* the four expansion rules of :mod:`qcp_agents.expansion` and the roll-out evaluator.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+from qcp_agents.expansion import AllActions, EpsilonGreedySearch, OneRandomAction, QCPAdmissible
+from qcp_agents.q_functions import MLPQFunction
+from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
+from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
+from qcp_envs.kernels import njit
+from qcp_envs.scenarios import coop_nav, door_passing
+
+#: game kernels the compiled search dispatches to (one branch each in :func:`_dynamics`)
+COOP_NAV, DOOR_PASSING = 0, 1
+#: expansion rules (one branch each in :func:`_admissible` / :func:`_select`)
+RULE_ALL, RULE_RANDOM, RULE_QCP, RULE_TD = 0, 1, 2, 3
+#: distinct states whose Q-hat the compiled search keeps between searches (until a refit)
+CACHE_SIZE = 1 << 15
+
+
+# ---------------------------------------------------------------------------------------- game
+def game_kernel(model):
+    """The compiled search's description of ``model``: ``(kind, float moves, int moves, free
+    cells, clearance, scalars, state resolution, slip probability, idle action)``, or None when
+    the game has no compiled dynamics."""
+    dummy_b, dummy_f = np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1))
+    resolution = np.ascontiguousarray(model.state_resolution, dtype=np.float64)
+    if not getattr(model, "features_are_state", False):
+        return None
+    if type(model) is coop_nav.CoopNavScenario and coop_nav._compiled_step is not None:
+        scalars = np.array([float(model.grid_size), model.distance_scale * model.n_agents,
+                            model.collision_penalty / model.n_agents])
+        return (COOP_NAV, coop_nav.MOVES, coop_nav.MOVES.astype(np.int64), dummy_b, dummy_f, scalars, resolution,
+                float(model.slip_prob), int(model.idle_action))
+    if type(model) is door_passing.DoorPassingScenario and door_passing._compiled_step is not None:
+        return (DOOR_PASSING, door_passing.MOVES.astype(np.float64), door_passing.MOVES, model.free,
+                np.ascontiguousarray(model.clearance), np.array(model._constants(), dtype=np.float64), resolution,
+                float(model.slip_prob), int(model.idle_action))
+    return None
+
+
+@njit
+def _dynamics(game, states, actions, out, reward, success):
+    kind, moves_f, moves_i, free, clearance, c, _, _, _ = game
+    if kind == COOP_NAV:
+        coop_nav._step_kernel(states, actions, moves_f, c[0], c[1], c[2], out, reward, success)
+    else:
+        door_passing._step_kernel(states, actions, moves_i, free, clearance, c[0], c[1], c[2], c[3], c[4], out,
+                                  reward, success)
+
+
+@njit
+def _view(game, features, agent, out):
+    """The game's ``agent_view`` of one feature row into ``out``."""
+    kind = game[0]
+    base = 4 * agent
+    if kind == COOP_NAV:
+        out[0] = features[base + 2] - features[base]
+        out[1] = features[base + 3] - features[base + 1]
+    else:
+        other = 4 * (1 - agent)
+        out[0] = features[base + 2] - features[base]
+        out[1] = features[base + 3] - features[base + 1]
+        out[2] = features[base]
+        out[3] = features[base + 1]
+        out[4] = features[other] - features[base]
+        out[5] = features[other + 1] - features[base + 1]
+
+
+@njit
+def _keys(game, features, out):
+    resolution = game[6]
+    for i in range(features.shape[0]):
+        out[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
+
+
+@njit
+def _step(game, rng, states, joint):
+    """:meth:`Scenario.step_batch`: the 5 % slips drawn as numpy draws them, then the dynamics.
+    ``joint`` is replaced by the executed actions."""
+    slip_prob = game[7]
+    n_actions = game[1].shape[0]
+    u = rng.random(joint.shape)
+    slipped = False
+    for i in range(joint.shape[0]):
+        for j in range(joint.shape[1]):
+            if u[i, j] < slip_prob:
+                slipped = True
+    if slipped:
+        drawn = rng.integers(0, n_actions, size=joint.shape)
+        for i in range(joint.shape[0]):
+            for j in range(joint.shape[1]):
+                if u[i, j] < slip_prob:
+                    joint[i, j] = drawn[i, j]
+    out = np.empty_like(states)
+    reward = np.empty(states.shape[0])
+    success = np.empty(states.shape[0], dtype=np.bool_)
+    _dynamics(game, states, joint, out, reward, success)
+    return out, reward, success
+
+
+# ---------------------------------------------------------------------------------------- Q-hat
+@njit
+def _hash(key):
+    h = np.uint64(1469598103934665603)
+    for i in range(key.shape[0]):
+        h = (h ^ np.uint64(key[i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+    return h
+
+
+@njit
+def _team_q(game, q, cache, features, with_variance):
+    """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
+    (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
+    fitted, prior_var, min_var, afterstate, view_dim, weights, biases, n_members, s_mean, s_std, q_mean, q_std = q
+    keys, used, means, variances, has_var, count = cache
+    n_agents, n_actions = means.shape[1], means.shape[2]
+    key = np.empty(features.shape[0], dtype=np.int64)
+    _keys(game, features, key)
+    capacity = used.shape[0]
+    slot = np.int64(_hash(key) & np.uint64(capacity - 1))
+    while used[slot]:
+        same = True
+        for i in range(features.shape[0]):
+            if keys[slot, i] != features[i]:
+                same = False
+                break
+        if same:
+            if has_var[slot] or not with_variance:
+                return slot
+            break
+        slot = (slot + 1) & (capacity - 1)
+    if not used[slot]:
+        if count[0] + 1 > capacity // 2:  # full: start again, as the policy's cache does
+            used[:] = False
+            count[0] = 0
+            slot = np.int64(_hash(key) & np.uint64(capacity - 1))
+        used[slot] = True
+        count[0] += 1
+        keys[slot] = features
+    has_var[slot] = with_variance
+    rows = n_actions if afterstate else 1
+    outputs = 1 if afterstate else n_actions
+    states = np.empty((rows, features.shape[0]))
+    for r in range(rows):
+        states[r] = features
+    x = np.empty((rows, view_dim), dtype=np.float32)
+    out = np.empty((n_members, rows, outputs), dtype=np.float32)
+    members = np.empty((n_members, 1, n_actions))
+    mean = np.empty((1, n_actions))
+    var = np.empty((1, n_actions))
+    view = np.empty(view_dim)
+    after = states
+    for j in range(n_agents):
+        if not fitted[j]:
+            means[slot, j] = 0.0
+            variances[slot, j] = prior_var[j]
+            continue
+        if afterstate:  # every action of agent j, teammates idle, no slip
+            joint = np.full((rows, n_agents), game[8], dtype=np.int64)
+            for a in range(n_actions):
+                joint[a, j] = a
+            after = np.empty_like(states)
+            reward = np.empty(rows)
+            success = np.empty(rows, dtype=np.bool_)
+            _dynamics(game, states, joint, after, reward, success)
+        for r in range(rows):
+            _view(game, after[r], j, view)
+            for d in range(view_dim):
+                x[r, d] = np.float32((view[d] - s_mean[j, d]) / s_std[j, d])
+        mlp_members(weights, biases, j * n_members, x, out)
+        for e in range(n_members):
+            for r in range(rows):
+                for k in range(outputs):
+                    members[e, 0, r * outputs + k] = q_mean[j] + q_std[j] * np.float64(out[e, r, k])
+        ensemble_stats(members, min_var[j], with_variance, mean, var)
+        means[slot, j] = mean[0]
+        if with_variance:
+            variances[slot, j] = var[0]
+    return slot
+
+
+@njit
+def _greedy(means, slot, agent):
+    row = means[slot, agent]
+    g = 0
+    for k in range(1, row.shape[0]):
+        if row[k] > row[g]:
+            g = k
+    return g
+
+
+# ---------------------------------------------------------------------------------------- roll-outs
+@njit
+def _rollouts(game, q, cache, rng, states, agents, settings):
+    """:class:`~qcp_agents.evaluators.RolloutEvaluator`: the value of each state for its agent and
+    the model steps each valuation took."""
+    n_rollouts, length, gamma, epsilon, tail_value = settings[2], settings[3], settings[5], settings[6], settings[7]
+    means = cache[2]
+    n_agents, n_actions = means.shape[1], means.shape[2]
+    m = np.int64(n_rollouts)
+    scale = 1.0 / (1.0 - gamma)
+    K = states.shape[0]
+    if K == 0:
+        return np.zeros(0), np.zeros(0, dtype=np.int64)
+    R = K * m
+    cur = np.empty((R, states.shape[1]))
+    for r in range(R):
+        cur[r] = states[r // m]
+    total = np.zeros(R)
+    steps = np.zeros(R, dtype=np.int64)
+    alive = np.arange(R)
+    n_alive = R
+    discount = 1.0
+    for _ in range(np.int64(length)):
+        joint = np.empty((n_alive, n_agents), dtype=np.int64)
+        for i in range(n_alive):
+            slot = _team_q(game, q, cache, cur[i], False)
+            for j in range(n_agents):
+                joint[i, j] = _greedy(means, slot, j)
+        u = rng.random(joint.shape)
+        explore = False
+        for i in range(n_alive):
+            for j in range(n_agents):
+                if u[i, j] < epsilon:
+                    explore = True
+        if explore:
+            drawn = rng.integers(0, n_actions, size=joint.shape)
+            for i in range(n_alive):
+                for j in range(n_agents):
+                    if u[i, j] < epsilon:
+                        joint[i, j] = drawn[i, j]
+        nxt, reward, success = _step(game, rng, cur[:n_alive], joint)
+        going = 0
+        for i in range(n_alive):
+            row = alive[i]
+            steps[row] += 1
+            total[row] += discount * (reward[i] * scale if success[i] else reward[i])
+        discount *= gamma
+        for i in range(n_alive):
+            if not success[i]:
+                alive[going] = alive[i]
+                cur[going] = nxt[i]
+                going += 1
+        n_alive = going
+        if n_alive == 0:
+            break
+    if tail_value and n_alive > 0:  # cut by the cap: the learned value of the rest
+        for i in range(n_alive):
+            slot = _team_q(game, q, cache, cur[i], False)
+            owner = agents[alive[i] // m]
+            best = means[slot, owner, 0]
+            for k in range(1, n_actions):
+                best = max(best, means[slot, owner, k])
+            total[alive[i]] += discount * best
+    values = np.empty(K)
+    counts = np.zeros(K, dtype=np.int64)
+    for k in range(K):
+        s = total[k * m]
+        for i in range(1, m):
+            s += total[k * m + i]
+        values[k] = s / m
+        for i in range(m):
+            counts[k] += steps[k * m + i]
+    return values, counts
+
+
+# ---------------------------------------------------------------------------------------- tree
+@njit
+def _values(tree, t, node, out):
+    prior, counts, sums = tree[10], tree[12], tree[13]
+    for a in range(out.shape[0]):
+        out[a] = (1.0 * prior[t, node, a] + sums[t, node, a]) / max(1.0 + counts[t, node, a], 1e-12)
+
+
+@njit
+def _select(tree, t, node, rng, rule, exploration):
+    """:meth:`ExpansionRule.select` (Eq. 8; ties to the higher Q-hat, then at random) or
+    TD-search's epsilon-greedy choice."""
+    adm, n_adm, prior, counts = tree[8], tree[9], tree[10], tree[12]
+    n_actions = prior.shape[2]
+    values = np.empty(n_actions)
+    _values(tree, t, node, values)
+    k = n_adm[t, node]
+    best = np.empty(k, dtype=np.int64)
+    n_best = 0
+    if rule[0] == RULE_TD:
+        if rng.random() < rule[6]:
+            return adm[t, node, rng.integers(0, k)]
+        top = -np.inf
+        for i in range(k):
+            top = max(top, values[adm[t, node, i]])
+        for i in range(k):
+            if values[adm[t, node, i]] == top:
+                best[n_best] = i
+                n_best += 1
+        return adm[t, node, best[rng.integers(0, n_best)] if n_best > 1 else best[0]]
+    total = 0.0
+    for i in range(k):
+        total += counts[t, node, adm[t, node, i]]
+    log_total = math.log(max(total, 1.0))
+    scores = np.empty(k)
+    top = -np.inf
+    for i in range(k):
+        a = adm[t, node, i]
+        n = counts[t, node, a]
+        scores[i] = values[a] + exploration * math.sqrt(log_total / n) if n > 0 else np.inf
+        top = max(top, scores[i])
+    for i in range(k):
+        if scores[i] == top:
+            best[n_best] = adm[t, node, i]
+            n_best += 1
+    if n_best > 1:
+        high = -np.inf
+        for i in range(n_best):
+            high = max(high, prior[t, node, best[i]])
+        kept = 0
+        for i in range(n_best):
+            if prior[t, node, best[i]] == high:
+                best[kept] = best[i]
+                kept += 1
+        n_best = kept
+    return best[rng.integers(0, n_best)] if n_best > 1 else best[0]
+
+
+@njit
+def _admissible(rule, rng, mean, variance, out):
+    """:meth:`ExpansionRule.admissible` into ``out`` (ascending); returns how many."""
+    kind, lam, threshold_range, delta_variance, random_each, eps_admissible, _ = rule
+    n = mean.shape[0]
+    if kind == RULE_RANDOM:
+        out[0] = rng.integers(0, n)
+        return 1
+    if kind != RULE_QCP:
+        for a in range(n):
+            out[a] = a
+        return n
+    var = np.maximum(variance, 0.0)
+    if delta_variance:
+        delta = var.copy()
+    else:
+        delta = np.abs(rng.standard_normal(n)) * np.sqrt(var)
+    top = mean[0]
+    low = mean[0]
+    greedy = 0
+    for a in range(1, n):
+        if mean[a] > top:
+            top = mean[a]
+            greedy = a
+        low = min(low, mean[a])
+    bar = top - (1.0 - lam) * (top - low) if threshold_range else lam * top
+    allowed = np.empty(n, dtype=np.bool_)
+    for a in range(n):
+        margin = np.inf if np.isinf(var[a]) else delta[a]
+        allowed[a] = mean[a] >= bar - margin
+    allowed[greedy] = True
+    if random_each:
+        u = rng.random(n)
+        for a in range(n):
+            allowed[a] = allowed[a] or u[a] < eps_admissible
+    elif rng.random() < eps_admissible:
+        shut = 0
+        for a in range(n):
+            shut += not allowed[a]
+        if shut > 0:
+            pick = rng.integers(0, shut)
+            for a in range(n):
+                if not allowed[a]:
+                    if pick == 0:
+                        allowed[a] = True
+                        break
+                    pick -= 1
+    k = 0
+    for a in range(n):
+        if allowed[a]:
+            out[k] = a
+            k += 1
+    return k
+
+
+@njit
+def _new_node(tree, t, state, features, reward, terminal, depth):
+    i = tree[19][t]
+    tree[19][t] += 1
+    tree[0][t, i] = state
+    tree[1][t, i] = features
+    _keys(tree[24], features, tree[2][t, i])
+    tree[3][t, i] = reward
+    tree[4][t, i] = terminal
+    tree[5][t, i] = depth
+    tree[6][t, i] = 0
+    tree[7][t, i] = False
+    tree[16][t, i] = -1
+    tree[18][t, i] = 0
+    return i
+
+
+@njit
+def _add_child(tree, t, node, action, child):
+    first_child, last_child, next_sibling, order, n_order = tree[14], tree[15], tree[16], tree[17], tree[18]
+    if first_child[t, node, action] < 0:
+        first_child[t, node, action] = child
+        order[t, node, n_order[t, node]] = action
+        n_order[t, node] += 1
+    else:
+        next_sibling[t, last_child[t, node, action]] = child
+    last_child[t, node, action] = child
+
+
+@njit
+def _count_successor(tree, t, node, key):
+    """Count ``key`` as a successor of ``node`` unless one of its children has it already."""
+    keys, first_child, next_sibling, order, n_order = tree[2], tree[14], tree[16], tree[17], tree[18]
+    succ_keys, n_succ = tree[20], tree[21]
+    for i in range(n_order[t, node]):
+        c = first_child[t, node, order[t, node, i]]
+        while c >= 0:
+            same = True
+            for d in range(key.shape[0]):
+                if keys[t, c, d] != key[d]:
+                    same = False
+                    break
+            if same:
+                return
+            c = next_sibling[t, c]
+    succ_keys[t, n_succ[t]] = key
+    n_succ[t] += 1
+
+
+@njit
+def _find_outcome(tree, t, node, action, key):
+    keys, first_child, next_sibling = tree[2], tree[14], tree[16]
+    c = first_child[t, node, action]
+    while c >= 0:
+        same = True
+        for d in range(key.shape[0]):
+            if keys[t, c, d] != key[d]:
+                same = False
+                break
+        if same:
+            return c
+        c = next_sibling[t, c]
+    return -1
+
+
+@njit
+def _joint_rows(tree, nodes, agents, actions):
+    """The joint actions of a batch: each node's teammates greedy, the searching agent's as given."""
+    greedy = tree[11]
+    n_agents = greedy.shape[2]
+    joint = np.empty((nodes.shape[0], n_agents), dtype=np.int64)
+    states = np.empty((nodes.shape[0], tree[0].shape[2]))
+    for i in range(nodes.shape[0]):
+        t, node = nodes[i, 0], nodes[i, 1]
+        joint[i] = greedy[t, node]
+        joint[i, agents[t]] = actions[i]
+        states[i] = tree[0][t, node]
+    return states, joint
+
+
+@njit
+def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf):
+    """:meth:`UCTSearch._expand` of the trees in ``expand[:n_expand]`` at their current node, with
+    the valuation of the horizon leaves in one batch; the values go to ``leaf``."""
+    game = tree[24]
+    cur = tree[23]
+    adm, n_adm, prior, greedy, counts, sums, expanded = tree[8], tree[9], tree[10], tree[11], tree[12], tree[13], tree[7]
+    means, variances = cache[2], cache[3]
+    n_actions = prior.shape[2]
+    gamma = settings[5]
+    scale = 1.0 / (1.0 - gamma)
+    generated = np.empty((n_expand, n_actions), dtype=np.int64)
+    n_generated = np.empty(n_expand, dtype=np.int64)
+    for i in range(n_expand):  # Q-hat of every node first, as the Python search asks it in one batch
+        t = expand[i]
+        node = cur[t]
+        slot = _team_q(game, q, cache, tree[1][t, node], True)
+        for j in range(greedy.shape[2]):
+            greedy[t, node, j] = _greedy(means, slot, j)
+        prior[t, node] = means[slot, agents[t]]
+        counts[t, node] = 0.0
+        sums[t, node] = 0.0
+    for i in range(n_expand):
+        t = expand[i]
+        node = cur[t]
+        slot = _team_q(game, q, cache, tree[1][t, node], True)
+        n_adm[t, node] = _admissible(rule, rng, means[slot, agents[t]], variances[slot, agents[t]], adm[t, node])
+    for i in range(n_expand):
+        t = expand[i]
+        node = cur[t]
+        if rule[0] == RULE_TD:  # only what the selection picks is generated
+            generated[i, 0] = _select(tree, t, node, rng, rule, settings[4])
+            n_generated[i] = 1
+        else:
+            n_generated[i] = n_adm[t, node]
+            generated[i, :n_adm[t, node]] = adm[t, node, :n_adm[t, node]]
+    rows = 0
+    for i in range(n_expand):
+        rows += n_generated[i]
+    at = np.empty((rows, 2), dtype=np.int64)
+    actions = np.empty(rows, dtype=np.int64)
+    r = 0
+    for i in range(n_expand):
+        for k in range(n_generated[i]):
+            at[r, 0], at[r, 1] = expand[i], cur[expand[i]]
+            actions[r] = generated[i, k]
+            r += 1
+    states, joint = _joint_rows(tree, at, agents, actions)
+    nxt, reward, success = _step(game, rng, states, joint)
+    returns = np.empty(rows)
+    n_alive = 0
+    for r in range(rows):
+        returns[r] = reward[r] * scale if success[r] else reward[r]
+        n_alive += not success[r]
+    value_states = np.empty((n_alive + n_horizon, states.shape[1]))
+    value_agents = np.empty(n_alive + n_horizon, dtype=np.int64)
+    alive = np.empty(n_alive, dtype=np.int64)
+    k = 0
+    for r in range(rows):
+        if not success[r]:
+            alive[k] = r
+            value_states[k] = nxt[r]
+            value_agents[k] = agents[at[r, 0]]
+            k += 1
+    for i in range(n_horizon):
+        t = horizon[i]
+        value_states[n_alive + i] = tree[0][t, cur[t]]
+        value_agents[n_alive + i] = agents[t]
+    values, steps = _rollouts(game, q, cache, rng, value_states, value_agents, settings)
+    tree_steps = tree[22]
+    for k in range(n_alive + n_horizon):
+        owner = at[alive[k], 0] if k < n_alive else horizon[k - n_alive]
+        tree_steps[owner] += steps[k]
+    for k in range(n_alive):
+        returns[alive[k]] += gamma * values[k]
+    key = np.empty(tree[2].shape[2], dtype=np.int64)
+    node_values = np.empty(n_actions)
+    r = 0
+    for i in range(n_expand):
+        t = expand[i]
+        node = cur[t]
+        tree_steps[t] += n_generated[i]
+        tree[25][t] += 1  # expansions
+        for g in range(n_generated[i]):
+            a = generated[i, g]
+            _keys(game, nxt[r], key)
+            _count_successor(tree, t, node, key)
+            child = _new_node(tree, t, nxt[r], nxt[r], reward[r], success[r], tree[5][t, node] + 1)
+            tree[6][t, child] = 1
+            _add_child(tree, t, node, a, child)
+            counts[t, node, a] = 1.0
+            sums[t, node, a] = returns[r]
+            r += 1
+        expanded[t, node] = True
+        _values(tree, t, node, node_values)
+        best = -np.inf
+        for g in range(n_generated[i]):
+            best = max(best, node_values[generated[i, g]])
+        leaf[t] = best
+    for i in range(n_horizon):
+        leaf[horizon[i]] = values[n_alive + i]
+
+
+@njit
+def _outcomes(tree, rng, agents, going, n_going, actions):
+    """:meth:`UCTSearch._outcomes`: draw each selected action's outcome again; a new outcome is a
+    new child. Returns the children."""
+    game = tree[24]
+    cur = tree[23]
+    at = np.empty((n_going, 2), dtype=np.int64)
+    for i in range(n_going):
+        at[i, 0], at[i, 1] = going[i], cur[going[i]]
+    states, joint = _joint_rows(tree, at, agents, actions)
+    nxt, reward, success = _step(game, rng, states, joint)
+    key = np.empty(tree[2].shape[2], dtype=np.int64)
+    children = np.empty(n_going, dtype=np.int64)
+    for i in range(n_going):
+        t, node = at[i, 0], at[i, 1]
+        tree[22][t] += 1
+        _keys(game, nxt[i], key)
+        child = _find_outcome(tree, t, node, actions[i], key)
+        if child < 0:
+            _count_successor(tree, t, node, key)
+            child = _new_node(tree, t, nxt[i], nxt[i], reward[i], success[i], tree[5][t, node] + 1)
+            _add_child(tree, t, node, actions[i], child)
+        children[i] = child
+    return children
+
+
+@njit
+def _search(tree, q, cache, rng, rule, settings, agents):
+    """Every tree's simulations in lockstep: :meth:`UCTSearch._simulate`, ``settings[0]`` times."""
+    n_simulations, horizon_depth, exploration, gamma = np.int64(settings[0]), settings[1], settings[4], settings[5]
+    T = agents.shape[0]
+    scale = 1.0 / (1.0 - gamma)
+    rewards, terminals, depths, visits, expanded, counts, sums, cur = (tree[3], tree[4], tree[5], tree[6], tree[7],
+                                                                        tree[12], tree[13], tree[23])
+    path_node = np.empty((T, np.int64(horizon_depth) + 2), dtype=np.int64)
+    path_action = np.empty((T, np.int64(horizon_depth) + 2), dtype=np.int64)
+    path_len = np.empty(T, dtype=np.int64)
+    leaf = np.empty(T)
+    descending = np.empty(T, dtype=np.int64)
+    going = np.empty(T, dtype=np.int64)
+    expand = np.empty(T, dtype=np.int64)
+    horizon = np.empty(T, dtype=np.int64)
+    actions = np.empty(T, dtype=np.int64)
+    for _ in range(n_simulations):
+        n_descending = T
+        n_expand = 0
+        n_horizon = 0
+        for t in range(T):
+            cur[t] = 0
+            path_len[t] = 0
+            leaf[t] = 0.0
+            descending[t] = t
+            visits[t, 0] += 1
+        while n_descending > 0:
+            n_going = 0
+            for i in range(n_descending):
+                t = descending[i]
+                node = cur[t]
+                if terminals[t, node]:
+                    leaf[t] = rewards[t, node] * scale
+                elif depths[t, node] >= horizon_depth:
+                    horizon[n_horizon] = t
+                    n_horizon += 1
+                elif not expanded[t, node]:
+                    expand[n_expand] = t
+                    n_expand += 1
+                else:
+                    going[n_going] = t
+                    n_going += 1
+            if n_going > 0:
+                for i in range(n_going):
+                    actions[i] = _select(tree, going[i], cur[going[i]], rng, rule, exploration)
+                children = _outcomes(tree, rng, agents, going, n_going, actions[:n_going])
+                for i in range(n_going):
+                    t = going[i]
+                    visits[t, children[i]] += 1
+                    path_node[t, path_len[t]] = cur[t]
+                    path_action[t, path_len[t]] = actions[i]
+                    path_len[t] += 1
+                    cur[t] = children[i]
+            for i in range(n_going):
+                descending[i] = going[i]
+            n_descending = n_going
+        if n_expand > 0 or n_horizon > 0:
+            if n_expand > 0:
+                _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf)
+            else:
+                states = np.empty((n_horizon, tree[0].shape[2]))
+                value_agents = np.empty(n_horizon, dtype=np.int64)
+                for i in range(n_horizon):
+                    states[i] = tree[0][horizon[i], cur[horizon[i]]]
+                    value_agents[i] = agents[horizon[i]]
+                values, steps = _rollouts(tree[24], q, cache, rng, states, value_agents, settings)
+                for i in range(n_horizon):
+                    tree[22][horizon[i]] += steps[i]
+                    leaf[horizon[i]] = values[i]
+        for t in range(T):
+            ret = leaf[t]
+            for p in range(path_len[t] - 1, -1, -1):
+                parent, action = path_node[t, p], path_action[t, p]
+                child = path_node[t, p + 1] if p + 1 < path_len[t] else cur[t]
+                ret = rewards[t, child] + gamma * ret
+                counts[t, parent, action] += 1.0
+                sums[t, parent, action] += ret
+
+
+@njit
+def _run(tree, q, cache, rng, rule, settings, agents, root):
+    for t in range(agents.shape[0]):
+        _new_node(tree, t, root, root, 0.0, False, 0)
+    _search(tree, q, cache, rng, rule, settings, agents)
+
+
+# ---------------------------------------------------------------------------------------- Python side
+class CompiledUCTSearch(UCTSearch):
+    """:class:`~qcp_agents.uct.UCTSearch` with the team search compiled where the game, the team
+    policy and the rule allow it (see the module docstring), and the Python search elsewhere:
+    the same results either way."""
+
+    def __init__(self, model, config, rule, evaluator=None) -> None:
+        super().__init__(model, config, rule, evaluator)
+        self._game = game_kernel(model) if evaluator is None else None
+        self._q_source = None  # the networks the cached Q-hat values came from
+        self._q = None
+        self._cache = None
+        self._lock = threading.Lock()  # the cache is shared by the calls: one at a time writes it
+
+    # ------------------------------------------------------------ what compiles
+    def _rule_tuple(self, iteration: int):
+        rule = self.rule
+        if type(rule) is AllActions:
+            return (RULE_ALL, 0.0, False, False, False, 0.0, 0.0)
+        if type(rule) is OneRandomAction:
+            return (RULE_RANDOM, 0.0, False, False, False, 0.0, 0.0)
+        if type(rule) is EpsilonGreedySearch:
+            return (RULE_TD, 0.0, False, False, False, 0.0, float(rule.epsilon))
+        if type(rule) is QCPAdmissible:
+            return (RULE_QCP, float(rule.threshold_multiplier(iteration)), rule.threshold == "range",
+                    rule.delta == "variance", rule.random_admission == "each", float(rule.eps_admissible), 0.0)
+        return None
+
+    def _q_tuple(self, policy):
+        """The team policy as the kernel reads it (exported once per refit), or None."""
+        from qcp_agents.policies import MlpPolicy
+
+        if (type(policy) is not MlpPolicy or policy.action_variance != "gap" or policy.support_radius is not None
+                or not _same_game(policy.game, self.model)):
+            return None
+        qs = policy.q_functions
+        if any(type(q) is not MLPQFunction for q in qs):
+            return None
+        source = tuple((q._weights, q.n_samples_fitted) for q in qs)
+        if self._q_source is not None and all(a is b and m == n for (a, m), (b, n) in zip(source, self._q_source)):
+            return self._q
+        fitted = [q.n_samples_fitted > 0 for q in qs]
+        if any(f and not q.samples_per_action_.all() for f, q in zip(fitted, qs)):
+            return None
+        D = policy._view(np.zeros((1, policy.n_features)), 0).shape[1]
+        shapes = {tuple(W.shape for W, _ in q._weights) for q, f in zip(qs, fitted) if f}
+        if len(shapes) > 1:
+            return None
+        E = qs[0].n_ensemble
+        if shapes:
+            template = next(q for q, f in zip(qs, fitted) if f)
+            if template._weights[0][0].shape[0] != E:
+                return None
+            layers = [[(W, b) if f else (np.zeros_like(W), np.zeros_like(b)) for (W, b) in
+                       (q._weights if f else template._weights)] for q, f in zip(qs, fitted)]
+            weights = tuple(np.ascontiguousarray(np.concatenate([agent[i][0] for agent in layers]))
+                            for i in range(len(template._weights)))
+            biases = tuple(np.ascontiguousarray(np.concatenate([agent[i][1] for agent in layers]))
+                           for i in range(len(template._weights)))
+        else:  # nothing fitted yet: zero networks of the same shape (the kernel's types stay the same)
+            sizes = (D, *qs[0].hidden, 1 if policy.inputs == "afterstate" else policy.n_actions)
+            weights = tuple(np.zeros((len(qs) * E, i, o), dtype=np.float32) for i, o in zip(sizes[:-1], sizes[1:]))
+            biases = tuple(np.zeros((len(qs) * E, 1, o), dtype=np.float32) for o in sizes[1:])
+        s_mean = np.stack([q._scaling["s_mean"] if f else np.zeros(D) for q, f in zip(qs, fitted)]).astype(np.float64)
+        s_std = np.stack([q._scaling["s_std"] if f else np.ones(D) for q, f in zip(qs, fitted)]).astype(np.float64)
+        q_mean = np.array([q._scaling["q_mean"] if f else 0.0 for q, f in zip(qs, fitted)])
+        q_std = np.array([q._scaling["q_std"] if f else 1.0 for q, f in zip(qs, fitted)])
+        self._q = (np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
+                   np.array([q.min_variance for q in qs], dtype=np.float64), policy.inputs == "afterstate", D,
+                   weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std), q_mean, q_std)
+        self._q_source = source
+        n, A, F = policy.n_agents, policy.n_actions, policy.n_features
+        self._cache = (np.zeros((CACHE_SIZE, F)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros((CACHE_SIZE, n, A)),
+                       np.zeros((CACHE_SIZE, n, A)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros(1, dtype=np.int64))
+        return self._q
+
+    def compiles(self, policy, iteration: int = 1) -> bool:
+        """Whether :meth:`run_team` runs compiled for this policy."""
+        return self._game is not None and self._rule_tuple(iteration) is not None and self._q_tuple(policy) is not None
+
+    # ------------------------------------------------------------ the search
+    def run_team(self, root_state, policy, rng, iteration=1, agents=None):
+        rule = self._rule_tuple(iteration) if self._game is not None else None
+        q = self._q_tuple(policy) if rule is not None else None
+        if q is None:
+            return super().run_team(root_state, policy, rng, iteration, agents)
+        cfg = self.config
+        root_state = np.ascontiguousarray(root_state, dtype=np.float64)
+        agents = np.array(range(policy.n_agents) if agents is None else agents, dtype=np.int64)
+        T, A, n, S = len(agents), policy.n_actions, policy.n_agents, root_state.shape[0]
+        F = policy.n_features
+        N = 1 + cfg.n_simulations * (A + cfg.horizon + 1)
+        tree = (np.empty((T, N, S)), np.empty((T, N, F)), np.empty((T, N, F), dtype=np.int64), np.empty((T, N)),
+                np.empty((T, N), dtype=np.bool_), np.empty((T, N), dtype=np.int64), np.empty((T, N), dtype=np.int64),
+                np.empty((T, N), dtype=np.bool_), np.empty((T, N, A), dtype=np.int64), np.zeros((T, N), dtype=np.int64),
+                np.zeros((T, N, A)), np.zeros((T, N, n), dtype=np.int64), np.zeros((T, N, A)), np.zeros((T, N, A)),
+                np.full((T, N, A), -1, dtype=np.int64), np.full((T, N, A), -1, dtype=np.int64),
+                np.full((T, N), -1, dtype=np.int64), np.empty((T, N, A), dtype=np.int64),
+                np.zeros((T, N), dtype=np.int64), np.zeros(T, dtype=np.int64), np.empty((T, N, F), dtype=np.int64),
+                np.zeros(T, dtype=np.int64), np.zeros(T, dtype=np.int64), np.zeros(T, dtype=np.int64), self._game,
+                np.zeros(T, dtype=np.int64))
+        settings = (float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts), float(cfg.rollout_length),
+                    float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon), cfg.rollout_tail == "value")
+        with self._lock:
+            _run(tree, q, self._cache, rng, rule, settings, agents, root_state)
+        return [self._result(tree, t) for t in range(T)]
+
+    # ------------------------------------------------------------ results, as UCTSearch gives them
+    def _result(self, tree, t) -> SearchResult:
+        arrays = _TreeView(tree, t)
+        pv, samples = arrays.principal_variation()
+        if self.config.samples == "tree":
+            samples = arrays.tree_edges()
+        root = 0
+        adm = arrays.admissible(root)
+        summary = RootSummary(adm, arrays.prior[root].copy(), arrays.counts[root].copy(), arrays.values(root),
+                              arrays.greedy[root].copy())
+        n_succ = int(tree[21][t])
+        keys = [row.tobytes() for row in tree[20][t, :n_succ]]
+        return SearchResult(pv, samples, n_succ, keys, int(tree[22][t]), int(tree[25][t]), arrays.best_action(root),
+                            summary)
+
+
+def _same_game(a, b) -> bool:
+    """Whether the policy's game (its afterstates) is the search's, as the kernel sees them."""
+    if a is b:
+        return True
+    ka, kb = (game_kernel(g) if g is not None else None for g in (a, b))
+    return ka is not None and kb is not None and all(np.array_equal(x, y) for x, y in zip(ka, kb))
+
+
+class _TreeView:
+    """One compiled tree, read as :class:`~qcp_agents.uct.UCTSearch` reads its nodes."""
+
+    def __init__(self, tree, t) -> None:
+        (self.states, self.features, _, self.rewards, self.terminal, _, self.visits, self.expanded, self.adm,
+         self.n_adm, self.prior, self.greedy, self.counts, self.sums, self.first_child, _, self.next_sibling,
+         self.order, self.n_order) = (array[t] for array in tree[:19])
+
+    def admissible(self, node) -> np.ndarray:
+        return self.adm[node, :self.n_adm[node]].copy()
+
+    def values(self, node) -> np.ndarray:
+        return (1.0 * self.prior[node] + self.sums[node]) / np.maximum(1.0 + self.counts[node], 1e-12)
+
+    def children(self, node, action) -> list[int]:
+        out, c = [], int(self.first_child[node, action])
+        while c >= 0:
+            out.append(c)
+            c = int(self.next_sibling[c])
+        return out
+
+    def best_action(self, node) -> int:
+        a = self.admissible(node)
+        counts = self.counts[node][a]
+        best = np.flatnonzero(counts == counts.max())
+        if len(best) > 1:
+            values = self.values(node)[a][best]
+            best = best[values == values.max()]
+        return int(a[best[0]])
+
+    def edge(self, node, action, values) -> tuple[Edge, int]:
+        children = self.children(node, action)
+        child = max(children, key=lambda c: self.visits[c])
+        return Edge(self.features[node].copy(), int(action), float(self.rewards[child]), self.features[child].copy(),
+                    bool(self.terminal[child]), float(values[action])), child
+
+    def principal_variation(self):
+        pv, samples, node = [], [], 0
+        while self.expanded[node] and not self.terminal[node]:
+            best_action = self.best_action(node)
+            values = self.values(node)
+            for action in self.admissible(node).tolist():
+                if self.first_child[node, action] < 0:
+                    continue
+                edge, child = self.edge(node, action, values)
+                samples.append(edge)
+                if action == best_action:
+                    pv.append(edge)
+                    next_node = child
+            node = next_node
+        return pv, samples
+
+    def tree_edges(self):
+        edges, stack = [], [0]
+        while stack:
+            node = stack.pop()
+            if self.terminal[node] or not self.expanded[node]:
+                continue
+            values = self.values(node)
+            for action in self.order[node, :self.n_order[node]].tolist():
+                edges.append(self.edge(node, action, values)[0])
+                stack.extend(self.children(node, action))
+        return edges

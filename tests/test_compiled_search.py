@@ -1,0 +1,152 @@
+"""The compiled search is the Python search: same trees, same results, on fixed seeds.
+
+``CompiledUCTSearch`` runs :class:`UCTSearch`'s algorithm as one numba call, drawing from the same
+Generator in the same order, with the game's own kernel and the policy's own Q-hat arithmetic; so
+equality is exact by construction (no tolerance), on any CPU.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from baselines import make_agent
+from qcp_agents.compiled_search import CompiledUCTSearch
+from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
+from qcp_agents.uct import UCTSearch
+
+GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0"}
+
+
+def _trained(algo, game, iterations=2, **kw):
+    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12,
+                       policy_kwargs={"max_steps": 40, "min_steps": 20}, **kw)
+    agent.learn(agent.policy_steps * iterations)
+    return agent
+
+
+def _summary(result):
+    edges = [(e.features.tolist(), e.action, e.reward, e.next_features.tolist(), e.next_terminal, e.value)
+             for e in result.samples]
+    pv = [(e.features.tolist(), e.action, e.value) for e in result.principal_variation]
+    root = result.root
+    return (result.root_action, result.expanded_states, result.expanded_keys, result.simulator_steps,
+            result.nodes_expanded, root.admissible.tolist(), root.prior.tolist(), root.counts.tolist(),
+            root.values.tolist(), root.team_greedy.tolist(), pv, edges)
+
+
+def _both(agent, n_states=4):
+    """Every agent's results of the Python search and of the compiled one, from the same states
+    and seeds (a team search per state)."""
+    python = UCTSearch(agent.game, agent.search_config, agent.rule)
+    compiled = CompiledUCTSearch(agent.game, agent.search_config, agent.rule)
+    assert compiled.compiles(agent.policy, agent.iteration + 1)
+    states = agent.game.sample_initial_states(np.random.default_rng(1), n_states)
+    out = []
+    for search in (python, compiled):
+        out.append([[_summary(r) for r in search.run_team(s, agent.policy, np.random.default_rng(i), agent.iteration + 1)]
+                    for i, s in enumerate(states)])
+    return out
+
+
+CASES = [
+    ("vanilla-uct", "coopnav", {}),
+    ("random-uct", "coopnav", {}),
+    ("td-search", "coopnav", {}),
+    ("qcp", "coopnav", {}),
+    ("qcp", "coopnav", {"admission": {"delta": "variance", "lambda_schedule": "linear"}, "rollout": {"tail": "value"}}),
+    ("qcp-q0", "coopnav", {}),
+    ("vanilla-uct", "door", {}),
+    ("qcp", "door", {"admission": {"random_admission": "each", "threshold": "max"}, "eps_admissible": 0.2,
+                     "learning": {"samples": "tree"}}),
+]
+
+
+@pytest.mark.parametrize("algo, game, kw", CASES, ids=[f"{a}-{g}-{i}" for i, (a, g, _) in enumerate(CASES)])
+def test_the_compiled_search_builds_the_python_search_s_trees(algo, game, kw):
+    python, compiled = _both(_trained(algo, game, **kw))
+    assert python == compiled
+
+
+def test_an_untrained_team_searches_the_same_too():
+    agent = make_agent("qcp", GAMES["coopnav"], seed=3, n_simulations=8)
+    python, compiled = _both(agent, n_states=2)
+    assert python == compiled
+
+
+def test_a_planner_learns_the_same_with_either_search():
+    """The planner's searches are compiled; swapping in the Python search changes nothing it learns."""
+    agents = [make_agent("qcp", GAMES["door"], seed=5, policy_steps=3, n_simulations=8,
+                         policy_kwargs={"max_steps": 30, "min_steps": 10}) for _ in range(2)]
+    reference = agents[1]
+    reference._search = UCTSearch(reference.game, reference.search_config, reference.rule)
+    for agent in agents:
+        agent.learn(9)
+    assert [h["new_states"] for h in agents[0].history] == [h["new_states"] for h in reference.history]
+    assert [h["normalized_reward"] for h in agents[0].history] == [h["normalized_reward"] for h in reference.history]
+    np.testing.assert_array_equal(agents[0].datasets[0].targets, reference.datasets[0].targets)
+
+
+def test_what_does_not_compile_runs_the_python_search():
+    agent = make_agent("qcp", GAMES["coopnav"], seed=0, n_simulations=6, policy="GMMPolicy")
+    search = agent._search
+    assert isinstance(search, CompiledUCTSearch) and not search.compiles(agent.policy)
+    state = agent.game.initial_state(np.random.default_rng(0))
+    reference = UCTSearch(agent.game, agent.search_config, agent.rule)
+    got = [_summary(r) for r in search.run_team(state, agent.policy, np.random.default_rng(0))]
+    assert got == [_summary(r) for r in reference.run_team(state, agent.policy, np.random.default_rng(0))]
+    hand_over = make_agent("qcp", "qcp/YoubotHandover-v0", seed=0, n_simulations=2)
+    assert not hand_over._search.compiles(hand_over.policy)  # no compiled kernel description for its game
+
+
+def test_two_threads_share_one_compiled_search():
+    agent = _trained("qcp", "coopnav", iterations=1)
+    search = agent._search
+    states = agent.game.sample_initial_states(np.random.default_rng(2), 6)
+    alone = [[_summary(r) for r in search.run_team(s, agent.policy, np.random.default_rng(i))]
+             for i, s in enumerate(states)]
+    together = [None] * len(states)
+
+    def work(part):
+        for i in part:
+            together[i] = [_summary(r) for r in search.run_team(states[i], agent.policy, np.random.default_rng(i))]
+
+    threads = [threading.Thread(target=work, args=(range(k, len(states), 2),)) for k in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert together == alone
+
+
+def test_the_forward_pass_is_the_network_s_function():
+    """The compiled forward pass against float64 numpy (float32 rounding apart), and the same row
+    gives the same bits whatever batch it comes in."""
+    rng = np.random.default_rng(0)
+    sizes = (6, 32, 32, 5)
+    E = 3
+    weights = tuple(rng.normal(size=(E, i, o)).astype(np.float32) for i, o in zip(sizes[:-1], sizes[1:]))
+    biases = tuple(rng.normal(size=(E, 1, o)).astype(np.float32) for o in sizes[1:])
+    xs = rng.normal(size=(50, 6)).astype(np.float32)
+    out = np.empty((E, 50, 5), dtype=np.float32)
+    mlp_members(weights, biases, 0, xs, out)
+    h = np.repeat(xs.astype(np.float64)[None], E, axis=0)
+    for i, (W, b) in enumerate(zip(weights, biases)):
+        h = h @ W.astype(np.float64) + b.astype(np.float64)
+        if i < len(weights) - 1:
+            h = np.maximum(h, 0.0)
+    np.testing.assert_allclose(out, h, rtol=1e-4, atol=1e-4)
+    one = np.empty((E - 1, 1, 5), dtype=np.float32)
+    mlp_members(weights, biases, 1, xs[17:18], one)
+    assert np.array_equal(one[:, 0], out[1:, 17])
+
+
+def test_ensemble_statistics_are_the_mean_and_the_gap_variance():
+    members = np.random.default_rng(1).normal(size=(5, 7, 4))
+    mean, var = np.empty((7, 4)), np.empty((7, 4))
+    ensemble_stats(members, 1e-6, True, mean, var)
+    np.testing.assert_allclose(mean, members.mean(axis=0), rtol=1e-12)
+    gap = members - members[:, np.arange(7), mean.argmax(axis=1)][:, :, None]
+    np.testing.assert_allclose(var, np.maximum(gap.var(axis=0), 1e-6), rtol=1e-9, atol=1e-12)
