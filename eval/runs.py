@@ -135,16 +135,41 @@ def run_cost(spec: RunSpec) -> float:
 
 
 # ---------------------------------------------------------------------- one run (in a worker)
-def limit_threads() -> None:
-    """One BLAS / torch thread per run: runs are the unit of parallelism."""
+#: threads a run may use (BLAS, OpenMP, torch, numba); runs are the unit of parallelism
+THREADS_VARIABLE = "QCP_THREADS"
+
+
+def limit_threads(n: int | None = None) -> int:
+    """Hold this process to ``n`` threads in every pool that could spin (BLAS and OpenMP through
+    threadpoolctl, torch, numba), set once when a run starts: with one run per core, a run's CPU
+    time stays its wall time on a busy machine. ``n`` defaults to ``$QCP_THREADS``, else 1
+    (``QCP_THREADS=2 qcp-train ...`` gives a single run two). Returns ``n``."""
+    if n is None:
+        raw = os.environ.get(THREADS_VARIABLE, "1")
+        try:
+            n = int(raw)
+        except ValueError:
+            raise ConfigError(f"{THREADS_VARIABLE}={raw!r} is not a number of threads: set a whole number >= 1") from None
+    if n < 1:
+        raise ConfigError(f"{THREADS_VARIABLE} must be a whole number >= 1, got {n}")
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+        os.environ[var] = str(n)  # for the processes this one starts
     try:
         import torch
 
-        torch.set_num_threads(1)
+        torch.set_num_threads(n)
     except Exception:  # pragma: no cover - torch is a dependency
         pass
+    try:
+        import numba
+
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    except Exception:  # pragma: no cover - numba is a dependency; its threads serve parallel kernels only
+        pass
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=n)  # every pool loaded by now (BLAS, each OpenMP): until the process ends
+    return n
 
 
 def budget_of(spec: RunSpec, agent: Any) -> int:

@@ -252,7 +252,12 @@ def _main(argv: list[str] | None = None) -> int:
 
     import baselines
     import qcp_envs
+    from eval.runs import limit_threads
 
+    try:
+        limit_threads()  # one thread unless QCP_THREADS says otherwise (docs/performance.md)
+    except ConfigError as exc:
+        _fail(parser, str(exc))
     names = baselines.algorithm_names()
     if args.algo not in names:
         _fail(parser, f"unknown algorithm {args.algo!r}; choose one of {names}")
