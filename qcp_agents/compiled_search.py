@@ -37,7 +37,8 @@ from qcp_envs.scenarios import coop_nav, door_passing
 COOP_NAV, DOOR_PASSING = 0, 1
 #: expansion rules (one branch each in :func:`_admissible` / :func:`_select`)
 RULE_ALL, RULE_RANDOM, RULE_QCP, RULE_TD = 0, 1, 2, 3
-#: distinct states whose Q-hat the compiled search keeps between searches (until a refit)
+#: slots of the compiled search's caches of Q-hat, by state and by input row, kept between
+#: searches until a refit (each is emptied when half full)
 CACHE_SIZE = 1 << 15
 
 
@@ -124,24 +125,72 @@ def _step(game, rng, states, joint):
 
 # ---------------------------------------------------------------------------------------- Q-hat
 @njit
-def _hash(key):
+def _hash(game, features):
+    """FNV-1a over the state's cells (its keys), without an array of them."""
+    resolution = game[6]
     h = np.uint64(1469598103934665603)
-    for i in range(key.shape[0]):
-        h = (h ^ np.uint64(key[i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+    for i in range(features.shape[0]):
+        key = np.int64(np.floor(features[i] / resolution[i] + 0.5))
+        h = (h ^ np.uint64(key & 0xFFFFFFFF)) * np.uint64(1099511628211)
     return h
+
+
+@njit
+def _row_hash(agent, row):
+    h = np.uint64(1469598103934665603) ^ np.uint64(agent)
+    for v in row:
+        h = (h ^ np.uint64(np.int64(np.floor(v * 1024.0 + 0.5)) & 0xFFFFFFFF)) * np.uint64(1099511628211)
+    return h
+
+
+@njit
+def _member_outputs(q, cache, agent, view):
+    """The slot of the row cache holding agent ``agent``'s members' outputs (target units) for the
+    input row ``view``: a game's views repeat across states (CoopNav-3's offsets to the targets
+    take 49 values), and a row's outputs do not depend on the batch it is computed in."""
+    weights, biases, n_members, s_mean, s_std, q_mean, q_std = q[5], q[6], q[7], q[8], q[9], q[10], q[11]
+    rkeys, rused, rvals, rcount = cache[6], cache[7], cache[8], cache[9]
+    capacity = rused.shape[0]
+    D = view.shape[0]
+    slot = np.int64(_row_hash(agent, view) & np.uint64(capacity - 1))
+    while rused[slot]:
+        same = rkeys[slot, 0] == agent
+        for d in range(D):
+            if rkeys[slot, d + 1] != view[d]:
+                same = False
+                break
+        if same:
+            return slot
+        slot = (slot + 1) & (capacity - 1)
+    if rcount[0] + 1 > capacity // 2:
+        rused[:] = False
+        rcount[0] = 0
+        slot = np.int64(_row_hash(agent, view) & np.uint64(capacity - 1))
+    rused[slot] = True
+    rcount[0] += 1
+    rkeys[slot, 0] = agent
+    rkeys[slot, 1:] = view
+    x = np.empty((1, D), dtype=np.float32)
+    for d in range(D):
+        x[0, d] = np.float32((view[d] - s_mean[agent, d]) / s_std[agent, d])
+    outputs = rvals.shape[2]
+    out = np.empty((n_members, 1, outputs), dtype=np.float32)
+    mlp_members(weights, biases, agent * n_members, x, out)
+    for e in range(n_members):
+        for k in range(outputs):
+            rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, 0, k])
+    return slot
 
 
 @njit
 def _team_q(game, q, cache, features, with_variance):
     """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
     (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
-    fitted, prior_var, min_var, afterstate, view_dim, weights, biases, n_members, s_mean, s_std, q_mean, q_std = q
-    keys, used, means, variances, has_var, count = cache
+    fitted, prior_var, min_var, afterstate, view_dim, n_members = q[0], q[1], q[2], q[3], q[4], q[7]
+    keys, used, means, variances, has_var, count, rvals = cache[0], cache[1], cache[2], cache[3], cache[4], cache[5], cache[8]
     n_agents, n_actions = means.shape[1], means.shape[2]
-    key = np.empty(features.shape[0], dtype=np.int64)
-    _keys(game, features, key)
     capacity = used.shape[0]
-    slot = np.int64(_hash(key) & np.uint64(capacity - 1))
+    slot = np.int64(_hash(game, features) & np.uint64(capacity - 1))
     while used[slot]:
         same = True
         for i in range(features.shape[0]):
@@ -157,7 +206,7 @@ def _team_q(game, q, cache, features, with_variance):
         if count[0] + 1 > capacity // 2:  # full: start again, as the policy's cache does
             used[:] = False
             count[0] = 0
-            slot = np.int64(_hash(key) & np.uint64(capacity - 1))
+            slot = np.int64(_hash(game, features) & np.uint64(capacity - 1))
         used[slot] = True
         count[0] += 1
         keys[slot] = features
@@ -167,8 +216,6 @@ def _team_q(game, q, cache, features, with_variance):
     states = np.empty((rows, features.shape[0]))
     for r in range(rows):
         states[r] = features
-    x = np.empty((rows, view_dim), dtype=np.float32)
-    out = np.empty((n_members, rows, outputs), dtype=np.float32)
     members = np.empty((n_members, 1, n_actions))
     mean = np.empty((1, n_actions))
     var = np.empty((1, n_actions))
@@ -189,13 +236,10 @@ def _team_q(game, q, cache, features, with_variance):
             _dynamics(game, states, joint, after, reward, success)
         for r in range(rows):
             _view(game, after[r], j, view)
-            for d in range(view_dim):
-                x[r, d] = np.float32((view[d] - s_mean[j, d]) / s_std[j, d])
-        mlp_members(weights, biases, j * n_members, x, out)
-        for e in range(n_members):
-            for r in range(rows):
+            row = _member_outputs(q, cache, j, view)
+            for e in range(n_members):
                 for k in range(outputs):
-                    members[e, 0, r * outputs + k] = q_mean[j] + q_std[j] * np.float64(out[e, r, k])
+                    members[e, 0, r * outputs + k] = rvals[row, e, k]
         ensemble_stats(members, min_var[j], with_variance, mean, var)
         means[slot, j] = mean[0]
         if with_variance:
@@ -709,6 +753,7 @@ class CompiledUCTSearch(UCTSearch):
         self._q_source = None  # the networks the cached Q-hat values came from
         self._q = None
         self._cache = None
+        self._cache_shapes = None
         self._lock = threading.Lock()  # the cache is shared by the calls: one at a time writes it
 
     # ------------------------------------------------------------ what compiles
@@ -769,20 +814,37 @@ class CompiledUCTSearch(UCTSearch):
                    weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std), q_mean, q_std)
         self._q_source = source
         n, A, F = policy.n_agents, policy.n_actions, policy.n_features
+        outputs = 1 if policy.inputs == "afterstate" else A
+        shapes = ((CACHE_SIZE, F), (CACHE_SIZE, n, A), (CACHE_SIZE, D + 1), (CACHE_SIZE, E, outputs))
+        if self._cache is not None and self._cache_shapes == shapes:  # new networks: empty the caches
+            for used, count in ((self._cache[1], self._cache[5]), (self._cache[7], self._cache[9])):
+                used[:] = False
+                count[:] = 0
+            return self._q
+        self._cache_shapes = shapes
         self._cache = (np.zeros((CACHE_SIZE, F)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros((CACHE_SIZE, n, A)),
-                       np.zeros((CACHE_SIZE, n, A)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros(1, dtype=np.int64))
+                       np.zeros((CACHE_SIZE, n, A)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros(1, dtype=np.int64),
+                       np.zeros((CACHE_SIZE, D + 1)), np.zeros(CACHE_SIZE, dtype=np.bool_),
+                       np.zeros((CACHE_SIZE, E, outputs)), np.zeros(1, dtype=np.int64))
         return self._q
 
     def compiles(self, policy, iteration: int = 1) -> bool:
         """Whether :meth:`run_team` runs compiled for this policy."""
-        return self._game is not None and self._rule_tuple(iteration) is not None and self._q_tuple(policy) is not None
+        if self._game is None or self._rule_tuple(iteration) is None:
+            return False
+        with self._lock:
+            return self._q_tuple(policy) is not None
 
     # ------------------------------------------------------------ the search
     def run_team(self, root_state, policy, rng, iteration=1, agents=None):
         rule = self._rule_tuple(iteration) if self._game is not None else None
-        q = self._q_tuple(policy) if rule is not None else None
-        if q is None:
-            return super().run_team(root_state, policy, rng, iteration, agents)
+        with self._lock:  # the exported networks and their caches are shared by the calls
+            q = self._q_tuple(policy) if rule is not None else None
+            if q is not None:
+                return self._run_compiled(root_state, policy, rng, rule, q, agents)
+        return super().run_team(root_state, policy, rng, iteration, agents)
+
+    def _run_compiled(self, root_state, policy, rng, rule, q, agents):
         cfg = self.config
         root_state = np.ascontiguousarray(root_state, dtype=np.float64)
         agents = np.array(range(policy.n_agents) if agents is None else agents, dtype=np.int64)
@@ -800,8 +862,7 @@ class CompiledUCTSearch(UCTSearch):
                 np.zeros(T, dtype=np.int64))
         settings = (float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts), float(cfg.rollout_length),
                     float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon), cfg.rollout_tail == "value")
-        with self._lock:
-            _run(tree, q, self._cache, rng, rule, settings, agents, root_state)
+        _run(tree, q, self._cache, rng, rule, settings, agents, root_state)
         return [self._result(tree, t) for t in range(T)]
 
     # ------------------------------------------------------------ results, as UCTSearch gives them
