@@ -2,20 +2,28 @@
 
     python -m benchmarks.search_bench [--quick]
 
-1. **search**: simulations/s and model steps/s of one agent's search and of the team search (every
-   agent's search from the same state, in lockstep) for Q-CP and vanilla-UCT on CoopNav-3 at the
-   paper's settings (H = 4, M = 3, C = 0.7) with ``Q-hat`` after 10 iterations, next to
-   OpenSpiel's pure-Python ``MCTSBot`` (its ``RandomRolloutEvaluator`` with 3 roll-outs) on the same
-   planning problem (benchmarks/openspiel_coopnav.py: robot 0 plans with idle teammates, 5 % slips
-   as chance nodes, the horizon plus the roll-out cap in moves), all on the same start states in one
-   run. A simulation of ours expands a node, every admissible successor valued by M roll-outs; one
-   of OpenSpiel's expands a node and runs M roll-outs from it: model steps/s is the like-for-like
-   measure of work.
+1. **search**: simulations/s and model steps/s of the team search (every agent's search from the
+   same state) for Q-CP and vanilla-UCT on CoopNav-3 at the experiment's settings (H = 4, M = 3,
+   C = 0.7, 32 simulations) with ``Q-hat`` after 10 iterations, each state searched with an empty
+   Q-hat cache (as after the refit of every team step), by the compiled search the planners use
+   (:mod:`qcp_agents.compiled_search`) and by the Python reference (:class:`~qcp_agents.uct.UCTSearch`,
+   the search of the run of record before it: ``speedup`` is the ratio of the two, same run, same
+   states, same results). Beside them, on the same machine in the same run:
+
+   * OpenSpiel's C++ ``MCTSBot`` and its pure-Python ``MCTSBot`` on tic-tac-toe (the game in C++,
+     3 random roll-outs per leaf, C = 0.7, the same simulations): the floor of a game's cost per
+     step, so the ratios against them bound how far our search is from a compiled MCTS;
+   * OpenSpiel's Python ``MCTSBot`` on our own planning problem (benchmarks/openspiel_coopnav.py:
+     robot 0 plans with idle teammates, 5 % slips as chance nodes, the horizon plus the roll-out
+     cap in moves): model steps/s is the like-for-like measure of work there (a simulation of ours
+     expands a node whose every admissible successor gets M roll-outs; one of OpenSpiel's runs M
+     roll-outs from one leaf).
 2. **iteration**: one Q-CP and one vanilla-UCT iteration at equal settings, split into refit, model
    steps (dynamics and slips), Q-hat predictions and the tree code (the rest), with the simulator
-   steps each took.
+   steps each took (the Python search's split: the compiled one does all three in one call).
 
-OpenSpiel is optional (``pip install open_spiel``); without it its rows are left out.
+OpenSpiel is optional (``pip install open_spiel``, in the ``bench`` extra); without it its rows
+are left out.
 """
 
 from __future__ import annotations
@@ -43,25 +51,24 @@ def trained(algo: str, iterations: int, n_simulations: int, seed: int = 0, **ove
     return agent
 
 
-def time_ours(agent, states, team: bool) -> dict:
-    search, policy = agent._search, agent.policy
+def time_ours(search, policy, states, iteration: int) -> dict:
+    """The team search of every state, each with empty Q-hat caches (the policy's and the compiled
+    search's), as after a refit."""
     rng = np.random.default_rng(0)
-    n_agents = policy.n_agents
-    start = time.perf_counter()
     steps = 0
+    start = time.perf_counter()
     for state in states:
-        if team:
-            results = search.run_team(state, policy, rng, agent.iteration + 1)
-        else:
-            results = [search.run(state, j, policy, rng, agent.iteration + 1) for j in range(n_agents)]
-        steps += sum(r.simulator_steps for r in results)
+        policy._cache.clear()
+        if hasattr(search, "_q_source"):
+            search._q_source = None  # the compiled search re-exports the networks and empties its caches
+        steps += sum(r.simulator_steps for r in search.run_team(state, policy, rng, iteration))
     seconds = time.perf_counter() - start
-    simulations = len(states) * n_agents * search.config.n_simulations
+    simulations = len(states) * policy.n_agents * search.config.n_simulations
     return {"simulations_per_s": simulations / seconds, "model_steps_per_s": steps / seconds,
-            "ms_per_search": 1000 * seconds / (len(states) * n_agents)}
+            "ms_per_search": 1000 * seconds / (len(states) * policy.n_agents)}
 
 
-def time_openspiel(states, n_simulations: int, max_moves: int) -> dict | None:
+def time_openspiel_coopnav(states, n_simulations: int, max_moves: int) -> dict | None:
     try:
         import pyspiel
         from open_spiel.python.algorithms import mcts
@@ -82,28 +89,81 @@ def time_openspiel(states, n_simulations: int, max_moves: int) -> dict | None:
             "ms_per_search": 1000 * seconds / len(states)}
 
 
+def _tic_tac_toe_states(n: int) -> list:
+    """``n`` tic-tac-toe positions after 0-3 random moves (seeded)."""
+    import pyspiel
+
+    game = pyspiel.load_game("tic_tac_toe")
+    rng = np.random.default_rng(0)
+    states = []
+    for i in range(n):
+        state = game.new_initial_state()
+        for _ in range(i % 4):
+            state.apply_action(int(rng.choice(state.legal_actions())))
+        states.append(state)
+    return states
+
+
+def time_tic_tac_toe(n_simulations: int, n_states: int) -> dict[str, dict]:
+    """OpenSpiel's C++ and Python MCTSBot on tic-tac-toe: simulations/s ({} without OpenSpiel)."""
+    try:
+        import pyspiel
+        from open_spiel.python.algorithms import mcts
+    except ImportError:
+        return {}
+    game = pyspiel.load_game("tic_tac_toe")
+    states = _tic_tac_toe_states(n_states)
+    cpp = pyspiel.MCTSBot(game, pyspiel.RandomRolloutEvaluator(3, 0), 0.7, n_simulations, 1000, False, 0, False)
+    python = mcts.MCTSBot(game, 0.7, n_simulations, mcts.RandomRolloutEvaluator(3, np.random.RandomState(0)),
+                          random_state=np.random.RandomState(0))
+    out = {}
+    for name, search, repeats in (("OpenSpiel MCTSBot (C++), tic-tac-toe", cpp.step, 20),
+                                  ("OpenSpiel MCTSBot (Python), tic-tac-toe", python.mcts_search, 1)):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            for state in states:
+                search(state)
+        seconds = time.perf_counter() - start
+        out[name] = {"simulations_per_s": repeats * len(states) * n_simulations / seconds,
+                     "ms_per_search": 1000 * seconds / (repeats * len(states))}
+    return out
+
+
 def search_rows(quick: bool) -> list[dict]:
+    from qcp_agents.uct import UCTSearch
+
     n_states = 10 if quick else 40
+    n_simulations = 8 if quick else 32
     rows = []
-    for n_simulations in ((8,) if quick else (8, 32)):
-        agents = {algo: trained(algo, 3 if quick else 10, n_simulations) for algo in ("qcp", "vanilla-uct")}
-        game = agents["qcp"].game
-        states = game.sample_initial_states(np.random.default_rng(1), n_states)
-        cfg = agents["qcp"].search_config
-        peer = time_openspiel(states, n_simulations, cfg.horizon + cfg.rollout_length)
-        measured = []
-        for algo, agent in agents.items():
-            for team in (False, True):
-                measured.append((f"{algo} ({'team, lockstep' if team else 'one agent at a time'})",
-                                 time_ours(agent, states, team)))
-        if peer is not None:
-            measured.append(("OpenSpiel MCTSBot (Python)", peer))
-        for name, m in measured:
-            row = {"bench": "search", "simulations": n_simulations, "search": name, **m}
-            if peer is not None:
-                row["simulations_vs_openspiel"] = m["simulations_per_s"] / peer["simulations_per_s"]
-                row["model_steps_vs_openspiel"] = m["model_steps_per_s"] / peer["model_steps_per_s"]
-            rows.append(row)
+    agents = {algo: trained(algo, 3 if quick else 10, n_simulations) for algo in ("qcp", "vanilla-uct")}
+    game = agents["qcp"].game
+    states = game.sample_initial_states(np.random.default_rng(1), n_states)
+    cfg = agents["qcp"].search_config
+    measured = []
+    for algo, agent in agents.items():
+        compiled = agent._search
+        python = UCTSearch(agent.game, agent.search_config, agent.rule)
+        assert compiled.compiles(agent.policy, agent.iteration + 1)
+        time_ours(compiled, agent.policy, states[:2], agent.iteration + 1)  # loads the compiled kernel
+        fast = time_ours(compiled, agent.policy, states, agent.iteration + 1)
+        slow = time_ours(python, agent.policy, states, agent.iteration + 1)
+        measured.append((f"{algo}, compiled (team)", {**fast, "speedup": fast["simulations_per_s"] / slow["simulations_per_s"]}))
+        measured.append((f"{algo}, Python reference (team)", slow))
+    peers = time_tic_tac_toe(n_simulations, n_states)
+    coopnav = time_openspiel_coopnav(states, n_simulations, cfg.horizon + cfg.rollout_length)
+    if coopnav is not None:
+        peers["OpenSpiel MCTSBot (Python), our CoopNav-3 problem"] = coopnav
+    measured.extend(peers.items())
+    cpp = peers.get("OpenSpiel MCTSBot (C++), tic-tac-toe")
+    py_ttt = peers.get("OpenSpiel MCTSBot (Python), tic-tac-toe")
+    for name, m in measured:
+        row = {"bench": "search", "simulations": n_simulations, "search": name, **m}
+        if cpp is not None:
+            row["vs_cpp_mctsbot_ttt"] = m["simulations_per_s"] / cpp["simulations_per_s"]
+            row["vs_python_mctsbot_ttt"] = m["simulations_per_s"] / py_ttt["simulations_per_s"]
+        if coopnav is not None and "model_steps_per_s" in m:
+            row["model_steps_vs_openspiel_coopnav"] = m["model_steps_per_s"] / coopnav["model_steps_per_s"]
+        rows.append(row)
     return rows
 
 
@@ -124,13 +184,20 @@ class _Clock:
 
 
 def iteration_rows(quick: bool) -> list[dict]:
-    """Split Q-CP's and vanilla-UCT's iterations: refit (the agent's own record), model steps
-    (``step_batch``, the afterstates' ``dynamics`` inside predictions excluded) and Q-hat predictions
-    (the team policy's computations on cache misses), the tree code the rest."""
+    """Split Q-CP's and vanilla-UCT's iterations (the experiment's CoopNav-3 settings, one refit
+    per team step): refit (the agent's own record) and search, with the compiled search and with
+    the Python reference; for the Python one the search splits further into model steps
+    (``step_batch``, the afterstates' ``dynamics`` inside predictions excluded), Q-hat predictions
+    (the team policy's computations on cache misses) and the tree code (the rest)."""
+    from qcp_agents.uct import UCTSearch
+
     warmup, measured = (2, 2) if quick else (10, 5)
     rows = []
-    for n_simulations, algo in itertools.product((8,) if quick else (8, 32), ("vanilla-uct", "qcp")):
-        agent = trained(algo, warmup, n_simulations)
+    for n_simulations, algo, search in itertools.product((8,) if quick else (32,), ("vanilla-uct", "qcp"),
+                                                         ("compiled", "python")):
+        agent = trained(algo, warmup, n_simulations, learning={"refit": "step"})
+        if search == "python":
+            agent._search = UCTSearch(agent.game, agent.search_config, agent.rule)
         model, policy = agent.game, agent.policy
         step_clock, predict_clock = _Clock(), _Clock()
         model.step_batch = step_clock.wrap(model.step_batch)
@@ -143,17 +210,20 @@ def iteration_rows(quick: bool) -> list[dict]:
             wall += time.perf_counter() - start
             refit += agent.history[-1]["refit_time"]
         del model.step_batch, policy._predict_team
-        search = wall - refit
-        tree = search - step_clock.seconds - predict_clock.seconds
-        rows.append({"bench": "iteration", "simulations": n_simulations, "algo": algo,
-                     "s_per_iteration": wall / measured,
-                     "refit": refit / wall, "model_steps": step_clock.seconds / wall,
-                     "q_hat_predictions": predict_clock.seconds / wall, "tree": tree / wall,
-                     "simulator_steps_per_iteration": (agent.simulator_steps - steps) / measured,
-                     "expanded_states_per_iteration": np.mean([h["new_states"] for h in agent.history[-measured:]])})
+        row = {"bench": "iteration", "simulations": n_simulations, "algo": algo, "search": search,
+               "s_per_iteration": wall / measured, "refit": refit / wall, "search_share": (wall - refit) / wall}
+        if search == "python":
+            tree = wall - refit - step_clock.seconds - predict_clock.seconds
+            row.update(model_steps=step_clock.seconds / wall, q_hat_predictions=predict_clock.seconds / wall,
+                       tree=tree / wall)
+        row.update(simulator_steps_per_iteration=(agent.simulator_steps - steps) / measured,
+                   expanded_states_per_iteration=np.mean([h["new_states"] for h in agent.history[-measured:]]))
+        rows.append(row)
     for row in rows:
-        vanilla = next(r for r in rows if r["algo"] == "vanilla-uct" and r["simulations"] == row["simulations"])
+        vanilla = next(r for r in rows if r["algo"] == "vanilla-uct" and r["search"] == row["search"])
+        python = next(r for r in rows if r["algo"] == row["algo"] and r["search"] == "python")
         row["time_vs_vanilla"] = row["s_per_iteration"] / vanilla["s_per_iteration"]
+        row["time_vs_python_search"] = row["s_per_iteration"] / python["s_per_iteration"]
         row["simulator_steps_vs_vanilla"] = row["simulator_steps_per_iteration"] / vanilla["simulator_steps_per_iteration"]
     return rows
 
