@@ -741,6 +741,96 @@ def _run(tree, q, cache, rng, rule, settings, agents, root):
     _search(tree, q, cache, rng, rule, settings, agents)
 
 
+@njit
+def _best_action(tree, t, node):
+    """:meth:`UCTSearch._best_action`: the most visited admissible action (ties: the higher
+    value, then the lower index)."""
+    adm, n_adm, counts = tree[8], tree[9], tree[12]
+    values = np.empty(counts.shape[2])
+    _values(tree, t, node, values)
+    k = n_adm[t, node]
+    top = -np.inf
+    for i in range(k):
+        top = max(top, counts[t, node, adm[t, node, i]])
+    high = -np.inf
+    for i in range(k):
+        a = adm[t, node, i]
+        if counts[t, node, a] == top:
+            high = max(high, values[a])
+    for i in range(k):
+        a = adm[t, node, i]
+        if counts[t, node, a] == top and values[a] == high:
+            return a
+    return adm[t, node, 0]
+
+
+@njit
+def _most_visited(tree, t, node, action):
+    first_child, next_sibling, visits = tree[14], tree[16], tree[6]
+    best = first_child[t, node, action]
+    c = next_sibling[t, best]
+    while c >= 0:
+        if visits[t, c] > visits[t, best]:
+            best = c
+        c = next_sibling[t, c]
+    return best
+
+
+@njit
+def _edges(tree, t, whole_tree):
+    """The edges :meth:`UCTSearch._principal_variation` (or, with ``whole_tree``,
+    :meth:`UCTSearch._tree_edges`) returns, in its order: rows of (node, action, child,
+    on the principal variation) and each edge's value."""
+    terminal, expanded, adm, n_adm, first_child, next_sibling, order, n_order = (
+        tree[4], tree[7], tree[8], tree[9], tree[14], tree[16], tree[17], tree[18])
+    n_nodes = tree[19][t]
+    n_actions = adm.shape[2]
+    rows = np.empty((n_nodes * n_actions + 1, 4), dtype=np.int64)
+    values_out = np.empty(n_nodes * n_actions + 1)
+    values = np.empty(n_actions)
+    k = 0
+    if not whole_tree:
+        node = 0
+        while expanded[t, node] and not terminal[t, node]:
+            best = _best_action(tree, t, node)
+            _values(tree, t, node, values)
+            nxt = -1
+            for i in range(n_adm[t, node]):
+                a = adm[t, node, i]
+                if first_child[t, node, a] < 0:
+                    continue
+                child = _most_visited(tree, t, node, a)
+                rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3] = node, a, child, a == best
+                values_out[k] = values[a]
+                k += 1
+                if a == best:
+                    nxt = child
+            if nxt < 0:
+                break
+            node = nxt
+        return rows[:k], values_out[:k]
+    stack = np.empty(n_nodes + 1, dtype=np.int64)
+    stack[0] = 0
+    top = 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if terminal[t, node] or not expanded[t, node]:
+            continue
+        _values(tree, t, node, values)
+        for i in range(n_order[t, node]):
+            a = order[t, node, i]
+            rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3] = node, a, _most_visited(tree, t, node, a), 0
+            values_out[k] = values[a]
+            k += 1
+            c = first_child[t, node, a]
+            while c >= 0:
+                stack[top] = c
+                top += 1
+                c = next_sibling[t, c]
+    return rows[:k], values_out[:k]
+
+
 # ---------------------------------------------------------------------------------------- Python side
 class CompiledUCTSearch(UCTSearch):
     """:class:`~qcp_agents.uct.UCTSearch` with the team search compiled where the game, the team
@@ -867,18 +957,29 @@ class CompiledUCTSearch(UCTSearch):
 
     # ------------------------------------------------------------ results, as UCTSearch gives them
     def _result(self, tree, t) -> SearchResult:
-        arrays = _TreeView(tree, t)
-        pv, samples = arrays.principal_variation()
-        if self.config.samples == "tree":
-            samples = arrays.tree_edges()
-        root = 0
-        adm = arrays.admissible(root)
-        summary = RootSummary(adm, arrays.prior[root].copy(), arrays.counts[root].copy(), arrays.values(root),
-                              arrays.greedy[root].copy())
+        features, rewards, terminal = tree[1][t], tree[3][t], tree[4][t]
+        samples, pv = [], []
+        rows, values = _edges(tree, t, self.config.samples == "tree")
+        if len(rows):
+            parents, children = features[rows[:, 0]], features[rows[:, 2]]  # copies: the tree is freed
+            for i, (node, action, child, on_pv) in enumerate(rows.tolist()):
+                edge = Edge(parents[i], action, float(rewards[child]), children[i], bool(terminal[child]),
+                            float(values[i]))
+                samples.append(edge)
+                if on_pv:
+                    pv.append(edge)
+        if self.config.samples == "tree":  # the principal variation apart
+            rows, values = _edges(tree, t, False)
+            pv = [Edge(features[node].copy(), action, float(rewards[child]), features[child].copy(),
+                       bool(terminal[child]), float(values[i]))
+                  for i, (node, action, child, on_pv) in enumerate(rows.tolist()) if on_pv]
+        n_adm, counts, prior = int(tree[9][t, 0]), tree[12][t, 0].copy(), tree[10][t, 0].copy()
+        root_values = (1.0 * prior + tree[13][t, 0]) / np.maximum(1.0 + counts, 1e-12)
+        summary = RootSummary(tree[8][t, 0, :n_adm].copy(), prior, counts, root_values, tree[11][t, 0].copy())
         n_succ = int(tree[21][t])
         keys = [row.tobytes() for row in tree[20][t, :n_succ]]
-        return SearchResult(pv, samples, n_succ, keys, int(tree[22][t]), int(tree[25][t]), arrays.best_action(root),
-                            summary)
+        return SearchResult(pv, samples, n_succ, keys, int(tree[22][t]), int(tree[25][t]),
+                            int(_best_action(tree, t, 0)), summary)
 
 
 def _same_game(a, b) -> bool:
@@ -887,68 +988,3 @@ def _same_game(a, b) -> bool:
         return True
     ka, kb = (game_kernel(g) if g is not None else None for g in (a, b))
     return ka is not None and kb is not None and all(np.array_equal(x, y) for x, y in zip(ka, kb))
-
-
-class _TreeView:
-    """One compiled tree, read as :class:`~qcp_agents.uct.UCTSearch` reads its nodes."""
-
-    def __init__(self, tree, t) -> None:
-        (self.states, self.features, _, self.rewards, self.terminal, _, self.visits, self.expanded, self.adm,
-         self.n_adm, self.prior, self.greedy, self.counts, self.sums, self.first_child, _, self.next_sibling,
-         self.order, self.n_order) = (array[t] for array in tree[:19])
-
-    def admissible(self, node) -> np.ndarray:
-        return self.adm[node, :self.n_adm[node]].copy()
-
-    def values(self, node) -> np.ndarray:
-        return (1.0 * self.prior[node] + self.sums[node]) / np.maximum(1.0 + self.counts[node], 1e-12)
-
-    def children(self, node, action) -> list[int]:
-        out, c = [], int(self.first_child[node, action])
-        while c >= 0:
-            out.append(c)
-            c = int(self.next_sibling[c])
-        return out
-
-    def best_action(self, node) -> int:
-        a = self.admissible(node)
-        counts = self.counts[node][a]
-        best = np.flatnonzero(counts == counts.max())
-        if len(best) > 1:
-            values = self.values(node)[a][best]
-            best = best[values == values.max()]
-        return int(a[best[0]])
-
-    def edge(self, node, action, values) -> tuple[Edge, int]:
-        children = self.children(node, action)
-        child = max(children, key=lambda c: self.visits[c])
-        return Edge(self.features[node].copy(), int(action), float(self.rewards[child]), self.features[child].copy(),
-                    bool(self.terminal[child]), float(values[action])), child
-
-    def principal_variation(self):
-        pv, samples, node = [], [], 0
-        while self.expanded[node] and not self.terminal[node]:
-            best_action = self.best_action(node)
-            values = self.values(node)
-            for action in self.admissible(node).tolist():
-                if self.first_child[node, action] < 0:
-                    continue
-                edge, child = self.edge(node, action, values)
-                samples.append(edge)
-                if action == best_action:
-                    pv.append(edge)
-                    next_node = child
-            node = next_node
-        return pv, samples
-
-    def tree_edges(self):
-        edges, stack = [], [0]
-        while stack:
-            node = stack.pop()
-            if self.terminal[node] or not self.expanded[node]:
-                continue
-            values = self.values(node)
-            for action in self.order[node, :self.n_order[node]].tolist():
-                edges.append(self.edge(node, action, values)[0])
-                stack.extend(self.children(node, action))
-        return edges
