@@ -13,7 +13,8 @@ Python :class:`~qcp_agents.uct.UCTSearch` stays the readable reference, and the 
 
 What compiles (anything else runs the Python search, with the same results):
 
-* games that give a kernel description (:func:`game_kernel`): CoopNav and DoorPassing;
+* games that give a kernel description (:func:`game_kernel`): CoopNav, DoorPassing and
+  YoubotHandover;
 * the team policy ``MlpPolicy`` with ``action_variance="gap"`` and no ``support_radius``, every
   agent's network either unfitted (``Q-hat = 0``) or fitted with samples of every output;
 * the four expansion rules of :mod:`qcp_agents.expansion` and the roll-out evaluator.
@@ -31,10 +32,10 @@ from qcp_agents.q_functions import MLPQFunction
 from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
 from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
 from qcp_envs.kernels import njit
-from qcp_envs.scenarios import coop_nav, door_passing
+from qcp_envs.scenarios import _youbot_kernel, coop_nav, door_passing, youbot_handover
 
 #: game kernels the compiled search dispatches to (one branch each in :func:`_dynamics`)
-COOP_NAV, DOOR_PASSING = 0, 1
+COOP_NAV, DOOR_PASSING, YOUBOT_HANDOVER = 0, 1, 2
 #: expansion rules (one branch each in :func:`_admissible` / :func:`_select`)
 RULE_ALL, RULE_RANDOM, RULE_QCP, RULE_TD = 0, 1, 2, 3
 #: slots of the compiled search's caches of Q-hat, by state and by input row, kept between
@@ -44,33 +45,49 @@ CACHE_SIZE = 1 << 15
 
 # ---------------------------------------------------------------------------------------- game
 def game_kernel(model):
-    """The compiled search's description of ``model``: ``(kind, float moves, int moves, free
-    cells, clearance, scalars, state resolution, slip probability, idle action)``, or None when
-    the game has no compiled dynamics."""
-    dummy_b, dummy_f = np.zeros((1, 1), dtype=np.bool_), np.zeros((1, 1))
-    resolution = np.ascontiguousarray(model.state_resolution, dtype=np.float64)
-    if not getattr(model, "features_are_state", False):
-        return None
+    """The compiled search's description of ``model``: ``(kind, n_actions, idle action (-1: none),
+    slip probability, state resolution, scalars, and the game's tables: two float, one int and one
+    bool array)``, or None when the game has no compiled dynamics."""
+    f0, i0, b0 = np.zeros((1, 1)), np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.bool_)
+    head = (int(model.n_actions), -1 if model.idle_action is None else int(model.idle_action), float(model.slip_prob),
+            np.ascontiguousarray(model.state_resolution, dtype=np.float64))
     if type(model) is coop_nav.CoopNavScenario and coop_nav._compiled_step is not None:
         scalars = np.array([float(model.grid_size), model.distance_scale * model.n_agents,
                             model.collision_penalty / model.n_agents])
-        return (COOP_NAV, coop_nav.MOVES, coop_nav.MOVES.astype(np.int64), dummy_b, dummy_f, scalars, resolution,
-                float(model.slip_prob), int(model.idle_action))
+        return (COOP_NAV, *head, scalars, coop_nav.MOVES, f0, i0, b0)
     if type(model) is door_passing.DoorPassingScenario and door_passing._compiled_step is not None:
-        return (DOOR_PASSING, door_passing.MOVES.astype(np.float64), door_passing.MOVES, model.free,
-                np.ascontiguousarray(model.clearance), np.array(model._constants(), dtype=np.float64), resolution,
-                float(model.slip_prob), int(model.idle_action))
+        return (DOOR_PASSING, *head, np.array(model._constants(), dtype=np.float64),
+                np.ascontiguousarray(model.clearance), f0, door_passing.MOVES, model.free)
+    if type(model) is youbot_handover.YoubotHandoverScenario and _youbot_kernel.dynamics.compiled:
+        tolerance = math.inf if model.success_base_tolerance is None else model.success_base_tolerance
+        scalars = np.array([model.arena_half_size, model.max_joint_step, model.base_weight, model.ee_weight,
+                            model.desired_base_distance, model.base_scale, model.ee_scale, model.handover_distance,
+                            tolerance], dtype=np.float64)
+        return (YOUBOT_HANDOVER, *head, scalars, np.ascontiguousarray(model._base_dirs),
+                np.ascontiguousarray(model._arm_dirs), i0, b0)
     return None
 
 
 @njit
 def _dynamics(game, states, actions, out, reward, success):
-    kind, moves_f, moves_i, free, clearance, c, _, _, _ = game
+    kind, c, f2a, f2b, i2, b2 = game[0], game[5], game[6], game[7], game[8], game[9]
     if kind == COOP_NAV:
-        coop_nav._step_kernel(states, actions, moves_f, c[0], c[1], c[2], out, reward, success)
+        coop_nav._step_kernel(states, actions, f2a, c[0], c[1], c[2], out, reward, success)
+    elif kind == DOOR_PASSING:
+        door_passing._step_kernel(states, actions, i2, b2, f2a, c[0], c[1], c[2], c[3], c[4], out, reward, success)
     else:
-        door_passing._step_kernel(states, actions, moves_i, free, clearance, c[0], c[1], c[2], c[3], c[4], out,
-                                  reward, success)
+        _youbot_kernel.dynamics(states, actions, f2a, f2b, c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8],
+                                out, reward, success)
+
+
+@njit
+def _features(game, states):
+    """The game's ``features`` of a batch of states (the lattice games' are their states)."""
+    if game[0] == YOUBOT_HANDOVER:
+        out = np.empty((states.shape[0], 5))
+        _youbot_kernel.features(states, out)
+        return out
+    return states.copy()
 
 
 @njit
@@ -78,7 +95,9 @@ def _view(game, features, agent, out):
     """The game's ``agent_view`` of one feature row into ``out``."""
     kind = game[0]
     base = 4 * agent
-    if kind == COOP_NAV:
+    if kind == YOUBOT_HANDOVER:
+        out[:] = features
+    elif kind == COOP_NAV:
         out[0] = features[base + 2] - features[base]
         out[1] = features[base + 3] - features[base + 1]
     else:
@@ -93,7 +112,7 @@ def _view(game, features, agent, out):
 
 @njit
 def _keys(game, features, out):
-    resolution = game[6]
+    resolution = game[4]
     for i in range(features.shape[0]):
         out[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
 
@@ -102,8 +121,7 @@ def _keys(game, features, out):
 def _step(game, rng, states, joint):
     """:meth:`Scenario.step_batch`: the 5 % slips drawn as numpy draws them, then the dynamics.
     ``joint`` is replaced by the executed actions."""
-    slip_prob = game[7]
-    n_actions = game[1].shape[0]
+    n_actions, slip_prob = game[1], game[3]
     u = rng.random(joint.shape)
     slipped = False
     for i in range(joint.shape[0]):
@@ -120,14 +138,14 @@ def _step(game, rng, states, joint):
     reward = np.empty(states.shape[0])
     success = np.empty(states.shape[0], dtype=np.bool_)
     _dynamics(game, states, joint, out, reward, success)
-    return out, reward, success
+    return out, _features(game, out), reward, success
 
 
 # ---------------------------------------------------------------------------------------- Q-hat
 @njit
 def _hash(game, features):
     """FNV-1a over the state's cells (its keys), without an array of them."""
-    resolution = game[6]
+    resolution = game[4]
     h = np.uint64(1469598103934665603)
     for i in range(features.shape[0]):
         key = np.int64(np.floor(features[i] / resolution[i] + 0.5))
@@ -227,7 +245,7 @@ def _team_q(game, q, cache, features, with_variance):
             variances[slot, j] = prior_var[j]
             continue
         if afterstate:  # every action of agent j, teammates idle, no slip
-            joint = np.full((rows, n_agents), game[8], dtype=np.int64)
+            joint = np.full((rows, n_agents), game[2], dtype=np.int64)
             for a in range(n_actions):
                 joint[a, j] = a
             after = np.empty_like(states)
@@ -274,6 +292,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
     cur = np.empty((R, states.shape[1]))
     for r in range(R):
         cur[r] = states[r // m]
+    feats = _features(game, cur)
     total = np.zeros(R)
     steps = np.zeros(R, dtype=np.int64)
     alive = np.arange(R)
@@ -282,7 +301,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
     for _ in range(np.int64(length)):
         joint = np.empty((n_alive, n_agents), dtype=np.int64)
         for i in range(n_alive):
-            slot = _team_q(game, q, cache, cur[i], False)
+            slot = _team_q(game, q, cache, feats[i], False)
             for j in range(n_agents):
                 joint[i, j] = _greedy(means, slot, j)
         u = rng.random(joint.shape)
@@ -297,7 +316,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
                 for j in range(n_agents):
                     if u[i, j] < epsilon:
                         joint[i, j] = drawn[i, j]
-        nxt, reward, success = _step(game, rng, cur[:n_alive], joint)
+        nxt, nxt_feats, reward, success = _step(game, rng, cur[:n_alive], joint)
         going = 0
         for i in range(n_alive):
             row = alive[i]
@@ -308,13 +327,14 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
             if not success[i]:
                 alive[going] = alive[i]
                 cur[going] = nxt[i]
+                feats[going] = nxt_feats[i]
                 going += 1
         n_alive = going
         if n_alive == 0:
             break
     if tail_value and n_alive > 0:  # cut by the cap: the learned value of the rest
         for i in range(n_alive):
-            slot = _team_q(game, q, cache, cur[i], False)
+            slot = _team_q(game, q, cache, feats[i], False)
             owner = agents[alive[i] // m]
             best = means[slot, owner, 0]
             for k in range(1, n_actions):
@@ -573,7 +593,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             actions[r] = generated[i, k]
             r += 1
     states, joint = _joint_rows(tree, at, agents, actions)
-    nxt, reward, success = _step(game, rng, states, joint)
+    nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
     returns = np.empty(rows)
     n_alive = 0
     for r in range(rows):
@@ -610,9 +630,9 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         tree[25][t] += 1  # expansions
         for g in range(n_generated[i]):
             a = generated[i, g]
-            _keys(game, nxt[r], key)
+            _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[r], nxt[r], reward[r], success[r], tree[5][t, node] + 1)
+            child = _new_node(tree, t, nxt[r], nxt_feats[r], reward[r], success[r], tree[5][t, node] + 1)
             tree[6][t, child] = 1
             _add_child(tree, t, node, a, child)
             counts[t, node, a] = 1.0
@@ -638,17 +658,17 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
     for i in range(n_going):
         at[i, 0], at[i, 1] = going[i], cur[going[i]]
     states, joint = _joint_rows(tree, at, agents, actions)
-    nxt, reward, success = _step(game, rng, states, joint)
+    nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
     key = np.empty(tree[2].shape[2], dtype=np.int64)
     children = np.empty(n_going, dtype=np.int64)
     for i in range(n_going):
         t, node = at[i, 0], at[i, 1]
         tree[22][t] += 1
-        _keys(game, nxt[i], key)
+        _keys(game, nxt_feats[i], key)
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[i], nxt[i], reward[i], success[i], tree[5][t, node] + 1)
+            child = _new_node(tree, t, nxt[i], nxt_feats[i], reward[i], success[i], tree[5][t, node] + 1)
             _add_child(tree, t, node, actions[i], child)
         children[i] = child
     return children
@@ -736,8 +756,9 @@ def _search(tree, q, cache, rng, rule, settings, agents):
 
 @njit
 def _run(tree, q, cache, rng, rule, settings, agents, root):
+    features = _features(tree[24], root.reshape(1, -1))[0]
     for t in range(agents.shape[0]):
-        _new_node(tree, t, root, root, 0.0, False, 0)
+        _new_node(tree, t, root, features, 0.0, False, 0)
     _search(tree, q, cache, rng, rule, settings, agents)
 
 

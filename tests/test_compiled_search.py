@@ -17,7 +17,7 @@ from qcp_agents.compiled_search import CompiledUCTSearch
 from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
 from qcp_agents.uct import UCTSearch
 
-GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0"}
+GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0", "handover": "qcp/YoubotHandover-v0"}
 
 
 def _trained(algo, game, iterations=2, **kw):
@@ -61,6 +61,9 @@ CASES = [
     ("vanilla-uct", "door", {}),
     ("qcp", "door", {"admission": {"random_admission": "each", "threshold": "max"}, "eps_admissible": 0.2,
                      "learning": {"samples": "tree"}}),
+    ("vanilla-uct", "handover", {"learning": {"samples": "tree"}}),
+    ("qcp", "handover", {}),
+    ("qcp-q0", "handover", {}),
 ]
 
 
@@ -97,8 +100,9 @@ def test_what_does_not_compile_runs_the_python_search():
     reference = UCTSearch(agent.game, agent.search_config, agent.rule)
     got = [_summary(r) for r in search.run_team(state, agent.policy, np.random.default_rng(0))]
     assert got == [_summary(r) for r in reference.run_team(state, agent.policy, np.random.default_rng(0))]
-    hand_over = make_agent("qcp", "qcp/YoubotHandover-v0", seed=0, n_simulations=2)
-    assert not hand_over._search.compiles(hand_over.policy)  # no compiled kernel description for its game
+    hand_over = make_agent("qcp", "qcp/YoubotHandover-v0", seed=0, n_simulations=2,
+                           policy_kwargs={"support_radius": 0.3})
+    assert not hand_over._search.compiles(hand_over.policy)  # the data-support test is sklearn's KD-tree
 
 
 def test_two_threads_share_one_compiled_search():
