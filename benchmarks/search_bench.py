@@ -130,6 +130,7 @@ def time_tic_tac_toe(n_simulations: int, n_states: int) -> dict[str, dict]:
 
 
 def search_rows(quick: bool) -> list[dict]:
+    from baselines import make_agent
     from qcp_agents.uct import UCTSearch
 
     n_states = 10 if quick else 40
@@ -149,6 +150,16 @@ def search_rows(quick: bool) -> list[dict]:
         slow = time_ours(python, agent.policy, states, agent.iteration + 1)
         measured.append((f"{algo}, compiled (team)", {**fast, "speedup": fast["simulations_per_s"] / slow["simulations_per_s"]}))
         measured.append((f"{algo}, Python reference (team)", slow))
+    hand_over = make_agent("vanilla-uct", gym.make("qcp/YoubotHandover-v0"), seed=0, policy_steps=10,
+                           n_simulations=n_simulations, learning={"samples": "tree"})
+    hand_over.learn(20)
+    ho_states = hand_over.game.sample_initial_states(np.random.default_rng(1), 4 if quick else 10)
+    fast = time_ours(hand_over._search, hand_over.policy, ho_states, hand_over.iteration + 1)
+    slow = time_ours(UCTSearch(hand_over.game, hand_over.search_config, hand_over.rule), hand_over.policy, ho_states,
+                     hand_over.iteration + 1)
+    measured.append(("vanilla-uct, compiled (team), handover", {**fast, "speedup": fast["simulations_per_s"]
+                                                               / slow["simulations_per_s"]}))
+    measured.append(("vanilla-uct, Python reference (team), handover", slow))
     peers = time_tic_tac_toe(n_simulations, n_states)
     coopnav = time_openspiel_coopnav(states, n_simulations, cfg.horizon + cfg.rollout_length)
     if coopnav is not None:
