@@ -18,6 +18,10 @@ What compiles (anything else runs the Python search, with the same results):
 * the team policy ``MlpPolicy`` with ``action_variance="gap"`` and no ``support_radius``, every
   agent's network either unfitted (``Q-hat = 0``) or fitted with samples of every output;
 * the four expansion rules of :mod:`qcp_agents.expansion` and the roll-out evaluator.
+
+numba caches the compiled search on disk (``__pycache__``) and checks only this file's time
+stamp: after editing a game's kernel or ``q_functions/kernels.py`` in a checkout, touch this
+file (or clear ``__pycache__``) so that the search is compiled again with the new code.
 """
 
 from __future__ import annotations
