@@ -122,22 +122,29 @@ def _keys(game, features, out):
 
 
 @njit
-def _step(game, rng, states, joint):
-    """:meth:`Scenario.step_batch`: the 5 % slips drawn as numpy draws them, then the dynamics.
-    ``joint`` is replaced by the executed actions."""
-    n_actions, slip_prob = game[1], game[3]
+def _replace_at_random(rng, joint, probability, n_actions):
+    """Each action of ``joint`` replaced, with ``probability``, by a uniform one, drawn as numpy
+    draws it (``rng.random(shape) < p``, then ``rng.integers`` only if any is replaced): the
+    slips of :meth:`Scenario.slip` and the exploration of :meth:`QPolicy.epsilon_greedy`."""
     u = rng.random(joint.shape)
-    slipped = False
+    replaced = False
     for i in range(joint.shape[0]):
         for j in range(joint.shape[1]):
-            if u[i, j] < slip_prob:
-                slipped = True
-    if slipped:
+            if u[i, j] < probability:
+                replaced = True
+    if replaced:
         drawn = rng.integers(0, n_actions, size=joint.shape)
         for i in range(joint.shape[0]):
             for j in range(joint.shape[1]):
-                if u[i, j] < slip_prob:
+                if u[i, j] < probability:
                     joint[i, j] = drawn[i, j]
+
+
+@njit
+def _step(game, rng, states, joint):
+    """:meth:`Scenario.step_batch`: the 5 % slips drawn as numpy draws them, then the dynamics.
+    ``joint`` is replaced by the executed actions."""
+    _replace_at_random(rng, joint, game[3], game[1])
     out = np.empty_like(states)
     reward = np.empty(states.shape[0])
     success = np.empty(states.shape[0], dtype=np.bool_)
@@ -308,18 +315,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
             slot = _team_q(game, q, cache, feats[i], False)
             for j in range(n_agents):
                 joint[i, j] = _greedy(means, slot, j)
-        u = rng.random(joint.shape)
-        explore = False
-        for i in range(n_alive):
-            for j in range(n_agents):
-                if u[i, j] < epsilon:
-                    explore = True
-        if explore:
-            drawn = rng.integers(0, n_actions, size=joint.shape)
-            for i in range(n_alive):
-                for j in range(n_agents):
-                    if u[i, j] < epsilon:
-                        joint[i, j] = drawn[i, j]
+        _replace_at_random(rng, joint, epsilon, n_actions)
         nxt, nxt_feats, reward, success = _step(game, rng, cur[:n_alive], joint)
         going = 0
         for i in range(n_alive):
@@ -470,12 +466,12 @@ def _admissible(rule, rng, mean, variance, out):
 
 
 @njit
-def _new_node(tree, t, state, features, reward, terminal, depth):
+def _new_node(tree, t, state, features, key, reward, terminal, depth):
     i = tree[19][t]
     tree[19][t] += 1
     tree[0][t, i] = state
     tree[1][t, i] = features
-    _keys(tree[24], features, tree[2][t, i])
+    tree[2][t, i] = key
     tree[3][t, i] = reward
     tree[4][t, i] = terminal
     tree[5][t, i] = depth
@@ -499,26 +495,6 @@ def _add_child(tree, t, node, action, child):
 
 
 @njit
-def _count_successor(tree, t, node, key):
-    """Count ``key`` as a successor of ``node`` unless one of its children has it already."""
-    keys, first_child, next_sibling, order, n_order = tree[2], tree[14], tree[16], tree[17], tree[18]
-    succ_keys, n_succ = tree[20], tree[21]
-    for i in range(n_order[t, node]):
-        c = first_child[t, node, order[t, node, i]]
-        while c >= 0:
-            same = True
-            for d in range(key.shape[0]):
-                if keys[t, c, d] != key[d]:
-                    same = False
-                    break
-            if same:
-                return
-            c = next_sibling[t, c]
-    succ_keys[t, n_succ[t]] = key
-    n_succ[t] += 1
-
-
-@njit
 def _find_outcome(tree, t, node, action, key):
     keys, first_child, next_sibling = tree[2], tree[14], tree[16]
     c = first_child[t, node, action]
@@ -532,6 +508,17 @@ def _find_outcome(tree, t, node, action, key):
             return c
         c = next_sibling[t, c]
     return -1
+
+
+@njit
+def _count_successor(tree, t, node, key):
+    """Count ``key`` as a successor of ``node`` unless one of its children has it already."""
+    order, n_order, succ_keys, n_succ = tree[17], tree[18], tree[20], tree[21]
+    for i in range(n_order[t, node]):
+        if _find_outcome(tree, t, node, order[t, node, i], key) >= 0:
+            return
+    succ_keys[t, n_succ[t]] = key
+    n_succ[t] += 1
 
 
 @njit
@@ -562,10 +549,12 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     scale = 1.0 / (1.0 - gamma)
     generated = np.empty((n_expand, n_actions), dtype=np.int64)
     n_generated = np.empty(n_expand, dtype=np.int64)
+    variance = np.empty((n_expand, n_actions))  # the searching agent's, kept: a later lookup may empty the cache
     for i in range(n_expand):  # Q-hat of every node first, as the Python search asks it in one batch
         t = expand[i]
         node = cur[t]
         slot = _team_q(game, q, cache, tree[1][t, node], True)
+        variance[i] = variances[slot, agents[t]]
         for j in range(greedy.shape[2]):
             greedy[t, node, j] = _greedy(means, slot, j)
         prior[t, node] = means[slot, agents[t]]
@@ -574,8 +563,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     for i in range(n_expand):
         t = expand[i]
         node = cur[t]
-        slot = _team_q(game, q, cache, tree[1][t, node], True)
-        n_adm[t, node] = _admissible(rule, rng, means[slot, agents[t]], variances[slot, agents[t]], adm[t, node])
+        n_adm[t, node] = _admissible(rule, rng, prior[t, node], variance[i], adm[t, node])
     for i in range(n_expand):
         t = expand[i]
         node = cur[t]
@@ -636,7 +624,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             a = generated[i, g]
             _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[r], nxt_feats[r], reward[r], success[r], tree[5][t, node] + 1)
+            child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree[5][t, node] + 1)
             tree[6][t, child] = 1
             _add_child(tree, t, node, a, child)
             counts[t, node, a] = 1.0
@@ -672,7 +660,7 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[i], nxt_feats[i], reward[i], success[i], tree[5][t, node] + 1)
+            child = _new_node(tree, t, nxt[i], nxt_feats[i], key, reward[i], success[i], tree[5][t, node] + 1)
             _add_child(tree, t, node, actions[i], child)
         children[i] = child
     return children
@@ -761,8 +749,10 @@ def _search(tree, q, cache, rng, rule, settings, agents):
 @njit
 def _run(tree, q, cache, rng, rule, settings, agents, root):
     features = _features(tree[24], root.reshape(1, -1))[0]
+    key = np.empty(features.shape[0], dtype=np.int64)
+    _keys(tree[24], features, key)
     for t in range(agents.shape[0]):
-        _new_node(tree, t, root, features, 0.0, False, 0)
+        _new_node(tree, t, root, features, key, 0.0, False, 0)
     _search(tree, q, cache, rng, rule, settings, agents)
 
 
