@@ -49,7 +49,7 @@ def test_a_run_holds_every_thread_pool_to_its_threads(given, expected):
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("QCP_THREADS", "OMP_NUM_THREADS")}
+    env = {k: v for k, v in os.environ.items() if k not in ("QCP_THREADS", "OMP_NUM_THREADS", "NUMBA_NUM_THREADS")}
     if given is not None:
         env["QCP_THREADS"] = given
     out = subprocess.run([sys.executable, "-c", _THREADS_PROBE], env=env, capture_output=True, text=True,
