@@ -15,6 +15,12 @@ A step whose choice misses the reference is put down to the first cause that app
 (admitted, teammates right, yet the backed-up values preferred another action: the roll-outs and
 the prior).
 
+Before the replay, on CoopNav-3 and the door, it asks what the run's own data supports
+(:func:`data_bound`): at each robot's data states, is the optimal action the greedy one of Q-hat,
+and of Eq. 1 solved exactly on the same samples (its fixed point, :func:`fixed_point`)? The
+second is the most any approximator fitted on those targets could rank; the gap between the two
+is what the fit loses.
+
 References: CoopNav-3 and DoorPassing, the exact optimum (:mod:`qcp_envs.optimal`; a robot's
 reference actions are those of any optimal joint action); the hand-over (continuous joints, no
 exact solution), the experiment's stated reference: an untrained vanilla-UCT search with the
@@ -43,6 +49,69 @@ import numpy as np
 from benchmarks.references import make_reference
 
 CAUSES = ("ok", "pruned", "teammates", "values")
+
+
+def fixed_point(agent, robot: int, tol: float = 1e-9, max_sweeps: int = 1000) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Eq. 1 solved exactly on robot ``robot``'s own data: Q-iteration over the dataset's
+    transitions until it stops moving. A successor's value is the max over its actions of the
+    fixed point where the data sampled that pair and of the current Q-hat where it did not (Eq. 1's
+    max runs over every action); a success is absorbing, as in Eq. 1. Returns ``(state key -> row,
+    Q (states, A), sampled (states, A) bool)`` over the data's distinct states: what a Q-hat that
+    fitted its own targets exactly would be (a lattice game's states repeat, so a state's samples
+    pool; the hand-over's continuous ones rarely do)."""
+    data, policy, A = agent.datasets[robot], agent.policy, agent.game.n_actions
+    keys: dict[bytes, int] = {}
+    rows = np.array([keys.setdefault(f.tobytes(), len(keys)) for f in np.ascontiguousarray(data.features)],
+                    dtype=np.int64)
+    successor = np.array([keys.get(f.tobytes(), -1) for f in np.ascontiguousarray(data.next_features)],
+                         dtype=np.int64)
+    q_hat_next = policy.values(robot, data.next_features)  # (N, A)
+    counts = np.zeros((len(keys), A))
+    np.add.at(counts, (rows, data.actions), 1.0)
+    sampled = counts > 0
+    inside = successor >= 0
+    at = np.maximum(successor, 0)
+    discount = np.power(agent.gamma, data.steps)
+    terminal = data.last_rewards / (1.0 - agent.gamma)
+    q = np.zeros((len(keys), A))
+    for _ in range(max_sweeps):
+        boot = np.where(inside[:, None] & sampled[at], q[at], q_hat_next).max(axis=1)
+        sums = np.zeros((len(keys), A))
+        np.add.at(sums, (rows, data.actions), data.rewards + discount * np.where(data.next_terminal, terminal, boot))
+        new = np.where(sampled, sums / np.maximum(counts, 1.0), 0.0)
+        done = float(np.abs(new - q).max()) < tol
+        q = new
+        if done:
+            break
+    return keys, q, sampled
+
+
+def data_bound(agent, reference) -> dict[str, float]:
+    """What the robots' own data supports, against the exact optimum (CoopNav-3, the door; ``{}``
+    for a stated reference): over each robot's data states where every action was sampled, the
+    share where the optimal action (a robot's part of an optimal joint action) is the greedy one of
+    Q-hat (``qhat_optimal``) and of Eq. 1's exact fixed point on the same data
+    (``fixed_point_optimal``, :func:`fixed_point`), and where Q-hat's greedy is the fixed point's
+    (``fit``). Mean over robots."""
+    from benchmarks.references import optimal_first_actions
+
+    optimal = getattr(reference, "optimal", None)
+    if optimal is None or not all(len(d) for d in agent.datasets):
+        return {}
+    shares = []
+    for robot in range(agent.game.n_agents):
+        keys, q, sampled = fixed_point(agent, robot)
+        full = np.flatnonzero(sampled.all(axis=1))
+        states = np.stack([np.frombuffer(k, dtype=np.float64) for k in keys])[full]
+        best = optimal_first_actions(agent.game, states, robot, optimal)
+        greedy_q_hat = agent.policy.values(robot, states).argmax(axis=1)
+        greedy_fixed = q[full].argmax(axis=1)
+        pick = np.arange(len(full))
+        shares.append([len(full), best[pick, greedy_q_hat].mean(), best[pick, greedy_fixed].mean(),
+                       (greedy_q_hat == greedy_fixed).mean()])
+    mean = np.mean(shares, axis=0)
+    return {"data_states": float(mean[0]), "qhat_optimal": float(mean[1]), "fixed_point_optimal": float(mean[2]),
+            "fit": float(mean[3])}
 
 
 class DataSupport:
@@ -93,6 +162,7 @@ def diagnose_run(spec, reference, episodes: int | None = None) -> dict[str, Any]
     env = gym.make(spec.env)
     agent, _ = train_agent(spec, env)
     trained = time.perf_counter() - start
+    bound = data_bound(agent, reference)
     support = DataSupport(agent)
     play = gym.make(spec.env)
     steps, successes = [], []
@@ -120,7 +190,7 @@ def diagnose_run(spec, reference, episodes: int | None = None) -> dict[str, Any]
     env.close()
     return {"seed": spec.seed, "algo": spec.algo, "game": spec.game, "plan_success": float(np.mean(successes)),
             "episodes": len(successes), "train_s": trained, "total_s": time.perf_counter() - start,
-            "summary": summarize(steps), "steps": steps}
+            "summary": summarize(steps), "data_bound": bound, "steps": steps}
 
 
 def summarize(steps: list[dict]) -> dict[str, float]:
@@ -150,6 +220,22 @@ def print_table(runs: list[dict], file=sys.stdout) -> None:
     for run in runs + ([aggregate(runs)] if len(runs) > 1 else []):
         row = {"seed": run["seed"], "plan_success": run["plan_success"], **run["summary"]}
         cells = [f"{row[c]:.2f}" if isinstance(row.get(c), float) else str(row.get(c, "")) for c in COLUMNS]
+        print("| " + " | ".join(cells) + " |", file=file)
+
+
+BOUND_COLUMNS = ("seed", "plan_success", "data_states", "qhat_optimal", "fixed_point_optimal", "fit")
+
+
+def print_bound_table(runs: list[dict], file=sys.stdout) -> None:
+    """:func:`data_bound` per seed and its mean over seeds."""
+    print("| " + " | ".join(BOUND_COLUMNS) + " |", file=file)
+    print("|" + "---|" * len(BOUND_COLUMNS), file=file)
+    rows = [{"seed": r["seed"], "plan_success": r["plan_success"], **r["data_bound"]} for r in runs]
+    if len(rows) > 1:
+        rows.append({"seed": "mean", **{c: float(np.mean([r[c] for r in rows])) for c in BOUND_COLUMNS[1:]}})
+    for row in rows:
+        cells = [f"{row[c]:.0f}" if c == "data_states" else f"{row[c]:.2f}" if isinstance(row[c], float)
+                 else str(row[c]) for c in BOUND_COLUMNS]
         print("| " + " | ".join(cells) + " |", file=file)
 
 
@@ -195,10 +281,13 @@ def main(argv=None) -> None:
     for spec in specs:
         run = diagnose_run(spec, reference, args.episodes)
         runs.append(run)
-        print(f"seed {spec.seed}: plan success {run['plan_success']:.2f}, {run['summary']}, "
+        print(f"seed {spec.seed}: plan success {run['plan_success']:.2f}, {run['summary']}, {run['data_bound']}, "
               f"{run['total_s']:.0f} s", flush=True)
     print()
     print_table(runs)
+    if all(run["data_bound"] for run in runs):
+        print()
+        print_bound_table(runs)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps({"game": args.game, "algo": args.algo, "sets": args.set,
                                                        "seed_set": args.seed_set, "runs": runs}, indent=1))

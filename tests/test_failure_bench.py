@@ -34,6 +34,9 @@ def test_the_diagnosis_replays_the_runs_searched_episodes(quick_door):
         assert s["chosen"] == (s["action"] in s["reference"]) and (s["cause"] == "ok") == s["chosen"]
         assert s["cause"] != "pruned" or not s["admitted"]
         assert 1 <= s["rank"] <= 5 and s["data_distance"] >= 0
+    bound = run["data_bound"]  # the door has an exact optimum: what the run's data supports is measured
+    assert bound["data_states"] >= 1 and all(0.0 <= bound[k] <= 1.0 for k in ("qhat_optimal", "fixed_point_optimal",
+                                                                             "fit"))
     summary = run["summary"]
     assert summary["robot_steps"] == len(steps)
     np.testing.assert_allclose(summary["chosen_ref"] + sum(summary[f"miss_{c}"] for c in ("pruned", "teammates",
@@ -67,3 +70,32 @@ def test_the_hand_overs_ranking_is_scored_on_the_reference_searchs_own_episode()
     assert ranking_bench.share_in(sets, off) == sets.all(axis=1).mean()
     again = ranking_bench.reference_states("qcp/YoubotHandover-v0", episodes=1, max_steps=3)
     np.testing.assert_array_equal(again[1], sets)  # the same seed, the same states and sets
+
+
+def test_the_fixed_point_solves_eq1_exactly_on_the_data():
+    """Two states of the door's model, two sampled actions each: from s0, action 1 moves to s1
+    (reward 0) and action 0 stays (0.1); from s1, action 1 succeeds (reward 1, absorbing: worth
+    1 / (1 - gamma) = 5) and action 0 returns to s0. With gamma = 0.8: Q(s1, 1) = 5, Q(s0, 1) =
+    0.8 x 5 = 4, V(s0) = 4, Q(s0, 0) = 0.1 + 0.8 x 4 = 3.3, Q(s1, 0) = 0.8 x 4 = 3.2."""
+    import gymnasium as gym
+
+    import baselines
+    import qcp_envs  # noqa: F401
+    from qcp_agents.dataset import AggregatedDataset
+
+    env = gym.make("qcp/DoorPassing-v0")
+    agent = baselines.make_agent("qcp", env, seed=0, gamma=0.8)
+    s0, s1 = agent.game.sample_initial_states(np.random.default_rng(0), 2)
+    data = AggregatedDataset(agent.game.state_dim)
+    # each transition twice, and one extra of (s0, 0) that is identical: the means do not move
+    for _ in range(2):
+        data.extend(0, features=np.stack([s0, s0, s1, s1]), actions=np.array([1, 0, 1, 0]),
+                    rewards=np.array([0.0, 0.1, 1.0, 0.0]), next_features=np.stack([s1, s0, s1, s0]),
+                    next_terminal=np.array([False, False, True, False]), search_values=np.zeros(4),
+                    targets=np.zeros(4))
+    agent.datasets[0] = data
+    keys, q, sampled = failure_bench.fixed_point(agent, 0)
+    rows = [keys[s0.tobytes()], keys[s1.tobytes()]]
+    np.testing.assert_allclose(q[rows][:, :2], [[3.3, 4.0], [3.2, 5.0]], atol=1e-8)
+    assert sampled[rows][:, :2].all() and not sampled[rows][:, 2:].any()
+    env.close()
