@@ -150,16 +150,20 @@ def search_rows(quick: bool) -> list[dict]:
         slow = time_ours(python, agent.policy, states, agent.iteration + 1)
         measured.append((f"{algo}, compiled (team)", {**fast, "speedup": fast["simulations_per_s"] / slow["simulations_per_s"]}))
         measured.append((f"{algo}, Python reference (team)", slow))
-    hand_over = make_agent("vanilla-uct", gym.make("qcp/YoubotHandover-v0"), seed=0, policy_steps=10,
-                           n_simulations=n_simulations, learning={"samples": "tree"})
-    hand_over.learn(20)
-    ho_states = hand_over.game.sample_initial_states(np.random.default_rng(1), 4 if quick else 10)
-    fast = time_ours(hand_over._search, hand_over.policy, ho_states, hand_over.iteration + 1)
-    slow = time_ours(UCTSearch(hand_over.game, hand_over.search_config, hand_over.rule), hand_over.policy, ho_states,
-                     hand_over.iteration + 1)
-    measured.append(("vanilla-uct, compiled (team), handover", {**fast, "speedup": fast["simulations_per_s"]
-                                                               / slow["simulations_per_s"]}))
-    measured.append(("vanilla-uct, Python reference (team), handover", slow))
+    # the hand-over: vanilla-UCT, and Q-CP with the experiment's data-support test (a KD-tree walk)
+    for algo, kwargs in (("vanilla-uct", {}), ("qcp", {"policy_kwargs": {"support_radius": 0.3}})):
+        hand_over = make_agent(algo, gym.make("qcp/YoubotHandover-v0"), seed=0, policy_steps=10,
+                               n_simulations=n_simulations, learning={"samples": "tree"}, **kwargs)
+        hand_over.learn(20)
+        assert hand_over._search.compiles(hand_over.policy, hand_over.iteration + 1)
+        ho_states = hand_over.game.sample_initial_states(np.random.default_rng(1), 4 if quick else 10)
+        fast = time_ours(hand_over._search, hand_over.policy, ho_states, hand_over.iteration + 1)
+        slow = time_ours(UCTSearch(hand_over.game, hand_over.search_config, hand_over.rule), hand_over.policy,
+                         ho_states, hand_over.iteration + 1)
+        label = algo + (", support_radius 0.3" if kwargs else "")
+        measured.append((f"{label}, compiled (team), handover", {**fast, "speedup": fast["simulations_per_s"]
+                                                                / slow["simulations_per_s"]}))
+        measured.append((f"{label}, Python reference (team), handover", slow))
     peers = time_tic_tac_toe(n_simulations, n_states)
     coopnav = time_openspiel_coopnav(states, n_simulations, cfg.horizon + cfg.rollout_length)
     if coopnav is not None:

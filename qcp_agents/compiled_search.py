@@ -15,8 +15,8 @@ What compiles (anything else runs the Python search, with the same results):
 
 * games that give a kernel description (:func:`game_kernel`): CoopNav, DoorPassing and
   YoubotHandover;
-* the team policy ``MlpPolicy`` with ``action_variance="gap"`` and no ``support_radius``, every
-  agent's network either unfitted (``Q-hat = 0``) or fitted with samples of every output;
+* the team policy ``MlpPolicy`` with ``action_variance="gap"`` (with or without a
+  ``support_radius``, whose test walks scikit-learn's own KD-tree arrays), every agent's network either unfitted (``Q-hat = 0``) or fitted with samples of every output;
 * the four expansion rules of :mod:`qcp_agents.expansion` and the roll-out evaluator.
 
 numba caches the compiled search on disk (``__pycache__``) and checks only this file's time
@@ -173,6 +173,52 @@ def _row_hash(agent, row):
 
 
 @njit
+def _within_radius(q, tree, x):
+    """Whether some input of the fitted-data KD-tree ``tree`` lies within ``support_radius`` of
+    ``x`` (already scaled): a walk over scikit-learn's own tree arrays (exported by
+    :meth:`CompiledUCTSearch._support_arrays`), whose distances it computes as the tree computes
+    them, so ``not within`` is exactly ``tree.query(x)[0] > r``. A box is skipped only when it is
+    clearly farther than ``r``; every point is then checked exactly."""
+    radius, meta, points, order, nodes, low, high = q[13], q[15], q[16], q[17], q[18], q[19], q[20]
+    if meta[tree, 2] == 0:  # no data for this group: nothing supports it
+        return False
+    first = meta[tree, 1]
+    D = x.shape[0]
+    bound = radius * radius * (1.0 + 1e-9)
+    stack = np.empty(128, dtype=np.int64)
+    stack[0] = 0
+    top = 1
+    while top > 0:
+        top -= 1
+        i = stack[top]
+        g = first + i
+        gap = 0.0
+        for d in range(D):
+            if x[d] < low[g, d]:
+                t = low[g, d] - x[d]
+                gap += t * t
+            elif x[d] > high[g, d]:
+                t = x[d] - high[g, d]
+                gap += t * t
+        if gap > bound:
+            continue
+        if nodes[g, 2]:
+            for p in range(nodes[g, 0], nodes[g, 1]):
+                k = order[p]
+                rdist = 0.0
+                for d in range(D):
+                    t = x[d] - points[k, d]
+                    rdist += t * t
+                if np.sqrt(rdist) <= radius:
+                    return True
+        else:
+            stack[top] = 2 * i + 1
+            stack[top + 1] = 2 * i + 2
+            top += 2
+    return False
+
+
+@njit
 def _member_outputs(q, cache, agent, view):
     """The slot of the row cache holding agent ``agent``'s members' outputs (target units) for the
     input row ``view``: a game's views repeat across states (CoopNav-3's offsets to the targets
@@ -208,6 +254,14 @@ def _member_outputs(q, cache, agent, view):
     for e in range(n_members):
         for k in range(outputs):
             rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, 0, k])
+    far = cache[10]
+    if q[12][agent]:  # support_radius: which of the row's groups (one, or one per action) lack data near it
+        groups = far.shape[1]
+        scaled = np.empty(D)
+        for d in range(D):
+            scaled[d] = view[d] / q[14][agent, d]
+        for group in range(groups):
+            far[slot, group] = not _within_radius(q, agent * groups + group, scaled)
     return slot
 
 
@@ -250,6 +304,8 @@ def _team_q(game, q, cache, features, with_variance):
     var = np.empty((1, n_actions))
     view = np.empty(view_dim)
     after = states
+    far = cache[10]
+    row_slots = np.empty(rows, dtype=np.int64)
     for j in range(n_agents):
         if not fitted[j]:
             means[slot, j] = 0.0
@@ -266,10 +322,15 @@ def _team_q(game, q, cache, features, with_variance):
         for r in range(rows):
             _view(game, after[r], j, view)
             row = _member_outputs(q, cache, j, view)
+            row_slots[r] = row
             for e in range(n_members):
                 for k in range(outputs):
                     members[e, 0, r * outputs + k] = rvals[row, e, k]
         ensemble_stats(members, min_var[j], with_variance, mean, var)
+        if with_variance and q[12][j]:  # no data near an action's input: infinite variance (admitted)
+            for a in range(n_actions):
+                if far[row_slots[a], 0] if afterstate else far[row_slots[0], a]:
+                    var[0, a] = np.inf
         means[slot, j] = mean[0]
         if with_variance:
             variances[slot, j] = var[0]
@@ -879,14 +940,15 @@ class CompiledUCTSearch(UCTSearch):
         """The team policy as the kernel reads it (exported once per refit), or None."""
         from qcp_agents.policies import MlpPolicy
 
-        if (type(policy) is not MlpPolicy or policy.action_variance != "gap" or policy.support_radius is not None
+        if (type(policy) is not MlpPolicy or policy.action_variance != "gap"
                 or not _same_game(policy.game, self.model)):
             return None
         qs = policy.q_functions
         if any(type(q) is not MLPQFunction for q in qs):
             return None
-        source = tuple((q._weights, q.n_samples_fitted) for q in qs)
-        if self._q_source is not None and all(a is b and m == n for (a, m), (b, n) in zip(source, self._q_source)):
+        source = tuple((q._weights, q.n_samples_fitted, policy._support.get(j)) for j, q in enumerate(qs))
+        if self._q_source is not None and all(a is b and m == n and u is v for (a, m, u), (b, n, v)
+                                              in zip(source, self._q_source)):
             return self._q
         fitted = [q.n_samples_fitted > 0 for q in qs]
         if any(f and not q.samples_per_action_.all() for f, q in zip(fitted, qs)):
@@ -916,11 +978,14 @@ class CompiledUCTSearch(UCTSearch):
         q_std = np.array([q._scaling["q_std"] if f else 1.0 for q, f in zip(qs, fitted)])
         self._q = (np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
                    np.array([q.min_variance for q in qs], dtype=np.float64), policy.inputs == "afterstate", D,
-                   weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std), q_mean, q_std)
+                   weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std), q_mean, q_std,
+                   *self._support_arrays(policy, D))
         self._q_source = source
         n, A, F = policy.n_agents, policy.n_actions, policy.n_features
         outputs = 1 if policy.inputs == "afterstate" else A
-        shapes = ((CACHE_SIZE, F), (CACHE_SIZE, n, A), (CACHE_SIZE, D + 1), (CACHE_SIZE, E, outputs))
+        groups = A if policy.inputs == "state" else 1
+        shapes = ((CACHE_SIZE, F), (CACHE_SIZE, n, A), (CACHE_SIZE, D + 1), (CACHE_SIZE, E, outputs),
+                  (CACHE_SIZE, groups))
         if self._cache is not None and self._cache_shapes == shapes:  # new networks: empty the caches
             for used, count in ((self._cache[1], self._cache[5]), (self._cache[7], self._cache[9])):
                 used[:] = False
@@ -930,8 +995,45 @@ class CompiledUCTSearch(UCTSearch):
         self._cache = (np.zeros((CACHE_SIZE, F)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros((CACHE_SIZE, n, A)),
                        np.zeros((CACHE_SIZE, n, A)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros(1, dtype=np.int64),
                        np.zeros((CACHE_SIZE, D + 1)), np.zeros(CACHE_SIZE, dtype=np.bool_),
-                       np.zeros((CACHE_SIZE, E, outputs)), np.zeros(1, dtype=np.int64))
+                       np.zeros((CACHE_SIZE, E, outputs)), np.zeros(1, dtype=np.int64),
+                       np.zeros((CACHE_SIZE, groups), dtype=np.bool_))
         return self._q
+
+    @staticmethod
+    def _support_arrays(policy, D: int) -> tuple:
+        """The policy's support test (``support_radius``) as the kernel reads it: per agent whether
+        it applies and the inputs' scale, and every fitted-data KD-tree's own arrays, concatenated
+        (``meta`` row ``agent * groups + group``: point offset, node offset, points; one group per
+        action for state inputs, one for afterstates)."""
+        n, groups = policy.n_agents, (policy.n_actions if policy.inputs == "state" else 1)
+        active = np.zeros(n, dtype=np.bool_)
+        scale = np.ones((n, D))
+        meta = np.zeros((n * groups, 3), dtype=np.int64)
+        points, order, nodes, low, high = [np.zeros((0, D))], [np.zeros(0, dtype=np.int64)], \
+            [np.zeros((0, 3), dtype=np.int64)], [np.zeros((0, D))], [np.zeros((0, D))]
+        n_points = n_nodes = 0
+        for j in range(n):
+            if policy.support_radius is None or j not in policy._support:
+                continue
+            active[j] = True
+            scale[j], trees = policy._support[j]
+            for g in range(groups):
+                tree = trees.get(g if policy.inputs == "state" else None)
+                if tree is None:
+                    continue
+                data, index, node_data, bounds = tree.get_arrays()
+                meta[j * groups + g] = (n_points, n_nodes, len(data))
+                points.append(np.asarray(data, dtype=np.float64))
+                order.append(np.asarray(index, dtype=np.int64) + n_points)
+                nodes.append(np.stack([node_data["idx_start"] + n_points, node_data["idx_end"] + n_points,
+                                       node_data["is_leaf"]], axis=1).astype(np.int64))
+                low.append(np.asarray(bounds[0], dtype=np.float64))
+                high.append(np.asarray(bounds[1], dtype=np.float64))
+                n_points += len(data)
+                n_nodes += len(node_data)
+        radius = float(policy.support_radius) if policy.support_radius is not None else 0.0
+        return (active, radius, np.ascontiguousarray(scale), meta, *(np.ascontiguousarray(np.concatenate(a))
+                                                                     for a in (points, order, nodes, low, high)))
 
     def compiles(self, policy, iteration: int = 1) -> bool:
         """Whether :meth:`run_team` runs compiled for this policy."""

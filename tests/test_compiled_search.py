@@ -21,8 +21,8 @@ GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0", "handover"
 
 
 def _trained(algo, game, iterations=2, **kw):
-    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12,
-                       policy_kwargs={"max_steps": 40, "min_steps": 20}, **kw)
+    policy_kwargs = {"max_steps": 40, "min_steps": 20, **kw.pop("policy_kwargs", {})}
+    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12, policy_kwargs=policy_kwargs, **kw)
     agent.learn(agent.policy_steps * iterations)
     return agent
 
@@ -64,6 +64,9 @@ CASES = [
     ("vanilla-uct", "handover", {"learning": {"samples": "tree"}}),
     ("qcp", "handover", {}),
     ("qcp-q0", "handover", {}),
+    # the data-support test: the hand-over's (state inputs, a KD-tree per action), afterstates on the door
+    ("qcp", "handover", {"policy_kwargs": {"support_radius": 0.3}, "learning": {"samples": "tree"}}),
+    ("qcp", "door", {"policy_kwargs": {"support_radius": 0.3}, "admission": {"threshold": "max"}}),
 ]
 
 
@@ -100,9 +103,26 @@ def test_what_does_not_compile_runs_the_python_search():
     reference = UCTSearch(agent.game, agent.search_config, agent.rule)
     got = [_summary(r) for r in search.run_team(state, agent.policy, np.random.default_rng(0))]
     assert got == [_summary(r) for r in reference.run_team(state, agent.policy, np.random.default_rng(0))]
-    hand_over = make_agent("qcp", "qcp/YoubotHandover-v0", seed=0, n_simulations=2,
-                           policy_kwargs={"support_radius": 0.3})
-    assert not hand_over._search.compiles(hand_over.policy)  # the data-support test is sklearn's KD-tree
+
+
+@pytest.mark.parametrize("game, inputs", [("handover", "state"), ("door", "afterstate")])
+def test_the_compiled_support_test_is_the_kd_trees(game, inputs):
+    """With ``support_radius`` the compiled search marks the same actions unsupported as the
+    policy's scikit-learn KD-trees (infinite variance), at states near the data and far from it."""
+    from qcp_agents.compiled_search import _team_q
+
+    agent = _trained("qcp", game, policy_kwargs={"support_radius": 0.3}, learning={"samples": "tree"})
+    policy, search = agent.policy, agent._search
+    assert policy.inputs == inputs and search.compiles(policy, agent.iteration + 1)
+    q = search._q_tuple(policy)
+    near = agent.datasets[0].features[::7]
+    far = agent.game.features(agent.game.sample_initial_states(np.random.default_rng(9), 20))
+    features = np.concatenate([near, far])
+    _, expected = policy.all_q_values(features)
+    got = np.stack([search._cache[3][_team_q(search._game, q, search._cache, np.ascontiguousarray(f), True)]
+                    for f in features])
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(expected))
+    assert np.isinf(expected).any() and not np.isinf(expected).all()  # the test decides something here
 
 
 def test_two_threads_share_one_compiled_search():
