@@ -21,6 +21,11 @@ and of Eq. 1 solved exactly on the same samples (its fixed point, :func:`fixed_p
 second is the most any approximator fitted on those targets could rank; the gap between the two
 is what the fit loses.
 
+With ``--swap PEER`` it asks instead which part of the search carries the task
+(:func:`counterfactuals`): the run's searched episodes again with every action admitted, then
+also with random roll-outs, then with the Q-hat of PEER's run on the same seed, and PEER's
+search with this run's Q-hat.
+
 References: CoopNav-3 and DoorPassing, the exact optimum (:mod:`qcp_envs.optimal`; a robot's
 reference actions are those of any optimal joint action); the hand-over (continuous joints, no
 exact solution), the experiment's stated reference: an untrained vanilla-UCT search with the
@@ -31,6 +36,7 @@ visited at least half as often as its most visited one are robot ``j``'s referen
     python -m benchmarks.failure_bench --game door --algo vanilla-uct --seeds 0-9
     python -m benchmarks.failure_bench --game door --set games.door.qcp.eps_admissible=0.5
     python -m benchmarks.failure_bench --game door --seed-set evaluation --seeds 100-119 --out d.json
+    python -m benchmarks.failure_bench --game door --seeds 8-19 --swap vanilla-uct   # what carries the task
 
 Evaluation seeds are for reporting a setting chosen elsewhere, never for choosing one.
 """
@@ -193,6 +199,43 @@ def diagnose_run(spec, reference, episodes: int | None = None) -> dict[str, Any]
             "summary": summarize(steps), "data_bound": bound, "steps": steps}
 
 
+def counterfactuals(spec, peer_spec) -> dict[str, float]:
+    """Searched success of ``spec``'s trained run with one part swapped at plan time, over the
+    run's own searched episodes (its episode seeds and search draws): every action admitted
+    (the same Q-hat for roll-outs and teammates); that and uniformly random roll-outs; its search
+    with the Q-hat of ``peer_spec``'s run (another algorithm, the same seed); and the peer's
+    search with this run's Q-hat. Which swap restores (or loses) the task says whether the
+    pruning at plan time, the roll-out policy or the learned values carry it."""
+    import dataclasses
+
+    import gymnasium as gym
+
+    from eval.runs import evaluate_policy_episodes, limit_threads, plan_episode_seeds, train_agent
+    from qcp_agents.compiled_search import CompiledUCTSearch
+    from qcp_agents.expansion import AllActions
+
+    limit_threads()
+    seeds = plan_episode_seeds(spec)[:spec.plan_episodes]
+
+    def success(agent) -> float:
+        return float(evaluate_policy_episodes(agent, spec.env, spec.plan_episodes, seeds, mode="plan")["plan_success_rate"])
+
+    agent, _ = train_agent(spec, gym.make(spec.env))
+    peer, _ = train_agent(peer_spec, gym.make(peer_spec.env))
+    out = {"own": success(agent), "peer": success(peer)}
+    own_search, own_rule = agent._search, agent.rule
+    for name, rule, epsilon in (("every_action", AllActions(), agent.search_config.epsilon),
+                                ("every_action_random_rollouts", AllActions(), 1.0)):
+        agent.rule = rule
+        agent._search = CompiledUCTSearch(agent.game, dataclasses.replace(agent.search_config, epsilon=epsilon), rule)
+        out[name] = success(agent)
+    agent._search, agent.rule = own_search, own_rule
+    agent.policy, peer.policy = peer.policy, agent.policy
+    out["peer_q_hat"] = success(agent)
+    out["peer_search_own_q_hat"] = success(peer)
+    return out
+
+
 def summarize(steps: list[dict]) -> dict[str, float]:
     """Shares over a run's robot-steps: reference admitted, Q-hat's greedy a reference action,
     teammates modelled right, reference chosen, and each cause of a miss."""
@@ -260,6 +303,9 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=None, help="searched episodes per seed (default: the run's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override the experiment, "
                    "e.g. --set games.door.qcp.eps_admissible=0.5 (repeatable)")
+    p.add_argument("--swap", metavar="PEER", default=None, help="instead of the step records: searched success with "
+                   "parts swapped at plan time (every action admitted, random roll-outs, the Q-hat of the PEER "
+                   "algorithm's run on the same seed and back; see counterfactuals)")
     p.add_argument("--out", default=None, help="write every record (steps included) to this JSON file")
     args = p.parse_args(argv)
 
@@ -274,6 +320,20 @@ def main(argv=None) -> None:
         raise SystemExit(f"unknown game {args.game!r}; the experiment has {list(config['games'])}")
     specs = plan_runs(config, algorithms=[args.algo], games=[args.game], seeds=seeds)
     specs.sort(key=lambda s: s.seed)
+    if args.swap:
+        peers = sorted(plan_runs(config, algorithms=[args.swap], games=[args.game], seeds=seeds), key=lambda s: s.seed)
+        rows = []
+        for spec, peer in zip(specs, peers):
+            rows.append({"seed": spec.seed, **counterfactuals(spec, peer)})
+            print(json.dumps(rows[-1]), flush=True)
+        names = list(rows[0])
+        print("\n| " + " | ".join(names) + " |\n|" + "---|" * len(names))
+        for row in rows + [{"seed": "mean", **{k: float(np.mean([r[k] for r in rows])) for k in names[1:]}}]:
+            print("| " + " | ".join(str(row[k]) if k == "seed" else f"{row[k]:.2f}" for k in names) + " |")
+        if args.out:
+            pathlib.Path(args.out).write_text(json.dumps({"game": args.game, "algo": args.algo, "peer": args.swap,
+                                                           "seed_set": args.seed_set, "rows": rows}, indent=1))
+        return
     reference = make_reference(config, args.game, qcp_envs.make_model(config["games"][args.game]["env"]))
     print(f"{args.algo} on {args.game}, {args.seed_set} seeds {seeds}; reference: {reference.name}"
           + (f"; --set {args.set}" if args.set else ""), flush=True)

@@ -99,3 +99,16 @@ def test_the_fixed_point_solves_eq1_exactly_on_the_data():
     np.testing.assert_allclose(q[rows][:, :2], [[3.3, 4.0], [3.2, 5.0]], atol=1e-8)
     assert sampled[rows][:, :2].all() and not sampled[rows][:, 2:].any()
     env.close()
+
+
+def test_the_swaps_start_from_the_runs_own_searched_success(quick_door):
+    """--swap: the unswapped entries are the sweep's own plan_success_rate of each run, and every
+    swap is a success rate over the same episodes."""
+    config, spec = quick_door
+    (peer,) = plan_runs(config, algorithms=["vanilla-uct"], games=["door"], seeds=[0])
+    out = failure_bench.counterfactuals(spec, peer)
+    assert out["own"] == run_one(spec)["records"][-1]["plan_success_rate"]
+    assert out["peer"] == run_one(peer)["records"][-1]["plan_success_rate"]
+    assert set(out) == {"own", "peer", "every_action", "every_action_random_rollouts", "peer_q_hat",
+                        "peer_search_own_q_hat"}
+    assert all(v * spec.plan_episodes == round(v * spec.plan_episodes) and 0.0 <= v <= 1.0 for v in out.values())
