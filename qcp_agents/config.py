@@ -31,6 +31,8 @@ REFITS = {"step": "after every team step", "search": "after every search, Alg. 1
 THRESHOLDS = {"range": "lambda along the node's [min, max] of Q-hat", "max": "the paper's lambda * max"}
 SCHEDULES = {"quadratic": "lambda_max - (lambda_max - lambda_0) / i^2", "harmonic": "the same with i",
              "linear": "lambda_0 + lambda_growth (i - 1), up to lambda_max"}
+PRUNE_FROM = {"start": "Q-hat prunes from the first search (the paper)",
+              "success": "every action is admitted until some robot's data holds a success"}
 RANDOM_ADMISSIONS = {"one": "one random inadmissible action joins with probability eps_A",
                      "each": "every inadmissible action joins with that probability"}
 DELTAS = {"half-normal": "|z| sigma, a draw of variance sigma^2", "variance": "sigma^2 itself"}
@@ -132,6 +134,10 @@ class AdmissionConfig(_Config):
         admitted at a node; ``"each"``: each inadmissible action is, with that probability.
     :param delta: how "delta ~ sigma^2(Q | s, a)" widens the bar: ``"half-normal"``, ``|z| sigma``;
         ``"variance"``, ``sigma^2`` itself.
+    :param prune_from: when Q-hat starts to prune: ``"start"`` (the paper: from the first search);
+        ``"success"``, once some robot's data holds a success (a sample whose successor ends the
+        task), every action admitted before: a Q-hat that has never seen the task's end knows only
+        the shaping (docs/algorithm.md, "What loses the door's failing runs").
     """
 
     threshold: str = "range"
@@ -140,6 +146,7 @@ class AdmissionConfig(_Config):
     lambda_max: float = 1.0
     random_admission: str = "one"
     delta: str = "half-normal"
+    prune_from: str = "start"
 
     def __post_init__(self) -> None:
         check_choice("threshold", self.threshold, THRESHOLDS, THRESHOLDS)
@@ -147,6 +154,7 @@ class AdmissionConfig(_Config):
         check_positive_float("lambda_growth", self.lambda_growth, allow_zero=True)
         check_probability("lambda_max", self.lambda_max)
         check_choice("random_admission", self.random_admission, RANDOM_ADMISSIONS, RANDOM_ADMISSIONS)
+        check_choice("prune_from", self.prune_from, PRUNE_FROM, PRUNE_FROM)
         check_choice("delta", self.delta, DELTAS, DELTAS)
 
 

@@ -265,7 +265,11 @@ class UCTPlanner(BaseAlgorithm):
             raise ValueError(f"state must be a finite raw model state of shape ({self.game.state_dim},), "
                              f"got shape {state.shape}")
         rng = np.random.default_rng() if rng is None else rng
-        return self._search.run_team(state, self.policy, rng, self.iteration + 1)
+        return self._active_search().run_team(state, self.policy, rng, self.iteration + 1)
+
+    def _active_search(self):
+        """The search the next team step runs (Q-CP may admit every action for a while)."""
+        return self._search
 
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
@@ -382,10 +386,11 @@ class UCTPlanner(BaseAlgorithm):
         refit = self.learning.refit
         n_agents = self.policy.n_agents
         planned = np.zeros(n_agents, dtype=np.int64)  # what plan(state) returns, with the samples kept
+        search = self._active_search()
         if refit == "search":  # Alg. 1 as written: each search sees the refit after the previous one
-            results = (self._search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
+            results = (search.run(state, agent, self.policy, rng, iteration) for agent in range(n_agents))
         else:  # Q-hat is fixed during the team step: the agents' searches run in lockstep
-            results = self._search.run_team(state, self.policy, rng, iteration)
+            results = search.run_team(state, self.policy, rng, iteration)
         for agent, result in enumerate(results):
             planned[agent] = result.root_action
             tally.add(result)

@@ -8,7 +8,8 @@ from typing import Any, ClassVar
 from qcp_agents.config import AdmissionConfig
 from qcp_agents.planner import UCTPlanner
 from qcp_agents.policies import QPolicy
-from qcp_agents.expansion import ExpansionRule, QCPAdmissible
+from qcp_agents.compiled_search import CompiledUCTSearch
+from qcp_agents.expansion import AllActions, ExpansionRule, QCPAdmissible
 from qcp_envs.checks import check_probability
 
 
@@ -26,7 +27,8 @@ class QCP(UCTPlanner):
     :param eps_admissible: the paper's eps_A (0.3): the probability of a random admission.
     :param admission: :class:`~qcp_agents.config.AdmissionConfig` (or a dict of its fields): the
         bar (``threshold``), how lambda grows (``lambda_schedule``, ``lambda_growth``,
-        ``lambda_max``), how eps_A admits (``random_admission``) and how delta is drawn (``delta``).
+        ``lambda_max``), how eps_A admits (``random_admission``), how delta is drawn (``delta``)
+        and when Q-hat starts to prune (``prune_from``).
 
     Example::
 
@@ -44,7 +46,20 @@ class QCP(UCTPlanner):
         super().__init__(policy, env, _init_setup_model=_init_setup_model, **kwargs)
 
     def _make_rule(self) -> ExpansionRule:
-        return QCPAdmissible(lambda_0=self.lambda_0, eps_admissible=self.eps_admissible, **self.admission.to_dict())
+        settings = self.admission.to_dict()
+        settings.pop("prune_from")  # when to prune is the planner's choice of search, not the rule's
+        return QCPAdmissible(lambda_0=self.lambda_0, eps_admissible=self.eps_admissible, **settings)
+
+    _NOT_SAVED = (*UCTPlanner._NOT_SAVED, "_unpruned")
+
+    def _active_search(self):
+        """With ``admission.prune_from="success"``, a search that admits every action until some
+        robot's data holds a success (a sample whose successor ends the task); Q-CP's own after."""
+        if self.admission.prune_from == "success" and not any(bool(d.next_terminal.any()) for d in self.datasets):
+            if getattr(self, "_unpruned", (None, None))[0] is not self._search:  # built for this search's game
+                self._unpruned = (self._search, CompiledUCTSearch(self.game, self.search_config, AllActions()))
+            return self._unpruned[1]
+        return self._search
 
     SETTINGS: ClassVar[dict[str, type]] = {**UCTPlanner.SETTINGS, "admission": AdmissionConfig}
 

@@ -230,3 +230,26 @@ def test_plan_acts_with_the_searches():
     assert env.action_space.contains(model.plan(env.state))
     with pytest.raises(ValueError, match="raw model state of shape \\(8,\\)"):
         model.plan(np.zeros(5))
+
+
+def test_prune_from_success_searches_like_vanilla_uct_until_the_data_holds_a_success():
+    """admission.prune_from="success": while no robot's data holds a sample whose successor ends
+    the task, Q-CP's team steps are vanilla-UCT's (same seed: the same expanded states and Q-hat);
+    once one does, Q-CP's own rule prunes again."""
+    settings = dict(policy_steps=3, n_simulations=6, rollout={"length": 3}, policy_kwargs={"max_steps": 30, "min_steps": 10})
+    env_id = "qcp/DoorPassing-v0"
+    gated = QCP("MlpPolicy", gym.make(env_id), seed=4, admission={"prune_from": "success"}, **settings)
+    vanilla = VanillaUCT("MlpPolicy", gym.make(env_id), seed=4, **settings)
+    for agent in (gated, vanilla):
+        agent.learn(3)
+    # the last search starts 2 steps from a start and its tree is 4 deep: 6 steps; the door's shortest
+    # crossing takes 9 (its exact optimum, no slips), so no sample can end the task
+    assert not any(d.next_terminal.any() for d in gated.datasets)
+    assert [h["new_states"] for h in gated.history] == [h["new_states"] for h in vanilla.history]
+    np.testing.assert_array_equal(gated.datasets[1].targets, vanilla.datasets[1].targets)
+    assert gated._active_search().rule.name == "vanilla-uct"  # every action admitted
+    data = gated.datasets[0]
+    data.next_terminal[0] = True  # a success in the data: Q-hat prunes from now on
+    assert gated._active_search() is gated._search and gated._search.rule.name == "qcp"
+    with pytest.raises(ValueError, match="prune_from must be one of 'start'"):
+        QCP("MlpPolicy", gym.make(env_id), admission={"prune_from": "never"})

@@ -101,8 +101,12 @@ games:
       # and the paper's literal bar lambda * max Q-hat admits what the range bar pruned on noise;
       # eps_A = 0.2 (not 0.3) brings the last iterations under 0.45 of vanilla-UCT's states
       # (docs/algorithm.md, "Where Q-CP's searches lose the task"; tuning seeds 0-7)
-      admission: {random_admission: each, threshold: max}
+      admission: {random_admission: each, threshold: max, prune_from: success}
       eps_admissible: 0.2
+      # prune_from success: every action admitted until a robot's data holds a success. The runs
+      # that never pass are those whose pruned searches never reach the crossing, so Q-hat learns
+      # the shaping alone, and its roll-outs and teammate model keep the team in the trap
+      # (docs/algorithm.md, "What loses the door's failing runs"; tuning seeds 0-19)
       # each executed step also teaches Q-hat its 5-step return along the episode: the crossing's
       # success reaches the starts sooner (docs/algorithm.md, "Executed n-step returns"; tuning seeds 0-7)
       learning: {executed_returns: 5}
