@@ -98,7 +98,7 @@ def data_bound(agent, reference) -> dict[str, float]:
     share where the optimal action (a robot's part of an optimal joint action) is the greedy one of
     Q-hat (``qhat_optimal``) and of Eq. 1's exact fixed point on the same data
     (``fixed_point_optimal``, :func:`fixed_point`), and where Q-hat's greedy is the fixed point's
-    (``fit``). Mean over robots."""
+    (``fit``); and how many samples end the task (``data_successes``). Mean over robots."""
     from benchmarks.references import optimal_first_actions
 
     optimal = getattr(reference, "optimal", None)
@@ -117,7 +117,7 @@ def data_bound(agent, reference) -> dict[str, float]:
                        (greedy_q_hat == greedy_fixed).mean()])
     mean = np.mean(shares, axis=0)
     return {"data_states": float(mean[0]), "qhat_optimal": float(mean[1]), "fixed_point_optimal": float(mean[2]),
-            "fit": float(mean[3])}
+            "fit": float(mean[3]), "data_successes": float(np.mean([d.next_terminal.sum() for d in agent.datasets]))}
 
 
 class DataSupport:
@@ -266,7 +266,8 @@ def print_table(runs: list[dict], file=sys.stdout) -> None:
         print("| " + " | ".join(cells) + " |", file=file)
 
 
-BOUND_COLUMNS = ("seed", "plan_success", "data_states", "qhat_optimal", "fixed_point_optimal", "fit")
+BOUND_COLUMNS = ("seed", "plan_success", "data_successes", "data_states", "qhat_optimal", "fixed_point_optimal",
+                 "fit")
 
 
 def print_bound_table(runs: list[dict], file=sys.stdout) -> None:
@@ -277,7 +278,7 @@ def print_bound_table(runs: list[dict], file=sys.stdout) -> None:
     if len(rows) > 1:
         rows.append({"seed": "mean", **{c: float(np.mean([r[c] for r in rows])) for c in BOUND_COLUMNS[1:]}})
     for row in rows:
-        cells = [f"{row[c]:.0f}" if c == "data_states" else f"{row[c]:.2f}" if isinstance(row[c], float)
+        cells = [f"{row[c]:.0f}" if c in ("data_states", "data_successes") else f"{row[c]:.2f}" if isinstance(row[c], float)
                  else str(row[c]) for c in BOUND_COLUMNS]
         print("| " + " | ".join(cells) + " |", file=file)
 
