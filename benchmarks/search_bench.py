@@ -21,6 +21,8 @@
 2. **iteration**: one Q-CP and one vanilla-UCT iteration at equal settings, split into refit, model
    steps (dynamics and slips), Q-hat predictions and the tree code (the rest), with the simulator
    steps each took (the Python search's split: the compiled one does all three in one call).
+3. **refit**: one refit of Q-CP's team policy as after every team step (what the iteration rows
+   show the compiled planners spend most of their time on), with the rate of its arithmetic.
 
 OpenSpiel is optional (``pip install open_spiel``, in the ``bench`` extra); without it its rows
 are left out.
@@ -243,8 +245,34 @@ def iteration_rows(quick: bool) -> list[dict]:
     return rows
 
 
+def refit_rows(quick: bool) -> list[dict]:
+    """One refit of Q-CP's team policy as a planner does it after every team step (every robot's
+    ensemble on its whole dataset, warm-started: ``warm_steps`` Adam steps of ``batch_size`` rows
+    per member, all members in one batched network), with the arithmetic that costs: a training
+    step is counted as 3x the forward pass's multiply-adds (the forward, and the backward's two
+    products per layer), 2 flops each."""
+    agent = trained("qcp", 3 if quick else 10, 8 if quick else 32)
+    policy = agent.policy
+    jobs = [(j, d.features, d.actions, d.targets) for j, d in enumerate(agent.datasets)]
+    policy.fit_all(jobs)  # warm: the next fits start from fitted networks, as in a run
+    repeats = 3 if quick else 20
+    start = time.perf_counter()
+    for _ in range(repeats):
+        policy.fit_all(jobs)
+    seconds = (time.perf_counter() - start) / repeats
+    q = policy.q_functions[0]
+    sizes = (q.n_features, *q.hidden, q.n_actions)
+    rows_per_step = min(q.batch_size, min(len(d) for d in agent.datasets))
+    members = len(policy.q_functions) * q.n_ensemble
+    macs = members * rows_per_step * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
+    steps = q.warm_steps
+    return [{"bench": "refit", "members": members, "rows_per_step": rows_per_step, "layers": "x".join(map(str, sizes)),
+             "adam_steps": steps, "ms_per_refit": 1000 * seconds, "ms_per_adam_step": 1000 * seconds / steps,
+             "gflop_per_s": 2 * 3 * macs * steps / seconds / 1e9}]
+
+
 def run(quick: bool = False) -> list[dict]:
-    return search_rows(quick) + iteration_rows(quick)
+    return search_rows(quick) + iteration_rows(quick) + refit_rows(quick)
 
 
 def print_table(rows: list[dict]) -> None:
