@@ -30,7 +30,7 @@ from multiprocessing import Pool
 import numpy as np
 
 from eval.configs import ConfigError, apply_sets, deep_merge, describe_seeds, load_experiment, parse_seeds, seed_sets
-from eval.runs import plan_runs, run_one
+from eval.runs import check_runs, plan_runs, run_one
 
 
 def tuning_seeds(text: str | None) -> list[int]:
@@ -59,15 +59,20 @@ def variant_env(env_id: str, env_kwargs: dict) -> str:
     return variant
 
 
-def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: int | None, plan_episodes: int,
-          eval_episodes: int, workers: int, env_kwargs: dict | None = None) -> dict:
+def sweep_specs(game: str, algo: str, seeds: list[int], settings: dict, iterations: int | None, plan_episodes: int,
+                eval_episodes: int, env_kwargs: dict | None = None) -> list:
+    """The runs of one algorithm: the experiment's specs with the changes merged in."""
     config = load_experiment("paper")
     specs = plan_runs(config, algorithms=[algo], games=[game], seeds=seeds)
     env = variant_env(specs[0].env, env_kwargs) if env_kwargs else specs[0].env
-    specs = [dataclasses.replace(s, env=env, hyperparameters=deep_merge(s.hyperparameters, settings),  # nested keys kept
-                                 plan_episodes=plan_episodes, eval_episodes=eval_episodes,
-                                 iterations=iterations or s.iterations)
-             for s in sorted(specs, key=lambda s: s.seed)]
+    return [dataclasses.replace(s, env=env, hyperparameters=deep_merge(s.hyperparameters, settings),  # nested keys kept
+                                plan_episodes=plan_episodes, eval_episodes=eval_episodes,
+                                iterations=iterations or s.iterations)
+            for s in sorted(specs, key=lambda s: s.seed)]
+
+
+def sweep(specs: list, settings: dict, workers: int, env_kwargs: dict | None = None) -> dict:
+    config = load_experiment("paper")
     start = time.perf_counter()
     with Pool(workers) as pool:
         results = pool.map(run_one, specs)
@@ -75,7 +80,8 @@ def sweep(game: str, algo: str, seeds: list[int], settings: dict, iterations: in
     expanded = np.array([[rec["new_states"] for rec in r["records"]] for r in results], dtype=float)
     reward = np.array([[rec["normalized_reward"] for rec in r["records"]] for r in results])
     final = int(config.get("final_iterations", 5))
-    return {"game": game, "algo": algo, "settings": settings, "env_kwargs": env_kwargs or {}, "seeds": seeds,
+    return {"game": specs[0].game, "algo": specs[0].algo, "settings": settings, "env_kwargs": env_kwargs or {},
+            "seeds": [s.seed for s in specs],
             "plan_success": float(np.mean([x.get("plan_success_rate", np.nan) for x in last])),
             "plan_success_by_seed": [x.get("plan_success_rate") for x in last],
             "greedy_success": float(np.mean([x.get("eval_success_rate", np.nan) for x in last])),
@@ -105,8 +111,14 @@ def main(argv=None) -> None:
         seeds = tuning_seeds(args.seeds)
     except ConfigError as exc:
         parser.error(str(exc))
-    rows = [sweep(args.game, algo, seeds, settings, args.iterations, args.plan_episodes, args.eval_episodes,
-                  args.workers, env_kwargs) for algo in [args.algo] + ([args.against] if args.against else [])]
+    runs = [sweep_specs(args.game, algo, seeds, settings, args.iterations, args.plan_episodes, args.eval_episodes,
+                        env_kwargs) for algo in [args.algo] + ([args.against] if args.against else [])]
+    try:  # every algorithm's settings are checked before the first run (the agents check their arguments)
+        for specs in runs:
+            check_runs(specs)
+    except ConfigError as exc:
+        parser.error(f"{exc} (--set applies to --against {args.against} too)" if args.against else str(exc))
+    rows = [sweep(specs, settings, args.workers, env_kwargs) for specs in runs]
     if args.against:
         ratio = (rows[0]["_expanded"] / rows[1]["_expanded"]).mean(axis=0)
         rows[0]["ratio_by_iteration"] = ratio.round(3).tolist()
