@@ -16,7 +16,8 @@ What compiles (anything else runs the Python search, with the same results):
 * games that give a kernel description (:func:`game_kernel`): CoopNav, DoorPassing and
   YoubotHandover;
 * the team policy ``MlpPolicy`` with ``action_variance="gap"`` (with or without a
-  ``support_radius``, whose test walks scikit-learn's own KD-tree arrays), every agent's network either unfitted (``Q-hat = 0``) or fitted with samples of every output;
+  ``support_radius``, whose test walks scikit-learn's own KD-tree arrays), every agent's network
+  either unfitted (``Q-hat = 0``) or fitted with samples of every output;
 * the four expansion rules of :mod:`qcp_agents.expansion` and the roll-out evaluator.
 
 numba caches the compiled search on disk (``__pycache__``) and checks only this file's time
@@ -305,7 +306,7 @@ def _team_q(game, q, cache, features, with_variance):
     view = np.empty(view_dim)
     after = states
     far = cache[10]
-    row_slots = np.empty(rows, dtype=np.int64)
+    unsupported = np.zeros(n_actions, dtype=np.bool_)
     for j in range(n_agents):
         if not fitted[j]:
             means[slot, j] = 0.0
@@ -322,14 +323,16 @@ def _team_q(game, q, cache, features, with_variance):
         for r in range(rows):
             _view(game, after[r], j, view)
             row = _member_outputs(q, cache, j, view)
-            row_slots[r] = row
             for e in range(n_members):
                 for k in range(outputs):
                     members[e, 0, r * outputs + k] = rvals[row, e, k]
+            # copied now, as the outputs are: a later row may empty the row cache and take this slot
+            for k in range(far.shape[1]):
+                unsupported[r + k] = far[row, k]
         ensemble_stats(members, min_var[j], with_variance, mean, var)
         if with_variance and q[12][j]:  # no data near an action's input: infinite variance (admitted)
             for a in range(n_actions):
-                if far[row_slots[a], 0] if afterstate else far[row_slots[0], a]:
+                if unsupported[a]:
                     var[0, a] = np.inf
         means[slot, j] = mean[0]
         if with_variance:
