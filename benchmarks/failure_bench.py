@@ -65,6 +65,8 @@ def fixed_point(agent, robot: int, tol: float = 1e-9, max_sweeps: int = 1000) ->
     Q (states, A), sampled (states, A) bool)`` over the data's distinct states: what a Q-hat that
     fitted its own targets exactly would be (a lattice game's states repeat, so a state's samples
     pool; the hand-over's continuous ones rarely do)."""
+    from qcp_agents.dataset import q_learning_targets
+
     data, policy, A = agent.datasets[robot], agent.policy, agent.game.n_actions
     keys: dict[bytes, int] = {}
     rows = np.array([keys.setdefault(f.tobytes(), len(keys)) for f in np.ascontiguousarray(data.features)],
@@ -77,13 +79,13 @@ def fixed_point(agent, robot: int, tol: float = 1e-9, max_sweeps: int = 1000) ->
     sampled = counts > 0
     inside = successor >= 0
     at = np.maximum(successor, 0)
-    discount = np.power(agent.gamma, data.steps)
-    terminal = data.last_rewards / (1.0 - agent.gamma)
     q = np.zeros((len(keys), A))
     for _ in range(max_sweeps):
         boot = np.where(inside[:, None] & sampled[at], q[at], q_hat_next).max(axis=1)
+        # Eq. 1's return of every sample (alpha = 1: the target is the return itself)
+        returns = q_learning_targets(data, slice(None), np.zeros(len(data)), boot, 1.0, agent.gamma)
         sums = np.zeros((len(keys), A))
-        np.add.at(sums, (rows, data.actions), data.rewards + discount * np.where(data.next_terminal, terminal, boot))
+        np.add.at(sums, (rows, data.actions), returns)
         new = np.where(sampled, sums / np.maximum(counts, 1.0), 0.0)
         done = float(np.abs(new - q).max()) < tol
         q = new
