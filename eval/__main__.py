@@ -264,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "publish":
         return _publish(parser, pathlib.Path(args.out), pathlib.Path(args.to))
+    if args.command == "paper" and args.backend == "local" and args.workers > 1:
+        from eval.sweep import start_worker_server
+
+        start_worker_server()  # the workers' imports run beside the checks below
     try:
         config, out, algos, specs = _setup(args)
     except ConfigError as exc:

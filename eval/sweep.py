@@ -72,20 +72,47 @@ def _alive(pid: int) -> bool:
 
 
 # ---------------------------------------------------------------------- backends
-def _watch_parent(parent: int) -> None:
-    """Exit when the driver is gone (killed, even by SIGKILL): no orphan runs burn CPU."""
+def _watch_driver(driver: int) -> None:
+    """Exit when the driver is gone (killed, even by SIGKILL): no orphan runs burn CPU. The driver
+    is watched itself, not this process's parent: a worker forked by the forkserver keeps that
+    server alive (it holds the server's pipe), so only the driver's end says the sweep is over."""
     while True:
         time.sleep(1.0)
-        if os.getppid() != parent:
+        if not _alive(driver):
             os._exit(3)
 
 
-def _init_worker(parent: int | None = None) -> None:
+def _init_worker(driver: int) -> None:
     limit_threads()
-    if parent is not None:
-        import threading
+    import threading
 
-        threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+    threading.Thread(target=_watch_driver, args=(driver,), daemon=True).start()
+
+
+#: what every run imports (torch, SB3, the games, the planners; torch._dynamo is what the first
+#: torch optimizer imports, about 2 s): loaded once by the forkserver, so its forked workers start
+#: warm instead of each importing for 5-6 s before its first run
+WORKER_PRELOAD = ["eval.runs", "baselines", "torch._dynamo"]
+
+
+def worker_context():
+    """The start method of the local workers: a forkserver that preloads :data:`WORKER_PRELOAD`
+    where the platform has one (as SB3's ``SubprocVecEnv``), else spawn."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover - Windows
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(WORKER_PRELOAD)
+    return ctx
+
+
+def start_worker_server() -> None:
+    """Start the forkserver now, so that its imports overlap the driver's own set-up and checks
+    (the sweep's pool forks its workers from it later). Does nothing where there is none."""
+    ctx = worker_context()
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
 
 
 class SweepProgress:
@@ -154,8 +181,7 @@ def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec,
         for spec in specs:
             on_result(spec, run_one(spec))
         return
-    ctx = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=_init_worker,
                                   initargs=(os.getpid(),))
     try:
         futures = {pool.submit(run_one, spec): spec for spec in specs}

@@ -41,6 +41,13 @@ def slip_matrix(game: Scenario) -> np.ndarray:
     return (1.0 - p) * np.eye(n) + p / n
 
 
+def _key_view(game: Scenario, states: np.ndarray) -> np.ndarray:
+    """Each state's key row as one opaque scalar (``(B,)``, void dtype), so that ``np.unique``
+    compares whole rows; ``.tobytes()`` of one equals the row's bytes."""
+    keys = np.ascontiguousarray(game.state_keys(states))
+    return keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).reshape(-1)
+
+
 def _row_keys(game: Scenario, states: np.ndarray) -> list[bytes]:
     return [row.tobytes() for row in np.ascontiguousarray(game.state_keys(states))]
 
@@ -107,24 +114,30 @@ def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float =
         batch = np.repeat(frontier, n_joint, axis=0)
         nxt, reward, success = game.dynamics(batch, np.tile(executed, (len(frontier), 1)))
         rows = np.full(len(batch), -1, dtype=np.int64)
+        live = np.flatnonzero(~success)
+        # one dict lookup per distinct successor, not per transition; new states get rows in
+        # the order of their first transition, as a loop over the transitions would number them
+        keys = _key_view(game, nxt[live])
+        distinct, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        distinct_rows = np.empty(len(distinct), dtype=np.int64)
         fresh = []
-        for k, key in enumerate(_row_keys(game, nxt)):
-            if success[k]:
-                continue
+        for u in np.argsort(first, kind="stable"):
+            key = distinct[u].tobytes()
             row = index.get(key)
             if row is None:
                 row = index[key] = count
                 count += 1
-                fresh.append(k)
+                fresh.append(live[first[u]])
                 if count > max_states:
                     raise StateSpaceTooLarge(f"more than max_states={max_states} states are reachable from this "
                                              f"start of {type(game).__name__}; raise max_states or use a stated "
                                              "reference (a large search) instead")
-            rows[k] = row
+            distinct_rows[u] = row
+        rows[live] = distinct_rows[inverse.reshape(-1)]
         next_rows.append(rows.reshape(-1, n_joint))
         rewards.append(reward.reshape(-1, n_joint))
         successes.append(success.reshape(-1, n_joint))
-        frontier = nxt[fresh]
+        frontier = nxt[np.asarray(fresh, dtype=np.int64)]
         states.append(frontier)
     next_row = np.concatenate(next_rows)
     reward = np.concatenate(rewards)
@@ -134,14 +147,18 @@ def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float =
     safe_next = np.where(alive, next_row, 0)
 
     slip = slip_matrix(game)
-    shape = (len(next_row),) + (game.n_actions,) * game.n_agents
-    values = np.zeros(len(next_row))
+    slip_t = np.ascontiguousarray(slip.T)
+    n_states, n_actions = len(next_row), game.n_actions
+    values = np.zeros(n_states)
     sweeps = 0
     while True:
-        w = np.where(alive, reward + gamma * values[safe_next], terminal_value).reshape(shape)
-        for axis in range(1, game.n_agents + 1):  # intended action of each agent: mix its executed one
-            w = np.moveaxis(np.tensordot(w, slip, axes=([axis], [1])), -1, axis)
-        q = w.reshape(len(next_row), n_joint)
+        w = np.where(alive, reward + gamma * values[safe_next], terminal_value).reshape(n_states, n_actions, -1)
+        # the intended action of each agent mixes its executed one: contract the leading agent
+        # axis and append the result as the last, so after n_agents turns the order is back
+        # (a strided matmul, no copies: 3-8x numpy.tensordot with moveaxis, same sums)
+        for _ in range(game.n_agents):
+            w = np.matmul(w.transpose(0, 2, 1), slip_t).reshape(n_states, n_actions, -1)
+        q = w.reshape(n_states, n_joint)
         new_values = q.max(axis=1)
         sweeps += 1
         delta = float(np.abs(new_values - values).max())

@@ -238,3 +238,56 @@ def test_a_resume_after_a_kill_before_learning_logs_to_algo_1(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert [p.name for p in folder.glob("qcp_[0-9]*")] == ["qcp_1"]
     assert list((folder / "qcp_1").glob("events.out.tfevents.*"))
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (from /proc: parent links)."""
+    parents = {}
+    for entry in pathlib.Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        children = [p for p, pp in parents.items() if pp == parent]
+        found.update(children)
+        todo.extend(children)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has ended and waits to be reaped
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not pathlib.Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+def test_a_killed_sweep_leaves_no_worker_running(tmp_path):
+    """SIGKILL to the driver alone (not its group): its workers, forked from the forkserver, see
+    the server end with the driver and stop within seconds instead of finishing their runs."""
+    out = tmp_path / "out"
+    driver = subprocess.Popen([sys.executable, "-m", "eval", "paper", "--quick", "--games", "handover", "--out",
+                               str(out), "--workers", "2", "--no-progress"], cwd=REPO, env=ENV,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while not any((out / "runs").glob("*/*/*.csv")) and time.time() < deadline and driver.poll() is None:
+            time.sleep(0.1)  # a run has finished: both workers are up and busy
+        started = _descendants(driver.pid)
+        assert driver.poll() is None and len(started) >= 3, "the sweep ended before it could be killed"
+        driver.kill()
+        driver.wait()
+        deadline = time.time() + 30
+        while any(_alive(p) for p in started) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not [p for p in started if _alive(p)], "processes of the killed sweep kept running"
+    finally:
+        if driver.poll() is None:
+            driver.kill()
