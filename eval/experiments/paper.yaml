@@ -107,9 +107,8 @@ games:
       # that never pass are those whose pruned searches never reach the crossing, so Q-hat learns
       # the shaping alone, and its roll-outs and teammate model keep the team in the trap
       # (docs/algorithm.md, "What loses the door's failing runs"; tuning seeds 0-19)
-      # each executed step also teaches Q-hat its 5-step return along the episode: the crossing's
-      # success reaches the starts sooner (docs/algorithm.md, "Executed n-step returns"; tuning seeds 0-7)
-      learning: {executed_returns: 5}
+      # no executed n-step returns (learning.executed_returns): with the gate they bought +0.01 of
+      # searched success on tuning seeds 0-19, so they went (docs/algorithm.md, "Executed n-step returns")
     qcp-paper: {policy_kwargs: {max_components: 6}}   # the paper's K for door passing
 
 # --quick: the same pipeline, small enough for CI (2 seeds, 2-3 iterations, small searches).

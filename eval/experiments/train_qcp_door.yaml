@@ -6,10 +6,10 @@ policy_steps: 14         # T: the optimal crossing takes 11.2 team steps (docs/e
 n_simulations: 16
 learning:
   samples: tree            # every expanded edge of every search teaches Q-hat
-  executed_returns: 5      # and every executed step its 5-step return (docs/algorithm.md)
 lambda_0: 0.5
 eps_admissible: 0.2      # the paper's 0.3 keeps more states with the literal bar (docs/algorithm.md)
 admission:
   random_admission: each   # each inadmissible action admitted w.p. eps_admissible
   threshold: max           # the paper's lambda * max Q-hat: Q-hat is flat on the door's own data
+  prune_from: success      # every action admitted until the data holds a success (docs/algorithm.md)
 # the paper's approximator instead of the default MLP: --set policy=GMMPolicy --set policy_kwargs.max_components=6
