@@ -18,7 +18,7 @@
 # `kinds:` (and a layer under `defaults:` with its budget and hyperparameters).
 #
 # Budgets: the paper's iteration counts (49 / 5 / 29) with 32 simulations per search; the whole run
-# (480 runs and the reference rows) took 2.5 h on a 2-core machine (docs/benchmark.md, "The run of record").
+# (480 runs and the reference rows) took 1 h 20 min on a 2-core machine (docs/benchmark.md, "The run of record").
 
 experiment: paper
 # Two disjoint sets of seed indices. Seed k of a game is the same for every algorithm (paired: the
