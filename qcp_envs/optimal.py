@@ -49,7 +49,7 @@ def _key_view(game: Scenario, states: np.ndarray) -> np.ndarray:
 
 
 def _row_keys(game: Scenario, states: np.ndarray) -> list[bytes]:
-    return [row.tobytes() for row in np.ascontiguousarray(game.state_keys(states))]
+    return [key.tobytes() for key in _key_view(game, states)]
 
 
 @dataclass
