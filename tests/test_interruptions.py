@@ -240,16 +240,20 @@ def test_a_resume_after_a_kill_before_learning_logs_to_algo_1(tmp_path):
     assert list((folder / "qcp_1").glob("events.out.tfevents.*"))
 
 
+def _stat(pid: int | str) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state, parent, ...); None when gone."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
 def _descendants(pid: int) -> set[int]:
     """Every live process below ``pid`` (from /proc: parent links)."""
     parents = {}
     for entry in pathlib.Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+        if entry.name.isdigit() and (fields := _stat(entry.name)) is not None:
+            parents[int(entry.name)] = int(fields[1])
     found, todo = set(), [pid]
     while todo:
         parent = todo.pop()
@@ -260,11 +264,8 @@ def _descendants(pid: int) -> set[int]:
 
 
 def _alive(pid: int) -> bool:
-    try:
-        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"  # a zombie has ended and waits to be reaped
+    fields = _stat(pid)
+    return fields is not None and fields[0] != "Z"  # a zombie has ended and waits to be reaped
 
 
 @pytest.mark.slow
