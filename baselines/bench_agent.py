@@ -23,6 +23,7 @@ import errno
 import inspect
 import io
 import pathlib
+import re
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -34,7 +35,12 @@ from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
 from baselines.vec_envs import absorbing_wrapper, find_game
 from qcp_agents.metrics import ExploredStates
 from qcp_agents.planner import model_file_missing
+from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, open_zip, parse_json,
+                                      read_member)
 from qcp_envs.checks import check_positive_int
+from qcp_envs.registration import check_file_env_id
+
+_HEX = re.compile(r"(?:[0-9a-f]{2})*")
 
 SelfAgent = TypeVar("SelfAgent", bound="BenchAgentMixin")
 
@@ -175,36 +181,77 @@ class BenchAgentMixin:
         raw = _read_zip_data(path)
         name = getattr(path, "name", path)
         if raw.get("bench_format") != BENCH_FORMAT:
-            raise ValueError(f"cannot load {name!r}: it has no qcp-bench learner format tag (found "
-                             f"{raw.get('bench_format')!r}; this version reads {BENCH_FORMAT!r}), so it was not saved by "
-                             "qcp-bench's SB3 agents of this version, and qcp-bench does not unpickle model files")
+            raise ModelFileError(f"cannot load {name!r}: it has no qcp-bench learner format tag (found "
+                                 f"{excerpt(raw.get('bench_format'))}; this version reads {BENCH_FORMAT!r}), so it was "
+                                 "not saved by qcp-bench's SB3 agents of this version, and qcp-bench does not unpickle "
+                                 "model files")
+        cls._check_saved_settings(raw, name)
         if env is None:
             env = raw.get("bench_env_id")
             if not env:
-                raise ValueError(f"cannot load {name!r} without env=: it records no game id")
+                raise ModelFileError(f"cannot load {name!r} without env=: it records no game id")
+            try:  # an id from a file: registered, never a module to import
+                env = check_file_env_id(env, f"cannot load {name!r} without env=")
+            except ValueError as exc:
+                raise ModelFileError(str(exc)) from None
         vec = cls.make_env(env, n_envs)
         rebuilt = cls._safe_objects(raw, vec, name)
         rebuilt.update(custom_objects or {})
         if hasattr(path, "seek"):
             path.seek(0)
-        model = super().load(path, env=vec, device=device, custom_objects=rebuilt,  # type: ignore[misc]
-                             print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        try:
+            model = super().load(path, env=vec, device=device, custom_objects=rebuilt,  # type: ignore[misc]
+                                 print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError) as exc:
+            raise ModelFileError(f"cannot load {name!r}: its contents are not a {cls.__name__} "
+                                 f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
+        if "tensorboard_log" not in kwargs:  # where learn() writes is the caller's choice, never the file's
+            model.tensorboard_log = None
         model._set_game(model.env, env)
         model.explored = ExploredStates()
         model.explored.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
         model.__dict__.pop("bench_explored", None)
         return model
 
+    #: the counters a saved learner holds (whole numbers >= 0)
+    _COUNTERS: ClassVar[tuple[str, ...]] = ("num_timesteps", "_total_timesteps", "_num_timesteps_at_start",
+                                            "_episode_num", "_n_updates", "_n_calls", "iteration", "simulator_steps")
+
+    @classmethod
+    def _check_saved_settings(cls, raw: dict, name: Any) -> None:
+        """The file's settings through the factory's own checks (:func:`baselines.sb3.check_overrides`:
+        ranges, types) and its counters as whole numbers, before SB3 builds anything from them; a
+        ModelFileError naming the file and the setting."""
+        from baselines.sb3 import check_overrides
+        from qcp_envs.checks import accepted_params
+
+        accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model")) | set(cls.bench_params)
+        plain = {k: v for k, v in raw.items() if k in accepted and k != "policy_kwargs"
+                 and not (isinstance(v, dict) and ":serialized:" in v)}
+        try:
+            check_overrides(cls.__name__, cls, plain)
+            for key in cls._COUNTERS:
+                if key in raw:
+                    check_positive_int(key, raw[key], 0)
+            history = raw.get("history", [])
+            if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+                raise ValueError("its history is not a list of mappings")
+            explored = raw.get("bench_explored", [])
+            if not isinstance(explored, list) or not all(isinstance(k, str) and _HEX.fullmatch(k) for k in explored):
+                raise ValueError("its bench_explored is not a list of hex keys")
+        except ValueError as exc:
+            raise ModelFileError(f"cannot load {name!r}: a saved setting is refused: {excerpt(str(exc), 200)}") from None
+
     @classmethod
     def _safe_objects(cls, raw: dict, vec: VecEnv, name: Any) -> dict[str, Any]:
         """A plain replacement for every serialized entry of ``raw`` (SB3's ``custom_objects``)."""
         policy = raw.get("bench_policy")
         aliases = getattr(cls, "policy_aliases", {})
-        if policy not in aliases:
-            raise ValueError(f"cannot load {name!r}: its policy {policy!r} is not one of {sorted(aliases)}")
+        if not isinstance(policy, str) or policy not in aliases:
+            raise ModelFileError(f"cannot load {name!r}: its policy {excerpt(policy)} is not one of {sorted(aliases)}")
         known = {"observation_space": vec.observation_space, "action_space": vec.action_space,
                  "policy_class": aliases[policy], **dict.fromkeys(_REBUILT_ON_LOAD),
-                 **(raw.get("bench_schedules") or {})}
+                 **_mapping(raw.get("bench_schedules"), "bench_schedules", name)}
         out = {}
         for key, value in raw.items():
             if not (isinstance(value, dict) and ":serialized:" in value):
@@ -214,30 +261,37 @@ class BenchAgentMixin:
             elif key in known:
                 out[key] = known[key]
             else:
-                raise ValueError(f"cannot load {name!r}: its entry {key!r} holds a pickled Python object, which "
+                raise ModelFileError(f"cannot load {name!r}: its entry {excerpt(key)} holds a pickled Python object, which "
                                  "qcp-bench does not unpickle (docs/reliability.md)")
         return out
 
 
 def _read_zip_data(path: Any) -> dict:
-    """The JSON of an SB3 zip's ``data`` entry, parsed as JSON only (nothing is unpickled)."""
-    import json
-    import zipfile
-
+    """The JSON of an SB3 zip's ``data`` entry, parsed as JSON only (nothing is unpickled), within
+    the bounds of :mod:`qcp_agents.serialization` (the zip's and its members' sizes, the JSON's
+    size and depth), which also bound what SB3 reads from it next."""
     name = getattr(path, "name", path)
-    try:
-        if hasattr(path, "read"):
-            archive = zipfile.ZipFile(io.BytesIO(path.read()))
-        else:
-            target = pathlib.Path(path)
-            archive = zipfile.ZipFile(target if target.is_file() else pathlib.Path(f"{target}.zip"))
-        with archive:
-            data = json.loads(archive.read("data").decode("utf-8"))
-    except (zipfile.BadZipFile, KeyError, ValueError, UnicodeDecodeError, OSError) as exc:
-        raise ValueError(f"cannot load {name!r}: not a readable qcp-bench learner file ({exc})") from None
+    if hasattr(path, "read"):
+        source = path
+    else:
+        target = pathlib.Path(path)
+        source = target if target.is_file() else pathlib.Path(f"{target}.zip")
+    with open_zip(source, name, "learner") as archive:
+        if "data" not in archive.namelist():
+            raise ModelFileError(f"cannot load {name!r}: no 'data' in it, so not a readable qcp-bench learner file")
+        data = parse_json(read_member(archive, "data", name, MAX_JSON_BYTES), name, "data")
     if not isinstance(data, dict):
-        raise ValueError(f"cannot load {name!r}: its data is not a mapping")
+        raise ModelFileError(f"cannot load {name!r}: its data is not a mapping")
     return data
+
+
+def _mapping(value: Any, key: str, name: Any) -> dict:
+    """A saved entry that must be a mapping of plain names (empty when absent)."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ModelFileError(f"cannot load {name!r}: its {key} is {excerpt(value)}, not a mapping")
+    return value
 
 
 def _plain_policy_kwargs(value: dict, name: Any) -> dict:
@@ -258,7 +312,8 @@ def _plain_policy_kwargs(value: dict, name: Any) -> dict:
         elif match is None and not (isinstance(item, str) and item.startswith("<")):
             out[key] = item
         else:
-            raise ValueError(f"cannot load {name!r}: policy_kwargs[{key!r}] is {item}, which qcp-bench will not unpickle")
+            raise ModelFileError(f"cannot load {name!r}: policy_kwargs[{excerpt(key)}] is {excerpt(item)}, which qcp-bench "
+                                 "will not unpickle")
     return out
 
 

@@ -3,6 +3,8 @@ codes into the distinct rows they use, and the Eq. 1 targets recomputed from the
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from qcp_agents.policies import QPolicy
@@ -31,6 +33,30 @@ class AggregatedDataset:
         columns.setdefault("last_rewards", columns["rewards"])
         for name, value in columns.items():
             setattr(self, name, np.concatenate([getattr(self, name), value]))
+
+    @classmethod
+    def from_columns(cls, columns: Any, n_features: int) -> "AggregatedDataset":
+        """A dataset from its saved columns (``vars`` of one), checked: the columns a dataset has,
+        arrays of one length, the feature columns ``(N, n_features)``; a ValueError otherwise."""
+        dataset = cls(n_features)
+        fields = vars(dataset)
+        if not isinstance(columns, dict) or any(k not in fields for k in columns):
+            extra = sorted(map(str, columns)) if isinstance(columns, dict) else type(columns).__name__
+            raise ValueError(f"a saved dataset holds the columns {', '.join(fields)}, got {extra}")
+        for key, value in columns.items():
+            empty = fields[key]
+            if (not isinstance(value, np.ndarray) or value.ndim != empty.ndim or value.shape[1:] != empty.shape[1:]
+                    or value.dtype.kind != empty.dtype.kind):
+                raise ValueError(f"a saved dataset's column {key} must be a {empty.dtype} array of shape "
+                                 f"(N, *{empty.shape[1:]}), got {getattr(value, 'dtype', type(value).__name__)} "
+                                 f"{getattr(value, 'shape', '')}")
+            setattr(dataset, key, value)
+        n = len(dataset)
+        lengths = {k: len(v) for k, v in vars(dataset).items() if k not in ("steps", "last_rewards") or len(v)}
+        if any(length != n for length in lengths.values()):
+            raise ValueError(f"a saved dataset's columns have different lengths {lengths}")
+        dataset.fill_one_step_columns()
+        return dataset
 
     def __len__(self) -> int:
         return len(self.actions)

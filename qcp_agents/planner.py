@@ -43,12 +43,12 @@ from qcp_agents.expansion import ExpansionRule
 from qcp_agents.metrics import ExploredStates, log_iteration
 from qcp_agents.migration import KEYWORD_MOVES, REMOVED_KEYWORDS, moved_keywords_message, upgrade_keywords
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
-from qcp_agents.serialization import ModelFileError, decode, encode, read_model_file, write_model_file
+from qcp_agents.serialization import ModelFileError, decode, encode, excerpt, read_model_file, write_model_file
 from qcp_agents.compiled_search import CompiledUCTSearch
 from qcp_agents.uct import Edge, SearchConfig
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
-from qcp_envs.registration import make_team_env
+from qcp_envs.registration import check_file_env_id, make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
@@ -518,49 +518,116 @@ class UCTPlanner(BaseAlgorithm):
         name = getattr(path, "name", path)
         saved_class = document.get("class")
         known = {c.__name__: c for c in _subclasses(UCTPlanner)}
-        if saved_class not in known or not issubclass(known[saved_class], cls):
-            raise ModelFileError(f"cannot load {name!r} as a {cls.__name__}: it holds a {saved_class!r}")
+        if not isinstance(saved_class, str) or saved_class not in known or not issubclass(known[saved_class], cls):
+            raise ModelFileError(f"cannot load {name!r} as a {cls.__name__}: it holds a {excerpt(saved_class)}")
         policies = {c.__name__: c for c in _subclasses(QPolicy)}
-        if document.get("policy") not in policies:
-            raise ModelFileError(f"cannot load {name!r}: its policy {document.get('policy')!r} is not a qcp-bench "
-                                 f"QPolicy ({', '.join(sorted(policies))})")
+        if not isinstance(document.get("policy"), str) or document["policy"] not in policies:
+            raise ModelFileError(f"cannot load {name!r}: its policy {excerpt(document.get('policy'))} is not a "
+                                 f"qcp-bench QPolicy ({', '.join(sorted(policies))})")
         if env is None:
             if not document.get("env_id"):
                 raise ModelFileError(f"cannot load {name!r} without env=: it records no game id")
+            try:  # an id from a file: registered, never a module to import
+                env_id = check_file_env_id(document["env_id"], f"cannot load {name!r} without env=")
+            except ValueError as exc:
+                raise ModelFileError(str(exc)) from None
             try:
-                env = make_team_env(document["env_id"])
+                env = make_team_env(env_id)
             except Exception as exc:
-                raise ModelFileError(f"cannot load {name!r} without env=: its game {document['env_id']!r} cannot be "
-                                     f"made here ({exc}); pass env=") from None
+                raise ModelFileError(f"cannot load {name!r} without env=: its game {env_id!r} cannot be "
+                                     f"made here ({excerpt(str(exc), 200)}); pass env=") from None
         elif isinstance(env, str):  # a game id, as the constructor takes
             env = make_team_env(env)
+        cls_of_file = known[saved_class]
         try:
-            model = known[saved_class](policies[document["policy"]], None, _init_setup_model=False)
             attributes = decode(document["attributes"], arrays)
             if document["format"] == FORMAT_V2:
-                attributes = known[saved_class]._from_format_2(attributes, name)
-            model.__dict__.update(attributes)
+                attributes = cls_of_file._from_format_2(attributes, name)
+            model = cls_of_file._from_saved_settings(policies[document["policy"]], attributes, name)
             q_states = decode(document["q_functions"], arrays)
             datasets = decode(document["datasets"], arrays)
             explored = decode(document["explored"], arrays)
         except ModelFileError:
             raise
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} ({exc})") from None
+        except Exception as exc:  # whatever the file's contents break: the file's fault, named
+            raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} "
+                                 f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
         model._override(kwargs)  # the caller's, checked as the constructor's (their errors are the caller's)
+        try:
+            cls_of_file._restore(model, document, arrays, datasets, explored, env, device, force_reset, name)
+            model.policy.load_state_dict(q_states)
+            for agent, dataset in enumerate(model.datasets):  # where Q-hat has data (support_radius), from the data
+                model.policy.update_support(agent, dataset.features, dataset.actions)
+        except ModelFileError:
+            raise
+        except Exception as exc:
+            raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} "
+                                 f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
+        return model
+
+    #: the counters a saved planner holds: whole numbers >= 0 (1 for the sizes)
+    _COUNTERS: ClassVar[dict[str, int]] = {
+        "num_timesteps": 0, "_total_timesteps": 0, "_num_timesteps_at_start": 0, "_episode_num": 0, "_n_updates": 0,
+        "_completed_timesteps": 0, "iteration": 0, "simulator_steps": 0, "expanded_total": 0, "_base_seed": 0,
+        "n_envs": 1, "_stats_window_size": 1, "verbose": 0}
+
+    @classmethod
+    def _from_saved_settings(cls, policy: type[QPolicy], attributes: dict[str, Any], name: Any) -> "UCTPlanner":
+        """A planner built from a file's settings by the constructor itself, so they pass the
+        constructor's own checks (and the search's, :class:`SearchConfig`) before anything runs;
+        then its other saved attributes (counters, history, generators) restored. A
+        :class:`ModelFileError` names the file and the setting. Run-time paths are the caller's:
+        the saved ``tensorboard_log`` is dropped (``load(..., tensorboard_log=...)`` sets one)."""
+        if not isinstance(attributes, dict):
+            raise ModelFileError(f"cannot load {name!r}: its attributes are not a mapping")
+        foreign = sorted(k for k in attributes if not isinstance(k, str) or k in cls._NOT_SAVED or hasattr(cls, k))
+        if foreign:
+            raise ModelFileError(f"cannot load {name!r}: it sets {excerpt(foreign[0])}, which is not a saved "
+                                 "attribute of a planner")
+        search = attributes.get("search_kwargs")
+        if not isinstance(search, dict) or sorted(search) != sorted(cls.SEARCH_KEYWORDS):
+            raise ModelFileError(f"cannot load {name!r}: its search_kwargs are not the search's settings "
+                                 f"({', '.join(cls.SEARCH_KEYWORDS)})")
+        settings = {key: search[key] if key in cls.SEARCH_KEYWORDS else attributes[key]
+                    for key in _planner_keywords(cls)
+                    if (key in cls.SEARCH_KEYWORDS or key in attributes) and key not in ("tensorboard_log", "device")}
+        for key in ("gamma", "epsilon"):
+            if key in attributes and not (attributes[key] == search[key]):
+                raise ModelFileError(f"cannot load {name!r}: its {key} {excerpt(attributes[key])} is not its search's "
+                                     f"{excerpt(search[key])}")
+        for key, minimum in cls._COUNTERS.items():
+            if key in attributes:
+                try:
+                    check_positive_int(key, attributes[key], minimum)
+                except ValueError as exc:
+                    raise ModelFileError(f"cannot load {name!r}: {excerpt(str(exc), 200)}") from None
+        history = attributes.get("history", [])
+        if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+            raise ModelFileError(f"cannot load {name!r}: its history is not a list of mappings")
+        try:  # the constructor's checks, then the search's
+            model = cls(policy, None, _init_setup_model=False, **settings)
+            rollout, learning = model.rollout, model.learning
+            SearchConfig(**search, rollout_length=rollout.length, rollout_tail=rollout.tail, samples=learning.samples)
+        except (ValueError, TypeError) as exc:
+            raise ModelFileError(f"cannot load {name!r}: a saved setting is refused: {excerpt(str(exc), 200)}") from None
+        model.__dict__.update(attributes)
+        model.tensorboard_log = None  # where learn() writes is the caller's choice, never the file's
+        return model
+
+    @classmethod
+    def _restore(cls, model: "UCTPlanner", document: dict[str, Any], arrays: Any, datasets: Any, explored: Any,
+                 env: Any, device: Any, force_reset: bool, name: Any) -> None:
+        """The spaces, datasets, explored states and env of a loaded planner (the rest of :meth:`load`)."""
         bounds = decode(document["observation_space"], arrays)
         model._saved_env_id = document.get("env_id")
-        model.policy_class = policies[document["policy"]]
         model.observation_space = spaces.Box(bounds["low"], bounds["high"], dtype=bounds["low"].dtype)
         model.action_space = spaces.MultiDiscrete(document["action_nvec"])
         model.device = get_device(device)
         n_features = int(np.prod(model.observation_space.shape))
-        model.datasets = []
-        for columns in datasets:
-            dataset = AggregatedDataset(n_features)
-            dataset.__dict__.update(columns)
-            dataset.fill_one_step_columns()
-            model.datasets.append(dataset)
+        if not isinstance(datasets, list) or len(datasets) != len(model.action_space.nvec):
+            raise ModelFileError(f"cannot load {name!r}: it holds {excerpt(datasets, 40)} datasets, not one per agent "
+                                 f"({len(model.action_space.nvec)})")
+        model.datasets = [AggregatedDataset.from_columns(columns, n_features) for columns in datasets]
         model.explored = ExploredStates.from_key_array(explored)
         try:  # SB3's set_env: the env's spaces must be the saved ones
             BaseAlgorithm.set_env(model, env, force_reset=force_reset)
@@ -568,10 +635,6 @@ class UCTPlanner(BaseAlgorithm):
             raise ModelFileError(f"cannot load {name!r} into this env: {exc}") from None
         model.policy = None
         model._setup_model()  # the search and the game from the env, the policy from its settings
-        model.policy.load_state_dict(q_states)
-        for agent, dataset in enumerate(model.datasets):  # where Q-hat has data (support_radius), from the data
-            model.policy.update_support(agent, dataset.features, dataset.actions)
-        return model
 
     @classmethod
     def _from_format_2(cls, attributes: dict[str, Any], name: Any) -> dict[str, Any]:

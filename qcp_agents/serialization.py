@@ -34,6 +34,158 @@ _MARKERS = ("__array__", "__tuple__", "__set__", "__deque__", "__items__", "__sc
 #: the dataclasses a model file may hold, by qualified name (:func:`data_class`)
 DATA_CLASSES: dict[str, type] = {}
 
+# ---------------------------------------------------------------------- bounds of what is read
+# Every file the package loads is read within these bounds, checked against the sizes a zip and a
+# .npy header declare before anything is allocated (docs/reliability.md, "Bounded reads", gives
+# the real files' sizes and the margins). A file over one is refused with a ModelFileError that
+# names it and the bound.
+MiB = 2**20
+#: a model file (a planner's or a learner's zip, a checkpoint) on disk, and its members: at most
+#: this many, each at most MAX_MEMBER_BYTES and all together at most MAX_UNPACKED_BYTES uncompressed
+MAX_FILE_BYTES = 4096 * MiB
+MAX_MEMBERS = 64
+MAX_MEMBER_BYTES = 2048 * MiB
+MAX_UNPACKED_BYTES = 4096 * MiB
+#: a JSON document (a model file's, a learner's ``data``, experiment.json, claims.json ...)
+MAX_JSON_BYTES = 64 * MiB
+MAX_JSON_DEPTH = 100
+#: one array of a model file: its dimensions; its bytes must be what its member holds
+MAX_ARRAY_DIMS = 32
+#: the quoted excerpt of a value in an error message
+EXCERPT = 80
+
+
+def excerpt(value: Any, limit: int = EXCERPT) -> str:
+    """``repr(value)`` cut to ``limit`` characters (an error quotes a value, never a whole file)."""
+    import reprlib
+
+    short = reprlib.Repr()
+    short.maxlevel, short.maxstring, short.maxother, short.maxlist, short.maxdict = 3, limit, limit, 6, 6
+    text = short.repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def nesting_depth(value: Any, limit: int) -> int:
+    """How deep lists and dicts nest in ``value`` (a parsed document), walked without recursion and
+    stopped past ``limit``."""
+    deepest, todo = 0, [(value, 1)]
+    while todo and deepest <= limit:
+        node, depth = todo.pop()
+        children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else None
+        if children is not None:
+            deepest = max(deepest, depth)
+            todo.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
+    return deepest
+
+
+def parse_json(raw: bytes, name: Any, what: str = "JSON", max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """``raw`` parsed as JSON within :data:`MAX_JSON_BYTES` and :data:`MAX_JSON_DEPTH`, or a
+    :class:`ModelFileError` naming ``name`` (the file, or the member of one) and what is wrong. The
+    size is checked before parsing; the depth while parsing (Python's parser stops at its recursion
+    limit, a RecursionError caught here) and after it, before anything recurses into the value."""
+    if len(raw) > max_bytes:
+        raise ModelFileError(f"cannot load {name!r}: its {what} is {len(raw):,} bytes, over the limit of "
+                             f"{max_bytes:,}")
+    too_deep = f"cannot load {name!r}: its {what} is nested deeper than the limit of {MAX_JSON_DEPTH}"
+    try:
+        value = json.loads(raw.decode("utf-8"))
+    except RecursionError:
+        raise ModelFileError(too_deep) from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ModelFileError(f"cannot load {name!r}: its {what} is damaged ({excerpt(str(exc))})") from None
+    if nesting_depth(value, MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
+        raise ModelFileError(too_deep)
+    return value
+
+
+def open_zip(source: str | os.PathLike | io.BufferedIOBase, name: Any, what: str) -> zipfile.ZipFile:
+    """A model file's zip, its size and its members' declared sizes within the bounds above (a
+    path is opened in place, not read whole); a :class:`ModelFileError` naming the file otherwise."""
+    if isinstance(source, (str, os.PathLike)):
+        size = os.path.getsize(source)
+        if size > MAX_FILE_BYTES:
+            raise ModelFileError(f"cannot load {name!r}: it is {size:,} bytes, over the limit of {MAX_FILE_BYTES:,} "
+                                 f"for a {what} file")
+        handle: Any = source
+    else:
+        raw = source.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise ModelFileError(f"cannot load {name!r}: it is over the limit of {MAX_FILE_BYTES:,} bytes for a "
+                                 f"{what} file")
+        handle = io.BytesIO(raw)
+    try:
+        archive = zipfile.ZipFile(handle)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError):
+        raise ModelFileError(f"cannot load {name!r}: not a zip file (truncated, or not a {what} file)") from None
+    members = archive.infolist()
+    problem = None
+    if len(members) > MAX_MEMBERS:
+        problem = f"it has {len(members):,} members, over the limit of {MAX_MEMBERS}"
+    elif any(m.file_size > MAX_MEMBER_BYTES for m in members):
+        big = max(members, key=lambda m: m.file_size)
+        problem = f"its member {excerpt(big.filename)} unpacks to {big.file_size:,} bytes, over the limit of {MAX_MEMBER_BYTES:,}"
+    elif sum(m.file_size for m in members) > MAX_UNPACKED_BYTES:
+        problem = f"it unpacks to {sum(m.file_size for m in members):,} bytes, over the limit of {MAX_UNPACKED_BYTES:,}"
+    if problem:
+        archive.close()
+        raise ModelFileError(f"cannot load {name!r}: {problem}")
+    return archive
+
+
+def read_member(archive: zipfile.ZipFile, member: str, name: Any, limit: int = MAX_MEMBER_BYTES) -> bytes:
+    """A member's bytes, at most its declared size (zipfile reads no more) and at most ``limit``."""
+    info = archive.getinfo(member)
+    if info.file_size > limit:
+        raise ModelFileError(f"cannot load {name!r}: its {member} unpacks to {info.file_size:,} bytes, over the "
+                             f"limit of {limit:,}")
+    try:
+        return archive.read(info)
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as exc:
+        raise ModelFileError(f"cannot load {name!r}: its {member} is damaged ({excerpt(str(exc))})") from None
+
+
+def read_arrays(raw: bytes, name: Any) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz``, each .npy header read first: a dtype that holds no Python objects,
+    at most :data:`MAX_ARRAY_DIMS` dimensions, and a declared size that is exactly what the member
+    holds (a 14 kB file cannot make numpy allocate the 3 GiB its header claims); read without pickle."""
+    try:
+        inner = zipfile.ZipFile(io.BytesIO(raw))
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError):
+        raise ModelFileError(f"cannot load {name!r}: its {ARRAYS} is not an npz archive") from None
+    out = {}
+    with inner:
+        if len(inner.infolist()) > 100_000:
+            raise ModelFileError(f"cannot load {name!r}: its {ARRAYS} holds over 100,000 arrays")
+        for info in inner.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            try:
+                with inner.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    reader = {(1, 0): np.lib.format.read_array_header_1_0,
+                              (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                    if reader is None:
+                        raise ValueError(f"unknown .npy version {version}")
+                    shape, fortran, dtype = reader(fh, max_header_size=10_000)
+                    offset = fh.tell()
+                if dtype.hasobject:
+                    raise ValueError("an array of Python objects is not data")
+                if len(shape) > MAX_ARRAY_DIMS:
+                    raise ValueError(f"{len(shape)} dimensions, over the limit of {MAX_ARRAY_DIMS}")
+                declared = dtype.itemsize
+                for n in shape:
+                    declared *= int(n)
+                if declared != info.file_size - offset:
+                    raise ValueError(f"its header declares {declared:,} bytes, its member holds "
+                                     f"{info.file_size - offset:,}")
+                with inner.open(info) as fh:
+                    out[key] = np.lib.format.read_array(fh, allow_pickle=False)
+            except ModelFileError:
+                raise
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, TypeError, SyntaxError, OverflowError) as exc:
+                raise ModelFileError(f"cannot load {name!r}: its arrays are damaged or hold Python objects (array "
+                                     f"{excerpt(key)}: {excerpt(str(exc), 160)})") from None
+    return out
+
 
 def data_class(cls: type) -> type:
     """Register a dataclass of plain fields as data a model file may hold (a class decorator)."""
@@ -170,14 +322,8 @@ def read_model_file(source: str | os.PathLike | io.BufferedIOBase, formats: tupl
             path = pathlib.Path(f"{path}.zip")
         if not path.is_file():
             raise ModelFileError(f"cannot load {name!r}: no such file")
-        raw = path.read_bytes()
-    else:
-        raw = source.read()
-    try:
-        archive = zipfile.ZipFile(io.BytesIO(raw))
-    except zipfile.BadZipFile:
-        raise ModelFileError(f"cannot load {name!r}: not a zip file (truncated, or not a {what} file)") from None
-    with archive:
+        source = path
+    with open_zip(source, name, what) as archive:
         names = archive.namelist()
         if DOCUMENT not in names:
             if "data" in names:  # Stable-Baselines3's layout: what qcp-bench wrote up to 2026-12-17
@@ -187,19 +333,14 @@ def read_model_file(source: str | os.PathLike | io.BufferedIOBase, formats: tupl
                     "and qcp-bench no longer unpickles model files (docs/reliability.md). Train the agent again, or, "
                     "if you trust the file, load it with a qcp-bench from before that date and save it again")
             raise ModelFileError(f"cannot load {name!r}: no {DOCUMENT} in it, so not a qcp-bench {what} file")
-        try:
-            document = json.loads(archive.read(DOCUMENT).decode("utf-8"))
-        except (ValueError, UnicodeDecodeError, zipfile.BadZipFile, OSError) as exc:
-            raise ModelFileError(f"cannot load {name!r}: its {DOCUMENT} is damaged ({exc})") from None
+        document = parse_json(read_member(archive, DOCUMENT, name, MAX_JSON_BYTES), name, DOCUMENT)
         tag = document.get("format") if isinstance(document, dict) else None
-        if tag not in formats:
-            raise ModelFileError(f"cannot load {name!r}: its format is {tag!r}; this version of qcp-bench reads "
-                                 f"{', '.join(formats)}")
-        try:
-            arrays = dict(np.load(io.BytesIO(archive.read(ARRAYS)), allow_pickle=False)) if ARRAYS in names else {}
-        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-            raise ModelFileError(f"cannot load {name!r}: its arrays are damaged or hold Python objects ({exc})") from None
+        if not isinstance(tag, str) or tag not in formats:
+            raise ModelFileError(f"cannot load {name!r}: its format is {excerpt(tag)}; this version of qcp-bench "
+                                 f"reads {', '.join(formats)}")
+        arrays = read_arrays(read_member(archive, ARRAYS, name), name) if ARRAYS in names else {}
     return document, arrays
 
 
-__all__ = ["encode", "decode", "data_class", "DATA_CLASSES", "write_model_file", "read_model_file", "ModelFileError", "DOCUMENT", "ARRAYS"]
+__all__ = ["encode", "decode", "data_class", "DATA_CLASSES", "write_model_file", "read_model_file", "ModelFileError", "DOCUMENT",
+           "ARRAYS", "parse_json", "nesting_depth", "open_zip", "read_member", "read_arrays", "excerpt"]

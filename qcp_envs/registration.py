@@ -98,10 +98,57 @@ def make_team_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
     return env
 
 
+def import_game_module(env_arg: str) -> str:
+    """The caller's ``MODULE:ID`` (a command line's ``--env``, code's own choice): import MODULE,
+    which registers ID, searching the current folder first as ``python -m`` does (an installed
+    console script such as ``qcp-train`` does not put it on ``sys.path``); returns ID. A plain id
+    is returned as it is. Never for an id read from a file (:func:`check_file_env_id`)."""
+    import importlib
+    import os
+    import sys
+
+    if not isinstance(env_arg, str) or ":" not in env_arg:
+        return env_arg
+    module, _, env_id = env_arg.partition(":")
+    if os.getcwd() not in sys.path and "" not in sys.path:  # kept, as python -m keeps it
+        sys.path.insert(0, os.getcwd())
+    try:
+        importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"cannot import {module!r}, the game module of {env_arg!r}: {exc}") from None
+    return env_id
+
+
+def check_file_env_id(env_id: Any, source: Any) -> str:
+    """An env id read from a file (a saved agent, a checkpoint, experiment.json, a run CSV) as a
+    Gymnasium id that is registered in this process, or a ValueError naming ``source``: a file's
+    id is data, never a module to import, so gymnasium's ``MODULE:ID`` form (which imports MODULE)
+    is refused and an id that is not registered is not looked for (import the module that
+    registers it, or pass the env yourself)."""
+    shown = repr(env_id) if len(repr(env_id)) <= 80 else repr(env_id)[:77] + "..."
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"{source}: its game id {shown} is not a gymnasium id such as 'qcp/CoopNav-3-v0'")
+    if ":" in env_id:
+        raise ValueError(f"{source}: its game id {shown} has the MODULE:ID form, which imports MODULE; an id read "
+                         "from a file never imports anything: import the game's module yourself (or give "
+                         "MODULE:ID on the command line), or pass env=")
+    if env_id not in gymnasium.registry:
+        raise ValueError(f"{source}: its game {shown} is not registered in this process; the built-in games are "
+                         f"{list(BUILTIN_GAMES)}, and {HOW_TO_REGISTER}; or pass env=")
+    return env_id
+
+
+def make_team_env_from_file(env_id: Any, source: Any, **kwargs: Any) -> gymnasium.Env:
+    """:func:`make_team_env` for an id read from a file (:func:`check_file_env_id`): nothing is
+    imported but the registered game's own module."""
+    return make_team_env(check_file_env_id(env_id, source), **kwargs)
+
+
 def make_model(env_id: str, **kwargs: Any) -> Scenario:
     """The pure planning model of a registered game, e.g. ``make_model("qcp/CoopNav-3-v0")``;
     keyword arguments go to the game (``make_model("qcp/CoopNav-3-v0", n_agents=4)``)."""
     return make_team_env(env_id, **kwargs).unwrapped.model
 
 
-__all__ = ["BUILTIN_GAMES", "register_game", "make_team_env", "make_model"]
+__all__ = ["BUILTIN_GAMES", "register_game", "make_team_env", "make_team_env_from_file", "check_file_env_id",
+           "import_game_module", "make_model"]
