@@ -19,7 +19,8 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
-from qcp_envs.checks import check_file_name, check_positive_int, reject_unknown
+from qcp_envs.checks import check_file_name, check_positive_int, excerpt, reject_unknown
+from qcp_envs.registration import check_file_env_id
 
 #: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "experiments"
@@ -58,13 +59,48 @@ def resolve_config(path: str | pathlib.Path) -> pathlib.Path:
                       f"{', '.join(packaged_configs())} (e.g. --config paper)")
 
 
+#: a config file's bounds: its bytes (the packaged ones are a few kB), and the values it holds once
+#: its YAML aliases are expanded (``&a [*b, *b, ...]`` nested nine deep is 366 bytes for 387
+#: million values) and how deep they nest, checked before anything walks the value
+MAX_CONFIG_BYTES = 1 << 20
+MAX_CONFIG_VALUES = 100_000
+MAX_CONFIG_DEPTH = 64
+
+
+def check_config_size(data: Any, where: str) -> None:
+    """A ConfigError when ``data`` holds more than :data:`MAX_CONFIG_VALUES` values, counted as a
+    walk through it sees them (a value shared by YAML aliases counts each time), or nests deeper
+    than :data:`MAX_CONFIG_DEPTH`; walked without recursion, and stopped at the limit."""
+    seen, todo = 0, [(data, 1)]
+    while todo:
+        node, depth = todo.pop()
+        seen += 1
+        if seen > MAX_CONFIG_VALUES:
+            raise ConfigError(f"{where} holds over {MAX_CONFIG_VALUES:,} values once its YAML aliases are expanded "
+                              "(an alias bomb?)")
+        if depth > MAX_CONFIG_DEPTH:
+            raise ConfigError(f"{where} nests deeper than {MAX_CONFIG_DEPTH} levels")
+        if isinstance(node, dict):
+            todo.extend((v, depth + 1) for v in (*node.keys(), *node.values()))
+        elif isinstance(node, (list, tuple)):
+            todo.extend((v, depth + 1) for v in node)
+
+
 def load_config(path: str | pathlib.Path) -> dict[str, Any]:
     """Read a YAML or TOML config file (or a packaged config by name, :func:`resolve_config`) into
-    a dict (an empty file is an empty dict)."""
+    a dict (an empty file is an empty dict), within :data:`MAX_CONFIG_BYTES` and (aliases
+    expanded) :data:`MAX_CONFIG_VALUES` values; YAML through the safe loader."""
     path = resolve_config(path)
-    text = path.read_text()
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"config file {str(path)!r} cannot be read ({exc.strerror or exc})") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file {str(path)!r} is over the limit of {MAX_CONFIG_BYTES:,} bytes")
     suffix = path.suffix.lower()
     try:
+        text = raw.decode("utf-8")
         if suffix == ".toml":
             import tomllib
 
@@ -76,7 +112,9 @@ def load_config(path: str | pathlib.Path) -> dict[str, Any]:
     except ConfigError:
         raise
     except Exception as exc:
-        raise ConfigError(f"config file {str(path)!r} is not valid {suffix[1:].upper()}: {exc}") from exc
+        raise ConfigError(f"config file {str(path)!r} is not valid {suffix[1:].upper()}: "
+                          f"{excerpt(str(exc), 200)}") from None
+    check_config_size(data, f"config file {str(path)!r}")
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -190,7 +228,7 @@ def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
     """Seed indices from ``"100-119"`` (inclusive range), ``"0,3,5"``, ``[0, 3, 5]`` or a count ``N``
     (the indices 0..N-1); a ConfigError naming ``where`` otherwise. Sorted, no repeats."""
     if isinstance(value, bool):
-        raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices, got {value!r}")
+        raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices, got {excerpt(value)}")
     if isinstance(value, int):
         return list(range(_count(where, value)))
     items: list[Any] = [value]
@@ -208,7 +246,7 @@ def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
         items = list(value)
     if not items or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in items):
         raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices >= 0, "
-                          f"got {value!r}")
+                          f"got {excerpt(value)}")
     if len(set(items)) != len(items):
         raise ConfigError(f"{where} names a seed twice: {value!r}")
     return sorted(items)
@@ -237,7 +275,7 @@ def run_seed_set(config: Mapping[str, Any]) -> str:
     """The seed set this experiment runs (``seed_set:``, default the evaluation seeds)."""
     name = config.get("seed_set", DEFAULT_SEED_SET)
     if name not in SEED_SETS:
-        raise ConfigError(f"seed_set must be one of {', '.join(SEED_SETS)}, got {name!r}")
+        raise ConfigError(f"seed_set must be one of {', '.join(SEED_SETS)}, got {excerpt(name)}")
     return name
 
 
@@ -273,12 +311,21 @@ def _count(key: str, value: Any, minimum: int = 1) -> int:
 
 
 def apply_experiment_sets(config: dict[str, Any], items: Iterable[str]) -> dict[str, Any]:
-    """:func:`apply_sets` for an experiment: a ``--set games.G...`` must name one of its games."""
+    """:func:`apply_sets` for an experiment: a ``--set games.G...`` must name one of its games; a
+    game's env may be given as ``MODULE:ID`` here, on the command line (MODULE is imported, from
+    the current folder too, and the experiment records ID), never in a file."""
+    from qcp_envs.registration import import_game_module
+
     for item in items:
         key, value = parse_set(item)
         parts = key.split(".")
         if parts[0] == "games" and len(parts) > 1:
             reject_unknown([parts[1]], config.get("games") or {}, f"game {{key!r}} in --set {item}", ConfigError)
+            if parts[2:] == ["env"] and isinstance(value, str):
+                try:
+                    value = import_game_module(value)
+                except ValueError as exc:
+                    raise ConfigError(f"--set {item}: {exc}") from None
         set_dotted(config, key, value)
     return config
 
@@ -296,20 +343,20 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
     run_seeds(config)  # both sets parse and are disjoint, the set to run exists
     for key in ("algorithms", "extra_algorithms"):
         if not isinstance(config.get(key, []), list) or not all(isinstance(a, str) for a in config.get(key, [])):
-            raise ConfigError(f"{key} must be a list of algorithm names, got {config[key]!r}")
+            raise ConfigError(f"{key} must be a list of algorithm names, got {excerpt(config[key])}")
     kinds = config.get("kinds") or {}
     if not isinstance(kinds, dict):
-        raise ConfigError(f"kinds must be a mapping of algorithm to kind (e.g. dqn: learner), got {kinds!r}")
+        raise ConfigError(f"kinds must be a mapping of algorithm to kind (e.g. dqn: learner), got {excerpt(kinds)}")
     layers = {"all", "planner", "learner", *kinds, *map(str, kinds.values()), *algorithms, *config["algorithms"],
               *config.get("extra_algorithms", [])}
     defaults = config.get("defaults") or {}
     if not isinstance(defaults, dict):
-        raise ConfigError(f"defaults must be a mapping of layers, got {defaults!r}")
+        raise ConfigError(f"defaults must be a mapping of layers, got {excerpt(defaults)}")
     reject_unknown(defaults, layers, "layer {key!r} in defaults", ConfigError)
     sections = [(f"defaults.{name}", layer) for name, layer in defaults.items()]
     games = config["games"]
     if not isinstance(games, dict) or not games:
-        raise ConfigError(f"games must be a mapping of game name to its settings, got {games!r}")
+        raise ConfigError(f"games must be a mapping of game name to its settings, got {excerpt(games)}")
     for name in [*games, *config["algorithms"], *config.get("extra_algorithms", [])]:
         try:  # each becomes a folder under --out: ../x would write outside it
             check_file_name(f"the game or algorithm name {name!r} (a folder of the outputs)", name)
@@ -317,11 +364,13 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
             raise ConfigError(str(exc)) from None
     for g, game in games.items():
         if not isinstance(game, dict):
-            raise ConfigError(f"games.{g} must be a mapping (env, iterations, layers), got {game!r}")
+            raise ConfigError(f"games.{g} must be a mapping (env, iterations, layers), got {excerpt(game)}")
         reject_unknown(game, {*GAME_KEYS, *layers}, f"key {{key!r}} in games.{g} (hyperparameters go in a layer, "
                        f"e.g. games.{g}.planner.KEY)", ConfigError)
-        if not isinstance(game.get("env", g), str):
-            raise ConfigError(f"games.{g}.env must be a gymnasium id, got {game['env']!r}")
+        try:  # an id in a file is data: registered, never a module to import (--set may give MODULE:ID)
+            check_file_env_id(game.get("env", g), f"games.{g}.env")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         if "iterations" in game:
             _count(f"games.{g}.iterations", game["iterations"])
         for key in ("eval_episodes", "plan_episodes"):  # a game's own episode counts
@@ -330,7 +379,7 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
         sections += [(f"games.{g}.{name}", layer) for name, layer in game.items() if name not in GAME_KEYS]
     for where, layer in sections:
         if not isinstance(layer, dict):
-            raise ConfigError(f"{where} must be a mapping of hyperparameters, got {layer!r}")
+            raise ConfigError(f"{where} must be a mapping of hyperparameters, got {excerpt(layer)}")
         for key in BUDGET_KEYS:
             if key in layer:
                 _count(f"{where}.{key}", layer[key])

@@ -85,6 +85,22 @@ def check_output_dir(path: pathlib.Path, option: str) -> pathlib.Path:
     return path
 
 
+def read_json(path: pathlib.Path) -> Any:
+    """A JSON file eval reads (experiment.json, claims.json, timing.json) within the bounds of
+    :func:`qcp_agents.serialization.parse_json` (its size, read no further, and its depth); a
+    ConfigError that names the file and the bound otherwise."""
+    from qcp_agents.serialization import MAX_JSON_BYTES, ModelFileError, parse_json
+
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_JSON_BYTES + 1)
+        return parse_json(raw, str(path))
+    except ModelFileError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read {str(path)!r} ({exc.strerror or exc})") from None
+
+
 # ---------------------------------------------------------------------- run CSVs
 #: columns that are measured times, so differ between two runs of the same spec
 TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time"]
@@ -127,28 +143,44 @@ def write_run_csv(path: pathlib.Path, records: list[dict[str, Any]]) -> None:
     atomic_write_text(checksum_path(path), f"{hashlib.sha256(text.encode('utf-8')).hexdigest()}  {len(records)}\n")
 
 
+#: the bounds of a run's files: a CSV (the run of record's longest is tens of kB: docs/reliability.md)
+#: and its checksum record (one line)
+MAX_RUN_CSV_BYTES = 64 * 2**20
+MAX_CHECKSUM_BYTES = 1024
+
+
+def _read_bounded(path: pathlib.Path, limit: int, what: str) -> bytes:
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(limit + 1)
+    except OSError as exc:
+        raise DamagedRunFile(f"{path}: {what} cannot be read ({exc.strerror or exc})") from None
+    if len(raw) > limit:
+        raise DamagedRunFile(f"{path}: {what} is over the limit of {limit:,} bytes")
+    return raw
+
+
 def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
     """The run CSV at ``path`` as a DataFrame, or a :class:`DamagedRunFile` that names what is
-    wrong: bytes that disagree with the checksum record beside it (when there is one: CSVs written
-    before 2026-12-17 have none and are checked by their contents alone), bytes that are not a CSV,
-    a missing column, a missing value, iterations that are not ``1..n_iterations``, a
-    ``spec_hash`` of another spec, or a final row without the evaluation its spec asked for."""
+    wrong: no checksum record beside it (a CSV without one is not complete: its run is redone),
+    bytes or a row count that disagree with that record, bytes that are not a CSV, a missing
+    column, a missing value, iterations that are not ``1..n_iterations``, a ``spec_hash`` of
+    another spec, a run that stops short of its spec's budget (or, for a planner, of its
+    iterations), or a final row without the evaluation its spec asked for."""
     import pandas as pd
 
     path = pathlib.Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise DamagedRunFile(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    raw = _read_bounded(path, MAX_RUN_CSV_BYTES, "the CSV")
     record = checksum_path(path)
-    if record.is_file():
-        try:
-            digest, rows = record.read_text(encoding="utf-8").split()
-            int(rows)
-        except (ValueError, UnicodeDecodeError):
-            raise DamagedRunFile(f"{path}: its checksum record {record.name} is damaged") from None
-        if hashlib.sha256(raw).hexdigest() != digest:
-            raise DamagedRunFile(f"{path}: its bytes do not match its checksum record (changed or cut)")
+    if not record.is_file():
+        raise DamagedRunFile(f"{path}: no checksum record {record.name} beside it, so it is not known to be whole")
+    try:
+        digest, rows = _read_bounded(record, MAX_CHECKSUM_BYTES, "its checksum record").decode("utf-8").split()
+        rows = int(rows)
+    except (ValueError, UnicodeDecodeError):
+        raise DamagedRunFile(f"{path}: its checksum record {record.name} is damaged") from None
+    if hashlib.sha256(raw).hexdigest() != digest:
+        raise DamagedRunFile(f"{path}: its bytes do not match its checksum record (changed or cut)")
     try:
         frame = pd.read_csv(io.StringIO(raw.decode("utf-8")))
     except (UnicodeDecodeError, ValueError, pd.errors.ParserError) as exc:
@@ -156,15 +188,24 @@ def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
     missing = [c for c in REQUIRED_COLUMNS if c not in frame]
     if frame.empty or missing:
         raise DamagedRunFile(f"{path}: {'no rows' if frame.empty else f'no column {missing[0]!r}'}")
+    if len(frame) != rows:
+        raise DamagedRunFile(f"{path}: it has {len(frame)} rows, its checksum record says {rows}")
     empty = [c for c in REQUIRED_COLUMNS if frame[c].isna().any()]
     if empty:
         raise DamagedRunFile(f"{path}: a missing value in column {empty[0]!r} (a cut row?)")
-    n = frame["n_iterations"].iloc[0]
-    if not (frame["n_iterations"] == n).all() or list(frame["iteration"]) != list(range(1, int(n) + 1)):
-        raise DamagedRunFile(f"{path}: its iterations are not 1..{int(n)}")
+    try:
+        n = int(frame["n_iterations"].iloc[0])
+        iterations_ok = (frame["n_iterations"] == n).all() and list(frame["iteration"]) == list(range(1, n + 1))
+    except (TypeError, ValueError, OverflowError):
+        n, iterations_ok = 0, False
+    if not iterations_ok:
+        raise DamagedRunFile(f"{path}: its iterations are not 1..n_iterations")
     if spec is not None:
         if not (frame["spec_hash"].astype(str) == spec.spec_hash()).all():
             raise DamagedRunFile(f"{path}: made from another configuration (spec_hash)")
+        short = _short_of_spec(frame, spec)
+        if short:
+            raise DamagedRunFile(f"{path}: {short}")
         # every agent plays greedy episodes; only planners play searched ones (their columns exist then)
         wanted = (EPISODE_COLUMNS["eval"] if spec.eval_episodes > 0 else []) + (
             EPISODE_COLUMNS["plan"] if spec.plan_episodes > 0 and "plan_success_rate" in frame else [])
@@ -172,6 +213,27 @@ def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
         if any(c not in frame or pd.isna(last[c]) for c in wanted):
             raise DamagedRunFile(f"{path}: its final row lacks the evaluation episodes its spec asks for")
     return frame
+
+
+def _short_of_spec(frame: Any, spec: RunSpec) -> str | None:
+    """Why a run's rows are not the whole run its spec asks for (None when they are): its budget
+    (``timesteps``, else iterations x ``timesteps_per_iteration`` or the planner's ``policy_steps``),
+    reached by its final row, and a planner's (a spec sized by iterations alone) ``iterations`` rows."""
+    per = spec.timesteps_per_iteration or spec.hyperparameters.get("policy_steps")
+    budget = spec.timesteps if spec.timesteps is not None else (
+        spec.iterations * per if spec.iterations is not None and isinstance(per, int) else None)
+    try:
+        recorded, reached = int(frame["timesteps_budget"].iloc[-1]), int(frame["timesteps"].iloc[-1])
+    except (TypeError, ValueError, OverflowError):
+        return "its timesteps are not whole numbers"
+    if budget is not None and recorded != budget:
+        return f"its budget is {recorded} timesteps, its spec's {budget}"
+    if reached < recorded:
+        return f"it ends at {reached} of its {recorded} timesteps (cut short)"
+    if spec.timesteps is None and spec.timesteps_per_iteration is None and spec.iterations is not None \
+            and len(frame) != spec.iterations:
+        return f"it has {len(frame)} iterations, its spec {spec.iterations}"
+    return None
 
 
 def run_is_complete(spec: RunSpec, out: pathlib.Path) -> bool:
@@ -193,4 +255,5 @@ def run_problem(spec: RunSpec, out: pathlib.Path) -> str | None:
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "remove_stale_temp_files", "check_output_dir",
            "TIMING_COLUMNS", "is_timing_column", "DamagedRunFile", "checksum_path", "write_run_csv", "verify_run_csv",
+           "read_json", "MAX_RUN_CSV_BYTES",
            "run_problem", "run_is_complete"]

@@ -82,8 +82,14 @@ def _watch_driver(driver: int) -> None:
             os._exit(3)
 
 
-def _init_worker(driver: int) -> None:
+def _init_worker(driver: int, game_modules: Sequence[str] = ()) -> None:
     limit_threads()
+    import importlib
+
+    if game_modules and os.getcwd() not in sys.path:  # where the driver found them (import_game_module)
+        sys.path.insert(0, os.getcwd())
+    for module in game_modules:  # the games the caller named as MODULE:ID (they register themselves)
+        importlib.import_module(module)
     import threading
 
     threading.Thread(target=_watch_driver, args=(driver,), daemon=True).start()
@@ -181,8 +187,10 @@ def _run_local(specs: list[RunSpec], workers: int, on_result: Callable[[RunSpec,
         for spec in specs:
             on_result(spec, run_one(spec))
         return
+    from qcp_envs.registration import CALLER_GAME_MODULES
+
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=_init_worker,
-                                  initargs=(os.getpid(),))
+                                  initargs=(os.getpid(), list(CALLER_GAME_MODULES)))
     try:
         futures = {pool.submit(run_one, spec): spec for spec in specs}
         for fut in cf.as_completed(futures):

@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from qcp_envs.checks import excerpt
+
 DOCUMENT, ARRAYS = "qcp-bench.json", "arrays.npz"
 #: keys that mark an encoded value that JSON has no type for
 _MARKERS = ("__array__", "__tuple__", "__set__", "__deque__", "__items__", "__scalar__", "__generator__",
@@ -51,18 +53,6 @@ MAX_JSON_BYTES = 64 * MiB
 MAX_JSON_DEPTH = 100
 #: one array of a model file: its dimensions; its bytes must be what its member holds
 MAX_ARRAY_DIMS = 32
-#: the quoted excerpt of a value in an error message
-EXCERPT = 80
-
-
-def excerpt(value: Any, limit: int = EXCERPT) -> str:
-    """``repr(value)`` cut to ``limit`` characters (an error quotes a value, never a whole file)."""
-    import reprlib
-
-    short = reprlib.Repr()
-    short.maxlevel, short.maxstring, short.maxother, short.maxlist, short.maxdict = 3, limit, limit, 6, 6
-    text = short.repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def nesting_depth(value: Any, limit: int) -> int:

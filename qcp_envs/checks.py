@@ -18,27 +18,38 @@ import numpy as np
 E = TypeVar("E", bound=_enum.Enum)
 
 
+def excerpt(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: an error quotes a value, never a whole file's
+    worth of one (a long list, a string of megabytes, a structure shared by YAML aliases)."""
+    import reprlib
+
+    short = reprlib.Repr()
+    short.maxlevel, short.maxstring, short.maxother, short.maxlist, short.maxdict = 3, limit, limit, 6, 6
+    text = short.repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _number(name: str, value: Any, what: str) -> float:
     if isinstance(value, (bool, np.bool_, str, bytes)):  # float("0.5") would pass a string through
-        raise ValueError(f"{name} must be {what}, got {value!r}")
+        raise ValueError(f"{name} must be {what}, got {excerpt(value)}")
     try:
         return float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {what}, got {value!r}") from None
+        raise ValueError(f"{name} must be {what}, got {excerpt(value)}") from None
 
 
 def check_probability(name: str, value: Any) -> float:
     """``value`` as a float in [0, 1]."""
     number = _number(name, value, "a probability in [0, 1]")
     if not 0.0 <= number <= 1.0:
-        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
+        raise ValueError(f"{name} must be a probability in [0, 1], got {excerpt(value)}")
     return number
 
 
 def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
     """``value`` as an int >= ``minimum`` (numpy integers included, bools not)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {excerpt(value)}")
     return int(value)
 
 
@@ -47,7 +58,7 @@ def check_positive_float(name: str, value: Any, allow_zero: bool = False) -> flo
     what = "a non-negative number" if allow_zero else "a positive number"
     number = _number(name, value, what)
     if not np.isfinite(number) or number < 0 or (number == 0 and not allow_zero):
-        raise ValueError(f"{name} must be {what}, got {value!r}")
+        raise ValueError(f"{name} must be {what}, got {excerpt(value)}")
     return number
 
 
@@ -56,9 +67,9 @@ def check_range(name: str, value: Any, low_min: float) -> tuple[float, float]:
     try:
         low, high = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (low, high) of numbers, got {value!r}") from None
+        raise ValueError(f"{name} must be a pair (low, high) of numbers, got {excerpt(value)}") from None
     if not (np.isfinite(low) and np.isfinite(high) and low_min <= low <= high):
-        raise ValueError(f"{name} must be a pair (low, high) with {low_min} <= low <= high, got {value!r}")
+        raise ValueError(f"{name} must be a pair (low, high) with {low_min} <= low <= high, got {excerpt(value)}")
     return low, high
 
 
@@ -67,7 +78,7 @@ def check_choice(name: str, value: Any, allowed: Iterable[Any], meanings: dict[A
     allowed = tuple(allowed)
     if value not in allowed:
         listed = ", ".join(f"{a!r} ({meanings[a]})" if meanings and a in meanings else repr(a) for a in allowed)
-        raise ValueError(f"{name} must be one of {listed}; got {value!r}")
+        raise ValueError(f"{name} must be one of {listed}; got {excerpt(value)}")
     return value
 
 
@@ -79,7 +90,7 @@ def check_enum(name: str, value: Any, enum: type[E]) -> E:
         return enum(value)
     except ValueError:
         allowed = ", ".join(f"{enum.__name__}.{m.name} ({m.value!r})" for m in enum)
-        raise ValueError(f"{name} must be one of {allowed}, got {value!r}") from None
+        raise ValueError(f"{name} must be one of {allowed}, got {excerpt(value)}") from None
 
 
 def check_seed(seed: Any) -> int | None:
@@ -87,7 +98,7 @@ def check_seed(seed: Any) -> int | None:
     if seed is None:
         return None
     if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+        raise ValueError(f"seed must be a non-negative integer or None, got {excerpt(seed)}")
     return int(seed)
 
 
@@ -100,7 +111,7 @@ def check_file_name(what: str, value: Any) -> str:
     stays in the folder it is joined to."""
     if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
         raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
-                         f"at most 128 characters), got {value!r}")
+                         f"at most 128 characters), got {excerpt(value)}")
     return value
 
 
@@ -116,6 +127,7 @@ def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str,
     accepted = sorted(accepted)
     for key in keys:
         if key not in accepted:
-            close = difflib.get_close_matches(key, accepted, n=3)
+            close = difflib.get_close_matches(key, accepted, n=3) if isinstance(key, str) else []
             hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
-            raise error(f"unknown {what.format(key=key)}.{hint} Accepted: {', '.join(accepted)}")
+            shown = key if len(str(key)) <= 80 else f"{str(key)[:77]}..."  # a file's key may be megabytes
+            raise error(f"unknown {what.format(key=shown)}.{hint} Accepted: {', '.join(accepted)}")

@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium
 
 from qcp_envs.core import Scenario
-from qcp_envs.checks import check_positive_int
+from qcp_envs.checks import check_positive_int, excerpt
 
 #: the built-in games: Gymnasium / PettingZoo id -> module (each module registers itself on import)
 BUILTIN_GAMES = {
@@ -20,6 +20,10 @@ BUILTIN_GAMES = {
 #: that ``import qcp_envs`` registers the ids without importing the games (numba, pybullet): a module is
 #: imported by the first ``make`` of its id
 BUILTIN_EPISODE_STEPS = {"qcp/CoopNav-3-v0": 50, "qcp/YoubotHandover-v0": 100, "qcp/DoorPassing-v0": 40}
+
+#: the game modules the caller named as ``MODULE:ID`` in this process (:func:`import_game_module`),
+#: which a sweep's worker processes import too
+CALLER_GAME_MODULES: list[str] = []
 
 HOW_TO_REGISTER = "a game of your own is found once the module that registers it is imported (docs/planning_model.md)"
 
@@ -116,6 +120,8 @@ def import_game_module(env_arg: str) -> str:
         importlib.import_module(module)
     except ImportError as exc:
         raise ValueError(f"cannot import {module!r}, the game module of {env_arg!r}: {exc}") from None
+    if module not in CALLER_GAME_MODULES:
+        CALLER_GAME_MODULES.append(module)
     return env_id
 
 
@@ -125,7 +131,7 @@ def check_file_env_id(env_id: Any, source: Any) -> str:
     id is data, never a module to import, so gymnasium's ``MODULE:ID`` form (which imports MODULE)
     is refused and an id that is not registered is not looked for (import the module that
     registers it, or pass the env yourself)."""
-    shown = repr(env_id) if len(repr(env_id)) <= 80 else repr(env_id)[:77] + "..."
+    shown = excerpt(env_id)
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"{source}: its game id {shown} is not a gymnasium id such as 'qcp/CoopNav-3-v0'")
     if ":" in env_id:

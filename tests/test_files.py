@@ -35,11 +35,8 @@ def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
     shutil.copy(spec.csv_path(quick), path)
     shutil.copy(checksum_path(spec.csv_path(quick)), checksum_path(path))
     assert len(verify_run_csv(path, spec)) == config["games"]["door"]["iterations"]
-    if not with_record:  # a CSV written before the checksum records: its contents alone decide
+    if not with_record:  # a CSV without its checksum record is never complete: its run is redone
         checksum_path(path).unlink()
     damage_run_csv(path, how)
-    if how == "one digit changed" and not with_record:
-        verify_run_csv(path, spec)  # a plausible number: only the checksum can tell
-        return
-    with pytest.raises(DamagedRunFile, match="seed101.csv"):
+    with pytest.raises(DamagedRunFile, match="seed101.csv" if with_record else "seed101.csv: no checksum record"):
         verify_run_csv(path, spec)

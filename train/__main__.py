@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import errno
-import importlib
 import io
 import json
 import pathlib
@@ -262,12 +261,10 @@ def _main(argv: list[str] | None = None) -> int:
     if args.algo not in names:
         _fail(parser, f"unknown algorithm {args.algo!r}; choose one of {names}")
     env_arg = args.env
-    if ":" in args.env:  # gymnasium's "module:Id": import the module that registers a game of one's own
-        module, _, args.env = args.env.partition(":")
-        try:
-            importlib.import_module(module)
-        except ImportError as exc:
-            _fail(parser, f"cannot import {module!r}, the game module of --env {env_arg!r}: {exc}")
+    try:  # gymnasium's "module:Id" from the command line: import the module that registers a game of one's own
+        args.env = qcp_envs.import_game_module(args.env)
+    except ValueError as exc:
+        _fail(parser, f"--env: {exc}")
     if args.env not in gym.registry:
         _fail(parser, f"unknown env {args.env!r}; the qcp games are {list(qcp_envs.GAMES)} (any registered "
                       "gymnasium id is accepted; --env MODULE:ID imports the module that registers ID first)")
