@@ -22,6 +22,7 @@ from __future__ import annotations
 import errno
 import inspect
 import io
+import math
 import pathlib
 import re
 from typing import Any, ClassVar, TypeVar
@@ -33,19 +34,25 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
 from baselines.vec_envs import absorbing_wrapper, find_game
-from qcp_agents.metrics import ExploredStates
 from qcp_agents.planner import model_file_missing
 from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, open_zip, parse_json,
                                       read_member)
 from qcp_envs.checks import check_positive_int
+from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id
 
 _HEX = re.compile(r"(?:[0-9a-f]{2})*")
 
 SelfAgent = TypeVar("SelfAgent", bound="BenchAgentMixin")
 
-#: the format tag of a learner's model file (SB3's zip, read without unpickling: :meth:`BenchAgentMixin.load`)
-BENCH_FORMAT = "qcp-bench/sb3-learner/1"
+#: the format tag of a learner's model file (SB3's zip, read without unpickling: :meth:`BenchAgentMixin.load`):
+#: 2 has the metrics of issue 36 (qcp_envs.metrics); 1 loads with its history renamed (its counts
+#: were already today's distinct states and transitions; CPU seconds were not counted)
+BENCH_FORMAT = "qcp-bench/sb3-learner/2"
+BENCH_FORMAT_V1 = "qcp-bench/sb3-learner/1"
+#: format 1's history keys -> today's (qcp_envs.metrics)
+_RENAMED_METRICS_V1 = {"explored_states": "distinct_states", "new_states": "new_distinct_states",
+                       "simulator_steps": "simulator_transitions"}
 #: serialized entries of an SB3 zip that are rebuilt (or reset) on load instead of unpickled
 _REBUILT_ON_LOAD = ("_last_obs", "_last_episode_starts", "_last_original_obs", "ep_info_buffer",
                     "ep_success_buffer", "lr_schedule", "exploration_schedule", "replay_buffer_class",
@@ -84,9 +91,10 @@ class BenchAgentMixin:
         self.log_every = check_positive_int("log_every", log_every)
         self.bench_n_envs = check_positive_int("n_envs", n_envs)
         self.history: list[dict[str, float]] = []
-        self.explored = ExploredStates()
+        self.distinct = DistinctStates()
         self.iteration = 0
-        self.simulator_steps = 0
+        self.simulator_transitions = 0
+        self.cpu_seconds = 0.0
         self.game = None
         self.bench_env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
         if env is None:
@@ -117,15 +125,15 @@ class BenchAgentMixin:
         raise NotImplementedError
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["game", "explored"]  # type: ignore[misc]
+        return super()._excluded_save_params() + ["game", "distinct"]  # type: ignore[misc]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
-        """SB3's ``save`` (a zip SB3 reads too), with the explored states as plain JSON (hex keys)."""
-        self.bench_explored = [row.tobytes().hex() for row in self.explored.key_array()]
+        """SB3's ``save`` (a zip SB3 reads too), with the distinct states as plain JSON (hex keys)."""
+        self.bench_distinct_states = [row.tobytes().hex() for row in self.distinct.key_array()]
         try:
             super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
         finally:
-            del self.bench_explored
+            del self.bench_distinct_states
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         """Like SB3's, but ``env`` may be a team env or a game id (it is wrapped as by ``__init__``)."""
@@ -180,11 +188,11 @@ class BenchAgentMixin:
             raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
         raw = _read_zip_data(path)
         name = getattr(path, "name", path)
-        if raw.get("bench_format") != BENCH_FORMAT:
+        if raw.get("bench_format") not in (BENCH_FORMAT, BENCH_FORMAT_V1):
             raise ModelFileError(f"cannot load {name!r}: it has no qcp-bench learner format tag (found "
-                                 f"{excerpt(raw.get('bench_format'))}; this version reads {BENCH_FORMAT!r}), so it was "
-                                 "not saved by qcp-bench's SB3 agents of this version, and qcp-bench does not unpickle "
-                                 "model files")
+                                 f"{excerpt(raw.get('bench_format'))}; this version reads {BENCH_FORMAT!r} and "
+                                 f"{BENCH_FORMAT_V1!r}), so it was not saved by qcp-bench's SB3 agents, and qcp-bench "
+                                 "does not unpickle model files")
         cls._check_saved_settings(raw, name)
         if env is None:
             env = raw.get("bench_env_id")
@@ -208,14 +216,24 @@ class BenchAgentMixin:
         if "tensorboard_log" not in kwargs:  # where learn() writes is the caller's choice, never the file's
             model.tensorboard_log = None
         model._set_game(model.env, env)
-        model.explored = ExploredStates()
-        model.explored.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
-        model.__dict__.pop("bench_explored", None)
+        model.distinct = DistinctStates()
+        if raw.get("bench_format") == BENCH_FORMAT_V1:
+            model.distinct.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
+            model.__dict__.pop("bench_explored", None)
+            model.simulator_transitions = model.__dict__.pop("simulator_steps", 0)
+            model.cpu_seconds = math.nan
+            model.history = [{**{_RENAMED_METRICS_V1.get(k, k): v for k, v in entry.items()}, "cpu_seconds": math.nan}
+                             for entry in model.history]
+            model.bench_format = BENCH_FORMAT
+        else:
+            model.distinct.add(bytes.fromhex(k) for k in raw.get("bench_distinct_states", []))
+        model.__dict__.pop("bench_distinct_states", None)
         return model
 
     #: the counters a saved learner holds (whole numbers >= 0)
     _COUNTERS: ClassVar[tuple[str, ...]] = ("num_timesteps", "_total_timesteps", "_num_timesteps_at_start",
-                                            "_episode_num", "_n_updates", "_n_calls", "iteration", "simulator_steps")
+                                            "_episode_num", "_n_updates", "_n_calls", "iteration", "simulator_steps",
+                                            "simulator_transitions")
 
     @classmethod
     def _check_saved_settings(cls, raw: dict, name: Any) -> None:
@@ -236,9 +254,10 @@ class BenchAgentMixin:
             history = raw.get("history", [])
             if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
                 raise ValueError("its history is not a list of mappings")
-            explored = raw.get("bench_explored", [])
-            if not isinstance(explored, list) or not all(isinstance(k, str) and _HEX.fullmatch(k) for k in explored):
-                raise ValueError("its bench_explored is not a list of hex keys")
+            for key in ("bench_distinct_states", "bench_explored"):  # format 2's, format 1's
+                keys = raw.get(key, [])
+                if not isinstance(keys, list) or not all(isinstance(k, str) and _HEX.fullmatch(k) for k in keys):
+                    raise ValueError(f"its {key} is not a list of hex keys")
         except ValueError as exc:
             raise ModelFileError(f"cannot load {name!r}: a saved setting is refused: {excerpt(str(exc), 200)}") from None
 

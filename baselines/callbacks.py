@@ -24,17 +24,19 @@ class BenchMetricsCallback(BaseCallback):
     vector step that reaches it, and the last, possibly shorter, window is closed when ``learn``
     ends). At the end of each window the callback
 
-    * computes ``normalized_reward``, the mean team reward per team step over the window (the
-      reward the behaviour policy, exploration included, collected: in [0, 1] like the planners'),
-      ``explored_states`` (distinct states the learner made the simulator visit over the agent's
-      whole life), ``new_states`` (of those, first seen in this window), ``simulator_steps`` (team
-      steps over the agent's life: a learner only steps the simulator by acting) and
-      ``iteration_time`` (wall-clock seconds of the window, training updates included);
+    * computes the shared metrics of :mod:`qcp_envs.metrics` (the same meaning as a planner's):
+      ``normalized_reward``, the mean team reward per team step over the window (the reward the
+      behaviour policy, exploration included, collected: in [0, 1] like the planners'),
+      ``distinct_states`` (distinct states the learner made the simulator visit over the agent's
+      whole life, counted by :class:`~qcp_envs.metrics.DistinctStates`), ``new_distinct_states``
+      (of those, first seen in this window), ``simulator_transitions`` (team steps over the
+      agent's life: a learner only steps the simulator by acting), ``cpu_seconds`` (CPU seconds
+      of the process over the agent's ``learn`` calls, training updates included) and
+      ``iteration_time`` (wall-clock seconds of the window);
     * writes them with :func:`qcp_agents.metrics.log_iteration` (the tags of
-      :data:`~qcp_agents.metrics.TAGS` and the reward-vs-explored/simulator-steps curves) at step
-      ``timesteps`` (team steps of this ``learn``'s count), through a logger of its own that shares
-      the agent's TensorBoard writer, so SB3's own ``rollout/`` and ``train/`` values are not
-      flushed at the wrong step;
+      :data:`~qcp_envs.metrics.TAGS` and the reward curves) at step ``timesteps`` (team steps of
+      this ``learn``'s count), through a logger of its own that shares the agent's TensorBoard
+      writer, so SB3's own ``rollout/`` and ``train/`` values are not flushed at the wrong step;
     * appends the dict to ``agent.history``.
 
     A state is a row of :meth:`Scenario.feature_keys` of an observation's feature part (the team
@@ -48,12 +50,12 @@ class BenchMetricsCallback(BaseCallback):
         super().__init__(verbose)
         self.log_every = check_positive_int("log_every", log_every)
 
-    # the agent (self.model) holds the state that outlives one learn(): history, explored, counters
+    # the agent (self.model) holds the state that outlives one learn(): history, distinct states, counters
     def _on_training_start(self) -> None:
         agent = self.model
         self.game = agent.game
         if self.game is None:
-            raise ValueError("the agent's env has no qcp game model; cannot count explored states")
+            raise ValueError("the agent's env has no qcp game model; cannot count distinct states")
         self.rows_per_team = int(agent.rows_per_team_step)
         self.n_features = self.game.n_features
         formats = [f for f in self.model.logger.output_formats if isinstance(f, TensorBoardOutputFormat)]
@@ -61,10 +63,11 @@ class BenchMetricsCallback(BaseCallback):
         self._start_window()
         last = getattr(agent, "_last_obs", None)
         if last is not None:
-            self._window_new += agent.explored.add_key_rows(self._keys(np.asarray(last)))
+            self._window_new += agent.distinct.add_key_rows(self._keys(np.asarray(last)))
 
     def _start_window(self) -> None:
         self._window_start = time.perf_counter()
+        self._window_cpu = time.process_time()
         self._window_steps = 0
         self._window_reward = 0.0
         self._window_new = 0
@@ -84,13 +87,13 @@ class BenchMetricsCallback(BaseCallback):
         team_steps = len(rewards) // self.rows_per_team
         self._window_steps += team_steps
         self._window_reward += float(rewards.sum()) / self.rows_per_team
-        agent.simulator_steps += team_steps
+        agent.simulator_transitions += team_steps
         keys = [self._keys(new_obs)]
         for i in np.flatnonzero(dones)[:: self.rows_per_team]:
             terminal = infos[i].get("terminal_observation") if i < len(infos) else None
             if terminal is not None:
                 keys.append(self._keys(np.asarray(terminal)[None]))
-        self._window_new += agent.explored.add_key_rows(np.concatenate(keys))
+        self._window_new += agent.distinct.add_key_rows(np.concatenate(keys))
         if self._window_steps >= self.log_every:
             self._close_window()
         return True
@@ -100,20 +103,22 @@ class BenchMetricsCallback(BaseCallback):
             return
         agent = self.model
         agent.iteration += 1
+        agent.cpu_seconds += time.process_time() - self._window_cpu
         entry = {
             "iteration": agent.iteration,
             "timesteps": int(agent.num_timesteps // self.rows_per_team),
             "normalized_reward": self._window_reward / self._window_steps,
-            "explored_states": len(agent.explored),
-            "new_states": self._window_new,
-            "simulator_steps": int(agent.simulator_steps),
+            "distinct_states": len(agent.distinct),
+            "new_distinct_states": self._window_new,
+            "simulator_transitions": int(agent.simulator_transitions),
+            "cpu_seconds": agent.cpu_seconds,
             "iteration_time": time.perf_counter() - self._window_start,
         }
         agent.history.append(entry)
         log_iteration(self.bench_logger, {**entry, "iterations": entry["iteration"]}, entry["timesteps"])
         if self.verbose >= 1:
-            print(f"iteration {entry['iteration']}: reward {entry['normalized_reward']:.3f}, explored "
-                  f"{entry['explored_states']} (+{entry['new_states']}), {entry['iteration_time']:.2f}s")
+            print(f"iteration {entry['iteration']}: reward {entry['normalized_reward']:.3f}, distinct states "
+                  f"{entry['distinct_states']} (+{entry['new_distinct_states']}), {entry['iteration_time']:.2f}s")
         self._start_window()
 
     def _on_training_end(self) -> None:

@@ -71,8 +71,8 @@ def one_run(job: tuple) -> dict:
     test = game.features(game.sample_initial_states(np.random.default_rng(3), 1000))
     agree = np.mean([agreement(agent.policy.q_values(j, test)[0], exact_one_step(game, test, j))
                      for j in range(game.n_agents)])
-    return {"name": name, "seed": seed, "expanded": [h["new_states"] for h in agent.history],
-            "reward": [h["normalized_reward"] for h in agent.history], "simulator_steps": agent.simulator_steps,
+    return {"name": name, "seed": seed, "expanded": [h["new_expanded_states"] for h in agent.history],
+            "reward": [h["normalized_reward"] for h in agent.history], "simulator_transitions": agent.simulator_transitions,
             "agreement": float(agree), "predict": _episodes(agent, "predict", 20), "plan": _episodes(agent, "plan", 6),
             "refit_share": sum(h["refit_time"] for h in agent.history) / sum(h["iteration_time"] for h in agent.history)}
 
@@ -93,8 +93,9 @@ def run(quick: bool = False) -> list[dict]:
             "expanded / vanilla, mean over it. 2+": float(ratio[1:].mean()),
             "largest, it. 2+": float(ratio[1:].max()),
             "reward, last 10 it.": float(np.mean([r["reward"][-10:] for r in runs])),
-            "simulator steps / vanilla": float(np.mean([r["simulator_steps"] for r in runs])
-                                                / np.mean([r["simulator_steps"] for r in by_name["vanilla-UCT"]])),
+            "simulator transitions / vanilla": float(
+                np.mean([r["simulator_transitions"] for r in runs])
+                / np.mean([r["simulator_transitions"] for r in by_name["vanilla-UCT"]])),
             "argmax Q-hat agreement": float(np.mean([r["agreement"] for r in runs])),
             "success by predict": float(np.mean([r["predict"] for r in runs])),
             "success by plan": float(np.mean([r["plan"] for r in runs])),

@@ -220,7 +220,7 @@ def iteration_rows(quick: bool) -> list[dict]:
         model.step_batch = step_clock.wrap(model.step_batch)
         policy._predict_team = predict_clock.wrap(policy._predict_team)
         wall = refit = 0.0
-        steps = agent.simulator_steps
+        steps = agent.simulator_transitions
         for _ in range(measured):
             start = time.perf_counter()
             agent.learn(agent.policy_steps, reset_num_timesteps=False)
@@ -233,8 +233,8 @@ def iteration_rows(quick: bool) -> list[dict]:
             tree = wall - refit - step_clock.seconds - predict_clock.seconds
             row.update(model_steps=step_clock.seconds / wall, q_hat_predictions=predict_clock.seconds / wall,
                        tree=tree / wall)
-        row.update(simulator_steps_per_iteration=(agent.simulator_steps - steps) / measured,
-                   expanded_states_per_iteration=np.mean([h["new_states"] for h in agent.history[-measured:]]))
+        row.update(simulator_steps_per_iteration=(agent.simulator_transitions - steps) / measured,
+                   expanded_states_per_iteration=np.mean([h["new_expanded_states"] for h in agent.history[-measured:]]))
         rows.append(row)
     for row in rows:
         vanilla = next(r for r in rows if r["algo"] == "vanilla-uct" and r["search"] == row["search"])

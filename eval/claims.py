@@ -18,7 +18,8 @@ otherwise. Definitions (also in docs/benchmark.md, "The claims"):
 
 * a run's **final reward** is its normalized reward averaged over the last ``final_iterations``
   iterations;
-* **states expanded per iteration** (``new_states``) from the second iteration on (in the
+* **states expanded per iteration** (``new_expanded_states``, the paper's "explored states";
+  docs/metrics.md) from the second iteration on (in the
   first, Q-hat = 0 and every planner that ranks by it admits every action); a per-seed **ratio**
   is the two algorithms' sums over the same iterations;
 * A's reward is **comparable** to (competitive with) B's when A is not worse than B by more than
@@ -113,7 +114,7 @@ def combine_verdicts(verdicts: Sequence[str]) -> str:
 class Test:
     """One one-sided test of a claim: ``statistic(means) <side> threshold`` (see :func:`paired_bootstrap`)."""
 
-    name: str  # what the statistic is, e.g. "Q-CP / vanilla-UCT explored states"
+    name: str  # what the statistic is, e.g. "Q-CP / vanilla-UCT expanded states"
     quantities: Callable[["_Game", Sequence[int]], dict[str, np.ndarray]]  # per-seed arrays on the given seeds
     statistic: Callable[[Mapping[str, np.ndarray]], Any]
     side: str
@@ -148,9 +149,7 @@ class _Game:
     def expanded(self, algo: str, seeds: Sequence[int]) -> np.ndarray:
         """States expanded in each iteration after the first, shape ``(seeds, iterations - 1)``."""
         rows = self.frame[self.frame["algo"] == algo]
-        # run files from before issue 25 carry the same values twice, also as expanded_states
-        column = "new_states"
-        table = rows.pivot_table(index="seed", columns="iteration", values=column, aggfunc="first").sort_index(axis=1)
+        table = rows.pivot_table(index="seed", columns="iteration", values="new_expanded_states", aggfunc="first").sort_index(axis=1)
         table = table.reindex(list(seeds))
         return table.to_numpy(dtype=float)[:, 1:] if table.shape[1] > 1 else table.to_numpy(dtype=float)
 
@@ -183,8 +182,8 @@ def _states_ratio(a: str, b: str, name: str, side: str, threshold: float, last: 
 
 
 def _fewer_states_total(a: str, b: str, name: str, side: str, threshold: float) -> Test:
-    """Mean over seeds of each seed's ratio of total explored states at the end of the run."""
-    return Test(name, lambda g, s: {"r": g.run_value(a, "explored_states", s) / g.run_value(b, "explored_states", s)},
+    """Mean over seeds of each seed's ratio of total expanded states at the end of the run."""
+    return Test(name, lambda g, s: {"r": g.run_value(a, "expanded_states", s) / g.run_value(b, "expanded_states", s)},
                 lambda m: m["r"], side, threshold)
 
 
@@ -207,92 +206,106 @@ class Claim:
     definition: str
     needs: tuple[str, ...]
     tests: tuple[Test, ...]
+    qcp: str = "qcp"  # the Q-CP row the claim is decided on (the library's, or the paper's qcp-paper)
 
 
-def _coopnav_claims() -> list[Claim]:
+#: the Q-CP rows the claims are decided on: the headline (the library's default Q-hat, the MLP
+#: ensemble) and the paper's own (GMR), each with its label; docs/benchmark.md says why two
+QCP_ROWS = {"qcp": "Q-CP", "qcp-paper": "Q-CP (GMR)"}
+
+
+def _coopnav_claims(q: str, Q: str) -> list[Claim]:
     G, m = COOPNAV, -COMPARABLE_RELATIVE
     return [
-        Claim(G, "coopnav-qcp-reward-comparable-to-vanilla", "Q-CP's reward is comparable to vanilla-UCT's",
-              "(Q-CP - vanilla-UCT) final reward / vanilla-UCT's >= -0.10", ("qcp", "vanilla-uct"),
-              (_relative_difference("qcp", "vanilla-uct", "(Q-CP - vanilla-UCT) / vanilla-UCT reward", ">=", m),)),
-        Claim(G, "coopnav-qcp-fewer-states-than-vanilla", "Q-CP explores remarkably fewer states than vanilla-UCT",
-              "Q-CP / vanilla-UCT explored states (per seed, at the end of the run) <= 0.75", ("qcp", "vanilla-uct"),
-              (_fewer_states_total("qcp", "vanilla-uct", "Q-CP / vanilla-UCT explored states", "<=",
+        Claim(G, "coopnav-qcp-reward-comparable-to-vanilla", f"{Q}'s reward is comparable to vanilla-UCT's",
+              f"({Q} - vanilla-UCT) final reward / vanilla-UCT's >= -0.10", (q, "vanilla-uct"),
+              (_relative_difference(q, "vanilla-uct", f"({Q} - vanilla-UCT) / vanilla-UCT reward", ">=", m),)),
+        Claim(G, "coopnav-qcp-fewer-states-than-vanilla", f"{Q} explores remarkably fewer states than vanilla-UCT",
+              f"{Q} / vanilla-UCT expanded states (per seed, at the end of the run) <= 0.75", (q, "vanilla-uct"),
+              (_fewer_states_total(q, "vanilla-uct", f"{Q} / vanilla-UCT expanded states", "<=",
                                    REMARKABLY_FEWER),)),
-        Claim(G, "coopnav-td-fewer-states-than-qcp", "TD-search explores fewer states than Q-CP",
-              "TD-search / Q-CP explored states < 1", ("td-search", "qcp"),
-              (_fewer_states_total("td-search", "qcp", "TD-search / Q-CP explored states", "<", 1.0),)),
-        Claim(G, "coopnav-td-reward-comparable-to-qcp", "TD-search's reward is comparable to Q-CP's",
-              "(TD-search - Q-CP) final reward / Q-CP's >= -0.10", ("td-search", "qcp"),
-              (_relative_difference("td-search", "qcp", "(TD-search - Q-CP) / Q-CP reward", ">=", m),)),
+        Claim(G, "coopnav-td-fewer-states-than-qcp", f"TD-search explores fewer states than {Q}",
+              f"TD-search / {Q} expanded states < 1", ("td-search", q),
+              (_fewer_states_total("td-search", q, f"TD-search / {Q} expanded states", "<", 1.0),)),
+        Claim(G, "coopnav-td-reward-comparable-to-qcp", f"TD-search's reward is comparable to {Q}'s",
+              f"(TD-search - {Q}) final reward / {Q}'s >= -0.10", ("td-search", q),
+              (_relative_difference("td-search", q, f"(TD-search - {Q}) / {Q} reward", ">=", m),)),
         Claim(G, "coopnav-random-few-states", "random-UCT explores a low number of states",
-              "random-UCT / vanilla-UCT explored states < 1", ("random-uct", "vanilla-uct"),
-              (_fewer_states_total("random-uct", "vanilla-uct", "random-UCT / vanilla-UCT explored states", "<",
+              "random-UCT / vanilla-UCT expanded states < 1", ("random-uct", "vanilla-uct"),
+              (_fewer_states_total("random-uct", "vanilla-uct", "random-UCT / vanilla-UCT expanded states", "<",
                                    1.0),)),
         Claim(G, "coopnav-random-poor-reward", "random-UCT performs poorly",
-              "(random-UCT - X) final reward / X's < -0.10 for X = Q-CP, vanilla-UCT, TD-search",
-              ("random-uct", "qcp", "vanilla-uct", "td-search"),
+              f"(random-UCT - X) final reward / X's < -0.10 for X = {Q}, vanilla-UCT, TD-search",
+              ("random-uct", q, "vanilla-uct", "td-search"),
               tuple(_relative_difference("random-uct", x, f"(random-UCT - {label}) / {label} reward", "<", m)
-                    for x, label in (("qcp", "Q-CP"), ("vanilla-uct", "vanilla-UCT"), ("td-search", "TD-search")))),
+                    for x, label in ((q, Q), ("vanilla-uct", "vanilla-UCT"), ("td-search", "TD-search")))),
     ]
 
 
-def _handover_claims() -> list[Claim]:
+def _handover_claims(q: str, Q: str) -> list[Claim]:
     G = HANDOVER
 
     def lower(algo: str, label: str) -> tuple[Test, ...]:
         return tuple(_difference(algo, x, "final_reward", f"{label} - {xl} final reward", "<")
-                     for x, xl in (("qcp", "Q-CP"), ("vanilla-uct", "vanilla-UCT")))
+                     for x, xl in ((q, Q), ("vanilla-uct", "vanilla-UCT")))
 
     return [
         Claim(G, "handover-vanilla-competitive", "vanilla-UCT has competitive reward values",
-              "(vanilla-UCT - Q-CP) final reward / Q-CP's >= -0.10", ("vanilla-uct", "qcp"),
-              (_relative_difference("vanilla-uct", "qcp", "(vanilla-UCT - Q-CP) / Q-CP reward", ">=",
+              f"(vanilla-UCT - {Q}) final reward / {Q}'s >= -0.10", ("vanilla-uct", q),
+              (_relative_difference("vanilla-uct", q, f"(vanilla-UCT - {Q}) / {Q} reward", ">=",
                                     -COMPARABLE_RELATIVE),)),
-        Claim(G, "handover-qcp-under-45pct-states", "Q-CP expands under about 45% of vanilla-UCT's nodes since "
-              "the first iterations", "the largest over iterations 2.. of Q-CP / vanilla-UCT states expanded in the "
-              "iteration (mean over seeds of the per-seed ratios) <= 0.50", ("qcp", "vanilla-uct"),
-              (_worst_iteration_ratio("qcp", "vanilla-uct", "worst iteration's Q-CP / vanilla-UCT expanded states",
+        Claim(G, "handover-qcp-under-45pct-states", f"{Q} expands under about 45% of vanilla-UCT's nodes since "
+              f"the first iterations", f"the largest over iterations 2.. of {Q} / vanilla-UCT states expanded in the "
+              "iteration (mean over seeds of the per-seed ratios) <= 0.50", (q, "vanilla-uct"),
+              (_worst_iteration_ratio(q, "vanilla-uct", f"worst iteration's {Q} / vanilla-UCT expanded states",
                                       "<=", 0.45 + ABOUT_SLACK),)),
         Claim(G, "handover-td-lower-reward", "TD-search reports a lower reward",
-              "TD-search - Q-CP and TD-search - vanilla-UCT final reward < 0", ("td-search", "qcp", "vanilla-uct"),
+              f"TD-search - {Q} and TD-search - vanilla-UCT final reward < 0", ("td-search", q, "vanilla-uct"),
               lower("td-search", "TD-search")),
         Claim(G, "handover-random-lower-reward", "random-UCT reports a lower reward",
-              "random-UCT - Q-CP and random-UCT - vanilla-UCT final reward < 0", ("random-uct", "qcp", "vanilla-uct"),
+              f"random-UCT - {Q} and random-UCT - vanilla-UCT final reward < 0", ("random-uct", q, "vanilla-uct"),
               lower("random-uct", "random-UCT")),
     ]
 
 
-def _door_claims() -> list[Claim]:
+def _door_claims(q: str, Q: str) -> list[Claim]:
     G = DOOR
     return [
-        Claim(G, "door-qcp-60pct-fewer-states", "Q-CP explores about 60% fewer states than vanilla-UCT in the last "
-              "iterations", "Q-CP / vanilla-UCT states expanded over the last iterations (per seed) <= 0.45, i.e. "
-              "at least 55 % fewer", ("qcp", "vanilla-uct"),
-              (_states_ratio("qcp", "vanilla-uct", "Q-CP / vanilla-UCT expanded states, last iterations", "<=",
+        Claim(G, "door-qcp-60pct-fewer-states", f"{Q} explores about 60% fewer states than vanilla-UCT in the last "
+              "iterations", f"{Q} / vanilla-UCT states expanded over the last iterations (per seed) <= 0.45, i.e. "
+              "at least 55 % fewer", (q, "vanilla-uct"),
+              (_states_ratio(q, "vanilla-uct", f"{Q} / vanilla-UCT expanded states, last iterations", "<=",
                              1 - (0.60 - ABOUT_SLACK), last=True),)),
         Claim(G, "door-td-fails", "TD-search fails to pass the door (no competitive policy)",
               f"TD-search's searches get both robots through the door and home in <= {TD_FAILS_SUCCESS:.0%} of "
-              "their episodes (mean over seeds of the per-seed success by plan), and less often than Q-CP's",
-              ("td-search", "qcp"),
+              f"their episodes (mean over seeds of the per-seed success by plan), and less often than {Q}'s",
+              ("td-search", q),
               (_success("td-search", "TD-search success by plan", "<=", TD_FAILS_SUCCESS),
-               _difference("qcp", "td-search", "plan_success_rate", "Q-CP - TD-search success by plan", ">"))),
+               _difference(q, "td-search", "plan_success_rate", f"{Q} - TD-search success by plan", ">"))),
     ]
 
 
-def all_claims() -> list[Claim]:
-    return _coopnav_claims() + _handover_claims() + _door_claims()
+def all_claims(qcp: str = "qcp") -> list[Claim]:
+    """The paper's claims decided on the Q-CP row ``qcp`` (one of :data:`QCP_ROWS`); for the paper's
+    ``qcp-paper`` only the claims that name Q-CP (the others are the headline's)."""
+    if qcp not in QCP_ROWS:
+        raise ValueError(f"claims are decided on one of the Q-CP rows {sorted(QCP_ROWS)}, not {qcp!r}")
+    claims = [dataclasses.replace(c, qcp=qcp) for make in (_coopnav_claims, _handover_claims, _door_claims)
+              for c in make(qcp, QCP_ROWS[qcp])]
+    return claims if qcp == "qcp" else [c for c in claims if qcp in c.needs]
 
 
 def check_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int) -> list[dict[str, Any]]:
     """Evaluate every claim whose game was run: a three-way verdict with each test's estimate,
     paired 95 % interval and number of seeds, or NOT EVALUATED when the game or an algorithm it
-    needs is missing."""
+    needs is missing. The headline claims are decided on ``qcp``; when the paper's ``qcp-paper``
+    ran, its claims follow (``"qcp": "qcp-paper"`` in each result)."""
     env_of_game = frame.groupby("game")["env"].first().to_dict()
+    claims = all_claims() + (all_claims("qcp-paper") if "qcp-paper" in set(frame["algo"]) else [])
     results = []
-    for c in all_claims():
+    for c in claims:
         games = [g for g, e in env_of_game.items() if e == c.game]
-        out = {"id": c.id, "claim": c.claim, "definition": c.definition, "env": c.game}
+        out = {"id": c.id, "qcp": c.qcp, "claim": c.claim, "definition": c.definition, "env": c.game}
         if not games:
             results.append({**out, "verdict": NOT_EVALUATED, "reason": "game not run", "tests": []})
             continue
@@ -308,6 +321,11 @@ def check_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int)
         results.append({**out, "game": gk, "verdict": combine_verdicts([t["verdict"] for t in tests]),
                         "seeds": len(seeds), "tests": _plain(tests)})
     return results
+
+
+def headline(results: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The claims decided on the headline Q-CP row (results of files from before issue 36 name none)."""
+    return [r for r in results if r.get("qcp", "qcp") == "qcp"]
 
 
 def _plain(x: Any) -> Any:
@@ -340,19 +358,32 @@ def verdict_counts(results: Sequence[Mapping[str, Any]]) -> dict[str, int]:
     return {v: sum(r["verdict"] == v for r in results) for v in VERDICTS if any(r["verdict"] == v for r in results)}
 
 
-def claims_markdown(results: list[dict[str, Any]], header: str = "") -> str:
-    counts = verdict_counts(results)
-    summary = ", ".join(f"{n} {v}" for v, n in counts.items())
-    lines = ([header, ""] if header else []) + [
-        "## The paper's claims", "",
-        f"{len(results)} claims: {summary}. Each test is a paired 95 % bootstrap interval over the seeds "
-        "(HELD: the interval is on the claimed side of the threshold; NOT HELD: on the other; INCONCLUSIVE: "
-        "it straddles it; definitions: docs/benchmark.md, eval/claims.py).", "",
-        "| game | claim | verdict | seeds | test | measured (estimate [95 % interval]) |", "|---|---|---|---|---|---|"]
+def _claims_table(results: Sequence[Mapping[str, Any]]) -> list[str]:
+    lines = ["| game | claim | verdict | seeds | test | measured (estimate [95 % interval]) |", "|---|---|---|---|---|---|"]
     for r in results:
         measured = "; ".join(_test_text(t) for t in r["tests"]) or r.get("reason", "")
         lines.append(f"| {r.get('game', r['env'])} | {r['claim']} | **{r['verdict']}** | {r.get('seeds', '')} | "
                      f"{r['definition']} | {measured} |")
+    return lines
+
+
+def _counted(results: Sequence[Mapping[str, Any]]) -> str:
+    return f"{len(results)} claims: " + ", ".join(f"{n} {v}" for v, n in verdict_counts(results).items())
+
+
+def claims_markdown(results: list[dict[str, Any]], header: str = "") -> str:
+    main = headline(results)
+    paper = [r for r in results if r.get("qcp", "qcp") == "qcp-paper"]
+    lines = ([header, ""] if header else []) + [
+        "## The paper's claims", "",
+        f"{_counted(main)}. Each test is a paired 95 % bootstrap interval over the seeds "
+        "(HELD: the interval is on the claimed side of the threshold; NOT HELD: on the other; INCONCLUSIVE: "
+        "it straddles it; definitions: docs/benchmark.md, eval/claims.py).", "", *_claims_table(main)]
+    if paper:
+        lines += ["", "### The same claims on the paper's Q-CP (GMR)", "",
+                  f"{_counted(paper)}: the claims that name Q-CP, decided on `qcp-paper` (the paper's Gaussian "
+                  "Mixture Regression Q-hat) instead of the headline `qcp` (the library's default, an MLP ensemble; "
+                  "docs/benchmark.md, \"Which Q-CP\").", "", *_claims_table(paper)]
     return "\n".join(lines) + "\n"
 
 
@@ -363,5 +394,5 @@ def write_claims(results: list[dict[str, Any]], out: pathlib.Path, header: str =
     return text
 
 
-__all__ = ["check_claims", "write_claims", "claims_markdown", "all_claims", "paired_bootstrap", "one_sided_verdict",
+__all__ = ["check_claims", "write_claims", "claims_markdown", "all_claims", "headline", "QCP_ROWS", "paired_bootstrap", "one_sided_verdict",
            "combine_verdicts", "verdict_counts", "HELD", "NOT_HELD", "INCONCLUSIVE", "NOT_EVALUATED", "VERDICTS"]

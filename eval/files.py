@@ -22,7 +22,7 @@ import secrets
 from typing import TYPE_CHECKING, Any
 
 from eval.configs import ConfigError
-from qcp_agents.metrics import HISTORY_KEYS
+from qcp_envs.metrics import SHARED_KEYS
 
 if TYPE_CHECKING:  # for the annotations only
     from eval.runs import RunSpec
@@ -117,7 +117,7 @@ def is_timing_column(name: str) -> bool:
 #: the columns that name the run
 RUN_COLUMNS = ["game", "env", "algo", "seed", "run_seed", "spec_hash"]
 #: columns every run CSV has, with a value in every row (the learners have no dataset_size)
-REQUIRED_COLUMNS = [*RUN_COLUMNS, *HISTORY_KEYS, "wall_time", "run_time", "cpu_time", "timesteps_budget",
+REQUIRED_COLUMNS = [*RUN_COLUMNS, *SHARED_KEYS, "wall_time", "run_time", "cpu_time", "timesteps_budget",
                     "n_iterations"]
 #: evaluation columns of the final row, each with a value when its episodes were played
 EPISODE_COLUMNS = {"eval": ["eval_success_rate", "eval_episodes", "eval_reward", "eval_length"],

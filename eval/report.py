@@ -5,19 +5,25 @@ Per game (PNG, matplotlib Agg):
 * ``<game>_reward.png``: normalized reward per iteration, mean over seeds (dotted line) with a
   +-1 std band (clipped to [0, 1]), one colour per algorithm (Figs. 2a-4a); ``smooth=k`` averages
   each seed's curve over its last k iterations first;
-* ``<game>_states.png``: bars of the total explored states after each iteration (mean over seeds),
-  one bar per algorithm per iteration: the states known before the iteration in the algorithm's
-  colour, the states new in it as a light top of the same colour (Figs. 2b-4b);
-* ``<game>_reward_vs_states.png``: normalized reward against explored states (the trade-off);
-* ``<game>_per_seed.png``: every seed's success rate and states ratio to vanilla-UCT as dots, so a
-  bimodal result (runs that always pass and runs that never do) reads as one.
+* ``<game>_states.png``: the planners' expanded states (the paper's "explored states") after each
+  iteration (mean over seeds), one bar per planner per iteration: those of the earlier iterations
+  in the planner's colour, those of the iteration as a light top of the same colour (Figs. 2b-4b);
+* ``<game>_reward_vs_expanded.png``: the planners' normalized reward against expanded states (the
+  paper's trade-off; a learner expands nothing, so it has no point here);
+* ``<game>_reward_vs_transitions.png`` and ``<game>_reward_vs_cpu.png``: every algorithm's
+  normalized reward against the simulator transitions it caused and against the CPU seconds it
+  spent learning, the two axes on which planners and learners measure the same thing
+  (docs/metrics.md);
+* ``<game>_per_seed.png``: every seed's success rate and expanded-states ratio to vanilla-UCT as
+  dots, so a bimodal result (runs that always pass and runs that never do) reads as one.
 
 ``results.md`` / ``results.csv``: per game and algorithm, over seeds, the mean, the interquartile
 mean (IQM) and a 95% percentile bootstrap interval over seeds (fixed seed; docs/benchmark.md,
 "Intervals") of the final normalized reward (mean over the last ``final_iterations`` iterations of
-each run), explored states, simulator steps, wall time and the success rates (the seed is the
-unit: the episodes of one seed share its Q-hat, so they are not independent), and how many runs
-never succeeded. ``per_seed.csv``: one row per run with its success and states ratio.
+each run), expanded states (planners), distinct states, simulator transitions, CPU seconds, wall
+time and the success rates (the seed is the unit: the episodes of one seed share its Q-hat, so they
+are not independent), and how many runs never succeeded. ``per_seed.csv``: one row per run with its
+success and expanded-states ratio. Every metric is defined once, in :mod:`qcp_envs.metrics`.
 """
 
 from __future__ import annotations
@@ -39,8 +45,10 @@ from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 METRICS = {
     "final_reward": "final normalized reward",
     "episode_reward": "episode reward",
-    "explored_states": "explored states",
-    "simulator_steps": "simulator steps",
+    "expanded_states": "expanded states (planners)",
+    "distinct_states": "distinct states",
+    "simulator_transitions": "simulator transitions",
+    "cpu_seconds": "CPU s learning",
     "wall_time": "wall time (s)",
 }
 PALETTE = {"qcp": "tab:red", "td-search": "tab:green", "vanilla-uct": "tab:blue", "random-uct": "tab:orange",
@@ -149,8 +157,10 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
         last = g.iloc[-1]
         row = {"game": game, "algo": algo, "seed": seed,
                "final_reward": float(g["normalized_reward"].iloc[-k:].mean()),
-               "explored_states": float(last["explored_states"]),
-               "simulator_steps": float(last["simulator_steps"]),
+               "expanded_states": float(last.get("expanded_states", math.nan)),  # NaN: a learner's
+               "distinct_states": float(last["distinct_states"]),
+               "simulator_transitions": float(last["simulator_transitions"]),
+               "cpu_seconds": float(last["cpu_seconds"]),
                "wall_time": float(last.get("run_time", g["iteration_time"].sum())),
                "iterations": len(g)}
         for col in ("eval_success_rate", "eval_episodes", "eval_reward", "plan_success_rate", "plan_episodes",
@@ -179,21 +189,16 @@ STATES_BASELINE = "vanilla-uct"
 
 def searched_states(frame: pd.DataFrame) -> pd.Series | None:
     """The states a planner's searches expanded in each iteration (the paper's count), NaN on a
-    learner's rows: ``new_states`` where the row is a planner's (it has ``nodes_expanded``); run
-    files from before issue 25 carry the same values as ``expanded_states``."""
-    if "expanded_states" in frame:
-        return frame["expanded_states"]
-    if "nodes_expanded" in frame:
-        return frame["new_states"].where(frame["nodes_expanded"].notna())
-    return None
+    learner's rows; None when no planner ran."""
+    return frame["new_expanded_states"] if "new_expanded_states" in frame else None
 
 
 def per_seed_table(frame: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     """One row per run: its final reward, episode reward, success (and how it was acted), total
-    explored states and ``states_ratio``: the states its searches expanded after the first
+    expanded and distinct states and ``states_ratio``: the states its searches expanded after the first
     iteration over vanilla-UCT's on the same seed (planners; NaN for learners and references)."""
     keep = ["game", "algo", "seed", "final_reward", "episode_reward", "success", "success_by", "plan_success_rate",
-            "eval_success_rate", "explored_states"]
+            "eval_success_rate", "expanded_states", "distinct_states"]
     table = runs[[c for c in keep if c in runs]].copy()
     expanded = pd.Series(dtype=float)
     searched = searched_states(frame)
@@ -250,7 +255,7 @@ def _fmt(mean: float, lo: float, hi: float, digits: int) -> str:
 SUCCESS_RATES = {"eval_success_rate": ("eval_episodes", "success by predict (greedy policy)"),
                  "plan_success_rate": ("plan_episodes", "success by plan (searches)")}
 #: metrics whose IQM gets a column of its own next to the mean in results.md (all are in results.csv)
-IQM_COLUMNS = ("final_reward", "explored_states")
+IQM_COLUMNS = ("final_reward", "expanded_states")
 
 
 def reference_fractions(summary: pd.DataFrame) -> pd.Series:
@@ -262,7 +267,8 @@ def reference_fractions(summary: pd.DataFrame) -> pd.Series:
 
 
 def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
-    digits = {"final_reward": 3, "episode_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1,
+    digits = {"final_reward": 3, "episode_reward": 3, "expanded_states": 0, "distinct_states": 0,
+              "simulator_transitions": 0, "cpu_seconds": 1, "wall_time": 1,
               "eval_success_rate": 2, "plan_success_rate": 2}
     metrics = [m for m in digits if f"{m}_mean" in summary]
     fraction = reference_fractions(summary) if "episode_reward_mean" in summary else None
@@ -357,16 +363,16 @@ def plot_reward(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1,
 
 
 def plot_states(ax, g: pd.DataFrame, algos: Sequence[str]) -> None:
-    """Explored states after each iteration (mean over seeds), one bar per algorithm: the states
-    known before the iteration in the algorithm's colour, the new ones as a light top of it."""
+    """Expanded states after each iteration (mean over seeds), one bar per planner: those of the
+    earlier iterations in the planner's colour, those of the iteration as a light top of it."""
     from matplotlib.patches import Patch
     from matplotlib.ticker import MaxNLocator
 
     width = 0.8 / max(len(algos), 1)
     for i, algo in enumerate(algos):
         a = g[g["algo"] == algo]
-        total = _by_iteration(a, "explored_states")["mean"]
-        new = _by_iteration(a, "new_states")["mean"].reindex(total.index).fillna(0.0).clip(upper=total)
+        total = _by_iteration(a, "expanded_states")["mean"]
+        new = _by_iteration(a, "new_expanded_states")["mean"].reindex(total.index).fillna(0.0).clip(upper=total)
         x = total.index.to_numpy(dtype=float) + (i - (len(algos) - 1) / 2) * width
         c = _colour(algo, i)
         ax.bar(x, total - new, width, color=c, label=algo)
@@ -375,14 +381,22 @@ def plot_states(ax, g: pd.DataFrame, algos: Sequence[str]) -> None:
     handles.append(Patch(facecolor=_light("0.3"), edgecolor="0.3", linewidth=0.4))
     names.append("light top: new in the iteration")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set(xlabel="iteration", ylabel="explored states")
+    ax.set(xlabel="iteration", ylabel="expanded states")
     _legend_outside(ax, handles, names)
     ax.grid(alpha=0.3, axis="y")
 
 
-def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1) -> None:
-    """Normalized reward (mean over seeds) against explored states; a log axis with ticks at 1, 2
-    and 5 per decade when the counts span a decade or more, a linear one otherwise."""
+#: the x axes of the reward curves: figure kind -> (history column, axis label)
+REWARD_AXES = {"reward_vs_expanded": ("expanded_states", "expanded states"),
+               "reward_vs_transitions": ("simulator_transitions", "simulator transitions"),
+               "reward_vs_cpu": ("cpu_seconds", "CPU seconds learning")}
+
+
+def plot_reward_vs(ax, g: pd.DataFrame, algos: Sequence[str], column: str = "expanded_states", smooth: int = 1,
+                   label: str | None = None) -> None:
+    """Normalized reward (mean over seeds) against ``column`` (a count or CPU seconds, mean over
+    seeds); a log axis with ticks at 1, 2 and 5 per decade when the values span a decade or more,
+    a linear one otherwise."""
     from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
     g = g.assign(normalized_reward=smoothed(g, "normalized_reward", smooth)) if smooth > 1 else g
@@ -390,7 +404,7 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
     for i, algo in enumerate(algos):
         a = g[g["algo"] == algo]
         r = _by_iteration(a, "normalized_reward")
-        st = _by_iteration(a, "explored_states")
+        st = _by_iteration(a, column)
         c = _colour(algo, i)
         ax.plot(st["mean"], r["mean"], "-o", ms=3, color=c, label=algo)
         # the direction of the curve: an open circle at the first iteration, a filled diamond at the last
@@ -405,8 +419,8 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
         ax.xaxis.set_minor_formatter(NullFormatter())
     else:
         ax.xaxis.set_major_locator(MaxNLocator(nbins=6))
-    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}"))
-    ax.set(xlabel="explored states (open circle: first iteration, diamond: last)", ylabel="normalized reward")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}" if abs(v) >= 10 or v == 0 else f"{v:g}"))
+    ax.set(xlabel=f"{label or column} (open circle: first iteration, diamond: last)", ylabel="normalized reward")
     _legend_outside(ax)
     ax.grid(alpha=0.3)
 
@@ -459,10 +473,13 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
             ("reward", (8.5, 3.6), lambda ax: plot_reward(ax, g, algos, smooth, (references or {}).get(game)),
              f"{label}: normalized reward (mean +- std over {n_seeds} seeds{smoothing})"),
             ("states", (min(16, max(8.5, 0.08 * g["iteration"].nunique() * len(planners))), 3.8),
-             lambda ax: plot_states(ax, g, planners), f"{label}: explored states of the planners (mean over seeds)"),
-            ("reward_vs_states", (8.5, 3.6), lambda ax: plot_reward_vs_states(ax, g, algos, smooth),
-             f"{label}: reward against explored states{smoothing}"),
+             lambda ax: plot_states(ax, g, planners), f"{label}: expanded states of the planners (mean over seeds)"),
         ]
+        for kind, (column, axis) in REWARD_AXES.items():
+            shown = planners if column == "expanded_states" else algos
+            whose = " (planners)" if column == "expanded_states" else ""
+            panels.append((kind, (8.5, 3.6), lambda ax, c=column, s=shown, x=axis: plot_reward_vs(ax, g, s, c, smooth, x),
+                           f"{label}: reward against {axis}{whose}{smoothing}"))
         for kind, size, draw, title in panels:
             fig, ax = plt.subplots(figsize=size)
             draw(ax)
@@ -529,7 +546,7 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
 #: docs/results/, from which :func:`render_report` writes results.md and claims.md again)
 SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json")
 #: the figures of a game, in the order results.md shows them
-FIGURE_KINDS = ("reward", "states", "reward_vs_states", "per_seed")
+FIGURE_KINDS = ("reward", "states", *REWARD_AXES, "per_seed")
 
 
 def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence[str], labels: Mapping[str, str],
@@ -592,7 +609,14 @@ def _previous_invocations(out: pathlib.Path) -> list[dict[str, Any]]:
 
 
 def run_header(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
-    """The first line of results.md and claims.md: what kind of run this is, on which seeds."""
+    """The first line of results.md and claims.md: what kind of run this is, on which seeds, and what
+    was done to its files after the run (experiment.json's ``amended``, e.g. columns renamed)."""
+    header = _run_kind(experiment, seeds)
+    amended = experiment.get("amended")
+    return f"{header} *Amended after the run:* {amended}" if isinstance(amended, str) and amended else header
+
+
+def _run_kind(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
     from eval.configs import describe_seeds, run_seed_set, seed_sets
 
     config = experiment.get("config") or {}
@@ -630,7 +654,7 @@ def per_seed_markdown(seeds: pd.DataFrame, labels: Mapping[str, str]) -> str:
         order = list(dict.fromkeys(g["algo"]))
         first = g.sort_values("seed")["seed"].astype(int)
         lines += [f"**{labels.get(game, game)}** (seeds {first.min()}..{first.max()} in order)", "",
-                  "| algorithm | success by | success per seed | runs that never succeed | states / vanilla-UCT's per seed |",
+                  "| algorithm | success by | success per seed | runs that never succeed | expanded states / vanilla-UCT's per seed |",
                   "|---|---|---|---|---|"]
         for algo in order:
             r = g[g["algo"] == algo].sort_values("seed")
@@ -663,7 +687,8 @@ def render_report(folder: pathlib.Path) -> str:
             "Means over seeds with 95 % percentile bootstrap intervals over seeds (10,000 resamples, fixed seed; "
             "the seed is the unit, success rates included); IQM = interquartile mean over seeds "
             "(docs/benchmark.md, \"Intervals\"). Final normalized reward = mean over the last iterations of each run; "
-            "explored states and simulator steps at the end of the run; wall time = the run's time in its worker; "
+            "expanded states (planners: the paper's count), distinct states, simulator transitions and CPU seconds "
+            "learning at the end of the run (docs/metrics.md defines each); wall time = the run's time in its worker; "
             "success by plan = the episodes acted by a planner's searches, by predict = by the greedy policy.", "",
             markdown_table(summary, labels), ""]
     if "reference" in summary and summary["reference"].notna().any():
@@ -696,6 +721,6 @@ def render_report(folder: pathlib.Path) -> str:
 
 
 __all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table",
-           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs_states", "plot_per_seed", "smoothed",
+           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs", "plot_per_seed", "smoothed",
            "write_report", "render_report", "run_header", "per_seed_table", "run_success", "timing_summary",
            "SMALL_OUTPUTS", "FIGURE_KINDS"]

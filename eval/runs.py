@@ -22,7 +22,7 @@ import time
 from typing import Any, Iterable, Mapping, Sequence
 
 from eval.configs import ConfigError, algorithm_settings, run_seeds
-from qcp_agents.metrics import HISTORY_KEYS
+from qcp_envs.metrics import SHARED_KEYS
 from qcp_envs.checks import check_file_name
 
 
@@ -304,8 +304,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     wall = 0.0
     for row in history:
         wall += float(row.get("iteration_time", 0.0))
-        rec = {**base, **{k: row.get(k, np.nan) for k in HISTORY_KEYS},
-               **{k: v for k, v in row.items() if k not in HISTORY_KEYS}, "wall_time": wall}
+        rec = {**base, **{k: row.get(k, np.nan) for k in SHARED_KEYS},
+               **{k: v for k, v in row.items() if k not in SHARED_KEYS}, "wall_time": wall}
         records.append(rec)
     for rec in records:
         rec.update(extra)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 import os
 import pathlib
 import time
@@ -40,7 +41,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from qcp_agents.config import LearningConfig, RolloutConfig
 from qcp_agents.dataset import AggregatedDataset, InputCodes, q_learning_targets
 from qcp_agents.expansion import ExpansionRule
-from qcp_agents.metrics import ExploredStates, log_iteration
+from qcp_agents.metrics import log_iteration
 from qcp_agents.migration import KEYWORD_MOVES, REMOVED_KEYWORDS, moved_keywords_message, upgrade_keywords
 from qcp_agents.policies import AgentQFunction, GMMPolicy, MlpPolicy, QPolicy
 from qcp_agents.serialization import ModelFileError, decode, encode, excerpt, read_model_file, write_model_file
@@ -48,15 +49,41 @@ from qcp_agents.compiled_search import CompiledUCTSearch
 from qcp_agents.uct import Edge, SearchConfig
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
+from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id, make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
-#: the model file format: 3 is data only (qcp_agents.serialization) with the settings of issue 25;
-#: 2 (the same data, the earlier keywords) loads with the behaviour it was saved with or is refused
-#: when it used a removed knob; 1, SB3's pickling zip, is refused
-FORMAT_TAG = "qcp-bench/uct-planner/3"
+#: the model file format: 4 is data only (qcp_agents.serialization) with the settings of issue 25
+#: and the metrics of issue 36 (qcp_envs.metrics); 3 (the earlier metrics' names) loads with its
+#: history renamed (:func:`_upgrade_metrics`); 2 (the same data, the earlier keywords) loads with
+#: the behaviour it was saved with or is refused when it used a removed knob; 1, SB3's pickling
+#: zip, is refused
+FORMAT_TAG = "qcp-bench/uct-planner/4"
+FORMAT_V3 = "qcp-bench/uct-planner/3"
 FORMAT_V2 = "qcp-bench/uct-planner/2"
+#: the history keys of formats 2 and 3 that issue 36 renamed (their counts are the same)
+_RENAMED_METRICS = {"explored_states": "expanded_states", "new_states": "new_expanded_states",
+                    "simulator_steps": "simulator_transitions"}
+
+
+def _upgrade_metrics(attributes: dict[str, Any]) -> dict[str, Any]:
+    """A format-2 or -3 planner's counters and history under today's metric names. What those
+    versions did not count is NaN: CPU seconds, and the distinct states (their ``distinct_states``
+    counted the expanded successors alone; the file's set of those keys is where today's count
+    goes on from)."""
+    attributes = dict(attributes)
+    if "simulator_steps" in attributes:
+        attributes["simulator_transitions"] = attributes.pop("simulator_steps")
+    attributes["cpu_seconds"] = math.nan
+    history = attributes.get("history", [])
+    if isinstance(history, list) and all(isinstance(entry, dict) for entry in history):  # else refused on load
+        attributes["history"] = [
+            {**{_RENAMED_METRICS.get(k, k): v for k, v in entry.items() if k != "distinct_states"},
+             "distinct_states": math.nan, "new_distinct_states": math.nan, "cpu_seconds": math.nan}
+            for entry in history]
+    return attributes
+
 
 def _planner_keywords(cls: type) -> list[str]:
     """The keywords a planner class takes (its own and its bases' up to UCTPlanner)."""
@@ -87,19 +114,19 @@ def model_file_missing(path) -> bool:
 class _IterationTally:
     """What one iteration's searches and steps add up to, until the iteration is closed."""
 
-    expanded_keys: list = dataclasses.field(default_factory=list)
+    visited_keys: list = dataclasses.field(default_factory=list)  # every state a transition produced
     expanded: int = 0  # the paper's count: each expanded node's distinct successors
     expansions: int = 0
-    steps: int = 0  # simulator steps: the searches' and the executed ones
+    transitions: int = 0  # simulator transitions: the searches' and the executed ones
     refit_time: float = 0.0
     rewards: list = dataclasses.field(default_factory=list)
     successes: int = 0
 
     def add(self, result) -> None:
-        self.expanded_keys.extend(result.expanded_keys)
+        self.visited_keys.extend(result.expanded_keys if result.visited_keys is None else result.visited_keys)
         self.expanded += result.expanded_states
         self.expansions += result.nodes_expanded
-        self.steps += result.simulator_steps
+        self.transitions += result.simulator_steps
 
 
 class UCTPlanner(BaseAlgorithm):
@@ -198,10 +225,11 @@ class UCTPlanner(BaseAlgorithm):
                                             **self.policy_kwargs)
         if not hasattr(self, "datasets"):  # a fresh agent: nothing learned yet
             self.datasets = [AggregatedDataset(n_features) for _ in range(n_agents)]
-            self.explored = ExploredStates()
+            self.distinct = DistinctStates()
             self.expanded_total = 0
             self.iteration = 0
-            self.simulator_steps = 0
+            self.simulator_transitions = 0
+            self.cpu_seconds = 0.0
             self.history: list[dict[str, float]] = []
             self._completed_timesteps = 0
         self._search = CompiledUCTSearch(self.game, self.search_config, self.rule) if self.game is not None else None
@@ -300,8 +328,9 @@ class UCTPlanner(BaseAlgorithm):
                 log_iteration(self.logger, {**self.history[-1], "iterations": self.iteration}, self.num_timesteps)
             if self.verbose >= 1:
                 h = self.history[-1]
-                print(f"iteration {self.iteration}: reward {h['normalized_reward']:.3f}, "
-                      f"explored {h['explored_states']:.0f} (+{h['new_states']:.0f}), {h['iteration_time']:.2f}s")
+                print(f"iteration {self.iteration}: reward {h['normalized_reward']:.3f}, expanded "
+                      f"{h['expanded_states']:.0f} (+{h['new_expanded_states']:.0f}), distinct states "
+                      f"{h['distinct_states']:.0f}, {h['iteration_time']:.2f}s")
             # the iteration is committed (and logged): the one point where a saved agent holds
             # exactly num_timesteps (== _completed_timesteps); checkpoint callbacks save here
             callback.on_rollout_end()
@@ -314,12 +343,13 @@ class UCTPlanner(BaseAlgorithm):
     def _run_iteration(self, callback: BaseCallback) -> bool:
         """One iteration of Alg. 1 (T team steps, each searched by every agent, then executed).
         Returns False when a callback asked to stop."""
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         iteration = self.iteration + 1
         rng = self._iteration_rng(iteration)
         self.env.seed(int(rng.integers(2**31)))
         self._last_obs = self.env.reset()
         tally = _IterationTally()
+        tally.visited_keys.extend(self._state_keys(self._last_obs))  # the start state
         samples: list[list] = [[] for _ in range(self.policy.n_agents)]
         executed: list[tuple] = []  # (state, executed joint action, reward, episode ended, features after or None)
         keep_going = True
@@ -329,7 +359,10 @@ class UCTPlanner(BaseAlgorithm):
             new_obs, rewards, dones, infos = self.env.step(joint[None])  # SB3's names: callbacks read them
             if self.learning.executed_returns:
                 executed.append(self._executed_step(state, rewards[0], dones[0], infos[0]))
-            tally.steps += 1
+            tally.transitions += 1
+            tally.visited_keys.extend(self._state_keys(new_obs))  # after a done: the next episode's start
+            if dones[0] and infos[0].get("terminal_observation") is not None:
+                tally.visited_keys.extend(self._state_keys(infos[0]["terminal_observation"]))
             self.num_timesteps += 1
             tally.rewards.append(float(rewards[0]))
             tally.successes += int(bool(dones[0]) and bool(infos[0].get("is_success", False)))
@@ -342,8 +375,14 @@ class UCTPlanner(BaseAlgorithm):
         for agent, edges in self._executed_samples(executed).items():
             samples[agent].extend(edges)
         tally.refit_time += self._commit_samples(dict(enumerate(samples)), iteration)
-        self._close_iteration(iteration, tally, time.perf_counter() - start)
+        self._close_iteration(iteration, tally, time.perf_counter() - start, time.process_time() - cpu_start)
         return keep_going
+
+    def _state_keys(self, observations) -> list[bytes]:
+        """The state keys (:class:`~qcp_envs.metrics.DistinctStates`) of team observations (the
+        team env's observation is the feature vector)."""
+        features = np.asarray(observations, dtype=np.float64).reshape(-1, self.game.n_features)
+        return [row.tobytes() for row in self.game.feature_keys(features)]
 
     def _executed_step(self, state: np.ndarray, reward: float, done: bool, info: dict) -> tuple:
         """What ``learning.executed_returns`` keeps of an executed step: the state, the joint action
@@ -404,22 +443,26 @@ class UCTPlanner(BaseAlgorithm):
                 agent_samples.clear()
         return planned
 
-    def _close_iteration(self, iteration: int, tally: "_IterationTally", seconds: float) -> None:
-        """Count the iteration's states and steps and append its history entry."""
-        self.explored.add(tally.expanded_keys)
+    def _close_iteration(self, iteration: int, tally: "_IterationTally", seconds: float, cpu: float) -> None:
+        """Count the iteration's states and transitions and append its history entry
+        (qcp_envs.metrics defines every key)."""
+        new_distinct = self.distinct.add(tally.visited_keys)
         self.expanded_total += tally.expanded
-        self.simulator_steps += tally.steps
+        self.simulator_transitions += tally.transitions
+        self.cpu_seconds += cpu
         self.iteration = iteration
         self._completed_timesteps = self.num_timesteps
         self.history.append({
             "iteration": iteration,
             "timesteps": self.num_timesteps,
             "normalized_reward": float(np.mean(tally.rewards)),
-            "explored_states": self.expanded_total,  # the paper's count, accumulated over iterations
-            "new_states": tally.expanded,  # states expanded in this iteration (the figures' grey tops)
-            "distinct_states": len(self.explored),  # distinct states the searches generated, all iterations
-            "simulator_steps": self.simulator_steps,
+            "distinct_states": len(self.distinct),
+            "new_distinct_states": new_distinct,
+            "simulator_transitions": self.simulator_transitions,
+            "cpu_seconds": self.cpu_seconds,
             "iteration_time": seconds,
+            "expanded_states": self.expanded_total,  # the paper's count, accumulated over iterations
+            "new_expanded_states": tally.expanded,  # expanded in this iteration (the figures' grey tops)
             "dataset_size": len(self.datasets[0]),
             "nodes_expanded": tally.expansions,
             "successes": tally.successes,
@@ -471,12 +514,12 @@ class UCTPlanner(BaseAlgorithm):
     #: what SB3 excludes, and what is saved in a form of its own (policy, datasets, states)
     _NOT_SAVED = ("game", "_search", "rule", "search_config", "_input_codes", "env", "_logger", "_custom_logger",
                   "device", "_vec_normalize_env", "replay_buffer", "rollout_buffer", "_episode_storage", "lr_schedule",
-                  "policy", "policy_class", "observation_space", "action_space", "datasets", "explored")
+                  "policy", "policy_class", "observation_space", "action_space", "datasets", "distinct")
 
     def save(self, path, exclude=None, include=None) -> None:
         """Write the agent as a model file of data (qcp_agents.serialization: one JSON document and
         one ``.npz`` of arrays, no pickle): its settings, counters and history, every agent's
-        aggregated dataset and fitted ``Q-hat``, and the explored states. ``exclude`` / ``include``
+        aggregated dataset and fitted ``Q-hat``, and the distinct states visited. ``exclude`` / ``include``
         as in SB3 (attributes to leave out, or to keep that would be left out)."""
         skip = set(self._NOT_SAVED).union(exclude or ()).difference(include or ())
         arrays: dict[str, np.ndarray] = {}
@@ -492,7 +535,7 @@ class UCTPlanner(BaseAlgorithm):
             "attributes": encode(attributes, arrays, "attributes"),
             "q_functions": encode(self.policy.state_dict(), arrays, "q_functions"),
             "datasets": encode([vars(d) for d in self.datasets], arrays, "datasets"),
-            "explored": encode(self.explored.key_array(), arrays, "explored"),
+            "distinct_states": encode(self.distinct.key_array(), arrays, "distinct_states"),
         }
         write_model_file(path, document, arrays)
 
@@ -514,7 +557,7 @@ class UCTPlanner(BaseAlgorithm):
         another library's, the pickled format 1) gets a ValueError that names it and why.
         ``env``: the team env (or its id) to act and learn in; by default the game the agent was
         saved with. ``kwargs`` override saved attributes, as SB3's ``load`` does."""
-        document, arrays = read_model_file(path, (FORMAT_TAG, FORMAT_V2), what="planner")
+        document, arrays = read_model_file(path, (FORMAT_TAG, FORMAT_V3, FORMAT_V2), what="planner")
         name = getattr(path, "name", path)
         saved_class = document.get("class")
         known = {c.__name__: c for c in _subclasses(UCTPlanner)}
@@ -543,10 +586,12 @@ class UCTPlanner(BaseAlgorithm):
             attributes = decode(document["attributes"], arrays)
             if document["format"] == FORMAT_V2:
                 attributes = cls_of_file._from_format_2(attributes, name)
+            if document["format"] in (FORMAT_V2, FORMAT_V3):
+                attributes = _upgrade_metrics(attributes)
             model = cls_of_file._from_saved_settings(policies[document["policy"]], attributes, name)
             q_states = decode(document["q_functions"], arrays)
             datasets = decode(document["datasets"], arrays)
-            explored = decode(document["explored"], arrays)
+            distinct = decode(document["distinct_states" if document["format"] == FORMAT_TAG else "explored"], arrays)
         except ModelFileError:
             raise
         except Exception as exc:  # whatever the file's contents break: the file's fault, named
@@ -554,7 +599,7 @@ class UCTPlanner(BaseAlgorithm):
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
         model._override(kwargs)  # the caller's, checked as the constructor's (their errors are the caller's)
         try:
-            cls_of_file._restore(model, document, arrays, datasets, explored, env, device, force_reset, name)
+            cls_of_file._restore(model, document, arrays, datasets, distinct, env, device, force_reset, name)
             model.policy.load_state_dict(q_states)
             for agent, dataset in enumerate(model.datasets):  # where Q-hat has data (support_radius), from the data
                 model.policy.update_support(agent, dataset.features, dataset.actions)
@@ -568,7 +613,7 @@ class UCTPlanner(BaseAlgorithm):
     #: the counters a saved planner holds: whole numbers >= 0 (1 for the sizes)
     _COUNTERS: ClassVar[dict[str, int]] = {
         "num_timesteps": 0, "_total_timesteps": 0, "_num_timesteps_at_start": 0, "_episode_num": 0, "_n_updates": 0,
-        "_completed_timesteps": 0, "iteration": 0, "simulator_steps": 0, "expanded_total": 0, "_base_seed": 0,
+        "_completed_timesteps": 0, "iteration": 0, "simulator_transitions": 0, "expanded_total": 0, "_base_seed": 0,
         "n_envs": 1, "_stats_window_size": 1, "verbose": 0}
 
     @classmethod
@@ -615,9 +660,9 @@ class UCTPlanner(BaseAlgorithm):
         return model
 
     @classmethod
-    def _restore(cls, model: "UCTPlanner", document: dict[str, Any], arrays: Any, datasets: Any, explored: Any,
+    def _restore(cls, model: "UCTPlanner", document: dict[str, Any], arrays: Any, datasets: Any, distinct: Any,
                  env: Any, device: Any, force_reset: bool, name: Any) -> None:
-        """The spaces, datasets, explored states and env of a loaded planner (the rest of :meth:`load`)."""
+        """The spaces, datasets, distinct states and env of a loaded planner (the rest of :meth:`load`)."""
         bounds = decode(document["observation_space"], arrays)
         model._saved_env_id = document.get("env_id")
         model.observation_space = spaces.Box(bounds["low"], bounds["high"], dtype=bounds["low"].dtype)
@@ -628,7 +673,7 @@ class UCTPlanner(BaseAlgorithm):
             raise ModelFileError(f"cannot load {name!r}: it holds {excerpt(datasets, 40)} datasets, not one per agent "
                                  f"({len(model.action_space.nvec)})")
         model.datasets = [AggregatedDataset.from_columns(columns, n_features) for columns in datasets]
-        model.explored = ExploredStates.from_key_array(explored)
+        model.distinct = DistinctStates.from_key_array(distinct)
         try:  # SB3's set_env: the env's spaces must be the saved ones
             BaseAlgorithm.set_env(model, env, force_reset=force_reset)
         except ValueError as exc:
@@ -659,7 +704,7 @@ class UCTPlanner(BaseAlgorithm):
             return upgrade_keywords(earlier)
         except ValueError as exc:
             raise ModelFileError(f"cannot load {name!r}: it is a format-2 planner ({FORMAT_V2}) saved with {exc}: "
-                                 f"format 3 ({FORMAT_TAG}) no longer has it; qcp-bench at commit 69449e6 (before "
+                                 f"formats 3 and 4 ({FORMAT_TAG}) no longer have it; qcp-bench at commit 69449e6 (before "
                                  "issue 25's keywords) loads it") from None
 
     def _override(self, overrides: dict[str, Any]) -> None:

@@ -134,6 +134,7 @@ class SearchResult:
     nodes_expanded: int = 0
     root_action: int = 0  # the action the search recommends at the root
     root: "RootSummary | None" = None  # what the root saw (admission, values, teammates): for diagnosis
+    visited_keys: list[bytes] | None = None  # keys of every state the search's transitions produced
 
 
 @dataclass

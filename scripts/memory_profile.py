@@ -34,7 +34,7 @@ def main(iterations: int = 12) -> None:
         gc.collect()
         heap, _ = tracemalloc.get_traced_memory()
         samples = sum(len(d) for d in agent.datasets)
-        rows.append((agent.iteration, heap, samples, dataset_bytes(agent), len(agent.explored)))
+        rows.append((agent.iteration, heap, samples, dataset_bytes(agent), len(agent.distinct)))
         print(f"iteration {rows[-1][0]:3d}: heap {heap / 1e6:7.2f} MB, samples {samples:7d}, "
               f"dataset {rows[-1][3] / 1e6:6.2f} MB, explored {rows[-1][4]:6d}")
     (_, h0, s0, d0, e0), (_, h1, s1, d1, e1) = rows[0], rows[-1]

@@ -27,7 +27,7 @@ import pandas as pd
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RECORD = ROOT / "docs" / "results"
 #: the per-seed numbers the report derives from a run (docs/results/per_seed.csv)
-COLUMNS = ["final_reward", "episode_reward", "success", "plan_success_rate", "eval_success_rate", "explored_states",
+COLUMNS = ["final_reward", "episode_reward", "success", "plan_success_rate", "eval_success_rate", "expanded_states",
            "states_ratio"]
 
 

@@ -77,7 +77,7 @@ def sweep(specs: list, settings: dict, workers: int, env_kwargs: dict | None = N
     with Pool(workers) as pool:
         results = pool.map(run_one, specs)
     last = [r["records"][-1] for r in results]
-    expanded = np.array([[rec["new_states"] for rec in r["records"]] for r in results], dtype=float)
+    expanded = np.array([[rec["new_expanded_states"] for rec in r["records"]] for r in results], dtype=float)
     reward = np.array([[rec["normalized_reward"] for rec in r["records"]] for r in results])
     final = int(config.get("final_iterations", 5))
     return {"game": specs[0].game, "algo": specs[0].algo, "settings": settings, "env_kwargs": env_kwargs or {},

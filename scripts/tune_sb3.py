@@ -78,7 +78,7 @@ def main() -> None:
             sel = (steps > lo) & (steps <= hi)
             curve.append((int(hi), float(reward[sel].mean()) if sel.any() else float("nan")))
         result["curve"] = curve
-        result["explored_states"] = agent.history[-1]["explored_states"]
+        result["distinct_states"] = agent.history[-1]["distinct_states"]
         result.update(evaluate(lambda obs, env: agent.predict_joint(obs, deterministic=True), args.game,
                                args.episodes, args.seed))
     result["seconds"] = round(time.perf_counter() - start, 1)

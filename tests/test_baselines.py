@@ -12,7 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import qcp_envs  # noqa: F401
 from baselines import algorithm_names, load_agent, make_agent
-from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+from qcp_envs.metrics import REWARD_CURVES, TAGS
 
 PLANNERS = ["qcp", "vanilla-uct", "random-uct", "td-search"]
 SMALL = dict(policy_steps=2, n_simulations=4, rollout={"length": 2})
@@ -32,7 +32,7 @@ def test_each_planner_learns_on_each_game_and_writes_the_shared_tags(tmp_path, n
     assert agent.iteration == 2 and len(agent.datasets[0]) > 0
     acc = EventAccumulator(str(next(tmp_path.glob(f"{name}_*"))))
     acc.Reload()
-    assert set(TAGS.values()) | {REWARD_VS_EXPLORED_TAG} <= set(acc.Tags()["scalars"])
+    assert set(TAGS.values()) | set(REWARD_CURVES.values()) <= set(acc.Tags()["scalars"])
     agent.save(tmp_path / "agent")
     loaded = load_agent(name, tmp_path / "agent", env=gym.make(env_id))
     obs = np.stack([gym.make(env_id).reset(seed=s)[0] for s in range(5)])

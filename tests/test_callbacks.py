@@ -12,7 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import qcp_envs  # noqa: F401  (registers the games)
 from helpers import policy_params, tiny_learner
-from qcp_agents.metrics import HISTORY_KEYS, REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
+from qcp_envs.metrics import PLANNER_KEYS, REWARD_CURVES, SHARED_KEYS, TAGS, curve_step
 
 GAMES = ["qcp/CoopNav-3-v0", "qcp/DoorPassing-v0"]
 ALGOS = ["dqn", "ppo", "ppo-shared"]
@@ -36,22 +36,29 @@ def test_learns_and_writes_the_shared_tags(tmp_path, name, game):
     assert agent.num_timesteps >= STEPS * agent.rows_per_team_step
 
     hist = agent.history
-    assert len(hist) >= 2 and all(set(HISTORY_KEYS) <= set(h) for h in hist)
+    assert len(hist) >= 2 and all(set(h) == set(SHARED_KEYS) for h in hist)  # a learner expands nothing
     assert [h["iteration"] for h in hist] == list(range(1, len(hist) + 1))
     assert all(0.0 <= h["normalized_reward"] <= 1.0 for h in hist)
-    steps = [h["simulator_steps"] for h in hist]
+    steps = [h["simulator_transitions"] for h in hist]
     assert steps == sorted(steps) and steps[-1] == hist[-1]["timesteps"] >= STEPS
-    assert hist[-1]["explored_states"] == len(agent.explored) == sum(h["new_states"] for h in hist)
-    assert 0 < hist[-1]["explored_states"] <= steps[-1] + 2 * agent.bench_n_envs + 1
+    assert hist[-1]["distinct_states"] == len(agent.distinct) == sum(h["new_distinct_states"] for h in hist)
+    assert 0 < hist[-1]["distinct_states"] <= steps[-1] + 2 * agent.bench_n_envs + 1
+    cpu = [h["cpu_seconds"] for h in hist]
+    assert cpu == sorted(cpu) and cpu[0] > 0 and cpu[-1] == agent.cpu_seconds
 
     events = scalars(tmp_path / "run_1")
     for metric, tag in TAGS.items():
+        if metric in PLANNER_KEYS:
+            assert tag not in events, f"a learner wrote the planners' {tag}"
+            continue
         assert tag in events, f"{tag} missing; got {sorted(events)}"
         assert [e.step for e in events[tag]] == [h["timesteps"] for h in hist]
         np.testing.assert_allclose([e.value for e in events[tag]], [h[metric] for h in hist], rtol=1e-5)
-    explored = events[REWARD_VS_EXPLORED_TAG]
-    assert [e.step for e in explored] == [h["explored_states"] for h in hist]
-    assert [e.step for e in events[REWARD_VS_SIMULATOR_TAG]] == steps
+    assert REWARD_CURVES["expanded_states"] not in events
+    for metric in ("simulator_transitions", "cpu_seconds"):
+        curve = events[REWARD_CURVES[metric]]
+        assert [e.step for e in curve] == [curve_step(metric, h[metric]) for h in hist]
+        np.testing.assert_allclose([e.value for e in curve], [h["normalized_reward"] for h in hist], rtol=1e-5)
 
     obs, _ = env.reset(seed=3)
     joint = agent.predict_joint(obs)

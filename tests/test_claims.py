@@ -69,8 +69,9 @@ def door_frame(qcp_success, td_success, qcp_ratio, seeds=10, iterations=8) -> pd
                 explored += new
                 success = {"qcp": qcp_success[seed], "td-search": td_success[seed], "vanilla-uct": 1.0}[algo]
                 rows.append(dict(game="door", env=DOOR, algo=algo, seed=100 + seed, iteration=it,
-                                 normalized_reward=0.2, explored_states=explored, new_states=new,
-                                 expanded_states=new, simulator_steps=10 * it, iteration_time=0.1,
+                                 normalized_reward=0.2, expanded_states=explored, new_expanded_states=new,
+                                 distinct_states=explored, new_distinct_states=new, simulator_transitions=10 * it,
+                                 cpu_seconds=0.1 * it, iteration_time=0.1,
                                  plan_success_rate=success, plan_episodes=5))
     return pd.DataFrame(rows)
 

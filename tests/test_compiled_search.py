@@ -90,7 +90,8 @@ def test_a_planner_learns_the_same_with_either_search():
     reference._search = UCTSearch(reference.game, reference.search_config, reference.rule)
     for agent in agents:
         agent.learn(9)
-    assert [h["new_states"] for h in agents[0].history] == [h["new_states"] for h in reference.history]
+    for key in ("new_expanded_states", "new_distinct_states", "simulator_transitions"):
+        assert [h[key] for h in agents[0].history] == [h[key] for h in reference.history], key
     assert [h["normalized_reward"] for h in agents[0].history] == [h["normalized_reward"] for h in reference.history]
     np.testing.assert_array_equal(agents[0].datasets[0].targets, reference.datasets[0].targets)
 

@@ -104,8 +104,28 @@ def test_a_format_2_file_loads_with_the_behaviour_it_was_saved_with():
     assert agent.num_timesteps == expected["num_timesteps"] + 2
 
 
+def test_a_format_3_file_loads_with_its_history_under_today_s_metric_names():
+    """tests/data/qcp_format3.zip was written by the format-3 code (commit 927f3c4), before issue
+    36 renamed the metrics; the JSON beside it holds its history and what it predicted and planned."""
+    expected = json.loads((DATA / "qcp_format3.json").read_text())
+    agent = QCP.load(DATA / "qcp_format3.zip")
+    assert agent.num_timesteps == expected["num_timesteps"]
+    for entry, old in zip(agent.history, expected["history"]):
+        assert entry["expanded_states"] == old["explored_states"]
+        assert entry["new_expanded_states"] == old["new_states"]
+        assert entry["simulator_transitions"] == old["simulator_steps"]
+        assert np.isnan(entry["distinct_states"]) and np.isnan(entry["cpu_seconds"])  # not counted then
+    assert len(agent.distinct) == expected["explored"]  # the expanded successors it kept: the count goes on
+    probe = np.array(expected["probe_features"])
+    np.testing.assert_allclose(agent.policy.q_values(0, probe)[0], expected["q_values_agent0"], rtol=1e-6)
+    assert agent.plan(np.array(expected["plan_state"]), np.random.default_rng(7)).tolist() == expected["plan_action"]
+    agent.learn(2, reset_num_timesteps=False)
+    assert agent.history[-1]["simulator_transitions"] > expected["history"][-1]["simulator_steps"]
+    assert agent.history[-1]["distinct_states"] >= expected["explored"]
+
+
 def test_a_format_2_file_that_used_a_removed_knob_is_refused_with_the_format():
-    with pytest.raises(ModelFileError, match=r"format-2 planner .* tree_epsilon=0.1.* format 3"):
+    with pytest.raises(ModelFileError, match=r"format-2 planner .* tree_epsilon=0.1.* formats 3 and 4"):
         QCP.load(DATA / "qcp_format2_tree_epsilon.zip")
 
 

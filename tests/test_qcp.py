@@ -16,9 +16,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import qcp_envs  # noqa: F401  (registers the games)
 from baselines import VanillaUCT
-from qcp_agents.metrics import HISTORY_KEYS
 from qcp_agents import QCP
-from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+from qcp_envs.metrics import PLANNER_KEYS, REWARD_CURVES, SHARED_KEYS, TAGS, curve_step
 from qcp_agents.serialization import ARRAYS, DOCUMENT, ModelFileError
 
 SMALL = dict(policy_steps=3, n_simulations=6, rollout={"length": 3})
@@ -56,13 +55,15 @@ def test_tensorboard_has_the_shared_tags(tmp_path):
     acc = EventAccumulator(str(runs[0]))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    assert set(TAGS.values()) | {REWARD_VS_EXPLORED_TAG} <= tags
-    explored = acc.Scalars(TAGS["explored_states"])
-    assert len(explored) == 3
-    assert [e.value for e in explored] == [h["explored_states"] for h in model.history]
-    assert all(b.value >= a.value for a, b in zip(explored, explored[1:]))
-    curve = acc.Scalars(REWARD_VS_EXPLORED_TAG)
-    assert [c.step for c in curve] == [h["explored_states"] for h in model.history]
+    assert set(TAGS.values()) | set(REWARD_CURVES.values()) <= tags
+    for metric in ("expanded_states", "distinct_states", "simulator_transitions"):
+        counts = acc.Scalars(TAGS[metric])
+        assert len(counts) == 3
+        assert [e.value for e in counts] == [h[metric] for h in model.history]
+        assert all(b.value >= a.value for a, b in zip(counts, counts[1:]))
+    for metric, tag in REWARD_CURVES.items():
+        curve = acc.Scalars(tag)
+        assert [c.step for c in curve] == [curve_step(metric, h[metric]) for h in model.history]
     rewards = [e.value for e in acc.Scalars(TAGS["normalized_reward"])]
     assert np.allclose(rewards, [h["normalized_reward"] for h in model.history], atol=1e-6)
     assert all(0 <= r <= 1 for r in rewards)
@@ -100,8 +101,9 @@ def test_same_seed_same_agent_and_different_seed_differs():
     assert np.array_equal(a.datasets[1].targets, b.datasets[1].targets)
     probe = a.datasets[0].features
     assert np.array_equal(a.policy.q_values(0, probe)[0], b.policy.q_values(0, probe)[0])
-    assert a.history[-1]["explored_states"] == b.history[-1]["explored_states"]
-    assert set(HISTORY_KEYS) <= set(a.history[-1])  # the keys the learners write too
+    assert a.history[-1]["expanded_states"] == b.history[-1]["expanded_states"]
+    assert a.history[-1]["distinct_states"] == b.history[-1]["distinct_states"]
+    assert set(SHARED_KEYS) | set(PLANNER_KEYS) <= set(a.history[-1])  # the learners write the shared ones too
     assert not np.array_equal(a.datasets[1].features, c.datasets[1].features)
 
 
@@ -117,7 +119,8 @@ def test_resume_from_checkpoint_equals_uninterrupted(tmp_path):
     probe = straight.datasets[2].features
     for j in range(3):
         assert np.array_equal(resumed.policy.q_values(j, probe)[0], straight.policy.q_values(j, probe)[0])
-    assert resumed.history[-1]["explored_states"] == straight.history[-1]["explored_states"]
+    assert resumed.history[-1]["expanded_states"] == straight.history[-1]["expanded_states"]
+    assert resumed.history[-1]["distinct_states"] == straight.history[-1]["distinct_states"]
 
 
 def test_mlp_policy_runs_through_the_same_loop():
@@ -245,7 +248,7 @@ def test_prune_from_success_searches_like_vanilla_uct_until_the_data_holds_a_suc
     # the last search starts 2 steps from a start and its tree is 4 deep: 6 steps; the door's shortest
     # crossing takes 9 (its exact optimum, no slips), so no sample can end the task
     assert not any(d.next_terminal.any() for d in gated.datasets)
-    assert [h["new_states"] for h in gated.history] == [h["new_states"] for h in vanilla.history]
+    assert [h["new_expanded_states"] for h in gated.history] == [h["new_expanded_states"] for h in vanilla.history]
     np.testing.assert_array_equal(gated.datasets[1].targets, vanilla.datasets[1].targets)
     assert gated._active_search().rule.name == "vanilla-uct"  # every action admitted
     data = gated.datasets[0]

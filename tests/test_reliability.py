@@ -170,7 +170,7 @@ def test_degenerate_data_never_crashes_learning():
     assert np.all(np.isfinite(mean)) and np.all(var >= 0)
 
 
-def test_memory_grows_only_with_the_aggregated_dataset_and_explored_states():
+def test_memory_grows_only_with_the_aggregated_dataset_and_distinct_states():
     import gc
     import pickle
     import tracemalloc
@@ -183,7 +183,7 @@ def test_memory_grows_only_with_the_aggregated_dataset_and_explored_states():
         gc.collect()
         data = sum(sum(v.nbytes for v in vars(d).values() if isinstance(v, np.ndarray)) for d in agent.datasets)
         model = len(pickle.dumps(agent.policy))  # the fitted mixtures: their size follows K, not N
-        return tracemalloc.get_traced_memory()[0], data + model, len(agent.explored)
+        return tracemalloc.get_traced_memory()[0], data + model, len(agent.distinct)
 
     tracemalloc.start()
     try:

@@ -14,7 +14,7 @@ from matplotlib.colors import rgb_to_hsv, to_rgb  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from eval.claims import check_claims  # noqa: E402
-from eval.report import (bootstrap_interval, iqm, markdown_table, per_run, plot_reward, plot_reward_vs_states,  # noqa: E402
+from eval.report import (bootstrap_interval, iqm, markdown_table, per_run, plot_reward, plot_reward_vs,  # noqa: E402
                          plot_states, smoothed, success_interval, summary_table, wilson_interval)
 
 
@@ -33,7 +33,8 @@ def synthetic_frame(iterations=12, seeds=3) -> pd.DataFrame:
                 explored += new
                 rows.append(dict(game="coopnav", env="qcp/CoopNav-3-v0", algo=algo, seed=seed, iteration=it,
                                  normalized_reward=float(np.clip(0.2 + 0.03 * it + rng.normal(0, 0.05), 0, 1)),
-                                 explored_states=explored, new_states=new, simulator_steps=100 * it,
+                                 expanded_states=explored, new_expanded_states=new, distinct_states=explored // 2,
+                                 new_distinct_states=new // 2, simulator_transitions=100 * it, cpu_seconds=0.05 * it,
                                  iteration_time=0.1, eval_success_rate=[0.9, 1.0, 0.7][seed], eval_episodes=10))
     return pd.DataFrame(rows)
 
@@ -91,7 +92,8 @@ def test_success_rate_takes_the_seed_as_the_unit():
 def test_summary_table_and_markdown():
     runs = per_run(synthetic_frame(), final_iterations=3)
     summary = summary_table(runs, ALGOS)
-    for m in ("final_reward", "explored_states", "simulator_steps", "wall_time", "eval_success_rate"):
+    for m in ("final_reward", "expanded_states", "distinct_states", "simulator_transitions", "cpu_seconds", "wall_time",
+              "eval_success_rate"):
         assert (summary[f"{m}_lo"] <= summary[f"{m}_mean"]).all() and (summary[f"{m}_mean"] <= summary[f"{m}_hi"]).all()
         assert summary[f"{m}_iqm"].notna().all()
     assert summary["eval_success_rate_hi"].max() <= 1 and (summary["eval_success_rate_episodes"] == 3).all()
@@ -122,7 +124,7 @@ def test_reference_rows_close_each_game_with_every_fraction(tmp_path):
     assert [r[2] for r in rows] == [*ALGOS, "optimal"]
     col = header.index("/ reference")
     assert [r[col] for r in rows] == ["0.50", "0.50", "0.50", "1.00"]
-    assert rows[-1][header.index("explored states")] == "n/a"
+    assert rows[-1][header.index("expanded states (planners)")] == "n/a"
     assert "exact optimum (value iteration)" in (tmp_path / "results.md").read_text()
 
 
@@ -153,15 +155,15 @@ def visible_major_ticks(ax):
     return [t for t in ax.get_xticks() if lo <= t <= hi]
 
 
-@pytest.mark.parametrize("scale", [1, 100])  # a narrow and a wide range of explored states
+@pytest.mark.parametrize("scale", [1, 100])  # a narrow and a wide range of expanded states
 def test_reward_vs_states_axis_has_several_ticks(scale):
     g = synthetic_frame()
     if scale == 1:
-        g = g.assign(explored_states=2000 + g["iteration"] * 40)
+        g = g.assign(expanded_states=2000 + g["iteration"] * 40)
     else:
-        g = g.assign(explored_states=g["explored_states"] * g["algo"].map({"qcp": 1, "vanilla-uct": 10, "random-uct": 100}))
+        g = g.assign(expanded_states=g["expanded_states"] * g["algo"].map({"qcp": 1, "vanilla-uct": 10, "random-uct": 100}))
     fig, ax = plt.subplots()
-    plot_reward_vs_states(ax, g, ALGOS)
+    plot_reward_vs(ax, g, ALGOS, "expanded_states")
     fig.canvas.draw()
     assert len(visible_major_ticks(ax)) >= 3
     labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]

@@ -27,7 +27,7 @@ def test_same_seed_same_run(name):
 
     a, b, c = run(1), run(1), run(2)
     assert [h["normalized_reward"] for h in a.history] == [h["normalized_reward"] for h in b.history]
-    assert [h["explored_states"] for h in a.history] == [h["explored_states"] for h in b.history]
+    assert [h["distinct_states"] for h in a.history] == [h["distinct_states"] for h in b.history]
     assert all(torch.equal(x, y) for x, y in zip(policy_params(a), policy_params(b)))
     assert [h["normalized_reward"] for h in a.history] != [h["normalized_reward"] for h in c.history]
 

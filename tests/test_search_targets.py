@@ -32,8 +32,9 @@ def door_run(folder: pathlib.Path, qcp_success: list[float], qcp_ratio: float, v
                 explored += new
                 success = qcp_success[seed] if algo == "qcp" else vanilla_success
                 rows.append(dict(game="door", env=DOOR, algo=algo, seed=100 + seed, iteration=it,
-                                 normalized_reward=0.2, explored_states=explored, new_states=new, expanded_states=new,
-                                 simulator_steps=10 * it, iteration_time=0.1, plan_success_rate=success,
+                                 normalized_reward=0.2, expanded_states=explored, new_expanded_states=new,
+                                 distinct_states=explored, new_distinct_states=new, simulator_transitions=10 * it,
+                                 cpu_seconds=0.1 * it, iteration_time=0.1, plan_success_rate=success,
                                  plan_episodes=5))
     folder.mkdir()
     pd.DataFrame(rows).to_csv(folder / "metrics.csv", index=False)

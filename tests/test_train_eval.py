@@ -19,6 +19,8 @@ import pytest
 
 from eval.configs import ConfigError, load_experiment, parse_set, run_seeds
 from eval.files import is_timing_column
+from eval.report import FIGURE_KINDS
+from qcp_envs.metrics import PLANNER_KEYS, SHARED_KEYS
 from helpers import QUICK_SLICE, RUN_CSV_DAMAGE, ROOT, SUBPROCESS_ENV, damage_run_csv, metrics_table, run_python
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -34,8 +36,7 @@ def test_quick_pipeline_end_to_end(quick):
     assert not list(quick.rglob("*.tmp")), "a temp file was left behind"
     frame = pd.read_csv(quick / "metrics.csv")
     assert set(frame["game"]) == set(games) and set(frame["algo"]) == set(algos)
-    for key in ("iteration", "timesteps", "normalized_reward", "explored_states", "new_states", "simulator_steps",
-                "iteration_time", "dataset_size", "run_seed", "eval_success_rate"):
+    for key in (*SHARED_KEYS, *PLANNER_KEYS, "dataset_size", "run_seed", "eval_success_rate"):
         assert key in frame, key
     # paired seeds: seed k of a game is one run seed for every algorithm, and differs between seeds
     seeding = frame.groupby(["game", "seed"])["run_seed"].nunique()
@@ -47,17 +48,21 @@ def test_quick_pipeline_end_to_end(quick):
             assert list(g["iteration"])[:len(iterations)] == iterations
         else:
             assert list(g["iteration"]) == iterations
-        assert (np.diff(g["explored_states"]) == g["new_states"].iloc[1:]).all()
+        assert (np.diff(g["distinct_states"]) == g["new_distinct_states"].iloc[1:]).all()
+        if algo not in config["kinds"]:
+            assert (np.diff(g["expanded_states"]) == g["new_expanded_states"].iloc[1:]).all()
+        else:
+            assert g["expanded_states"].isna().all()  # a learner expands nothing
     assert frame["normalized_reward"].between(0, 1).all()
 
-    # figures: valid PNGs that matplotlib reads back, three per game
+    # figures: valid PNGs that matplotlib reads back, every kind for every game
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.image as mpimg
 
     for game in games:
-        for kind in ("reward", "states", "reward_vs_states"):
+        for kind in FIGURE_KINDS:
             path = quick / "figures" / f"{game}_{kind}.png"
             assert path.read_bytes()[:8] == PNG_SIGNATURE, path
             image = mpimg.imread(path)
@@ -80,7 +85,7 @@ def test_quick_pipeline_end_to_end(quick):
     references = summary[~summary["algo"].isin(algos)].set_index("game")["algo"].to_dict()
     assert references == {"coopnav": "optimal", "door": "optimal", "handover": "reference"}
     optimal = summary[summary["algo"] == "optimal"]
-    assert (optimal["plan_success_rate_mean"] == 1.0).all() and optimal["explored_states_mean"].isna().all()
+    assert (optimal["plan_success_rate_mean"] == 1.0).all() and optimal["expanded_states_mean"].isna().all()
     assert "/ reference" in text and (quick / "reference.csv").is_file()
     rows_of_algos = summary[summary["algo"].isin(algos)]
     assert (rows_of_algos["final_reward_lo"] <= rows_of_algos["final_reward_hi"]).all()
@@ -342,7 +347,7 @@ def trained(tmp_path_factory) -> tuple[pathlib.Path, str]:
 
 @pytest.mark.slow
 def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
-    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, TAGS
+    from qcp_envs.metrics import REWARD_CURVES, TAGS, curve_step
 
     source, stdout = trained
     run_dir = tmp_path / source.name
@@ -373,7 +378,8 @@ def test_train_end_to_end_checkpoints_and_resume(trained, tmp_path):
     assert [s for s, _ in scalars[TAGS["normalized_reward"]]] == [3, 6, 9, 12, 15]
     np.testing.assert_allclose([v for _, v in scalars[TAGS["normalized_reward"]]],
                                [h["normalized_reward"] for h in straight.history], rtol=1e-6)
-    assert [s for s, _ in scalars[REWARD_VS_EXPLORED_TAG]] == [h["explored_states"] for h in straight.history]
+    curve = REWARD_CURVES["expanded_states"]
+    assert [s for s, _ in scalars[curve]] == [curve_step("expanded_states", h["expanded_states"]) for h in straight.history]
 
 
 @pytest.mark.slow

@@ -26,6 +26,7 @@ import argparse
 import errno
 import io
 import json
+import math
 import pathlib
 import re
 import shutil
@@ -129,25 +130,27 @@ def truncate_tensorboard(folder: pathlib.Path, agent) -> int:
     step logged twice. Each file is rewritten atomically; returns the number of scalars dropped.
 
     Kept: the benchmark's tags up to the agent's timesteps (team steps), SB3's own tags up to its
-    counter, of the reward-vs-explored-states and reward-vs-simulator-steps curves (indexed by
-    those counts) the points of the iterations in ``agent.history``, and everything that is not a
-    scalar."""
+    counter, of the reward curves indexed by a count (:data:`qcp_envs.metrics.REWARD_CURVES`:
+    simulator transitions, CPU milliseconds, expanded states) the points of the iterations in
+    ``agent.history``, and everything that is not a scalar."""
     from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
     from tensorboard.compat.proto.event_pb2 import Event
     from tensorboard.summary.writer.record_writer import RecordWriter
 
     from eval.files import atomic_write_bytes
-    from qcp_agents.metrics import REWARD_VS_EXPLORED_TAG, REWARD_VS_SIMULATOR_TAG, TAGS
+    from qcp_envs.metrics import REWARD_CURVES, TAGS, curve_step
 
     from train.checkpoints import team_timesteps
 
     history = (getattr(agent, "history", None) or []) if agent is not None else []
     team = team_timesteps(agent) if agent is not None else 0
     counter = agent.num_timesteps if agent is not None else 0
-    points: dict[str, dict[int, int]] = {REWARD_VS_EXPLORED_TAG: {}, REWARD_VS_SIMULATOR_TAG: {}}
-    for h in history:  # how many points each of these curves keeps at each x
-        for tag, key in ((REWARD_VS_EXPLORED_TAG, "explored_states"), (REWARD_VS_SIMULATOR_TAG, "simulator_steps")):
-            points[tag][int(h[key])] = points[tag].get(int(h[key]), 0) + 1
+    points: dict[str, dict[int, int]] = {tag: {} for tag in REWARD_CURVES.values()}
+    for h in history:  # how many points each of these curves keeps at each x (as log_iteration wrote it)
+        for key, tag in REWARD_CURVES.items():
+            if key in h and math.isfinite(float(h[key])):
+                x = curve_step(key, h[key])
+                points[tag][x] = points[tag].get(x, 0) + 1
 
     def keep(tag: str, step: int) -> bool:
         if tag not in points:
@@ -374,7 +377,7 @@ def _main(argv: list[str] | None = None) -> int:
     if history:
         h = history[-1]
         print(f"{name}: {team_timesteps(agent)} timesteps, {len(history)} iterations, normalized reward "
-              f"{h.get('normalized_reward', float('nan')):.3f}, explored states {h.get('explored_states', 0):.0f}, "
+              f"{h.get('normalized_reward', float('nan')):.3f}, distinct states {h.get('distinct_states', 0):.0f}, "
               f"{elapsed:.1f} s")
     print(f"TensorBoard logs: {run_dir} (tensorboard --logdir {args.logdir})")
     print(f"model saved to {model_path}")
