@@ -201,14 +201,21 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     render results.md and claims.md from them, so every table in the folder of record is one the
     run wrote (eval.report.render_report)."""
     from eval.files import atomic_write_bytes
+    from eval.configs import describe_seeds
+    from eval.ledger import LEDGER, check_publishable, record_spent
     from eval.report import SMALL_OUTPUTS, render_report
 
     missing = [name for name in SMALL_OUTPUTS if not (out / name).is_file()]
     if missing:
         parser.error(f"--out {str(out)!r} is not a finished run: it has no {', '.join(missing)} "
                      "(python -m eval paper --out ... writes them)")
-    if json.loads((out / "experiment.json").read_text()).get("quick"):
+    experiment = json.loads((out / "experiment.json").read_text())
+    if experiment.get("quick"):
         print(f"note: {out} is a --quick run; its reports say so in their first line", file=sys.stderr)
+    try:
+        check_publishable(experiment, to)  # evaluation seeds are spent once (eval/ledger.py)
+    except ConfigError as exc:
+        parser.error(str(exc))
     figures = sorted((out / "figures").glob("*.png"))
     if to.exists():
         for old in [*(to / name for name in (*SMALL_OUTPUTS, "results.md", "claims.md")), *(to / "figures").glob("*.png")]:
@@ -216,6 +223,9 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     for path in [*(out / name for name in SMALL_OUTPUTS), *figures]:
         atomic_write_bytes(to / path.relative_to(out), path.read_bytes())
     render_report(to)
+    if record_spent(experiment, to, time.strftime("%Y-%m-%d")):
+        print(f"evaluation seeds {describe_seeds(experiment['run_seeds'])} are now spent ({to / LEDGER}): the next "
+              "changed experiment needs a fresh evaluation set")
     print(f"published {out} -> {to}: {', '.join(SMALL_OUTPUTS)}, results.md, claims.md, {len(figures)} figures")
     return 0
 

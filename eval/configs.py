@@ -33,6 +33,8 @@ class ConfigError(ValueError):
     """A config file or an override that cannot be used; the message names what was wrong."""
 
 
+MAX_SEEDS = 100_000  # seeds one range may name: a typo's range must not fill memory
+
 def _yaml():
     try:
         import yaml
@@ -225,8 +227,9 @@ DEFAULT_SEED_SET = "evaluation"
 
 
 def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
-    """Seed indices from ``"100-119"`` (inclusive range), ``"0,3,5"``, ``[0, 3, 5]`` or a count ``N``
-    (the indices 0..N-1); a ConfigError naming ``where`` otherwise. Sorted, no repeats."""
+    """Seed indices from ``"100-119"`` (inclusive range), ``"0,3,5"``, ``"0-19,100-119"`` (ranges and
+    indices, comma-separated), ``[0, 3, 5]`` or a count ``N`` (the indices 0..N-1); a ConfigError
+    naming ``where`` otherwise. Sorted, no repeats."""
     if isinstance(value, bool):
         raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices, got {excerpt(value)}")
     if isinstance(value, int):
@@ -234,14 +237,15 @@ def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
     items: list[Any] = [value]
     if isinstance(value, str):
         text = value.replace(" ", "")
-        match = re.fullmatch(r"(\d+)-(\d+)", text)
-        if match:
-            first, last = int(match.group(1)), int(match.group(2))
-            if last < first:
-                raise ConfigError(f"{where}: the range {value!r} ends before it starts")
-            return list(range(first, last + 1))
-        if re.fullmatch(r"\d+(,\d+)*", text):
-            items = [int(t) for t in text.split(",")]
+        if re.fullmatch(r"\d+(-\d+)?(,\d+(-\d+)?)*", text):
+            items = []
+            for part in text.split(","):
+                first, _, last = part.partition("-")
+                if last and int(last) < int(first):
+                    raise ConfigError(f"{where}: the range {part!r} ends before it starts")
+                if last and int(last) - int(first) >= MAX_SEEDS:
+                    raise ConfigError(f"{where}: the range {part!r} names more than {MAX_SEEDS:,} seeds")
+                items += range(int(first), int(last or first) + 1)
     elif isinstance(value, (list, tuple)):
         items = list(value)
     if not items or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in items):
@@ -296,11 +300,17 @@ def limit_seeds(config: dict[str, Any], count: int) -> dict[str, Any]:
 
 
 def describe_seeds(seeds: Iterable[int]) -> str:
-    """``[100, ..., 119]`` -> ``"100-119"``; other lists comma-separated."""
+    """``[100, ..., 119]`` -> ``"100-119"``; runs of more than two consecutive seeds as ranges, the
+    rest comma-separated (``"0-19, 100-119"``, ``"0, 3, 5"``)."""
     seeds = sorted(seeds)
-    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
-        return f"{seeds[0]}-{seeds[-1]}"
-    return ", ".join(map(str, seeds))
+    parts, i = [], 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        parts += [f"{seeds[i]}-{seeds[j]}"] if j - i >= 2 else [str(s) for s in seeds[i:j + 1]]
+        i = j + 1
+    return ", ".join(parts)
 
 
 def _count(key: str, value: Any, minimum: int = 1) -> int:

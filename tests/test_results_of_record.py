@@ -11,7 +11,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from eval.claims import INCONCLUSIVE, NOT_HELD, HELD
+from eval.claims import INCONCLUSIVE, NOT_HELD, HELD, headline
 from eval.configs import seed_sets
 from eval.report import SMALL_OUTPUTS, render_report
 
@@ -52,7 +52,7 @@ def test_the_record_is_the_protocol_s_run():
     for game, spec in config["games"].items():
         assert int(spec.get("plan_episodes", config["plan_episodes"])) >= (2 if game == "handover" else 5)
     claims = json.loads((RECORD / "claims.json").read_text())
-    assert len(claims) == 12
+    assert len(headline(claims)) == 12
     for claim in claims:
         assert claim["verdict"] in (HELD, NOT_HELD, INCONCLUSIVE) and claim["seeds"] >= 20
         assert all(t["ci95"][0] is not None and t["ci95"][0] <= t["ci95"][1] for t in claim["tests"])

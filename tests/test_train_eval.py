@@ -92,7 +92,10 @@ def test_quick_pipeline_end_to_end(quick):
 
     # every claim is evaluated, in the file and on stdout
     claims = json.loads((quick / "claims.json").read_text())
-    assert len(claims) == 12
+    from eval.claims import all_claims, headline
+
+    assert len(headline(claims)) == len(all_claims()) == 12  # and the same claims on the paper's Q-CP (GMR)
+    assert len(claims) == 12 + len(all_claims("qcp-paper")) and {c["qcp"] for c in claims} == {"qcp", "qcp-paper"}
     assert {c["verdict"] for c in claims} <= {"HELD", "NOT HELD", "INCONCLUSIVE"}
     for claim in claims:  # every test has its estimate, paired interval and number of seeds
         assert claim["tests"] and claim["seeds"] == seeds

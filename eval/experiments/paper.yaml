@@ -1,11 +1,12 @@
-# The paper's experiment (Sec. IV, Figs. 2-4): 3 games x the paper's 4 planners, the Q-hat = 0
-# ablation and the SB3 learners, on 20 evaluation seeds, with each game's exact optimum (or stated
-# reference) beside them.
+# The paper's experiment (Sec. IV, Figs. 2-4): 3 games x the paper's 4 planners (Q-CP twice: with
+# the MLP ensemble, `qcp`, and with the paper's own Gaussian Mixture Regression, `qcp-paper`), the
+# Q-hat = 0 ablation and the SB3 learners, on 20 evaluation seeds, with each game's exact optimum
+# (or stated reference) beside them.
 #
 #   python -m eval paper --out results/            # this file as it is: the run of record
 #   python -m eval paper --seed-set tuning ...     # the same on the tuning seeds
 #   python -m eval paper --quick --out results/q   # with the `quick:` section merged over it
-#   python -m eval paper --all ...                 # adds `extra_algorithms` (qcp-paper) when registered
+#   python -m eval paper --all ...                 # adds `extra_algorithms` (none here) when registered
 #
 # Hyperparameters of one (game, algorithm) are merged from these layers, later wins:
 #   defaults.all, defaults.<kind>, defaults.<algo>, games.<g>.all, games.<g>.<kind>, games.<g>.<algo>
@@ -17,8 +18,10 @@
 # A new algorithm enters with `baselines.register(...)` and, if it is not a planner, one line in
 # `kinds:` (and a layer under `defaults:` with its budget and hyperparameters).
 #
-# Budgets: the paper's iteration counts (49 / 5 / 29) with 32 simulations per search; the whole run
-# (480 runs and the reference rows) took 1 h 20 min on a 2-core machine (docs/benchmark.md, "The run of record").
+# Budgets: the paper's iteration counts (49 / 5 / 29) with 32 simulations per search for the planners;
+# the learners' budgets are env steps (below), not matched in compute: the figures of reward against
+# CPU seconds carry the compute comparison (docs/benchmark.md, "Budgets"). The record of 4a41452
+# (480 runs without qcp-paper) took 1 h 20 min on a 2-core machine (docs/benchmark.md, "The run of record").
 
 experiment: paper
 # Two disjoint sets of seed indices. Seed k of a game is the same for every algorithm (paired: the
@@ -26,16 +29,20 @@ experiment: paper
 # (scripts/settings_sweep.py refuses evaluation seeds); the run of record uses only evaluation
 # seeds, and what they give is reported as it comes (docs/benchmark.md, "Seeds").
 seeds:
-  tuning: 0-19            # seeds 0-9 were the run of record until 2026-12-17 and 10-19 were swept: both tuned on
-  evaluation: 100-119     # never looked at before the run of record of 2026-12-17
+  # 0-9 were the run of record until 2026-12-17 and 10-19 were swept: both tuned on; 100-119 were the
+  # evaluation set of the record of 4a41452, spent (docs/results/seed_sets.json): they tune now
+  tuning: 0-19,100-119
+  evaluation: 200-219     # a fresh set, never run before the record made on it
 seed_set: evaluation      # the set `eval paper` runs (--seed-set tuning for the other)
 final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
 eval_episodes: 10         # greedy episodes of the final policy (success by predict; 0 = skip)
 plan_episodes: 5          # episodes acted by a planner's searches (success by plan; default: eval_episodes)
 reference: optimal        # each game's reference row: the exact optimum (value iteration, eval/reference.py)
-# qcp-q0: Q-CP's search with Q-hat = 0 (ablation); dqn, ppo, ppo-shared: SB3 on a compute-matched budget
-algorithms: [qcp, td-search, vanilla-uct, random-uct, qcp-q0, dqn, ppo, ppo-shared]
-extra_algorithms: [qcp-paper]   # added by --all when registered in baselines
+# qcp: Q-CP with the MLP ensemble (the headline claims); qcp-paper: Q-CP read literally, GMR Q-hat at
+# the paper's K (its claims in a second table); qcp-q0: Q-CP's search with Q-hat = 0 (ablation);
+# dqn, ppo, ppo-shared: SB3 learners on env-step budgets
+algorithms: [qcp, qcp-paper, td-search, vanilla-uct, random-uct, qcp-q0, dqn, ppo, ppo-shared]
+extra_algorithms: []   # added by --all when registered in baselines
 
 kinds:
   dqn: learner
@@ -44,8 +51,9 @@ kinds:
 
 defaults:
   # Sec. IV-A: H=4, M=3, C=0.7, alpha=0.2, gamma=0.8 are the planners' defaults. The settings below
-  # equal today's class defaults too, but are written out: a run's spec_hash is its settings as
-  # written here, so a later change of a class default cannot pass for the same run.
+  # are written out whether or not they equal a class default (policy_steps: 5 here, 10 in the class;
+  # n_simulations 32 in both): a run's spec_hash is its settings as written here, so a later change
+  # of a class default cannot pass for the same run.
   planner:
     policy_steps: 5
     n_simulations: 32
@@ -55,9 +63,10 @@ defaults:
     eps_admissible: 0.3
     admission: {lambda_schedule: quadratic}   # lambda_i = 1 - 0.5 / i^2 (docs/algorithm.md)
   learner:
-    # A learner's "iteration" is a logging window of env steps. Budget: compute-matched, i.e.
-    # the same number of windows as the planners' iterations, each sized so that a learner's run
-    # costs about the wall time of a Q-CP run on the same game (see docs/benchmark.md).
+    # A learner's "iteration" is a logging window of env steps. Budget: env steps, the same number
+    # of windows as the planners' iterations, 1,000 steps each; not matched in CPU (the record of
+    # 4a41452: DQN 70.7 CPU-s per CoopNav-3 run against Q-CP's 11.4, every learner cheaper than Q-CP
+    # on the door and the hand-over; docs/benchmark.md, "Budgets").
     # `log_every` is the learners' window (baselines/sb3.py); keep the two equal. Their other
     # hyperparameters are the registered (tuned) defaults of baselines/sb3.py.
     timesteps_per_iteration: 1000
