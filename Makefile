@@ -11,6 +11,9 @@ $(VENV)/.installed: pyproject.toml
 	# the CPU build of torch first: an unpinned torch would pull a multi-GB CUDA build
 	$(PY) -m pip install --quiet "torch==2.13.0"
 	$(PY) -m pip install --quiet -e ".[dev]"
+	# marl-eval, which reads the record's export back in the tests: its own pins (pandas 1.4, neptune)
+	# do not fit this environment, and its checks need none of them
+	$(PY) -m pip install --quiet --no-deps "id-marl-eval==0.0.4" "colorama>=0.4"
 	touch $@
 
 setup: $(VENV)/.installed

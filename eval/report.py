@@ -38,6 +38,8 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
+from eval.aggregate import aggregates, aggregates_markdown
+from eval.export import FILE as MARL_EVAL_FILE, marl_eval_record
 from eval.files import atomic_write_bytes, atomic_write_text
 from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
@@ -497,6 +499,44 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
     return paths
 
 
+PROFILE_FIGURE = "across_games_profiles.png"
+
+
+def across_games(seeds: pd.DataFrame, algos: Sequence[str]) -> dict[str, Any]:
+    """Normalised scores and rliable's aggregates over the games (eval/aggregate.py), Q-CP's
+    probability of improvement over each other algorithm; empty without random-UCT or reference rows."""
+    if not {"episode_reward", "seed"} <= set(seeds) or "qcp" not in set(algos):
+        return {}
+    return aggregates(seeds, algos, versus="qcp")
+
+
+def plot_profiles(ax, across: Mapping[str, Any]) -> None:
+    """Performance profiles: the fraction of all games' runs whose normalised score exceeds tau."""
+    taus = across["profiles"]["tau"]
+    for i, algo in enumerate(across["aggregates"]):
+        ax.plot(taus, across["profiles"][algo], color=_colour(algo, i), label=algo, drawstyle="steps-post")
+    ax.set(xlabel=f"normalised score tau (0 = {across['floor_algo']}, 1 = reference)",
+           ylabel="fraction of runs with score > tau", ylim=(-0.02, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def profile_figure(across: Mapping[str, Any], folder: pathlib.Path) -> pathlib.Path:
+    """figures/across_games_profiles.png: each algorithm's performance profile over all games' runs."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    plot_profiles(ax, across)
+    ax.set_title(f"All games: performance profiles ({len(across['games'])} games, normalised scores)")
+    path = pathlib.Path(folder) / PROFILE_FIGURE
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
 def timing_summary(frame: pd.DataFrame, runs: pd.DataFrame, sweep_wall: float | None) -> dict[str, Any]:
     """Where the time goes: run time per game x algorithm (sum over seeds), sweep wall time."""
     if "cpu_time" not in runs:
@@ -544,7 +584,7 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
 
 #: the small outputs of a run that describe it whole (committed for the run of record under
 #: docs/results/, from which :func:`render_report` writes results.md and claims.md again)
-SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json")
+SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json", "marl_eval.json")
 #: the figures of a game, in the order results.md shows them
 FIGURE_KINDS = ("reward", "states", *REWARD_AXES, "per_seed")
 
@@ -588,6 +628,12 @@ def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence
             name = "exact optimum" if (r["algo"] == "optimal").all() else "stated reference"
             references[game] = (name, float(r["final_reward"].mean()))
     figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth, seeds=seeds, references=references)
+    algos = [a for a in algo_order if a in set(seeds["algo"])]
+    across = across_games(seeds, algos)
+    if across.get("aggregates"):
+        figs.append(profile_figure(across, out / "figures"))
+    env_ids = frame.groupby("game")["env"].first().to_dict() if "env" in frame else {}
+    atomic_write_text(out / MARL_EVAL_FILE, json.dumps(marl_eval_record(seeds, algos, labels, env_ids, frame)) + "\n")
     timing = timing_summary(frame, runs[~runs["algo"].isin(REFERENCE_ALGOS)], sweep_wall)
     timing["invocations"] = _previous_invocations(out)
     if sweep_wall is not None:
@@ -673,6 +719,7 @@ def render_report(folder: pathlib.Path) -> str:
     (:data:`SMALL_OUTPUTS` and ``figures/``): the same files give the same text, so a committed
     run of record (docs/results/) can be checked against its data. Returns results.md's text."""
     from eval.claims import claims_markdown
+    from eval.reference import REFERENCE_ALGOS
 
     folder = pathlib.Path(folder)
     summary = pd.read_csv(folder / "results.csv")
@@ -699,11 +746,16 @@ def render_report(folder: pathlib.Path) -> str:
                  "searches (plan) for a planner, by the greedy policy (predict) for a learner; \"/ reference\" = "
                  "that reward as a fraction of its game's reference row (docs/benchmark.md, \"Reference rows\").",
                  ""]
+    algos = [a for a in dict.fromkeys(summary["algo"]) if a not in REFERENCE_ALGOS]
+    across_md = aggregates_markdown(across_games(seeds, algos), labels)
+    if across_md:
+        text += [across_md]
     text += ["## Per seed", "", "Each run's success rate (by plan for planners, by predict for learners) and the states "
              "its searches expanded after the first iteration over vanilla-UCT's on the same seed (per_seed.csv).", "",
              per_seed_markdown(seeds, labels)]
     games = list(dict.fromkeys(summary["game"]))
     figs = [f"{g}_{k}.png" for g in games for k in FIGURE_KINDS if (folder / "figures" / f"{g}_{k}.png").is_file()]
+    figs += [PROFILE_FIGURE] if (folder / "figures" / PROFILE_FIGURE).is_file() else []
     text += ["## Figures", ""] + [f"![{name[:-4]}](figures/{name})" for name in figs]
     text += ["", "## Time", "", timing_markdown(timing)]
     if claims_md:
@@ -721,6 +773,6 @@ def render_report(folder: pathlib.Path) -> str:
 
 
 __all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table",
-           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs", "plot_per_seed", "smoothed",
+           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs", "plot_per_seed", "plot_profiles", "across_games", "smoothed",
            "write_report", "render_report", "run_header", "per_seed_table", "run_success", "timing_summary",
            "SMALL_OUTPUTS", "FIGURE_KINDS"]
