@@ -22,6 +22,7 @@ from __future__ import annotations
 import errno
 import inspect
 import io
+import os
 import pathlib
 import re
 from typing import Any, ClassVar, TypeVar
@@ -32,12 +33,12 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
+from baselines.registry import check_hyperparameter_names
 from baselines.vec_envs import absorbing_wrapper, find_game
 from qcp_agents.metrics import ExploredStates
-from qcp_agents.planner import model_file_missing
 from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, open_zip, parse_json,
                                       read_member)
-from qcp_envs.checks import check_positive_int
+from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
 from qcp_envs.registration import check_file_env_id
 
 _HEX = re.compile(r"(?:[0-9a-f]{2})*")
@@ -52,6 +53,14 @@ _REBUILT_ON_LOAD = ("_last_obs", "_last_episode_starts", "_last_original_obs", "
                     "rollout_buffer_class", "action_noise")
 #: serialized entries that SB3 converts from a plain value at set-up: that value is kept at construction
 _SCHEDULES = ("train_freq", "clip_range", "clip_range_vf")
+
+
+def model_file_missing(path: Any) -> bool:
+    """True when ``path`` (a str or path-like) names no file, with or without the ``.zip`` suffix SB3
+    adds (whose error would name ``path.zip``, a file the user never mentioned)."""
+    if not isinstance(path, (str, os.PathLike)):
+        return False
+    return not (os.path.isfile(path) or os.path.isfile(f"{os.fspath(path)}.zip"))
 
 
 class BenchAgentMixin:
@@ -219,12 +228,9 @@ class BenchAgentMixin:
 
     @classmethod
     def _check_saved_settings(cls, raw: dict, name: Any) -> None:
-        """The file's settings through the factory's own checks (:func:`baselines.sb3.check_overrides`:
+        """The file's settings through the factory's own checks (:func:`check_overrides`:
         ranges, types) and its counters as whole numbers, before SB3 builds anything from them; a
         ModelFileError naming the file and the setting."""
-        from baselines.sb3 import check_overrides
-        from qcp_envs.checks import accepted_params
-
         accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model")) | set(cls.bench_params)
         plain = {k: v for k, v in raw.items() if k in accepted and k != "policy_kwargs"
                  and not (isinstance(v, dict) and ":serialized:" in v)}
@@ -317,5 +323,28 @@ def _plain_policy_kwargs(value: dict, name: Any) -> dict:
     return out
 
 
+def check_overrides(name: str, cls: type[BenchAgentMixin], overrides: dict[str, Any], policy: Any = "MlpPolicy") -> None:
+    """A ValueError naming the bad key (and the close matches) for an unknown hyperparameter or
+    ``policy_kwargs`` entry, or an obviously invalid value, before SB3 sees it."""
+    accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model"))
+    accepted |= set(cls.bench_params)
+    policy_cls = cls.sb3_class.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
+    options = None
+    if isinstance(policy_cls, type):
+        options = accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
+    check_hyperparameter_names(name, overrides, accepted, options, getattr(policy_cls, "__name__", ""))
+    for key in ("gamma", "gae_lambda", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
+                "tau"):
+        if key in overrides:
+            check_probability(f"{key} for {name!r}", overrides[key])
+    lr = overrides.get("learning_rate")
+    if lr is not None and not callable(lr):  # a schedule is SB3's to call
+        check_positive_float(f"learning_rate for {name!r}", lr)
+    for key in ("n_steps", "batch_size", "n_epochs", "buffer_size", "gradient_steps", "target_update_interval",
+                "log_every", "n_envs"):
+        value = overrides.get(key)
+        if key in overrides and not (key == "gradient_steps" and isinstance(value, (int, np.integer)) and value == -1):
+            check_positive_int(f"{key} for {name!r}", value)  # gradient_steps=-1: as many as the env steps
 
-__all__ = ["BenchAgentMixin", "BENCH_FORMAT"]
+
+__all__ = ["BenchAgentMixin", "BENCH_FORMAT", "check_overrides"]

@@ -26,12 +26,11 @@ from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.utils import set_random_seed as sb3_set_random_seed
 from stable_baselines3.common.vec_env import VecEnv
 
-from baselines.bench_agent import BenchAgentMixin
+from baselines.bench_agent import BenchAgentMixin, check_overrides  # noqa: F401  (importable here, as before)
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback  # noqa: F401  (importable here, as before)
-from baselines.registry import check_hyperparameter_names, register
+from baselines.registry import register
 from baselines.vec_envs import SB3VecEnv, find_game  # noqa: F401  (importable here, as before)
 from baselines.vec_envs import concat_vec_env, make_shared_vec_env, make_team_vec_env
-from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
 
 
 class BenchDQN(BenchAgentMixin, DQN):
@@ -132,30 +131,6 @@ class SharedPPO(BenchAgentMixin, PPO):
 
 
 # ---------------------------------------------------------------------------------------------- factory
-def check_overrides(name: str, cls: type[BenchAgentMixin], overrides: dict[str, Any], policy: Any = "MlpPolicy") -> None:
-    """A ValueError naming the bad key (and the close matches) for an unknown hyperparameter or
-    ``policy_kwargs`` entry, or an obviously invalid value, before SB3 sees it."""
-    accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model"))
-    accepted |= set(cls.bench_params)
-    policy_cls = cls.sb3_class.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
-    options = None
-    if isinstance(policy_cls, type):
-        options = accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
-    check_hyperparameter_names(name, overrides, accepted, options, getattr(policy_cls, "__name__", ""))
-    for key in ("gamma", "gae_lambda", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
-                "tau"):
-        if key in overrides:
-            check_probability(f"{key} for {name!r}", overrides[key])
-    lr = overrides.get("learning_rate")
-    if lr is not None and not callable(lr):  # a schedule is SB3's to call
-        check_positive_float(f"learning_rate for {name!r}", lr)
-    for key in ("n_steps", "batch_size", "n_epochs", "buffer_size", "gradient_steps", "target_update_interval",
-                "log_every", "n_envs"):
-        value = overrides.get(key)
-        if key in overrides and not (key == "gradient_steps" and isinstance(value, (int, np.integer)) and value == -1):
-            check_positive_int(f"{key} for {name!r}", value)  # gradient_steps=-1: as many as the env steps
-
-
 def _builder(name: str, cls: type[BenchAgentMixin]) -> Callable[..., BenchAgentMixin]:
     def build(env, seed: int | None = None, tensorboard_log: str | None = None, policy: Any = "MlpPolicy",
               **overrides: Any):

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import os
 import pathlib
 import time
 from typing import Any, ClassVar, TypeVar
@@ -73,14 +72,6 @@ def _subclasses(cls: type) -> list[type]:
     for sub in cls.__subclasses__():
         found += _subclasses(sub)
     return found
-
-
-def model_file_missing(path) -> bool:
-    """True when ``path`` (a str or path-like) names no file, with or without the ``.zip`` suffix SB3
-    adds (whose error would name ``path.zip``, a file the user never mentioned)."""
-    if not isinstance(path, (str, os.PathLike)):
-        return False
-    return not (os.path.isfile(path) or os.path.isfile(f"{os.fspath(path)}.zip"))
 
 
 @dataclasses.dataclass
