@@ -66,11 +66,12 @@ def test_bad_override_of_ppo_shared_is_a_clear_error():
 
 def test_the_names_users_import_from_baselines_sb3_are_there():
     import baselines.sb3 as sb3
-    from baselines.bench_agent import BenchAgentMixin
+    from baselines.bench_agent import BenchAgentMixin, check_overrides
     from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
     from baselines.vec_envs import SB3VecEnv, find_game, make_shared_vec_env, make_team_vec_env
 
     assert sb3.SB3VecEnv is SB3VecEnv and sb3.find_game is find_game and sb3.BenchAgentMixin is BenchAgentMixin
     assert sb3.make_team_vec_env is make_team_vec_env and sb3.make_shared_vec_env is make_shared_vec_env
     assert sb3.BenchMetricsCallback is BenchMetricsCallback and sb3.DEFAULT_LOG_EVERY == DEFAULT_LOG_EVERY == 500
+    assert sb3.check_overrides is check_overrides  # moved beside BenchAgentMixin, which uses it too
     assert all(hasattr(sb3, name) for name in sb3.__all__)
