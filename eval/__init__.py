@@ -1,5 +1,7 @@
-"""eval: the paper's experiment (3 games x 4 planners x 10 seeds) as independent runs, run locally
-or on Ray, with the paper's figures, a results table and a check of the paper's claims.
+"""eval: the paper's experiment as independent runs, run locally or on Ray, with the paper's
+figures, a results table and a check of the paper's claims. The experiment is a file,
+eval/experiments/paper.yaml: its games, the paper's planners beside an ablation and the SB3
+learners, and the seeds, each named there (one run per game, algorithm and seed).
 
     python -m eval paper --quick --out results/quick
 

@@ -3,7 +3,7 @@
     python -m eval paper --quick --out results/quick      # CI-sized, < 2 minutes on 2 cores
     python -m eval paper --out results/paper               # the run of record: 20 evaluation seeds
     python -m eval paper --seed-set tuning --out results/t # the same on the tuning seeds
-    python -m eval paper --all --workers 2                 # + the model-free learners (dqn, ppo)
+    python -m eval paper --all --workers 2                 # + the config's extra_algorithms (paper: qcp-paper)
     python -m eval paper --backend ray --address auto      # on a running Ray cluster
     python -m eval report --out results/paper              # figures / tables / claims from existing CSVs
     python -m eval publish --out results/paper             # its small outputs into docs/results/
@@ -39,8 +39,8 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--config", default="paper", help="experiment file, or the name of a packaged one "
                        f"({', '.join(packaged_configs())}; default: paper)")
         q.add_argument("--quick", action="store_true", help="merge the config's quick: section (CI-sized run)")
-        q.add_argument("--all", action="store_true", help="add the config's extra_algorithms (dqn, ppo) "
-                       "that are registered in baselines")
+        q.add_argument("--all", action="store_true", help="add the config's extra_algorithms that are "
+                       "registered in baselines (paper: qcp-paper, Q-CP read literally)")
         q.add_argument("--out", default=None, help="output folder (default: results/paper or results/quick)")
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override the experiment config, e.g. --set seeds=3 "

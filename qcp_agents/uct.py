@@ -48,10 +48,11 @@ PRIOR_WEIGHT = 1.0
 @dataclass
 class SearchConfig:
     """Parameters of one UCT search. Defaults: the paper's H, M, C and gamma (Sec. IV-A); the rest
-    is not given by the paper (see docs/algorithm.md)."""
+    is not given by the paper (see docs/algorithm.md). Each equals the planners' default
+    (:class:`~qcp_agents.planner.UCTPlanner`), which passes its own values."""
 
     horizon: int = 4  # H: nodes deeper than this are not expanded (the evaluator values them)
-    n_simulations: int = 24  # descents per search, each expanding at most one node
+    n_simulations: int = 32  # descents per search, each expanding at most one node
     n_rollouts: int = 3  # M, per expanded successor
     rollout_length: int = 8  # roll-out cap
     rollout_tail: str = "none"  # a roll-out cut by the cap: "none" ends it there, "value" adds

@@ -29,6 +29,22 @@ def test_the_paper_s_parameters_are_flat_keywords_with_the_paper_s_values():
     assert cfg.n_simulations == 32 and agent.learning.refit == "step"
 
 
+def test_a_bare_search_config_is_the_planners_default_search():
+    """SearchConfig's own defaults (what a UCTSearch built by hand gets) are the planners' keyword
+    defaults, so neither docstring can say one number while the other runs another."""
+    import dataclasses
+    import inspect
+
+    from qcp_agents.planner import UCTPlanner
+    from qcp_agents.uct import SearchConfig
+
+    params = inspect.signature(UCTPlanner.__init__).parameters
+    planner = {k: params[k].default for k in UCTPlanner.SEARCH_KEYWORDS}
+    planner.update(rollout_length=RolloutConfig().length, rollout_tail=RolloutConfig().tail,
+                   samples=LearningConfig().samples)
+    assert dataclasses.asdict(SearchConfig()) == planner
+
+
 def test_settings_objects_come_as_objects_or_dicts_and_reach_the_search():
     agent = QCP("MlpPolicy", "qcp/CoopNav-3-v0", seed=0, rollout={"length": 5, "tail": "value"},
                 learning=LearningConfig(samples="tree"), admission={"threshold": "max"})
