@@ -1,4 +1,4 @@
-"""Check a game of your own the way the benchmark's games are checked.
+"""Check a game of your own the way the benchmark's games are checked: its API.
 
     from qcp_envs.testing import check_game
     check_game("my/Rendezvous-v0")          # a registered id (import the module that registers it first)
@@ -9,9 +9,13 @@
 * PettingZoo's ``parallel_api_test``, ``api_test``, ``parallel_seed_test``, ``seed_test`` and
   ``state_test`` on its parallel and AEC envs;
 * its vector env (``gym.make_vec``'s vector entry point) against Gymnasium's ``SyncVectorEnv``,
-  step for step, in every autoreset mode (:func:`vector_matches_sync`);
-* with ``smoke=True``, a planner (vanilla-UCT) and a learner (PPO) trained for a few steps, saved,
-  loaded back and asked for the same actions.
+  step for step, in every autoreset mode (:func:`vector_matches_sync`).
+
+That is the game's side, as Gymnasium's ``check_env`` and PettingZoo's ``api_test`` are theirs.
+The benchmark's agents on the game (a planner and a learner that train, save and load) are a layer
+above the games, so the check that adds them is :func:`baselines.testing.check_game`, with the same
+name and these checks first; this module imports nothing of the packages above ``qcp_envs``
+(tests/test_imports.py).
 
 It raises an ``AssertionError`` (or the checker's own error) naming the check that failed, and
 returns the names of the checks that passed. Needs the package's ``dev`` dependencies only for
@@ -20,8 +24,7 @@ PettingZoo's test module, which PettingZoo ships.
 
 from __future__ import annotations
 
-import tempfile
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import gymnasium as gym
 import numpy as np
@@ -76,25 +79,19 @@ def vector_matches_sync(env_id: str, mode: AutoresetMode, steps: int = 40, seed:
     return ends
 
 
-def _smoke(env_id: str) -> None:
-    import baselines
+def check_game(env_id: str, smoke: bool = False, *,
+               more_checks: Iterable[tuple[str, Callable[[], Any]]] = ()) -> list[str]:
+    """Run every check of the module docstring on the registered game ``env_id``, then
+    ``more_checks`` (``(name, check)`` pairs: :func:`baselines.testing.check_game` adds its agents
+    this way); returns the names of the checks, all passed (the first failure raises, naming its
+    check).
 
-    obs = np.stack([gym.make(env_id).reset(seed=s)[0] for s in range(3)])
-    with tempfile.TemporaryDirectory() as folder:
-        for name, kwargs, steps in (("vanilla-uct", dict(policy_steps=2, n_simulations=4, rollout={"length": 2}), 4),
-                                    ("ppo", dict(n_envs=2, n_steps=16, batch_size=32, n_epochs=1, log_every=30), 60)):
-            agent = baselines.make_agent(name, env_id, seed=0, **kwargs)
-            agent.learn(steps)
-            assert agent.history and all(0 <= h["normalized_reward"] <= 1 for h in agent.history), name
-            act = (lambda a: a.predict(obs, deterministic=True)[0]) if name != "ppo" else (lambda a: a.predict_joint(obs))
-            joint = act(agent)
-            agent.save(f"{folder}/{name}")
-            assert np.array_equal(act(baselines.load_agent(name, f"{folder}/{name}", env=env_id)), joint), name
-
-
-def check_game(env_id: str, smoke: bool = True) -> list[str]:
-    """Run every check of the module docstring on the registered game ``env_id``; returns the
-    names of the checks, all passed (the first failure raises, naming its check)."""
+    ``smoke=True`` asked this function for the planner and learner runs, which are
+    :func:`baselines.testing.check_game`'s now: it raises a TypeError saying so, rather than pass
+    without them."""
+    if smoke:
+        raise TypeError("qcp_envs.testing.check_game checks the game's API only; the planner and learner smoke runs "
+                        "are a layer up: `from baselines.testing import check_game` runs these checks and them")
     import pettingzoo
     from gymnasium.utils.env_checker import check_env as gym_check_env
     from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, seed_test, state_test
@@ -122,9 +119,8 @@ def check_game(env_id: str, smoke: bool = True) -> list[str]:
         ("pettingzoo state_test", lambda: state_test(aec(), parallel(), num_cycles=20)),
         *[(f"vector env = SyncVectorEnv ({mode.value})", lambda mode=mode: vector_matches_sync(env_id, mode))
           for mode in AutoresetMode],
+        *more_checks,
     ]
-    if smoke:
-        checks.append(("a planner and a learner train, save and load", lambda: _smoke(env_id)))
     passed = []
     for name, check in checks:
         try:

@@ -112,14 +112,14 @@ def _outside(site, *extra):
 @pytest.mark.slow
 def test_check_game_from_the_installed_wheel_on_a_third_party_game(installed, tmp_path):
     """docs/planning_model.md's game, in a folder of its own, checked by the installed package's
-    ``qcp_envs.testing.check_game`` (no file of the checkout, no test of ours on the path)."""
+    ``baselines.testing.check_game`` (no file of the checkout, no test of ours on the path)."""
     from helpers import write_module_blocks
 
     game = tmp_path / "game"
     game.mkdir()
     assert "rendezvous_v0" in write_module_blocks(ROOT / "docs" / "planning_model.md", game)
     code = ("import rendezvous_v0, qcp_envs\n"
-            "from qcp_envs.testing import check_game\n"
+            "from baselines.testing import check_game\n"
             "assert qcp_envs.__file__.startswith(%r), qcp_envs.__file__\n"
             "print(len(check_game('my/Rendezvous-v0')), 'checks passed')" % str(installed))
     done = subprocess.run([sys.executable, "-c", code], env=_outside(installed, game), cwd=tmp_path,

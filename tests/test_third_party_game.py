@@ -27,7 +27,9 @@ import qcp_envs
 from qcp_agents.planner import UCTPlanner
 
 from helpers import ROOT, forget, write_module_blocks
-from qcp_envs.testing import check_game, vector_matches_sync as vector_and_sync_agree
+from baselines.testing import AGENTS_CHECK, check_game
+from qcp_envs import testing as game_testing
+from qcp_envs.testing import vector_matches_sync as vector_and_sync_agree
 
 DOC = ROOT / "docs" / "planning_model.md"
 GAME_ID, MODULE = "my/Rendezvous-v0", "rendezvous_v0"
@@ -202,7 +204,12 @@ def test_register_game_checks_the_module_at_the_call():
 
 def test_check_game_runs_every_check_on_a_third_party_game(game):
     passed = check_game(GAME_ID)
-    assert passed[0] == "gymnasium check_env" and passed[-1] == "a planner and a learner train, save and load"
+    assert passed[0] == "gymnasium check_env" and passed[-1] == AGENTS_CHECK
     assert len(passed) == 11
     with pytest.raises(ValueError, match="not a qcp game"):
         check_game("CartPole-v1")
+    # the games' own check is the same list without the agents, and says where they went
+    api_checks = [name for name in passed if name != AGENTS_CHECK]
+    assert game_testing.check_game(GAME_ID) == check_game(GAME_ID, smoke=False) == api_checks
+    with pytest.raises(TypeError, match="from baselines.testing import check_game"):
+        game_testing.check_game(GAME_ID, smoke=True)
