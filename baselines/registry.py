@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
-from qcp_envs.checks import check_file_name, check_seed, reject_unknown
+from qcp_envs.checks import check_seed, excerpt, reject_unknown
 
 
 @dataclass(frozen=True)
@@ -27,9 +27,11 @@ _REGISTRY: dict[str, AlgorithmSpec] = {}
 
 def register(name: str, builder: Callable[..., Any], agent_class: type, description: str = "",
              **defaults: Any) -> None:
-    """Add an algorithm to the factory (``defaults`` are overridable keyword arguments). The name
-    becomes a folder of the experiment's outputs, so it must be a plain file name."""
-    check_file_name("an algorithm name", name)
+    """Add an algorithm to the factory (``defaults`` are overridable keyword arguments) under the
+    string ``name``. ``eval`` and ``train`` make folders of it, and check it is a plain name
+    before they write (:func:`eval.configs.check_file_name`)."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"an algorithm name must be a non-empty string, got {excerpt(name)}")
     if name in _REGISTRY:
         raise ValueError(f"algorithm {name!r} is already registered")
     _REGISTRY[name] = AlgorithmSpec(name, builder, agent_class, description, dict(defaults))

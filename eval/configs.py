@@ -19,7 +19,7 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
-from qcp_envs.checks import check_file_name, check_positive_int, excerpt, reject_unknown
+from qcp_envs.checks import check_positive_int, excerpt, reject_unknown
 from qcp_envs.registration import check_file_env_id
 
 #: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
@@ -31,6 +31,20 @@ _KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 
 class ConfigError(ValueError):
     """A config file or an override that cannot be used; the message names what was wrong."""
+
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_file_name(what: str, value: Any) -> str:
+    """``value`` as a name that can be one path component of the outputs of ``eval`` and ``train``
+    (a game key, an algorithm name, a run name): letters, digits, ``.``, ``_`` and ``-``, not
+    starting with ``.``; so a path built from it stays in the folder it is joined to. A ValueError
+    naming ``what`` otherwise."""
+    if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
+        raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
+                         f"at most 128 characters), got {excerpt(value)}")
+    return value
 
 
 def _yaml():
@@ -425,7 +439,7 @@ def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[
             "timesteps": None if timesteps is None else int(timesteps), "kind": kind}
 
 
-__all__ = ["ConfigError", "packaged_configs", "resolve_config", "load_config", "parse_value", "parse_set", "set_dotted",
-           "apply_sets", "deep_merge", "load_experiment", "apply_experiment_sets", "check_experiment", "game_key",
+__all__ = ["ConfigError", "check_file_name", "packaged_configs", "resolve_config", "load_config", "parse_value",
+           "parse_set", "set_dotted", "apply_sets", "deep_merge", "load_experiment", "apply_experiment_sets", "check_experiment", "game_key",
            "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS",
            "SEED_SETS", "parse_seeds", "seed_sets", "run_seed_set", "run_seeds", "limit_seeds", "describe_seeds"]

@@ -21,9 +21,8 @@ import shutil
 import time
 from typing import Any, Iterable, Mapping, Sequence
 
-from eval.configs import ConfigError, algorithm_settings, run_seeds
+from eval.configs import ConfigError, algorithm_settings, check_file_name, run_seeds
 from qcp_agents.metrics import HISTORY_KEYS
-from qcp_envs.checks import check_file_name
 
 
 @functools.lru_cache(maxsize=None)

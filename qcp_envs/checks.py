@@ -1,4 +1,6 @@
-"""Every argument validator of the packages, in one place.
+"""The general argument validators of the packages, in one place, in the lowest layer so that
+every package can use them. A rule whose meaning is a higher layer's lives there (the outputs'
+plain folder names: :func:`eval.configs.check_file_name`).
 
 Each returns the value in its canonical type or raises a ValueError that names the argument, what
 it got and what is allowed, so a bad keyword never surfaces as a crash deep inside numpy, torch or
@@ -10,7 +12,6 @@ from __future__ import annotations
 import difflib
 import inspect
 import enum as _enum
-import re
 from typing import Any, Callable, Iterable, TypeVar
 
 import numpy as np
@@ -102,19 +103,6 @@ def check_seed(seed: Any) -> int | None:
     return int(seed)
 
 
-_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
-
-
-def check_file_name(what: str, value: Any) -> str:
-    """``value`` as a name that can be one path component (a game key, an algorithm name, a run
-    name): letters, digits, ``.``, ``_`` and ``-``, not starting with ``.``; so a path built from it
-    stays in the folder it is joined to."""
-    if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
-        raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
-                         f"at most 128 characters), got {excerpt(value)}")
-    return value
-
-
 def accepted_params(func: Callable, skip: Iterable[str] = ()) -> set[str]:
     """The keyword parameters of ``func`` (without ``self``, ``*args``, ``**kwargs`` and ``skip``)."""
     return {p for p in inspect.signature(func).parameters if p not in set(skip) | {"self", "args", "kwargs"}}
@@ -131,3 +119,10 @@ def reject_unknown(keys: Iterable[str], accepted: Iterable[str], what: str,
             hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
             shown = key if len(str(key)) <= 80 else f"{str(key)[:77]}..."  # a file's key may be megabytes
             raise error(f"unknown {what.format(key=shown)}.{hint} Accepted: {', '.join(accepted)}")
+
+
+def __getattr__(name: str) -> Any:
+    if name == "check_file_name":  # here until issue 37: the rule is the outputs' folders', not a game's
+        raise ImportError("check_file_name moved to eval.configs (a name that becomes a folder of the outputs: game "
+                          "keys, algorithm names, train's --name): `from eval.configs import check_file_name`")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

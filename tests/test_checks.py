@@ -1,13 +1,15 @@
-"""qcp_envs.checks, the one validation module: each validator returns the canonical value or a
-ValueError that names the argument, what it got and what is allowed."""
+"""qcp_envs.checks, the one module of general validators: each validator returns the canonical
+value or a ValueError that names the argument, what it got and what is allowed. The outputs' name
+rule, eval.configs.check_file_name, left it (issue 37: it is eval's and train's, not a game's)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from qcp_envs.checks import (check_choice, check_file_name, check_positive_float, check_positive_int,
-                             check_probability, check_range, check_seed, reject_unknown)
+from eval.configs import check_file_name
+from qcp_envs.checks import (check_choice, check_positive_float, check_positive_int, check_probability, check_range,
+                             check_seed, reject_unknown)
 
 
 def test_valid_values_come_back_in_their_canonical_type():
@@ -41,3 +43,8 @@ def test_valid_values_come_back_in_their_canonical_type():
 def test_bad_values_are_named_with_what_is_allowed(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_the_file_name_check_s_old_place_says_where_it_went():
+    with pytest.raises(ImportError, match="from eval.configs import check_file_name"):
+        from qcp_envs.checks import check_file_name  # noqa: F401

@@ -33,9 +33,8 @@ import sys
 import time
 from typing import Any
 
-from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, deep_merge, game_key,
-                          load_config, load_experiment)
-from qcp_envs.checks import check_file_name
+from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, check_file_name, deep_merge,
+                          game_key, load_config, load_experiment)
 
 
 def _parser() -> argparse.ArgumentParser:
