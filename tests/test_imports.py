@@ -1,6 +1,8 @@
-"""No import cycles among the project's modules: every ``import`` and ``from ... import`` of every
-module (at the top or inside a function: a lazy import that only hides a cycle still couples the
-two modules) is an edge, and the graph of the packages' modules has no cycle."""
+"""No import cycles among the project's modules or its packages: every ``import`` and ``from ...
+import`` of every module (at the top or inside a function: a lazy import that only hides a cycle
+still couples the two modules) is an edge; the graph of the modules has no cycle, and neither has
+the graph of the packages (``a -> b`` when a module of ``a`` imports one of ``b``), whose edges
+all go down the layers ``qcp_envs < qcp_agents < baselines < eval, train < benchmarks``."""
 
 from __future__ import annotations
 
@@ -9,13 +11,15 @@ import pathlib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("qcp_envs", "qcp_agents", "baselines", "eval", "train", "benchmarks")
+#: each package imports only those of the layers below its own (the peers of one layer: no cycle)
+LAYERS = (("qcp_envs",), ("qcp_agents",), ("baselines",), ("eval", "train"), ("benchmarks",))
 
 
-def project_modules() -> dict[str, pathlib.Path]:
+def project_modules(root: pathlib.Path = ROOT, packages: tuple[str, ...] = PACKAGES) -> dict[str, pathlib.Path]:
     modules = {}
-    for package in PACKAGES:
-        for path in (ROOT / package).rglob("*.py"):
-            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    for package in packages:
+        for path in (root / package).rglob("*.py"):
+            parts = list(path.relative_to(root).with_suffix("").parts)
             if parts[-1] == "__init__":
                 parts.pop()
             modules[".".join(parts)] = path
@@ -42,6 +46,22 @@ def import_graph(modules: dict[str, pathlib.Path]) -> dict[str, set[str]]:
                 deps.update(resolve(f"{base}.{alias.name}") for alias in node.names)
         graph[name] = deps - {None, name}
     return graph
+
+
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """package -> the other packages its modules import."""
+    packages: dict[str, set[str]] = {}
+    for module, deps in graph.items():
+        package = module.split(".")[0]
+        packages.setdefault(package, set()).update(d.split(".")[0] for d in deps)
+    return {package: deps - {package} for package, deps in packages.items()}
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``"a.x -> b.y"`` for each import of a module of a higher or unlisted layer."""
+    layer = {package: i for i, peers in enumerate(LAYERS) for package in peers}
+    return sorted(f"{module} -> {dep}" for module, deps in graph.items() for dep in deps
+                  if layer.get(dep.split(".")[0], len(LAYERS)) > layer.get(module.split(".")[0], -1))
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -81,6 +101,13 @@ def test_the_packages_import_no_cycle():
     assert cycles(import_graph(modules)) == []
 
 
+def test_the_packages_import_down_their_layers_only():
+    graph = import_graph(project_modules())
+    assert set(package_graph(graph)) == {p for peers in LAYERS for p in peers} == set(PACKAGES)
+    assert cycles(package_graph(graph)) == []
+    assert upward_imports(graph) == []
+
+
 def test_the_walk_sees_a_cycle_a_lazy_import_hides(tmp_path):
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(graph) == [["a", "b", "c"]]
@@ -93,3 +120,22 @@ def test_the_walk_sees_a_cycle_a_lazy_import_hides(tmp_path):
     graph = import_graph(modules)
     assert graph["pkg.one"] == {"pkg.two"} and graph["pkg.two"] == {"pkg.one"}
     assert cycles(graph) == [["pkg.one", "pkg.two"]]
+
+
+def test_the_package_walk_sees_a_cycle_no_module_cycle_shows(tmp_path):
+    """The back door of issue 37, as files: a game package's check that imports the agents inside
+    a function, whose package imports the planners, which import the games. The modules' graph
+    has no cycle; the packages' graph has one, and the import goes up the layers."""
+    files = {"qcp_envs/__init__.py": "", "qcp_envs/core.py": "X = 1\n",
+             "qcp_envs/testing.py": "def check_game(env_id):\n    import baselines\n    return baselines.make_agent\n",
+             "qcp_agents/__init__.py": "", "qcp_agents/planner.py": "from qcp_envs.core import X\n",
+             "baselines/__init__.py": "from qcp_agents.planner import X\n"}
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_text(text)
+    graph = import_graph(project_modules(tmp_path, ("qcp_envs", "qcp_agents", "baselines")))
+    assert graph["qcp_envs.testing"] == {"baselines"} and graph["baselines"] == {"qcp_agents.planner"}
+    assert cycles(graph) == []
+    assert package_graph(graph) == {"qcp_envs": {"baselines"}, "baselines": {"qcp_agents"}, "qcp_agents": {"qcp_envs"}}
+    assert cycles(package_graph(graph)) == [["baselines", "qcp_agents", "qcp_envs"]]
+    assert upward_imports(graph) == ["qcp_envs.testing -> baselines"]
