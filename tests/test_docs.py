@@ -8,6 +8,7 @@ its text, so an example that changes is not silently run at full length)."""
 from __future__ import annotations
 
 import importlib
+import re
 
 import gymnasium as gym
 import pettingzoo
@@ -15,7 +16,7 @@ import pytest
 
 import baselines
 import qcp_envs  # noqa: F401  (the built-in ids, registered before the blocks' registry snapshots)
-from helpers import DOC_FILES, forget, python_blocks, write_module_blocks
+from helpers import DOC_FILES, ROOT, forget, python_blocks, write_module_blocks
 
 BLOCKS = [block for path in DOC_FILES for block in python_blocks(path)]
 
@@ -72,3 +73,32 @@ def test_block_runs_as_written(block, tmp_path, monkeypatch):
         forget(modules, added)
         for name in set(baselines.registry._REGISTRY) - algorithms:
             del baselines.registry._REGISTRY[name]
+
+
+METRICS_PAGE = ROOT / "docs" / "metrics.md"
+#: names the metrics had before issue 36; only the page's history section and the changelog tell them
+OLD_METRIC_NAMES = ("explored_states", "new_states", "simulator_steps", "reward_vs_explored_states",
+                    "REWARD_VS_EXPLORED_TAG", "REWARD_VS_SIMULATOR_TAG", "reward_vs_simulator_steps")
+
+
+def test_the_metrics_page_defines_every_metric_and_tag_of_the_code():
+    from qcp_envs.metrics import DEFINITIONS, PLANNER_KEYS, REWARD_CURVES, SHARED_KEYS, TAGS
+
+    text = METRICS_PAGE.read_text()
+    names = {*DEFINITIONS, *TAGS, *REWARD_CURVES, *SHARED_KEYS, *PLANNER_KEYS} - {"iteration"}
+    missing = sorted(n for n in names if f"`{n}`" not in text)
+    assert not missing, f"docs/metrics.md does not define {missing} (qcp_envs/metrics.py has them)"
+    tags = sorted(t for t in (*TAGS.values(), *REWARD_CURVES.values()) if f"`{t}`" not in text)
+    assert not tags, f"docs/metrics.md does not name the TensorBoard tags {tags}"
+
+
+# docs/reliability.md and docs/performance.md are being renamed on their own branches
+_OLD_NAMES_PENDING = {"reliability.md", "performance.md"}
+
+
+@pytest.mark.parametrize("doc", [d for d in DOC_FILES if d != METRICS_PAGE and d.name not in _OLD_NAMES_PENDING],
+                         ids=lambda d: d.name)
+def test_no_page_uses_a_metric_name_of_before_issue_36(doc):
+    text = doc.read_text()
+    old = [n for n in OLD_METRIC_NAMES if re.search(rf"\b{n}\b", text)]
+    assert not old, f"{doc.name} uses {old}: today's names are in docs/metrics.md"
