@@ -65,8 +65,8 @@ defaults:
   learner:
     # A learner's "iteration" is a logging window of env steps. Budget: env steps, the same number
     # of windows as the planners' iterations, 1,000 steps each; not matched in CPU (the record of
-    # 4a41452: DQN 70.7 CPU-s per CoopNav-3 run against Q-CP's 11.4, every learner cheaper than Q-CP
-    # on the door and the hand-over; docs/benchmark.md, "Budgets").
+    # 4a41452: DQN 70.7 CPU-s per CoopNav-3 run against Q-CP's 11.4, DQN 39.2 against 22.4 on the
+    # door, every learner cheaper than Q-CP on the hand-over; docs/benchmark.md, "Budgets").
     # `log_every` is the learners' window (baselines/sb3.py); keep the two equal. Their other
     # hyperparameters are the registered (tuned) defaults of baselines/sb3.py.
     timesteps_per_iteration: 1000
