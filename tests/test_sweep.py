@@ -16,7 +16,7 @@ from helpers import QUICK_SLICE, metrics_table
 def test_sweep_eta_waits_for_a_run_then_prices_the_rest_by_planned_cost():
     config = load_experiment(quick=True)
     specs = plan_runs(config, algorithms=config["algorithms"])
-    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015, "qcp-q0": 0.025,  # s per cost
+    rate = {"qcp": 0.03, "td-search": 0.01, "vanilla-uct": 0.02, "random-uct": 0.015, "qcp-q0": 0.025, "qcp-paper": 0.035,  # s per cost
             "dqn": 0.004, "ppo": 0.002, "ppo-shared": 0.003}
     progress = SweepProgress(specs, workers=2, disable=True)
     assert progress.seconds_left() is None, "no estimate before a run has finished"
