@@ -196,3 +196,18 @@ def test_executed_returns_add_every_executed_step_with_its_return_along_the_epis
                 rollout={"length": 2}, policy_kwargs={"max_steps": 20, "min_steps": 5})
     plain.learn(4)
     assert (plain.datasets[0].steps == 1).all() and len(plain.datasets[0]) < len(agent.datasets[0])
+
+
+def test_qcp_q0_is_value_free_uct():
+    """With ``Q-hat = 0`` Q-CP's rule admits every action at every node, the prior is 0 and every
+    teammate is modelled as taking action 0: qcp-q0's search is vanilla-UCT's without learned
+    values, the experiment's value-free search (docs/baselines.md)."""
+    agent = make_agent("qcp-q0", "qcp/CoopNav-3-v0", seed=0, policy_steps=2, n_simulations=8)
+    agent.learn(total_timesteps=6)  # three iterations: lambda has grown, the datasets hold samples
+    env = gym.make("qcp/CoopNav-3-v0")
+    for seed in range(3):
+        env.reset(seed=seed)
+        for result in agent.search(env.unwrapped.state, np.random.default_rng(seed)):
+            assert np.all(result.root.prior == 0.0)
+            assert sorted(np.asarray(result.root.admissible).tolist()) == list(range(agent.game.n_actions))
+            assert np.all(result.root.team_greedy == 0)
