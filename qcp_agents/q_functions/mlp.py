@@ -12,7 +12,7 @@ import numpy as np
 from qcp_envs.checks import check_choice, check_positive_float, check_positive_int
 
 from .base import QFunction, standardiser
-from .kernels import mlp_members
+from .kernels import mlp_members, train_members
 
 
 @contextlib.contextmanager
@@ -218,10 +218,75 @@ class MLPQFunction(QFunction):
 
 
 def _train_ensembles(jobs: list) -> None:
-    """Adam on the members of every job at once (one ``torch.bmm`` per layer for all of them): job
-    ``j``'s ``E`` members each see their own bootstrap of job ``j``'s rows and mini-batches of
-    ``batch_size`` of them, for the largest of the jobs' step counts. Every random draw comes from a
-    generator seeded by the jobs' seeds. Fills ``weights``, ``counts`` and ``loss`` of every job."""
+    """Adam on the members of every job at once: job ``j``'s ``E`` members each see their own
+    bootstrap of job ``j``'s rows and mini-batches of ``batch_size`` of them, for the largest of the
+    jobs' step counts. Every random draw comes from a generator seeded by the jobs' seeds, in the
+    order of :func:`_train_ensembles_torch` (the same initialisation, bootstraps and mini-batches);
+    the steps themselves run in one compiled call (:func:`~qcp_agents.q_functions.kernels.train_members`),
+    each distinct input row of a mini-batch propagated once. Without numba: the torch loop. Fills
+    ``weights``, ``counts`` and ``loss`` of every job."""
+    if not getattr(train_members, "compiled", False):
+        _train_ensembles_torch(jobs)
+        return
+    first = jobs[0]["q"]
+    E = first.n_ensemble
+    with _torch_threads(1) as torch:
+        g = torch.Generator().manual_seed(int(np.random.SeedSequence([job["seed"] for job in jobs]).generate_state(1)[0]))
+        sizes = (first.n_features, *first.hidden, first.n_actions)
+        weights, biases = [], []
+        for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            Ws, bs_ = [], []
+            for job in jobs:
+                if job["previous"] is not None:
+                    W, b = job["previous"][i]
+                else:
+                    bound = 1.0 / math.sqrt(fan_in)
+                    W = ((torch.rand(E, fan_in, fan_out, generator=g) * 2 - 1) * bound).numpy()
+                    b = ((torch.rand(E, 1, fan_out, generator=g) * 2 - 1) * bound).numpy()
+                Ws.append(W)
+                bs_.append(b)
+            weights.append(np.ascontiguousarray(np.concatenate(Ws), dtype=np.float32))
+            biases.append(np.ascontiguousarray(np.concatenate(bs_), dtype=np.float32))
+        sizes_n = [job["xs"].shape[0] for job in jobs]
+        offsets = np.concatenate([[0], np.cumsum(sizes_n)[:-1]]).astype(np.int64)
+        boot = np.zeros((len(jobs) * E, max(sizes_n)), dtype=np.int64)
+        for j, (job, n, off) in enumerate(zip(jobs, sizes_n, offsets)):
+            rows = (torch.randint(0, n, (E, n), generator=g) if E > 1 else torch.arange(n)[None, :]).numpy()
+            if job["q"].variance == "predictive":  # the out-of-bag pass's counts
+                job["counts"] = np.stack([np.bincount(row, minlength=n) for row in rows])
+            boot[j * E:(j + 1) * E, :n] = rows + off
+        bs = min(first.batch_size, min(sizes_n))
+        steps = max(job["steps"] for job in jobs)
+        if len(set(sizes_n)) == 1:  # one draw: the same stream as one draw per step and job
+            draws = torch.randint(0, sizes_n[0], (steps, len(jobs) * E, bs), generator=g).numpy()
+        else:
+            draws = np.stack([np.concatenate([torch.randint(0, n, (E, bs), generator=g).numpy() for n in sizes_n])
+                              for _ in range(steps)])
+    xs = np.concatenate([job["xs"] for job in jobs])
+    inputs, codes = _distinct_rows(xs)
+    loss = np.zeros(len(jobs) * E)
+    train_members(tuple(weights), tuple(biases), inputs, codes, np.concatenate([job["a"] for job in jobs]).astype(np.int64),
+                  np.concatenate([job["ys"] for job in jobs]).astype(np.float32), boot, draws,
+                  first.lr, 0.9, 0.999, 1e-8, first.weight_decay, loss)
+    for j, job in enumerate(jobs):
+        part = slice(j * E, (j + 1) * E)
+        job["weights"] = [(W[part].copy(), b[part].copy()) for W, b in zip(weights, biases)]
+        job["loss"] = float(loss[part].astype(np.float32).mean())
+        job["steps"] = steps
+
+
+def _distinct_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(inputs, codes)``: the distinct rows of ``x`` (float32) and each row's index among them,
+    so that ``inputs[codes] == x``."""
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    rows = x.view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).ravel()
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    return np.ascontiguousarray(x[first]), inverse.ravel().astype(np.int64)
+
+
+def _train_ensembles_torch(jobs: list) -> None:
+    """The training loop in torch (one ``torch.bmm`` per layer for all members, ``torch.optim.Adam``):
+    the reference the compiled loop is tested against, and the loop where numba is missing."""
     first = jobs[0]["q"]
     E = first.n_ensemble
     with _torch_threads(1) as torch:
