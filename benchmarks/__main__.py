@@ -1,10 +1,12 @@
 """Run the benchmark suite: every module's ``run(quick) -> list[dict]`` and its table.
 
-    python -m benchmarks [--quick] [--only env,gmr,fit,search,ranking,admission] [--out FILE.md]
+    python -m benchmarks [--quick] [--only env,gmr,fit,search,refit,ranking,admission] [--out FILE.md]
+                         [--peer DIR]
 
 Modules (imported lazily; a missing or broken one is skipped with a message):
 ``env`` = benchmarks.env_bench, ``gmr`` = benchmarks.gmr_bench, ``fit`` = benchmarks.fit_bench,
-``search`` = benchmarks.search_bench, ``ranking`` = benchmarks.ranking_bench, ``admission`` =
+``search`` = benchmarks.search_bench, ``refit`` = benchmarks.refit_bench (the refit against the
+machine's matmul rate, and with ``--peer DIR`` against another checkout in the same run), ``ranking`` = benchmarks.ranking_bench, ``admission`` =
 benchmarks.admission_bench. Each table is printed with the module's ``print_table``
 when it has one (a generic markdown table otherwise); ``--out`` also writes the tables, with
 the machine (nproc, CPU model, load average) and the command, as markdown.
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import inspect
 import io
 import os
 import platform
@@ -29,6 +32,7 @@ MODULES = {
     "gmr": "benchmarks.gmr_bench",
     "fit": "benchmarks.fit_bench",
     "search": "benchmarks.search_bench",
+    "refit": "benchmarks.refit_bench",
     "ranking": "benchmarks.ranking_bench",
     "admission": "benchmarks.admission_bench",
 }
@@ -50,7 +54,7 @@ def machine() -> dict:
             "python": platform.python_version()}
 
 
-def run_module(name: str, quick: bool) -> tuple[str, float] | None:
+def run_module(name: str, quick: bool, peer: str | None = None) -> tuple[str, float] | None:
     """Run one module; return (its printed table, seconds) or None if skipped."""
     try:
         mod = importlib.import_module(MODULES[name])
@@ -62,7 +66,8 @@ def run_module(name: str, quick: bool) -> tuple[str, float] | None:
         return None
     start = time.perf_counter()
     try:
-        rows = mod.run(quick=quick)
+        rows = mod.run(quick=quick, peer=peer) if peer and "peer" in inspect.signature(mod.run).parameters \
+            else mod.run(quick=quick)
     except Exception:  # noqa: BLE001 - one failing benchmark must not lose the others
         print(f"\n[{name}] failed:\n{traceback.format_exc()}")
         return None
@@ -80,6 +85,8 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default=",".join(MODULES),
                         help=f"comma-separated subset of {','.join(MODULES)}")
     parser.add_argument("--out", default=None, help="also write the tables as markdown here")
+    parser.add_argument("--peer", default=None,
+                        help="a checkout to measure against in the same run (the modules that take one: refit)")
     args = parser.parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = [n for n in names if n not in MODULES]
@@ -91,7 +98,7 @@ def main(argv=None) -> int:
     sections = []
     total = time.perf_counter()
     for name in names:
-        out = run_module(name, args.quick)
+        out = run_module(name, args.quick, args.peer)
         if out is None:
             sections.append((name, "(skipped: see the console output)\n", 0.0))
             continue
