@@ -22,6 +22,8 @@ from __future__ import annotations
 import errno
 import inspect
 import io
+import math
+import os
 import pathlib
 import re
 from typing import Any, ClassVar, TypeVar
@@ -32,26 +34,40 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
+from baselines.registry import check_hyperparameter_names
 from baselines.vec_envs import absorbing_wrapper, find_game
-from qcp_agents.metrics import ExploredStates
-from qcp_agents.planner import model_file_missing
 from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, open_zip, parse_json,
                                       read_member)
-from qcp_envs.checks import check_positive_int
+from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
+from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id
 
 _HEX = re.compile(r"(?:[0-9a-f]{2})*")
 
 SelfAgent = TypeVar("SelfAgent", bound="BenchAgentMixin")
 
-#: the format tag of a learner's model file (SB3's zip, read without unpickling: :meth:`BenchAgentMixin.load`)
-BENCH_FORMAT = "qcp-bench/sb3-learner/1"
+#: the format tag of a learner's model file (SB3's zip, read without unpickling: :meth:`BenchAgentMixin.load`):
+#: 2 has the metrics of issue 36 (qcp_envs.metrics); 1 loads with its history renamed (its counts
+#: were already today's distinct states and transitions; CPU seconds were not counted)
+BENCH_FORMAT = "qcp-bench/sb3-learner/2"
+BENCH_FORMAT_V1 = "qcp-bench/sb3-learner/1"
+#: format 1's history keys -> today's (qcp_envs.metrics)
+_RENAMED_METRICS_V1 = {"explored_states": "distinct_states", "new_states": "new_distinct_states",
+                       "simulator_steps": "simulator_transitions"}
 #: serialized entries of an SB3 zip that are rebuilt (or reset) on load instead of unpickled
 _REBUILT_ON_LOAD = ("_last_obs", "_last_episode_starts", "_last_original_obs", "ep_info_buffer",
                     "ep_success_buffer", "lr_schedule", "exploration_schedule", "replay_buffer_class",
                     "rollout_buffer_class", "action_noise")
 #: serialized entries that SB3 converts from a plain value at set-up: that value is kept at construction
 _SCHEDULES = ("train_freq", "clip_range", "clip_range_vf")
+
+
+def model_file_missing(path: Any) -> bool:
+    """True when ``path`` (a str or path-like) names no file, with or without the ``.zip`` suffix SB3
+    adds (whose error would name ``path.zip``, a file the user never mentioned)."""
+    if not isinstance(path, (str, os.PathLike)):
+        return False
+    return not (os.path.isfile(path) or os.path.isfile(f"{os.fspath(path)}.zip"))
 
 
 class BenchAgentMixin:
@@ -84,9 +100,10 @@ class BenchAgentMixin:
         self.log_every = check_positive_int("log_every", log_every)
         self.bench_n_envs = check_positive_int("n_envs", n_envs)
         self.history: list[dict[str, float]] = []
-        self.explored = ExploredStates()
+        self.distinct = DistinctStates()
         self.iteration = 0
-        self.simulator_steps = 0
+        self.simulator_transitions = 0
+        self.cpu_seconds = 0.0
         self.game = None
         self.bench_env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
         if env is None:
@@ -117,15 +134,15 @@ class BenchAgentMixin:
         raise NotImplementedError
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["game", "explored"]  # type: ignore[misc]
+        return super()._excluded_save_params() + ["game", "distinct"]  # type: ignore[misc]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
-        """SB3's ``save`` (a zip SB3 reads too), with the explored states as plain JSON (hex keys)."""
-        self.bench_explored = [row.tobytes().hex() for row in self.explored.key_array()]
+        """SB3's ``save`` (a zip SB3 reads too), with the distinct states as plain JSON (hex keys)."""
+        self.bench_distinct_states = [row.tobytes().hex() for row in self.distinct.key_array()]
         try:
             super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
         finally:
-            del self.bench_explored
+            del self.bench_distinct_states
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         """Like SB3's, but ``env`` may be a team env or a game id (it is wrapped as by ``__init__``)."""
@@ -180,11 +197,11 @@ class BenchAgentMixin:
             raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
         raw = _read_zip_data(path)
         name = getattr(path, "name", path)
-        if raw.get("bench_format") != BENCH_FORMAT:
+        if raw.get("bench_format") not in (BENCH_FORMAT, BENCH_FORMAT_V1):
             raise ModelFileError(f"cannot load {name!r}: it has no qcp-bench learner format tag (found "
-                                 f"{excerpt(raw.get('bench_format'))}; this version reads {BENCH_FORMAT!r}), so it was "
-                                 "not saved by qcp-bench's SB3 agents of this version, and qcp-bench does not unpickle "
-                                 "model files")
+                                 f"{excerpt(raw.get('bench_format'))}; this version reads {BENCH_FORMAT!r} and "
+                                 f"{BENCH_FORMAT_V1!r}), so it was not saved by qcp-bench's SB3 agents, and qcp-bench "
+                                 "does not unpickle model files")
         cls._check_saved_settings(raw, name)
         if env is None:
             env = raw.get("bench_env_id")
@@ -208,23 +225,30 @@ class BenchAgentMixin:
         if "tensorboard_log" not in kwargs:  # where learn() writes is the caller's choice, never the file's
             model.tensorboard_log = None
         model._set_game(model.env, env)
-        model.explored = ExploredStates()
-        model.explored.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
-        model.__dict__.pop("bench_explored", None)
+        model.distinct = DistinctStates()
+        if raw.get("bench_format") == BENCH_FORMAT_V1:
+            model.distinct.add(bytes.fromhex(k) for k in raw.get("bench_explored", []))
+            model.__dict__.pop("bench_explored", None)
+            model.simulator_transitions = model.__dict__.pop("simulator_steps", 0)
+            model.cpu_seconds = math.nan
+            model.history = [{**{_RENAMED_METRICS_V1.get(k, k): v for k, v in entry.items()}, "cpu_seconds": math.nan}
+                             for entry in model.history]
+            model.bench_format = BENCH_FORMAT
+        else:
+            model.distinct.add(bytes.fromhex(k) for k in raw.get("bench_distinct_states", []))
+        model.__dict__.pop("bench_distinct_states", None)
         return model
 
     #: the counters a saved learner holds (whole numbers >= 0)
     _COUNTERS: ClassVar[tuple[str, ...]] = ("num_timesteps", "_total_timesteps", "_num_timesteps_at_start",
-                                            "_episode_num", "_n_updates", "_n_calls", "iteration", "simulator_steps")
+                                            "_episode_num", "_n_updates", "_n_calls", "iteration", "simulator_steps",
+                                            "simulator_transitions")
 
     @classmethod
     def _check_saved_settings(cls, raw: dict, name: Any) -> None:
-        """The file's settings through the factory's own checks (:func:`baselines.sb3.check_overrides`:
+        """The file's settings through the factory's own checks (:func:`check_overrides`:
         ranges, types) and its counters as whole numbers, before SB3 builds anything from them; a
         ModelFileError naming the file and the setting."""
-        from baselines.sb3 import check_overrides
-        from qcp_envs.checks import accepted_params
-
         accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model")) | set(cls.bench_params)
         plain = {k: v for k, v in raw.items() if k in accepted and k != "policy_kwargs"
                  and not (isinstance(v, dict) and ":serialized:" in v)}
@@ -236,9 +260,10 @@ class BenchAgentMixin:
             history = raw.get("history", [])
             if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
                 raise ValueError("its history is not a list of mappings")
-            explored = raw.get("bench_explored", [])
-            if not isinstance(explored, list) or not all(isinstance(k, str) and _HEX.fullmatch(k) for k in explored):
-                raise ValueError("its bench_explored is not a list of hex keys")
+            for key in ("bench_distinct_states", "bench_explored"):  # format 2's, format 1's
+                keys = raw.get(key, [])
+                if not isinstance(keys, list) or not all(isinstance(k, str) and _HEX.fullmatch(k) for k in keys):
+                    raise ValueError(f"its {key} is not a list of hex keys")
         except ValueError as exc:
             raise ModelFileError(f"cannot load {name!r}: a saved setting is refused: {excerpt(str(exc), 200)}") from None
 
@@ -317,5 +342,28 @@ def _plain_policy_kwargs(value: dict, name: Any) -> dict:
     return out
 
 
+def check_overrides(name: str, cls: type[BenchAgentMixin], overrides: dict[str, Any], policy: Any = "MlpPolicy") -> None:
+    """A ValueError naming the bad key (and the close matches) for an unknown hyperparameter or
+    ``policy_kwargs`` entry, or an obviously invalid value, before SB3 sees it."""
+    accepted = accepted_params(cls.sb3_class.__init__, ("policy", "env", "_init_setup_model"))
+    accepted |= set(cls.bench_params)
+    policy_cls = cls.sb3_class.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
+    options = None
+    if isinstance(policy_cls, type):
+        options = accepted_params(policy_cls.__init__, ("observation_space", "action_space", "lr_schedule"))
+    check_hyperparameter_names(name, overrides, accepted, options, getattr(policy_cls, "__name__", ""))
+    for key in ("gamma", "gae_lambda", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
+                "tau"):
+        if key in overrides:
+            check_probability(f"{key} for {name!r}", overrides[key])
+    lr = overrides.get("learning_rate")
+    if lr is not None and not callable(lr):  # a schedule is SB3's to call
+        check_positive_float(f"learning_rate for {name!r}", lr)
+    for key in ("n_steps", "batch_size", "n_epochs", "buffer_size", "gradient_steps", "target_update_interval",
+                "log_every", "n_envs"):
+        value = overrides.get(key)
+        if key in overrides and not (key == "gradient_steps" and isinstance(value, (int, np.integer)) and value == -1):
+            check_positive_int(f"{key} for {name!r}", value)  # gradient_steps=-1: as many as the env steps
 
-__all__ = ["BenchAgentMixin", "BENCH_FORMAT"]
+
+__all__ = ["BenchAgentMixin", "BENCH_FORMAT", "check_overrides"]

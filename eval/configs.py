@@ -19,7 +19,7 @@ import pathlib
 import re
 from typing import Any, Iterable, Mapping
 
-from qcp_envs.checks import check_file_name, check_positive_int, excerpt, reject_unknown
+from qcp_envs.checks import check_positive_int, excerpt, reject_unknown
 from qcp_envs.registration import check_file_env_id
 
 #: where the shipped config files live (package data: ``eval/experiments/``, shipped in the wheel)
@@ -31,6 +31,23 @@ _KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 
 class ConfigError(ValueError):
     """A config file or an override that cannot be used; the message names what was wrong."""
+
+
+MAX_SEEDS = 100_000  # seeds one range may name: a typo's range must not fill memory
+
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_file_name(what: str, value: Any) -> str:
+    """``value`` as a name that can be one path component of the outputs of ``eval`` and ``train``
+    (a game key, an algorithm name, a run name): letters, digits, ``.``, ``_`` and ``-``, not
+    starting with ``.``; so a path built from it stays in the folder it is joined to. A ValueError
+    naming ``what`` otherwise."""
+    if not isinstance(value, str) or not _SAFE_NAME.fullmatch(value):
+        raise ValueError(f"{what} must be a plain name (letters, digits, '.', '_', '-'; no '/', no leading '.', "
+                         f"at most 128 characters), got {excerpt(value)}")
+    return value
 
 
 def _yaml():
@@ -225,8 +242,9 @@ DEFAULT_SEED_SET = "evaluation"
 
 
 def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
-    """Seed indices from ``"100-119"`` (inclusive range), ``"0,3,5"``, ``[0, 3, 5]`` or a count ``N``
-    (the indices 0..N-1); a ConfigError naming ``where`` otherwise. Sorted, no repeats."""
+    """Seed indices from ``"100-119"`` (inclusive range), ``"0,3,5"``, ``"0-19,100-119"`` (ranges and
+    indices, comma-separated), ``[0, 3, 5]`` or a count ``N`` (the indices 0..N-1); a ConfigError
+    naming ``where`` otherwise. Sorted, no repeats."""
     if isinstance(value, bool):
         raise ConfigError(f"{where} must be a count, a range 'FIRST-LAST' or a list of seed indices, got {excerpt(value)}")
     if isinstance(value, int):
@@ -234,14 +252,15 @@ def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
     items: list[Any] = [value]
     if isinstance(value, str):
         text = value.replace(" ", "")
-        match = re.fullmatch(r"(\d+)-(\d+)", text)
-        if match:
-            first, last = int(match.group(1)), int(match.group(2))
-            if last < first:
-                raise ConfigError(f"{where}: the range {value!r} ends before it starts")
-            return list(range(first, last + 1))
-        if re.fullmatch(r"\d+(,\d+)*", text):
-            items = [int(t) for t in text.split(",")]
+        if re.fullmatch(r"\d+(-\d+)?(,\d+(-\d+)?)*", text):
+            items = []
+            for part in text.split(","):
+                first, _, last = part.partition("-")
+                if last and int(last) < int(first):
+                    raise ConfigError(f"{where}: the range {part!r} ends before it starts")
+                if last and int(last) - int(first) >= MAX_SEEDS:
+                    raise ConfigError(f"{where}: the range {part!r} names more than {MAX_SEEDS:,} seeds")
+                items += range(int(first), int(last or first) + 1)
     elif isinstance(value, (list, tuple)):
         items = list(value)
     if not items or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in items):
@@ -296,11 +315,17 @@ def limit_seeds(config: dict[str, Any], count: int) -> dict[str, Any]:
 
 
 def describe_seeds(seeds: Iterable[int]) -> str:
-    """``[100, ..., 119]`` -> ``"100-119"``; other lists comma-separated."""
+    """``[100, ..., 119]`` -> ``"100-119"``; runs of more than two consecutive seeds as ranges, the
+    rest comma-separated (``"0-19, 100-119"``, ``"0, 3, 5"``)."""
     seeds = sorted(seeds)
-    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
-        return f"{seeds[0]}-{seeds[-1]}"
-    return ", ".join(map(str, seeds))
+    parts, i = [], 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        parts += [f"{seeds[i]}-{seeds[j]}"] if j - i >= 2 else [str(s) for s in seeds[i:j + 1]]
+        i = j + 1
+    return ", ".join(parts)
 
 
 def _count(key: str, value: Any, minimum: int = 1) -> int:
@@ -425,7 +450,7 @@ def algorithm_settings(config: Mapping[str, Any], game: str, algo: str) -> dict[
             "timesteps": None if timesteps is None else int(timesteps), "kind": kind}
 
 
-__all__ = ["ConfigError", "packaged_configs", "resolve_config", "load_config", "parse_value", "parse_set", "set_dotted",
-           "apply_sets", "deep_merge", "load_experiment", "apply_experiment_sets", "check_experiment", "game_key",
+__all__ = ["ConfigError", "check_file_name", "packaged_configs", "resolve_config", "load_config", "parse_value",
+           "parse_set", "set_dotted", "apply_sets", "deep_merge", "load_experiment", "apply_experiment_sets", "check_experiment", "game_key",
            "algorithm_settings", "CONFIG_DIR", "PAPER_CONFIG", "EXPERIMENT_KEYS", "GAME_KEYS", "BUDGET_KEYS",
            "SEED_SETS", "parse_seeds", "seed_sets", "run_seed_set", "run_seeds", "limit_seeds", "describe_seeds"]

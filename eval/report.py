@@ -5,19 +5,25 @@ Per game (PNG, matplotlib Agg):
 * ``<game>_reward.png``: normalized reward per iteration, mean over seeds (dotted line) with a
   +-1 std band (clipped to [0, 1]), one colour per algorithm (Figs. 2a-4a); ``smooth=k`` averages
   each seed's curve over its last k iterations first;
-* ``<game>_states.png``: bars of the total explored states after each iteration (mean over seeds),
-  one bar per algorithm per iteration: the states known before the iteration in the algorithm's
-  colour, the states new in it as a light top of the same colour (Figs. 2b-4b);
-* ``<game>_reward_vs_states.png``: normalized reward against explored states (the trade-off);
-* ``<game>_per_seed.png``: every seed's success rate and states ratio to vanilla-UCT as dots, so a
-  bimodal result (runs that always pass and runs that never do) reads as one.
+* ``<game>_states.png``: the planners' expanded states (the paper's "explored states") after each
+  iteration (mean over seeds), one bar per planner per iteration: those of the earlier iterations
+  in the planner's colour, those of the iteration as a light top of the same colour (Figs. 2b-4b);
+* ``<game>_reward_vs_expanded.png``: the planners' normalized reward against expanded states (the
+  paper's trade-off; a learner expands nothing, so it has no point here);
+* ``<game>_reward_vs_transitions.png`` and ``<game>_reward_vs_cpu.png``: every algorithm's
+  normalized reward against the simulator transitions it caused and against the CPU seconds it
+  spent learning, the two axes on which planners and learners measure the same thing
+  (docs/metrics.md);
+* ``<game>_per_seed.png``: every seed's success rate and expanded-states ratio to vanilla-UCT as
+  dots, so a bimodal result (runs that always pass and runs that never do) reads as one.
 
 ``results.md`` / ``results.csv``: per game and algorithm, over seeds, the mean, the interquartile
 mean (IQM) and a 95% percentile bootstrap interval over seeds (fixed seed; docs/benchmark.md,
 "Intervals") of the final normalized reward (mean over the last ``final_iterations`` iterations of
-each run), explored states, simulator steps, wall time and the success rates (the seed is the
-unit: the episodes of one seed share its Q-hat, so they are not independent), and how many runs
-never succeeded. ``per_seed.csv``: one row per run with its success and states ratio.
+each run), expanded states (planners), distinct states, simulator transitions, CPU seconds, wall
+time and the success rates (the seed is the unit: the episodes of one seed share its Q-hat, so they
+are not independent), and how many runs never succeeded. ``per_seed.csv``: one row per run with its
+success and expanded-states ratio. Every metric is defined once, in :mod:`qcp_envs.metrics`.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
+from eval.aggregate import aggregates, aggregates_markdown
+from eval.export import FILE as MARL_EVAL_FILE, marl_eval_record
 from eval.files import atomic_write_bytes, atomic_write_text
 from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 
@@ -39,8 +47,10 @@ from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
 METRICS = {
     "final_reward": "final normalized reward",
     "episode_reward": "episode reward",
-    "explored_states": "explored states",
-    "simulator_steps": "simulator steps",
+    "expanded_states": "expanded states (planners)",
+    "distinct_states": "distinct states",
+    "simulator_transitions": "simulator transitions",
+    "cpu_seconds": "CPU s learning",
     "wall_time": "wall time (s)",
 }
 PALETTE = {"qcp": "tab:red", "td-search": "tab:green", "vanilla-uct": "tab:blue", "random-uct": "tab:orange",
@@ -149,8 +159,10 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
         last = g.iloc[-1]
         row = {"game": game, "algo": algo, "seed": seed,
                "final_reward": float(g["normalized_reward"].iloc[-k:].mean()),
-               "explored_states": float(last["explored_states"]),
-               "simulator_steps": float(last["simulator_steps"]),
+               "expanded_states": float(last.get("expanded_states", math.nan)),  # NaN: a learner's
+               "distinct_states": float(last["distinct_states"]),
+               "simulator_transitions": float(last["simulator_transitions"]),
+               "cpu_seconds": float(last["cpu_seconds"]),
                "wall_time": float(last.get("run_time", g["iteration_time"].sum())),
                "iterations": len(g)}
         for col in ("eval_success_rate", "eval_episodes", "eval_reward", "plan_success_rate", "plan_episodes",
@@ -179,21 +191,16 @@ STATES_BASELINE = "vanilla-uct"
 
 def searched_states(frame: pd.DataFrame) -> pd.Series | None:
     """The states a planner's searches expanded in each iteration (the paper's count), NaN on a
-    learner's rows: ``new_states`` where the row is a planner's (it has ``nodes_expanded``); run
-    files from before issue 25 carry the same values as ``expanded_states``."""
-    if "expanded_states" in frame:
-        return frame["expanded_states"]
-    if "nodes_expanded" in frame:
-        return frame["new_states"].where(frame["nodes_expanded"].notna())
-    return None
+    learner's rows; None when no planner ran."""
+    return frame["new_expanded_states"] if "new_expanded_states" in frame else None
 
 
 def per_seed_table(frame: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     """One row per run: its final reward, episode reward, success (and how it was acted), total
-    explored states and ``states_ratio``: the states its searches expanded after the first
+    expanded and distinct states and ``states_ratio``: the states its searches expanded after the first
     iteration over vanilla-UCT's on the same seed (planners; NaN for learners and references)."""
     keep = ["game", "algo", "seed", "final_reward", "episode_reward", "success", "success_by", "plan_success_rate",
-            "eval_success_rate", "explored_states"]
+            "eval_success_rate", "expanded_states", "distinct_states"]
     table = runs[[c for c in keep if c in runs]].copy()
     expanded = pd.Series(dtype=float)
     searched = searched_states(frame)
@@ -250,7 +257,7 @@ def _fmt(mean: float, lo: float, hi: float, digits: int) -> str:
 SUCCESS_RATES = {"eval_success_rate": ("eval_episodes", "success by predict (greedy policy)"),
                  "plan_success_rate": ("plan_episodes", "success by plan (searches)")}
 #: metrics whose IQM gets a column of its own next to the mean in results.md (all are in results.csv)
-IQM_COLUMNS = ("final_reward", "explored_states")
+IQM_COLUMNS = ("final_reward", "expanded_states")
 
 
 def reference_fractions(summary: pd.DataFrame) -> pd.Series:
@@ -262,7 +269,8 @@ def reference_fractions(summary: pd.DataFrame) -> pd.Series:
 
 
 def markdown_table(summary: pd.DataFrame, labels: Mapping[str, str]) -> str:
-    digits = {"final_reward": 3, "episode_reward": 3, "explored_states": 0, "simulator_steps": 0, "wall_time": 1,
+    digits = {"final_reward": 3, "episode_reward": 3, "expanded_states": 0, "distinct_states": 0,
+              "simulator_transitions": 0, "cpu_seconds": 1, "wall_time": 1,
               "eval_success_rate": 2, "plan_success_rate": 2}
     metrics = [m for m in digits if f"{m}_mean" in summary]
     fraction = reference_fractions(summary) if "episode_reward_mean" in summary else None
@@ -357,16 +365,16 @@ def plot_reward(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1,
 
 
 def plot_states(ax, g: pd.DataFrame, algos: Sequence[str]) -> None:
-    """Explored states after each iteration (mean over seeds), one bar per algorithm: the states
-    known before the iteration in the algorithm's colour, the new ones as a light top of it."""
+    """Expanded states after each iteration (mean over seeds), one bar per planner: those of the
+    earlier iterations in the planner's colour, those of the iteration as a light top of it."""
     from matplotlib.patches import Patch
     from matplotlib.ticker import MaxNLocator
 
     width = 0.8 / max(len(algos), 1)
     for i, algo in enumerate(algos):
         a = g[g["algo"] == algo]
-        total = _by_iteration(a, "explored_states")["mean"]
-        new = _by_iteration(a, "new_states")["mean"].reindex(total.index).fillna(0.0).clip(upper=total)
+        total = _by_iteration(a, "expanded_states")["mean"]
+        new = _by_iteration(a, "new_expanded_states")["mean"].reindex(total.index).fillna(0.0).clip(upper=total)
         x = total.index.to_numpy(dtype=float) + (i - (len(algos) - 1) / 2) * width
         c = _colour(algo, i)
         ax.bar(x, total - new, width, color=c, label=algo)
@@ -375,14 +383,22 @@ def plot_states(ax, g: pd.DataFrame, algos: Sequence[str]) -> None:
     handles.append(Patch(facecolor=_light("0.3"), edgecolor="0.3", linewidth=0.4))
     names.append("light top: new in the iteration")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set(xlabel="iteration", ylabel="explored states")
+    ax.set(xlabel="iteration", ylabel="expanded states")
     _legend_outside(ax, handles, names)
     ax.grid(alpha=0.3, axis="y")
 
 
-def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int = 1) -> None:
-    """Normalized reward (mean over seeds) against explored states; a log axis with ticks at 1, 2
-    and 5 per decade when the counts span a decade or more, a linear one otherwise."""
+#: the x axes of the reward curves: figure kind -> (history column, axis label)
+REWARD_AXES = {"reward_vs_expanded": ("expanded_states", "expanded states"),
+               "reward_vs_transitions": ("simulator_transitions", "simulator transitions"),
+               "reward_vs_cpu": ("cpu_seconds", "CPU seconds learning")}
+
+
+def plot_reward_vs(ax, g: pd.DataFrame, algos: Sequence[str], column: str = "expanded_states", smooth: int = 1,
+                   label: str | None = None) -> None:
+    """Normalized reward (mean over seeds) against ``column`` (a count or CPU seconds, mean over
+    seeds); a log axis with ticks at 1, 2 and 5 per decade when the values span a decade or more,
+    a linear one otherwise."""
     from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
     g = g.assign(normalized_reward=smoothed(g, "normalized_reward", smooth)) if smooth > 1 else g
@@ -390,7 +406,7 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
     for i, algo in enumerate(algos):
         a = g[g["algo"] == algo]
         r = _by_iteration(a, "normalized_reward")
-        st = _by_iteration(a, "explored_states")
+        st = _by_iteration(a, column)
         c = _colour(algo, i)
         ax.plot(st["mean"], r["mean"], "-o", ms=3, color=c, label=algo)
         # the direction of the curve: an open circle at the first iteration, a filled diamond at the last
@@ -405,8 +421,8 @@ def plot_reward_vs_states(ax, g: pd.DataFrame, algos: Sequence[str], smooth: int
         ax.xaxis.set_minor_formatter(NullFormatter())
     else:
         ax.xaxis.set_major_locator(MaxNLocator(nbins=6))
-    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}"))
-    ax.set(xlabel="explored states (open circle: first iteration, diamond: last)", ylabel="normalized reward")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:,.0f}" if abs(v) >= 10 or v == 0 else f"{v:g}"))
+    ax.set(xlabel=f"{label or column} (open circle: first iteration, diamond: last)", ylabel="normalized reward")
     _legend_outside(ax)
     ax.grid(alpha=0.3)
 
@@ -459,10 +475,13 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
             ("reward", (8.5, 3.6), lambda ax: plot_reward(ax, g, algos, smooth, (references or {}).get(game)),
              f"{label}: normalized reward (mean +- std over {n_seeds} seeds{smoothing})"),
             ("states", (min(16, max(8.5, 0.08 * g["iteration"].nunique() * len(planners))), 3.8),
-             lambda ax: plot_states(ax, g, planners), f"{label}: explored states of the planners (mean over seeds)"),
-            ("reward_vs_states", (8.5, 3.6), lambda ax: plot_reward_vs_states(ax, g, algos, smooth),
-             f"{label}: reward against explored states{smoothing}"),
+             lambda ax: plot_states(ax, g, planners), f"{label}: expanded states of the planners (mean over seeds)"),
         ]
+        for kind, (column, axis) in REWARD_AXES.items():
+            shown = planners if column == "expanded_states" else algos
+            whose = " (planners)" if column == "expanded_states" else ""
+            panels.append((kind, (8.5, 3.6), lambda ax, c=column, s=shown, x=axis: plot_reward_vs(ax, g, s, c, smooth, x),
+                           f"{label}: reward against {axis}{whose}{smoothing}"))
         for kind, size, draw, title in panels:
             fig, ax = plt.subplots(figsize=size)
             draw(ax)
@@ -478,6 +497,44 @@ def figures(frame: pd.DataFrame, out: pathlib.Path, algo_order: Sequence[str], l
             _save(fig, paths[-1])
             plt.close(fig)
     return paths
+
+
+PROFILE_FIGURE = "across_games_profiles.png"
+
+
+def across_games(seeds: pd.DataFrame, algos: Sequence[str]) -> dict[str, Any]:
+    """Normalised scores and rliable's aggregates over the games (eval/aggregate.py), Q-CP's
+    probability of improvement over each other algorithm; empty without random-UCT or reference rows."""
+    if not {"episode_reward", "seed"} <= set(seeds) or "qcp" not in set(algos):
+        return {}
+    return aggregates(seeds, algos, versus="qcp")
+
+
+def plot_profiles(ax, across: Mapping[str, Any]) -> None:
+    """Performance profiles: the fraction of all games' runs whose normalised score exceeds tau."""
+    taus = across["profiles"]["tau"]
+    for i, algo in enumerate(across["aggregates"]):
+        ax.plot(taus, across["profiles"][algo], color=_colour(algo, i), label=algo, drawstyle="steps-post")
+    ax.set(xlabel=f"normalised score tau (0 = {across['floor_algo']}, 1 = reference)",
+           ylabel="fraction of runs with score > tau", ylim=(-0.02, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def profile_figure(across: Mapping[str, Any], folder: pathlib.Path) -> pathlib.Path:
+    """figures/across_games_profiles.png: each algorithm's performance profile over all games' runs."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    plot_profiles(ax, across)
+    ax.set_title(f"All games: performance profiles ({len(across['games'])} games, normalised scores)")
+    path = pathlib.Path(folder) / PROFILE_FIGURE
+    _save(fig, path)
+    plt.close(fig)
+    return path
 
 
 def timing_summary(frame: pd.DataFrame, runs: pd.DataFrame, sweep_wall: float | None) -> dict[str, Any]:
@@ -527,9 +584,9 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
 
 #: the small outputs of a run that describe it whole (committed for the run of record under
 #: docs/results/, from which :func:`render_report` writes results.md and claims.md again)
-SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json")
+SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json", "marl_eval.json")
 #: the figures of a game, in the order results.md shows them
-FIGURE_KINDS = ("reward", "states", "reward_vs_states", "per_seed")
+FIGURE_KINDS = ("reward", "states", *REWARD_AXES, "per_seed")
 
 
 def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence[str], labels: Mapping[str, str],
@@ -571,6 +628,12 @@ def write_report(frame: pd.DataFrame, out: pathlib.Path, *, algo_order: Sequence
             name = "exact optimum" if (r["algo"] == "optimal").all() else "stated reference"
             references[game] = (name, float(r["final_reward"].mean()))
     figs = figures(frame, out / "figures", algo_order, labels, smooth=smooth, seeds=seeds, references=references)
+    algos = [a for a in algo_order if a in set(seeds["algo"])]
+    across = across_games(seeds, algos)
+    if across.get("aggregates"):
+        figs.append(profile_figure(across, out / "figures"))
+    env_ids = frame.groupby("game")["env"].first().to_dict() if "env" in frame else {}
+    atomic_write_text(out / MARL_EVAL_FILE, json.dumps(marl_eval_record(seeds, algos, labels, env_ids, frame)) + "\n")
     timing = timing_summary(frame, runs[~runs["algo"].isin(REFERENCE_ALGOS)], sweep_wall)
     timing["invocations"] = _previous_invocations(out)
     if sweep_wall is not None:
@@ -592,7 +655,14 @@ def _previous_invocations(out: pathlib.Path) -> list[dict[str, Any]]:
 
 
 def run_header(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
-    """The first line of results.md and claims.md: what kind of run this is, on which seeds."""
+    """The first line of results.md and claims.md: what kind of run this is, on which seeds, and what
+    was done to its files after the run (experiment.json's ``amended``, e.g. columns renamed)."""
+    header = _run_kind(experiment, seeds)
+    amended = experiment.get("amended")
+    return f"{header} *Amended after the run:* {amended}" if isinstance(amended, str) and amended else header
+
+
+def _run_kind(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
     from eval.configs import describe_seeds, run_seed_set, seed_sets
 
     config = experiment.get("config") or {}
@@ -630,7 +700,7 @@ def per_seed_markdown(seeds: pd.DataFrame, labels: Mapping[str, str]) -> str:
         order = list(dict.fromkeys(g["algo"]))
         first = g.sort_values("seed")["seed"].astype(int)
         lines += [f"**{labels.get(game, game)}** (seeds {first.min()}..{first.max()} in order)", "",
-                  "| algorithm | success by | success per seed | runs that never succeed | states / vanilla-UCT's per seed |",
+                  "| algorithm | success by | success per seed | runs that never succeed | expanded states / vanilla-UCT's per seed |",
                   "|---|---|---|---|---|"]
         for algo in order:
             r = g[g["algo"] == algo].sort_values("seed")
@@ -649,6 +719,7 @@ def render_report(folder: pathlib.Path) -> str:
     (:data:`SMALL_OUTPUTS` and ``figures/``): the same files give the same text, so a committed
     run of record (docs/results/) can be checked against its data. Returns results.md's text."""
     from eval.claims import claims_markdown
+    from eval.reference import REFERENCE_ALGOS
 
     folder = pathlib.Path(folder)
     summary = pd.read_csv(folder / "results.csv")
@@ -663,7 +734,8 @@ def render_report(folder: pathlib.Path) -> str:
             "Means over seeds with 95 % percentile bootstrap intervals over seeds (10,000 resamples, fixed seed; "
             "the seed is the unit, success rates included); IQM = interquartile mean over seeds "
             "(docs/benchmark.md, \"Intervals\"). Final normalized reward = mean over the last iterations of each run; "
-            "explored states and simulator steps at the end of the run; wall time = the run's time in its worker; "
+            "expanded states (planners: the paper's count), distinct states, simulator transitions and CPU seconds "
+            "learning at the end of the run (docs/metrics.md defines each); wall time = the run's time in its worker; "
             "success by plan = the episodes acted by a planner's searches, by predict = by the greedy policy.", "",
             markdown_table(summary, labels), ""]
     if "reference" in summary and summary["reference"].notna().any():
@@ -674,11 +746,16 @@ def render_report(folder: pathlib.Path) -> str:
                  "searches (plan) for a planner, by the greedy policy (predict) for a learner; \"/ reference\" = "
                  "that reward as a fraction of its game's reference row (docs/benchmark.md, \"Reference rows\").",
                  ""]
+    algos = [a for a in dict.fromkeys(summary["algo"]) if a not in REFERENCE_ALGOS]
+    across_md = aggregates_markdown(across_games(seeds, algos), labels)
+    if across_md:
+        text += [across_md]
     text += ["## Per seed", "", "Each run's success rate (by plan for planners, by predict for learners) and the states "
              "its searches expanded after the first iteration over vanilla-UCT's on the same seed (per_seed.csv).", "",
              per_seed_markdown(seeds, labels)]
     games = list(dict.fromkeys(summary["game"]))
     figs = [f"{g}_{k}.png" for g in games for k in FIGURE_KINDS if (folder / "figures" / f"{g}_{k}.png").is_file()]
+    figs += [PROFILE_FIGURE] if (folder / "figures" / PROFILE_FIGURE).is_file() else []
     text += ["## Figures", ""] + [f"![{name[:-4]}](figures/{name})" for name in figs]
     text += ["", "## Time", "", timing_markdown(timing)]
     if claims_md:
@@ -696,6 +773,6 @@ def render_report(folder: pathlib.Path) -> str:
 
 
 __all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table",
-           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs_states", "plot_per_seed", "smoothed",
+           "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs", "plot_per_seed", "plot_profiles", "across_games", "smoothed",
            "write_report", "render_report", "run_header", "per_seed_table", "run_success", "timing_summary",
            "SMALL_OUTPUTS", "FIGURE_KINDS"]
