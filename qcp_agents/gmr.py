@@ -196,39 +196,39 @@ def _n_distinct_rows(X: np.ndarray, upto: int) -> int:
 
 
 def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None):
-    """One scikit-learn EM run (k-means initialisation unless warm-started)."""
-    from sklearn.mixture import GaussianMixture
+    """One EM run as scikit-learn's ``GaussianMixture(covariance_type="full", n_init=1,
+    init_params="kmeans", random_state=seed).fit(X)`` runs it: started from the components of
+    ``KMeans(n_clusters, n_init=1, random_state=seed)``'s labels (the same k-means, so the same
+    start), or from ``init`` (a warm start, where scikit-learn's k-means is computed and discarded),
+    then scikit-learn's loop in :func:`em_from`. The same fit up to float rounding, without
+    scikit-learn's per-call work (validation, the k-means of a warm start, the one-cluster
+    k-means of K = 1), which was most of a refit's time on the planners' small datasets."""
+    X = np.asarray(X, dtype=np.float64)
+    n = X.shape[0]
+    if n < max(2, n_components) or n_components < 1:  # scikit-learn's checks
+        raise ValueError(f"EM needs n_samples >= max(2, n_components), got {n} samples for {n_components}")
+    if init is None:
+        if n_components == 1:
+            labels = np.zeros(n, dtype=np.int64)
+        else:
+            import sklearn
+            from sklearn.cluster import KMeans
 
-    kwargs = {}
-    if init is not None:
-        kwargs = dict(
-            weights_init=init.weights,
-            means_init=init.means,
-            precisions_init=np.linalg.inv(init.covariances),
-        )
-    gm = GaussianMixture(
-        n_components=n_components,
-        covariance_type="full",
-        reg_covar=reg_covar,
-        init_params="kmeans",
-        max_iter=max_iter,
-        tol=tol,
-        n_init=1,
-        random_state=seed,
-        **kwargs,
-    )
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        gm.fit(X)
-    mix = Mixture(gm.weights_, gm.means_, gm.covariances_)
-    if not (
-        np.all(np.isfinite(mix.weights))
-        and np.all(np.isfinite(mix.means))
-        and np.all(np.isfinite(mix.covariances))
-    ):
-        raise FloatingPointError("EM produced non-finite parameters")
-    for j in range(mix.n_components):  # raises LinAlgError if not positive definite
-        np.linalg.cholesky(mix.covariances[j])
+            with warnings.catch_warnings(), sklearn.config_context(assume_finite=True,
+                                                                    skip_parameter_validation=True):
+                warnings.simplefilter("ignore")
+                labels = KMeans(n_clusters=n_components, n_init=1, random_state=seed).fit(X).labels_
+        resp = np.zeros((n, n_components))
+        resp[np.arange(n), labels] = 1.0
+        nk = resp.sum(axis=0) + 10.0 * np.finfo(np.float64).eps
+        means = (resp.T @ X) / nk[:, None]
+        covs = np.empty((n_components, X.shape[1], X.shape[1]))
+        for j in range(n_components):
+            diff = X - means[j]
+            covs[j] = (resp[:, j] * diff.T) @ diff / nk[j]
+            covs[j].flat[:: X.shape[1] + 1] += reg_covar
+        init = Mixture(nk / n, means, covs)
+    mix, _ = em_from(X, init, reg_covar=reg_covar, max_iter=max_iter, tol=tol)
     return mix
 
 
@@ -243,7 +243,7 @@ def _component_log_prob(X: np.ndarray, weights, means, covariances) -> np.ndarra
     out = np.empty((n, k))
     for j in range(k):
         chol = np.linalg.cholesky(covariances[j])
-        prec = solve_triangular(chol, np.eye(d), lower=True).T          # Sigma^-1 = P P^T
+        prec = solve_triangular(chol, np.eye(d), lower=True, check_finite=False).T   # Sigma^-1 = P P^T
         z = X @ prec
         z -= means[j] @ prec
         out[:, j] = (math.log(max(float(weights[j]), 1e-300)) - 0.5 * d * _LOG_2PI

@@ -87,3 +87,31 @@ def test_em_from_matches_sklearn_em_with_the_same_initialisation():
     np.testing.assert_allclose(ours.weights, gm.weights_, rtol=1e-8)
     np.testing.assert_allclose(ours.means, gm.means_, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(ours.covariances, gm.covariances_, rtol=1e-7, atol=1e-10)
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_em_is_scikit_learns_gaussian_mixture_fit(warm):
+    """``_em`` (the k-means start and the loop of :func:`em_from`, without scikit-learn's per-call
+    work) gives ``GaussianMixture(covariance_type="full", n_init=1).fit``'s mixture for every K of
+    the BIC selection, from scratch and warm-started, to float rounding."""
+    import warnings
+
+    from sklearn.mixture import GaussianMixture
+
+    rng = np.random.default_rng(11)
+    centres = np.array([[0, 0, 0, 0], [4, 0, 1, 0], [0, 4, 0, 2]], dtype=float)
+    X = centres[rng.integers(0, 3, 400)] + rng.normal(0, 0.7, (400, 4))
+    X[:40] = X[0]  # repeated rows, as a planner's dataset has
+    for k in range(1, 6):
+        init = G._em(X[:300], k, 1e-6, 5, 100, 1e-3) if warm else None
+        ours = G._em(X, k, 1e-6, 5, 100, 1e-3, init=init)
+        kwargs = {} if init is None else dict(weights_init=init.weights, means_init=init.means,
+                                              precisions_init=np.linalg.inv(init.covariances))
+        gm = GaussianMixture(k, covariance_type="full", reg_covar=1e-6, max_iter=100, tol=1e-3, n_init=1,
+                             init_params="kmeans", random_state=5, **kwargs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            gm.fit(X)
+        np.testing.assert_allclose(ours.weights, gm.weights_, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(ours.means, gm.means_, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(ours.covariances, gm.covariances_, rtol=1e-6, atol=1e-9)
