@@ -76,3 +76,44 @@ def test_mlp_single_member_ensemble():
     x, a, y = simple_data(200, seed=24)
     q = MLPQFunction(3, 4, n_ensemble=1, seed=0, epochs=3, min_steps=20).fit(x, a, y)
     assert_sane(*q.predict(x[:5]), (5, 4))
+
+
+@pytest.mark.parametrize("sizes", [(300,), (300, 300, 300), (250, 300, 280)])
+@pytest.mark.parametrize("warm", [False, True])
+def test_compiled_training_loop_is_the_torch_loop(sizes, warm):
+    """The compiled loop (mlp._train_ensembles, numba) draws the torch loop's initialisation,
+    bootstraps and mini-batches and takes the same Adam steps, its sums in another order: after a
+    few steps its weights equal the torch loop's to float32 rounding, but for the rare weight whose
+    gradient a rounding flips at a ReLU's kink (a pre-activation within 1e-6 of 0) or is itself
+    near zero, where Adam's normalised update turns it into up to a step's size (lr): over a refit's hundreds of steps
+    the two loops' networks part by such flips (docs/performance.md measures what it does to Q-hat)."""
+    from qcp_agents.q_functions import mlp
+    from qcp_agents.q_functions.kernels import train_members
+
+    if not getattr(train_members, "compiled", False):
+        pytest.skip("numba is not installed: the torch loop is the only one")
+
+    def jobs(steps):
+        out = []
+        for i, n in enumerate(sizes):
+            x, a, y = simple_data(n, seed=30 + i)
+            q = MLPQFunction(3, 4, seed=i, epochs=3, min_steps=50, variance="predictive")
+            if warm:
+                q.fit(x[: n - 20], a[: n - 20], y[: n - 20])
+            job = q._prepare(x, a, y)
+            job["steps"] = steps
+            out.append(job)
+        return out
+
+    for steps in (1, 5):
+        compiled, reference = jobs(steps), jobs(steps)
+        mlp._train_ensembles(compiled)
+        mlp._train_ensembles_torch(reference)
+        for c, r in zip(compiled, reference):
+            np.testing.assert_array_equal(c["counts"], r["counts"])
+            assert c["steps"] == r["steps"] == steps
+            np.testing.assert_allclose(c["loss"], r["loss"], rtol=1e-5)
+            diff = np.concatenate([np.abs(v1 - v2).ravel() for l1, l2 in zip(c["weights"], r["weights"])
+                                   for v1, v2 in zip(l1, l2)])
+            assert diff.max() <= c["q"].lr * steps           # no weight is more than its steps apart
+            assert np.median(diff) <= 1e-6 * steps           # and the bulk are at rounding
