@@ -134,17 +134,7 @@ def _make_pd(cov: np.ndarray, reg_covar: float) -> np.ndarray:
 def log_likelihood(mixture: Mixture, X: np.ndarray) -> np.ndarray:
     """Per-sample log density ``log p(x; Theta)`` (Eq. 3), computed with log-sum-exp."""
     X = np.asarray(X, dtype=np.float64)
-    k, d = mixture.n_components, mixture.n_dims
-    out = np.empty((X.shape[0], k))
-    for j in range(k):
-        chol = np.linalg.cholesky(mixture.covariances[j])
-        z = solve_triangular(chol, (X - mixture.means[j]).T, lower=True)
-        out[:, j] = (
-            np.log(max(mixture.weights[j], 1e-300))
-            - 0.5 * d * _LOG_2PI
-            - np.log(np.diag(chol)).sum()
-            - 0.5 * np.einsum("ij,ij->j", z, z)
-        )
+    out = _component_log_prob(X, mixture.weights, mixture.means, mixture.covariances)
     top = out.max(axis=1, keepdims=True)
     return (top + np.log(np.exp(out - top).sum(axis=1, keepdims=True)))[:, 0]
 
@@ -235,20 +225,21 @@ def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None):
 def _component_log_prob(X: np.ndarray, weights, means, covariances) -> np.ndarray:
     """``log pi_k N(x; mu_k, Sigma_k)`` for every sample and component, ``(N, K)``.
 
-    One Cholesky per component and one ``(N, D) @ (D, D)`` product (the precision's Cholesky
-    factor, as scikit-learn does): raises ``LinAlgError`` if a covariance is not PD.
+    The precisions' Cholesky factors as scikit-learn uses them (``Sigma^-1 = P P^T``, ``P`` the
+    transposed inverse of ``Sigma``'s Cholesky factor), for all components in one batched
+    Cholesky, one batched inverse and one batched product (a loop over the components in
+    scipy cost more in calls than in arithmetic at a planner's K <= 6 and D of a few): raises
+    ``LinAlgError`` if a covariance is not PD.
     """
-    n, d = X.shape
-    k = weights.shape[0]
-    out = np.empty((n, k))
-    for j in range(k):
-        chol = np.linalg.cholesky(covariances[j])
-        prec = solve_triangular(chol, np.eye(d), lower=True, check_finite=False).T   # Sigma^-1 = P P^T
-        z = X @ prec
-        z -= means[j] @ prec
-        out[:, j] = (math.log(max(float(weights[j]), 1e-300)) - 0.5 * d * _LOG_2PI
-                     + np.log(np.diag(prec)).sum() - 0.5 * np.einsum("ij,ij->i", z, z))
-    return out
+    d = X.shape[1]
+    chol = np.linalg.cholesky(np.asarray(covariances, dtype=np.float64))      # (K, D, D)
+    prec = np.swapaxes(np.linalg.inv(chol), 1, 2)                               # (K, D, D)
+    z = np.matmul(X[None], prec)                                                # (K, N, D)
+    z -= np.matmul(np.asarray(means, dtype=np.float64)[:, None, :], prec)
+    log_det = np.log(np.diagonal(prec, axis1=1, axis2=2)).sum(axis=1)           # (K,)
+    log_w = np.log(np.maximum(np.asarray(weights, dtype=np.float64), 1e-300))
+    out = (log_w + log_det - 0.5 * d * _LOG_2PI)[:, None] - 0.5 * np.einsum("knd,knd->kn", z, z)
+    return out.T
 
 
 def em_from(
