@@ -10,13 +10,14 @@
    approximator on its whole dataset, warm (the networks of the previous refit), after
    ``iterations`` iterations of that run. Q-CP's (``MlpPolicy``: ``warm_steps`` Adam steps of every
    member) and ``qcp-paper``'s (``GMMPolicy``: EM with the BIC over K = 1..5 per action). Each
-   refit row's arithmetic is given as a rate and as a fraction of the matmul rows: a training step
-   counted as 3x the forward pass's multiply-adds on ``batch_size`` rows per member (2 flops
-   each), the work of a plain batched implementation.
+   refit row's arithmetic is given as a rate (in the refit's CPU time) and as a fraction of the
+   matmul rows: a training step counted as 3x the forward pass's multiply-adds on ``batch_size``
+   rows per member (2 flops each), the work of a plain batched implementation.
 
 With ``--peer DIR`` (a checkout of the package, e.g. a worktree at another commit), every refit
 row is measured in both trees on the same datasets, in child processes of this run that take
-turns (``rounds`` of each, medians): ``x_peer`` is the peer's median time over this tree's. The
+turns (``rounds`` of each, medians): ``x_peer`` is the peer's median time over this tree's, and
+``x_peer_cpu`` the same in process CPU time (steadier than wall time on a shared machine). The
 datasets are grown once, by this tree, and handed to both children as arrays (npz, no pickles).
 """
 
@@ -52,12 +53,13 @@ jobs = [(j, data[f"features{j}"], data[f"actions{j}"], data[f"targets{j}"]) for 
 policy = agent.policy
 policy.fit_all(jobs)  # from scratch: the first refit of a run
 policy.fit_all(jobs)  # warm: what every later refit starts from
-seconds = []
+seconds, cpu = [], []
 for _ in range(args["repeats"]):
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     policy.fit_all(jobs)
     seconds.append(time.perf_counter() - start)
-print("RESULT " + json.dumps({"seconds": seconds, "file": __import__("qcp_agents").__file__}))
+    cpu.append(time.process_time() - start_cpu)
+print("RESULT " + json.dumps({"seconds": seconds, "cpu_seconds": cpu, "file": __import__("qcp_agents").__file__}))
 """
 
 
@@ -151,22 +153,27 @@ def refit_rows(quick: bool, peer: str | None = None, matmul: list[dict] | None =
             grown = grow_datasets(algo, iterations, path)
             repeats = 5 if algo == "qcp-paper" else (5 if quick else 20)
             per_tree: dict[str, list[float]] = {name: [] for name, _ in trees}
+            cpu_per_tree: dict[str, list[float]] = {name: [] for name, _ in trees}
             for _ in range(rounds):
                 for name, tree in trees:
-                    per_tree[name].extend(time_child(tree, algo, grown["env"], path, repeats)["seconds"])
+                    result = time_child(tree, algo, grown["env"], path, repeats)
+                    per_tree[name].extend(result["seconds"])
+                    cpu_per_tree[name].extend(result["cpu_seconds"])
             q = grown["q"]
             seconds = float(np.median(per_tree["this tree"]))
             row = {"bench": "refit", "algo": algo, "iterations": iterations,
                    "samples_per_robot": "/".join(map(str, grown["samples"])), "ms_per_refit": 1000 * seconds,
+                   "cpu_ms_per_refit": 1000 * float(np.median(cpu_per_tree["this tree"])),
                    "refit_share_of_iteration": grown["refit_share"]}
             if hasattr(q, "warm_steps"):
                 sizes = (q.n_features, *q.hidden, q.n_actions)
                 members = len(grown["samples"]) * q.n_ensemble
                 rows_per_step = min(q.batch_size, min(grown["samples"]))
                 macs = members * rows_per_step * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
-                rate = 2 * 3 * macs * q.warm_steps / seconds / 1e9
+                cpu_seconds = row["cpu_ms_per_refit"] / 1000  # the rate in CPU time: steadier on a shared machine
+                rate = 2 * 3 * macs * q.warm_steps / cpu_seconds / 1e9
                 row.update(members=members, layers="x".join(map(str, sizes)), adam_steps=q.warm_steps,
-                           ms_per_adam_step=1000 * seconds / q.warm_steps, gflop_per_s=rate)
+                           cpu_ms_per_adam_step=1000 * cpu_seconds / q.warm_steps, gflop_per_cpu_s=rate)
                 for m in matmul or []:
                     if m["what"].startswith("a refit's") and m["lib"] == "torch":
                         row["vs_torch_matmul_refit_size"] = rate / m["gflop_per_s"]
@@ -175,6 +182,8 @@ def refit_rows(quick: bool, peer: str | None = None, matmul: list[dict] | None =
             if peer:
                 row["peer_ms_per_refit"] = 1000 * float(np.median(per_tree["peer"]))
                 row["x_peer"] = row["peer_ms_per_refit"] / row["ms_per_refit"]
+                row["peer_cpu_ms_per_refit"] = 1000 * float(np.median(cpu_per_tree["peer"]))
+                row["x_peer_cpu"] = row["peer_cpu_ms_per_refit"] / row["cpu_ms_per_refit"]
             rows.append(row)
     return rows
 
