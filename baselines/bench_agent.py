@@ -34,7 +34,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
 from baselines.vec_envs import absorbing_wrapper, find_game
 from qcp_agents.metrics import ExploredStates
-from qcp_agents.planner import model_file_missing
+from qcp_agents.planner import MAX_SAVED_COUNTER, model_file_missing
 from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, open_zip, parse_json,
                                       read_member)
 from qcp_envs.checks import check_positive_int
@@ -231,8 +231,9 @@ class BenchAgentMixin:
         try:
             check_overrides(cls.__name__, cls, plain)
             for key in cls._COUNTERS:
-                if key in raw:
-                    check_positive_int(key, raw[key], 0)
+                if key in raw and check_positive_int(key, raw[key], 0) > MAX_SAVED_COUNTER:
+                    raise ValueError(f"{key} must be at most {MAX_SAVED_COUNTER:,} (a 64-bit count), got "
+                                     f"{excerpt(raw[key])}")
             history = raw.get("history", [])
             if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
                 raise ValueError("its history is not a list of mappings")

@@ -153,8 +153,10 @@ def _setup_report(args):
     if not record_path.is_file():
         raise ConfigError(f"--out {str(out)!r} holds no experiment.json, so it is not the folder of a sweep "
                           "(python -m eval paper --out DIR writes one)")
+    from eval.files import read_json
+
+    record = read_json(record_path)  # within the bounds of any JSON the package reads, or a ConfigError naming it
     try:
-        record = json.loads(record_path.read_text(encoding="utf-8"))
         config, algos = record["config"], list(record["algorithms"])
         check_experiment(config, baselines.algorithm_names())
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
@@ -207,7 +209,13 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     if missing:
         parser.error(f"--out {str(out)!r} is not a finished run: it has no {', '.join(missing)} "
                      "(python -m eval paper --out ... writes them)")
-    if json.loads((out / "experiment.json").read_text()).get("quick"):
+    from eval.files import read_json
+
+    try:
+        record = read_json(out / "experiment.json")
+    except ConfigError as exc:
+        parser.error(str(exc))
+    if isinstance(record, dict) and record.get("quick"):
         print(f"note: {out} is a --quick run; its reports say so in their first line", file=sys.stderr)
     figures = sorted((out / "figures").glob("*.png"))
     if to.exists():

@@ -52,6 +52,9 @@ from qcp_envs.registration import check_file_env_id, make_team_env
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
+#: the largest counter (timesteps, iterations ...) a saved file may hold: counts are int64 arrays
+MAX_SAVED_COUNTER = 2**62
+
 #: the model file format: 3 is data only (qcp_agents.serialization) with the settings of issue 25;
 #: 2 (the same data, the earlier keywords) loads with the behaviour it was saved with or is refused
 #: when it used a removed knob; 1, SB3's pickling zip, is refused
@@ -565,7 +568,7 @@ class UCTPlanner(BaseAlgorithm):
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
         return model
 
-    #: the counters a saved planner holds: whole numbers >= 0 (1 for the sizes)
+    #: the counters a saved planner holds: whole numbers >= 0 (1 for the sizes), at most MAX_SAVED_COUNTER
     _COUNTERS: ClassVar[dict[str, int]] = {
         "num_timesteps": 0, "_total_timesteps": 0, "_num_timesteps_at_start": 0, "_episode_num": 0, "_n_updates": 0,
         "_completed_timesteps": 0, "iteration": 0, "simulator_steps": 0, "expanded_total": 0, "_base_seed": 0,
@@ -598,7 +601,9 @@ class UCTPlanner(BaseAlgorithm):
         for key, minimum in cls._COUNTERS.items():
             if key in attributes:
                 try:
-                    check_positive_int(key, attributes[key], minimum)
+                    if check_positive_int(key, attributes[key], minimum) > MAX_SAVED_COUNTER:
+                        raise ValueError(f"{key} must be at most {MAX_SAVED_COUNTER:,} (a 64-bit count), got "
+                                         f"{excerpt(attributes[key])}")
                 except ValueError as exc:
                     raise ModelFileError(f"cannot load {name!r}: {excerpt(str(exc), 200)}") from None
         history = attributes.get("history", [])
