@@ -24,41 +24,94 @@ from eval.runs import RunSpec, limit_threads, run_cost, run_one
 
 
 class FolderLock:
-    """One sweep (or report) per output folder: ``.qcp-bench.lock`` holds the owner's pid, created
-    exclusively; a second process refuses with a ConfigError that names the first. A lock whose
-    process is gone (killed) is stale and taken over."""
+    """One sweep (or report) per output folder, held for the sweep's life: an exclusive
+    ``fcntl.flock`` on ``.qcp-bench.lock``. The kernel takes it atomically and releases it when its
+    holder ends, however it ends (SIGKILL too), so a lock file that nobody holds is stale whatever
+    it says (a killed sweep's, a malformed one) and is taken over; a held one is refused with a
+    ConfigError. The file records its holder (pid and start time) only for that message, which names
+    the pid when that very process (the pid with that start time, from /proc, running this same
+    interpreter) still runs; otherwise it names no process."""
 
     NAME = ".qcp-bench.lock"
 
     def __init__(self, folder: pathlib.Path, what: str = "sweep") -> None:
         self.path, self.what = pathlib.Path(folder) / self.NAME, what
+        self._fd: int | None = None
 
     def __enter__(self) -> "FolderLock":
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
-            except FileExistsError:
-                owner = self._owner()
-                if owner is not None and owner != os.getpid() and _alive(owner):
-                    raise ConfigError(f"--out {str(self.path.parent)!r} is in use by another {self.what} (pid {owner}); "
-                                      "wait for it to end, or stop it, then run again") from None
-                self.path.unlink(missing_ok=True)  # stale: its process is gone
+                _flock(fd)
+            except OSError:
+                os.close(fd)
+                raise ConfigError(self._in_use()) from None
+            # the file locked must be the one at the path: a holder unlinks it as it ends, and a process
+            # that opened it before that holds the lock of a file no one else opens (it tries again)
+            try:
+                here, held = os.stat(self.path), os.fstat(fd)
+            except FileNotFoundError:
+                os.close(fd)
                 continue
-            with os.fdopen(fd, "w") as fh:
-                fh.write(f"{os.getpid()}\n")
-            return self
-        raise ConfigError(f"--out {str(self.path.parent)!r}: cannot take its lock {self.NAME}")
+            if (here.st_dev, here.st_ino) == (held.st_dev, held.st_ino):
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} {process_start(os.getpid())}\n".encode())
+        self._fd = fd
+        return self
 
-    def _owner(self) -> int | None:
+    def _in_use(self) -> str:
+        owner = ""
         try:
-            return int(self.path.read_text().split()[0])
-        except (OSError, ValueError, IndexError):
-            return None
+            with open(self.path, "rb") as fh:
+                pid, start = fh.read(100).decode("ascii").split()
+            if pid.isdigit() and len(pid) <= 9 and int(pid) > 0 and process_start(int(pid)) == start != "None" \
+                    and _same_program(int(pid)):
+                owner = f" (pid {int(pid)})"
+        except (OSError, ValueError):  # written by no sweep of this version, or being written: no name
+            pass
+        return (f"--out {str(self.path.parent)!r} is in use by another {self.what}{owner}; wait for it to end, "
+                "or stop it, then run again")
 
     def __exit__(self, *exc: Any) -> None:
-        if self._owner() == os.getpid():
-            self.path.unlink(missing_ok=True)
+        if self._fd is not None:
+            self.path.unlink(missing_ok=True)  # while still held, so that the next holder makes its own file
+            os.close(self._fd)
+            self._fd = None
+
+
+def _flock(fd: int) -> None:
+    """An exclusive lock on the open file ``fd``, or an OSError when another process holds one."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows: a lock on its first byte, released as flock is
+        import msvcrt
+
+        msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+        return
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def process_start(pid: int) -> str | None:
+    """When process ``pid`` started (clock ticks after boot, from /proc/PID/stat), which tells it
+    from a later process given the same pid; None when it is gone or there is no /proc."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+    except (OSError, IndexError, ValueError):
+        return None
+    return fields[19].decode() if len(fields) > 19 and fields[0] != b"Z" else None
+
+
+def _same_program(pid: int) -> bool:
+    """Whether process ``pid`` runs this very program (its /proc executable is this process's
+    interpreter): a lock file that names init or a ``sleep`` never sends the user to stop it."""
+    try:
+        return os.readlink(f"/proc/{pid}/exe") == os.readlink("/proc/self/exe")
+    except OSError:
+        return False
 
 
 def _alive(pid: int) -> bool:
