@@ -68,8 +68,9 @@ def test_ctrl_c_saves_the_last_iteration_and_says_how_to_resume(tmp_path):
 
     a = load_agent("qcp", logdir / "qcp_CoopNav-3-v0_s2" / "model.zip")
     b = load_agent("qcp", tmp_path / "fresh" / "qcp_CoopNav-3-v0_s2" / "model.zip")
-    untimed = [{k: v for k, v in h.items() if not k.endswith("_time")} for h in a.history]
-    assert untimed == [{k: v for k, v in h.items() if not k.endswith("_time")} for h in b.history]
+    untimed = [{k: v for k, v in h.items() if not (k.endswith("_time") or k == "cpu_seconds")} for h in a.history]
+    assert untimed == [{k: v for k, v in h.items() if not (k.endswith("_time") or k == "cpu_seconds")}
+                       for h in b.history]
 
 
 @pytest.mark.slow

@@ -10,7 +10,8 @@ Everything of a run lives in ``LOGDIR/NAME/`` (NAME defaults to ``ALGO_GAME_sSEE
 ``config.yaml`` (the resolved hyperparameters), TensorBoard logs (``ALGO_1/``; ``tensorboard
 --logdir LOGDIR``), ``checkpoints/ALGO_<steps>_steps.zip`` (every ``--checkpoint-freq`` timesteps,
 the newest ``--keep-checkpoints`` kept) and the final ``model.zip``, whose path is printed at the end.
-Ctrl-C saves the agent at its last completed iteration and prints the ``--resume`` command (exit
+Ctrl-C (any number of them) saves the agent at its last completed iteration, says what it saved and prints
+the ``--resume`` command (exit
 130); a folder that already holds a run is refused unless ``--resume`` or ``--overwrite``.
 
 ``--config`` takes either a flat mapping of hyperparameters (``--config train_qcp_door``, the packaged
@@ -30,6 +31,7 @@ import math
 import pathlib
 import re
 import shutil
+import signal
 import sys
 import time
 from typing import Any
@@ -208,28 +210,56 @@ def _fail(parser: argparse.ArgumentParser, message: str) -> None:
     parser.error(message)
 
 
-def _save_interrupted(agent, last, ckpt_dir: pathlib.Path, args, argv) -> int:
-    """Ctrl-C: save the agent at its last committed point as a checkpoint, say how to resume, 130."""
+def _save_interrupted(agent, last, ckpt_dir: pathlib.Path, args, argv, resumed=None) -> int:
+    """Ctrl-C: save the agent at its last completed point as a checkpoint, say what was saved and how
+    to resume, 130. (SIGINT is ignored from the first one on, so that nothing cuts this save short.)
+    ``resumed``: (the file, its timesteps) the run was resumed from."""
     from eval.files import atomic_write_bytes
     from train.checkpoints import save_agent, team_timesteps
 
+    steps, path = team_timesteps(agent), ckpt_dir / f"{args.algo}_{team_timesteps(agent)}_steps.zip"
     if getattr(agent, "_completed_timesteps", None) is None:  # an SB3 learner: every step is committed
-        steps, path = team_timesteps(agent), ckpt_dir / f"{args.algo}_{team_timesteps(agent)}_steps.zip"
         save_agent(agent, path)
+    elif _completed(agent) and steps > (last.saved[0] if last.saved else resumed[1] if resumed else 0):
+        save_agent(agent, path)  # interrupted after it completed an iteration, before the snapshot of it
     elif last.saved is not None:  # a planner: its last completed iteration
         steps, data = last.saved
         path = ckpt_dir / f"{args.algo}_{steps}_steps.zip"
         atomic_write_bytes(path, data)
     else:
-        steps, path = 0, None
+        path = None
     given = list(sys.argv[1:] if argv is None else argv)
     command = " ".join(["python -m train", *[a for a in given if a not in ("--resume", "--overwrite")], "--resume"])
-    where = f"saved {path} ({steps} timesteps)" if path else "no iteration had completed, nothing to save"
+    if path is not None:
+        what = "" if getattr(agent, "_completed_timesteps", None) is None else ", its last completed iteration"
+        where = f"saved {path} ({steps} timesteps{what})"
+    elif resumed is not None:
+        where = f"no iteration had completed since the resume; nothing new was saved ({resumed[0]} holds {resumed[1]} timesteps)"
+    else:
+        where = "no iteration had completed; nothing was saved"
     print(f"interrupted: {where}; continue with: {command}", file=sys.stderr)
     return 130
 
 
+def _completed(agent) -> bool:
+    """Whether a planner stands at the end of an iteration it has wholly committed (its samples
+    refitted, its history entry appended): saving it then holds exactly its timesteps."""
+    history = getattr(agent, "history", None) or []
+    return (getattr(agent, "_completed_timesteps", None) == agent.num_timesteps and len(history) == agent.iteration
+            and (not history or history[-1].get("timesteps") == agent.num_timesteps))
+
+
+def _first_ctrl_c_only(signum, frame) -> None:
+    """SIGINT: the first raises KeyboardInterrupt (the run saves what it completed), every later one
+    is ignored (by the kernel: also while the interpreter exits), so that any number of Ctrl-C's
+    give the save, its one line and exit 130, never a save cut short or death by the signal."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where SIGINT is ignored
+        signal.signal(signal.SIGINT, _first_ctrl_c_only)
     try:
         return _main(argv)
     except KeyboardInterrupt:  # before training started (training's own Ctrl-C saves and returns 130)
@@ -315,12 +345,13 @@ def _main(argv: list[str] | None = None) -> int:
         _fail(parser, f"--env {args.env!r} is not a qcp game: every agent of the benchmark needs the game's model "
                       f"(a game of your own enters with qcp_envs.register_game); the qcp games are {list(qcp_envs.GAMES)}")
 
-    agent = None
+    agent, resumed = None, None
     if args.resume:
         remove_stale_temp_files(run_dir)  # of writes that were killed
         loaded = load_latest(args.algo, run_dir, env)
         if loaded:
             agent, source = loaded
+            resumed = (source, team_timesteps(agent))
             print(f"resuming {name} from {source} at {team_timesteps(agent)} timesteps")
             if args.set or args.config:
                 print("note: a resumed run keeps the hyperparameters it was saved with; --config/--set ignored",
@@ -351,27 +382,28 @@ def _main(argv: list[str] | None = None) -> int:
         agent.tensorboard_log = str(run_dir)  # the same TensorBoard run continues
 
     last = LastCommitted()
-    callbacks = [Checkpoints(args.checkpoint_freq or max(1, timesteps // 10), ckpt_dir, args.algo,
-                             args.keep_checkpoints), last]
+    # the snapshot first: a Ctrl-C while a checkpoint is written has the iteration it holds
+    callbacks = [last, Checkpoints(args.checkpoint_freq or max(1, timesteps // 10), ckpt_dir, args.algo,
+                                   args.keep_checkpoints)]
     bar = not args.no_progress and sys.stdout.isatty()
     if not args.no_progress and not bar:  # a log file sees a line every 5% (a bar would show nothing until the end)
         callbacks.append(ProgressLines(max(1, timesteps // 20), timesteps, name))
     start = time.perf_counter()
     done = team_timesteps(agent)
-    if done < timesteps:
-        # resumed (even from scratch): continue the run's TensorBoard folder ALGO_1, not a new ALGO_2;
-        # SB3 continues the newest ALGO_<n> there is, so one must exist (a kill before learn leaves none)
-        if args.resume and not any(run_dir.glob(f"{args.algo}_[0-9]*")):
-            (run_dir / f"{args.algo}_1").mkdir(parents=True, exist_ok=True)
-        try:
+    try:  # from here on a Ctrl-C saves what training completed
+        if done < timesteps:
+            # resumed (even from scratch): continue the run's TensorBoard folder ALGO_1, not a new ALGO_2;
+            # SB3 continues the newest ALGO_<n> there is, so one must exist (a kill before learn leaves none)
+            if args.resume and not any(run_dir.glob(f"{args.algo}_[0-9]*")):
+                (run_dir / f"{args.algo}_1").mkdir(parents=True, exist_ok=True)
             agent.learn(total_timesteps=timesteps - done, callback=callbacks, tb_log_name=args.algo,
                         reset_num_timesteps=not args.resume, progress_bar=bar)
-        except KeyboardInterrupt:
-            return _save_interrupted(agent, last, ckpt_dir, args, argv)
-    else:
-        print(f"{name} already has {done} >= {timesteps} timesteps; nothing to do")
-    elapsed = time.perf_counter() - start
-    save_agent(agent, model_path)
+        else:
+            print(f"{name} already has {done} >= {timesteps} timesteps; nothing to do")
+        elapsed = time.perf_counter() - start
+        save_agent(agent, model_path)
+    except KeyboardInterrupt:
+        return _save_interrupted(agent, last, ckpt_dir, args, argv, resumed)
     history = getattr(agent, "history", None) or []
     if history:
         h = history[-1]

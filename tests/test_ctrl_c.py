@@ -1,0 +1,89 @@
+"""Ctrl-C during ``python -m train`` tells the truth (issue 38 item 6), done for real: a subprocess
+gets real SIGINTs, one or a burst a few milliseconds apart, at a moment while it trains. It saves
+the last completed iteration (never less than the progress lines showed completed), says what it
+saved in one line, and exits 130, never "nothing was saved" once an iteration had completed and
+never killed by the signal (-2)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+TRAIN = ["-m", "train", "--algo", "qcp", "--env", "qcp/CoopNav-3-v0", "--seed", "2", "--set", "policy_steps=2",
+         "--set", "n_simulations=3", "--set", "rollout.length=2", "--timesteps", "400", "--checkpoint-freq", "1000"]
+RUN = "qcp_CoopNav-3-v0_s2"
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    # a terminal's Ctrl-C even where this test inherited SIGINT ignored (a background job of a
+    # non-interactive shell): a caught signal is reset to its default at exec, an ignored one stays so
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen([sys.executable, *args], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _interrupt(proc: subprocess.Popen, signals: int, gap: float) -> str:
+    for i in range(signals):
+        if i:
+            time.sleep(gap)
+        proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=180)
+    return err
+
+
+def _progress_steps(line: str) -> int:
+    m = re.search(r"(\d+)/\d+ timesteps", line) or re.search(r"(\d+) timesteps", line)
+    assert m, line
+    return int(m.group(1))
+
+
+@pytest.mark.parametrize("signals, gap, delay", [(1, 0.0, 0.0), (2, 0.003, 0.0), (2, 0.003, 0.05),
+                                                 (5, 0.001, 0.02), (3, 0.01, 0.11)],
+                         ids=["one", "two 3 ms apart", "two 3 ms apart later", "five 1 ms apart", "three 10 ms apart"])
+def test_ctrl_c_saves_the_last_completed_iteration_and_says_so(tmp_path, signals, gap, delay):
+    logdir = tmp_path / "runs"
+    proc = _start([*TRAIN, "--logdir", str(logdir)])
+    lines = []
+    while len(lines) < 3:  # a progress line per 20 timesteps: let 30 iterations complete
+        line = proc.stdout.readline()
+        assert line, f"train ended early: {proc.stderr.read()}"
+        lines.append(line)
+    shown = _progress_steps(lines[-1])
+    time.sleep(delay)  # somewhere in an iteration, its commit, or a snapshot of it
+    err = _interrupt(proc, signals, gap)
+    assert proc.returncode == 130, (proc.returncode, err)
+    said = [e for e in err.splitlines() if e.strip()]
+    assert "Traceback" not in err and len(said) == 1, err
+    assert "nothing" not in err and "interrupted: saved" in err, err
+    checkpoints = sorted((logdir / RUN / "checkpoints").glob("*_steps.zip"))
+    assert len(checkpoints) == 1, checkpoints
+    steps = int(checkpoints[0].stem.split("_")[-2])
+    assert steps >= shown and f"({steps} timesteps" in said[0] and str(checkpoints[0]) in said[0]
+    from baselines import load_agent
+
+    agent = load_agent("qcp", checkpoints[0])
+    assert agent.num_timesteps == steps and len(agent.history) == agent.iteration == steps // 2
+
+
+def test_ctrl_c_before_an_iteration_completed_says_nothing_was_saved(tmp_path):
+    """While it starts (before training): one line, 130, and nothing in the run folder's checkpoints."""
+    logdir = tmp_path / "runs"
+    proc = _start([*TRAIN, "--logdir", str(logdir)])
+    time.sleep(0.5)  # importing: before any iteration
+    err = _interrupt(proc, 2, 0.003)
+    assert proc.returncode == 130, (proc.returncode, err)
+    assert "Traceback" not in err and len([e for e in err.splitlines() if e.strip()]) == 1, err
+    assert "nothing was saved" in err
+    assert not list((logdir / RUN / "checkpoints").glob("*_steps.zip"))
