@@ -10,9 +10,9 @@ Everything of a run lives in ``LOGDIR/NAME/`` (NAME defaults to ``ALGO_GAME_sSEE
 ``config.yaml`` (the resolved hyperparameters), TensorBoard logs (``ALGO_1/``; ``tensorboard
 --logdir LOGDIR``), ``checkpoints/ALGO_<steps>_steps.zip`` (every ``--checkpoint-freq`` timesteps,
 the newest ``--keep-checkpoints`` kept) and the final ``model.zip``, whose path is printed at the end.
-Ctrl-C (any number of them) saves the agent at its last completed iteration, says what it saved and prints
-the ``--resume`` command (exit
-130); a folder that already holds a run is refused unless ``--resume`` or ``--overwrite``.
+Ctrl-C (any number of them) saves the agent at its last completed iteration, says what it saved
+and prints the ``--resume`` command (exit 130); a folder that already holds a run is refused
+unless ``--resume`` or ``--overwrite``.
 
 ``--config`` takes either a flat mapping of hyperparameters (``--config train_qcp_door``, the packaged
 ``eval/experiments/train_qcp_door.yaml``) or an experiment file such as ``--config paper``, from which
