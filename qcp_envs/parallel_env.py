@@ -1,5 +1,5 @@
 """The one PettingZoo shell over any :class:`~qcp_envs.core.Scenario` (parallel API; AEC by
-PettingZoo's own ``parallel_to_aec`` conversion)."""
+PettingZoo's own ``parallel_to_aec`` conversion, which checks each agent's action as it is given)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from qcp_envs.checks import check_choice
 from qcp_envs.core import Scenario
@@ -99,6 +100,20 @@ class CooperativeParallelEnv(EpisodeLimit, ParallelEnv, EzPickle):
         self.model.close()
 
 
+class CheckedAECWrapper(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec_wrapper`` that checks each agent's action when that agent
+    steps: an invalid one (NaN, out of range, a wrong type) is a ValueError naming the agent and
+    the allowed actions, and is not kept, so the agent whose turn it is still has it and the next
+    agent's valid step is never blamed for it. (The plain wrapper keeps any action and checks them
+    all when the last agent steps.)"""
+
+    def step(self, action):
+        agent = self.agent_selection
+        if not (self.terminations.get(agent) or self.truncations.get(agent)):  # a done agent's None: PettingZoo's
+            action = self.env.model.check_action(agent, action)  # raises before anything is kept
+        super().step(action)
+
+
 def game_constructors(scenario_cls: type[Scenario], name: str, **defaults) -> tuple[Callable, ...]:
     """The module functions ``(env, raw_env, parallel_env, team_env)`` of one game: the PettingZoo
     AEC env, the unwrapped AEC env, the PettingZoo parallel env and the Gymnasium team env.
@@ -111,10 +126,10 @@ def game_constructors(scenario_cls: type[Scenario], name: str, **defaults) -> tu
         return CooperativeParallelEnv(scenario_cls(**{**defaults, **kwargs}), render_mode=render_mode, name=name)
 
     def raw_env(render_mode: str | None = None, **kwargs):
-        return parallel_to_aec_wrapper(parallel_env(render_mode=render_mode, **kwargs))
+        return CheckedAECWrapper(parallel_env(render_mode=render_mode, **kwargs))
 
-    def env(render_mode: str | None = None, **kwargs):
-        return parallel_to_aec(parallel_env(render_mode=render_mode, **kwargs))
+    def env(render_mode: str | None = None, **kwargs):  # what pettingzoo's parallel_to_aec builds, checked
+        return OrderEnforcingWrapper(CheckedAECWrapper(parallel_env(render_mode=render_mode, **kwargs)))
 
     def team_env(render_mode: str | None = None, **kwargs):
         from qcp_envs.team_env import TeamEnv
