@@ -25,7 +25,11 @@ import io
 import math
 import os
 import pathlib
+import pickle  # noqa: S403 - for its error class only: nothing is unpickled
 import re
+import struct
+import zipfile
+import zlib
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -220,7 +224,8 @@ class BenchAgentMixin:
         try:
             model = super().load(path, env=vec, device=device, custom_objects=rebuilt,  # type: ignore[misc]
                                  print_system_info=print_system_info, force_reset=force_reset, **kwargs)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError, EOFError,
+                pickle.UnpicklingError, struct.error, zipfile.BadZipFile, zlib.error) as exc:  # torch's weights-only reads too
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {cls.__name__} "
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
         if "tensorboard_log" not in kwargs:  # where learn() writes is the caller's choice, never the file's

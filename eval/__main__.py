@@ -156,18 +156,22 @@ def _setup_report(args):
     from eval.files import read_json
 
     record = read_json(record_path)  # within the bounds of any JSON the package reads, or a ConfigError naming it
-    try:
-        config, algos = record["config"], list(record["algorithms"])
-        check_experiment(config, baselines.algorithm_names())
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"--out {str(out)!r}: its experiment.json is damaged or of another version ({exc})") from None
     given = [f"--{o.replace('_', '-')}" for o in _EXPERIMENT_OPTIONS if getattr(args, o, None) not in (None, False, [])
              and not (o == "config" and args.config == "paper")]
     if given:
         print(f"note: eval report reads the experiment from {record_path}; ignoring {' '.join(given)}",
               file=sys.stderr)
-    specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()],
-                      games=record.get("games"))  # older records name no games: all of them
+    try:  # everything the record decides, checked before a run is read: a damaged one is one line naming it
+        if not isinstance(record, dict):
+            raise TypeError(f"it holds a {type(record).__name__}, not an experiment record")
+        config, algos = record["config"], list(record["algorithms"])
+        check_experiment(config, baselines.algorithm_names())
+        games = record.get("games")  # older records name no games: all of them
+        specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()], games=games)
+    except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OverflowError) as exc:
+        why = " ".join(str(exc).split())  # one line, and a bounded one
+        raise ConfigError(f"--out {str(out)!r}: its experiment.json is damaged or of another version "
+                          f"({why if len(why) <= 300 else why[:297] + '...'})") from None
     if not any(s.csv_path(out).is_file() for s in specs):
         raise ConfigError(f"--out {str(out)!r} has no run CSVs under runs/ yet (its sweep wrote none)")
     return config, out, algos, specs

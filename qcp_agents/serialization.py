@@ -23,6 +23,7 @@ import json
 import os
 import pathlib
 import zipfile
+import zlib
 from typing import Any
 
 import numpy as np
@@ -130,7 +131,7 @@ def read_member(archive: zipfile.ZipFile, member: str, name: Any, limit: int = M
                              f"limit of {limit:,}")
     try:
         return archive.read(info)
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError, zlib.error) as exc:
         raise ModelFileError(f"cannot load {name!r}: its {member} is damaged ({excerpt(str(exc))})") from None
 
 
@@ -171,7 +172,8 @@ def read_arrays(raw: bytes, name: Any) -> dict[str, np.ndarray]:
                     out[key] = np.lib.format.read_array(fh, allow_pickle=False)
             except ModelFileError:
                 raise
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile, TypeError, SyntaxError, OverflowError) as exc:
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, TypeError, SyntaxError, OverflowError,
+                    zlib.error) as exc:
                 raise ModelFileError(f"cannot load {name!r}: its arrays are damaged or hold Python objects (array "
                                      f"{excerpt(key)}: {excerpt(str(exc), 160)})") from None
     return out
