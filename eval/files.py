@@ -174,8 +174,9 @@ def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
     record = checksum_path(path)
     if not record.is_file():
         raise DamagedRunFile(f"{path}: no checksum record {record.name} beside it, so it is not known to be whole")
+    stored = _read_bounded(record, MAX_CHECKSUM_BYTES, "its checksum record")  # its own error, naming the limit
     try:
-        digest, rows = _read_bounded(record, MAX_CHECKSUM_BYTES, "its checksum record").decode("utf-8").split()
+        digest, rows = stored.decode("utf-8").split()
         rows = int(rows)
     except (ValueError, UnicodeDecodeError):
         raise DamagedRunFile(f"{path}: its checksum record {record.name} is damaged") from None
