@@ -87,3 +87,28 @@ def test_ctrl_c_before_an_iteration_completed_says_nothing_was_saved(tmp_path):
     assert "Traceback" not in err and len([e for e in err.splitlines() if e.strip()]) == 1, err
     assert "nothing was saved" in err
     assert not list((logdir / RUN / "checkpoints").glob("*_steps.zip"))
+
+
+def test_ctrl_c_twice_saves_an_sb3_learner_as_it_is(tmp_path):
+    """An SB3 learner commits every step: two Ctrl-C's 3 ms apart save it with at least the
+    timesteps its progress lines showed, in one line, exit 130."""
+    logdir = tmp_path / "runs"
+    proc = _start(["-m", "train", "--algo", "dqn", "--env", "qcp/CoopNav-3-v0", "--seed", "2", "--set",
+                   "learning_starts=50", "--set", "buffer_size=1000", "--set", "batch_size=32", "--set", "log_every=100",
+                   "--timesteps", "40000", "--checkpoint-freq", "1000000", "--logdir", str(logdir)])
+    lines = []
+    while len(lines) < 2:
+        line = proc.stdout.readline()
+        assert line, f"train ended early: {proc.stderr.read()}"
+        lines.append(line)
+    shown = _progress_steps(lines[-1])
+    err = _interrupt(proc, 2, 0.003)
+    assert proc.returncode == 130, (proc.returncode, err)
+    said = [e for e in err.splitlines() if e.strip()]
+    assert "Traceback" not in err and len(said) == 1 and "interrupted: saved" in said[0], err
+    (checkpoint,) = (logdir / "dqn_CoopNav-3-v0_s2" / "checkpoints").glob("*_steps.zip")
+    steps = int(checkpoint.stem.split("_")[-2])
+    assert steps >= shown and f"({steps} timesteps)" in said[0]
+    from baselines import load_agent
+
+    assert load_agent("dqn", checkpoint).num_timesteps == steps
