@@ -41,7 +41,11 @@ class FolderLock:
     def __enter__(self) -> "FolderLock":
         self.path.parent.mkdir(parents=True, exist_ok=True)
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:  # never through a symlink: the lock file is written, and must be the folder's own
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+            except OSError as exc:
+                raise ConfigError(f"--out {str(self.path.parent)!r}: its lock file {self.NAME} cannot be opened "
+                                  f"({exc.strerror or exc}; a symlink or a folder there is not a lock file)") from None
             try:
                 _flock(fd)
             except OSError:

@@ -189,3 +189,19 @@ def test_a_sweep_holding_the_folder_is_named_and_a_killed_one_is_not(tmp_path):
         child.join()
     with FolderLock(folder):  # its kernel lock went with it
         pass
+
+
+def test_a_lock_path_that_is_a_symlink_or_a_folder_is_refused_and_nothing_is_written_through_it(tmp_path):
+    folder, target = tmp_path / "out", tmp_path / "precious.txt"
+    folder.mkdir()
+    target.write_text("keep me\n")
+    (folder / FolderLock.NAME).symlink_to(target)
+    with pytest.raises(ConfigError, match="cannot be opened"):
+        with FolderLock(folder):
+            pass
+    assert target.read_text() == "keep me\n"
+    (folder / FolderLock.NAME).unlink()
+    (folder / FolderLock.NAME).mkdir()
+    with pytest.raises(ConfigError, match="cannot be opened"):
+        with FolderLock(folder):
+            pass
