@@ -49,9 +49,15 @@ def _progress_steps(line: str) -> int:
     return int(m.group(1))
 
 
-@pytest.mark.parametrize("signals, gap, delay", [(1, 0.0, 0.0), (2, 0.003, 0.0), (2, 0.003, 0.05),
-                                                 (5, 0.001, 0.02), (3, 0.01, 0.11)],
-                         ids=["one", "two 3 ms apart", "two 3 ms apart later", "five 1 ms apart", "three 10 ms apart"])
+SLOW = pytest.mark.slow  # a training subprocess each (about 10 s): the double Ctrl-C in the default tier
+
+
+@pytest.mark.parametrize("signals, gap, delay", [
+    pytest.param(1, 0.0, 0.0, id="one", marks=SLOW),
+    pytest.param(2, 0.003, 0.0, id="two 3 ms apart"),
+    pytest.param(2, 0.003, 0.05, id="two 3 ms apart later", marks=SLOW),
+    pytest.param(5, 0.001, 0.02, id="five 1 ms apart", marks=SLOW),
+    pytest.param(3, 0.01, 0.11, id="three 10 ms apart", marks=SLOW)])
 def test_ctrl_c_saves_the_last_completed_iteration_and_says_so(tmp_path, signals, gap, delay):
     logdir = tmp_path / "runs"
     proc = _start([*TRAIN, "--logdir", str(logdir)])
@@ -77,6 +83,7 @@ def test_ctrl_c_saves_the_last_completed_iteration_and_says_so(tmp_path, signals
     assert agent.num_timesteps == steps and len(agent.history) == agent.iteration == steps // 2
 
 
+@pytest.mark.slow
 def test_ctrl_c_before_an_iteration_completed_says_nothing_was_saved(tmp_path):
     """While it starts (before training): one line, 130, and nothing in the run folder's checkpoints."""
     logdir = tmp_path / "runs"
@@ -89,6 +96,7 @@ def test_ctrl_c_before_an_iteration_completed_says_nothing_was_saved(tmp_path):
     assert not list((logdir / RUN / "checkpoints").glob("*_steps.zip"))
 
 
+@pytest.mark.slow
 def test_ctrl_c_twice_saves_an_sb3_learner_as_it_is(tmp_path):
     """An SB3 learner commits every step: two Ctrl-C's 3 ms apart save it with at least the
     timesteps its progress lines showed, in one line, exit 130."""
