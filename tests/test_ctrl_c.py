@@ -120,3 +120,37 @@ def test_ctrl_c_twice_saves_an_sb3_learner_as_it_is(tmp_path):
     from baselines import load_agent
 
     assert load_agent("dqn", checkpoint).num_timesteps == steps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signals, gap", [(2, 0.003), (5, 0.001)], ids=["two 3 ms apart", "five 1 ms apart"])
+def test_ctrl_c_in_eval_paper_keeps_the_finished_runs_in_one_line(tmp_path, signals, gap):
+    out = tmp_path / "out"
+    proc = _start(["-m", "eval", "paper", "--quick", "--games", "coopnav", "--algos", "random-uct", "vanilla-uct",
+                   "--out", str(out), "--workers", "1", "--no-progress"])
+    deadline = time.time() + 300
+    while not list(out.glob("runs/*/*/*.csv")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)  # a run finished: the sweep is in its work
+    assert proc.poll() is None, proc.stderr.read()
+    err = _interrupt(proc, signals, gap)
+    assert proc.returncode == 130, (proc.returncode, err)
+    said = [e for e in err.splitlines() if e.strip()]
+    assert "Traceback" not in err and len(said) == 1 and "the finished runs are kept" in said[0], err
+    assert not (out / ".qcp-bench.lock").exists()
+
+
+def test_main_called_in_process_gives_the_callers_sigint_handler_back(capsys):
+    """The CLIs' first-Ctrl-C-only handler is theirs for their call: an in-process caller (a test, a
+    notebook) gets Python's own handler back when main returns or exits."""
+    from eval.__main__ import main as eval_main
+    from train.__main__ import main as train_main
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        assert eval_main(["list"]) == 0
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        with pytest.raises(SystemExit):
+            train_main(["--algo", "nope", "--env", "qcp/CoopNav-3-v0"])
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -258,10 +258,23 @@ def _first_ctrl_c_only(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    installed = False
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where SIGINT is ignored
-        signal.signal(signal.SIGINT, _first_ctrl_c_only)
+        try:
+            signal.signal(signal.SIGINT, _first_ctrl_c_only)
+            installed = True
+        except ValueError:  # not the main thread (a caller's thread): Python's own handler stays
+            pass
     try:
-        return _main(argv)
+        return _main_reporting(argv)
+    finally:  # a caller in-process (a test) gets its handler back, unless a Ctrl-C came: then it stays ignored
+        if installed and signal.getsignal(signal.SIGINT) is _first_ctrl_c_only:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _main_reporting(argv: list[str] | None) -> int:
+    try:
+        return _main_checked(argv)
     except KeyboardInterrupt:  # before training started (training's own Ctrl-C saves and returns 130)
         print("interrupted before training started; nothing was saved", file=sys.stderr)
         return 130
@@ -273,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         raise
 
 
-def _main(argv: list[str] | None = None) -> int:
+def _main_checked(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
 
