@@ -25,7 +25,11 @@ import io
 import math
 import os
 import pathlib
+import pickle  # noqa: S403 - for its error class only: nothing is unpickled
 import re
+import struct
+import zipfile
+import zlib
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -36,6 +40,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from baselines.callbacks import DEFAULT_LOG_EVERY, BenchMetricsCallback
 from baselines.registry import check_hyperparameter_names
 from baselines.vec_envs import absorbing_wrapper, find_game
+from qcp_agents.planner import MAX_SAVED_COUNTER
 from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, open_zip, parse_json,
                                       read_member)
 from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
@@ -219,7 +224,8 @@ class BenchAgentMixin:
         try:
             model = super().load(path, env=vec, device=device, custom_objects=rebuilt,  # type: ignore[misc]
                                  print_system_info=print_system_info, force_reset=force_reset, **kwargs)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError, EOFError,
+                pickle.UnpicklingError, struct.error, zipfile.BadZipFile, zlib.error) as exc:  # torch's weights-only reads too
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {cls.__name__} "
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
         if "tensorboard_log" not in kwargs:  # where learn() writes is the caller's choice, never the file's
@@ -255,8 +261,9 @@ class BenchAgentMixin:
         try:
             check_overrides(cls.__name__, cls, plain)
             for key in cls._COUNTERS:
-                if key in raw:
-                    check_positive_int(key, raw[key], 0)
+                if key in raw and check_positive_int(key, raw[key], 0) > MAX_SAVED_COUNTER:
+                    raise ValueError(f"{key} must be at most {MAX_SAVED_COUNTER:,} (a 64-bit count), got "
+                                     f"{excerpt(raw[key])}")
             history = raw.get("history", [])
             if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
                 raise ValueError("its history is not a list of mappings")

@@ -153,19 +153,25 @@ def _setup_report(args):
     if not record_path.is_file():
         raise ConfigError(f"--out {str(out)!r} holds no experiment.json, so it is not the folder of a sweep "
                           "(python -m eval paper --out DIR writes one)")
-    try:
-        record = json.loads(record_path.read_text(encoding="utf-8"))
-        config, algos = record["config"], list(record["algorithms"])
-        check_experiment(config, baselines.algorithm_names())
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"--out {str(out)!r}: its experiment.json is damaged or of another version ({exc})") from None
+    from eval.files import read_json
+
+    record = read_json(record_path)  # within the bounds of any JSON the package reads, or a ConfigError naming it
     given = [f"--{o.replace('_', '-')}" for o in _EXPERIMENT_OPTIONS if getattr(args, o, None) not in (None, False, [])
              and not (o == "config" and args.config == "paper")]
     if given:
         print(f"note: eval report reads the experiment from {record_path}; ignoring {' '.join(given)}",
               file=sys.stderr)
-    specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()],
-                      games=record.get("games"))  # older records name no games: all of them
+    try:  # everything the record decides, checked before a run is read: a damaged one is one line naming it
+        if not isinstance(record, dict):
+            raise TypeError(f"it holds a {type(record).__name__}, not an experiment record")
+        config, algos = record["config"], list(record["algorithms"])
+        check_experiment(config, baselines.algorithm_names())
+        games = record.get("games")  # older records name no games: all of them
+        specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()], games=games)
+    except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OverflowError) as exc:
+        why = " ".join(str(exc).split())  # one line, and a bounded one
+        raise ConfigError(f"--out {str(out)!r}: its experiment.json is damaged or of another version "
+                          f"({why if len(why) <= 300 else why[:297] + '...'})") from None
     if not any(s.csv_path(out).is_file() for s in specs):
         raise ConfigError(f"--out {str(out)!r} has no run CSVs under runs/ yet (its sweep wrote none)")
     return config, out, algos, specs
@@ -209,7 +215,14 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     if missing:
         parser.error(f"--out {str(out)!r} is not a finished run: it has no {', '.join(missing)} "
                      "(python -m eval paper --out ... writes them)")
-    experiment = json.loads((out / "experiment.json").read_text())
+    from eval.files import read_json
+
+    try:
+        experiment = read_json(out / "experiment.json")
+    except ConfigError as exc:
+        parser.error(str(exc))
+    if not isinstance(experiment, dict):
+        parser.error(f"{str(out / 'experiment.json')!r} is not an experiment record (a JSON object)")
     if experiment.get("quick"):
         print(f"note: {out} is a --quick run; its reports say so in their first line", file=sys.stderr)
     try:
@@ -259,7 +272,34 @@ def _terminate_on_sigterm() -> None:
         return None
 
 
+def _first_ctrl_c_only(signum, frame) -> None:
+    """SIGINT: the first raises KeyboardInterrupt (the sweep stops, keeping its finished runs), every
+    later one is ignored (by the kernel: also while the workers stop and the interpreter exits), so
+    that any number of Ctrl-C's give one line and exit 130, never a traceback or death by the signal."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    installed = False
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where SIGINT is ignored
+        try:
+            signal.signal(signal.SIGINT, _first_ctrl_c_only)
+            installed = True
+        except ValueError:  # not the main thread (a caller's thread): Python's own handler stays
+            pass
+    try:
+        return _main(argv)
+    finally:  # a caller in-process (a test) gets its handler back, unless a Ctrl-C came: then it stays ignored
+        if installed and signal.getsignal(signal.SIGINT) is _first_ctrl_c_only:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command == "list":
