@@ -41,8 +41,8 @@ def _planner(name, cls):
 
 
 register("qcp", _planner("qcp", QCP), QCP, "Q-CP: UCT with admissible actions from learned Q-values")
-register("qcp-q0", _planner("qcp-q0", QCP), QCP, "ablation: Q-CP's search with untrained values (Q-hat = 0)",
-         learning={"learn_values": False})
+register("qcp-q0", _planner("qcp-q0", QCP), QCP, "value-free UCT: Q-CP's search with Q-hat = 0 (no prior, "
+         "teammates and roll-outs on action 0)", learning={"learn_values": False})
 register("qcp-paper", _planner("qcp-paper", QCP), QCP, "Q-CP read literally: the paper's GMR per action over the "
          "team features, the lambda * max bar, each action admitted at random with eps_A",
          policy="GMMPolicy", policy_kwargs={"inputs": "state", "view": "team"},
