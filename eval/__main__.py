@@ -272,31 +272,11 @@ def _terminate_on_sigterm() -> None:
         return None
 
 
-def _first_ctrl_c_only(signum, frame) -> None:
-    """SIGINT: the first raises KeyboardInterrupt (the sweep stops, keeping its finished runs), every
-    later one is ignored (by the kernel: also while the workers stop and the interpreter exits), so
-    that any number of Ctrl-C's give one line and exit 130, never a traceback or death by the signal."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
-    import signal
+    from eval.interrupts import first_ctrl_c_only
 
-    installed = False
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where SIGINT is ignored
-        try:
-            signal.signal(signal.SIGINT, _first_ctrl_c_only)
-            installed = True
-        except ValueError:  # not the main thread (a caller's thread): Python's own handler stays
-            pass
-    try:
+    with first_ctrl_c_only():  # a sweep stops at the first Ctrl-C, keeping its finished runs
         return _main(argv)
-    finally:  # a caller in-process (a test) gets its handler back, unless a Ctrl-C came: then it stays ignored
-        if installed and signal.getsignal(signal.SIGINT) is _first_ctrl_c_only:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _main(argv: list[str] | None) -> int:

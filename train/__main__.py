@@ -31,13 +31,14 @@ import math
 import pathlib
 import re
 import shutil
-import signal
 import sys
+import threading
 import time
 from typing import Any
 
 from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, check_file_name, deep_merge,
                           game_key, load_config, load_experiment)
+from eval.interrupts import first_ctrl_c_only
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -249,41 +250,46 @@ def _completed(agent) -> bool:
             and (not history or history[-1].get("timesteps") == agent.num_timesteps))
 
 
-def _first_ctrl_c_only(signum, frame) -> None:
-    """SIGINT: the first raises KeyboardInterrupt (the run saves what it completed), every later one
-    is ignored (by the kernel: also while the interpreter exits), so that any number of Ctrl-C's
-    give the save, its one line and exit 130, never a save cut short or death by the signal."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
-    installed = False
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where SIGINT is ignored
-        try:
-            signal.signal(signal.SIGINT, _first_ctrl_c_only)
-            installed = True
-        except ValueError:  # not the main thread (a caller's thread): Python's own handler stays
-            pass
-    try:
+    with first_ctrl_c_only():  # the run saves what it completed at the first Ctrl-C
         return _main_reporting(argv)
-    finally:  # a caller in-process (a test) gets its handler back, unless a Ctrl-C came: then it stays ignored
-        if installed and signal.getsignal(signal.SIGINT) is _first_ctrl_c_only:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
 def _main_reporting(argv: list[str] | None) -> int:
+    # A full disk can hit TensorBoard's writer thread before (or instead of) the run's own writes:
+    # the thread's error is kept and reported as the one line, never as a thread's traceback.
+    full_in_thread: list[OSError] = []
+    previous_hook = threading.excepthook
+
+    def thread_hook(args) -> None:
+        if _disk_full(args.exc_value):
+            full_in_thread.append(args.exc_value)
+        else:
+            previous_hook(args)
+
+    threading.excepthook = thread_hook
     try:
-        return _main_checked(argv)
+        code = _main_checked(argv)
+        if full_in_thread:
+            raise full_in_thread[0]
+        return code
     except KeyboardInterrupt:  # before training started (training's own Ctrl-C saves and returns 130)
         print("interrupted before training started; nothing was saved", file=sys.stderr)
         return 130
     except OSError as exc:
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT):  # what was being written was left as it was
+        if _disk_full(exc):  # what was being written was left as it was
+            full_in_thread.append(exc)  # the writer threads, still open, will fail too: keep them quiet
             print(f"python -m train: error: no space left on the device writing {exc.filename or 'a file'}; "
                   "free some space and run again with --resume", file=sys.stderr)
             return 2
         raise
+    finally:  # a finished run has closed its writers; after a full disk they may still write, and fail
+        if not full_in_thread:
+            threading.excepthook = previous_hook
 
 
 def _main_checked(argv: list[str] | None = None) -> int:
