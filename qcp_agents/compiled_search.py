@@ -11,113 +11,72 @@ compiled search and the Python one build the same trees and return the same resu
 (tests/test_compiled_search.py checks visits, values, samples and counts on fixed seeds). The
 Python :class:`~qcp_agents.uct.UCTSearch` stays the readable reference, and the fallback.
 
-What compiles (anything else runs the Python search, with the same results):
+It names no game, no policy and no rule: each brings its compiled form through a public method,
+and anything else runs the Python search, with the same results:
 
-* games that give a kernel description (:func:`game_kernel`): CoopNav, DoorPassing and
-  YoubotHandover;
-* the team policy ``MlpPolicy`` with ``action_variance="gap"`` (with or without a
-  ``support_radius``, whose test walks scikit-learn's own KD-tree arrays), every agent's network
-  either unfitted (``Q-hat = 0``) or fitted with samples of every output;
-* the four expansion rules of :mod:`qcp_agents.expansion` and the roll-out evaluator.
+* the game: :meth:`Scenario.compiled_kernel`, a :class:`qcp_envs.kernels.GameKernel` (its
+  dynamics, features and agent views, compiled; numba resolves them by the class of the kernel's
+  params, so one search serves every game, built-in or registered: docs/planning_model.md, "A
+  compiled kernel");
+* the team policy: :meth:`QPolicy.compiled_kernel`, an
+  :class:`~qcp_agents.q_functions.kernels.EnsembleKernel` (``MlpPolicy`` with
+  ``action_variance="gap"``, with or without a ``support_radius``, whose test walks
+  scikit-learn's own KD-tree arrays; GMR's ``GMMPolicy`` has none and runs the Python search);
+* the expansion rule: :meth:`ExpansionRule.compiled`, a
+  :class:`~qcp_agents.expansion.CompiledRule` (the four rules of :mod:`qcp_agents.expansion`),
+  and the roll-out evaluator.
 
-numba caches the compiled search on disk (``__pycache__``) and checks only this file's time
-stamp: after editing a game's kernel or ``q_functions/kernels.py`` in a checkout, touch this
-file (or clear ``__pycache__``) so that the search is compiled again with the new code.
+The trees are a :class:`Tree` of named arrays, the caches of Q-hat a :class:`Cache`.
+
+numba caches the compiled search on disk (``__pycache__``), one index per game kernel, keyed by
+this file's time stamp and the kernel's source files (:mod:`qcp_envs.kernels`); after editing
+``q_functions/kernels.py`` in a checkout, touch this file (or clear ``__pycache__``). The first
+search of a game in a process that finds no cached copy says on stderr that it compiles (about a
+minute, once).
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import threading
+from typing import NamedTuple
 
 import numpy as np
 
-from qcp_agents.expansion import AllActions, EpsilonGreedySearch, OneRandomAction, QCPAdmissible
-from qcp_agents.q_functions import MLPQFunction
+from qcp_agents.expansion import RULE_QCP, RULE_RANDOM, RULE_TD
 from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
 from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
-from qcp_envs.kernels import njit
-from qcp_envs.scenarios import _youbot_kernel, coop_nav, door_passing, youbot_handover
-
-#: game kernels the compiled search dispatches to (one branch each in :func:`_dynamics`)
-COOP_NAV, DOOR_PASSING, YOUBOT_HANDOVER = 0, 1, 2
-#: expansion rules (one branch each in :func:`_admissible` / :func:`_select`)
-RULE_ALL, RULE_RANDOM, RULE_QCP, RULE_TD = 0, 1, 2, 3
+from qcp_envs.kernels import kernel_features, kernel_step, kernel_view, njit
 #: slots of the compiled search's caches of Q-hat, by state and by input row, kept between
 #: searches until a refit (each is emptied when half full)
 CACHE_SIZE = 1 << 15
 
 
 # ---------------------------------------------------------------------------------------- game
-def game_kernel(model):
-    """The compiled search's description of ``model``: ``(kind, n_actions, idle action (-1: none),
-    slip probability, state resolution, scalars, and the game's tables: two float, one int and one
-    bool array)``, or None when the game has no compiled dynamics."""
-    f0, i0, b0 = np.zeros((1, 1)), np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.bool_)
-    head = (int(model.n_actions), -1 if model.idle_action is None else int(model.idle_action), float(model.slip_prob),
-            np.ascontiguousarray(model.state_resolution, dtype=np.float64))
-    if type(model) is coop_nav.CoopNavScenario and coop_nav._compiled_step is not None:
-        scalars = np.array([float(model.grid_size), model.distance_scale * model.n_agents,
-                            model.collision_penalty / model.n_agents])
-        return (COOP_NAV, *head, scalars, coop_nav.MOVES, f0, i0, b0)
-    if type(model) is door_passing.DoorPassingScenario and door_passing._compiled_step is not None:
-        return (DOOR_PASSING, *head, np.array(model._constants(), dtype=np.float64),
-                np.ascontiguousarray(model.clearance), f0, door_passing.MOVES, model.free)
-    if type(model) is youbot_handover.YoubotHandoverScenario and _youbot_kernel.dynamics.compiled:
-        tolerance = math.inf if model.success_base_tolerance is None else model.success_base_tolerance
-        scalars = np.array([model.arena_half_size, model.max_joint_step, model.base_weight, model.ee_weight,
-                            model.desired_base_distance, model.base_scale, model.ee_scale, model.handover_distance,
-                            tolerance], dtype=np.float64)
-        return (YOUBOT_HANDOVER, *head, scalars, np.ascontiguousarray(model._base_dirs),
-                np.ascontiguousarray(model._arm_dirs), i0, b0)
-    return None
+class Game(NamedTuple):
+    """The game as the compiled search reads it: its kernel's params (which name the kernel's
+    functions to numba, :mod:`qcp_envs.kernels`) and what the search needs of its model."""
+
+    params: tuple
+    n_actions: int
+    idle_action: int  #: -1: none
+    slip_prob: float
+    resolution: np.ndarray  #: state_resolution, the state key's rounding
 
 
-@njit
-def _dynamics(game, states, actions, out, reward, success):
-    kind, c, f2a, f2b, i2, b2 = game[0], game[5], game[6], game[7], game[8], game[9]
-    if kind == COOP_NAV:
-        coop_nav._step_kernel(states, actions, f2a, c[0], c[1], c[2], out, reward, success)
-    elif kind == DOOR_PASSING:
-        door_passing._step_kernel(states, actions, i2, b2, f2a, c[0], c[1], c[2], c[3], c[4], out, reward, success)
-    else:
-        _youbot_kernel.dynamics(states, actions, f2a, f2b, c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8],
-                                out, reward, success)
-
-
-@njit
-def _features(game, states):
-    """The game's ``features`` of a batch of states (the lattice games' are their states)."""
-    if game[0] == YOUBOT_HANDOVER:
-        out = np.empty((states.shape[0], 5))
-        _youbot_kernel.features(states, out)
-        return out
-    return states.copy()
-
-
-@njit
-def _view(game, features, agent, out):
-    """The game's ``agent_view`` of one feature row into ``out``."""
-    kind = game[0]
-    base = 4 * agent
-    if kind == YOUBOT_HANDOVER:
-        out[:] = features
-    elif kind == COOP_NAV:
-        out[0] = features[base + 2] - features[base]
-        out[1] = features[base + 3] - features[base + 1]
-    else:
-        other = 4 * (1 - agent)
-        out[0] = features[base + 2] - features[base]
-        out[1] = features[base + 3] - features[base + 1]
-        out[2] = features[base]
-        out[3] = features[base + 1]
-        out[4] = features[other] - features[base]
-        out[5] = features[other + 1] - features[base + 1]
+def game_of(model) -> Game | None:
+    """``model``'s compiled game (:meth:`Scenario.compiled_kernel`), or None: it has no kernel."""
+    kernel = model.compiled_kernel()
+    if kernel is None:
+        return None
+    return Game(kernel.params, int(model.n_actions), -1 if model.idle_action is None else int(model.idle_action),
+                float(model.slip_prob), np.ascontiguousarray(model.state_resolution, dtype=np.float64))
 
 
 @njit
 def _keys(game, features, out):
-    resolution = game[4]
+    resolution = game.resolution
     for i in range(features.shape[0]):
         out[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
 
@@ -145,19 +104,19 @@ def _replace_at_random(rng, joint, probability, n_actions):
 def _step(game, rng, states, joint):
     """:meth:`Scenario.step_batch`: the 5 % slips drawn as numpy draws them, then the dynamics.
     ``joint`` is replaced by the executed actions."""
-    _replace_at_random(rng, joint, game[3], game[1])
+    _replace_at_random(rng, joint, game.slip_prob, game.n_actions)
     out = np.empty_like(states)
     reward = np.empty(states.shape[0])
     success = np.empty(states.shape[0], dtype=np.bool_)
-    _dynamics(game, states, joint, out, reward, success)
-    return out, _features(game, out), reward, success
+    kernel_step(game.params, states, joint, out, reward, success)
+    return out, kernel_features(game.params, out), reward, success
 
 
 # ---------------------------------------------------------------------------------------- Q-hat
 @njit
 def _hash(game, features):
     """FNV-1a over the state's cells (its keys), without an array of them."""
-    resolution = game[4]
+    resolution = game.resolution
     h = np.uint64(1469598103934665603)
     for i in range(features.shape[0]):
         key = np.int64(np.floor(features[i] / resolution[i] + 0.5))
@@ -180,7 +139,7 @@ def _within_radius(q, tree, x):
     :meth:`CompiledUCTSearch._support_arrays`), whose distances it computes as the tree computes
     them, so ``not within`` is exactly ``tree.query(x)[0] > r``. A box is skipped only when it is
     clearly farther than ``r``; every point is then checked exactly."""
-    radius, meta, points, order, nodes, low, high = q[13], q[15], q[16], q[17], q[18], q[19], q[20]
+    radius, meta, points, order, nodes, low, high = q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes, q.support_low, q.support_high
     if meta[tree, 2] == 0:  # no data for this group: nothing supports it
         return False
     first = meta[tree, 1]
@@ -224,8 +183,8 @@ def _member_outputs(q, cache, agent, view):
     """The slot of the row cache holding agent ``agent``'s members' outputs (target units) for the
     input row ``view``: a game's views repeat across states (CoopNav-3's offsets to the targets
     take 49 values), and a row's outputs do not depend on the batch it is computed in."""
-    weights, biases, n_members, s_mean, s_std, q_mean, q_std = q[5], q[6], q[7], q[8], q[9], q[10], q[11]
-    rkeys, rused, rvals, rcount = cache[6], cache[7], cache[8], cache[9]
+    weights, biases, n_members, s_mean, s_std, q_mean, q_std = q.weights, q.biases, q.n_members, q.s_mean, q.s_std, q.q_mean, q.q_std
+    rkeys, rused, rvals, rcount = cache.row_keys, cache.row_used, cache.row_values, cache.row_count
     capacity = rused.shape[0]
     D = view.shape[0]
     slot = np.int64(_row_hash(agent, view) & np.uint64(capacity - 1))
@@ -255,12 +214,12 @@ def _member_outputs(q, cache, agent, view):
     for e in range(n_members):
         for k in range(outputs):
             rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, 0, k])
-    far = cache[10]
-    if q[12][agent]:  # support_radius: which of the row's groups (one, or one per action) lack data near it
+    far = cache.row_far
+    if q.support_active[agent]:  # support_radius: which of the row's groups (one, or one per action) lack data near it
         groups = far.shape[1]
         scaled = np.empty(D)
         for d in range(D):
-            scaled[d] = view[d] / q[14][agent, d]
+            scaled[d] = view[d] / q.support_scale[agent, d]
         for group in range(groups):
             far[slot, group] = not _within_radius(q, agent * groups + group, scaled)
     return slot
@@ -270,8 +229,8 @@ def _member_outputs(q, cache, agent, view):
 def _team_q(game, q, cache, features, with_variance):
     """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
     (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
-    fitted, prior_var, min_var, afterstate, view_dim, n_members = q[0], q[1], q[2], q[3], q[4], q[7]
-    keys, used, means, variances, has_var, count, rvals = cache[0], cache[1], cache[2], cache[3], cache[4], cache[5], cache[8]
+    fitted, prior_var, min_var, afterstate, view_dim, n_members = q.fitted, q.prior_variance, q.min_variance, q.afterstate, q.view_dim, q.n_members
+    keys, used, means, variances, has_var, count, rvals = cache.keys, cache.used, cache.means, cache.variances, cache.has_variance, cache.count, cache.row_values
     n_agents, n_actions = means.shape[1], means.shape[2]
     capacity = used.shape[0]
     slot = np.int64(_hash(game, features) & np.uint64(capacity - 1))
@@ -305,7 +264,7 @@ def _team_q(game, q, cache, features, with_variance):
     var = np.empty((1, n_actions))
     view = np.empty(view_dim)
     after = states
-    far = cache[10]
+    far = cache.row_far
     unsupported = np.zeros(n_actions, dtype=np.bool_)
     for j in range(n_agents):
         if not fitted[j]:
@@ -313,15 +272,15 @@ def _team_q(game, q, cache, features, with_variance):
             variances[slot, j] = prior_var[j]
             continue
         if afterstate:  # every action of agent j, teammates idle, no slip
-            joint = np.full((rows, n_agents), game[2], dtype=np.int64)
+            joint = np.full((rows, n_agents), game.idle_action, dtype=np.int64)
             for a in range(n_actions):
                 joint[a, j] = a
             after = np.empty_like(states)
             reward = np.empty(rows)
             success = np.empty(rows, dtype=np.bool_)
-            _dynamics(game, states, joint, after, reward, success)
+            kernel_step(game.params, states, joint, after, reward, success)
         for r in range(rows):
-            _view(game, after[r], j, view)
+            kernel_view(game.params, after[r], j, view)
             row = _member_outputs(q, cache, j, view)
             for e in range(n_members):
                 for k in range(outputs):
@@ -330,7 +289,7 @@ def _team_q(game, q, cache, features, with_variance):
             for k in range(far.shape[1]):
                 unsupported[r + k] = far[row, k]
         ensemble_stats(members, min_var[j], with_variance, mean, var)
-        if with_variance and q[12][j]:  # no data near an action's input: infinite variance (admitted)
+        if with_variance and q.support_active[j]:  # no data near an action's input: infinite variance (admitted)
             for a in range(n_actions):
                 if unsupported[a]:
                     var[0, a] = np.inf
@@ -355,8 +314,8 @@ def _greedy(means, slot, agent):
 def _rollouts(game, q, cache, rng, states, agents, settings):
     """:class:`~qcp_agents.evaluators.RolloutEvaluator`: the value of each state for its agent and
     the model steps each valuation took."""
-    n_rollouts, length, gamma, epsilon, tail_value = settings[2], settings[3], settings[5], settings[6], settings[7]
-    means = cache[2]
+    n_rollouts, length, gamma, epsilon, tail_value = settings.n_rollouts, settings.rollout_length, settings.gamma, settings.epsilon, settings.tail_value
+    means = cache.means
     n_agents, n_actions = means.shape[1], means.shape[2]
     m = np.int64(n_rollouts)
     scale = 1.0 / (1.0 - gamma)
@@ -367,7 +326,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
     cur = np.empty((R, states.shape[1]))
     for r in range(R):
         cur[r] = states[r // m]
-    feats = _features(game, cur)
+    feats = kernel_features(game.params, cur)
     total = np.zeros(R)
     steps = np.zeros(R, dtype=np.int64)
     alive = np.arange(R)
@@ -419,7 +378,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
 # ---------------------------------------------------------------------------------------- tree
 @njit
 def _values(tree, t, node, out):
-    prior, counts, sums = tree[10], tree[12], tree[13]
+    prior, counts, sums = tree.prior, tree.counts, tree.sums
     for a in range(out.shape[0]):
         out[a] = (1.0 * prior[t, node, a] + sums[t, node, a]) / max(1.0 + counts[t, node, a], 1e-12)
 
@@ -428,15 +387,15 @@ def _values(tree, t, node, out):
 def _select(tree, t, node, rng, rule, exploration):
     """:meth:`ExpansionRule.select` (Eq. 8; ties to the higher Q-hat, then at random) or
     TD-search's epsilon-greedy choice."""
-    adm, n_adm, prior, counts = tree[8], tree[9], tree[10], tree[12]
+    adm, n_adm, prior, counts = tree.admissible, tree.n_admissible, tree.prior, tree.counts
     n_actions = prior.shape[2]
     values = np.empty(n_actions)
     _values(tree, t, node, values)
     k = n_adm[t, node]
     best = np.empty(k, dtype=np.int64)
     n_best = 0
-    if rule[0] == RULE_TD:
-        if rng.random() < rule[6]:
+    if rule.kind == RULE_TD:
+        if rng.random() < rule.epsilon:
             return adm[t, node, rng.integers(0, k)]
         top = -np.inf
         for i in range(k):
@@ -531,24 +490,24 @@ def _admissible(rule, rng, mean, variance, out):
 
 @njit
 def _new_node(tree, t, state, features, key, reward, terminal, depth):
-    i = tree[19][t]
-    tree[19][t] += 1
-    tree[0][t, i] = state
-    tree[1][t, i] = features
-    tree[2][t, i] = key
-    tree[3][t, i] = reward
-    tree[4][t, i] = terminal
-    tree[5][t, i] = depth
-    tree[6][t, i] = 0
-    tree[7][t, i] = False
-    tree[16][t, i] = -1
-    tree[18][t, i] = 0
+    i = tree.n_nodes[t]
+    tree.n_nodes[t] += 1
+    tree.states[t, i] = state
+    tree.features[t, i] = features
+    tree.keys[t, i] = key
+    tree.rewards[t, i] = reward
+    tree.terminal[t, i] = terminal
+    tree.depth[t, i] = depth
+    tree.visits[t, i] = 0
+    tree.expanded[t, i] = False
+    tree.next_sibling[t, i] = -1
+    tree.n_order[t, i] = 0
     return i
 
 
 @njit
 def _add_child(tree, t, node, action, child):
-    first_child, last_child, next_sibling, order, n_order = tree[14], tree[15], tree[16], tree[17], tree[18]
+    first_child, last_child, next_sibling, order, n_order = tree.first_child, tree.last_child, tree.next_sibling, tree.order, tree.n_order
     if first_child[t, node, action] < 0:
         first_child[t, node, action] = child
         order[t, node, n_order[t, node]] = action
@@ -560,7 +519,7 @@ def _add_child(tree, t, node, action, child):
 
 @njit
 def _find_outcome(tree, t, node, action, key):
-    keys, first_child, next_sibling = tree[2], tree[14], tree[16]
+    keys, first_child, next_sibling = tree.keys, tree.first_child, tree.next_sibling
     c = first_child[t, node, action]
     while c >= 0:
         same = True
@@ -577,7 +536,7 @@ def _find_outcome(tree, t, node, action, key):
 @njit
 def _count_successor(tree, t, node, key):
     """Count ``key`` as a successor of ``node`` unless one of its children has it already."""
-    order, n_order, succ_keys, n_succ = tree[17], tree[18], tree[20], tree[21]
+    order, n_order, succ_keys, n_succ = tree.order, tree.n_order, tree.successor_keys, tree.n_successors
     for i in range(n_order[t, node]):
         if _find_outcome(tree, t, node, order[t, node, i], key) >= 0:
             return
@@ -588,15 +547,15 @@ def _count_successor(tree, t, node, key):
 @njit
 def _joint_rows(tree, nodes, agents, actions):
     """The joint actions of a batch: each node's teammates greedy, the searching agent's as given."""
-    greedy = tree[11]
+    greedy = tree.greedy
     n_agents = greedy.shape[2]
     joint = np.empty((nodes.shape[0], n_agents), dtype=np.int64)
-    states = np.empty((nodes.shape[0], tree[0].shape[2]))
+    states = np.empty((nodes.shape[0], tree.states.shape[2]))
     for i in range(nodes.shape[0]):
         t, node = nodes[i, 0], nodes[i, 1]
         joint[i] = greedy[t, node]
         joint[i, agents[t]] = actions[i]
-        states[i] = tree[0][t, node]
+        states[i] = tree.states[t, node]
     return states, joint
 
 
@@ -604,12 +563,12 @@ def _joint_rows(tree, nodes, agents, actions):
 def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf):
     """:meth:`UCTSearch._expand` of the trees in ``expand[:n_expand]`` at their current node, with
     the valuation of the horizon leaves in one batch; the values go to ``leaf``."""
-    game = tree[24]
-    cur = tree[23]
-    adm, n_adm, prior, greedy, counts, sums, expanded = tree[8], tree[9], tree[10], tree[11], tree[12], tree[13], tree[7]
-    means, variances = cache[2], cache[3]
+    game = tree.game
+    cur = tree.current
+    adm, n_adm, prior, greedy, counts, sums, expanded = tree.admissible, tree.n_admissible, tree.prior, tree.greedy, tree.counts, tree.sums, tree.expanded
+    means, variances = cache.means, cache.variances
     n_actions = prior.shape[2]
-    gamma = settings[5]
+    gamma = settings.gamma
     scale = 1.0 / (1.0 - gamma)
     generated = np.empty((n_expand, n_actions), dtype=np.int64)
     n_generated = np.empty(n_expand, dtype=np.int64)
@@ -617,7 +576,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     for i in range(n_expand):  # Q-hat of every node first, as the Python search asks it in one batch
         t = expand[i]
         node = cur[t]
-        slot = _team_q(game, q, cache, tree[1][t, node], True)
+        slot = _team_q(game, q, cache, tree.features[t, node], True)
         variance[i] = variances[slot, agents[t]]
         for j in range(greedy.shape[2]):
             greedy[t, node, j] = _greedy(means, slot, j)
@@ -631,8 +590,8 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     for i in range(n_expand):
         t = expand[i]
         node = cur[t]
-        if rule[0] == RULE_TD:  # only what the selection picks is generated
-            generated[i, 0] = _select(tree, t, node, rng, rule, settings[4])
+        if rule.kind == RULE_TD:  # only what the selection picks is generated
+            generated[i, 0] = _select(tree, t, node, rng, rule, settings.exploration)
             n_generated[i] = 1
         else:
             n_generated[i] = n_adm[t, node]
@@ -667,29 +626,29 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             k += 1
     for i in range(n_horizon):
         t = horizon[i]
-        value_states[n_alive + i] = tree[0][t, cur[t]]
+        value_states[n_alive + i] = tree.states[t, cur[t]]
         value_agents[n_alive + i] = agents[t]
     values, steps = _rollouts(game, q, cache, rng, value_states, value_agents, settings)
-    tree_steps = tree[22]
+    tree_steps = tree.simulator_steps
     for k in range(n_alive + n_horizon):
         owner = at[alive[k], 0] if k < n_alive else horizon[k - n_alive]
         tree_steps[owner] += steps[k]
     for k in range(n_alive):
         returns[alive[k]] += gamma * values[k]
-    key = np.empty(tree[2].shape[2], dtype=np.int64)
+    key = np.empty(tree.keys.shape[2], dtype=np.int64)
     node_values = np.empty(n_actions)
     r = 0
     for i in range(n_expand):
         t = expand[i]
         node = cur[t]
         tree_steps[t] += n_generated[i]
-        tree[25][t] += 1  # expansions
+        tree.expansions[t] += 1  # expansions
         for g in range(n_generated[i]):
             a = generated[i, g]
             _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree[5][t, node] + 1)
-            tree[6][t, child] = 1
+            child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree.depth[t, node] + 1)
+            tree.visits[t, child] = 1
             _add_child(tree, t, node, a, child)
             counts[t, node, a] = 1.0
             sums[t, node, a] = returns[r]
@@ -708,23 +667,23 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
 def _outcomes(tree, rng, agents, going, n_going, actions):
     """:meth:`UCTSearch._outcomes`: draw each selected action's outcome again; a new outcome is a
     new child. Returns the children."""
-    game = tree[24]
-    cur = tree[23]
+    game = tree.game
+    cur = tree.current
     at = np.empty((n_going, 2), dtype=np.int64)
     for i in range(n_going):
         at[i, 0], at[i, 1] = going[i], cur[going[i]]
     states, joint = _joint_rows(tree, at, agents, actions)
     nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
-    key = np.empty(tree[2].shape[2], dtype=np.int64)
+    key = np.empty(tree.keys.shape[2], dtype=np.int64)
     children = np.empty(n_going, dtype=np.int64)
     for i in range(n_going):
         t, node = at[i, 0], at[i, 1]
-        tree[22][t] += 1
+        tree.simulator_steps[t] += 1
         _keys(game, nxt_feats[i], key)
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[i], nxt_feats[i], key, reward[i], success[i], tree[5][t, node] + 1)
+            child = _new_node(tree, t, nxt[i], nxt_feats[i], key, reward[i], success[i], tree.depth[t, node] + 1)
             _add_child(tree, t, node, actions[i], child)
         children[i] = child
     return children
@@ -732,12 +691,12 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
 
 @njit
 def _search(tree, q, cache, rng, rule, settings, agents):
-    """Every tree's simulations in lockstep: :meth:`UCTSearch._simulate`, ``settings[0]`` times."""
-    n_simulations, horizon_depth, exploration, gamma = np.int64(settings[0]), settings[1], settings[4], settings[5]
+    """Every tree's simulations in lockstep: :meth:`UCTSearch._simulate`, ``settings.n_simulations`` times."""
+    n_simulations, horizon_depth, exploration, gamma = np.int64(settings.n_simulations), settings.horizon, settings.exploration, settings.gamma
     T = agents.shape[0]
     scale = 1.0 / (1.0 - gamma)
-    rewards, terminals, depths, visits, expanded, counts, sums, cur = (tree[3], tree[4], tree[5], tree[6], tree[7],
-                                                                        tree[12], tree[13], tree[23])
+    rewards, terminals, depths, visits, expanded, counts, sums, cur = (tree.rewards, tree.terminal, tree.depth, tree.visits, tree.expanded,
+                                                                        tree.counts, tree.sums, tree.current)
     path_node = np.empty((T, np.int64(horizon_depth) + 2), dtype=np.int64)
     path_action = np.empty((T, np.int64(horizon_depth) + 2), dtype=np.int64)
     path_len = np.empty(T, dtype=np.int64)
@@ -791,14 +750,14 @@ def _search(tree, q, cache, rng, rule, settings, agents):
             if n_expand > 0:
                 _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf)
             else:
-                states = np.empty((n_horizon, tree[0].shape[2]))
+                states = np.empty((n_horizon, tree.states.shape[2]))
                 value_agents = np.empty(n_horizon, dtype=np.int64)
                 for i in range(n_horizon):
-                    states[i] = tree[0][horizon[i], cur[horizon[i]]]
+                    states[i] = tree.states[horizon[i], cur[horizon[i]]]
                     value_agents[i] = agents[horizon[i]]
-                values, steps = _rollouts(tree[24], q, cache, rng, states, value_agents, settings)
+                values, steps = _rollouts(tree.game, q, cache, rng, states, value_agents, settings)
                 for i in range(n_horizon):
-                    tree[22][horizon[i]] += steps[i]
+                    tree.simulator_steps[horizon[i]] += steps[i]
                     leaf[horizon[i]] = values[i]
         for t in range(T):
             ret = leaf[t]
@@ -812,9 +771,9 @@ def _search(tree, q, cache, rng, rule, settings, agents):
 
 @njit
 def _run(tree, q, cache, rng, rule, settings, agents, root):
-    features = _features(tree[24], root.reshape(1, -1))[0]
+    features = kernel_features(tree.game.params, root.reshape(1, -1))[0]
     key = np.empty(features.shape[0], dtype=np.int64)
-    _keys(tree[24], features, key)
+    _keys(tree.game, features, key)
     for t in range(agents.shape[0]):
         _new_node(tree, t, root, features, key, 0.0, False, 0)
     _search(tree, q, cache, rng, rule, settings, agents)
@@ -824,7 +783,7 @@ def _run(tree, q, cache, rng, rule, settings, agents, root):
 def _best_action(tree, t, node):
     """:meth:`UCTSearch._best_action`: the most visited admissible action (ties: the higher
     value, then the lower index)."""
-    adm, n_adm, counts = tree[8], tree[9], tree[12]
+    adm, n_adm, counts = tree.admissible, tree.n_admissible, tree.counts
     values = np.empty(counts.shape[2])
     _values(tree, t, node, values)
     k = n_adm[t, node]
@@ -845,7 +804,7 @@ def _best_action(tree, t, node):
 
 @njit
 def _most_visited(tree, t, node, action):
-    first_child, next_sibling, visits = tree[14], tree[16], tree[6]
+    first_child, next_sibling, visits = tree.first_child, tree.next_sibling, tree.visits
     best = first_child[t, node, action]
     c = next_sibling[t, best]
     while c >= 0:
@@ -861,8 +820,8 @@ def _edges(tree, t, whole_tree):
     :meth:`UCTSearch._tree_edges`) returns, in its order: rows of (node, action, child,
     on the principal variation) and each edge's value."""
     terminal, expanded, adm, n_adm, first_child, next_sibling, order, n_order = (
-        tree[4], tree[7], tree[8], tree[9], tree[14], tree[16], tree[17], tree[18])
-    n_nodes = tree[19][t]
+        tree.terminal, tree.expanded, tree.admissible, tree.n_admissible, tree.first_child, tree.next_sibling, tree.order, tree.n_order)
+    n_nodes = tree.n_nodes[t]
     n_actions = adm.shape[2]
     rows = np.empty((n_nodes * n_actions + 1, 4), dtype=np.int64)
     values_out = np.empty(n_nodes * n_actions + 1)
@@ -911,6 +870,128 @@ def _edges(tree, t, whole_tree):
 
 
 # ---------------------------------------------------------------------------------------- Python side
+class Tree(NamedTuple):
+    """The trees of a team search, one per searching agent ``t``, as arrays over nodes (``N`` per
+    tree, preallocated): per node, and per node and action ``(T, N, A)``."""
+
+    states: np.ndarray  #: (T, N, S)
+    features: np.ndarray  #: (T, N, F)
+    keys: np.ndarray  #: (T, N, F) int64: the state key (features rounded to state_resolution)
+    rewards: np.ndarray  #: (T, N): the reward of the step into the node
+    terminal: np.ndarray  #: (T, N) bool
+    depth: np.ndarray  #: (T, N) int64
+    visits: np.ndarray  #: (T, N) int64
+    expanded: np.ndarray  #: (T, N) bool
+    admissible: np.ndarray  #: (T, N, A) int64: the admissible actions, ascending
+    n_admissible: np.ndarray  #: (T, N) int64
+    prior: np.ndarray  #: (T, N, A): Q-hat of the searching agent
+    greedy: np.ndarray  #: (T, N, n_agents) int64: every agent's greedy action (teammates act so)
+    counts: np.ndarray  #: (T, N, A)
+    sums: np.ndarray  #: (T, N, A): returns summed
+    first_child: np.ndarray  #: (T, N, A) int64, -1: none
+    last_child: np.ndarray  #: (T, N, A) int64
+    next_sibling: np.ndarray  #: (T, N) int64: the next outcome of the same (parent, action)
+    order: np.ndarray  #: (T, N, A) int64: actions in the order their first child was added
+    n_order: np.ndarray  #: (T, N) int64
+    n_nodes: np.ndarray  #: (T,) int64
+    successor_keys: np.ndarray  #: (T, N, F) int64: the keys of distinct successors, in order
+    n_successors: np.ndarray  #: (T,) int64
+    simulator_steps: np.ndarray  #: (T,) int64
+    current: np.ndarray  #: (T,) int64: the node each simulation is at
+    game: Game
+    expansions: np.ndarray  #: (T,) int64
+
+    @classmethod
+    def empty(cls, game: Game, T: int, N: int, S: int, F: int, A: int, n: int) -> "Tree":
+        def e(*shape, dtype=np.float64):
+            return np.empty(shape, dtype=dtype)
+
+        def z(*shape, dtype=np.float64):
+            return np.zeros(shape, dtype=dtype)
+
+        def none(*shape):
+            return np.full(shape, -1, dtype=np.int64)
+
+        i8, b1 = np.int64, np.bool_
+        return cls(states=e(T, N, S), features=e(T, N, F), keys=e(T, N, F, dtype=i8), rewards=e(T, N),
+                   terminal=e(T, N, dtype=b1), depth=e(T, N, dtype=i8), visits=e(T, N, dtype=i8),
+                   expanded=e(T, N, dtype=b1), admissible=e(T, N, A, dtype=i8), n_admissible=z(T, N, dtype=i8),
+                   prior=z(T, N, A), greedy=z(T, N, n, dtype=i8), counts=z(T, N, A), sums=z(T, N, A),
+                   first_child=none(T, N, A), last_child=none(T, N, A), next_sibling=none(T, N),
+                   order=e(T, N, A, dtype=i8), n_order=z(T, N, dtype=i8), n_nodes=z(T, dtype=i8),
+                   successor_keys=e(T, N, F, dtype=i8), n_successors=z(T, dtype=i8),
+                   simulator_steps=z(T, dtype=i8), current=z(T, dtype=i8), game=game, expansions=z(T, dtype=i8))
+
+
+class Cache(NamedTuple):
+    """The compiled search's caches of Q-hat, kept between searches until a refit: by state (every
+    agent's mean and variance) and by input row (an agent's members' outputs, and which of the
+    row's groups lack data near it); open addressing, each emptied when half full."""
+
+    keys: np.ndarray  #: (CACHE_SIZE, F)
+    used: np.ndarray
+    means: np.ndarray  #: (CACHE_SIZE, n_agents, A)
+    variances: np.ndarray
+    has_variance: np.ndarray
+    count: np.ndarray  #: (1,)
+    row_keys: np.ndarray  #: (CACHE_SIZE, 1 + D): the agent, then the row
+    row_used: np.ndarray
+    row_values: np.ndarray  #: (CACHE_SIZE, E, outputs)
+    row_count: np.ndarray
+    row_far: np.ndarray  #: (CACHE_SIZE, groups) bool
+
+    @classmethod
+    def empty(cls, F: int, n: int, A: int, D: int, E: int, outputs: int, groups: int) -> "Cache":
+        C = CACHE_SIZE
+        return cls(np.zeros((C, F)), np.zeros(C, dtype=np.bool_), np.zeros((C, n, A)), np.zeros((C, n, A)),
+                   np.zeros(C, dtype=np.bool_), np.zeros(1, dtype=np.int64), np.zeros((C, D + 1)),
+                   np.zeros(C, dtype=np.bool_), np.zeros((C, E, outputs)), np.zeros(1, dtype=np.int64),
+                   np.zeros((C, groups), dtype=np.bool_))
+
+    def clear(self) -> None:
+        for used, count in ((self.used, self.count), (self.row_used, self.row_count)):
+            used[:] = False
+            count[:] = 0
+
+
+class Settings(NamedTuple):
+    """The search's config as the compiled search reads it."""
+
+    n_simulations: float
+    horizon: float
+    n_rollouts: float
+    rollout_length: float
+    exploration: float
+    gamma: float
+    epsilon: float
+    tail_value: bool
+
+
+#: (params class, layers) of the searches this process has run: the first of each says when it compiles
+_ANNOUNCED: set = set()
+_ANNOUNCE_LOCK = threading.Lock()
+
+
+def _announce(game_name: str, key, args) -> None:
+    """One line on stderr the first time this process runs a search that numba has not cached on
+    disk: it then compiles for about a minute (once; later runs load it in seconds)."""
+    with _ANNOUNCE_LOCK:
+        if key in _ANNOUNCED:
+            return
+        _ANNOUNCED.add(key)
+        try:
+            sig = tuple(_run.typeof_pyval(a) for a in args)
+            if sig in _run.overloads:
+                return
+            cache = _run._cache
+            cached = cache._index_key(sig, _run.targetctx.codegen()) in cache.file_for(sig)._load_index()
+        except Exception:  # numba without these internals (or no numba): say nothing
+            return
+        if not cached:
+            print(f"qcp_agents: compiling the search for {game_name} (about a minute, once: numba caches it on "
+                  f"disk)", file=sys.stderr, flush=True)
+
+
 class CompiledUCTSearch(UCTSearch):
     """:class:`~qcp_agents.uct.UCTSearch` with the team search compiled where the game, the team
     policy and the rule allow it (see the module docstring), and the Python search elsewhere:
@@ -918,138 +999,46 @@ class CompiledUCTSearch(UCTSearch):
 
     def __init__(self, model, config, rule, evaluator=None) -> None:
         super().__init__(model, config, rule, evaluator)
-        self._game = game_kernel(model) if evaluator is None else None
-        self._q_source = None  # the networks the cached Q-hat values came from
-        self._q = None
+        self._game = game_of(model) if evaluator is None else None
+        self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
         self._cache = None
         self._cache_shapes = None
         self._lock = threading.Lock()  # the cache is shared by the calls: one at a time writes it
 
     # ------------------------------------------------------------ what compiles
-    def _rule_tuple(self, iteration: int):
-        rule = self.rule
-        if type(rule) is AllActions:
-            return (RULE_ALL, 0.0, False, False, False, 0.0, 0.0)
-        if type(rule) is OneRandomAction:
-            return (RULE_RANDOM, 0.0, False, False, False, 0.0, 0.0)
-        if type(rule) is EpsilonGreedySearch:
-            return (RULE_TD, 0.0, False, False, False, 0.0, float(rule.epsilon))
-        if type(rule) is QCPAdmissible:
-            return (RULE_QCP, float(rule.threshold_multiplier(iteration)), rule.threshold == "range",
-                    rule.delta == "variance", rule.random_admission == "each", float(rule.eps_admissible), 0.0)
-        return None
-
-    def _q_tuple(self, policy):
-        """The team policy as the kernel reads it (exported once per refit), or None."""
-        from qcp_agents.policies import MlpPolicy
-
-        if (type(policy) is not MlpPolicy or policy.action_variance != "gap"
-                or not _same_game(policy.game, self.model)):
+    def _policy_kernel(self, policy):
+        """The team policy's exported kernel (:meth:`QPolicy.compiled_kernel`) with this search's
+        caches for it, or None: the policy's game must be this search's."""
+        export = getattr(policy, "compiled_kernel", None)
+        if export is None or not _same_game(policy.game, self.model):
             return None
-        qs = policy.q_functions
-        if any(type(q) is not MLPQFunction for q in qs):
+        q = export()
+        if q is None:
             return None
-        source = tuple((q._weights, q.n_samples_fitted, policy._support.get(j)) for j, q in enumerate(qs))
-        if self._q_source is not None and all(a is b and m == n and u is v for (a, m, u), (b, n, v)
-                                              in zip(source, self._q_source)):
-            return self._q
-        fitted = [q.n_samples_fitted > 0 for q in qs]
-        if any(f and not q.samples_per_action_.all() for f, q in zip(fitted, qs)):
-            return None
-        D = policy._view(np.zeros((1, policy.n_features)), 0).shape[1]
-        shapes = {tuple(W.shape for W, _ in q._weights) for q, f in zip(qs, fitted) if f}
-        if len(shapes) > 1:
-            return None
-        E = qs[0].n_ensemble
-        if shapes:
-            template = next(q for q, f in zip(qs, fitted) if f)
-            if template._weights[0][0].shape[0] != E:
-                return None
-            layers = [[(W, b) if f else (np.zeros_like(W), np.zeros_like(b)) for (W, b) in
-                       (q._weights if f else template._weights)] for q, f in zip(qs, fitted)]
-            weights = tuple(np.ascontiguousarray(np.concatenate([agent[i][0] for agent in layers]))
-                            for i in range(len(template._weights)))
-            biases = tuple(np.ascontiguousarray(np.concatenate([agent[i][1] for agent in layers]))
-                           for i in range(len(template._weights)))
-        else:  # nothing fitted yet: zero networks of the same shape (the kernel's types stay the same)
-            sizes = (D, *qs[0].hidden, 1 if policy.inputs == "afterstate" else policy.n_actions)
-            weights = tuple(np.zeros((len(qs) * E, i, o), dtype=np.float32) for i, o in zip(sizes[:-1], sizes[1:]))
-            biases = tuple(np.zeros((len(qs) * E, 1, o), dtype=np.float32) for o in sizes[1:])
-        s_mean = np.stack([q._scaling["s_mean"] if f else np.zeros(D) for q, f in zip(qs, fitted)]).astype(np.float64)
-        s_std = np.stack([q._scaling["s_std"] if f else np.ones(D) for q, f in zip(qs, fitted)]).astype(np.float64)
-        q_mean = np.array([q._scaling["q_mean"] if f else 0.0 for q, f in zip(qs, fitted)])
-        q_std = np.array([q._scaling["q_std"] if f else 1.0 for q, f in zip(qs, fitted)])
-        self._q = (np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
-                   np.array([q.min_variance for q in qs], dtype=np.float64), policy.inputs == "afterstate", D,
-                   weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std), q_mean, q_std,
-                   *self._support_arrays(policy, D))
-        self._q_source = source
-        n, A, F = policy.n_agents, policy.n_actions, policy.n_features
-        outputs = 1 if policy.inputs == "afterstate" else A
-        groups = A if policy.inputs == "state" else 1
-        shapes = ((CACHE_SIZE, F), (CACHE_SIZE, n, A), (CACHE_SIZE, D + 1), (CACHE_SIZE, E, outputs),
-                  (CACHE_SIZE, groups))
+        if q is self._q_source:
+            return q
+        self._q_source = q
+        n, A, F, D, E = policy.n_agents, policy.n_actions, policy.n_features, q.view_dim, q.n_members
+        shapes = (F, n, A, D, E, 1 if q.afterstate else A, 1 if q.afterstate else A)
         if self._cache is not None and self._cache_shapes == shapes:  # new networks: empty the caches
-            for used, count in ((self._cache[1], self._cache[5]), (self._cache[7], self._cache[9])):
-                used[:] = False
-                count[:] = 0
-            return self._q
-        self._cache_shapes = shapes
-        self._cache = (np.zeros((CACHE_SIZE, F)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros((CACHE_SIZE, n, A)),
-                       np.zeros((CACHE_SIZE, n, A)), np.zeros(CACHE_SIZE, dtype=np.bool_), np.zeros(1, dtype=np.int64),
-                       np.zeros((CACHE_SIZE, D + 1)), np.zeros(CACHE_SIZE, dtype=np.bool_),
-                       np.zeros((CACHE_SIZE, E, outputs)), np.zeros(1, dtype=np.int64),
-                       np.zeros((CACHE_SIZE, groups), dtype=np.bool_))
-        return self._q
-
-    @staticmethod
-    def _support_arrays(policy, D: int) -> tuple:
-        """The policy's support test (``support_radius``) as the kernel reads it: per agent whether
-        it applies and the inputs' scale, and every fitted-data KD-tree's own arrays, concatenated
-        (``meta`` row ``agent * groups + group``: point offset, node offset, points; one group per
-        action for state inputs, one for afterstates)."""
-        n, groups = policy.n_agents, (policy.n_actions if policy.inputs == "state" else 1)
-        active = np.zeros(n, dtype=np.bool_)
-        scale = np.ones((n, D))
-        meta = np.zeros((n * groups, 3), dtype=np.int64)
-        points, order, nodes, low, high = [np.zeros((0, D))], [np.zeros(0, dtype=np.int64)], \
-            [np.zeros((0, 3), dtype=np.int64)], [np.zeros((0, D))], [np.zeros((0, D))]
-        n_points = n_nodes = 0
-        for j in range(n):
-            if policy.support_radius is None or j not in policy._support:
-                continue
-            active[j] = True
-            scale[j], trees = policy._support[j]
-            for g in range(groups):
-                tree = trees.get(g if policy.inputs == "state" else None)
-                if tree is None:
-                    continue
-                data, index, node_data, bounds = tree.get_arrays()
-                meta[j * groups + g] = (n_points, n_nodes, len(data))
-                points.append(np.asarray(data, dtype=np.float64))
-                order.append(np.asarray(index, dtype=np.int64) + n_points)
-                nodes.append(np.stack([node_data["idx_start"] + n_points, node_data["idx_end"] + n_points,
-                                       node_data["is_leaf"]], axis=1).astype(np.int64))
-                low.append(np.asarray(bounds[0], dtype=np.float64))
-                high.append(np.asarray(bounds[1], dtype=np.float64))
-                n_points += len(data)
-                n_nodes += len(node_data)
-        radius = float(policy.support_radius) if policy.support_radius is not None else 0.0
-        return (active, radius, np.ascontiguousarray(scale), meta, *(np.ascontiguousarray(np.concatenate(a))
-                                                                     for a in (points, order, nodes, low, high)))
+            self._cache.clear()
+        else:
+            self._cache_shapes = shapes
+            self._cache = Cache.empty(*shapes)
+        return q
 
     def compiles(self, policy, iteration: int = 1) -> bool:
         """Whether :meth:`run_team` runs compiled for this policy."""
-        if self._game is None or self._rule_tuple(iteration) is None:
+        if self._game is None or self.rule.compiled(iteration) is None:
             return False
         with self._lock:
-            return self._q_tuple(policy) is not None
+            return self._policy_kernel(policy) is not None
 
     # ------------------------------------------------------------ the search
     def run_team(self, root_state, policy, rng, iteration=1, agents=None):
-        rule = self._rule_tuple(iteration) if self._game is not None else None
+        rule = self.rule.compiled(iteration) if self._game is not None else None
         with self._lock:  # the exported networks and their caches are shared by the calls
-            q = self._q_tuple(policy) if rule is not None else None
+            q = self._policy_kernel(policy) if rule is not None else None
             if q is not None:
                 return self._run_compiled(root_state, policy, rng, rule, q, agents)
         return super().run_team(root_state, policy, rng, iteration, agents)
@@ -1059,25 +1048,19 @@ class CompiledUCTSearch(UCTSearch):
         root_state = np.ascontiguousarray(root_state, dtype=np.float64)
         agents = np.array(range(policy.n_agents) if agents is None else agents, dtype=np.int64)
         T, A, n, S = len(agents), policy.n_actions, policy.n_agents, root_state.shape[0]
-        F = policy.n_features
         N = 1 + cfg.n_simulations * (A + cfg.horizon + 1)
-        tree = (np.empty((T, N, S)), np.empty((T, N, F)), np.empty((T, N, F), dtype=np.int64), np.empty((T, N)),
-                np.empty((T, N), dtype=np.bool_), np.empty((T, N), dtype=np.int64), np.empty((T, N), dtype=np.int64),
-                np.empty((T, N), dtype=np.bool_), np.empty((T, N, A), dtype=np.int64), np.zeros((T, N), dtype=np.int64),
-                np.zeros((T, N, A)), np.zeros((T, N, n), dtype=np.int64), np.zeros((T, N, A)), np.zeros((T, N, A)),
-                np.full((T, N, A), -1, dtype=np.int64), np.full((T, N, A), -1, dtype=np.int64),
-                np.full((T, N), -1, dtype=np.int64), np.empty((T, N, A), dtype=np.int64),
-                np.zeros((T, N), dtype=np.int64), np.zeros(T, dtype=np.int64), np.empty((T, N, F), dtype=np.int64),
-                np.zeros(T, dtype=np.int64), np.zeros(T, dtype=np.int64), np.zeros(T, dtype=np.int64), self._game,
-                np.zeros(T, dtype=np.int64))
-        settings = (float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts), float(cfg.rollout_length),
-                    float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon), cfg.rollout_tail == "value")
-        _run(tree, q, self._cache, rng, rule, settings, agents, root_state)
+        tree = Tree.empty(self._game, T, N, S, policy.n_features, A, n)
+        settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
+                            float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
+                            cfg.rollout_tail == "value")
+        args = (tree, q, self._cache, rng, rule, settings, agents, root_state)
+        _announce(type(self.model).__name__, (type(self._game.params), len(q.weights), q.afterstate), args)
+        _run(*args)
         return [self._result(tree, t) for t in range(T)]
 
     # ------------------------------------------------------------ results, as UCTSearch gives them
     def _result(self, tree, t) -> SearchResult:
-        features, rewards, terminal = tree[1][t], tree[3][t], tree[4][t]
+        features, rewards, terminal = tree.features[t], tree.rewards[t], tree.terminal[t]
         samples, pv = [], []
         rows, values = _edges(tree, t, self.config.samples == "tree")
         if len(rows):
@@ -1093,18 +1076,20 @@ class CompiledUCTSearch(UCTSearch):
             pv = [Edge(features[node].copy(), action, float(rewards[child]), features[child].copy(),
                        bool(terminal[child]), float(values[i]))
                   for i, (node, action, child, on_pv) in enumerate(rows.tolist()) if on_pv]
-        n_adm, counts, prior = int(tree[9][t, 0]), tree[12][t, 0].copy(), tree[10][t, 0].copy()
-        root_values = (1.0 * prior + tree[13][t, 0]) / np.maximum(1.0 + counts, 1e-12)
-        summary = RootSummary(tree[8][t, 0, :n_adm].copy(), prior, counts, root_values, tree[11][t, 0].copy())
-        n_succ = int(tree[21][t])
-        keys = [row.tobytes() for row in tree[20][t, :n_succ]]
-        return SearchResult(pv, samples, n_succ, keys, int(tree[22][t]), int(tree[25][t]),
+        n_adm, counts, prior = int(tree.n_admissible[t, 0]), tree.counts[t, 0].copy(), tree.prior[t, 0].copy()
+        root_values = (1.0 * prior + tree.sums[t, 0]) / np.maximum(1.0 + counts, 1e-12)
+        summary = RootSummary(tree.admissible[t, 0, :n_adm].copy(), prior, counts, root_values, tree.greedy[t, 0].copy())
+        n_succ = int(tree.n_successors[t])
+        keys = [row.tobytes() for row in tree.successor_keys[t, :n_succ]]
+        return SearchResult(pv, samples, n_succ, keys, int(tree.simulator_steps[t]), int(tree.expansions[t]),
                             int(_best_action(tree, t, 0)), summary)
 
 
 def _same_game(a, b) -> bool:
-    """Whether the policy's game (its afterstates) is the search's, as the kernel sees them."""
+    """Whether the policy's game (its afterstates and views) is the search's, as the kernels see them."""
     if a is b:
         return True
-    ka, kb = (game_kernel(g) if g is not None else None for g in (a, b))
-    return ka is not None and kb is not None and all(np.array_equal(x, y) for x, y in zip(ka, kb))
+    ka, kb = (g.compiled_kernel() if g is not None else None for g in (a, b))
+    if ka is None or kb is None or ka[1:] != kb[1:] or type(ka.params) is not type(kb.params):
+        return False
+    return all(np.array_equal(x, y) for x, y in zip(ka.params, kb.params))

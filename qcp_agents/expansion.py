@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -27,6 +28,30 @@ def ucb_scores(values: Sequence[float], counts: Sequence[float], exploration: fl
     log_total = math.log(max(sum(counts), 1.0))
     return [value + exploration * math.sqrt(log_total / n) if n > 0 else math.inf
             for value, n in zip(values, counts)]
+
+
+#: the rules' kinds in a :class:`CompiledRule` (one branch each in the compiled search's
+#: ``_admissible`` and ``_select``)
+RULE_ALL, RULE_RANDOM, RULE_QCP, RULE_TD = 0, 1, 2, 3
+
+
+class CompiledRule(NamedTuple):
+    """A rule as the compiled search (:mod:`qcp_agents.compiled_search`) runs it, from
+    :meth:`ExpansionRule.compiled`: its kind and its settings at one iteration (tests/
+    test_compiled_search.py checks every kind against the rule's own methods)."""
+
+    kind: int
+    threshold_multiplier: float = 0.0
+    threshold_range: bool = False
+    delta_variance: bool = False
+    random_each: bool = False
+    eps_admissible: float = 0.0
+    epsilon: float = 0.0
+
+
+def _own_methods(rule, cls) -> bool:
+    """Whether ``rule`` chooses as ``cls`` does (a subclass that overrides neither method does)."""
+    return all(getattr(type(rule), m) is getattr(cls, m) for m in ("admissible", "select"))
 
 
 class ExpansionRule:
@@ -61,6 +86,11 @@ class ExpansionRule:
     def describe(self) -> dict:
         return {"rule": self.name}
 
+    def compiled(self, iteration: int) -> CompiledRule | None:
+        """This rule at ``iteration`` as the compiled search runs it, or None (default): a rule
+        of one's own runs on the Python search."""
+        return None
+
 
 class AllActions(ExpansionRule):
     """vanilla-UCT: every action of the agent is expanded at every node."""
@@ -70,6 +100,9 @@ class AllActions(ExpansionRule):
     def admissible(self, mean, variance, rng, iteration):
         return np.arange(len(mean))
 
+    def compiled(self, iteration):
+        return CompiledRule(RULE_ALL) if _own_methods(self, AllActions) else None
+
 
 class OneRandomAction(ExpansionRule):
     """random-UCT: one action, drawn uniformly, is expanded at each node."""
@@ -78,6 +111,9 @@ class OneRandomAction(ExpansionRule):
 
     def admissible(self, mean, variance, rng, iteration):
         return np.array([rng.integers(len(mean))])
+
+    def compiled(self, iteration):
+        return CompiledRule(RULE_RANDOM) if _own_methods(self, OneRandomAction) else None
 
 
 class QCPAdmissible(ExpansionRule):
@@ -149,6 +185,13 @@ class QCPAdmissible(ExpansionRule):
             allowed[rng.choice(np.flatnonzero(~allowed))] = True
         return np.flatnonzero(allowed)
 
+    def compiled(self, iteration):
+        if not (_own_methods(self, QCPAdmissible)
+                and type(self).threshold_multiplier is QCPAdmissible.threshold_multiplier):
+            return None
+        return CompiledRule(RULE_QCP, float(self.threshold_multiplier(iteration)), self.threshold == "range",
+                            self.delta == "variance", self.random_admission == "each", float(self.eps_admissible))
+
     def describe(self) -> dict:
         return {"rule": self.name, "lambda_0": self.lambda_0, "lambda_schedule": self.lambda_schedule,
                 "lambda_growth": self.lambda_growth, "lambda_max": self.lambda_max,
@@ -177,6 +220,9 @@ class EpsilonGreedySearch(ExpansionRule):
         values = node.values()[node.admissible]
         best = np.flatnonzero(values == values.max())
         return int(node.admissible[best[rng.integers(len(best))] if len(best) > 1 else best[0]])
+
+    def compiled(self, iteration):
+        return CompiledRule(RULE_TD, epsilon=float(self.epsilon)) if _own_methods(self, EpsilonGreedySearch) else None
 
     def describe(self) -> dict:
         return {"rule": self.name, "epsilon": self.epsilon}

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
-from qcp_agents.q_functions.kernels import ensemble_stats
+from qcp_agents.q_functions.kernels import EnsembleKernel, ensemble_stats
 from qcp_envs.checks import check_choice, check_positive_float
 
 
@@ -262,6 +262,7 @@ class QPolicy:
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_cache"] = {}  # derived, rebuilt on demand
+        state.pop("_compiled", None)
         return state
 
     def greedy(self, features: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -335,6 +336,98 @@ class QPolicy:
         x = self._inputs(agent, features, after) / scale
         return (trees[None].query(x, k=1)[0][:, 0] > self.support_radius).reshape(B, self.n_actions)
 
+    # ------------------------------------------------------------------ the compiled search's Q-hat
+    def compiled_kernel(self) -> EnsembleKernel | None:
+        """The team's ``Q-hat`` as a compiled search computes it (:mod:`qcp_agents.compiled_search`),
+        bit for bit as :meth:`all_q_values` does: an :class:`EnsembleKernel`, the same object until
+        a refit. None where the search cannot compute it: an approximator that is not an MLP
+        ensemble computed by the compiled forward pass (``member_arrays``; GMR is not),
+        ``action_variance="approximator"``, a fitted agent without samples of every output,
+        ensembles of different shapes, or a subclass that predicts otherwise."""
+        if self.action_variance != "gap" or any(getattr(type(self), m) is not getattr(QPolicy, m) for m in _PREDICTION):
+            return None
+        qs = self.q_functions
+        if not all(hasattr(q, "member_arrays") for q in qs):
+            return None
+        exported = [q.member_arrays() for q in qs]
+        source = tuple((None if m is None else m[0][0], q.n_samples_fitted, self._support.get(j))
+                       for j, (q, m) in enumerate(zip(qs, exported)))
+        known = getattr(self, "_compiled", None)
+        if known is not None and all(a is b and m == n and u is v for (a, m, u), (b, n, v) in zip(source, known[0])):
+            return known[1]
+        kernel = self._export(qs, exported)
+        self._compiled = (source, kernel)
+        return kernel
+
+    def _export(self, qs, exported) -> EnsembleKernel | None:
+        fitted = [m is not None for m in exported]
+        if any(q.n_samples_fitted and m is None for q, m in zip(qs, exported)):
+            return None  # fitted, but its members are computed otherwise
+        if any(f and not q.samples_per_action_.all() for f, q in zip(fitted, qs)):
+            return None
+        D = self._view(np.zeros((1, self.n_features)), 0).shape[1]
+        shapes = {tuple(W.shape for W in m[0]) for m in exported if m is not None}
+        if len(shapes) > 1:
+            return None
+        E = qs[0].n_ensemble
+        if shapes:
+            template = next(m for m in exported if m is not None)
+            if template[0][0].shape[0] != E:
+                return None
+            layers = [m if m is not None else (tuple(np.zeros_like(W) for W in template[0]),
+                                               tuple(np.zeros_like(b) for b in template[1])) for m in exported]
+            weights = tuple(np.ascontiguousarray(np.concatenate([agent[0][i] for agent in layers]))
+                            for i in range(len(template[0])))
+            biases = tuple(np.ascontiguousarray(np.concatenate([agent[1][i] for agent in layers]))
+                           for i in range(len(template[0])))
+        else:  # nothing fitted yet: zero networks of the same shape (the kernel's types stay the same)
+            sizes = (D, *qs[0].hidden, 1 if self.inputs == "afterstate" else self.n_actions)
+            weights = tuple(np.zeros((len(qs) * E, i, o), dtype=np.float32) for i, o in zip(sizes[:-1], sizes[1:]))
+            biases = tuple(np.zeros((len(qs) * E, 1, o), dtype=np.float32) for o in sizes[1:])
+        s_mean = np.stack([m[2] if m is not None else np.zeros(D) for m in exported]).astype(np.float64)
+        s_std = np.stack([m[3] if m is not None else np.ones(D) for m in exported]).astype(np.float64)
+        q_mean = np.array([m[4] if m is not None else 0.0 for m in exported], dtype=np.float64)
+        q_std = np.array([m[5] if m is not None else 1.0 for m in exported], dtype=np.float64)
+        return EnsembleKernel(np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
+                              np.array([q.min_variance for q in qs], dtype=np.float64), self.inputs == "afterstate",
+                              D, weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std),
+                              q_mean, q_std, *self._support_arrays(D))
+
+    def _support_arrays(self, D: int) -> tuple:
+        """The support test (``support_radius``) as :class:`EnsembleKernel` holds it: per agent
+        whether it applies and the inputs' scale, and every fitted-data KD-tree's own arrays,
+        concatenated (``meta`` row ``agent * groups + group``: point offset, node offset, points;
+        one group per action for state inputs, one for afterstates)."""
+        n, groups = self.n_agents, (self.n_actions if self.inputs == "state" else 1)
+        active = np.zeros(n, dtype=np.bool_)
+        scale = np.ones((n, D))
+        meta = np.zeros((n * groups, 3), dtype=np.int64)
+        points, order, nodes, low, high = [np.zeros((0, D))], [np.zeros(0, dtype=np.int64)], \
+            [np.zeros((0, 3), dtype=np.int64)], [np.zeros((0, D))], [np.zeros((0, D))]
+        n_points = n_nodes = 0
+        for j in range(n):
+            if self.support_radius is None or j not in self._support:
+                continue
+            active[j] = True
+            scale[j], trees = self._support[j]
+            for g in range(groups):
+                tree = trees.get(g if self.inputs == "state" else None)
+                if tree is None:
+                    continue
+                data, index, node_data, bounds = tree.get_arrays()
+                meta[j * groups + g] = (n_points, n_nodes, len(data))
+                points.append(np.asarray(data, dtype=np.float64))
+                order.append(np.asarray(index, dtype=np.int64) + n_points)
+                nodes.append(np.stack([node_data["idx_start"] + n_points, node_data["idx_end"] + n_points,
+                                       node_data["is_leaf"]], axis=1).astype(np.int64))
+                low.append(np.asarray(bounds[0], dtype=np.float64))
+                high.append(np.asarray(bounds[1], dtype=np.float64))
+                n_points += len(data)
+                n_nodes += len(node_data)
+        radius = float(self.support_radius) if self.support_radius is not None else 0.0
+        return (active, radius, np.ascontiguousarray(scale), meta, *(np.ascontiguousarray(np.concatenate(a))
+                                                                     for a in (points, order, nodes, low, high)))
+
     def fit(self, agent: int, features: np.ndarray, actions: np.ndarray, targets: np.ndarray) -> None:
         """Fit ``Q-hat_agent`` on the pairs ``(features[i], actions[i])`` with ``targets[i]``."""
         self.fit_all([(agent, features, actions, targets)])
@@ -356,6 +449,11 @@ class QPolicy:
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(n_agents={self.n_agents}, inputs={self.inputs!r}, view={self.view!r}, "
                 f"q_function={self.q_functions[0]!r})")
+
+
+#: the methods by which a policy computes Q-hat: a subclass that overrides one gets no compiled kernel
+_PREDICTION = ("_view", "inputs_of", "_afterstates", "_inputs", "_uses_gap", "_from_members", "_predict", "_predict_team",
+               "unsupported", "greedy", "epsilon_greedy", "_lookup")
 
 
 def _predict_distinct(q: QFunction, x: np.ndarray) -> np.ndarray:

@@ -131,6 +131,15 @@ class Scenario(abc.ABC):
         values generalise over far better (docs/q_functions.md)."""
         return features
 
+    def compiled_kernel(self):
+        """The game's compiled model for compiled searches, a :class:`qcp_envs.kernels.GameKernel`
+        (its dynamics, features and agent views as numba functions, with this game's constants),
+        or None (the default): the game then runs the Python search, with the same results at a
+        fraction of the speed. A kernel must compute exactly what :meth:`dynamics`,
+        :meth:`features` and :meth:`agent_view` compute (``qcp_envs.testing.check_game`` compares
+        them)."""
+        return None
+
     @property
     def has_afterstates(self) -> bool:
         """Whether :meth:`afterstate_features` works: the features are the state and a robot can idle."""

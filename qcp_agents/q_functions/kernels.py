@@ -9,6 +9,8 @@ on the batch it came in, on the BLAS library or on the CPU.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from qcp_envs.kernels import njit
@@ -79,3 +81,32 @@ def ensemble_stats(members, min_variance, with_variance, mean, var):
                 s2 += gap * gap
             spread = s2 / E - (s1 / E) * (s1 / E)
             var[b, k] = spread if spread > min_variance else min_variance
+
+
+class EnsembleKernel(NamedTuple):
+    """A team policy's ``Q-hat`` as a compiled search computes it (``QPolicy.compiled_kernel``):
+    every agent's MLP ensemble, stacked, with its standardisation, and the data-support test's
+    KD-trees (``support_radius``) as scikit-learn's own arrays, concatenated. Agent ``j``'s members
+    are rows ``j * n_members ...`` of each layer; an unfitted agent's are zeros (``Q-hat = 0``)."""
+
+    fitted: np.ndarray  #: (n,) bool
+    prior_variance: np.ndarray  #: (n,)
+    min_variance: np.ndarray  #: (n,)
+    afterstate: bool  #: the inputs are afterstates (one output), not states (one per action)
+    view_dim: int  #: D, an agent's input width
+    weights: tuple  #: layer l: (n * E, in, out) float32
+    biases: tuple  #: layer l: (n * E, 1, out) float32
+    n_members: int  #: E
+    s_mean: np.ndarray  #: (n, D)
+    s_std: np.ndarray  #: (n, D)
+    q_mean: np.ndarray  #: (n,)
+    q_std: np.ndarray  #: (n,)
+    support_active: np.ndarray  #: (n,) bool: the agent has a support test
+    support_radius: float
+    support_scale: np.ndarray  #: (n, D)
+    support_meta: np.ndarray  #: (n * groups, 3): point offset, node offset, points of a KD-tree
+    support_points: np.ndarray
+    support_order: np.ndarray
+    support_nodes: np.ndarray  #: idx_start, idx_end, is_leaf
+    support_low: np.ndarray
+    support_high: np.ndarray

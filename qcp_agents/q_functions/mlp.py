@@ -184,6 +184,18 @@ class MLPQFunction(QFunction):
         ``(E, 1, out)`` float32 arrays (what the compiled search reads)."""
         return tuple(W for W, _ in self._weights), tuple(b for _, b in self._weights)
 
+    def member_arrays(self) -> tuple | None:
+        """What a compiled search needs to compute this ensemble's members itself: ``(weights,
+        biases, s_mean, s_std, q_mean, q_std)`` (:meth:`layers` and the standardisation: a member's
+        ``Q-hat`` is ``q_mean + q_std * net((x - s_mean) / s_std)``), or None before the first
+        fit or where a subclass computes its members otherwise."""
+        own = type(self)._members is MLPQFunction._members and \
+            type(self).predict_members_many.__func__ is MLPQFunction.predict_members_many.__func__
+        if not own or not self.n_samples_fitted:
+            return None
+        s = self._scaling
+        return (*self.layers(), s["s_mean"], s["s_std"], s["q_mean"], s["q_std"])
+
     def predict_members(self, features) -> np.ndarray:
         """Every ensemble member's ``Q-hat(s, a)``, ``(E, B, A)`` in target units (before the first
         fit: ``(1, B, A)`` zeros), from which a policy can measure how certain a ranking is."""

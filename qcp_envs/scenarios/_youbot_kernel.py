@@ -33,10 +33,11 @@ atan2 are about half of what is left):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from qcp_envs.kernels import njit
+from qcp_envs.kernels import GameKernel, njit, register_kernel, team_view
 
 from qcp_envs.scenarios._youbot_geometry import (
     A1,
@@ -496,3 +497,43 @@ def features(states, out):
         out[b, 1] = states[b, 9] - states[b, 1]
         for k in range(3):
             out[b, 2 + k] = ee[1, k] - ee[0, k]
+
+
+# ---------------------------------------------------------------------------------------- the game kernel
+class YoubotHandoverParams(NamedTuple):
+    """The hand-over's constants as its compiled kernel reads them (``YoubotHandoverScenario.compiled_kernel``)."""
+
+    base_dirs: np.ndarray
+    arm_dirs: np.ndarray
+    arena_half_size: float
+    max_step: float
+    base_weight: float
+    ee_weight: float
+    desired_base_distance: float
+    base_scale: float
+    ee_scale: float
+    handover_distance: float
+    base_tolerance: float  #: inf for success_base_tolerance=None
+
+
+@njit
+def _kernel_step(params, states, actions, out, reward, success):
+    p = params
+    dynamics(states, actions, p.base_dirs, p.arm_dirs, p.arena_half_size, p.max_step, p.base_weight, p.ee_weight,
+             p.desired_base_distance, p.base_scale, p.ee_scale, p.handover_distance, p.base_tolerance, out, reward,
+             success)
+
+
+@njit
+def _kernel_features(params, states):
+    out = np.empty((states.shape[0], 5))
+    features(states, out)
+    return out
+
+
+#: the hand-over's kernel (the scenario's ``compiled_kernel`` fills in the constants); its agents
+#: see the team's 5 features
+KERNEL = GameKernel(YoubotHandoverParams(np.zeros((4, 2)), np.zeros((6, 3)), *([1.0] * 9)), _kernel_step,
+                    _kernel_features, team_view)
+if dynamics.compiled:
+    register_kernel(KERNEL)

@@ -13,7 +13,9 @@ import numpy as np
 
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_float, check_positive_int, check_probability
-from qcp_envs.kernels import njit
+from typing import NamedTuple
+
+from qcp_envs.kernels import GameKernel, model_of, njit, register_kernel, state_features
 from qcp_envs.rendering import Canvas, agent_colour
 
 # noop, up, down, right, left as (dx, dy) with y pointing up.
@@ -138,6 +140,14 @@ class CoopNavScenario(Scenario):
         own = np.asarray(features).reshape(-1, self._n, 4)[:, agent]
         return own[:, 2:] - own[:, :2]
 
+    def compiled_kernel(self) -> GameKernel | None:
+        """:meth:`dynamics`, :meth:`features` and :meth:`agent_view` compiled (:data:`KERNEL`), with
+        this game's constants; None without numba or where a subclass changes the model."""
+        if _compiled_step is None or not model_of(self, CoopNavScenario):
+            return None
+        return KERNEL._replace(params=CoopNavParams(MOVES, float(self.grid_size), self.distance_scale * self._n,
+                                                    self.collision_penalty / self._n))
+
     def render(self, state: np.ndarray, width: int = 400, height: int = 400) -> np.ndarray:
         g = self.grid_size
         canvas = Canvas(width, height, (0, g), (0, g))
@@ -208,3 +218,33 @@ def _step_kernel(states, actions, moves, grid_size, scale_n, penalty_n, out, rew
 
 
 _compiled_step = _step_kernel if getattr(_step_kernel, "compiled", False) else None
+
+
+# ---------------------------------------------------------------------------------------- the compiled kernel
+class CoopNavParams(NamedTuple):
+    """CoopNav's constants as its compiled kernel reads them (:class:`~qcp_envs.kernels.GameKernel`)."""
+
+    moves: np.ndarray
+    grid_size: float
+    scale_n: float  #: distance_scale * n_agents
+    penalty_n: float  #: collision_penalty / n_agents
+
+
+@njit
+def _kernel_step(params, states, actions, out, reward, success):
+    _step_kernel(states, actions, params.moves, params.grid_size, params.scale_n, params.penalty_n, out, reward,
+                 success)
+
+
+@njit
+def _kernel_view(params, features, agent, out):
+    """:meth:`CoopNavScenario.agent_view` of one row: the robot's offset to its target."""
+    base = 4 * agent
+    out[0] = features[base + 2] - features[base]
+    out[1] = features[base + 3] - features[base + 1]
+
+
+#: the kernel of every CoopNav (:meth:`CoopNavScenario.compiled_kernel` fills in the constants)
+KERNEL = GameKernel(CoopNavParams(MOVES, 4.0, 3.0, 0.5 / 3), _kernel_step, state_features, _kernel_view)
+if _compiled_step is not None:
+    register_kernel(KERNEL)

@@ -24,7 +24,9 @@ import numpy as np
 
 from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_float, check_positive_int, check_probability
-from qcp_envs.kernels import njit
+from typing import NamedTuple
+
+from qcp_envs.kernels import GameKernel, model_of, njit, register_kernel, state_features
 from qcp_envs.rendering import Canvas, agent_colour
 
 MOVES = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [-1, 0]], dtype=np.int64)
@@ -171,6 +173,16 @@ class DoorPassingScenario(Scenario):
         own, other = s[:, agent], s[:, 1 - agent]
         return np.concatenate([own[:, 2:] - own[:, :2], own[:, :2], other[:, :2] - own[:, :2]], axis=1)
 
+    def compiled_kernel(self) -> GameKernel | None:
+        """:meth:`dynamics`, :meth:`features` and :meth:`agent_view` compiled (:data:`KERNEL`), with
+        this game's layout and constants; None without numba or where a subclass changes the model."""
+        if _compiled_step is None or not model_of(self, DoorPassingScenario):
+            return None
+        w_near, w_clear, w_apart, d_scale, sep = (float(c) for c in self._constants())
+        return KERNEL._replace(params=DoorPassingParams(MOVES, np.ascontiguousarray(self.free),
+                                                        np.ascontiguousarray(self.clearance, dtype=np.float64),
+                                                        w_near, w_clear, w_apart, d_scale, sep))
+
     def render(self, state: np.ndarray, width: int | None = None, height: int | None = None) -> np.ndarray:
         if width is None or height is None:
             width, height = self.render_size
@@ -217,3 +229,43 @@ def _step_kernel(states, actions, moves, free, clearance, w_near, w_clear, w_apa
 
 
 _compiled_step = _step_kernel if getattr(_step_kernel, "compiled", False) else None
+
+
+# ---------------------------------------------------------------------------------------- the compiled kernel
+class DoorPassingParams(NamedTuple):
+    """DoorPassing's layout and constants as its compiled kernel reads them."""
+
+    moves: np.ndarray
+    free: np.ndarray
+    clearance: np.ndarray
+    w_near: float
+    w_clear: float
+    w_apart: float
+    d_scale: float
+    sep: float
+
+
+@njit
+def _kernel_step(params, states, actions, out, reward, success):
+    _step_kernel(states, actions, params.moves, params.free, params.clearance, params.w_near, params.w_clear,
+                 params.w_apart, params.d_scale, params.sep, out, reward, success)
+
+
+@njit
+def _kernel_view(params, features, agent, out):
+    """:meth:`DoorPassingScenario.agent_view` of one row."""
+    base = 4 * agent
+    other = 4 * (1 - agent)
+    out[0] = features[base + 2] - features[base]
+    out[1] = features[base + 3] - features[base + 1]
+    out[2] = features[base]
+    out[3] = features[base + 1]
+    out[4] = features[other] - features[base]
+    out[5] = features[other + 1] - features[base + 1]
+
+
+#: the kernel of every DoorPassing (:meth:`DoorPassingScenario.compiled_kernel` fills in the constants)
+KERNEL = GameKernel(DoorPassingParams(MOVES, np.ones((1, 1), dtype=np.bool_), np.zeros((1, 1)), 1.0, 1.0, 1.0, 1.0,
+                                      1.0), _kernel_step, state_features, _kernel_view)
+if _compiled_step is not None:
+    register_kernel(KERNEL)

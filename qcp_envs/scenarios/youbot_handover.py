@@ -501,6 +501,22 @@ class YoubotHandoverScenario(Scenario):
                         self.base_scale, self.ee_scale, self.handover_distance, tolerance, nxt, rewards, success)
         return nxt, rewards, success
 
+    def compiled_kernel(self):
+        """:meth:`dynamics`, :meth:`features` and :meth:`agent_view` compiled (the kernel of
+        :mod:`qcp_envs.scenarios._youbot_kernel`), with this game's constants; None without numba
+        or where a subclass changes the model."""
+        from qcp_envs.kernels import model_of
+
+        kernel = _compiled()
+        if kernel is None or not model_of(self, YoubotHandoverScenario):
+            return None
+        tolerance = math.inf if self.success_base_tolerance is None else self.success_base_tolerance
+        return kernel.KERNEL._replace(params=kernel.YoubotHandoverParams(
+            np.ascontiguousarray(self._base_dirs, dtype=np.float64), np.ascontiguousarray(self._arm_dirs, dtype=np.float64),
+            *(float(v) for v in (self.arena_half_size, self.max_joint_step, self.base_weight, self.ee_weight,
+                                 self.desired_base_distance, self.base_scale, self.ee_scale, self.handover_distance,
+                                 tolerance))))
+
     def _dynamics_numpy(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`dynamics` in numpy, batched: the reference model (the single source of truth)."""
         states = np.asarray(states, dtype=np.float64)
