@@ -42,12 +42,12 @@ from benchmarks._cli import bench_main
 GAME = "qcp/CoopNav-3-v0"
 
 
-def trained(algo: str, iterations: int, n_simulations: int, seed: int = 0, **overrides):
-    """An agent after ``iterations`` iterations of the experiment's CoopNav-3 settings."""
+def trained(algo: str, iterations: int, n_simulations: int, seed: int = 0, game: str = GAME, **overrides):
+    """An agent after ``iterations`` iterations of the experiment's CoopNav-3 settings (or ``game``'s)."""
     from baselines import make_agent
 
     # one refit per iteration: the cadence of the measurements in docs/ (the class default until issue 25)
-    agent = make_agent(algo, gym.make(GAME), seed=seed, policy_steps=5, n_simulations=n_simulations,
+    agent = make_agent(algo, gym.make(game), seed=seed, policy_steps=5, n_simulations=n_simulations,
                        **{"learning": {"refit": "iteration"}, **overrides})
     agent.learn(agent.policy_steps * iterations)
     return agent
@@ -68,6 +68,26 @@ def time_ours(search, policy, states, iteration: int) -> dict:
     simulations = len(states) * policy.n_agents * search.config.n_simulations
     return {"simulations_per_s": simulations / seconds, "model_steps_per_s": steps / seconds,
             "ms_per_search": 1000 * seconds / (len(states) * policy.n_agents)}
+
+
+def _import_docs_game() -> None:
+    """Import the game modules of docs/planning_model.md (Rendezvous, and its compiled kernel),
+    written to a temporary folder as a user would save them: a third-party game, outside the package."""
+    import pathlib
+    import re
+    import sys
+    import tempfile
+
+    if "rendezvous_fast_v0" in sys.modules:
+        return
+    text = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "planning_model.md").read_text(encoding="utf-8")
+    folder = tempfile.mkdtemp(prefix="qcp_docs_game_")
+    for body in re.findall(r"```python\n(.*?)```", text, flags=re.S):
+        name = re.match(r"# (\w+)\.py\b", body)
+        if name:
+            pathlib.Path(folder, name.group(1) + ".py").write_text(body, encoding="utf-8")
+    sys.path.insert(0, folder)
+    import rendezvous_fast_v0  # noqa: F401  (registers my/RendezvousFast-v0)
 
 
 def time_openspiel_coopnav(states, n_simulations: int, max_moves: int) -> dict | None:
@@ -166,6 +186,19 @@ def search_rows(quick: bool) -> list[dict]:
         measured.append((f"{label}, compiled (team), handover", {**fast, "speedup": fast["simulations_per_s"]
                                                                 / slow["simulations_per_s"]}))
         measured.append((f"{label}, Python reference (team), handover", slow))
+    # a registered third-party game with its own kernel (docs/planning_model.md, "A compiled kernel")
+    _import_docs_game()
+    for algo in ("vanilla-uct", "qcp"):
+        third = trained(algo, 3 if quick else 10, n_simulations, game="my/RendezvousFast-v0")
+        assert third._search.compiles(third.policy, third.iteration + 1)
+        r_states = third.game.sample_initial_states(np.random.default_rng(1), n_states)
+        time_ours(third._search, third.policy, r_states[:2], third.iteration + 1)  # loads the compiled kernel
+        fast = time_ours(third._search, third.policy, r_states, third.iteration + 1)
+        slow = time_ours(UCTSearch(third.game, third.search_config, third.rule), third.policy, r_states,
+                         third.iteration + 1)
+        measured.append((f"{algo}, compiled (team), third-party Rendezvous", {**fast, "speedup": fast["simulations_per_s"]
+                                                                             / slow["simulations_per_s"]}))
+        measured.append((f"{algo}, Python reference (team), third-party Rendezvous", slow))
     peers = time_tic_tac_toe(n_simulations, n_states)
     coopnav = time_openspiel_coopnav(states, n_simulations, cfg.horizon + cfg.rollout_length)
     if coopnav is not None:

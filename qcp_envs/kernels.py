@@ -32,7 +32,7 @@ def njit(func: Callable) -> Callable:
     compiled = numba.njit(nogil=True)(func)
     try:
         compiled._cache = _KernelCache(func)
-    except Exception:  # pragma: no cover - another numba's internals: its own cache
+    except (ImportError, AttributeError, TypeError):  # pragma: no cover - another numba's internals: its own cache
         compiled.enable_caching()
     compiled.compiled = True
     return compiled
@@ -61,18 +61,6 @@ class GameKernel(NamedTuple):
     step: Callable
     features: Callable
     agent_view: Callable
-
-
-@njit
-def state_features(params, states):
-    """``features`` of a game whose features are its state (:attr:`Scenario.features_are_state`)."""
-    return states.copy()
-
-
-@njit
-def team_view(params, features, agent, out):
-    """``agent_view`` of a game whose agents see the team features (the default :meth:`Scenario.agent_view`)."""
-    out[:] = features
 
 
 def model_of(scenario, base: type, *methods: str) -> bool:
@@ -254,3 +242,60 @@ if numba is not None:  # pragma: no branch
             self._impl.locator.ensure_cache_path()
             key = self._index_key(sig, data.codegen)
             self.file_for(sig).save(key, self._impl.reduce(data))
+
+
+# ---------------------------------------------------------------------------------------- kernels' common parts
+@njit
+def state_features(params, states):
+    """``features`` of a game whose features are its state (:attr:`Scenario.features_are_state`)."""
+    return states.copy()
+
+
+@njit
+def team_view(params, features, agent, out):
+    """``agent_view`` of a game whose agents see the team features (the default :meth:`Scenario.agent_view`)."""
+    out[:] = features
+
+
+
+# ---------------------------------------------------------------------------------------- checking a kernel
+def check_kernel(model, n_states: int = 64, seed: int = 0) -> bool:
+    """Check ``model.compiled_kernel()`` against the model itself: on states drawn from
+    :meth:`Scenario.sample_initial_states` and a few random team steps from them, with random
+    joint actions, the kernel's ``step``, ``features`` and ``agent_view`` must give exactly what
+    :meth:`Scenario.dynamics`, :meth:`Scenario.features` and :meth:`Scenario.agent_view` give
+    (the compiled search builds the Python search's trees only then). Returns False when the game
+    has no kernel; raises AssertionError naming the first difference."""
+    import numpy as np
+
+    kernel = model.compiled_kernel()
+    if kernel is None:
+        return False
+    rng = np.random.default_rng(seed)
+    states = np.ascontiguousarray(model.sample_initial_states(rng, n_states), dtype=np.float64)
+    for _ in range(3):  # and states a few steps in
+        moved = model.dynamics(states, rng.integers(0, model.n_actions, (len(states), model.n_agents)))[0]
+        states = np.ascontiguousarray(np.concatenate([states, moved])[-4 * n_states:], dtype=np.float64)
+    actions = np.ascontiguousarray(rng.integers(0, model.n_actions, (len(states), model.n_agents)), dtype=np.int64)
+    out, reward, success = np.empty_like(states), np.empty(len(states)), np.empty(len(states), dtype=np.bool_)
+    kernel.step(kernel.params, states, actions, out, reward, success)
+    expected = model.dynamics(states, actions)
+    for name, got, want in zip(("next states", "rewards", "success"), (out, reward, success), expected):
+        want = np.asarray(want).reshape(np.shape(got))
+        if not np.array_equal(got, want):
+            row = int(np.flatnonzero(np.any((got != want).reshape(len(states), -1), axis=1))[0])
+            raise AssertionError(f"{type(model).__name__}'s kernel step differs from dynamics in its {name} at "
+                                 f"state {states[row].tolist()} with actions {actions[row].tolist()}: "
+                                 f"{got[row]!r} != {want[row]!r}")
+    features = kernel.features(kernel.params, states)
+    want = model.features(states)
+    if not np.array_equal(features, want):
+        raise AssertionError(f"{type(model).__name__}'s kernel features differ from features()")
+    for agent in range(model.n_agents):
+        view = np.asarray(model.agent_view(want, agent))
+        got = np.empty_like(view)
+        for i in range(len(want)):
+            kernel.agent_view(kernel.params, np.ascontiguousarray(want[i]), agent, got[i])
+        if not np.array_equal(got, view):
+            raise AssertionError(f"{type(model).__name__}'s kernel agent_view of agent {agent} differs from agent_view()")
+    return True

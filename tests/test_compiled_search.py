@@ -174,3 +174,53 @@ def test_ensemble_statistics_are_the_mean_and_the_gap_variance():
     np.testing.assert_allclose(mean, members.mean(axis=0), rtol=1e-12)
     gap = members - members[:, np.arange(7), mean.argmax(axis=1)][:, :, None]
     np.testing.assert_allclose(var, np.maximum(gap.var(axis=0), 1e-6), rtol=1e-9, atol=1e-12)
+
+
+def test_subclasses_keep_the_compiled_search_unless_they_change_the_model():
+    """A subclass of a built-in game, policy or rule that computes the same model keeps its kernel;
+    one that overrides the model (dynamics, a prediction, the admission) gets none, so it runs the
+    Python search rather than a kernel that is no longer its own."""
+    from qcp_agents.expansion import QCPAdmissible
+    from qcp_agents.policies import GMMPolicy, MlpPolicy
+    from qcp_envs.scenarios.coop_nav import CoopNavScenario
+
+    class Renamed(CoopNavScenario):
+        name = "renamed"
+
+    class Moved(CoopNavScenario):
+        def dynamics(self, states, actions):
+            return super().dynamics(states, actions)
+
+    assert Renamed().compiled_kernel() is not None and Moved().compiled_kernel() is None
+
+    class MyPolicy(MlpPolicy):
+        pass
+
+    class OtherPrediction(MlpPolicy):
+        def _predict_team(self, features, variance=True):
+            return super()._predict_team(features, variance)
+
+    game = Renamed()
+    sizes = (game.n_agents, game.n_features, game.n_actions)
+    assert MyPolicy(*sizes, game=game).compiled_kernel() is not None
+    assert OtherPrediction(*sizes, game=game).compiled_kernel() is None
+    assert GMMPolicy(*sizes, game=game).compiled_kernel() is None  # GMR has no compiled Q-hat
+
+    class MyRule(QCPAdmissible):
+        name = "mine"
+
+    class Stricter(QCPAdmissible):
+        def admissible(self, mean, variance, rng, iteration):
+            return super().admissible(mean, variance, rng, iteration)[:1]
+
+    assert MyRule().compiled(3) == QCPAdmissible().compiled(3) and Stricter().compiled(3) is None
+    search = CompiledUCTSearch(game, make_agent("qcp", GAMES["coopnav"], seed=0).search_config, MyRule())
+    assert search.compiles(MyPolicy(*sizes, game=game))
+
+
+def test_each_game_s_kernel_is_its_model():
+    from qcp_envs import make_model
+    from qcp_envs.kernels import check_kernel
+
+    for game in GAMES.values():
+        assert check_kernel(make_model(game))

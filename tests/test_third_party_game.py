@@ -206,3 +206,54 @@ def test_check_game_runs_every_check_on_a_third_party_game(game):
     assert len(passed) == 11
     with pytest.raises(ValueError, match="not a qcp game"):
         check_game("CartPole-v1")
+
+
+FAST_ID, FAST_MODULE = "my/RendezvousFast-v0", "rendezvous_fast_v0"
+
+
+@pytest.fixture(scope="module")
+def fast_game(game):
+    """The docs' Rendezvous with its own compiled kernel (docs/planning_model.md, "A compiled kernel")."""
+    forget([FAST_MODULE], [FAST_ID])
+    module = importlib.import_module(FAST_MODULE)
+    yield module
+    forget([FAST_MODULE], [FAST_ID])
+
+
+def test_its_kernel_is_its_model(fast_game):
+    from qcp_envs.kernels import check_kernel
+
+    assert check_kernel(qcp_envs.make_model(FAST_ID, length=8))
+    assert not check_kernel(qcp_envs.make_model(GAME_ID))  # no kernel: the Python search
+
+
+def test_a_third_party_kernel_runs_the_compiled_search_with_the_python_search_s_trees(fast_game):
+    from qcp_agents.compiled_search import CompiledUCTSearch
+    from qcp_agents.uct import UCTSearch
+    from test_compiled_search import _summary
+
+    agent = baselines.make_agent("qcp", FAST_ID, seed=0, policy_steps=3, n_simulations=10)
+    agent.learn(6)
+    search = agent._search
+    assert isinstance(search, CompiledUCTSearch) and search.compiles(agent.policy, agent.iteration + 1)
+    python = UCTSearch(agent.game, agent.search_config, agent.rule)
+    for i, state in enumerate(agent.game.sample_initial_states(np.random.default_rng(1), 4)):
+        got = [_summary(r) for r in search.run_team(state, agent.policy, np.random.default_rng(i), agent.iteration + 1)]
+        assert got == [_summary(r) for r in python.run_team(state, agent.policy, np.random.default_rng(i),
+                                                            agent.iteration + 1)]
+
+
+@pytest.mark.slow
+def test_the_first_compile_says_so_once_and_is_cached(fast_game, game_dir, tmp_path):
+    """In a fresh process with an empty numba cache the first search says on stderr that it
+    compiles; the next process loads it from the cache and says nothing."""
+    script = ("import sys, time; sys.path.insert(0, sys.argv[1]); import rendezvous_fast_v0, baselines; "
+              "agent = baselines.make_agent('qcp', 'my/RendezvousFast-v0', seed=0, policy_steps=2, n_simulations=4); "
+              "t = time.perf_counter(); agent.learn(4); print(time.perf_counter() - t)")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    runs = [subprocess.run([sys.executable, "-c", script, str(game_dir)], capture_output=True, text=True, env=env,
+                           timeout=1200, cwd=str(ROOT)) for _ in range(2)]
+    for run in runs:
+        assert run.returncode == 0, run.stderr[-2000:]
+    first, second = (run.stderr.count("compiling the search for FastRendezvous") for run in runs)
+    assert (first, second) == (1, 0), runs[0].stderr[-2000:]
