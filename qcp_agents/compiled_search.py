@@ -45,9 +45,14 @@ from typing import NamedTuple
 import numpy as np
 
 from qcp_agents.expansion import RULE_QCP, RULE_RANDOM, RULE_TD
-from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
+from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, _gmr_row, ensemble_stats, mlp_members
 from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
 from qcp_envs.kernels import kernel_features, kernel_step, kernel_view, njit
+
+try:  # pragma: no cover - exercised where numba is (or is not) installed
+    from numba.extending import overload as _overload
+except ImportError:  # pragma: no cover
+    _overload = None
 #: slots of the compiled search's caches of Q-hat, by state and by input row, kept between
 #: searches until a refit (each is emptied when half full)
 CACHE_SIZE = 1 << 15
@@ -226,11 +231,79 @@ def _member_outputs(q, cache, agent, view):
 
 
 @njit
+def _ensemble_q(game, q, cache, j, after, view, with_variance, mean, var):
+    """Agent ``j``'s ensemble ``Q-hat`` of the input rows of ``after`` (one per action for
+    afterstates, one for states) into ``mean`` and ``var`` ``(1, A)``: the members' outputs of each
+    row (cached by row), then :func:`ensemble_stats`, as :meth:`QPolicy._from_members` computes them."""
+    rows, n_actions = after.shape[0], mean.shape[1]
+    outputs = n_actions // rows
+    members = np.empty((q.n_members, 1, n_actions))
+    rvals, far = cache.row_values, cache.row_far
+    for r in range(rows):
+        kernel_view(game.params, after[r], j, view)
+        row = _member_outputs(q, cache, j, view)
+        for e in range(q.n_members):
+            for k in range(outputs):
+                members[e, 0, r * outputs + k] = rvals[row, e, k]
+        # copied now, as the outputs are: a later row may empty the row cache and take this slot
+        for k in range(far.shape[1]):
+            cache.row_unsupported[r + k] = far[row, k]
+    ensemble_stats(members, q.min_variance[j], with_variance, mean, var)
+
+
+@njit
+def _gmr_q(game, q, cache, j, after, view, with_variance, mean, var):
+    """Agent ``j``'s GMR ``Q-hat`` of the input rows of ``after`` into ``mean`` and ``var``, row by
+    row as :func:`gmr_rows` computes them for the team policy."""
+    rows = after.shape[0]
+    outputs = mean.shape[1] // rows
+    for r in range(rows):
+        kernel_view(game.params, after[r], j, view)
+        if not _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, False, mean[0], var[0],
+                        r * outputs):
+            _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, True, mean[0], var[0],
+                     r * outputs)
+        if with_variance and q.support_active[j]:
+            groups = cache.row_far.shape[1]
+            scaled = np.empty(view.shape[0])
+            for d in range(view.shape[0]):
+                scaled[d] = view[d] / q.support_scale[j, d]
+            for group in range(groups):
+                cache.row_unsupported[r + group] = not _within_radius(q, j * groups + group, scaled)
+
+
+def agent_q(game, q, cache, j, after, view, with_variance, mean, var):
+    """Agent ``j``'s ``Q-hat`` by the policy's kernel: :func:`_ensemble_q` or :func:`_gmr_q`
+    (numba picks one by the kernel's class when it compiles the search)."""
+    (_gmr_q if isinstance(q, GMRKernel) else _ensemble_q)(game, q, cache, j, after, view, with_variance, mean, var)
+
+
+if _overload is not None:  # pragma: no branch
+    @_overload(agent_q)
+    def _agent_q(game, q, cache, j, after, view, with_variance, mean, var):
+        impl = {GMRKernel: _gmr_q, EnsembleKernel: _ensemble_q}.get(getattr(q, "instance_class", None))
+        if impl is None:
+            return None
+
+        def run(game, q, cache, j, after, view, with_variance, mean, var):
+            impl(game, q, cache, j, after, view, with_variance, mean, var)
+        return run
+
+
+@njit
+def _mark_unsupported(game, q, cache, j, after, view, var):
+    """Infinite variance for the actions :func:`agent_q` found without data near their input row."""
+    for a in range(var.shape[1]):
+        if cache.row_unsupported[a]:
+            var[0, a] = np.inf
+
+
+@njit
 def _team_q(game, q, cache, features, with_variance):
     """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
     (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
-    fitted, prior_var, min_var, afterstate, view_dim, n_members = q.fitted, q.prior_variance, q.min_variance, q.afterstate, q.view_dim, q.n_members
-    keys, used, means, variances, has_var, count, rvals = cache.keys, cache.used, cache.means, cache.variances, cache.has_variance, cache.count, cache.row_values
+    fitted, prior_var, afterstate, view_dim = q.fitted, q.prior_variance, q.afterstate, q.view_dim
+    keys, used, means, variances, has_var, count = cache.keys, cache.used, cache.means, cache.variances, cache.has_variance, cache.count
     n_agents, n_actions = means.shape[1], means.shape[2]
     capacity = used.shape[0]
     slot = np.int64(_hash(game, features) & np.uint64(capacity - 1))
@@ -259,13 +332,10 @@ def _team_q(game, q, cache, features, with_variance):
     states = np.empty((rows, features.shape[0]))
     for r in range(rows):
         states[r] = features
-    members = np.empty((n_members, 1, n_actions))
     mean = np.empty((1, n_actions))
     var = np.empty((1, n_actions))
     view = np.empty(view_dim)
     after = states
-    far = cache.row_far
-    unsupported = np.zeros(n_actions, dtype=np.bool_)
     for j in range(n_agents):
         if not fitted[j]:
             means[slot, j] = 0.0
@@ -279,20 +349,9 @@ def _team_q(game, q, cache, features, with_variance):
             reward = np.empty(rows)
             success = np.empty(rows, dtype=np.bool_)
             kernel_step(game.params, states, joint, after, reward, success)
-        for r in range(rows):
-            kernel_view(game.params, after[r], j, view)
-            row = _member_outputs(q, cache, j, view)
-            for e in range(n_members):
-                for k in range(outputs):
-                    members[e, 0, r * outputs + k] = rvals[row, e, k]
-            # copied now, as the outputs are: a later row may empty the row cache and take this slot
-            for k in range(far.shape[1]):
-                unsupported[r + k] = far[row, k]
-        ensemble_stats(members, min_var[j], with_variance, mean, var)
+        agent_q(game, q, cache, j, after, view, with_variance, mean, var)
         if with_variance and q.support_active[j]:  # no data near an action's input: infinite variance (admitted)
-            for a in range(n_actions):
-                if unsupported[a]:
-                    var[0, a] = np.inf
+            _mark_unsupported(game, q, cache, j, after, view, var)
         means[slot, j] = mean[0]
         if with_variance:
             variances[slot, j] = var[0]
@@ -939,6 +998,7 @@ class Cache(NamedTuple):
     row_values: np.ndarray  #: (CACHE_SIZE, E, outputs)
     row_count: np.ndarray
     row_far: np.ndarray  #: (CACHE_SIZE, groups) bool
+    row_unsupported: np.ndarray  #: (A,) bool: scratch, the actions of one agent without data near them
 
     @classmethod
     def empty(cls, F: int, n: int, A: int, D: int, E: int, outputs: int, groups: int) -> "Cache":
@@ -946,7 +1006,7 @@ class Cache(NamedTuple):
         return cls(np.zeros((C, F)), np.zeros(C, dtype=np.bool_), np.zeros((C, n, A)), np.zeros((C, n, A)),
                    np.zeros(C, dtype=np.bool_), np.zeros(1, dtype=np.int64), np.zeros((C, D + 1)),
                    np.zeros(C, dtype=np.bool_), np.zeros((C, E, outputs)), np.zeros(1, dtype=np.int64),
-                   np.zeros((C, groups), dtype=np.bool_))
+                   np.zeros((C, groups), dtype=np.bool_), np.zeros(A, dtype=np.bool_))
 
     def clear(self) -> None:
         for used, count in ((self.used, self.count), (self.row_used, self.row_count)):
@@ -1054,7 +1114,7 @@ class CompiledUCTSearch(UCTSearch):
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
         args = (tree, q, self._cache, rng, rule, settings, agents, root_state)
-        _announce(type(self.model).__name__, (type(self._game.params), len(q.weights), q.afterstate), args)
+        _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
         _run(*args)
         return [self._result(tree, t) for t in range(T)]
 

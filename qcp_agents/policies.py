@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
-from qcp_agents.q_functions.kernels import EnsembleKernel, ensemble_stats
+from qcp_agents.gmr import PAD_LOG_WEIGHT
+from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, ensemble_stats
 from qcp_envs.checks import check_choice, check_positive_float
 
 
@@ -156,7 +157,8 @@ class QPolicy:
         q, x, B = self.q_functions[agent], self._inputs(agent, features, after), len(features)
         if self._uses_gap([agent]):
             return self._from_members(q.predict_members(x), B, q.min_variance)
-        mean, var = q.predict(x)
+        # row by row where the approximator can (GMR): the compiled search computes the same bits
+        mean, var = getattr(q, "predict_rows", q.predict)(x)
         return mean.reshape(B, self.n_actions), var.reshape(B, self.n_actions)
 
     def _predict_team(self, features: np.ndarray, variance: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -337,27 +339,53 @@ class QPolicy:
         return (trees[None].query(x, k=1)[0][:, 0] > self.support_radius).reshape(B, self.n_actions)
 
     # ------------------------------------------------------------------ the compiled search's Q-hat
-    def compiled_kernel(self) -> EnsembleKernel | None:
+    def compiled_kernel(self) -> EnsembleKernel | GMRKernel | None:
         """The team's ``Q-hat`` as a compiled search computes it (:mod:`qcp_agents.compiled_search`),
-        bit for bit as :meth:`all_q_values` does: an :class:`EnsembleKernel`, the same object until
-        a refit. None where the search cannot compute it: an approximator that is not an MLP
-        ensemble computed by the compiled forward pass (``member_arrays``; GMR is not),
-        ``action_variance="approximator"``, a fitted agent without samples of every output,
-        ensembles of different shapes, or a subclass that predicts otherwise."""
-        if self.action_variance != "gap" or any(getattr(type(self), m) is not getattr(QPolicy, m) for m in _PREDICTION):
+        bit for bit as :meth:`all_q_values` does, the same object until a refit: an
+        :class:`EnsembleKernel` (MLP ensembles computed by the compiled forward pass,
+        ``member_arrays``, with ``action_variance="gap"``) or a :class:`GMRKernel` (GMR in
+        per-action mode, ``row_tables``). None where the search cannot compute it: other
+        approximators, a fitted ensemble without samples of every output, ensembles of different
+        shapes, or a subclass that predicts otherwise."""
+        if any(getattr(type(self), m) is not getattr(QPolicy, m) for m in _PREDICTION):
             return None
         qs = self.q_functions
-        if not all(hasattr(q, "member_arrays") for q in qs):
+        if all(hasattr(q, "member_arrays") for q in qs) and self.action_variance == "gap":
+            exported, build = [q.member_arrays() for q in qs], self._export
+        elif all(hasattr(q, "row_tables") for q in qs):
+            exported, build = [q.row_tables() for q in qs], self._export_gmr
+        else:
             return None
-        exported = [q.member_arrays() for q in qs]
-        source = tuple((None if m is None else m[0][0], q.n_samples_fitted, self._support.get(j))
+        source = tuple((None if m is None else (m[0][0] if isinstance(m[0], tuple) else m[0]), q.n_samples_fitted, self._support.get(j))
                        for j, (q, m) in enumerate(zip(qs, exported)))
         known = getattr(self, "_compiled", None)
         if known is not None and all(a is b and m == n and u is v for (a, m, u), (b, n, v) in zip(source, known[0])):
             return known[1]
-        kernel = self._export(qs, exported)
+        kernel = build(qs, exported)
         self._compiled = (source, kernel)
         return kernel
+
+    def _export_gmr(self, qs, exported) -> GMRKernel | None:
+        fitted = [m is not None for m in exported]
+        if any(q.n_samples_fitted and m is None for q, m in zip(qs, exported)):
+            return None  # joint mode, or no numba
+        D = self._view(np.zeros((1, self.n_features)), 0).shape[1]
+        G = 1 if self.inputs == "afterstate" else self.n_actions
+        K = max([m[3] for m in exported if m is not None], default=1)
+        WT = np.zeros((len(qs), G, D + 1, K * D + K))
+        log_norm = np.full((len(qs), G, K), PAD_LOG_WEIGHT)
+        var = np.ones((len(qs), G, K))
+        q_mean = np.zeros(len(qs))
+        for j, m in enumerate(exported):
+            if m is None:
+                continue
+            wt, ln, v, k, kd, qm = m
+            WT[j, :, :, :kd] = wt[:, :, :kd]  # the half-whitened inputs of k components, then their means
+            WT[j, :, :, K * D:K * D + k] = wt[:, :, kd:]
+            log_norm[j, :, :k], var[j, :, :k], q_mean[j] = ln, v, qm
+        return GMRKernel(np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
+                         self.inputs == "afterstate", D, 1, WT, log_norm, var, K, K * D, q_mean,
+                         *self._support_arrays(D))
 
     def _export(self, qs, exported) -> EnsembleKernel | None:
         fitted = [m is not None for m in exported]

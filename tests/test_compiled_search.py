@@ -21,8 +21,11 @@ GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0", "handover"
 
 
 def _trained(algo, game, iterations=2, **kw):
-    policy_kwargs = {"max_steps": 40, "min_steps": 20, **kw.pop("policy_kwargs", {})}
-    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12, policy_kwargs=policy_kwargs, **kw)
+    gmr = algo == "qcp-paper" or kw.get("policy") == "GMMPolicy"  # GMR: no network to cut short
+    policy_kwargs = {**({} if gmr else {"max_steps": 40, "min_steps": 20}), **kw.pop("policy_kwargs", {})}
+    if policy_kwargs:
+        kw["policy_kwargs"] = policy_kwargs
+    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12, **kw)
     agent.learn(agent.policy_steps * iterations)
     return agent
 
@@ -64,6 +67,10 @@ CASES = [
     ("vanilla-uct", "handover", {"learning": {"samples": "tree"}}),
     ("qcp", "handover", {}),
     ("qcp-q0", "handover", {}),
+    # the paper's GMR: per-action mixtures on the team's state (qcp-paper), and on afterstates
+    ("qcp-paper", "coopnav", {}),
+    ("qcp", "door", {"policy": "GMMPolicy"}),
+    ("qcp-paper", "handover", {"policy_kwargs": {"inputs": "state", "view": "team", "support_radius": 0.5}}),
     # the data-support test: the hand-over's (state inputs, a KD-tree per action), afterstates on the door
     ("qcp", "handover", {"policy_kwargs": {"support_radius": 0.3}, "learning": {"samples": "tree"}}),
     ("qcp", "door", {"policy_kwargs": {"support_radius": 0.3}, "admission": {"threshold": "max"}}),
@@ -96,7 +103,8 @@ def test_a_planner_learns_the_same_with_either_search():
 
 
 def test_what_does_not_compile_runs_the_python_search():
-    agent = make_agent("qcp", GAMES["coopnav"], seed=0, n_simulations=6, policy="GMMPolicy")
+    # an ensemble whose variance is its own (not the gap): no compiled Q-hat
+    agent = make_agent("qcp", GAMES["coopnav"], seed=0, n_simulations=6, policy_kwargs={"action_variance": "approximator"})
     search = agent._search
     assert isinstance(search, CompiledUCTSearch) and not search.compiles(agent.policy)
     state = agent.game.initial_state(np.random.default_rng(0))
@@ -204,7 +212,7 @@ def test_subclasses_keep_the_compiled_search_unless_they_change_the_model():
     sizes = (game.n_agents, game.n_features, game.n_actions)
     assert MyPolicy(*sizes, game=game).compiled_kernel() is not None
     assert OtherPrediction(*sizes, game=game).compiled_kernel() is None
-    assert GMMPolicy(*sizes, game=game).compiled_kernel() is None  # GMR has no compiled Q-hat
+    assert GMMPolicy(*sizes, game=game).compiled_kernel() is not None  # GMR per action: its row kernel
 
     class MyRule(QCPAdmissible):
         name = "mine"

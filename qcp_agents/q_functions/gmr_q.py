@@ -15,6 +15,7 @@ from qcp_envs.checks import check_positive_float, check_positive_int
 from .. import gmr as _gmr
 from ..serialization import data_class
 from .base import STATE_VERSION, QFunction, blocked_matmul, standardiser
+from .kernels import gmr_rows
 
 # a fitted GMR keeps its mixtures and BIC selections: data a model file may hold
 data_class(_gmr.Mixture)
@@ -486,6 +487,31 @@ class GMRQFunction(QFunction):
 
             mean[rows], var[rows] = self._safe(run)
         return mean, var
+
+    def predict_rows(self, features) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict`, each row computed on its own in a fixed order by the compiled kernel
+        :func:`~qcp_agents.q_functions.kernels.gmr_rows` (per-action mode; joint mode: :meth:`predict`),
+        so that a row's value does not depend on its batch: what the team policy predicts and what
+        the compiled search computes, to the bit. It agrees with :meth:`predict` to rounding."""
+        tables = self.row_tables()
+        if tables is None:
+            return self.predict(features)
+        x = np.ascontiguousarray(self._check_features(features), dtype=np.float64)
+        mean = np.empty((x.shape[0], self.n_actions))
+        var = np.empty((x.shape[0], self.n_actions))
+        WT, log_norm, v, K, KD, q_mean = tables
+        gmr_rows(WT, log_norm, v, K, KD, q_mean, x, mean, var)
+        return mean, var
+
+    def row_tables(self) -> tuple | None:
+        """The fitted per-action tables as :func:`~qcp_agents.q_functions.kernels.gmr_rows` reads
+        them, ``(WT (A, F + 1, C), log_norm (A, K), var (A, K), K, K * F, q_mean)``, or None
+        (joint mode, before a fit, or without numba)."""
+        if self.mode != "per_action" or not self.n_samples_fitted or not getattr(gmr_rows, "compiled", False):
+            return None
+        t = self._tables
+        return (t["WT"], np.ascontiguousarray(t["log_norm"]), np.ascontiguousarray(t["var"]), int(t["K"]),
+                int(t["KD"]), float(t["q_mean"]))
 
     # -- diagnostics --------------------------------------------------------------------------
 

@@ -9,6 +9,7 @@ on the batch it came in, on the BLAS library or on the CPU.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -108,5 +109,94 @@ class EnsembleKernel(NamedTuple):
     support_points: np.ndarray
     support_order: np.ndarray
     support_nodes: np.ndarray  #: idx_start, idx_end, is_leaf
+    support_low: np.ndarray
+    support_high: np.ndarray
+
+
+@njit
+def _gmr_row(WT, log_norm, var, K, KD, q_mean, x, clip, out_mean, out_var, g_offset):
+    """GMR (Eqs. 4-7) of one input row ``x`` ``(F,)`` for every action ``g`` of the packed
+    per-action tables (``WT`` ``(G, F + 1, C)``: ``[x, 1] @ WT[g]`` gives the half-whitened inputs
+    and the centred component means, see ``GMRQFunction._pack``) into ``out_mean[g_offset + g]``
+    and ``out_var``; every sum in index order. Returns False if a result is not finite."""
+    G, n_in, C = WT.shape
+    P = np.empty(C)
+    logp = np.empty(K)
+    for g in range(G):
+        for c in range(C):
+            s = WT[g, n_in - 1, c]  # the constant row first, then the inputs in order
+            for i in range(n_in - 1):
+                s += x[i] * WT[g, i, c]
+            if clip:
+                s = min(max(s, -1e150), 1e150)
+            P[c] = s
+        din = KD // K
+        top = -np.inf
+        for k in range(K):
+            h = 0.0
+            for d in range(din):
+                z = P[k * din + d]
+                h += z * z
+            logp[k] = log_norm[g, k] - h
+            top = max(top, logp[k])
+        total = 0.0
+        mean = 0.0
+        spread = 0.0
+        variance = 0.0
+        for k in range(K):
+            beta = math.exp(logp[k] - top)
+            m = P[KD + k]
+            total += beta
+            mean += beta * m
+            spread += beta * m * m
+            variance += beta * var[g, k]
+        inv_total = 1.0 / total
+        mean *= inv_total
+        spread = spread * inv_total - mean * mean
+        if spread < 0.0:
+            spread = 0.0
+        variance = variance * inv_total + spread
+        if not math.isfinite(variance):
+            return False
+        out_mean[g_offset + g] = mean + q_mean
+        out_var[g_offset + g] = variance
+    return True
+
+
+@njit
+def gmr_rows(WT, log_norm, var, K, KD, q_mean, xs, mean, variance):
+    """:func:`_gmr_row` of every row of ``xs`` ``(B, F)`` into ``mean`` and ``variance`` ``(B, G)``
+    (a row whose result overflows is computed again with its inputs' products clipped, as
+    ``GMRQFunction._predict`` retries): each row on its own, so its values do not depend on the
+    batch it came in (the team policy and the compiled search compute the same bits)."""
+    for b in range(xs.shape[0]):
+        if not _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], False, mean[b], variance[b], 0):
+            _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], True, mean[b], variance[b], 0)
+
+
+class GMRKernel(NamedTuple):
+    """A team policy's GMR ``Q-hat`` (per-action mixtures) as a compiled search computes it
+    (``QPolicy.compiled_kernel``): every agent's packed tables, padded to the largest K (a padded
+    component has weight 0 and changes no sum), and the data-support test as in
+    :class:`EnsembleKernel`."""
+
+    fitted: np.ndarray  #: (n,) bool
+    prior_variance: np.ndarray  #: (n,)
+    afterstate: bool
+    view_dim: int
+    n_members: int  #: 1 (the caches' shapes)
+    WT: np.ndarray  #: (n, G, D + 1, C)
+    log_norm: np.ndarray  #: (n, G, K)
+    var: np.ndarray  #: (n, G, K)
+    K: int
+    KD: int
+    q_mean: np.ndarray  #: (n,)
+    support_active: np.ndarray
+    support_radius: float
+    support_scale: np.ndarray
+    support_meta: np.ndarray
+    support_points: np.ndarray
+    support_order: np.ndarray
+    support_nodes: np.ndarray
     support_low: np.ndarray
     support_high: np.ndarray
