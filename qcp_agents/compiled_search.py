@@ -231,6 +231,16 @@ def _member_outputs(q, cache, agent, view):
 
 
 @njit
+def _input_view(game, q, features, j, out):
+    """Agent ``j``'s approximator input of team ``features``: the game's agent view, or the team
+    features themselves for a policy with ``view="team"`` (``QPolicy._view``)."""
+    if q.team_view:
+        out[:] = features
+    else:
+        kernel_view(game.params, features, j, out)
+
+
+@njit
 def _ensemble_q(game, q, cache, j, after, view, with_variance, mean, var):
     """Agent ``j``'s ensemble ``Q-hat`` of the input rows of ``after`` (one per action for
     afterstates, one for states) into ``mean`` and ``var`` ``(1, A)``: the members' outputs of each
@@ -240,7 +250,7 @@ def _ensemble_q(game, q, cache, j, after, view, with_variance, mean, var):
     members = np.empty((q.n_members, 1, n_actions))
     rvals, far = cache.row_values, cache.row_far
     for r in range(rows):
-        kernel_view(game.params, after[r], j, view)
+        _input_view(game, q, after[r], j, view)
         row = _member_outputs(q, cache, j, view)
         for e in range(q.n_members):
             for k in range(outputs):
@@ -258,7 +268,7 @@ def _gmr_q(game, q, cache, j, after, view, with_variance, mean, var):
     rows = after.shape[0]
     outputs = mean.shape[1] // rows
     for r in range(rows):
-        kernel_view(game.params, after[r], j, view)
+        _input_view(game, q, after[r], j, view)
         if not _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, False, mean[0], var[0],
                         r * outputs):
             _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, True, mean[0], var[0],

@@ -61,6 +61,7 @@ CASES = [
     ("qcp", "coopnav", {}),
     ("qcp", "coopnav", {"admission": {"delta": "variance", "lambda_schedule": "linear"}, "rollout": {"tail": "value"}}),
     ("qcp-q0", "coopnav", {}),
+    ("qcp", "coopnav", {"policy_kwargs": {"view": "team"}}),  # inputs: the team's features, not the agent view
     ("vanilla-uct", "door", {}),
     ("qcp", "door", {"admission": {"random_admission": "each", "threshold": "max"}, "eps_admissible": 0.2,
                      "learning": {"samples": "tree"}}),

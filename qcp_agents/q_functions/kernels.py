@@ -95,6 +95,7 @@ class EnsembleKernel(NamedTuple):
     min_variance: np.ndarray  #: (n,)
     afterstate: bool  #: the inputs are afterstates (one output), not states (one per action)
     view_dim: int  #: D, an agent's input width
+    team_view: bool  #: the inputs are the team features (``view="team"``), not the game's agent view
     weights: tuple  #: layer l: (n * E, in, out) float32
     biases: tuple  #: layer l: (n * E, 1, out) float32
     n_members: int  #: E
@@ -184,6 +185,7 @@ class GMRKernel(NamedTuple):
     prior_variance: np.ndarray  #: (n,)
     afterstate: bool
     view_dim: int
+    team_view: bool  #: the inputs are the team features (``view="team"``), not the game's agent view
     n_members: int  #: 1 (the caches' shapes)
     WT: np.ndarray  #: (n, G, D + 1, C)
     log_norm: np.ndarray  #: (n, G, K)
