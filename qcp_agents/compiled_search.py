@@ -87,6 +87,56 @@ def _keys(game, features, out):
 
 
 @njit
+def _visit(tree, t, features):
+    """Add tree ``t``'s state of ``features`` to the distinct keys its search visited
+    (``tree.visited``: rows ``[t, key...]`` in the order first seen, an open-addressing index over
+    them; both doubled when half full)."""
+    resolution = tree.game.resolution
+    F = features.shape[0]
+    h = np.uint64(1469598103934665603) ^ np.uint64(t)
+    visited = tree.visited
+    key = visited.key
+    for i in range(F):
+        key[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
+        h = (h ^ np.uint64(key[i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+    rows, index = visited.rows[0], visited.index[0]
+    mask = np.uint64(index.shape[0] - 1)
+    slot = np.int64(h & mask)
+    while index[slot] >= 0:
+        r = index[slot]
+        same = rows[r, 0] == t
+        if same:
+            for i in range(F):
+                if rows[r, i + 1] != key[i]:
+                    same = False
+                    break
+        if same:
+            return
+        slot = np.int64((np.uint64(slot) + np.uint64(1)) & mask)
+    n = visited.count[0]
+    rows[n, 0] = t
+    rows[n, 1:] = key
+    index[slot] = n
+    visited.count[0] = n + 1
+    if 2 * (n + 1) >= index.shape[0]:  # half full: double both, and index the rows again
+        capacity = 2 * index.shape[0]
+        grown = np.empty((capacity // 2, rows.shape[1]), dtype=np.int64)
+        grown[:n + 1] = rows[:n + 1]
+        new_index = np.full(capacity, -1, dtype=np.int64)
+        new_mask = np.uint64(capacity - 1)
+        for r in range(n + 1):
+            g = np.uint64(1469598103934665603) ^ np.uint64(grown[r, 0])
+            for i in range(F):
+                g = (g ^ np.uint64(grown[r, i + 1] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+            at = np.int64(g & new_mask)
+            while new_index[at] >= 0:
+                at = np.int64((np.uint64(at) + np.uint64(1)) & new_mask)
+            new_index[at] = r
+        visited.rows[0] = grown
+        visited.index[0] = new_index
+
+
+@njit
 def _replace_at_random(rng, joint, probability, n_actions):
     """Each action of ``joint`` replaced, with ``probability``, by a uniform one, drawn as numpy
     draws it (``rng.random(shape) < p``, then ``rng.integers`` only if any is replaced): the
@@ -380,9 +430,11 @@ def _greedy(means, slot, agent):
 
 # ---------------------------------------------------------------------------------------- roll-outs
 @njit
-def _rollouts(game, q, cache, rng, states, agents, settings):
+def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     """:class:`~qcp_agents.evaluators.RolloutEvaluator`: the value of each state for its agent and
-    the model steps each valuation took."""
+    the model steps each valuation took; every state a roll-out reaches is visited by the tree of
+    its state in ``owners``."""
+    game = tree.game
     n_rollouts, length, gamma, epsilon, tail_value = settings.n_rollouts, settings.rollout_length, settings.gamma, settings.epsilon, settings.tail_value
     means = cache.means
     n_agents, n_actions = means.shape[1], means.shape[2]
@@ -412,6 +464,7 @@ def _rollouts(game, q, cache, rng, states, agents, settings):
         going = 0
         for i in range(n_alive):
             row = alive[i]
+            _visit(tree, owners[row // m], nxt_feats[i])
             steps[row] += 1
             total[row] += discount * (reward[i] * scale if success[i] else reward[i])
         discount *= gamma
@@ -685,6 +738,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         n_alive += not success[r]
     value_states = np.empty((n_alive + n_horizon, states.shape[1]))
     value_agents = np.empty(n_alive + n_horizon, dtype=np.int64)
+    value_owners = np.empty(n_alive + n_horizon, dtype=np.int64)
     alive = np.empty(n_alive, dtype=np.int64)
     k = 0
     for r in range(rows):
@@ -692,12 +746,14 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             alive[k] = r
             value_states[k] = nxt[r]
             value_agents[k] = agents[at[r, 0]]
+            value_owners[k] = at[r, 0]
             k += 1
     for i in range(n_horizon):
         t = horizon[i]
         value_states[n_alive + i] = tree.states[t, cur[t]]
         value_agents[n_alive + i] = agents[t]
-    values, steps = _rollouts(game, q, cache, rng, value_states, value_agents, settings)
+        value_owners[n_alive + i] = t
+    values, steps = _rollouts(tree, q, cache, rng, value_states, value_agents, value_owners, settings)
     tree_steps = tree.simulator_steps
     for k in range(n_alive + n_horizon):
         owner = at[alive[k], 0] if k < n_alive else horizon[k - n_alive]
@@ -716,6 +772,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             a = generated[i, g]
             _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
+            _visit(tree, t, nxt_feats[r])
             child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree.depth[t, node] + 1)
             tree.visits[t, child] = 1
             _add_child(tree, t, node, a, child)
@@ -749,6 +806,7 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
         t, node = at[i, 0], at[i, 1]
         tree.simulator_steps[t] += 1
         _keys(game, nxt_feats[i], key)
+        _visit(tree, t, nxt_feats[i])
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
@@ -824,7 +882,7 @@ def _search(tree, q, cache, rng, rule, settings, agents):
                 for i in range(n_horizon):
                     states[i] = tree.states[horizon[i], cur[horizon[i]]]
                     value_agents[i] = agents[horizon[i]]
-                values, steps = _rollouts(tree.game, q, cache, rng, states, value_agents, settings)
+                values, steps = _rollouts(tree, q, cache, rng, states, value_agents, horizon[:n_horizon], settings)
                 for i in range(n_horizon):
                     tree.simulator_steps[horizon[i]] += steps[i]
                     leaf[horizon[i]] = values[i]
@@ -969,6 +1027,7 @@ class Tree(NamedTuple):
     current: np.ndarray  #: (T,) int64: the node each simulation is at
     game: Game
     expansions: np.ndarray  #: (T,) int64
+    visited: "Visited"  #: the distinct states each tree's transitions produced
 
     @classmethod
     def empty(cls, game: Game, T: int, N: int, S: int, F: int, A: int, n: int) -> "Tree":
@@ -989,7 +1048,39 @@ class Tree(NamedTuple):
                    first_child=none(T, N, A), last_child=none(T, N, A), next_sibling=none(T, N),
                    order=e(T, N, A, dtype=i8), n_order=z(T, N, dtype=i8), n_nodes=z(T, dtype=i8),
                    successor_keys=e(T, N, F, dtype=i8), n_successors=z(T, dtype=i8),
-                   simulator_steps=z(T, dtype=i8), current=z(T, dtype=i8), game=game, expansions=z(T, dtype=i8))
+                   simulator_steps=z(T, dtype=i8), current=z(T, dtype=i8), game=game, expansions=z(T, dtype=i8),
+                   visited=Visited.empty(F))
+
+
+class Visited(NamedTuple):
+    """The distinct state keys of every tree's transitions (``SearchResult.visited_keys``), grown
+    by the search: ``rows[0]`` ``(capacity, 1 + F)`` int64, a row ``[tree, key...]`` per state in the
+    order first seen, ``count[0]`` of them; ``index[0]`` an open-addressing table of row numbers
+    (-1: free). One-element lists, so the search can put grown arrays in their place."""
+
+    rows: object
+    index: object
+    count: np.ndarray
+    key: np.ndarray  #: (F,) int64: scratch, the key being added
+
+    @classmethod
+    def empty(cls, F: int, capacity: int = 1024) -> "Visited":
+        rows, index = _one([np.empty((capacity // 2, 1 + F), dtype=np.int64)]), \
+            _one([np.full(capacity, -1, dtype=np.int64)])
+        return cls(rows, index, np.zeros(1, dtype=np.int64), np.empty(F, dtype=np.int64))
+
+    def keys_of(self, t: int) -> list[bytes]:
+        rows = self.rows[0][:int(self.count[0])]
+        return [row.tobytes() for row in rows[rows[:, 0] == t, 1:]]
+
+
+def _one(items: list):
+    """A list numba can assign to (a typed List), or the Python list without numba."""
+    try:
+        from numba.typed import List
+    except ImportError:  # pragma: no cover
+        return items
+    return List(items)
 
 
 class Cache(NamedTuple):
@@ -1152,7 +1243,7 @@ class CompiledUCTSearch(UCTSearch):
         n_succ = int(tree.n_successors[t])
         keys = [row.tobytes() for row in tree.successor_keys[t, :n_succ]]
         return SearchResult(pv, samples, n_succ, keys, int(tree.simulator_steps[t]), int(tree.expansions[t]),
-                            int(_best_action(tree, t, 0)), summary)
+                            int(_best_action(tree, t, 0)), summary, tree.visited.keys_of(t))
 
 
 def _same_game(a, b) -> bool:

@@ -63,7 +63,9 @@ class RolloutEvaluator(Evaluator):
         self.tail = check_choice("rollout_tail", tail, ROLLOUT_TAILS, ROLLOUT_TAILS)
         self._terminal_scale = 1.0 / (1.0 - gamma)
 
-    def evaluate(self, states, features, agents, policy, rng):
+    def evaluate(self, states, features, agents, policy, rng, visited=None):
+        """``visited``: optional, one :class:`~qcp_agents.uct.VisitedKeys` per state, given the
+        keys of every state its roll-outs reach (the terminal ones too); it changes no draw."""
         m = self.n_rollouts
         states = np.repeat(states, m, axis=0)
         features = np.repeat(features, m, axis=0)
@@ -79,10 +81,15 @@ class RolloutEvaluator(Evaluator):
             discount *= self.gamma
             going = ~step.terminated
             if not going.any():
+                if visited is not None:
+                    self._visit(visited, alive, going, step.states, None)
                 alive = alive[:0]
                 break
+            before = alive
             alive, states = alive[going], step.states[going]
             features = self.model.features(states)
+            if visited is not None:
+                self._visit(visited, before, going, step.states, features)
         if self.tail == "value" and len(alive):  # cut by the cap: the learned value of the rest
             owner = np.repeat(np.asarray(agents), m)[alive]
             q = policy.all_q_means(features)
@@ -92,3 +99,16 @@ class RolloutEvaluator(Evaluator):
         for i in range(1, m):  # in roll-out order, as the compiled search adds them
             value += per_state[:, i]
         return value / m, steps.reshape(-1, m).sum(axis=1)
+
+    def _visit(self, visited, rows, going, states, going_features) -> None:
+        """Give each roll-out's owner (``visited[row // M]``) the key of the state its step
+        reached: the continuing ones from their features (``going_features``), the ended ones
+        from features computed for them alone (the values the search uses stay as they were)."""
+        keys = np.empty((len(rows), self.model.n_features), dtype=np.int64)
+        if going_features is not None:
+            keys[going] = self.model.feature_keys(going_features)
+        if not going.all():
+            keys[~going] = self.model.feature_keys(self.model.features(states[~going]))
+        m = self.n_rollouts
+        for row, key in zip(rows.tolist(), keys):
+            visited[row // m].add(key.tobytes())

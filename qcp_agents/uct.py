@@ -152,13 +152,34 @@ class RootSummary:
 class _Tree:
     """One agent's search tree and its bookkeeping, while a (team) search runs."""
 
-    __slots__ = ("agent", "root", "expanded_keys", "steps", "expansions")
+    __slots__ = ("agent", "root", "expanded_keys", "steps", "expansions", "visited")
 
     def __init__(self, agent: int, root: SearchNode) -> None:
         self.agent, self.root = agent, root
         self.expanded_keys: list[bytes] = []
         self.steps = 0
         self.expansions = 0
+        self.visited = VisitedKeys()  # every state a transition of this tree's search produced
+
+
+class VisitedKeys:
+    """The distinct state keys one search's transitions produced, in the order first seen
+    (``SearchResult.visited_keys``): what a planner counts as the states it visited."""
+
+    __slots__ = ("keys", "_seen")
+
+    def __init__(self) -> None:
+        self.keys: list[bytes] = []
+        self._seen: set[bytes] = set()
+
+    def add(self, key: bytes) -> None:
+        if key not in self._seen:
+            self._seen.add(key)
+            self.keys.append(key)
+
+    def add_rows(self, rows: np.ndarray) -> None:
+        for row in rows:
+            self.add(row.tobytes())
 
 
 @dataclass(frozen=True)
@@ -187,6 +208,9 @@ class UCTSearch:
         self.evaluator = evaluator if evaluator is not None else RolloutEvaluator(
             model, config.n_rollouts, config.rollout_length, config.gamma, config.epsilon, config.rollout_tail)
         self._terminal_scale = 1.0 / (1.0 - config.gamma)
+        # an evaluator that can say which states its valuations visited (the roll-outs' steps):
+        # ``SearchResult.visited_keys`` lists them; another evaluator's are not listed
+        self._records_visits = isinstance(self.evaluator, RolloutEvaluator)
 
     def run(self, root_state: np.ndarray, agent: int, policy: TeamPolicy, rng: np.random.Generator,
             iteration: int = 1) -> SearchResult:
@@ -212,7 +236,7 @@ class UCTSearch:
                 samples = self._tree_edges(root)
             summary = RootSummary(root.admissible, root.prior, root.counts, root.values(), root.team_greedy)
             results.append(SearchResult(pv, samples, len(tree.expanded_keys), tree.expanded_keys, tree.steps,
-                                        tree.expansions, self._best_action(root), summary))
+                                        tree.expansions, self._best_action(root), summary, tree.visited.keys))
         return results
 
     # -------------------------------------------------------------- tree
@@ -274,6 +298,7 @@ class UCTSearch:
             tree.expansions += 1
             for action in generated.tolist():
                 key = self._successor(tree, node, keys[row])
+                tree.visited.add(key)
                 child = self._new_node(step.states[row], features[row], key, float(step.rewards[row]),
                                        bool(step.terminated[row]), node.depth + 1)
                 child.visits = 1
@@ -299,8 +324,12 @@ class UCTSearch:
             leaf_features = np.stack([node.features for _, node in horizon])
             states = leaf_states if states is None else np.concatenate([states, leaf_states])
             features = leaf_features if features is None else np.concatenate([features, leaf_features])
-        values, steps = self.evaluator.evaluate(states, features, [tree.agent for tree in owners], call.policy,
-                                                call.rng)
+        agents = [tree.agent for tree in owners]
+        if self._records_visits:  # the roll-outs' states count as visited too
+            values, steps = self.evaluator.evaluate(states, features, agents, call.policy, call.rng,
+                                                    visited=[tree.visited for tree in owners])
+        else:
+            values, steps = self.evaluator.evaluate(states, features, agents, call.policy, call.rng)
         for tree, n in zip(owners, steps):
             tree.steps += int(n)
         n = len(owners) - len(horizon)
@@ -315,6 +344,7 @@ class UCTSearch:
         for k, (tree, node, action) in enumerate(zip(trees, nodes, actions)):
             tree.steps += 1
             key = keys[k].tobytes()
+            tree.visited.add(key)
             outcomes = node.children.setdefault(action, {})  # new for an action TD-search had not picked yet
             child = outcomes.get(key)
             if child is None:

@@ -37,7 +37,7 @@ def _summary(result):
     root = result.root
     return (result.root_action, result.expanded_states, result.expanded_keys, result.simulator_steps,
             result.nodes_expanded, root.admissible.tolist(), root.prior.tolist(), root.counts.tolist(),
-            root.values.tolist(), root.team_greedy.tolist(), pv, edges)
+            root.values.tolist(), root.team_greedy.tolist(), pv, edges, result.visited_keys)
 
 
 def _both(agent, n_states=4):
@@ -98,7 +98,7 @@ def test_a_planner_learns_the_same_with_either_search():
     reference._search = UCTSearch(reference.game, reference.search_config, reference.rule)
     for agent in agents:
         agent.learn(9)
-    for key in ("new_expanded_states", "new_distinct_states", "simulator_transitions"):
+    for key in ("new_expanded_states", "distinct_states", "new_distinct_states", "simulator_transitions"):
         assert [h[key] for h in agents[0].history] == [h[key] for h in reference.history], key
     assert [h["normalized_reward"] for h in agents[0].history] == [h["normalized_reward"] for h in reference.history]
     np.testing.assert_array_equal(agents[0].datasets[0].targets, reference.datasets[0].targets)
