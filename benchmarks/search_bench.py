@@ -3,7 +3,7 @@
     python -m benchmarks.search_bench [--quick]
 
 1. **search**: simulations/s and model steps/s of the team search (every agent's search from the
-   same state) for Q-CP and vanilla-UCT on CoopNav-3 at the experiment's settings (H = 4, M = 3,
+   same state) for Q-CP, vanilla-UCT and qcp-paper (GMR) on CoopNav-3 at the experiment's settings (H = 4, M = 3,
    C = 0.7, 32 simulations) with ``Q-hat`` after 10 iterations, each state searched with an empty
    Q-hat cache (as after the refit of every team step), by the compiled search the planners use
    (:mod:`qcp_agents.compiled_search`) and by the Python reference (:class:`~qcp_agents.uct.UCTSearch`,
@@ -158,7 +158,8 @@ def search_rows(quick: bool) -> list[dict]:
     n_states = 10 if quick else 40
     n_simulations = 8 if quick else 32
     rows = []
-    agents = {algo: trained(algo, 3 if quick else 10, n_simulations) for algo in ("qcp", "vanilla-uct")}
+    # qcp-paper: the paper's GMR per action (GMMPolicy), whose Q-hat the compiled search computes too
+    agents = {algo: trained(algo, 3 if quick else 10, n_simulations) for algo in ("qcp", "vanilla-uct", "qcp-paper")}
     game = agents["qcp"].game
     states = game.sample_initial_states(np.random.default_rng(1), n_states)
     cfg = agents["qcp"].search_config

@@ -1160,6 +1160,7 @@ class CompiledUCTSearch(UCTSearch):
 
     def __init__(self, model, config, rule, evaluator=None) -> None:
         super().__init__(model, config, rule, evaluator)
+        self._custom_evaluator = evaluator is not None
         self._game = game_of(model) if evaluator is None else None
         self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
         self._cache = None
@@ -1190,10 +1191,26 @@ class CompiledUCTSearch(UCTSearch):
 
     def compiles(self, policy, iteration: int = 1) -> bool:
         """Whether :meth:`run_team` runs compiled for this policy."""
-        if self._game is None or self.rule.compiled(iteration) is None:
-            return False
+        return self.why_python(policy, iteration) is None
+
+    def why_python(self, policy, iteration: int = 1) -> str | None:
+        """Why :meth:`run_team` runs the Python search for this policy (a phrase), or None: it
+        runs compiled."""
+        if self._game is None:
+            if self._custom_evaluator:
+                return "the search has a leaf evaluator of its own"
+            return f"the game {type(self.model).__name__} has no compiled kernel (Scenario.compiled_kernel)"
+        if self.rule.compiled(iteration) is None:
+            return f"the expansion rule {type(self.rule).__name__} has no compiled form (ExpansionRule.compiled)"
         with self._lock:
-            return self._policy_kernel(policy) is not None
+            if self._policy_kernel(policy) is None:
+                return (f"the team policy {type(policy).__name__}'s Q-hat has no compiled kernel "
+                        f"(QPolicy.compiled_kernel)")
+        return None
+
+    def backend(self, policy, iteration: int = 1) -> str:
+        """``"compiled"`` or ``"python"``: the search :meth:`run_team` runs for this policy."""
+        return "python" if self.why_python(policy, iteration) else "compiled"
 
     # ------------------------------------------------------------ the search
     def run_team(self, root_state, policy, rng, iteration=1, agents=None):

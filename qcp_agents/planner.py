@@ -290,6 +290,23 @@ class UCTPlanner(BaseAlgorithm):
         """The search the next team step runs (Q-CP may admit every action for a while)."""
         return self._search
 
+    @property
+    def search_backend(self) -> str | None:
+        """Which search the next iteration runs: ``"compiled"`` (the numba search, for a game with
+        a compiled kernel, a team policy whose Q-hat exports one and a rule with a compiled form)
+        or ``"python"`` (the reference search, the same results at about a fifteenth of the
+        speed); None without an env. :meth:`search_backend_note` says why."""
+        if self._search is None:
+            return None
+        return self._active_search().backend(self.policy, self.iteration + 1)
+
+    def search_backend_note(self) -> str:
+        """One line for a run's log: the search the next iteration runs, and why Python if it is."""
+        if self._search is None:
+            return "search: none (no env)"
+        why = self._active_search().why_python(self.policy, self.iteration + 1)
+        return "search: compiled (numba)" if why is None else f"search: python ({why})"
+
     # ------------------------------------------------------------------ learning
     def learn(self: SelfPlanner, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
               tb_log_name: str | None = None, reset_num_timesteps: bool = True,
@@ -311,6 +328,8 @@ class UCTPlanner(BaseAlgorithm):
         if reset_num_timesteps:
             self._completed_timesteps = 0
         callback.on_training_start(locals(), globals())
+        if self.verbose >= 1:
+            print(self.search_backend_note())
         keep_going = True
         while keep_going and self.num_timesteps < total_timesteps:
             callback.on_rollout_start()

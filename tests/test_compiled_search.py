@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from baselines import make_agent
+from baselines.testing import search_summary
 from qcp_agents.compiled_search import CompiledUCTSearch
 from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
 from qcp_agents.uct import UCTSearch
@@ -30,14 +31,7 @@ def _trained(algo, game, iterations=2, **kw):
     return agent
 
 
-def _summary(result):
-    edges = [(e.features.tolist(), e.action, e.reward, e.next_features.tolist(), e.next_terminal, e.value)
-             for e in result.samples]
-    pv = [(e.features.tolist(), e.action, e.value) for e in result.principal_variation]
-    root = result.root
-    return (result.root_action, result.expanded_states, result.expanded_keys, result.simulator_steps,
-            result.nodes_expanded, root.admissible.tolist(), root.prior.tolist(), root.counts.tolist(),
-            root.values.tolist(), root.team_greedy.tolist(), pv, edges, result.visited_keys)
+_summary = search_summary  # every field of a SearchResult, as plain values
 
 
 def _both(agent, n_states=4):

@@ -27,7 +27,7 @@ import qcp_envs
 from qcp_agents.planner import UCTPlanner
 
 from helpers import ROOT, forget, write_module_blocks
-from baselines.testing import AGENTS_CHECK, check_game
+from baselines.testing import AGENTS_CHECK, PYTHON_CHECK, check_game, compiled_search_is_the_python_search
 from qcp_envs import testing as game_testing
 from qcp_envs.testing import vector_matches_sync as vector_and_sync_agree
 
@@ -204,12 +204,12 @@ def test_register_game_checks_the_module_at_the_call():
 
 def test_check_game_runs_every_check_on_a_third_party_game(game):
     passed = check_game(GAME_ID)
-    assert passed[0] == "gymnasium check_env" and passed[-1] == AGENTS_CHECK
-    assert len(passed) == 11
+    assert passed[0] == "gymnasium check_env" and passed[-2:] == [AGENTS_CHECK, PYTHON_CHECK]
+    assert len(passed) == 12
     with pytest.raises(ValueError, match="not a qcp game"):
         check_game("CartPole-v1")
     # the games' own check is the same list without the agents, and says where they went
-    api_checks = [name for name in passed if name != AGENTS_CHECK]
+    api_checks = passed[:-2]
     assert game_testing.check_game(GAME_ID) == check_game(GAME_ID, smoke=False) == api_checks
     with pytest.raises(TypeError, match="from baselines.testing import check_game"):
         game_testing.check_game(GAME_ID, smoke=True)
@@ -232,6 +232,14 @@ def test_its_kernel_is_its_model(fast_game):
 
     assert check_kernel(qcp_envs.make_model(FAST_ID, length=8))
     assert not check_kernel(qcp_envs.make_model(GAME_ID))  # no kernel: the Python search
+
+
+def test_check_game_s_search_check_runs_the_compiled_search_against_the_python_one(fast_game):
+    assert compiled_search_is_the_python_search(FAST_ID)
+    agent = baselines.make_agent("qcp", FAST_ID, seed=0, n_simulations=4)
+    assert agent.search_backend == "compiled" and agent.search_backend_note() == "search: compiled (numba)"
+    slow = baselines.make_agent("qcp", GAME_ID, seed=0, n_simulations=4)
+    assert slow.search_backend == "python" and "has no compiled kernel" in slow.search_backend_note()
 
 
 def test_a_third_party_kernel_runs_the_compiled_search_with_the_python_search_s_trees(fast_game):

@@ -356,6 +356,9 @@ def _main(argv: list[str] | None = None) -> int:
     bar = not args.no_progress and sys.stdout.isatty()
     if not args.no_progress and not bar:  # a log file sees a line every 5% (a bar would show nothing until the end)
         callbacks.append(ProgressLines(max(1, timesteps // 20), timesteps, name))
+    note = getattr(agent, "search_backend_note", None)
+    if note is not None and getattr(agent, "verbose", 0) < 1:  # a verbose planner says it as it starts
+        print(f"{name}: {note()}")  # which search a planner runs: compiled, or Python and why
     start = time.perf_counter()
     done = team_timesteps(agent)
     if done < timesteps:
