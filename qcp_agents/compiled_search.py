@@ -898,6 +898,9 @@ def _search(tree, q, cache, rng, rule, settings, agents):
 
 @njit
 def _run(tree, q, cache, rng, rule, settings, agents, root):
+    visited = tree.visited  # kept by the search object between its calls: emptied here
+    visited.count[0] = 0
+    visited.index[0][:] = -1
     features = kernel_features(tree.game.params, root.reshape(1, -1))[0]
     key = np.empty(features.shape[0], dtype=np.int64)
     _keys(tree.game, features, key)
@@ -996,6 +999,37 @@ def _edges(tree, t, whole_tree):
     return rows[:k], values_out[:k]
 
 
+@njit
+def _all_edges(tree, whole_tree):
+    """:func:`_edges` of every tree, the principal variation's and (``whole_tree``) the whole
+    tree's, and each tree's :func:`_best_action` at the root, in one call (a call from Python
+    types the whole tree: once per search, not per tree): rows and values concatenated, tree
+    ``t``'s ``[offsets[t], offsets[t + 1])`` (pv) and ``[offsets[T + t], offsets[T + t + 1])``."""
+    T = tree.n_nodes.shape[0]
+    n_actions = tree.admissible.shape[2]
+    capacity = 0
+    for t in range(T):
+        capacity += 2 * (tree.n_nodes[t] * n_actions + 1)
+    rows = np.empty((capacity, 4), dtype=np.int64)
+    values = np.empty(capacity)
+    offsets = np.zeros(2 * T + 1, dtype=np.int64)
+    best = np.empty(T, dtype=np.int64)
+    k = 0
+    for part in range(2):
+        for t in range(T):
+            offsets[part * T + t] = k
+            if part == 1 and not whole_tree:
+                continue
+            r, v = _edges(tree, t, part == 1)
+            rows[k:k + r.shape[0]] = r
+            values[k:k + r.shape[0]] = v
+            k += r.shape[0]
+    offsets[2 * T] = k
+    for t in range(T):
+        best[t] = _best_action(tree, t, 0)
+    return rows[:k], values[:k], offsets, best
+
+
 # ---------------------------------------------------------------------------------------- Python side
 class Tree(NamedTuple):
     """The trees of a team search, one per searching agent ``t``, as arrays over nodes (``N`` per
@@ -1030,7 +1064,8 @@ class Tree(NamedTuple):
     visited: "Visited"  #: the distinct states each tree's transitions produced
 
     @classmethod
-    def empty(cls, game: Game, T: int, N: int, S: int, F: int, A: int, n: int) -> "Tree":
+    def empty(cls, game: Game, T: int, N: int, S: int, F: int, A: int, n: int,
+              visited: "Visited | None" = None) -> "Tree":
         def e(*shape, dtype=np.float64):
             return np.empty(shape, dtype=dtype)
 
@@ -1049,7 +1084,7 @@ class Tree(NamedTuple):
                    order=e(T, N, A, dtype=i8), n_order=z(T, N, dtype=i8), n_nodes=z(T, dtype=i8),
                    successor_keys=e(T, N, F, dtype=i8), n_successors=z(T, dtype=i8),
                    simulator_steps=z(T, dtype=i8), current=z(T, dtype=i8), game=game, expansions=z(T, dtype=i8),
-                   visited=Visited.empty(F))
+                   visited=visited if visited is not None else Visited.empty(F))
 
 
 class Visited(NamedTuple):
@@ -1071,7 +1106,9 @@ class Visited(NamedTuple):
 
     def keys_of(self, t: int) -> list[bytes]:
         rows = self.rows[0][:int(self.count[0])]
-        return [row.tobytes() for row in rows[rows[:, 0] == t, 1:]]
+        mine = np.ascontiguousarray(rows[rows[:, 0] == t, 1:])
+        raw, width = mine.tobytes(), mine.shape[1] * 8
+        return [raw[i:i + width] for i in range(0, len(raw), width)]
 
 
 def _one(items: list):
@@ -1161,6 +1198,7 @@ class CompiledUCTSearch(UCTSearch):
     def __init__(self, model, config, rule, evaluator=None) -> None:
         super().__init__(model, config, rule, evaluator)
         self._custom_evaluator = evaluator is not None
+        self._visited = None  # the visited-state set the compiled searches fill, one at a time
         self._game = game_of(model) if evaluator is None else None
         self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
         self._cache = None
@@ -1227,20 +1265,30 @@ class CompiledUCTSearch(UCTSearch):
         agents = np.array(range(policy.n_agents) if agents is None else agents, dtype=np.int64)
         T, A, n, S = len(agents), policy.n_actions, policy.n_agents, root_state.shape[0]
         N = 1 + cfg.n_simulations * (A + cfg.horizon + 1)
-        tree = Tree.empty(self._game, T, N, S, policy.n_features, A, n)
+        if self._visited is None or self._visited.key.shape[0] != policy.n_features:
+            self._visited = Visited.empty(policy.n_features)  # grown by the searches, reused (under the lock)
+        tree = Tree.empty(self._game, T, N, S, policy.n_features, A, n, self._visited)
         settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
         args = (tree, q, self._cache, rng, rule, settings, agents, root_state)
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
         _run(*args)
-        return [self._result(tree, t) for t in range(T)]
+        edges = _all_edges(tree, self.config.samples == "tree")
+        return [self._result(tree, t, edges) for t in range(T)]
 
     # ------------------------------------------------------------ results, as UCTSearch gives them
-    def _result(self, tree, t) -> SearchResult:
+    def _result(self, tree, t, edges) -> SearchResult:
         features, rewards, terminal = tree.features[t], tree.rewards[t], tree.terminal[t]
         samples, pv = [], []
-        rows, values = _edges(tree, t, self.config.samples == "tree")
+        all_rows, all_values, offsets, best = edges
+        T = len(best)
+
+        def part(whole: bool):
+            lo, hi = offsets[T * whole + t], offsets[T * whole + t + 1]
+            return all_rows[lo:hi], all_values[lo:hi]
+
+        rows, values = part(self.config.samples == "tree")
         if len(rows):
             parents, children = features[rows[:, 0]], features[rows[:, 2]]  # copies: the tree is freed
             for i, (node, action, child, on_pv) in enumerate(rows.tolist()):
@@ -1250,7 +1298,7 @@ class CompiledUCTSearch(UCTSearch):
                 if on_pv:
                     pv.append(edge)
         if self.config.samples == "tree":  # the principal variation apart
-            rows, values = _edges(tree, t, False)
+            rows, values = part(False)
             pv = [Edge(features[node].copy(), action, float(rewards[child]), features[child].copy(),
                        bool(terminal[child]), float(values[i]))
                   for i, (node, action, child, on_pv) in enumerate(rows.tolist()) if on_pv]
@@ -1260,7 +1308,7 @@ class CompiledUCTSearch(UCTSearch):
         n_succ = int(tree.n_successors[t])
         keys = [row.tobytes() for row in tree.successor_keys[t, :n_succ]]
         return SearchResult(pv, samples, n_succ, keys, int(tree.simulator_steps[t]), int(tree.expansions[t]),
-                            int(_best_action(tree, t, 0)), summary, tree.visited.keys_of(t))
+                            int(best[t]), summary, tree.visited.keys_of(t))
 
 
 def _same_game(a, b) -> bool:
