@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from baselines import make_agent
+from baselines.testing import search_summary
 from qcp_agents.compiled_search import CompiledUCTSearch
 from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
 from qcp_agents.uct import UCTSearch
@@ -21,20 +22,16 @@ GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0", "handover"
 
 
 def _trained(algo, game, iterations=2, **kw):
-    policy_kwargs = {"max_steps": 40, "min_steps": 20, **kw.pop("policy_kwargs", {})}
-    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12, policy_kwargs=policy_kwargs, **kw)
+    gmr = algo == "qcp-paper" or kw.get("policy") == "GMMPolicy"  # GMR: no network to cut short
+    policy_kwargs = {**({} if gmr else {"max_steps": 40, "min_steps": 20}), **kw.pop("policy_kwargs", {})}
+    if policy_kwargs:
+        kw["policy_kwargs"] = policy_kwargs
+    agent = make_agent(algo, GAMES[game], seed=0, policy_steps=3, n_simulations=12, **kw)
     agent.learn(agent.policy_steps * iterations)
     return agent
 
 
-def _summary(result):
-    edges = [(e.features.tolist(), e.action, e.reward, e.next_features.tolist(), e.next_terminal, e.value)
-             for e in result.samples]
-    pv = [(e.features.tolist(), e.action, e.value) for e in result.principal_variation]
-    root = result.root
-    return (result.root_action, result.expanded_states, result.expanded_keys, result.simulator_steps,
-            result.nodes_expanded, root.admissible.tolist(), root.prior.tolist(), root.counts.tolist(),
-            root.values.tolist(), root.team_greedy.tolist(), pv, edges)
+_summary = search_summary  # every field of a SearchResult, as plain values
 
 
 def _both(agent, n_states=4):
@@ -58,12 +55,17 @@ CASES = [
     ("qcp", "coopnav", {}),
     ("qcp", "coopnav", {"admission": {"delta": "variance", "lambda_schedule": "linear"}, "rollout": {"tail": "value"}}),
     ("qcp-q0", "coopnav", {}),
+    ("qcp", "coopnav", {"policy_kwargs": {"view": "team"}}),  # inputs: the team's features, not the agent view
     ("vanilla-uct", "door", {}),
     ("qcp", "door", {"admission": {"random_admission": "each", "threshold": "max"}, "eps_admissible": 0.2,
                      "learning": {"samples": "tree"}}),
     ("vanilla-uct", "handover", {"learning": {"samples": "tree"}}),
     ("qcp", "handover", {}),
     ("qcp-q0", "handover", {}),
+    # the paper's GMR: per-action mixtures on the team's state (qcp-paper), and on afterstates
+    ("qcp-paper", "coopnav", {}),
+    ("qcp", "door", {"policy": "GMMPolicy"}),
+    ("qcp-paper", "handover", {"policy_kwargs": {"inputs": "state", "view": "team", "support_radius": 0.5}}),
     # the data-support test: the hand-over's (state inputs, a KD-tree per action), afterstates on the door
     ("qcp", "handover", {"policy_kwargs": {"support_radius": 0.3}, "learning": {"samples": "tree"}}),
     ("qcp", "door", {"policy_kwargs": {"support_radius": 0.3}, "admission": {"threshold": "max"}}),
@@ -90,14 +92,15 @@ def test_a_planner_learns_the_same_with_either_search():
     reference._search = UCTSearch(reference.game, reference.search_config, reference.rule)
     for agent in agents:
         agent.learn(9)
-    for key in ("new_expanded_states", "new_distinct_states", "simulator_transitions"):
+    for key in ("new_expanded_states", "distinct_states", "new_distinct_states", "simulator_transitions"):
         assert [h[key] for h in agents[0].history] == [h[key] for h in reference.history], key
     assert [h["normalized_reward"] for h in agents[0].history] == [h["normalized_reward"] for h in reference.history]
     np.testing.assert_array_equal(agents[0].datasets[0].targets, reference.datasets[0].targets)
 
 
 def test_what_does_not_compile_runs_the_python_search():
-    agent = make_agent("qcp", GAMES["coopnav"], seed=0, n_simulations=6, policy="GMMPolicy")
+    # an ensemble whose variance is its own (not the gap): no compiled Q-hat
+    agent = make_agent("qcp", GAMES["coopnav"], seed=0, n_simulations=6, policy_kwargs={"action_variance": "approximator"})
     search = agent._search
     assert isinstance(search, CompiledUCTSearch) and not search.compiles(agent.policy)
     state = agent.game.initial_state(np.random.default_rng(0))
@@ -115,12 +118,12 @@ def test_the_compiled_support_test_is_the_kd_trees(game, inputs):
     agent = _trained("qcp", game, policy_kwargs={"support_radius": 0.3}, learning={"samples": "tree"})
     policy, search = agent.policy, agent._search
     assert policy.inputs == inputs and search.compiles(policy, agent.iteration + 1)
-    q = search._q_tuple(policy)
+    q = search._policy_kernel(policy)
     near = agent.datasets[0].features[::7]
     far = agent.game.features(agent.game.sample_initial_states(np.random.default_rng(9), 20))
     features = np.concatenate([near, far])
     _, expected = policy.all_q_values(features)
-    got = np.stack([search._cache[3][_team_q(search._game, q, search._cache, np.ascontiguousarray(f), True)]
+    got = np.stack([search._cache.variances[_team_q(search._game, q, search._cache, np.ascontiguousarray(f), True)]
                     for f in features])
     np.testing.assert_array_equal(np.isinf(got), np.isinf(expected))
     assert np.isinf(expected).any() and not np.isinf(expected).all()  # the test decides something here
@@ -175,3 +178,53 @@ def test_ensemble_statistics_are_the_mean_and_the_gap_variance():
     np.testing.assert_allclose(mean, members.mean(axis=0), rtol=1e-12)
     gap = members - members[:, np.arange(7), mean.argmax(axis=1)][:, :, None]
     np.testing.assert_allclose(var, np.maximum(gap.var(axis=0), 1e-6), rtol=1e-9, atol=1e-12)
+
+
+def test_subclasses_keep_the_compiled_search_unless_they_change_the_model():
+    """A subclass of a built-in game, policy or rule that computes the same model keeps its kernel;
+    one that overrides the model (dynamics, a prediction, the admission) gets none, so it runs the
+    Python search rather than a kernel that is no longer its own."""
+    from qcp_agents.expansion import QCPAdmissible
+    from qcp_agents.policies import GMMPolicy, MlpPolicy
+    from qcp_envs.scenarios.coop_nav import CoopNavScenario
+
+    class Renamed(CoopNavScenario):
+        name = "renamed"
+
+    class Moved(CoopNavScenario):
+        def dynamics(self, states, actions):
+            return super().dynamics(states, actions)
+
+    assert Renamed().compiled_kernel() is not None and Moved().compiled_kernel() is None
+
+    class MyPolicy(MlpPolicy):
+        pass
+
+    class OtherPrediction(MlpPolicy):
+        def _predict_team(self, features, variance=True):
+            return super()._predict_team(features, variance)
+
+    game = Renamed()
+    sizes = (game.n_agents, game.n_features, game.n_actions)
+    assert MyPolicy(*sizes, game=game).compiled_kernel() is not None
+    assert OtherPrediction(*sizes, game=game).compiled_kernel() is None
+    assert GMMPolicy(*sizes, game=game).compiled_kernel() is not None  # GMR per action: its row kernel
+
+    class MyRule(QCPAdmissible):
+        name = "mine"
+
+    class Stricter(QCPAdmissible):
+        def admissible(self, mean, variance, rng, iteration):
+            return super().admissible(mean, variance, rng, iteration)[:1]
+
+    assert MyRule().compiled(3) == QCPAdmissible().compiled(3) and Stricter().compiled(3) is None
+    search = CompiledUCTSearch(game, make_agent("qcp", GAMES["coopnav"], seed=0).search_config, MyRule())
+    assert search.compiles(MyPolicy(*sizes, game=game))
+
+
+def test_each_game_s_kernel_is_its_model():
+    from qcp_envs import make_model
+    from qcp_envs.kernels import check_kernel
+
+    for game in GAMES.values():
+        assert check_kernel(make_model(game))

@@ -27,7 +27,7 @@ import qcp_envs
 from qcp_agents.planner import UCTPlanner
 
 from helpers import ROOT, forget, write_module_blocks
-from baselines.testing import AGENTS_CHECK, check_game
+from baselines.testing import AGENTS_CHECK, PYTHON_CHECK, check_game, compiled_search_is_the_python_search
 from qcp_envs import testing as game_testing
 from qcp_envs.testing import vector_matches_sync as vector_and_sync_agree
 
@@ -204,12 +204,71 @@ def test_register_game_checks_the_module_at_the_call():
 
 def test_check_game_runs_every_check_on_a_third_party_game(game):
     passed = check_game(GAME_ID)
-    assert passed[0] == "gymnasium check_env" and passed[-1] == AGENTS_CHECK
-    assert len(passed) == 11
+    assert passed[0] == "gymnasium check_env" and passed[-2:] == [AGENTS_CHECK, PYTHON_CHECK]
+    assert len(passed) == 12
     with pytest.raises(ValueError, match="not a qcp game"):
         check_game("CartPole-v1")
     # the games' own check is the same list without the agents, and says where they went
-    api_checks = [name for name in passed if name != AGENTS_CHECK]
+    api_checks = passed[:-2]
     assert game_testing.check_game(GAME_ID) == check_game(GAME_ID, smoke=False) == api_checks
     with pytest.raises(TypeError, match="from baselines.testing import check_game"):
         game_testing.check_game(GAME_ID, smoke=True)
+
+
+FAST_ID, FAST_MODULE = "my/RendezvousFast-v0", "rendezvous_fast_v0"
+
+
+@pytest.fixture(scope="module")
+def fast_game(game):
+    """The docs' Rendezvous with its own compiled kernel (docs/planning_model.md, "A compiled kernel")."""
+    forget([FAST_MODULE], [FAST_ID])
+    module = importlib.import_module(FAST_MODULE)
+    yield module
+    forget([FAST_MODULE], [FAST_ID])
+
+
+def test_its_kernel_is_its_model(fast_game):
+    from qcp_envs.kernels import check_kernel
+
+    assert check_kernel(qcp_envs.make_model(FAST_ID, length=8))
+    assert not check_kernel(qcp_envs.make_model(GAME_ID))  # no kernel: the Python search
+
+
+def test_check_game_s_search_check_runs_the_compiled_search_against_the_python_one(fast_game):
+    assert compiled_search_is_the_python_search(FAST_ID)
+    agent = baselines.make_agent("qcp", FAST_ID, seed=0, n_simulations=4)
+    assert agent.search_backend == "compiled" and agent.search_backend_note() == "search: compiled (numba)"
+    slow = baselines.make_agent("qcp", GAME_ID, seed=0, n_simulations=4)
+    assert slow.search_backend == "python" and "has no compiled kernel" in slow.search_backend_note()
+
+
+def test_a_third_party_kernel_runs_the_compiled_search_with_the_python_search_s_trees(fast_game):
+    from qcp_agents.compiled_search import CompiledUCTSearch
+    from qcp_agents.uct import UCTSearch
+    from test_compiled_search import _summary
+
+    agent = baselines.make_agent("qcp", FAST_ID, seed=0, policy_steps=3, n_simulations=10)
+    agent.learn(6)
+    search = agent._search
+    assert isinstance(search, CompiledUCTSearch) and search.compiles(agent.policy, agent.iteration + 1)
+    python = UCTSearch(agent.game, agent.search_config, agent.rule)
+    for i, state in enumerate(agent.game.sample_initial_states(np.random.default_rng(1), 4)):
+        got = [_summary(r) for r in search.run_team(state, agent.policy, np.random.default_rng(i), agent.iteration + 1)]
+        assert got == [_summary(r) for r in python.run_team(state, agent.policy, np.random.default_rng(i),
+                                                            agent.iteration + 1)]
+
+
+@pytest.mark.slow
+def test_the_first_compile_says_so_once_and_is_cached(fast_game, game_dir, tmp_path):
+    """In a fresh process with an empty numba cache the first search says on stderr that it
+    compiles; the next process loads it from the cache and says nothing."""
+    script = ("import sys, time; sys.path.insert(0, sys.argv[1]); import rendezvous_fast_v0, baselines; "
+              "agent = baselines.make_agent('qcp', 'my/RendezvousFast-v0', seed=0, policy_steps=2, n_simulations=4); "
+              "t = time.perf_counter(); agent.learn(4); print(time.perf_counter() - t)")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    runs = [subprocess.run([sys.executable, "-c", script, str(game_dir)], capture_output=True, text=True, env=env,
+                           timeout=1200, cwd=str(ROOT)) for _ in range(2)]
+    for run in runs:
+        assert run.returncode == 0, run.stderr[-2000:]
+    first, second = (run.stderr.count("compiling the search for FastRendezvous") for run in runs)
+    assert (first, second) == (1, 0), runs[0].stderr[-2000:]
