@@ -69,6 +69,11 @@ _RENAMED_METRICS = {"explored_states": "expanded_states", "new_states": "new_exp
                     "simulator_steps": "simulator_transitions"}
 
 
+def _naming(exc: ModelFileError, name) -> ModelFileError:
+    """``exc`` if its message names the file ``name``, else the same message prefixed with it."""
+    return exc if str(name) in str(exc) else ModelFileError(f"cannot load {name!r}: {exc}")
+
+
 def _upgrade_metrics(attributes: dict[str, Any]) -> dict[str, Any]:
     """A format-2 or -3 planner's counters and history under today's metric names. What those
     versions did not count is NaN: CPU seconds, and the distinct states (their ``distinct_states``
@@ -605,8 +610,8 @@ class UCTPlanner(BaseAlgorithm):
             q_states = decode(document["q_functions"], arrays)
             datasets = decode(document["datasets"], arrays)
             distinct = decode(document["distinct_states" if document["format"] == FORMAT_TAG else "explored"], arrays)
-        except ModelFileError:
-            raise
+        except ModelFileError as exc:  # the decoders' own errors do not know the file's name
+            raise _naming(exc, name) from None
         except Exception as exc:  # whatever the file's contents break: the file's fault, named
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} "
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
@@ -616,8 +621,8 @@ class UCTPlanner(BaseAlgorithm):
             model.policy.load_state_dict(q_states)
             for agent, dataset in enumerate(model.datasets):  # where Q-hat has data (support_radius), from the data
                 model.policy.update_support(agent, dataset.features, dataset.actions)
-        except ModelFileError:
-            raise
+        except ModelFileError as exc:
+            raise _naming(exc, name) from None
         except Exception as exc:
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} "
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None

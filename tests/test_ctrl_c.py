@@ -65,7 +65,8 @@ def test_ctrl_c_saves_the_last_completed_iteration_and_says_so(tmp_path, signals
     while len(lines) < 3:  # a progress line per 20 timesteps: let 30 iterations complete
         line = proc.stdout.readline()
         assert line, f"train ended early: {proc.stderr.read()}"
-        lines.append(line)
+        if " timesteps (" in line:  # not the line saying which search runs
+            lines.append(line)
     shown = _progress_steps(lines[-1])
     time.sleep(delay)  # somewhere in an iteration, its commit, or a snapshot of it
     err = _interrupt(proc, signals, gap)
@@ -108,7 +109,8 @@ def test_ctrl_c_twice_saves_an_sb3_learner_as_it_is(tmp_path):
     while len(lines) < 2:
         line = proc.stdout.readline()
         assert line, f"train ended early: {proc.stderr.read()}"
-        lines.append(line)
+        if " timesteps (" in line:  # not the line saying which search runs
+            lines.append(line)
     shown = _progress_steps(lines[-1])
     err = _interrupt(proc, 2, 0.003)
     assert proc.returncode == 130, (proc.returncode, err)

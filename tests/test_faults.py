@@ -20,6 +20,7 @@ import pandas as pd
 import pytest
 
 from eval.files import is_timing_column
+from qcp_envs.metrics import REWARD_CURVES, TAGS
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
@@ -181,8 +182,10 @@ def _scalars(run_dir: pathlib.Path) -> dict[str, list[tuple[int, float]]]:
     assert len(folders) == 1, sorted(folders)
     acc = EventAccumulator(str(folders.pop()), purge_orphaned_data=False)
     acc.Reload()
+    measured = {TAGS[m] for m in TAGS if is_timing_column(m)} | {REWARD_CURVES[m] for m in REWARD_CURVES
+                                                                if is_timing_column(m)}  # durations, CPU
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
-            if "time" not in tag}
+            if tag not in measured and "time" not in tag}
 
 
 def _kill_in_checkpoint_write(args: list[str], k: int) -> bool:

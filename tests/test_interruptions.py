@@ -49,7 +49,8 @@ def test_ctrl_c_saves_the_last_iteration_and_says_how_to_resume(tmp_path):
     while len(lines) < 3:  # a progress line per 2 timesteps: let 3 iterations complete
         line = proc.stdout.readline()
         assert line, f"train ended early: {proc.stderr.read()}"
-        lines.append(line)
+        if " timesteps (" in line:  # not the line saying which search runs
+            lines.append(line)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err

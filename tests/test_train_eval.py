@@ -103,7 +103,7 @@ def test_quick_pipeline_end_to_end(quick):
             lo, hi = t["ci95"]
             assert lo <= hi and t["seeds"] == seeds and t["verdict"] in ("HELD", "NOT HELD", "INCONCLUSIVE")
     stdout = (quick / "_stdout.txt").read_text()
-    assert sum(stdout.count(f"{v}]") for v in ("HELD", "INCONCLUSIVE")) == 12
+    assert sum(stdout.count(f"{v}]") for v in ("HELD", "INCONCLUSIVE")) == len(claims)  # one line per claim, qcp-paper's too (NOT HELD] ends in HELD])
     # a quick run says what it is in the first line of its reports
     for name in ("results.md", "claims.md"):
         text_lines = [line for line in (quick / name).read_text().splitlines() if line.strip()]
@@ -496,8 +496,10 @@ def test_a_missing_extra_is_named_with_its_pip_install(tmp_path):
 def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path):
     proc = subprocess.Popen([sys.executable, *_train_args(tmp_path, "--timesteps", "15")], cwd=ROOT, env=SUBPROCESS_ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    first = proc.stdout.readline()  # a pipe, not a terminal: no bar, a line per 5% of the budget
+    said = proc.stdout.readline()  # which search runs, then (a pipe, not a terminal: no bar) a line per 5%
+    first = proc.stdout.readline()
     running = proc.poll() is None
+    assert said.startswith("qcp_DoorPassing-v0_s3: search: compiled"), said
     rest = proc.stdout.read()
     assert proc.wait(timeout=240) == 0
     assert first.startswith("qcp_DoorPassing-v0_s3: 3/15 timesteps (20%), 1 iterations, normalized reward"), first
