@@ -87,21 +87,52 @@ def _keys(game, features, out):
 
 
 @njit
-def _visit(tree, t, features):
-    """Add tree ``t``'s state of ``features`` to the distinct keys its search visited
-    (``tree.visited``: rows ``[t, key...]`` in the order first seen, an open-addressing index over
-    them; both doubled when half full)."""
-    resolution = tree.game.resolution
-    F = features.shape[0]
+def _visited_hash(t, key):
     h = np.uint64(1469598103934665603) ^ np.uint64(t)
-    visited = tree.visited
-    key = visited.key
+    for i in range(key.shape[0]):
+        h = (h ^ np.uint64(key[i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+    return h
+
+
+@njit
+def _reserve(visited, extra):
+    """Room in ``visited`` (the distinct keys the trees' transitions produced: rows ``[t, key...]``
+    in the order first seen, an open-addressing index over them) for ``extra`` more rows with the
+    index under half full: grown (doubled until so, and indexed again) before a batch of
+    :func:`_visit` calls, which then take its arrays and never grow them. Returns its rows and
+    index (``visited.rows[0]``, ``visited.index[0]``: a typed List's item is read once a batch,
+    not once a state)."""
+    rows, index = visited.rows[0], visited.index[0]
+    n = visited.count[0]
+    if 2 * (n + extra) < index.shape[0]:
+        return rows, index
+    capacity = index.shape[0]
+    while 2 * (n + extra) >= capacity:
+        capacity *= 2
+    grown = np.empty((capacity // 2, rows.shape[1]), dtype=np.int64)
+    grown[:n] = rows[:n]
+    new_index = np.full(capacity, -1, dtype=np.int64)
+    new_mask = np.uint64(capacity - 1)
+    for r in range(n):
+        at = np.int64(_visited_hash(grown[r, 0], grown[r, 1:]) & new_mask)
+        while new_index[at] >= 0:
+            at = np.int64((np.uint64(at) + np.uint64(1)) & new_mask)
+        new_index[at] = r
+    visited.rows[0] = grown
+    visited.index[0] = new_index
+    return grown, new_index
+
+
+@njit
+def _visit(rows, index, count, key, resolution, t, features):
+    """Add tree ``t``'s state of ``features`` to the distinct keys its search visited, in the
+    arrays :func:`_reserve` returned (``count`` ``(1,)``, ``key`` ``(F,)`` scratch); plain arrays,
+    not the tree: a call that takes the tree's struct pays its reference counts."""
+    F = features.shape[0]
     for i in range(F):
         key[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
-        h = (h ^ np.uint64(key[i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
-    rows, index = visited.rows[0], visited.index[0]
     mask = np.uint64(index.shape[0] - 1)
-    slot = np.int64(h & mask)
+    slot = np.int64(_visited_hash(t, key) & mask)
     while index[slot] >= 0:
         r = index[slot]
         same = rows[r, 0] == t
@@ -113,27 +144,11 @@ def _visit(tree, t, features):
         if same:
             return
         slot = np.int64((np.uint64(slot) + np.uint64(1)) & mask)
-    n = visited.count[0]
+    n = count[0]
     rows[n, 0] = t
     rows[n, 1:] = key
     index[slot] = n
-    visited.count[0] = n + 1
-    if 2 * (n + 1) >= index.shape[0]:  # half full: double both, and index the rows again
-        capacity = 2 * index.shape[0]
-        grown = np.empty((capacity // 2, rows.shape[1]), dtype=np.int64)
-        grown[:n + 1] = rows[:n + 1]
-        new_index = np.full(capacity, -1, dtype=np.int64)
-        new_mask = np.uint64(capacity - 1)
-        for r in range(n + 1):
-            g = np.uint64(1469598103934665603) ^ np.uint64(grown[r, 0])
-            for i in range(F):
-                g = (g ^ np.uint64(grown[r, i + 1] & 0xFFFFFFFF)) * np.uint64(1099511628211)
-            at = np.int64(g & new_mask)
-            while new_index[at] >= 0:
-                at = np.int64((np.uint64(at) + np.uint64(1)) & new_mask)
-            new_index[at] = r
-        visited.rows[0] = grown
-        visited.index[0] = new_index
+    count[0] = n + 1
 
 
 @njit
@@ -359,14 +374,18 @@ def _mark_unsupported(game, q, cache, j, after, view, var):
 
 
 @njit
-def _team_q(game, q, cache, features, with_variance):
-    """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
-    (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
-    fitted, prior_var, afterstate, view_dim = q.fitted, q.prior_variance, q.afterstate, q.view_dim
-    keys, used, means, variances, has_var, count = cache.keys, cache.used, cache.means, cache.variances, cache.has_variance, cache.count
-    n_agents, n_actions = means.shape[1], means.shape[2]
+def _cached_slot(keys, used, has_var, resolution, features, with_variance):
+    """The slot of the Q-hat cache by state holding ``features`` (with its variance if
+    ``with_variance``), or ``-1 - slot`` of the slot to fill (a free one, or the state's own
+    without a variance): the lookup of :func:`_team_q` on the cache's arrays alone, which the
+    roll-outs call once a state and step (a call that takes the kernels' structs pays their
+    reference counts)."""
     capacity = used.shape[0]
-    slot = np.int64(_hash(game, features) & np.uint64(capacity - 1))
+    h = np.uint64(1469598103934665603)
+    for i in range(features.shape[0]):
+        key = np.int64(np.floor(features[i] / resolution[i] + 0.5))
+        h = (h ^ np.uint64(key & 0xFFFFFFFF)) * np.uint64(1099511628211)
+    slot = np.int64(h & np.uint64(capacity - 1))
     while used[slot]:
         same = True
         for i in range(features.shape[0]):
@@ -378,6 +397,26 @@ def _team_q(game, q, cache, features, with_variance):
                 return slot
             break
         slot = (slot + 1) & (capacity - 1)
+    return -1 - slot
+
+
+@njit
+def _team_q(game, q, cache, features, with_variance):
+    """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
+    (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
+    slot = _cached_slot(cache.keys, cache.used, cache.has_variance, game.resolution, features, with_variance)
+    if slot >= 0:
+        return slot
+    return _fill_team_q(game, q, cache, features, with_variance, -1 - slot)
+
+
+@njit
+def _fill_team_q(game, q, cache, features, with_variance, slot):
+    """:func:`_team_q`'s miss: every agent's Q-hat at ``features`` into ``slot``."""
+    fitted, prior_var, afterstate, view_dim = q.fitted, q.prior_variance, q.afterstate, q.view_dim
+    keys, used, means, variances, has_var, count = cache.keys, cache.used, cache.means, cache.variances, cache.has_variance, cache.count
+    n_agents, n_actions = means.shape[1], means.shape[2]
+    capacity = used.shape[0]
     if not used[slot]:
         if count[0] + 1 > capacity // 2:  # full: start again, as the policy's cache does
             used[:] = False
@@ -435,6 +474,7 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     the model steps each valuation took; every state a roll-out reaches is visited by the tree of
     its state in ``owners``."""
     game = tree.game
+    visited, resolution = tree.visited, game.resolution
     n_rollouts, length, gamma, epsilon, tail_value = settings.n_rollouts, settings.rollout_length, settings.gamma, settings.epsilon, settings.tail_value
     means = cache.means
     n_agents, n_actions = means.shape[1], means.shape[2]
@@ -453,18 +493,22 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     alive = np.arange(R)
     n_alive = R
     discount = 1.0
+    ckeys, cused, chas_var = cache.keys, cache.used, cache.has_variance
     for _ in range(np.int64(length)):
         joint = np.empty((n_alive, n_agents), dtype=np.int64)
         for i in range(n_alive):
-            slot = _team_q(game, q, cache, feats[i], False)
+            slot = _cached_slot(ckeys, cused, chas_var, resolution, feats[i], False)
+            if slot < 0:
+                slot = _fill_team_q(game, q, cache, feats[i], False, -1 - slot)
             for j in range(n_agents):
                 joint[i, j] = _greedy(means, slot, j)
         _replace_at_random(rng, joint, epsilon, n_actions)
         nxt, nxt_feats, reward, success = _step(game, rng, cur[:n_alive], joint)
         going = 0
+        vrows, vindex = _reserve(visited, n_alive)
         for i in range(n_alive):
             row = alive[i]
-            _visit(tree, owners[row // m], nxt_feats[i])
+            _visit(vrows, vindex, visited.count, visited.key, resolution, owners[row // m], nxt_feats[i])
             steps[row] += 1
             total[row] += discount * (reward[i] * scale if success[i] else reward[i])
         discount *= gamma
@@ -762,6 +806,8 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         returns[alive[k]] += gamma * values[k]
     key = np.empty(tree.keys.shape[2], dtype=np.int64)
     node_values = np.empty(n_actions)
+    visited = tree.visited
+    vrows, vindex = _reserve(visited, rows)
     r = 0
     for i in range(n_expand):
         t = expand[i]
@@ -772,7 +818,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             a = generated[i, g]
             _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
-            _visit(tree, t, nxt_feats[r])
+            _visit(vrows, vindex, visited.count, visited.key, game.resolution, t, nxt_feats[r])
             child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree.depth[t, node] + 1)
             tree.visits[t, child] = 1
             _add_child(tree, t, node, a, child)
@@ -802,11 +848,13 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
     nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
     key = np.empty(tree.keys.shape[2], dtype=np.int64)
     children = np.empty(n_going, dtype=np.int64)
+    visited = tree.visited
+    vrows, vindex = _reserve(visited, n_going)
     for i in range(n_going):
         t, node = at[i, 0], at[i, 1]
         tree.simulator_steps[t] += 1
         _keys(game, nxt_feats[i], key)
-        _visit(tree, t, nxt_feats[i])
+        _visit(vrows, vindex, visited.count, visited.key, game.resolution, t, nxt_feats[i])
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
@@ -897,7 +945,30 @@ def _search(tree, q, cache, rng, rule, settings, agents):
 
 
 @njit
+def _clear(tree):
+    """The trees as :meth:`Tree.empty` makes them, for the next search: the nodes the last one
+    used (the rest were never written) set again to what the later searches read of a new node."""
+    for t in range(tree.n_nodes.shape[0]):
+        used = tree.n_nodes[t]
+        tree.n_admissible[t, :used] = 0
+        tree.prior[t, :used] = 0.0
+        tree.greedy[t, :used] = 0
+        tree.counts[t, :used] = 0.0
+        tree.sums[t, :used] = 0.0
+        tree.first_child[t, :used] = -1
+        tree.last_child[t, :used] = -1
+        tree.next_sibling[t, :used] = -1
+        tree.n_order[t, :used] = 0
+    tree.n_nodes[:] = 0
+    tree.n_successors[:] = 0
+    tree.simulator_steps[:] = 0
+    tree.current[:] = 0
+    tree.expansions[:] = 0
+
+
+@njit
 def _run(tree, q, cache, rng, rule, settings, agents, root):
+    _clear(tree)  # the trees are kept by the search object between its calls
     visited = tree.visited  # kept by the search object between its calls: emptied here
     visited.count[0] = 0
     visited.index[0][:] = -1
@@ -1199,6 +1270,9 @@ class CompiledUCTSearch(UCTSearch):
         super().__init__(model, config, rule, evaluator)
         self._custom_evaluator = evaluator is not None
         self._visited = None  # the visited-state set the compiled searches fill, one at a time
+        self._tree = self._tree_shape = None  # the trees, reused by the searches
+        self._types: dict = {}  # argument name -> (the argument, its numba type): see _call
+        self._entries: dict = {}  # the ids of a function and its argument types -> its compiled entry point
         self._game = game_of(model) if evaluator is None else None
         self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
         self._cache = None
@@ -1267,15 +1341,48 @@ class CompiledUCTSearch(UCTSearch):
         N = 1 + cfg.n_simulations * (A + cfg.horizon + 1)
         if self._visited is None or self._visited.key.shape[0] != policy.n_features:
             self._visited = Visited.empty(policy.n_features)  # grown by the searches, reused (under the lock)
-        tree = Tree.empty(self._game, T, N, S, policy.n_features, A, n, self._visited)
+        shape = (T, N, S, policy.n_features, A, n)
+        if self._tree is None or self._tree_shape != shape or self._tree.visited is not self._visited:
+            # kept for the next searches (under the lock), emptied by the search: allocated and typed once
+            self._tree = Tree.empty(self._game, T, N, S, policy.n_features, A, n, self._visited)
+            self._tree_shape = shape
+        tree = self._tree
         settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
         args = (tree, q, self._cache, rng, rule, settings, agents, root_state)
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
-        _run(*args)
-        edges = _all_edges(tree, self.config.samples == "tree")
+        self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None))
+        whole = self.config.samples == "tree"
+        edges = self._call(_all_edges, (tree, whole), ("tree", None))
         return [self._result(tree, t, edges) for t in range(T)]
+
+    def _call(self, function, args, held):
+        """``function(*args)`` through its compiled entry point for these arguments' types, the types
+        of the long-lived ones (``held``: the trees, the kernels, the caches) computed once: numba's
+        dispatcher types every argument on every call, and typing the trees' and kernels' named
+        tuples of arrays cost a quarter of a millisecond a call. A signature not yet compiled goes
+        through the dispatcher (which compiles or loads it)."""
+        if not hasattr(function, "overloads"):  # not numba's (no numba)
+            return function(*args)
+        types = []
+        for arg, name in zip(args, held):
+            if name is None:
+                types.append(function.typeof_pyval(arg))
+                continue
+            known = self._types.get(name)
+            if known is None or not _same_object(known[0], arg):
+                known = (arg, function.typeof_pyval(arg))
+                self._types[name] = known
+            types.append(known[1])
+        key = (id(function), *map(id, types))  # numba's types are interned: hashing them walks them
+        entry = self._entries.get(key)
+        if entry is None:
+            compiled = function.overloads.get(tuple(types))
+            if compiled is None:
+                return function(*args)
+            entry = self._entries[key] = (function, tuple(types), compiled.entry_point)  # holds what the ids name
+        return entry[2](*args)
 
     # ------------------------------------------------------------ results, as UCTSearch gives them
     def _result(self, tree, t, edges) -> SearchResult:
@@ -1290,7 +1397,7 @@ class CompiledUCTSearch(UCTSearch):
 
         rows, values = part(self.config.samples == "tree")
         if len(rows):
-            parents, children = features[rows[:, 0]], features[rows[:, 2]]  # copies: the tree is freed
+            parents, children = features[rows[:, 0]], features[rows[:, 2]]  # copies: the trees are reused
             for i, (node, action, child, on_pv) in enumerate(rows.tolist()):
                 edge = Edge(parents[i], action, float(rewards[child]), children[i], bool(terminal[child]),
                             float(values[i]))
@@ -1309,6 +1416,16 @@ class CompiledUCTSearch(UCTSearch):
         keys = [row.tobytes() for row in tree.successor_keys[t, :n_succ]]
         return SearchResult(pv, samples, n_succ, keys, int(tree.simulator_steps[t]), int(tree.expansions[t]),
                             int(best[t]), summary, tree.visited.keys_of(t))
+
+
+def _same_object(known, arg) -> bool:
+    """Whether ``arg`` has ``known``'s numba type for sure: it is ``known``, or a tuple of the same
+    class whose items are the same scalars of the same types (a rule's or settings' values)."""
+    if known is arg:
+        return True
+    if type(known) is not type(arg) or not isinstance(arg, tuple) or len(known) != len(arg):
+        return False
+    return all(type(a) is type(b) and isinstance(a, (bool, int, float)) and a == b for a, b in zip(known, arg))
 
 
 def _same_game(a, b) -> bool:
