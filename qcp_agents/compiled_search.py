@@ -203,13 +203,14 @@ def _row_hash(agent, row):
 
 
 @njit
-def _within_radius(q, tree, x):
+def _within_radius(radius, meta, points, order, nodes, low, high, tree, x):
     """Whether some input of the fitted-data KD-tree ``tree`` lies within ``support_radius`` of
     ``x`` (already scaled): a walk over scikit-learn's own tree arrays (exported by
     :meth:`CompiledUCTSearch._support_arrays`), whose distances it computes as the tree computes
     them, so ``not within`` is exactly ``tree.query(x)[0] > r``. A box is skipped only when it is
-    clearly farther than ``r``; every point is then checked exactly."""
-    radius, meta, points, order, nodes, low, high = q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes, q.support_low, q.support_high
+    clearly farther than ``r``; every point is then checked exactly. It takes the policy kernel's
+    ``support_*`` arrays, not the kernel: a call that takes a struct of arrays pays a reference
+    count for each of them, twice."""
     if meta[tree, 2] == 0:  # no data for this group: nothing supports it
         return False
     first = meta[tree, 1]
@@ -249,12 +250,10 @@ def _within_radius(q, tree, x):
 
 
 @njit
-def _member_outputs(q, cache, agent, view):
-    """The slot of the row cache holding agent ``agent``'s members' outputs (target units) for the
-    input row ``view``: a game's views repeat across states (CoopNav-3's offsets to the targets
-    take 49 values), and a row's outputs do not depend on the batch it is computed in."""
-    weights, biases, n_members, s_mean, s_std, q_mean, q_std = q.weights, q.biases, q.n_members, q.s_mean, q.s_std, q.q_mean, q.q_std
-    rkeys, rused, rvals, rcount = cache.row_keys, cache.row_used, cache.row_values, cache.row_count
+def _row_slot(rkeys, rused, agent, view):
+    """The slot of the row cache holding agent ``agent``'s members' outputs for the input row
+    ``view``, or ``-1 - slot`` of the free slot to fill (the lookup of :func:`_member_outputs` on
+    the cache's arrays alone)."""
     capacity = rused.shape[0]
     D = view.shape[0]
     slot = np.int64(_row_hash(agent, view) & np.uint64(capacity - 1))
@@ -267,6 +266,19 @@ def _member_outputs(q, cache, agent, view):
         if same:
             return slot
         slot = (slot + 1) & (capacity - 1)
+    return -1 - slot
+
+
+@njit
+def _member_outputs(q, cache, agent, view, slot):
+    """Fill the free slot ``slot`` (:func:`_row_slot`) of the row cache with agent ``agent``'s
+    members' outputs (target units) for the input row ``view``; returns the slot (another one if
+    the cache was emptied): a game's views repeat across states (CoopNav-3's offsets to the
+    targets take 49 values), and a row's outputs do not depend on the batch it is computed in."""
+    weights, biases, n_members, s_mean, s_std, q_mean, q_std = q.weights, q.biases, q.n_members, q.s_mean, q.s_std, q.q_mean, q.q_std
+    rkeys, rused, rvals, rcount = cache.row_keys, cache.row_used, cache.row_values, cache.row_count
+    capacity = rused.shape[0]
+    D = view.shape[0]
     if rcount[0] + 1 > capacity // 2:
         rused[:] = False
         rcount[0] = 0
@@ -291,18 +303,20 @@ def _member_outputs(q, cache, agent, view):
         for d in range(D):
             scaled[d] = view[d] / q.support_scale[agent, d]
         for group in range(groups):
-            far[slot, group] = not _within_radius(q, agent * groups + group, scaled)
+            far[slot, group] = not _within_radius(q.support_radius, q.support_meta, q.support_points, q.support_order,
+                                                  q.support_nodes, q.support_low, q.support_high,
+                                                  agent * groups + group, scaled)
     return slot
 
 
 @njit
-def _input_view(game, q, features, j, out):
+def _input_view(params, team_view, features, j, out):
     """Agent ``j``'s approximator input of team ``features``: the game's agent view, or the team
     features themselves for a policy with ``view="team"`` (``QPolicy._view``)."""
-    if q.team_view:
+    if team_view:
         out[:] = features
     else:
-        kernel_view(game.params, features, j, out)
+        kernel_view(params, features, j, out)
 
 
 @njit
@@ -313,10 +327,12 @@ def _ensemble_q(game, q, cache, j, after, view, with_variance, mean, var):
     rows, n_actions = after.shape[0], mean.shape[1]
     outputs = n_actions // rows
     members = np.empty((q.n_members, 1, n_actions))
-    rvals, far = cache.row_values, cache.row_far
+    rvals, far, rkeys, rused, params, team_view = cache.row_values, cache.row_far, cache.row_keys, cache.row_used, game.params, q.team_view
     for r in range(rows):
-        _input_view(game, q, after[r], j, view)
-        row = _member_outputs(q, cache, j, view)
+        _input_view(params, team_view, after[r], j, view)
+        row = _row_slot(rkeys, rused, j, view)
+        if row < 0:
+            row = _member_outputs(q, cache, j, view, -1 - row)
         for e in range(q.n_members):
             for k in range(outputs):
                 members[e, 0, r * outputs + k] = rvals[row, e, k]
@@ -333,7 +349,7 @@ def _gmr_q(game, q, cache, j, after, view, with_variance, mean, var):
     rows = after.shape[0]
     outputs = mean.shape[1] // rows
     for r in range(rows):
-        _input_view(game, q, after[r], j, view)
+        _input_view(game.params, q.team_view, after[r], j, view)
         if not _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, False, mean[0], var[0],
                         r * outputs):
             _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, True, mean[0], var[0],
@@ -344,7 +360,9 @@ def _gmr_q(game, q, cache, j, after, view, with_variance, mean, var):
             for d in range(view.shape[0]):
                 scaled[d] = view[d] / q.support_scale[j, d]
             for group in range(groups):
-                cache.row_unsupported[r + group] = not _within_radius(q, j * groups + group, scaled)
+                cache.row_unsupported[r + group] = not _within_radius(
+                    q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes,
+                    q.support_low, q.support_high, j * groups + group, scaled)
 
 
 def agent_q(game, q, cache, j, after, view, with_variance, mean, var):
@@ -357,20 +375,9 @@ if _overload is not None:  # pragma: no branch
     @_overload(agent_q)
     def _agent_q(game, q, cache, j, after, view, with_variance, mean, var):
         impl = {GMRKernel: _gmr_q, EnsembleKernel: _ensemble_q}.get(getattr(q, "instance_class", None))
-        if impl is None:
-            return None
-
-        def run(game, q, cache, j, after, view, with_variance, mean, var):
-            impl(game, q, cache, j, after, view, with_variance, mean, var)
-        return run
-
-
-@njit
-def _mark_unsupported(game, q, cache, j, after, view, var):
-    """Infinite variance for the actions :func:`agent_q` found without data near their input row."""
-    for a in range(var.shape[1]):
-        if cache.row_unsupported[a]:
-            var[0, a] = np.inf
+        # its Python function, compiled as the overload: a wrapper calling it would be one more call
+        # taking the kernels' structs (a reference count for each of their arrays, twice)
+        return None if impl is None else getattr(impl, "py_func", impl)
 
 
 @njit
@@ -450,7 +457,10 @@ def _fill_team_q(game, q, cache, features, with_variance, slot):
             kernel_step(game.params, states, joint, after, reward, success)
         agent_q(game, q, cache, j, after, view, with_variance, mean, var)
         if with_variance and q.support_active[j]:  # no data near an action's input: infinite variance (admitted)
-            _mark_unsupported(game, q, cache, j, after, view, var)
+            unsupported = cache.row_unsupported
+            for a in range(n_actions):
+                if unsupported[a]:
+                    var[0, a] = np.inf
         means[slot, j] = mean[0]
         if with_variance:
             variances[slot, j] = var[0]
