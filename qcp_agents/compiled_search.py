@@ -372,11 +372,12 @@ def agent_q(game, q, cache, j, after, view, with_variance, mean, var):
 
 
 if _overload is not None:  # pragma: no branch
-    @_overload(agent_q)
+    @_overload(agent_q, inline="always")
     def _agent_q(game, q, cache, j, after, view, with_variance, mean, var):
         impl = {GMRKernel: _gmr_q, EnsembleKernel: _ensemble_q}.get(getattr(q, "instance_class", None))
-        # its Python function, compiled as the overload: a wrapper calling it would be one more call
-        # taking the kernels' structs (a reference count for each of their arrays, twice)
+        # its Python function, inlined into the caller by numba: a call taking the kernels' structs
+        # pays a reference count for each of their arrays, twice (1.7 us a call on the hand-over,
+        # where every roll-out state misses the caches)
         return None if impl is None else getattr(impl, "py_func", impl)
 
 
