@@ -185,7 +185,8 @@ def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
     try:
         frame = pd.read_csv(io.StringIO(raw.decode("utf-8")))
     except (UnicodeDecodeError, ValueError, pd.errors.ParserError) as exc:
-        raise DamagedRunFile(f"{path}: not a readable CSV ({type(exc).__name__}: {str(exc)[:80]})") from None
+        reason = " ".join(str(exc).split())[:80]  # one line: pandas' messages end in a newline
+        raise DamagedRunFile(f"{path}: not a readable CSV ({type(exc).__name__}: {reason})") from None
     missing = [c for c in REQUIRED_COLUMNS if c not in frame]
     if frame.empty or missing:
         raise DamagedRunFile(f"{path}: {'no rows' if frame.empty else f'no column {missing[0]!r}'}")

@@ -40,3 +40,17 @@ def test_a_damaged_run_csv_does_not_verify(quick, tmp_path, how, with_record):
     damage_run_csv(path, how)
     with pytest.raises(DamagedRunFile, match="seed101.csv" if with_record else "seed101.csv: no checksum record"):
         verify_run_csv(path, spec)
+
+
+def test_an_unparsable_run_csv_is_one_line_naming_it(tmp_path):
+    """pandas' tokenizer messages end in a newline; the error quotes them on one line."""
+    import hashlib
+
+    path = tmp_path / "seed0.csv"
+    raw = b"iteration,timesteps\n1,2\n3,4,5\n"  # a row with one field too many
+    path.write_bytes(raw)
+    checksum_path(path).write_text(f"{hashlib.sha256(raw).hexdigest()} 2\n")
+    with pytest.raises(DamagedRunFile) as info:
+        verify_run_csv(path)
+    message = str(info.value)
+    assert "seed0.csv: not a readable CSV (ParserError" in message and "\n" not in message, message
