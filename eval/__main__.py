@@ -25,13 +25,14 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one thread per run
     os.environ.setdefault(_var, "1")
 
+from eval.cli import OneLineErrorParser, command_name  # noqa: E402
 from eval.configs import (PAPER_CONFIG, SEED_SETS, ConfigError, apply_experiment_sets,  # noqa: E402
                           check_experiment, describe_seeds, limit_seeds, load_experiment, packaged_configs,
                           run_seed_set, run_seeds)
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n\n")[0],
+    p = OneLineErrorParser(prog=command_name("eval", "qcp-eval"), description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 

@@ -107,7 +107,7 @@ def test_train_names_and_games_are_checked(tmp_path, argv, words):
     proc = run(args)
     assert proc.returncode == 2 and all(w in proc.stderr for w in words), proc.stderr
     errors = [line for line in error_lines(proc) if "error:" in line]
-    assert len(errors) == 1 and "Traceback" not in proc.stderr  # argparse's usage, then one error line
+    assert len(errors) == 1 and "Traceback" not in proc.stderr and "usage:" not in proc.stderr  # one line
     assert not (tmp_path / "escaped").exists() and not any(tmp_path.glob("*/escaped"))
 
 

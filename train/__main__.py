@@ -38,11 +38,12 @@ from typing import Any
 
 from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, check_file_name, deep_merge,
                           game_key, load_config, load_experiment)
+from eval.cli import OneLineErrorParser, command_name
 from eval.interrupts import first_ctrl_c_only
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m train", description="Train one agent of the qcp benchmark.",
+    p = OneLineErrorParser(prog=command_name("train", "qcp-train"), description="Train one agent of the qcp benchmark.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--algo", required=True, help="algorithm name in the baselines factory (python -m eval list)")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. qcp/DoorPassing-v0; MODULE:ID (as in gym.make) "
