@@ -21,10 +21,12 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) -m eval paper --quick --out results/quick
 
-# the default tier (under 5 minutes on 2 cores); the slow tier (tests over ~20 s: whole sweeps,
-# training runs, PettingZoo's and SB3's suites on every game, a Ray cluster) runs in CI too
+# the default tier, one pytest worker per core (pytest-xdist; about 5 minutes on 2 cores, most of it
+# numba compiling the search for the test games); the slow tier (tests over ~20 s: whole sweeps,
+# training runs, PettingZoo's and SB3's suites on every game, Ray clusters, which share the
+# machine's one local cluster and so run one at a time) runs in CI too
 test: setup
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n auto
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow
