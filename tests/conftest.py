@@ -28,3 +28,12 @@ def quick(tmp_path_factory):
                       timeout=900)
     (out / "_stdout.txt").write_text(proc.stdout)
     return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``-n``, ``--dist loadgroup``), the tests of the quick sweep run on one
+    worker: it computes the sweep once, and its Ray tests, which share the machine's one local Ray
+    cluster, run one at a time."""
+    for item in items:
+        if "quick" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("quick"))
