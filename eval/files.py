@@ -183,7 +183,8 @@ def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
     if hashlib.sha256(raw).hexdigest() != digest:
         raise DamagedRunFile(f"{path}: its bytes do not match its checksum record (changed or cut)")
     try:
-        frame = pd.read_csv(io.StringIO(raw.decode("utf-8")))
+        # spec_hash is hex text: unread as a string, "79738644842575e1" parses as the float 7.97e+16
+        frame = pd.read_csv(io.StringIO(raw.decode("utf-8")), dtype={"spec_hash": str})
     except (UnicodeDecodeError, ValueError, pd.errors.ParserError) as exc:
         reason = " ".join(str(exc).split())[:80]  # one line: pandas' messages end in a newline
         raise DamagedRunFile(f"{path}: not a readable CSV ({type(exc).__name__}: {reason})") from None

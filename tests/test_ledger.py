@@ -51,7 +51,8 @@ def test_publish_spends_the_set_once_and_refuses_changed_settings_on_it(tmp_path
         main(["publish", "--out", str(out), "--to", str(to)])
     assert exit_.value.code == 2
     err = capsys.readouterr().err
-    assert "were spent by the record" in err and "fresh evaluation set" in err and "100-119" in err
+    seeds = f"{min(experiment['run_seeds'])}-{max(experiment['run_seeds'])}"
+    assert "were spent by the record" in err and "fresh evaluation set" in err and seeds in err
     assert len(spent_sets(to)) == 1 and json.loads((to / "experiment.json").read_text())["git_commit"] == entry["commit"]
 
 

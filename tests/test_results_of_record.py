@@ -19,7 +19,7 @@ from helpers import DOC_FILES, ROOT
 
 RECORD = ROOT / "docs" / "results"
 GAMES = {"coopnav", "handover", "door"}
-ALGOS = {"qcp", "td-search", "vanilla-uct", "random-uct", "qcp-q0", "dqn", "ppo", "ppo-shared"}
+ALGOS = {"qcp", "qcp-paper", "td-search", "vanilla-uct", "random-uct", "qcp-q0", "dqn", "ppo", "ppo-shared"}
 
 
 def test_the_reports_render_again_from_the_committed_data(tmp_path):
@@ -52,7 +52,7 @@ def test_the_record_is_the_protocol_s_run():
     for game, spec in config["games"].items():
         assert int(spec.get("plan_episodes", config["plan_episodes"])) >= (2 if game == "handover" else 5)
     claims = json.loads((RECORD / "claims.json").read_text())
-    assert len(headline(claims)) == 12
+    assert len(headline(claims)) == 12 and {c.get("qcp") for c in claims} == {"qcp", "qcp-paper"}
     for claim in claims:
         assert claim["verdict"] in (HELD, NOT_HELD, INCONCLUSIVE) and claim["seeds"] >= 20
         assert all(t["ci95"][0] is not None and t["ci95"][0] <= t["ci95"][1] for t in claim["tests"])

@@ -29,10 +29,11 @@ experiment: paper
 # (scripts/settings_sweep.py refuses evaluation seeds); the run of record uses only evaluation
 # seeds, and what they give is reported as it comes (docs/benchmark.md, "Seeds").
 seeds:
-  # 0-9 were the run of record until 2026-12-17 and 10-19 were swept: both tuned on; 100-119 were the
-  # evaluation set of the record of 4a41452, spent (docs/results/seed_sets.json): they tune now
-  tuning: 0-19,100-119
-  evaluation: 200-219     # a fresh set, never run before the record made on it
+  # 0-9 were the run of record until 2026-12-17 and 10-19 were swept: both tuned on; 100-119 and
+  # 200-219 were the evaluation sets of the records of 4a41452 and 04a6e3f, spent
+  # (docs/results/seed_sets.json): they tune now
+  tuning: 0-19,100-119,200-219
+  evaluation: 300-319     # a fresh set, never run: the next record's
 seed_set: evaluation      # the set `eval paper` runs (--seed-set tuning for the other)
 final_iterations: 5       # "final reward" = mean normalized reward over the last 5 iterations
 eval_episodes: 10         # greedy episodes of the final policy (success by predict; 0 = skip)
