@@ -42,9 +42,15 @@ def test_fixed_rollouts_take_the_model_action_but_for_the_epsilon_draws(trained)
     assert 0.3 < np.mean(explored != agent.game.idle_action) < 0.6  # half explore, 1/A of those hit idle
 
 
+def _an_evaluation_seed() -> int:
+    from eval.configs import PAPER_CONFIG, load_experiment, seed_sets
+
+    return seed_sets(load_experiment(PAPER_CONFIG))["evaluation"][0]
+
+
 def test_bad_models_and_evaluation_seeds_are_refused(trained):
     agent, _ = trained
     with pytest.raises(ValueError, match="teammates model must be one of"):
         ModelledTeam(agent.policy, agent.game, 0, "greedy", "q-hat", "q-hat", np.random.default_rng(0))
     with pytest.raises(SystemExit, match="only tuning seeds"):
-        teammate_bench.main(["--game", "door", "--seeds", "200"])
+        teammate_bench.main(["--game", "door", "--seeds", str(_an_evaluation_seed())])
