@@ -14,9 +14,20 @@ import signal
 from typing import Iterator
 
 
+_CAME = [False]  # whether the first Ctrl-C came in this process
+
+
 def _first_ctrl_c_only(signum, frame) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _CAME[0] = True
     raise KeyboardInterrupt
+
+
+def ctrl_c_came() -> bool:
+    """Whether the guard's first Ctrl-C came. A KeyboardInterrupt raised while numba's dispatcher
+    runs can reach the caller as a SystemError ("returned a result with an exception set"): the
+    command lines then treat that error as the Ctrl-C it is."""
+    return _CAME[0]
 
 
 @contextlib.contextmanager

@@ -39,7 +39,7 @@ from typing import Any
 from eval.configs import (ConfigError, algorithm_settings, apply_sets, check_experiment, check_file_name, deep_merge,
                           game_key, load_config, load_experiment)
 from eval.cli import OneLineErrorParser, command_name
-from eval.interrupts import first_ctrl_c_only
+from eval.interrupts import ctrl_c_came, first_ctrl_c_only
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -426,6 +426,10 @@ def _main_checked(argv: list[str] | None = None) -> int:
         elapsed = time.perf_counter() - start
         save_agent(agent, model_path)
     except KeyboardInterrupt:
+        return _save_interrupted(agent, last, ckpt_dir, args, argv, resumed)
+    except SystemError:
+        if not ctrl_c_came():  # numba's dispatcher hit by the Ctrl-C: still the Ctrl-C
+            raise
         return _save_interrupted(agent, last, ckpt_dir, args, argv, resumed)
     history = getattr(agent, "history", None) or []
     if history:
