@@ -14,12 +14,13 @@ import signal
 from typing import Iterator
 
 
-_CAME = [False]  # whether the first Ctrl-C came in this process
+_came = False  # whether the guard's first Ctrl-C came, in the latest guarded block
 
 
 def _first_ctrl_c_only(signum, frame) -> None:
+    global _came
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _CAME[0] = True
+    _came = True
     raise KeyboardInterrupt
 
 
@@ -27,7 +28,7 @@ def ctrl_c_came() -> bool:
     """Whether the guard's first Ctrl-C came. A KeyboardInterrupt raised while numba's dispatcher
     runs can reach the caller as a SystemError ("returned a result with an exception set"): the
     command lines then treat that error as the Ctrl-C it is."""
-    return _CAME[0]
+    return _came
 
 
 @contextlib.contextmanager
@@ -36,7 +37,8 @@ def first_ctrl_c_only() -> Iterator[None]:
     Where SIGINT is already ignored, or off the main thread, nothing changes; after the block a
     caller in-process (a test) gets Python's handler back, unless a Ctrl-C came (then it stays
     ignored, as the process is on its way out)."""
-    installed = False
+    global _came
+    installed, _came = False, False
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         try:
             signal.signal(signal.SIGINT, _first_ctrl_c_only)

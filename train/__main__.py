@@ -425,10 +425,8 @@ def _main_checked(argv: list[str] | None = None) -> int:
             print(f"{name} already has {done} >= {timesteps} timesteps; nothing to do")
         elapsed = time.perf_counter() - start
         save_agent(agent, model_path)
-    except KeyboardInterrupt:
-        return _save_interrupted(agent, last, ckpt_dir, args, argv, resumed)
-    except SystemError:
-        if not ctrl_c_came():  # numba's dispatcher hit by the Ctrl-C: still the Ctrl-C
+    except (KeyboardInterrupt, SystemError) as exc:
+        if isinstance(exc, SystemError) and not ctrl_c_came():  # else numba's dispatcher hit by the Ctrl-C
             raise
         return _save_interrupted(agent, last, ckpt_dir, args, argv, resumed)
     history = getattr(agent, "history", None) or []
