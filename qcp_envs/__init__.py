@@ -3,10 +3,10 @@
 Importing the package registers every game with Gymnasium (team view and vector env) and PettingZoo::
 
     import gymnasium as gym, qcp_envs
-    env = gym.make("qcp/DoorPassing-v0")
-    envs = gym.make_vec("qcp/DoorPassing-v0", num_envs=8, vectorization_mode="vector_entry_point")
-    from qcp_envs import door_passing_v0
-    par = door_passing_v0.parallel_env()
+    env = gym.make("qcp/DoorPassing-v1")
+    envs = gym.make_vec("qcp/DoorPassing-v1", num_envs=8, vectorization_mode="vector_entry_point")
+    from qcp_envs import door_passing_v1
+    par = door_passing_v1.parallel_env()
 
 A game of your own registers the same way (:func:`register_game`, docs/planning_model.md) and then
 works wherever a built-in one does.
@@ -29,9 +29,10 @@ except PackageNotFoundError:  # running from a source tree that was not installe
 GAMES = dict(BUILTIN_GAMES)
 
 # the ids are registered now, the game modules (numba kernels, pybullet) imported by their first make()
-# or by name: ``from qcp_envs import door_passing_v0`` or ``qcp_envs.door_passing_v0``
+# or by name: ``from qcp_envs import door_passing_v1`` or ``qcp_envs.door_passing_v1``
 register_builtin_games()
-_GAME_MODULES = {module.rsplit(".", 1)[1] for module in BUILTIN_GAMES.values()}
+# and the retired modules, whose constructors raise naming their successor (door_passing_v0)
+_GAME_MODULES = {module.rsplit(".", 1)[1] for module in BUILTIN_GAMES.values()} | {"door_passing_v0"}
 
 
 def __getattr__(name: str):

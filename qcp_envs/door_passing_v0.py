@@ -1,15 +1,19 @@
-"""DoorPassing: two robots swap sides through a one-robot door (paper Sec. IV-D).
-
-See :class:`DoorPassingScenario` for the keyword arguments.
+"""Deprecated: ``qcp/DoorPassing-v0`` was release 0.1.0's continuous door room, whose code is gone.
+The door of today is :mod:`qcp_envs.door_passing_v1` (``qcp/DoorPassing-v1``; its version history
+is on the game's card). This module registers nothing, and each of its constructors raises
+:class:`gymnasium.error.DeprecatedEnv` naming its successor, as PettingZoo's deprecated modules do.
 """
 
-from qcp_envs.parallel_env import game_constructors
-from qcp_envs.registration import register_game
-from qcp_envs.scenarios.door_passing import DoorPassingScenario
-from qcp_envs.vector_env import vector_constructor
+from gymnasium.error import DeprecatedEnv
 
-env, raw_env, parallel_env, team_env = game_constructors(DoorPassingScenario, "door_passing_v0")
-vector_env = vector_constructor(DoorPassingScenario)
-register_game("qcp/DoorPassing-v0", __name__, max_episode_steps=DoorPassingScenario.default_max_cycles)
+MESSAGE = ("qcp_envs.door_passing_v0 (qcp/DoorPassing-v0, release 0.1.0's continuous door) is gone: the game "
+           "changed and is qcp_envs.door_passing_v1 (qcp/DoorPassing-v1) now")
 
-__all__ = ["env", "raw_env", "parallel_env", "team_env", "vector_env", "DoorPassingScenario"]
+
+def _deprecated(*args, **kwargs):
+    raise DeprecatedEnv(MESSAGE)
+
+
+env = raw_env = parallel_env = team_env = vector_env = _deprecated
+
+__all__ = ["env", "raw_env", "parallel_env", "team_env", "vector_env"]

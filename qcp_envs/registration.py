@@ -14,16 +14,20 @@ from qcp_envs.checks import check_positive_int, excerpt
 BUILTIN_GAMES = {
     "qcp/CoopNav-3-v0": "qcp_envs.coop_nav_3_v0",
     "qcp/YoubotHandover-v0": "qcp_envs.youbot_handover_v0",
-    "qcp/DoorPassing-v0": "qcp_envs.door_passing_v0",
+    "qcp/DoorPassing-v1": "qcp_envs.door_passing_v1",
 }
 #: their episode caps (each scenario's ``default_max_cycles``; tests/test_envs.py checks they agree), so
 #: that ``import qcp_envs`` registers the ids without importing the games (numba, pybullet): a module is
 #: imported by the first ``make`` of its id
-BUILTIN_EPISODE_STEPS = {"qcp/CoopNav-3-v0": 50, "qcp/YoubotHandover-v0": 100, "qcp/DoorPassing-v0": 40}
+BUILTIN_EPISODE_STEPS = {"qcp/CoopNav-3-v0": 50, "qcp/YoubotHandover-v0": 100, "qcp/DoorPassing-v1": 40}
 
 #: the game modules the caller named as ``MODULE:ID`` in this process (:func:`import_game_module`),
 #: which a sweep's worker processes import too
 CALLER_GAME_MODULES: list[str] = []
+
+#: the built-in ids that are gone, each refused (never registered) with a message naming its successor
+#: (:func:`successor`): ``qcp/DoorPassing-v0`` was release 0.1.0's continuous door room
+RETIRED_GAMES = {"qcp/DoorPassing-v0": "qcp/DoorPassing-v1"}
 
 HOW_TO_REGISTER = "a game of your own is found once the module that registers it is imported (docs/planning_model.md)"
 
@@ -82,6 +86,29 @@ def register_builtin_games() -> None:
         _register_ids(env_id, module, BUILTIN_EPISODE_STEPS[env_id])
 
 
+def successor(env_id: Any) -> str | None:
+    """The registered id that replaced ``env_id``, an old version of a game that is not registered
+    (``successor("qcp/DoorPassing-v0") == "qcp/DoorPassing-v1"``), else None: the highest version
+    registered under the same namespace and name, when it is higher than ``env_id``'s."""
+    from gymnasium.envs.registration import find_highest_version, get_env_id, parse_env_id
+
+    if not isinstance(env_id, str) or env_id in gymnasium.registry:
+        return None
+    try:
+        namespace, name, version = parse_env_id(env_id)
+    except gymnasium.error.Error:
+        return None
+    highest = find_highest_version(namespace, name)
+    if version is None or highest is None or highest <= version:
+        return None
+    return get_env_id(namespace, name, highest)
+
+
+def old_version_message(env_id: str, new: str) -> str:
+    """What an old version of a game is told, wherever it is named (one line)."""
+    return f"{env_id!r} is an old version of a game that changed: it is {new!r} now (see its card's version history)"
+
+
 def make_team_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
     """``gym.make(env_id, **kwargs)`` for the id of a qcp game (any env whose unwrapped env is a
     :class:`~qcp_envs.team_env.TeamEnv`), or a ValueError that says what the id is instead."""
@@ -89,6 +116,9 @@ def make_team_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
 
     if not isinstance(env_id, str):
         raise ValueError(f"a game id must be a string such as 'qcp/CoopNav-3-v0', got {env_id!r}")
+    new = successor(env_id)  # gymnasium's DeprecatedEnv, said before gymnasium logs a warning too
+    if new is not None:
+        raise ValueError(f"{old_version_message(env_id, new)}; make {new!r}")
     try:
         env = gymnasium.make(env_id, **kwargs)
     except (gymnasium.error.Error, ModuleNotFoundError) as exc:
@@ -125,12 +155,13 @@ def import_game_module(env_arg: str) -> str:
     return env_id
 
 
-def check_file_env_id(env_id: Any, source: Any) -> str:
+def check_file_env_id(env_id: Any, source: Any, *, remedy: str = "") -> str:
     """An env id read from a file (a saved agent, a checkpoint, experiment.json, a run CSV) as a
     Gymnasium id that is registered in this process, or a ValueError naming ``source``: a file's
     id is data, never a module to import, so gymnasium's ``MODULE:ID`` form (which imports MODULE)
     is refused and an id that is not registered is not looked for (import the module that
-    registers it, or pass the env yourself)."""
+    registers it, or pass the env yourself). An old version of a registered game is refused
+    naming its successor (:func:`successor`), then ``remedy`` (default: name the successor)."""
     shown = excerpt(env_id)
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"{source}: its game id {shown} is not a gymnasium id such as 'qcp/CoopNav-3-v0'")
@@ -138,6 +169,9 @@ def check_file_env_id(env_id: Any, source: Any) -> str:
         raise ValueError(f"{source}: its game id {shown} has the MODULE:ID form, which imports MODULE; an id read "
                          "from a file never imports anything: import the game's module yourself (or give "
                          "MODULE:ID on the command line), or pass env=")
+    new = successor(env_id)
+    if new is not None:
+        raise ValueError(f"{source}: its game {old_version_message(env_id, new)}; {remedy or f'name {new!r} (a result of the old game is not one of the new)'}")
     if env_id not in gymnasium.registry:
         raise ValueError(f"{source}: its game {shown} is not registered in this process; the built-in games are "
                          f"{list(BUILTIN_GAMES)}, and {HOW_TO_REGISTER}; or pass env=")
@@ -156,5 +190,5 @@ def make_model(env_id: str, **kwargs: Any) -> Scenario:
     return make_team_env(env_id, **kwargs).unwrapped.model
 
 
-__all__ = ["BUILTIN_GAMES", "register_game", "make_team_env", "make_team_env_from_file", "check_file_env_id",
+__all__ = ["BUILTIN_GAMES", "RETIRED_GAMES", "successor", "register_game", "make_team_env", "make_team_env_from_file", "check_file_env_id",
            "import_game_module", "make_model"]

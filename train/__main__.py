@@ -1,7 +1,7 @@
 """``python -m train`` / ``qcp-train``: train one agent of the benchmark.
 
-    python -m train --algo qcp --env qcp/DoorPassing-v0 --seed 0 --timesteps 2000 --logdir runs/
-    python -m train --algo qcp --env qcp/DoorPassing-v0 --config paper \\
+    python -m train --algo qcp --env qcp/DoorPassing-v1 --seed 0 --timesteps 2000 --logdir runs/
+    python -m train --algo qcp --env qcp/DoorPassing-v1 --config paper \\
         --set n_simulations=32 --set policy_kwargs.max_components=6
     python -m train ... --resume          # continue from the latest checkpoint of the same run
     python -m train --algo qcp --env mygames.tiny:my/Tiny-v0 ...   # import mygames.tiny (it registers my/Tiny-v0)
@@ -46,7 +46,7 @@ def _parser() -> argparse.ArgumentParser:
     p = OneLineErrorParser(prog=command_name("train", "qcp-train"), description="Train one agent of the qcp benchmark.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--algo", required=True, help="algorithm name in the baselines factory (python -m eval list)")
-    p.add_argument("--env", required=True, help="gymnasium id, e.g. qcp/DoorPassing-v0; MODULE:ID (as in gym.make) "
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. qcp/DoorPassing-v1; MODULE:ID (as in gym.make) "
                    "imports MODULE first, e.g. a game of your own: --env mygames.tiny:my/Tiny-v0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timesteps", type=int, default=None,
@@ -317,6 +317,9 @@ def _main_checked(argv: list[str] | None = None) -> int:
         args.env = qcp_envs.import_game_module(args.env)
     except ValueError as exc:
         _fail(parser, f"--env: {exc}")
+    new = qcp_envs.registration.successor(args.env)
+    if new is not None:
+        _fail(parser, f"--env: {qcp_envs.registration.old_version_message(args.env, new)}; use --env {new}")
     if args.env not in gym.registry:
         _fail(parser, f"unknown env {args.env!r}; the qcp games are {list(qcp_envs.GAMES)} (any registered "
                       "gymnasium id is accepted; --env MODULE:ID imports the module that registers ID first)")
