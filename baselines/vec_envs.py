@@ -152,7 +152,7 @@ def make_shared_vec_env(env: Any, n_envs: int = 1) -> VecEnv:
 class SB3VecEnv(VecEnv):
     """A Gymnasium ``VectorEnv`` as an SB3 ``VecEnv``, e.g. the batched vector env of a game::
 
-        venv = SB3VecEnv(gym.make_vec("qcp/DoorPassing-v0", num_envs=8, vectorization_mode="vector_entry_point",
+        venv = SB3VecEnv(gym.make_vec("qcp/DoorPassing-v1", num_envs=8, vectorization_mode="vector_entry_point",
                                       autoreset_mode="SameStep"))
         PPO("MlpPolicy", VecMonitor(venv)).learn(10_000)
 

@@ -32,11 +32,11 @@ import numpy as np
 from benchmarks._cli import bench_main
 from benchmarks.references import make_reference, optimal_first_actions
 
-GAMES = {"qcp/CoopNav-3-v0": "coopnav", "qcp/DoorPassing-v0": "door"}
+GAMES = {"qcp/CoopNav-3-v0": "coopnav", "qcp/DoorPassing-v1": "door"}
 #: games scored against the experiment's stated reference search instead of an exact optimum
 REFERENCE_GAMES = {"qcp/YoubotHandover-v0": "handover"}
 #: the paper's number of mixture components per game (Sec. IV-A)
-PAPER_K = {"qcp/CoopNav-3-v0": 5, "qcp/DoorPassing-v0": 6, "qcp/YoubotHandover-v0": 5}
+PAPER_K = {"qcp/CoopNav-3-v0": 5, "qcp/DoorPassing-v1": 6, "qcp/YoubotHandover-v0": 5}
 #: name -> (policy, policy_kwargs)
 CONFIGS = {
     "paper: GMR per action, team features": ("GMMPolicy", {"inputs": "state", "view": "team"}),

@@ -29,7 +29,7 @@ HERE = pathlib.Path(__file__).resolve().parent.parent
 CASES = [
     ("qcp, coopnav", "qcp", "qcp/CoopNav-3-v0", {}),
     ("vanilla-uct, coopnav", "vanilla-uct", "qcp/CoopNav-3-v0", {}),
-    ("qcp, door", "qcp", "qcp/DoorPassing-v0", {}),
+    ("qcp, door", "qcp", "qcp/DoorPassing-v1", {}),
     ("vanilla-uct, handover", "vanilla-uct", "qcp/YoubotHandover-v0", {"learning": {"samples": "tree"}}),
     ("qcp support_radius 0.3, handover", "qcp", "qcp/YoubotHandover-v0",
      {"learning": {"samples": "tree"}, "policy_kwargs": {"support_radius": 0.3}}),

@@ -8,6 +8,7 @@ import csv
 import inspect
 import json
 import pathlib
+import re
 import sys
 
 DOCS = pathlib.Path(__file__).resolve().parent
@@ -62,7 +63,7 @@ def env_card(env_id: str, module_name: str, game_key: str, results: dict) -> str
                          if p.default is not inspect.Parameter.empty)
     doc = inspect.cleandoc(scenario.__doc__ or "").split("\n\n")[0].replace("``", "`")
     title = module.__doc__.split(":")[0].strip()
-    image = module_name.rsplit(".", 1)[1].removesuffix("_v0")
+    image = re.sub(r"_v\d+$", "", module_name.rsplit(".", 1)[1])
     lines = [f"# {title}", "", f"![{title}](../img/{image}.png)", "", doc, "", "| | |", "| --- | --- |",
              f"| Gymnasium id | `{env_id}`: `gym.make(\"{env_id}\")`, `gym.make_vec(\"{env_id}\", num_envs=8)` |",
              f"| PettingZoo | `{module_name}.parallel_env()`, `.env()` (AEC); agents {', '.join(f'`{a}`' for a in par.possible_agents)} |",
@@ -105,7 +106,7 @@ def write_env_cards() -> None:
     folder.mkdir(exist_ok=True)
     names = []
     for env_id, module_name in BUILTIN_GAMES.items():
-        name = module_name.rsplit(".", 1)[1].removesuffix("_v0")
+        name = re.sub(r"_v\d+$", "", module_name.rsplit(".", 1)[1])
         (folder / f"{name}.md").write_text(env_card(env_id, module_name, keys.get(env_id, name), results))
         names.append(name)
     toc = "\n".join(names)

@@ -54,7 +54,7 @@ ABOUT_SLACK = 0.05
 #: "TD-search fails to pass the door": its searches succeed in at most this share of episodes
 TD_FAILS_SUCCESS = 0.20
 
-COOPNAV, HANDOVER, DOOR = "qcp/CoopNav-3-v0", "qcp/YoubotHandover-v0", "qcp/DoorPassing-v0"
+COOPNAV, HANDOVER, DOOR = "qcp/CoopNav-3-v0", "qcp/YoubotHandover-v0", "qcp/DoorPassing-v1"
 HELD, NOT_HELD, INCONCLUSIVE, NOT_EVALUATED = "HELD", "NOT HELD", "INCONCLUSIVE", "NOT EVALUATED"
 VERDICTS = (HELD, NOT_HELD, INCONCLUSIVE, NOT_EVALUATED)
 _SIDES = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}

@@ -1,6 +1,6 @@
 """The Gymnasium vector env of any game: ``num_envs`` team envs stepped as one batch of the pure model.
 
-``gym.make_vec("qcp/DoorPassing-v0", num_envs=8, vectorization_mode="vector_entry_point")``
+``gym.make_vec("qcp/DoorPassing-v1", num_envs=8, vectorization_mode="vector_entry_point")``
 returns a :class:`TeamVectorEnv`: the same episodes as ``gymnasium.vector.SyncVectorEnv`` over
 ``gym.make(id)`` (same seeds, same observations, rewards, terminations, truncations and infos),
 but one call of the game's batched ``dynamics`` per step instead of ``num_envs`` env steps.

@@ -10,7 +10,7 @@ import qcp_envs  # noqa: F401
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "img"
 
-for env_id, name in [("qcp/CoopNav-3-v0", "coop_nav_3"), ("qcp/DoorPassing-v0", "door_passing")]:
+for env_id, name in [("qcp/CoopNav-3-v0", "coop_nav_3"), ("qcp/DoorPassing-v1", "door_passing")]:
     env = gym.make(env_id, render_mode="rgb_array")
     env.reset(seed=3)
     frame = env.render()

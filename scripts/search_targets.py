@@ -44,7 +44,7 @@ def targets(env: str) -> list[Test]:
     elif env == "qcp/YoubotHandover-v0":
         tests += [_worst_iteration_ratio("qcp", "vanilla-uct", "largest Q-CP / vanilla-UCT states, iterations 2..",
                                          "<=", 0.45)]
-    elif env == "qcp/DoorPassing-v0":
+    elif env == "qcp/DoorPassing-v1":
         tests += [_success("qcp", "Q-CP success by plan", ">=", 0.8),
                   _states_ratio("qcp", "vanilla-uct", "Q-CP / vanilla-UCT states, last iterations", "<=", 0.45,
                                 last=True),

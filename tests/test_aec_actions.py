@@ -12,7 +12,7 @@ import pytest
 from pettingzoo.test import api_test
 
 from qcp_envs import coop_nav_3_v0 as coopnav
-from qcp_envs import door_passing_v0 as door
+from qcp_envs import door_passing_v1 as door
 
 BAD = [math.nan, math.inf, -1, 99, 1.5, "1", None, True, np.array([1, 2]), [0]]
 

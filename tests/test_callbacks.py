@@ -14,7 +14,7 @@ import qcp_envs  # noqa: F401  (registers the games)
 from helpers import policy_params, tiny_learner
 from qcp_envs.metrics import PLANNER_KEYS, REWARD_CURVES, SHARED_KEYS, TAGS, curve_step
 
-GAMES = ["qcp/CoopNav-3-v0", "qcp/DoorPassing-v0"]
+GAMES = ["qcp/CoopNav-3-v0", "qcp/DoorPassing-v1"]
 ALGOS = ["dqn", "ppo", "ppo-shared"]
 STEPS = 256
 

@@ -12,7 +12,7 @@ from eval.claims import (HELD, INCONCLUSIVE, NOT_EVALUATED, NOT_HELD, check_clai
                          combine_verdicts, one_sided_verdict, paired_bootstrap)
 from eval.report import bootstrap_interval, per_run
 
-DOOR = "qcp/DoorPassing-v0"
+DOOR = "qcp/DoorPassing-v1"
 
 
 def test_the_pairing_removes_what_the_seeds_share():

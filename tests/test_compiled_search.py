@@ -18,7 +18,7 @@ from qcp_agents.compiled_search import CompiledUCTSearch
 from qcp_agents.q_functions.kernels import ensemble_stats, mlp_members
 from qcp_agents.uct import UCTSearch
 
-GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0", "handover": "qcp/YoubotHandover-v0"}
+GAMES = {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v1", "handover": "qcp/YoubotHandover-v0"}
 
 
 def _trained(algo, game, iterations=2, **kw):

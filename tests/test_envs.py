@@ -20,8 +20,8 @@ import qcp_envs
 from qcp_envs.team_env import FlattenJointAction
 
 GAME_IDS = list(qcp_envs.GAMES)
-FEATURES = {"qcp/CoopNav-3-v0": 12, "qcp/YoubotHandover-v0": 5, "qcp/DoorPassing-v0": 8}
-ACTIONS = {"qcp/CoopNav-3-v0": 5, "qcp/YoubotHandover-v0": 10, "qcp/DoorPassing-v0": 5}
+FEATURES = {"qcp/CoopNav-3-v0": 12, "qcp/YoubotHandover-v0": 5, "qcp/DoorPassing-v1": 8}
+ACTIONS = {"qcp/CoopNav-3-v0": 5, "qcp/YoubotHandover-v0": 10, "qcp/DoorPassing-v1": 5}
 
 
 def game_module(env_id):
@@ -117,7 +117,7 @@ def test_sb3_check_env(env_id):
 def test_make_without_import():
     code = (
         "import gymnasium as gym, sys\n"
-        "env = gym.make('qcp_envs:qcp/DoorPassing-v0')\n"
+        "env = gym.make('qcp_envs:qcp/DoorPassing-v1')\n"
         "obs, _ = env.reset(seed=0)\n"
         "assert obs.shape == (8,), obs.shape\n"
         "assert 'qcp_envs' in sys.modules\n"
@@ -136,7 +136,7 @@ def test_constructor_kwargs_make_a_bigger_game():
     with pytest.raises(ValueError, match="grid_size"):
         gym.make("qcp/CoopNav-3-v0", n_agents=20, grid_size=4)
     with pytest.raises(ValueError, match="slip_prob"):
-        gym.make("qcp/DoorPassing-v0", slip_prob=1.5)
+        gym.make("qcp/DoorPassing-v1", slip_prob=1.5)
 
 
 def test_flatten_joint_action_round_trip():

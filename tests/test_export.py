@@ -25,7 +25,7 @@ def _run(iterations=6, seeds=(3, 4, 5)):
     """A run's metrics frame and per-seed table for two games (dqn: a learner, more windows)."""
     rng = np.random.default_rng(0)
     frame, per_seed = [], []
-    for game, env in (("coopnav", "qcp/CoopNav-3-v0"), ("door", "qcp/DoorPassing-v0")):
+    for game, env in (("coopnav", "qcp/CoopNav-3-v0"), ("door", "qcp/DoorPassing-v1")):
         for algo in ALGOS:
             for seed in seeds:
                 windows = iterations + (2 if algo == "dqn" else 0)
@@ -42,7 +42,7 @@ def _run(iterations=6, seeds=(3, 4, 5)):
 def test_marl_eval_reads_the_export_and_finds_each_run():
     frame, seeds = _run()
     raw = json.loads(json.dumps(marl_eval_record(seeds, ALGOS, {"coopnav": "CoopNav-3"},
-                                                 {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v0"}, frame)))
+                                                 {"coopnav": "qcp/CoopNav-3-v0", "door": "qcp/DoorPassing-v1"}, frame)))
     assert set(raw) == {"CoopNav-3", "door"} and list(raw["CoopNav-3"]) == ["qcp/CoopNav-3-v0"]
     run = raw["CoopNav-3"]["qcp/CoopNav-3-v0"]["dqn"]["seed_4"]
     assert [k for k in run if k.startswith("step_")] == [f"step_{k}" for k in range(6)]  # the planners' iterations

@@ -46,7 +46,7 @@ def test_the_diagnosis_replays_the_runs_searched_episodes(quick_door):
 def test_the_exact_reference_holds_each_robots_part_of_the_optimal_joint_action():
     import qcp_envs
 
-    game = qcp_envs.make_model("qcp/DoorPassing-v0")
+    game = qcp_envs.make_model("qcp/DoorPassing-v1")
     reference = references.ExactReference(game, gamma=0.8)
     for state in game.sample_initial_states(np.random.default_rng(0), 5):
         sets = reference.actions(state, np.random.default_rng(0))
@@ -83,7 +83,7 @@ def test_the_fixed_point_solves_eq1_exactly_on_the_data():
     import qcp_envs  # noqa: F401
     from qcp_agents.dataset import AggregatedDataset
 
-    env = gym.make("qcp/DoorPassing-v0")
+    env = gym.make("qcp/DoorPassing-v1")
     agent = baselines.make_agent("qcp", env, seed=0, gamma=0.8)
     s0, s1 = agent.game.sample_initial_states(np.random.default_rng(0), 2)
     data = AggregatedDataset(agent.game.state_dim)

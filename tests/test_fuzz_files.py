@@ -51,7 +51,7 @@ class Blob(bytes):
 
 
 # ---------------------------------------------------------------------- mutations
-EVIL = st.sampled_from([f"{PLANTED}:Foo-v0", "this:Foo-v0", f"{PLANTED}", "qcp/DoorPassing-v0", "nowhere/X-v0",
+EVIL = st.sampled_from([f"{PLANTED}:Foo-v0", "this:Foo-v0", f"{PLANTED}", "qcp/DoorPassing-v1", "nowhere/X-v0",
                         "", "x" * 300, "../../escape", "/tmp/elsewhere"])
 SCALARS = (st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=True, allow_infinity=True)
            | st.text(max_size=12) | EVIL)
@@ -207,7 +207,7 @@ def checkpoint_bytes(tmp_path_factory):
     from train.checkpoints import Checkpoints
 
     folder = tmp_path_factory.mktemp("checkpoints")
-    QCP("GMMPolicy", "qcp/DoorPassing-v0", seed=1, **SMALL).learn(4, callback=Checkpoints(2, folder, "qcp"))
+    QCP("GMMPolicy", "qcp/DoorPassing-v1", seed=1, **SMALL).learn(4, callback=Checkpoints(2, folder, "qcp"))
     return Blob((folder / "qcp_4_steps.zip").read_bytes())
 
 
@@ -316,7 +316,7 @@ def one_run(tmp_path_factory):
     from eval.runs import RunSpec, run_one
 
     out = tmp_path_factory.mktemp("run")
-    spec = RunSpec("door", "qcp/DoorPassing-v0", "vanilla-uct", 0, 3, None, None,
+    spec = RunSpec("door", "qcp/DoorPassing-v1", "vanilla-uct", 0, 3, None, None,
                    {"policy_steps": 1, "n_simulations": 1, "rollout": {"length": 1}})
     path = spec.csv_path(out)
     write_run_csv(path, run_one(spec)["records"])

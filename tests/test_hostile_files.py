@@ -360,7 +360,7 @@ def two_runs(tmp_path_factory):
     from eval.runs import RunSpec, run_one
 
     out = tmp_path_factory.mktemp("runs")
-    specs = [RunSpec("door", "qcp/DoorPassing-v0", "vanilla-uct", seed, 3, None, None,
+    specs = [RunSpec("door", "qcp/DoorPassing-v1", "vanilla-uct", seed, 3, None, None,
                      {"policy_steps": 1, "n_simulations": 1, "rollout": {"length": 1}}) for seed in (0, 1)]
     for spec in specs:
         write_run_csv(spec.csv_path(out), run_one(spec)["records"])

@@ -174,7 +174,7 @@ def test_an_earlier_release_s_keywords_upgrade_to_the_same_settings():
 
 
 def test_executed_returns_add_every_executed_step_with_its_return_along_the_episode():
-    agent = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v0"), seed=1, policy_steps=4, n_simulations=3,
+    agent = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v1"), seed=1, policy_steps=4, n_simulations=3,
                 rollout={"length": 2}, learning={"executed_returns": 4}, policy_kwargs={"max_steps": 20, "min_steps": 5})
     agent.learn(8)
     checked = 0
@@ -192,7 +192,7 @@ def test_executed_returns_add_every_executed_step_with_its_return_along_the_epis
             assert (data.next_features[tail] == data.next_features[tail[-1]]).all()  # one bootstrap state
             checked += 1
     assert checked >= 1
-    plain = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v0"), seed=1, policy_steps=4, n_simulations=3,
+    plain = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v1"), seed=1, policy_steps=4, n_simulations=3,
                 rollout={"length": 2}, policy_kwargs={"max_steps": 20, "min_steps": 5})
     plain.learn(4)
     assert (plain.datasets[0].steps == 1).all() and len(plain.datasets[0]) < len(agent.datasets[0])

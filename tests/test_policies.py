@@ -139,7 +139,7 @@ def test_a_loaded_planner_knows_where_its_q_hat_has_data(tmp_path):
     """The support is rebuilt from the saved datasets: the loaded planner admits as the saved one."""
     from qcp_agents import QCP
 
-    agent = QCP("MlpPolicy", "qcp/DoorPassing-v0", policy_steps=3, n_simulations=4, rollout={"length": 2}, seed=0,
+    agent = QCP("MlpPolicy", "qcp/DoorPassing-v1", policy_steps=3, n_simulations=4, rollout={"length": 2}, seed=0,
                 policy_kwargs={"support_radius": 0.5}).learn(6)
     agent.save(tmp_path / "agent")
     loaded = QCP.load(tmp_path / "agent")

@@ -124,7 +124,7 @@ def test_resume_from_checkpoint_equals_uninterrupted(tmp_path):
 
 
 def test_mlp_policy_runs_through_the_same_loop():
-    model = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v0"), seed=0, policy_kwargs=dict(epochs=20), **SMALL)
+    model = QCP("MlpPolicy", gym.make("qcp/DoorPassing-v1"), seed=0, policy_kwargs=dict(epochs=20), **SMALL)
     model.learn(6)
     assert model.policy.q_functions[0].is_fitted
     obs = np.zeros((4, 8), dtype=np.float32)
@@ -240,7 +240,7 @@ def test_prune_from_success_searches_like_vanilla_uct_until_the_data_holds_a_suc
     the task, Q-CP's team steps are vanilla-UCT's (same seed: the same expanded states and Q-hat);
     once one does, Q-CP's own rule prunes again."""
     settings = dict(policy_steps=3, n_simulations=6, rollout={"length": 3}, policy_kwargs={"max_steps": 30, "min_steps": 10})
-    env_id = "qcp/DoorPassing-v0"
+    env_id = "qcp/DoorPassing-v1"
     gated = QCP("MlpPolicy", gym.make(env_id), seed=4, admission={"prune_from": "success"}, **settings)
     vanilla = VanillaUCT("MlpPolicy", gym.make(env_id), seed=4, **settings)
     for agent in (gated, vanilla):

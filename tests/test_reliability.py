@@ -213,7 +213,7 @@ def test_smaller_inputs(tmp_path):
     assert joint.shape == (0, 3)
     mean, var = agent.q_function(0).predict(np.zeros((0, 12)))
     assert mean.shape == var.shape == (0, 5)
-    game = make_model("qcp/DoorPassing-v0")
+    game = make_model("qcp/DoorPassing-v1")
     state = game.sample_initial_states(np.random.default_rng(0), 1)[0]
     state[0] = np.nan
     with pytest.raises(ValueError, match="state must be a finite raw state.*NaN"):

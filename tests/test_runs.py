@@ -14,7 +14,7 @@ def test_a_game_changed_under_the_same_id_is_not_resumed(tmp_path):
     """A run's CSV records the game's fingerprint: after the game behind an id changes (a new release,
     an edited scenario), its finished runs are redone, not mixed into the new results."""
     game_id = "qcp/DoorPassingFingerprintTest-v0"
-    base = gym.spec("qcp/DoorPassing-v0")
+    base = gym.spec("qcp/DoorPassing-v1")
     try:
         gym.register(game_id, entry_point=base.entry_point, kwargs={"start_rows": 1})
         spec = RunSpec("door", game_id, "vanilla-uct", 0, 1, None, None,

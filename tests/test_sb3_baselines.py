@@ -21,7 +21,7 @@ ALGOS = ["dqn", "ppo", "ppo-shared"]
 @pytest.mark.parametrize("name", ALGOS)
 def test_same_seed_same_run(name):
     def run(seed):
-        agent = tiny_learner(name, "qcp/DoorPassing-v0", seed=seed)
+        agent = tiny_learner(name, "qcp/DoorPassing-v1", seed=seed)
         agent.learn(160)
         return agent
 
@@ -38,8 +38,8 @@ def test_factory_with_a_gym_id_and_registered_names():
     assert isinstance(agent, BenchDQN)
     assert agent.action_space == gym.spaces.Discrete(5**3)  # the flattened joint action
     assert agent.learning_rate == get_spec("dqn").defaults["learning_rate"]  # tuned, not SB3's default
-    assert isinstance(make_agent("ppo", "qcp/DoorPassing-v0", seed=0, n_envs=1, batch_size=64), BenchPPO)
-    shared = make_agent("ppo-shared", "qcp/DoorPassing-v0", seed=0, n_envs=1, batch_size=64)
+    assert isinstance(make_agent("ppo", "qcp/DoorPassing-v1", seed=0, n_envs=1, batch_size=64), BenchPPO)
+    shared = make_agent("ppo-shared", "qcp/DoorPassing-v1", seed=0, n_envs=1, batch_size=64)
     assert isinstance(shared, SharedPPO) and shared.env.num_envs == 2  # one row per robot
     assert make_agent("ppo", "qcp/CoopNav-3-v0", gamma=0.5, n_envs=1, batch_size=64).gamma == 0.5
     assert make_agent("dqn", "qcp/CoopNav-3-v0", gradient_steps=-1).gradient_steps == -1  # SB3's "as many as steps"

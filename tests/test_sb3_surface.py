@@ -76,7 +76,7 @@ def test_set_parameters_partial_and_bad_input():
     mlp = QCP("MlpPolicy", gym.make(GAME), seed=0, **SMALL)
     with pytest.raises(ValueError, match="cannot load a GMRQFunction"):
         mlp.set_parameters(model.get_parameters())
-    door = QCP("GMMPolicy", gym.make("qcp/DoorPassing-v0"), seed=0, **SMALL)
+    door = QCP("GMMPolicy", gym.make("qcp/DoorPassing-v1"), seed=0, **SMALL)
     with pytest.raises(ValueError, match="unexpected .'q_functions.2'."):
         door.set_parameters(model.get_parameters())
     first = {"policy": {"q_functions.0": model.get_parameters()["policy"]["q_functions.0"]}}

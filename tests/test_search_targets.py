@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-DOOR = "qcp/DoorPassing-v0"
+DOOR = "qcp/DoorPassing-v1"
 
 
 @pytest.fixture(scope="module")

@@ -240,7 +240,7 @@ EVAL_BAD_INPUT = [
     (["--set", "games.nope.x=1"], ["unknown game 'nope'", "coopnav, door, handover"]),
     (["--set", "games.coopnav.plannr.policy_steps=2"], ["'plannr'", "Did you mean 'planner'?"]),
     (["--set", "games.coopnav.policy_steps=2"], ["'policy_steps' in games.coopnav", "games.coopnav.planner.KEY"]),
-    (["--set", "games.door.env=qcp/Door-v0"], ["qcp/Door-v0", "qcp/DoorPassing-v0"]),
+    (["--set", "games.door.env=qcp/Door-v0"], ["qcp/Door-v0", "qcp/DoorPassing-v1"]),
     (["--all", "--set", "defaults.learner.log_every=0"], ["log_every", "must be an integer >= 1", "got 0"]),
     (["--seeds", "0"], ["--seeds must be >= 1"]),
     (["--workers", "0"], ["--workers must be >= 1"]),
@@ -274,7 +274,7 @@ def test_eval_and_train_refuse_an_output_folder_they_cannot_create(capsys, tmp_p
              (read_only / "sub", "cannot be created"), (read_only, "not writable")]
     for folder, words in cases:
         for main, argv in ((eval_main, ["paper", "--quick", "--out", str(folder)]),
-                           (train_main, ["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--timesteps", "3",
+                           (train_main, ["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--timesteps", "3",
                                          "--logdir", str(folder)])):
             with pytest.raises(SystemExit) as exc:
                 main(argv)
@@ -301,7 +301,7 @@ TRAIN_SMALL = ["--set", "policy_steps=3", "--set", "n_simulations=3", "--set", "
 
 
 def _train_args(logdir, *extra):
-    return ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--seed", "3", "--logdir", str(logdir),
+    return ["-m", "train", "--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--seed", "3", "--logdir", str(logdir),
             "--checkpoint-freq", "3", *TRAIN_SMALL, *extra]
 
 
@@ -311,7 +311,7 @@ def _straight(timesteps):
 
     import baselines
 
-    agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v0"), seed=3, policy_steps=3, n_simulations=3,
+    agent = baselines.make_agent("qcp", gym.make("qcp/DoorPassing-v1"), seed=3, policy_steps=3, n_simulations=3,
                                  rollout={"length": 3}, policy_kwargs={"warm_steps": 20})
     return agent.learn(timesteps)
 
@@ -337,7 +337,7 @@ def _load(path):
     import baselines
     import qcp_envs  # noqa: F401
 
-    return baselines.load_agent("qcp", path, gym.make("qcp/DoorPassing-v0"))
+    return baselines.load_agent("qcp", path, gym.make("qcp/DoorPassing-v1"))
 
 
 @pytest.fixture(scope="module")
@@ -345,7 +345,7 @@ def trained(tmp_path_factory) -> tuple[pathlib.Path, str]:
     """A 9-step run (3 iterations) with a checkpoint every 3 steps."""
     logdir = tmp_path_factory.mktemp("train")
     proc = run_python(_train_args(logdir, "--timesteps", "9"))
-    return logdir / "qcp_DoorPassing-v0_s3", proc.stdout
+    return logdir / "qcp_DoorPassing-v1_s3", proc.stdout
 
 
 @pytest.mark.slow
@@ -410,18 +410,18 @@ def test_train_bad_arguments_are_named(capsys, tmp_path):
     bad_experiment = tmp_path / "exp.yaml"
     bad_experiment.write_text((ROOT / "eval" / "experiments" / "paper.yaml").read_text() + "seedz: 3\n")
     cases = (
-        (["--algo", "nope", "--env", "qcp/DoorPassing-v0"], ["unknown algorithm 'nope'", "qcp", "vanilla-uct"]),
-        (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v0"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations"], ["malformed --set", "KEY=VALUE"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "bogus=1"], ["bogus"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulatons=3"],
+        (["--algo", "nope", "--env", "qcp/DoorPassing-v1"], ["unknown algorithm 'nope'", "qcp", "vanilla-uct"]),
+        (["--algo", "qcp", "--env", "qcp/Mars-v0"], ["unknown env 'qcp/Mars-v0'", "qcp/DoorPassing-v1"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--set", "n_simulations"], ["malformed --set", "KEY=VALUE"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--set", "bogus=1"], ["bogus"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--set", "n_simulatons=3"],
          ["Did you mean 'n_simulations'?"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "n_simulations=-3"], ["n_simulations", ">= 1"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--set", "policy_kwargs.warm_step=6"],
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--set", "n_simulations=-3"], ["n_simulations", ">= 1"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--set", "policy_kwargs.warm_step=6"],
          ["Did you mean 'warm_steps'"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(bad_experiment)],
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--config", str(bad_experiment)],
          ["unknown key 'seedz'", "Did you mean 'seeds'"]),
-        (["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
+        (["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--config", str(tmp_path / "none.yaml")], ["none.yaml"]),
     )
     for argv, words in cases:
         with pytest.raises(SystemExit) as exc:
@@ -457,10 +457,10 @@ def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatc
     assert load_experiment("paper") == load_experiment("paper.yaml") and "door" in load_experiment("paper")["games"]
     with pytest.raises(ConfigError, match="the packaged configs are paper, train_qcp_door"):
         load_config("eval/experiments/paper.yaml")
-    assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door",
+    assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v1", "--config", "train_qcp_door",
                        "--set", "policy_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",
                        "--no-progress"]) == 0
-    saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v0_s0" / "config.yaml").read_text())
+    saved = yaml.safe_load((tmp_path / "runs" / "qcp_DoorPassing-v1_s0" / "config.yaml").read_text())
     assert saved["hyperparameters"]["lambda_0"] == 0.5 and saved["hyperparameters"]["n_simulations"] == 2
     with pytest.raises(SystemExit):  # eval reads the packaged experiment by name (and checks it)
         eval_main(["paper", "--config", "paper", "--set", "seedz=3"])
@@ -499,10 +499,10 @@ def test_train_prints_progress_lines_as_it_goes_when_not_on_a_terminal(tmp_path)
     said = proc.stdout.readline()  # which search runs, then (a pipe, not a terminal: no bar) a line per 5%
     first = proc.stdout.readline()
     running = proc.poll() is None
-    assert said.startswith("qcp_DoorPassing-v0_s3: search: compiled"), said
+    assert said.startswith("qcp_DoorPassing-v1_s3: search: compiled"), said
     rest = proc.stdout.read()
     assert proc.wait(timeout=240) == 0
-    assert first.startswith("qcp_DoorPassing-v0_s3: 3/15 timesteps (20%), 1 iterations, normalized reward"), first
+    assert first.startswith("qcp_DoorPassing-v1_s3: 3/15 timesteps (20%), 1 iterations, normalized reward"), first
     assert running, "the first progress line came only when train ended"
     lines = [first, *rest.splitlines()]
     assert [line.split()[1] for line in lines[:5]] == ["3/15", "6/15", "9/15", "12/15", "15/15"]

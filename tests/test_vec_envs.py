@@ -19,7 +19,7 @@ from qcp_envs.parallel_env import CooperativeParallelEnv
 
 
 def test_find_game_under_every_stack_the_learners_use():
-    team = gym.make("qcp/DoorPassing-v0")
+    team = gym.make("qcp/DoorPassing-v1")
     model = team.unwrapped.model
     assert find_game(team) is model
     assert find_game(CooperativeParallelEnv(model)) is model
@@ -68,7 +68,7 @@ def test_sb3_adapter_equals_dummy_vec_env():
 
 
 def test_sb3_ppo_trains_on_the_batched_vector_env():
-    venv = VecMonitor(SB3VecEnv(make_vec("qcp/DoorPassing-v0", AutoresetMode.SAME_STEP, num_envs=8, max_cycles=20)))
+    venv = VecMonitor(SB3VecEnv(make_vec("qcp/DoorPassing-v1", AutoresetMode.SAME_STEP, num_envs=8, max_cycles=20)))
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=2, seed=0, device="cpu")
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(512)

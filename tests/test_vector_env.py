@@ -51,7 +51,7 @@ def test_every_autoreset_mode_with_successes_and_both_limits(mode):
 
 
 def test_default_make_vec_is_the_batched_env_and_seeds_like_sync():
-    envs = gym.make_vec("qcp/DoorPassing-v0", num_envs=3)  # the vector entry point is the default
+    envs = gym.make_vec("qcp/DoorPassing-v1", num_envs=3)  # the vector entry point is the default
     assert isinstance(envs.unwrapped, TeamVectorEnv) and envs.unwrapped.max_episode_steps == 40
     first, _ = envs.reset(seed=[4, 5, 6])
     again, _ = envs.reset(seed=4)
@@ -62,7 +62,7 @@ def test_default_make_vec_is_the_batched_env_and_seeds_like_sync():
 
 
 def test_vector_env_rejects_bad_input_clearly():
-    envs = make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=2)
+    envs = make_vec("qcp/DoorPassing-v1", AutoresetMode.NEXT_STEP, num_envs=2)
     with pytest.raises(RuntimeError, match="before reset"):
         envs.step(np.zeros((2, 2), dtype=np.int64))
     envs.reset(seed=0)
@@ -71,14 +71,14 @@ def test_vector_env_rejects_bad_input_clearly():
     with pytest.raises(ValueError, match="env 1: action 7 of agent 'robot_1' is out of range"):
         envs.step(np.array([[0, 0], [0, 7]]))
     with pytest.raises(ValueError, match="autoreset_mode must be one of"):
-        make_vec("qcp/DoorPassing-v0", "sometimes")
+        make_vec("qcp/DoorPassing-v1", "sometimes")
     with pytest.raises(ValueError, match="num_envs"):
-        make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=0)
+        make_vec("qcp/DoorPassing-v1", AutoresetMode.NEXT_STEP, num_envs=0)
     envs.close()
 
 
 def test_vector_env_renders_one_frame_per_env():
-    envs = make_vec("qcp/DoorPassing-v0", AutoresetMode.NEXT_STEP, num_envs=2, render_mode="rgb_array")
+    envs = make_vec("qcp/DoorPassing-v1", AutoresetMode.NEXT_STEP, num_envs=2, render_mode="rgb_array")
     envs.reset(seed=0)
     frames = envs.render()
     assert len(frames) == 2 and frames[0].shape == (240, 560, 3) and frames[0].dtype == np.uint8

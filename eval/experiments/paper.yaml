@@ -99,7 +99,7 @@ games:
       policy_kwargs: {support_radius: 0.3}
     qcp-paper: {policy_kwargs: {max_components: 5}}
   door:
-    env: qcp/DoorPassing-v0
+    env: qcp/DoorPassing-v1
     label: DoorPassing
     iterations: 29
     planner:

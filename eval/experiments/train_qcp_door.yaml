@@ -1,4 +1,4 @@
-# Hyperparameters for `python -m train --algo qcp --env qcp/DoorPassing-v0 --config train_qcp_door`
+# Hyperparameters for `python -m train --algo qcp --env qcp/DoorPassing-v1 --config train_qcp_door`
 # (a flat mapping: every key is a keyword argument of baselines.make_agent; --set overrides them).
 # The door's settings of the paper experiment (eval/experiments/paper.yaml, games.door), with
 # half its simulations per search for a quicker first run.
