@@ -12,7 +12,6 @@ configuration, or from an earlier version of the game under the same id, is not 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
@@ -23,29 +22,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from eval.configs import ConfigError, algorithm_settings, check_file_name, run_seeds
 from qcp_envs.metrics import SHARED_KEYS
-
-
-@functools.lru_cache(maxsize=None)
-def game_fingerprint(env_id: str) -> str:
-    """A digest of the game itself (starts and a few steps of its model): a game changed under the
-    same id (another release, an edited scenario, re-registered keywords) gets a new digest, so its
-    runs and reference rows are redone rather than resumed. One model build per id and process."""
-    import numpy as np
-
-    from qcp_envs import make_model
-
-    game = make_model(env_id)
-    try:
-        rng = np.random.default_rng(0)
-        starts = game.sample_initial_states(rng, 4)
-        actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
-        nxt, reward, success = game.dynamics(starts, actions)
-    finally:
-        game.close()
-    digest = hashlib.sha1()
-    for part in (starts, nxt, reward, success.astype(np.int8)):
-        digest.update(np.ascontiguousarray(part).tobytes())
-    return digest.hexdigest()[:12]
+from qcp_envs.versions import game_fingerprint  # (here since the runs' hashes first used it)
 
 
 def derive_seed(*parts: Any) -> int:

@@ -1,0 +1,51 @@
+"""What a game's id stands for: a fingerprint of the game itself, so that a game changed under the
+same id is noticed (run CSVs and reference rows are redone, a saved agent is refused, and
+tests/test_versions.py fails until the id is bumped).
+
+A version counts the releases in which a game's model (dynamics, reward, success, starts, default
+arguments, spaces) differs from the previous release's; changes between two releases ride on one
+pending bump. An old version that is gone is not registered: it is refused naming its successor
+(:func:`qcp_envs.registration.successor`).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+
+import numpy as np
+
+from qcp_envs.core import Scenario
+
+
+def model_fingerprint(game: Scenario) -> str:
+    """A digest of a game's model: four starts drawn with a fixed generator and one random joint
+    step from them (next states, rewards, success). The model is left as it was (its own generators
+    untouched, not closed)."""
+    rng = np.random.default_rng(0)
+    starts = game.sample_initial_states(rng, 4)
+    actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
+    nxt, reward, success = game.dynamics(starts, actions)
+    digest = hashlib.sha1()
+    for part in (starts, nxt, reward, np.asarray(success).astype(np.int8)):
+        digest.update(np.ascontiguousarray(part).tobytes())
+    return digest.hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=None)
+def game_fingerprint(env_id: str) -> str:
+    """:func:`model_fingerprint` of the registered game ``env_id`` with its default arguments: a
+    game changed under the same id (another release, an edited scenario, re-registered keywords)
+    gets a new digest, so its runs and reference rows are redone rather than resumed. One model
+    build per id and process. (Part of every run's ``spec_hash``: widening it would make every out
+    folder, the record's included, redo all its runs.)"""
+    from qcp_envs.registration import make_model
+
+    game = make_model(env_id)
+    try:
+        return model_fingerprint(game)
+    finally:
+        game.close()
+
+
+__all__ = ["model_fingerprint", "game_fingerprint"]
