@@ -46,6 +46,7 @@ from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, o
 from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
 from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id
+from qcp_envs.versions import check_saved_fingerprint, model_fingerprint
 
 _HEX = re.compile(r"(?:[0-9a-f]{2})*")
 
@@ -142,12 +143,15 @@ class BenchAgentMixin:
         return super()._excluded_save_params() + ["game", "distinct"]  # type: ignore[misc]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
-        """SB3's ``save`` (a zip SB3 reads too), with the distinct states as plain JSON (hex keys)."""
+        """SB3's ``save`` (a zip SB3 reads too), with the distinct states as plain JSON (hex keys) and
+        the game's fingerprint (:func:`~qcp_envs.versions.model_fingerprint`)."""
         self.bench_distinct_states = [row.tobytes().hex() for row in self.distinct.key_array()]
+        # what a load by the file's own id checks (a game changed under its id is refused)
+        self.bench_game_fingerprint = model_fingerprint(self.game) if self.game is not None else None
         try:
             super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
         finally:
-            del self.bench_distinct_states
+            del self.bench_distinct_states, self.bench_game_fingerprint
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         """Like SB3's, but ``env`` may be a team env or a game id (it is wrapped as by ``__init__``)."""
@@ -208,15 +212,22 @@ class BenchAgentMixin:
                                  f"{BENCH_FORMAT_V1!r}), so it was not saved by qcp-bench's SB3 agents, and qcp-bench "
                                  "does not unpickle model files")
         cls._check_saved_settings(raw, name)
+        from_file = env is None  # the caller's env= is their choice: only a game made from the file's id is compared
         if env is None:
             env = raw.get("bench_env_id")
             if not env:
                 raise ModelFileError(f"cannot load {name!r} without env=: it records no game id")
             try:  # an id from a file: registered, never a module to import
-                env = check_file_env_id(env, f"cannot load {name!r} without env=")
+                env = check_file_env_id(env, f"cannot load {name!r} without env=",
+                                        remedy="retrain, or pass env= knowingly")
             except ValueError as exc:
                 raise ModelFileError(str(exc)) from None
         vec = cls.make_env(env, n_envs)
+        try:  # files saved before 0.2.0 have none
+            check_saved_fingerprint(raw.get("bench_game_fingerprint"), find_game(vec) if from_file else None,
+                                    f"cannot load {name!r}", raw.get("bench_env_id"))
+        except ValueError as exc:
+            raise ModelFileError(str(exc)) from None
         rebuilt = cls._safe_objects(raw, vec, name)
         rebuilt.update(custom_objects or {})
         if hasattr(path, "seek"):
@@ -243,6 +254,7 @@ class BenchAgentMixin:
         else:
             model.distinct.add(bytes.fromhex(k) for k in raw.get("bench_distinct_states", []))
         model.__dict__.pop("bench_distinct_states", None)
+        model.__dict__.pop("bench_game_fingerprint", None)
         return model
 
     #: the counters a saved learner holds (whole numbers >= 0)

@@ -50,6 +50,7 @@ from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
 from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id, make_team_env
+from qcp_envs.versions import check_saved_fingerprint, model_fingerprint
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
@@ -532,7 +533,8 @@ class UCTPlanner(BaseAlgorithm):
     #: what SB3 excludes, and what is saved in a form of its own (policy, datasets, states)
     _NOT_SAVED = ("game", "_search", "rule", "search_config", "_input_codes", "env", "_logger", "_custom_logger",
                   "device", "_vec_normalize_env", "replay_buffer", "rollout_buffer", "_episode_storage", "lr_schedule",
-                  "policy", "policy_class", "observation_space", "action_space", "datasets", "distinct")
+                  "policy", "policy_class", "observation_space", "action_space", "datasets", "distinct",
+                  "_saved_game_fingerprint")
 
     def save(self, path, exclude=None, include=None) -> None:
         """Write the agent as a model file of data (qcp_agents.serialization: one JSON document and
@@ -547,6 +549,7 @@ class UCTPlanner(BaseAlgorithm):
             "class": type(self).__name__,
             "policy": self.policy_class.__name__,
             "env_id": self._env_id(),
+            "game_fingerprint": self._game_fingerprint(),
             "observation_space": encode({"low": self.observation_space.low, "high": self.observation_space.high},
                                         arrays, "observation_space"),
             "action_nvec": [int(n) for n in self.action_space.nvec],
@@ -567,6 +570,13 @@ class UCTPlanner(BaseAlgorithm):
             spec = None
         return getattr(spec, "id", None) or getattr(self, "_saved_env_id", None)
 
+    def _game_fingerprint(self) -> str | None:
+        """:func:`~qcp_envs.versions.model_fingerprint` of the agent's game (a load by the file's
+        own id checks it: a game changed under its id is refused), else the one it was loaded with."""
+        if getattr(self, "game", None) is not None:
+            return model_fingerprint(self.game)
+        return getattr(self, "_saved_game_fingerprint", None)
+
     @classmethod
     def load(cls: type[SelfPlanner], path: str | pathlib.Path | io.BufferedIOBase, env=None, device="auto",
              custom_objects=None, print_system_info=False, force_reset=True, **kwargs) -> SelfPlanner:
@@ -585,11 +595,13 @@ class UCTPlanner(BaseAlgorithm):
         if not isinstance(document.get("policy"), str) or document["policy"] not in policies:
             raise ModelFileError(f"cannot load {name!r}: its policy {excerpt(document.get('policy'))} is not a "
                                  f"qcp-bench QPolicy ({', '.join(sorted(policies))})")
+        game = None  # the caller's env= is their choice: only a game made from the file's own id is compared
         if env is None:
             if not document.get("env_id"):
                 raise ModelFileError(f"cannot load {name!r} without env=: it records no game id")
             try:  # an id from a file: registered, never a module to import
-                env_id = check_file_env_id(document["env_id"], f"cannot load {name!r} without env=")
+                env_id = check_file_env_id(document["env_id"], f"cannot load {name!r} without env=",
+                                           remedy="retrain, or pass env= knowingly")
             except ValueError as exc:
                 raise ModelFileError(str(exc)) from None
             try:
@@ -597,8 +609,14 @@ class UCTPlanner(BaseAlgorithm):
             except Exception as exc:
                 raise ModelFileError(f"cannot load {name!r} without env=: its game {env_id!r} cannot be "
                                      f"made here ({excerpt(str(exc), 200)}); pass env=") from None
+            game = env.unwrapped.model
         elif isinstance(env, str):  # a game id, as the constructor takes
             env = make_team_env(env)
+        try:  # files saved before 0.2.0 have none
+            fingerprint = check_saved_fingerprint(document.get("game_fingerprint"), game, f"cannot load {name!r}",
+                                                  document.get("env_id"))
+        except ValueError as exc:
+            raise ModelFileError(str(exc)) from None
         cls_of_file = known[saved_class]
         try:
             attributes = decode(document["attributes"], arrays)
@@ -626,6 +644,7 @@ class UCTPlanner(BaseAlgorithm):
         except Exception as exc:
             raise ModelFileError(f"cannot load {name!r}: its contents are not a {saved_class} "
                                  f"({type(exc).__name__}: {excerpt(str(exc), 200)})") from None
+        model._saved_game_fingerprint = fingerprint
         return model
 
     #: the counters a saved planner holds: whole numbers >= 0 (1 for the sizes), at most MAX_SAVED_COUNTER

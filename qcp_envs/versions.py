@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import re
+from typing import Any
 
 import numpy as np
 
@@ -48,4 +50,23 @@ def game_fingerprint(env_id: str) -> str:
         game.close()
 
 
-__all__ = ["model_fingerprint", "game_fingerprint"]
+def check_saved_fingerprint(saved: Any, game: Scenario | None, source: Any, env_id: Any = None) -> str | None:
+    """A saved agent's ``game_fingerprint`` (None in files saved before it was recorded): a ValueError
+    naming ``source`` when it is not a fingerprint or, given the ``game`` made from the file's own
+    id, when that game is not the one the agent was saved with (the game changed under its id)."""
+    if saved is None:
+        return None
+    if not isinstance(saved, str) or not re.fullmatch(r"[0-9a-f]{1,64}", saved):
+        from qcp_envs.checks import excerpt
+
+        raise ValueError(f"{source}: its game_fingerprint {excerpt(saved)} is not a fingerprint (hex digits)")
+    if game is not None:
+        now = model_fingerprint(game)
+        if now != saved:
+            raise ValueError(f"{source}: its game {env_id!r} is not the game it was saved with (fingerprint {saved}, "
+                             f"the registered game's {now}): the game changed under its id; retrain, or pass env= "
+                             "knowingly")
+    return saved
+
+
+__all__ = ["model_fingerprint", "game_fingerprint", "check_saved_fingerprint"]

@@ -1,11 +1,13 @@
 """The committed run of record (docs/results/) is data the docs are generated from: its reports
 render again byte for byte from its small outputs, it covers what the protocol asks (evaluation
-seeds only, >= 20 of them, planners, ablation, learners, references on every game), and no other
-page of the docs carries a copy of its tables."""
+seeds only, >= 20 of them, planners, ablation, learners, references on every game), every game id
+it names is registered and stands for the game it ran (tests/data/game_versions.json), and no
+other page of the docs carries a copy of its tables."""
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import pandas as pd
@@ -58,6 +60,44 @@ def test_the_record_is_the_protocol_s_run():
         assert all(t["ci95"][0] is not None and t["ci95"][0] <= t["ci95"][1] for t in claim["tests"])
     timing = json.loads((RECORD / "timing.json").read_text())
     assert timing["invocations"] and timing["sweep_wall_time_s_all_invocations"] > 0
+
+
+def _record_env_ids():
+    ids = set()
+
+    def walk(value):
+        if isinstance(value, dict):
+            for key, item in value.items():
+                walk(key)
+                walk(item)
+        elif isinstance(value, list):
+            for item in value:
+                walk(item)
+        elif isinstance(value, str) and re.fullmatch(r"[\w.-]+/[\w.-]+-v\d+", value):
+            ids.add(value)
+
+    for path in RECORD.glob("*.json"):
+        walk(json.loads(path.read_text()))
+    return ids
+
+
+def test_every_env_id_of_the_record_is_registered_with_its_pinned_fingerprint():
+    import gymnasium as gym
+
+    import qcp_envs  # noqa: F401  (registers the games)
+    from qcp_envs.versions import game_fingerprint
+
+    pins = json.loads((ROOT / "tests" / "data" / "game_versions.json").read_text())["games"]
+    ids = _record_env_ids()
+    experiment = json.loads((RECORD / "experiment.json").read_text())
+    assert ids >= {game["env"] for game in experiment["config"]["games"].values()}
+    for env_id in sorted(ids):
+        assert env_id in gym.registry, f"docs/results names {env_id}, which is not registered"
+        assert env_id in pins, env_id
+        assert game_fingerprint(env_id) == pins[env_id]["game_fingerprint"], env_id
+    door = experiment["config"]["games"]["door"]["env"]  # renamed from -v0 since issue 41 (amended)
+    assert door == "qcp/DoorPassing-v1" and "qcp/DoorPassing-v0" not in ids
+    assert f"fingerprint {pins[door]['game_fingerprint']}" in experiment["amended"]
 
 
 @pytest.mark.parametrize("doc", [d for d in DOC_FILES if RECORD not in d.parents], ids=lambda d: d.name)
