@@ -205,6 +205,10 @@ def verify_run_csv(path: pathlib.Path, spec: RunSpec | None = None) -> "Any":
         raise DamagedRunFile(f"{path}: its iterations are not 1..n_iterations")
     if spec is not None:
         if not (frame["spec_hash"].astype(str) == spec.spec_hash()).all():
+            ran = sorted(set(frame["env"].astype(str))) if "env" in frame else []
+            if ran and ran != [spec.env]:  # e.g. qcp/DoorPassing-v0's runs, the door is qcp/DoorPassing-v1 now
+                raise DamagedRunFile(f"{path}: made for the game {ran[0]!r}, this run's is {spec.env!r} (another "
+                                     "game, or a new version of it: redone)")
             raise DamagedRunFile(f"{path}: made from another configuration (spec_hash)")
         short = _short_of_spec(frame, spec)
         if short:

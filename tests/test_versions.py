@@ -226,3 +226,19 @@ def test_every_pin_is_a_builtin_id():
     assert set(PINS["games"]) == set(qcp_envs.BUILTIN_GAMES)
     for old, new in PINS["retired"].items():
         assert old not in gym.registry and new in PINS["games"]
+
+
+def test_an_old_out_folder_redoes_its_door_runs_and_says_why(tmp_path):
+    """A run CSV made under qcp/DoorPassing-v0 is not taken as the -v1 run (its spec_hash holds the
+    id): it is redone, and run_problem names both ids."""
+    from eval.files import run_problem, write_run_csv
+    from eval.runs import RunSpec, run_one
+
+    spec = RunSpec("door", NEW, "vanilla-uct", 0, 1, None, None,
+                   {"policy_steps": 1, "n_simulations": 1, "rollout": {"length": 1}})
+    records = run_one(spec)["records"]
+    write_run_csv(spec.csv_path(tmp_path), records)
+    assert run_problem(spec, tmp_path) is None
+    write_run_csv(spec.csv_path(tmp_path), [{**r, "env": OLD, "spec_hash": "0" * 16} for r in records])
+    problem = run_problem(spec, tmp_path)
+    assert OLD in problem and NEW in problem and "redone" in problem, problem
