@@ -171,7 +171,8 @@ def check_file_env_id(env_id: Any, source: Any, *, remedy: str = "") -> str:
                          "MODULE:ID on the command line), or pass env=")
     new = successor(env_id)
     if new is not None:
-        raise ValueError(f"{source}: its game {old_version_message(env_id, new)}; {remedy or f'name {new!r} (a result of the old game is not one of the new)'}")
+        remedy = remedy or f"name {new!r} (a result of the old game is not one of the new)"
+        raise ValueError(f"{source}: its game {old_version_message(env_id, new)}; {remedy}")
     if env_id not in gymnasium.registry:
         raise ValueError(f"{source}: its game {shown} is not registered in this process; the built-in games are "
                          f"{list(BUILTIN_GAMES)}, and {HOW_TO_REGISTER}; or pass env=")
@@ -190,5 +191,5 @@ def make_model(env_id: str, **kwargs: Any) -> Scenario:
     return make_team_env(env_id, **kwargs).unwrapped.model
 
 
-__all__ = ["BUILTIN_GAMES", "RETIRED_GAMES", "successor", "register_game", "make_team_env", "make_team_env_from_file", "check_file_env_id",
-           "import_game_module", "make_model"]
+__all__ = ["BUILTIN_GAMES", "RETIRED_GAMES", "successor", "register_game", "make_team_env", "make_team_env_from_file",
+           "check_file_env_id", "import_game_module", "make_model"]
