@@ -50,6 +50,20 @@ def game_fingerprint(env_id: str) -> str:
         game.close()
 
 
+def game_pin(env_id: str) -> dict[str, Any]:
+    """What tests/data/game_versions.json pins of a registered id: its :func:`game_fingerprint`,
+    its team spaces (observation bounds, action sizes) and its episode cap."""
+    import gymnasium
+
+    env = gymnasium.make(env_id)
+    try:
+        return {"game_fingerprint": game_fingerprint(env_id), "observation_low": env.observation_space.low.tolist(),
+                "observation_high": env.observation_space.high.tolist(),
+                "action_nvec": env.action_space.nvec.tolist(), "max_episode_steps": env.spec.max_episode_steps}
+    finally:
+        env.close()
+
+
 def check_saved_fingerprint(saved: Any, game: Scenario | None, source: Any, env_id: Any = None) -> str | None:
     """A saved agent's ``game_fingerprint`` (None in files saved before it was recorded): a ValueError
     naming ``source`` when it is not a fingerprint or, given the ``game`` made from the file's own
@@ -69,4 +83,4 @@ def check_saved_fingerprint(saved: Any, game: Scenario | None, source: Any, env_
     return saved
 
 
-__all__ = ["model_fingerprint", "game_fingerprint", "check_saved_fingerprint"]
+__all__ = ["model_fingerprint", "game_fingerprint", "game_pin", "check_saved_fingerprint"]

@@ -17,7 +17,7 @@ import qcp_envs
 from eval.configs import ConfigError, check_experiment, load_experiment
 from qcp_agents.serialization import ModelFileError
 from qcp_envs.registration import RETIRED_GAMES, check_file_env_id, make_team_env, successor
-from qcp_envs.versions import game_fingerprint
+from qcp_envs.versions import game_fingerprint, game_pin
 
 from helpers import ROOT
 
@@ -205,16 +205,10 @@ def test_a_saved_agent_without_a_fingerprint_still_loads(door_planner, door_lear
 @pytest.mark.parametrize("env_id", list(qcp_envs.BUILTIN_GAMES))
 def test_each_builtin_id_stands_for_its_pinned_game(env_id):
     pins = PINS["games"]
-    assert env_id in pins, (f"{env_id} has no pin in tests/data/game_versions.json: add its game_fingerprint, "
-                            "spaces and episode cap")
-    pin = pins[env_id]
-    env = gym.make(env_id)
-    try:
-        now = {"game_fingerprint": game_fingerprint(env_id), "observation_low": env.observation_space.low.tolist(),
-               "observation_high": env.observation_space.high.tolist(),
-               "action_nvec": env.action_space.nvec.tolist(), "max_episode_steps": env.spec.max_episode_steps}
-    finally:
-        env.close()
+    assert env_id in pins, (f"{env_id} has no pin in tests/data/game_versions.json: add it with "
+                            "python scripts/pin_game_versions.py")
+    pin, now = pins[env_id], game_pin(env_id)
+    assert set(pin) == set(now), f"{env_id}'s pin is not of the pinned fields {sorted(now)}"
     moved = sorted(key for key in pin if pin[key] != now[key])
     version = int(re.search(r"-v(\d+)$", env_id).group(1))
     assert not moved, (f"{env_id}'s game changed under the same id ({', '.join(moved)}: pinned "
