@@ -202,6 +202,17 @@ def test_a_saved_agent_without_a_fingerprint_still_loads(door_planner, door_lear
 
 
 # ---------------------------------------------------------------------- the pins
+def pin_problem(env_id: str, pin: dict, now: dict) -> str | None:
+    """Why ``env_id``'s game is not its pin (None when it is)."""
+    moved = sorted(key for key in pin if pin[key] != now.get(key))
+    if not moved:
+        return None
+    version = int(re.search(r"-v(\d+)$", env_id).group(1))
+    return (f"{env_id}'s game changed under the same id ({', '.join(moved)}: pinned {[pin[k] for k in moved]}, now "
+            f"{[now.get(k) for k in moved]}): bump to -v{version + 1}, add a version entry, update the pin in "
+            "tests/data/game_versions.json")
+
+
 @pytest.mark.parametrize("env_id", list(qcp_envs.BUILTIN_GAMES))
 def test_each_builtin_id_stands_for_its_pinned_game(env_id):
     pins = PINS["games"]
@@ -209,11 +220,22 @@ def test_each_builtin_id_stands_for_its_pinned_game(env_id):
                             "python scripts/pin_game_versions.py")
     pin, now = pins[env_id], game_pin(env_id)
     assert set(pin) == set(now), f"{env_id}'s pin is not of the pinned fields {sorted(now)}"
-    moved = sorted(key for key in pin if pin[key] != now[key])
-    version = int(re.search(r"-v(\d+)$", env_id).group(1))
-    assert not moved, (f"{env_id}'s game changed under the same id ({', '.join(moved)}: pinned "
-                       f"{[pin[k] for k in moved]}, now {[now[k] for k in moved]}): bump to -v{version + 1}, add a "
-                       "version entry, update the pin in tests/data/game_versions.json")
+    problem = pin_problem(env_id, pin, now)
+    assert problem is None, problem
+
+
+def test_a_game_changed_under_its_id_fails_its_pin_asking_for_a_bump():
+    """The tripwire itself: the door with another default (its starts in rows 0-1) under its id."""
+    test_id = "qcp/DoorPassingPinTest-v1"
+    base = gym.spec(NEW)
+    gym.register(test_id, entry_point=base.entry_point, max_episode_steps=base.max_episode_steps,
+                 kwargs={"start_rows": 2})
+    try:
+        problem = pin_problem(test_id, PINS["games"][NEW], game_pin(test_id))
+    finally:
+        gym.registry.pop(test_id, None)
+    assert problem is not None and "game_fingerprint" in problem
+    assert "bump to -v2, add a version entry, update the pin" in problem and "\n" not in problem
 
 
 def test_every_pin_is_a_builtin_id():
