@@ -230,6 +230,14 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
         check_publishable(experiment, to)  # evaluation seeds are spent once (eval/ledger.py)
     except ConfigError as exc:
         parser.error(str(exc))
+    import pandas as pd
+    from eval.report import runs_left_out
+
+    left_out = runs_left_out(experiment, pd.read_csv(out / "per_seed.csv"))
+    if left_out:
+        parser.error(f"--out {str(out)!r} has {len(left_out)} of its {experiment['runs']} planned runs missing from its "
+                     f"report ({', '.join(left_out[:5])}{' ...' if len(left_out) > 5 else ''}): run "
+                     f"`python -m eval paper --out {out}` again to redo them, then publish")
     figures = sorted((out / "figures").glob("*.png"))
     if to.exists():
         for old in [*(to / name for name in (*SMALL_OUTPUTS, "results.md", "claims.md")), *(to / "figures").glob("*.png")]:

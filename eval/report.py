@@ -659,7 +659,26 @@ def run_header(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
     was done to its files after the run (experiment.json's ``amended``, e.g. columns renamed)."""
     header = _run_kind(experiment, seeds)
     amended = experiment.get("amended")
-    return f"{header} *Amended after the run:* {amended}" if isinstance(amended, str) and amended else header
+    if isinstance(amended, str) and amended:
+        header = f"{header} *Amended after the run:* {amended}"
+    left_out = runs_left_out(experiment, seeds)
+    if left_out:
+        shown = ", ".join(left_out[:5]) + (f" and {len(left_out) - 5} more" if len(left_out) > 5 else "")
+        header += (f" **{len(left_out)} of {experiment['runs']} planned runs are left out of every table** ({shown}): "
+                   "their CSVs are missing or failed their check (`python -m eval report` names why; "
+                   "`python -m eval paper --out DIR` redoes them).")
+    return header
+
+
+def runs_left_out(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> list[str]:
+    """The planned runs (experiment.json: every game x algorithm x run seed) with no row in per_seed.csv,
+    as ``game/algo/seed``: a report must say when it rests on fewer runs than were planned."""
+    games, algos, run_seeds = (experiment.get(k) for k in ("games", "algorithms", "run_seeds"))
+    if not (isinstance(games, list) and isinstance(algos, list) and isinstance(run_seeds, list)) \
+            or experiment.get("runs") != len(games) * len(algos) * len(run_seeds):
+        return []  # an older record that does not list its plan: nothing to compare against
+    have = set(zip(seeds["game"].astype(str), seeds["algo"].astype(str), seeds["seed"].astype(int))) if len(seeds) else set()
+    return [f"{g}/{a}/{s}" for g in games for a in algos for s in run_seeds if (str(g), str(a), int(s)) not in have]
 
 
 def _run_kind(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:

@@ -84,3 +84,27 @@ def test_a_damaged_ledger_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["publish", "--out", str(out), "--to", str(to)])
     assert "not a ledger of spent seed sets" in capsys.readouterr().err
+
+
+def test_a_run_with_planned_runs_left_out_is_not_published_and_its_report_says_so(tmp_path, capsys):
+    """A run CSV that failed its check (or never came) leaves its run out of every table: the
+    rendered header names it, and publishing such a folder is refused (the record's two dropped
+    runs were found only by counting)."""
+    import pandas as pd
+
+    from eval.report import run_header
+
+    out, to = _finished_run(tmp_path), tmp_path / "record"
+    seeds = pd.read_csv(out / "per_seed.csv")
+    experiment = json.loads((out / "experiment.json").read_text())
+    assert "left out" not in run_header(experiment, seeds)  # the record is whole
+    dropped = seeds[(seeds["algo"] == "qcp") & (seeds["game"] == "door")].index[:2]
+    names = [f"door/qcp/{int(s)}" for s in seeds.loc[dropped, "seed"]]
+    seeds.drop(index=dropped).to_csv(out / "per_seed.csv", index=False)
+    header = run_header(experiment, pd.read_csv(out / "per_seed.csv"))
+    assert f"2 of {experiment['runs']} planned runs are left out" in header and all(n in header for n in names)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main(["publish", "--out", str(out), "--to", str(to)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and names[0] in err and "eval paper --out" in err and not to.exists()
