@@ -23,7 +23,7 @@ import numpy as np
 
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction, QFunction
 from qcp_agents.gmr import PAD_LOG_WEIGHT
-from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, ensemble_stats
+from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, ensemble_stats, row_codes
 from qcp_envs.checks import check_choice, check_positive_float
 
 
@@ -489,11 +489,11 @@ def _predict_distinct(q: QFunction, x: np.ndarray) -> np.ndarray:
     game takes few values (CoopNav-3: 45 distinct rows in 8,000), so the relabel of a whole
     dataset costs a fraction of a forward pass over it."""
     x = np.ascontiguousarray(x, dtype=np.float64)
-    if len(x) < 64:
+    if len(x) < 64 or not row_codes.compiled:
         return q.predict(x)[0]
-    rows = x.view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).ravel()
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
-    return q.predict(x[first])[0][inverse.ravel()]
+    codes, first = np.empty(len(x), dtype=np.int64), np.empty(len(x), dtype=np.int64)
+    n = row_codes(x.view(np.uint32), codes, first)
+    return q.predict(x[first[:n]])[0][codes]
 
 
 class GMMPolicy(QPolicy):

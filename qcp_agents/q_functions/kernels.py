@@ -242,6 +242,47 @@ class EnsembleKernel(NamedTuple):
 
 
 @njit
+def row_codes(bits, codes, first):
+    """Equal rows of ``bits`` ``(N, W)`` (a float array's words viewed as unsigned integers, so
+    rows are equal when their bytes are, as in ``np.unique`` over rows) get one code: ``codes[i]``
+    is row ``i``'s, numbered in order of first appearance, and ``first[c]`` the first row with
+    code ``c``. Returns the number of distinct rows. One pass with an open-addressing table
+    (a sort of the rows per refit cost a door run a fifth of its time)."""
+    N, W = bits.shape
+    size = 16
+    while size < 2 * N:
+        size *= 2
+    mask = np.uint64(size - 1)
+    table = np.full(size, -1, dtype=np.int64)
+    n = 0
+    for i in range(N):
+        h = np.uint64(0x9E3779B97F4A7C15)
+        for j in range(W):  # mix every word into all bits: a lattice's floats differ only in high bits
+            h = (h ^ np.uint64(bits[i, j])) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(31)
+        slot = h & mask
+        while True:
+            c = table[slot]
+            if c < 0:
+                table[slot] = n
+                first[n] = i
+                codes[i] = n
+                n += 1
+                break
+            r = first[c]
+            same = True
+            for j in range(W):
+                if bits[r, j] != bits[i, j]:
+                    same = False
+                    break
+            if same:
+                codes[i] = c
+                break
+            slot = (slot + np.uint64(1)) & mask
+    return n
+
+
+@njit
 def _gmr_row(WT, log_norm, var, K, KD, q_mean, x, clip, out_mean, out_var, g_offset):
     """GMR (Eqs. 4-7) of one input row ``x`` ``(F,)`` for every action ``g`` of the packed
     per-action tables (``WT`` ``(G, F + 1, C)``: ``[x, 1] @ WT[g]`` gives the half-whitened inputs

@@ -12,7 +12,7 @@ import numpy as np
 from qcp_envs.checks import check_choice, check_positive_float, check_positive_int
 
 from .base import QFunction, standardiser
-from .kernels import mlp_members, train_members
+from .kernels import mlp_members, row_codes, train_members
 
 
 @contextlib.contextmanager
@@ -291,9 +291,9 @@ def _distinct_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(inputs, codes)``: the distinct rows of ``x`` (float32) and each row's index among them,
     so that ``inputs[codes] == x``."""
     x = np.ascontiguousarray(x, dtype=np.float32)
-    rows = x.view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).ravel()
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
-    return np.ascontiguousarray(x[first]), inverse.ravel().astype(np.int64)
+    codes, first = np.empty(len(x), dtype=np.int64), np.empty(len(x), dtype=np.int64)
+    n = row_codes(x.view(np.uint32), codes, first)  # train_members reads codes as labels: any numbering
+    return np.ascontiguousarray(x[first[:n]]), codes
 
 
 def _train_ensembles_torch(jobs: list) -> None:
