@@ -117,3 +117,23 @@ def test_compiled_training_loop_is_the_torch_loop(sizes, warm):
                                    for v1, v2 in zip(l1, l2)])
             assert diff.max() <= c["q"].lr * steps           # no weight is more than its steps apart
             assert np.median(diff) <= 1e-6 * steps           # and the bulk are at rounding
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_row_codes_label_rows_equal_byte_for_byte(dtype):
+    """The training loop and the distinct-row prediction read row_codes' codes as labels: equal
+    rows (byte for byte, as np.unique over rows: 0.0 and -0.0 apart, a NaN equal to itself) share
+    one, distinct rows never do, numbered in order of first appearance."""
+    from qcp_agents.q_functions.kernels import row_codes
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.integers(0, 3, (5000, 4)).astype(dtype),  # a lattice: few distinct rows
+                        rng.normal(size=(300, 4)).astype(dtype),
+                        np.array([[0.0] * 4, [-0.0] * 4, [np.nan] * 4, [np.nan] * 4], dtype=dtype)])
+    codes, first = np.empty(len(x), dtype=np.int64), np.empty(len(x), dtype=np.int64)
+    n = row_codes(np.ascontiguousarray(x).view(np.uint32), codes, first)
+    rows = np.ascontiguousarray(x).view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).ravel()
+    assert n == len(np.unique(rows))
+    assert (rows[first[:n]][codes] == rows).all()  # every row is its code's first row, byte for byte
+    assert (np.diff(first[:n]) > 0).all() and codes[first[:n]].tolist() == list(range(n))
+    assert codes[-4] != codes[-3] and codes[-2] == codes[-1]  # 0.0 / -0.0 apart, NaN rows together
