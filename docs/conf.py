@@ -12,6 +12,9 @@ import sys
 
 DOCS = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(DOCS.parent))  # a checkout's packages, installed or not
+sys.path.insert(0, str(DOCS / "_ext"))  # the block extractor the tests use too
+
+import numpy as np  # noqa: E402
 
 project = "qcp-bench"
 author = "qcp-bench developers"
@@ -37,54 +40,6 @@ def _results_rows() -> dict[tuple[str, str], dict[str, str]]:
         return {(r["game"], r["algo"]): r for r in csv.DictReader(f)}
 
 
-def _number(row: dict[str, str], key: str, digits: int) -> str:
-    try:
-        return f"{float(row[key]):.{digits}f}"
-    except (KeyError, ValueError):
-        return "n/a"
-
-
-def env_card(env_id: str, module_name: str, game_key: str, results: dict) -> str:
-    """One game's card: what a user needs before ``gym.make``, read from the game itself."""
-    import importlib
-
-    import gymnasium as gym
-
-    from qcp_envs.core import DEFAULT_SLIP_PROB
-
-    module = importlib.import_module(module_name)
-    scenario = next(getattr(module, n) for n in module.__all__ if n.endswith("Scenario"))
-    env = gym.make(env_id)
-    par = module.parallel_env()
-    agent = par.possible_agents[0]
-    signature = inspect.signature(scenario.__init__)
-    defaults = ", ".join(f"`{p.name}={p.default!r}`" for p in signature.parameters.values()
-                         if p.default is not inspect.Parameter.empty)
-    doc = inspect.cleandoc(scenario.__doc__ or "").split("\n\n")[0].replace("``", "`")
-    title = module.__doc__.split(":")[0].strip()
-    image = module_name.rsplit(".", 1)[1].removesuffix("_v0")
-    lines = [f"# {title}", "", f"![{title}](../img/{image}.png)", "", doc, "", "| | |", "| --- | --- |",
-             f"| Gymnasium id | `{env_id}`: `gym.make(\"{env_id}\")`, `gym.make_vec(\"{env_id}\", num_envs=8)` |",
-             f"| PettingZoo | `{module_name}.parallel_env()`, `.env()` (AEC); agents {', '.join(f'`{a}`' for a in par.possible_agents)} |",
-             f"| team observation | `{env.observation_space}` |",
-             f"| team action | `{env.action_space}` |",
-             f"| per-agent observation / action | `{par.observation_space(agent)}` / `{par.action_space(agent)}` |",
-             "| reward | shared by the team, in [0, 1] at every step |",
-             f"| stochastic outcomes | `slip_prob={DEFAULT_SLIP_PROB}`: each robot's action is replaced, independently, by a uniformly drawn one |",
-             f"| episode | ends on success; truncated after `max_cycles={scenario.default_max_cycles}` steps |",
-             f"| constructor defaults | {defaults} |"]
-    env.close()
-    par.close()
-    ref = next((row for (g, a), row in results.items() if g == game_key and a in ("optimal", "reference")), None)
-    if ref is not None:
-        what = "the exact optimum (value iteration)" if ref["algo"] == "optimal" else "the stated reference"
-        lines.append(f"| {what}, run of record | episode reward {_number(ref, 'episode_reward_mean', 3)}, "
-                     f"success by plan {_number(ref, 'plan_success_rate_mean', 2)} "
-                     f"([results](../results/results.md)) |")
-    lines += ["", f"The game's full description, its design and the paper's reading: [the games](../envs.md).", ""]
-    return "\n".join(lines)
-
-
 def _game_keys() -> dict[str, str]:
     """Gymnasium id -> the run of record's game key, from its experiment.json."""
     path = DOCS / "results" / "experiment.json"
@@ -94,23 +49,134 @@ def _game_keys() -> dict[str, str]:
     return {game.get("env", key): key for key, game in games.items()}
 
 
+#: the recorded episodes of games without an exact optimum (scripts/record_card_episode.py)
+RECORDED = {"youbot_handover": DOCS / "img" / "youbot_handover_episode.npz"}
+#: where the GIFs are kept between builds, by game fingerprint and the sources that draw them
+GIF_CACHE = DOCS.parent / "build" / "docs-cache"
+
+
+def _source_digest(*paths) -> str:
+    import hashlib
+
+    digest = hashlib.sha1()
+    for path in paths:
+        digest.update(pathlib.Path(path).read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def episode_gif(env_id: str, name: str, folder: pathlib.Path) -> tuple[str | None, str]:
+    """``folder/<name>.gif``, an episode of the game (drawn, or copied from the cache), and what it
+    shows; (None, why) when there is none."""
+    import shutil
+
+    from eval.runs import game_fingerprint
+    from qcp_envs import cards, make_model
+    from qcp_envs.optimal import StateSpaceTooLarge
+
+    model = make_model(env_id)
+    try:
+        recorded = RECORDED.get(name)
+        if recorded is not None and not recorded.is_file():
+            return None, f"(no episode: {recorded.name} is missing; scripts/record_card_episode.py records it)"
+        sources = [cards.__file__, inspect.getsourcefile(type(model))]
+        if recorded is not None:
+            sources.append(recorded)
+        fingerprint = game_fingerprint(env_id)
+        cached = GIF_CACHE / f"{name}-{fingerprint}-{_source_digest(*sources)}.gif"
+        if recorded is not None:
+            states, meta = cards.recorded_states(model, recorded, fingerprint)
+            what = (f"An episode of vanilla-UCT's untrained search ({meta['n_simulations']} simulations per agent "
+                    f"and step, seed {meta['seed']}'s start, slip included; {len(states) - 1} steps, "
+                    f"{'success' if meta['success'] else 'no success'}), recorded by "
+                    "`scripts/record_card_episode.py`: a picture of the game, not a result.")
+            width = 320
+        else:
+            try:
+                states = cards.optimal_states(model, seed=0)
+                what = (f"The exact optimum's episode (value iteration, `qcp_envs.optimal`) from seed 0's start, "
+                        f"slip included: {len(states) - 1} steps.")
+            except StateSpaceTooLarge:
+                rng = np.random.default_rng(0)
+                states = [model.initial_state(rng)]
+                for _ in range(model.max_cycles):
+                    out = model.step(states[-1], rng.integers(0, model.n_actions, model.n_agents), rng)
+                    states.append(out.states[0])
+                    if out.terminated[0]:
+                        break
+                what = "Random joint actions from seed 0's start (the game is too large for the exact optimum)."
+            width = None
+        target = folder / f"{name}.gif"
+        if not cached.is_file():
+            GIF_CACHE.mkdir(parents=True, exist_ok=True)
+            for old in GIF_CACHE.glob(f"{name}-*.gif"):
+                old.unlink()
+            cards.episode_gif(model, np.asarray(states), cached, width=width)
+        shutil.copyfile(cached, target)
+        return target.name, what
+    finally:
+        model.close()
+
+
+def write_card(env_id: str, folder: pathlib.Path, results_row, keys_seen: list[str]) -> str:
+    from qcp_envs import cards
+
+    name = cards.card_name(env_id)
+    if name in keys_seen:
+        raise RuntimeError(f"two ids have the card name {name!r}: {env_id!r} and another")
+    keys_seen.append(name)
+    gif, what = episode_gif(env_id, name, folder)
+    image = f"../img/{name}.png" if (DOCS / "img" / f"{name}.png").is_file() else None
+    more = ["The games' shared interface, their design and the paper's reading: [the games](../envs.md)."]
+    text = cards.card_markdown(cards.game_card(env_id), results_row, gif=gif, image=image,
+                               caption=what if gif else "", more=more if gif else [what, *more])
+    (folder / f"{name}.md").write_text(text)
+    return name
+
+
+def example_game_card(folder: pathlib.Path, names: list[str]) -> str:
+    """The card of docs/planning_model.md's example game (its ``# rendezvous_v0.py`` block),
+    written exactly as a built-in game's."""
+    import importlib
+    import tempfile
+
+    from doc_blocks import write_module_blocks
+
+    with tempfile.TemporaryDirectory() as tmp:
+        modules = write_module_blocks(DOCS / "planning_model.md", pathlib.Path(tmp))
+        assert "rendezvous_v0" in modules, modules
+        sys.path.insert(0, tmp)
+        try:
+            importlib.import_module("rendezvous_v0")  # registers my/Rendezvous-v0
+            name = write_card("my/Rendezvous-v0", folder, None, names)
+        finally:
+            sys.path.remove(tmp)
+    text = (folder / f"{name}.md").read_text()
+    title, _, rest = text.partition("\n")
+    (folder / f"{name}.md").write_text(
+        f"{title} (a game of your own)\n\nThe example game of [the planning model](../planning_model.md), from its "
+        "own module, carded by the same code as the built-in games.\n" + rest)
+    return name
+
+
 def write_env_cards() -> None:
-    """docs/games/<game>.md for every built-in game (generated, not committed)."""
-    import qcp_envs  # noqa: F401  (registers the ids that env_card makes)
+    """docs/games/<game>.md for every built-in game and the example game (generated, not committed)."""
+    import qcp_envs  # noqa: F401  (registers the ids)
     from qcp_envs.registration import BUILTIN_GAMES
 
     keys = _game_keys()
     results = _results_rows()
     folder = DOCS / "games"
     folder.mkdir(exist_ok=True)
-    names = []
-    for env_id, module_name in BUILTIN_GAMES.items():
-        name = module_name.rsplit(".", 1)[1].removesuffix("_v0")
-        (folder / f"{name}.md").write_text(env_card(env_id, module_name, keys.get(env_id, name), results))
-        names.append(name)
+    names: list[str] = []
+    for env_id in BUILTIN_GAMES:
+        key = keys.get(env_id)
+        row = next((r for (g, a), r in results.items() if g == key and a in ("optimal", "reference")), None)
+        write_card(env_id, folder, row, names)
+    example_game_card(folder, names)
     toc = "\n".join(names)
     (folder / "index.md").write_text(
-        "# The games\n\nOne card per built-in game, written from the registered game itself at every build.\n\n"
+        "# The games\n\nOne card per built-in game, written from the registered game itself at every build "
+        "(`qcp_envs.cards`), and the card of the [example game](../planning_model.md) of your own.\n\n"
         f"```{{toctree}}\n:maxdepth: 1\n\n{toc}\n```\n")
 
 

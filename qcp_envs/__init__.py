@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
-from qcp_envs.core import Scenario, StepResult
+from qcp_envs.core import GameVersion, Scenario, StepResult
 from qcp_envs.registration import (BUILTIN_GAMES, check_file_env_id, import_game_module, make_model, make_team_env,
                                    make_team_env_from_file, register_builtin_games, register_game)
 
@@ -41,5 +41,5 @@ def __getattr__(name: str):
         return importlib.import_module(f"qcp_envs.{name}")
     raise AttributeError(f"module 'qcp_envs' has no attribute {name!r}")
 
-__all__ = ["GAMES", "Scenario", "StepResult", "make_model", "make_team_env", "make_team_env_from_file", "check_file_env_id",
+__all__ = ["GAMES", "Scenario", "GameVersion", "StepResult", "make_model", "make_team_env", "make_team_env_from_file", "check_file_env_id",
            "import_game_module", "register_game", "__version__"]

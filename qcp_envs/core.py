@@ -44,6 +44,19 @@ class StepResult:
     executed: np.ndarray  # (B, n_agents) int64
 
 
+@dataclass(frozen=True)
+class GameVersion:
+    """One version of a game's id, for its card's version history (:attr:`Scenario.version_history`,
+    oldest first; the last is the registered id's ``-vN``).
+
+    ``version`` is the ``N`` of ``-vN``, ``release`` the qcp-bench release that shipped it (such as
+    ``"0.2.0"``), ``change`` one line: what changed from the previous version, and why."""
+
+    version: int
+    release: str
+    change: str
+
+
 class Scenario(abc.ABC):
     """A cooperative stochastic game with a shared reward (see the module docstring).
 
@@ -64,6 +77,19 @@ class Scenario(abc.ABC):
     idle_action: int | None = None
     #: True when :meth:`features` returns the state itself, so the model can step from features.
     features_are_state: bool = False
+
+    # What the game's card says (qcp_envs.cards); every field is optional: an empty one reads
+    # "not stated" there, and qcp_envs.testing.check_game checks only that what is stated agrees.
+    #: action name -> what it does, e.g. ``{"up": "one cell up (+y); blocked by walls and edges"}``
+    action_meanings: Mapping[str, str] = {}
+    #: the unit of each feature, in :attr:`feature_names` order (``"cells"``, ``"m"``); () = not stated
+    feature_units: tuple[str, ...] = ()
+    #: the reward in one line
+    reward_summary: str = ""
+    #: when an episode succeeds, in one line
+    success_summary: str = ""
+    #: the id's versions, oldest first (:class:`GameVersion`)
+    version_history: tuple[GameVersion, ...] = ()
 
     def __init__(self, *, slip_prob: float = DEFAULT_SLIP_PROB, max_cycles: int | None = None) -> None:
         self.slip_prob = check_probability("slip_prob", slip_prob)
@@ -155,6 +181,12 @@ class Scenario(abc.ABC):
         return self.features(self.dynamics(features, joint_actions)[0])
 
     # ------------------------------------------------------------------ generic
+    def agent_action_names(self, agent: str) -> tuple[str, ...]:
+        """The names of agent ``agent``'s actions, in index order (``n_actions`` of them: the joint
+        action space is shared); default :attr:`action_names` for every agent. A game whose agents
+        read the same indices differently (a robot and a crane) overrides it."""
+        return self.action_names
+
     @property
     def n_agents(self) -> int:
         return len(self.agent_names)

@@ -10,6 +10,9 @@
   ``state_test`` on its parallel and AEC envs;
 * its vector env (``gym.make_vec``'s vector entry point) against Gymnasium's ``SyncVectorEnv``,
   step for step, in every autoreset mode (:func:`vector_matches_sync`).
+* its card metadata (:func:`qcp_envs.cards.metadata_problems`): what the game states of itself for
+  its card (action names and meanings, feature units, the ``:param`` lines of its keyword
+  arguments, its version history) agrees with the game; what it does not state is no failure.
 
 That is the game's side, as Gymnasium's ``check_env`` and PettingZoo's ``api_test`` are theirs.
 The benchmark's agents on the game (a planner and a learner that train, save and load) are a layer
@@ -79,6 +82,20 @@ def vector_matches_sync(env_id: str, mode: AutoresetMode, steps: int = 40, seed:
     return ends
 
 
+def card_metadata_agrees(env_id: str) -> None:
+    """An AssertionError listing what the game ``env_id`` states of itself for its card that does not
+    agree with the game (:func:`qcp_envs.cards.metadata_problems`)."""
+    from qcp_envs.cards import metadata_problems
+    from qcp_envs.registration import make_model
+
+    model = make_model(env_id)
+    try:
+        problems = metadata_problems(model, env_id)
+    finally:
+        model.close()
+    assert not problems, "; ".join(problems)
+
+
 def check_game(env_id: str, smoke: bool = False, *,
                more_checks: Iterable[tuple[str, Callable[[], Any]]] = ()) -> list[str]:
     """Run every check of the module docstring on the registered game ``env_id``, then
@@ -119,6 +136,7 @@ def check_game(env_id: str, smoke: bool = False, *,
         ("pettingzoo state_test", lambda: state_test(aec(), parallel(), num_cycles=20)),
         *[(f"vector env = SyncVectorEnv ({mode.value})", lambda mode=mode: vector_matches_sync(env_id, mode))
           for mode in AutoresetMode],
+        ("card metadata", lambda: card_metadata_agrees(env_id)),
         *more_checks,
     ]
     passed = []
@@ -131,4 +149,4 @@ def check_game(env_id: str, smoke: bool = False, *,
     return passed
 
 
-__all__ = ["check_game", "vector_matches_sync"]
+__all__ = ["check_game", "vector_matches_sync", "card_metadata_agrees"]

@@ -9,54 +9,16 @@ from __future__ import annotations
 import importlib
 import os
 import pathlib
-import re
 import subprocess
 import sys
-import textwrap
-from dataclasses import dataclass
 
 import gymnasium as gym
 import pandas as pd
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-_FENCE = re.compile(r"^(?P<indent>[ \t]*)```python[ \t]*\n(?P<body>.*?)^(?P=indent)```[ \t]*$", re.S | re.M)
-_MODULE_HEADER = re.compile(r"#\s*(?P<name>[A-Za-z_]\w*)\.py\b")
-
-
-@dataclass(frozen=True)
-class Block:
-    path: pathlib.Path
-    line: int
-    code: str
-
-    @property
-    def module_name(self) -> str | None:
-        """``name`` when the block is a file (its first line is ``# name.py ...``), else None."""
-        first = self.code.lstrip().splitlines()[0] if self.code.strip() else ""
-        match = _MODULE_HEADER.match(first)
-        return match.group("name") if match else None
-
-    @property
-    def id(self) -> str:
-        return f"{self.path.relative_to(ROOT)}:{self.line}"
-
-
-def python_blocks(path: pathlib.Path) -> list[Block]:
-    """Every ```python block of a markdown file (indented ones, inside lists, dedented)."""
-    text = path.read_text(encoding="utf-8")
-    return [Block(path, text.count("\n", 0, m.start()) + 2, textwrap.dedent(m.group("body")))
-            for m in _FENCE.finditer(text)]
-
-
-def write_module_blocks(path: pathlib.Path, folder: pathlib.Path) -> list[str]:
-    """Write the file blocks of a markdown file into ``folder``; return their module names."""
-    names = []
-    for block in python_blocks(path):
-        if block.module_name:
-            (folder / f"{block.module_name}.py").write_text(block.code, encoding="utf-8")
-            names.append(block.module_name)
-    return names
+sys.path.insert(0, str(ROOT / "docs" / "_ext"))  # the docs' one block extractor, which the docs build uses too
+from doc_blocks import Block, python_blocks, write_module_blocks  # noqa: E402
 
 
 def forget(module_names=(), env_ids=()) -> None:

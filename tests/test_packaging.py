@@ -125,7 +125,7 @@ def test_check_game_from_the_installed_wheel_on_a_third_party_game(installed, tm
     done = subprocess.run([sys.executable, "-c", code], env=_outside(installed, game), cwd=tmp_path,
                           capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert done.stdout.strip().endswith("12 checks passed")
+    assert done.stdout.strip().endswith("13 checks passed")
 
 
 @pytest.mark.parametrize("script", ["qcp-train", "qcp-eval"])

@@ -205,7 +205,7 @@ def test_register_game_checks_the_module_at_the_call():
 def test_check_game_runs_every_check_on_a_third_party_game(game):
     passed = check_game(GAME_ID)
     assert passed[0] == "gymnasium check_env" and passed[-2:] == [AGENTS_CHECK, PYTHON_CHECK]
-    assert len(passed) == 12
+    assert len(passed) == 13
     with pytest.raises(ValueError, match="not a qcp game"):
         check_game("CartPole-v1")
     # the games' own check is the same list without the agents, and says where they went

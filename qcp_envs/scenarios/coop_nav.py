@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qcp_envs.core import Scenario
+from qcp_envs.core import GameVersion, Scenario
 from qcp_envs.checks import check_positive_float, check_positive_int, check_probability
 from typing import NamedTuple
 
@@ -37,6 +37,23 @@ class CoopNavScenario(Scenario):
     default_max_cycles = 50
     idle_action = 0
     features_are_state = True
+    action_meanings = {
+        "noop": "stay in the cell",
+        "up": "one cell up (+y); off the grid the robot stays",
+        "down": "one cell down (-y); off the grid the robot stays",
+        "right": "one cell right (+x); off the grid the robot stays",
+        "left": "one cell left (-x); off the grid the robot stays",
+    }
+    reward_summary = ("1 / (1 + D / (distance_scale * n_agents)), D the robots' summed Manhattan distances to "
+                      "their targets, less collision_penalty / n_agents per robot that collided (robots that would "
+                      "share or swap cells stay), clipped to [0, 1]; 1 only when every robot is home")
+    success_summary = "every robot on its own target cell (terminates)"
+    version_history = (GameVersion(0, "0.1.0", "the paper's cooperative navigation on a grid (the first release)"),)
+
+    @property
+    def feature_units(self) -> tuple[str, ...]:
+        """Cells (column or row, row 0 at the bottom), for every feature."""
+        return ("cells",) * self.state_dim
 
     def __init__(self, n_agents: int = 3, grid_size: int = 4, *, distance_scale: float = 1.0,
                  collision_penalty: float = 0.5, slip_prob: float = 0.05, max_cycles: int | None = None) -> None:

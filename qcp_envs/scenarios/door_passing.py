@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qcp_envs.core import Scenario
+from qcp_envs.core import GameVersion, Scenario
 from qcp_envs.checks import check_positive_float, check_positive_int, check_probability
 from typing import NamedTuple
 
@@ -58,6 +58,25 @@ class DoorPassingScenario(Scenario):
     default_max_cycles = 40
     idle_action = 0
     features_are_state = True
+    action_meanings = {
+        "noop": "stay in the cell",
+        "up": "one cell up (+y); into the wall or out of the room the robot stays",
+        "down": "one cell down (-y); into the wall or out of the room the robot stays",
+        "right": "one cell right (+x); into the wall or out of the room the robot stays",
+        "left": "one cell left (-x); into the wall or out of the room the robot stays",
+    }
+    feature_units = ("cells",) * 8
+    reward_summary = ("shaping * (w_near nearness to the targets + w_clear clearance from the wall + w_apart "
+                      "separation of the robots), weights=(0.8, 0.1, 0.1), below 1; 1 when both robots are home")
+    success_summary = "both robots on their targets across the wall (terminates; the reward of 1 is absorbing)"
+    version_history = (
+        GameVersion(0, "0.1.0", "a continuous room: under the paper's gamma = 0.8 the deadlock at the wall was "
+                                "worth more than crossing, so no team crossed"),
+        GameVersion(1, "0.2.0", "a lattice of cells with a success bonus, so that crossing is optimal (the "
+                                "paper's door result is a property of the game); the starts and targets lie on the "
+                                "bottom row, two rows below the door (start_rows=1, the paper's 'door far from "
+                                "the robot')"),
+    )
     agent_names = ("robot_0", "robot_1")
     feature_names = tuple(f"robot_{i}_{f}" for i in range(2) for f in ("r_x", "r_y", "t_x", "t_y"))
     state_dim = 8

@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from qcp_envs.core import Scenario
+from qcp_envs.core import GameVersion, Scenario
 from qcp_envs.checks import check_positive_float, check_positive_int, check_probability, check_range
 from qcp_envs.scenarios._youbot_geometry import (  # noqa: F401  (the scenario's public constants)
     CHASSIS_HALF_X, CHASSIS_HALF_Y, CHASSIS_BOTTOM, CHASSIS_TOP, WHEEL_RADIUS, MOUNT_X, MOUNT_Z, D1, A1, A2,
@@ -214,6 +214,22 @@ class YoubotHandoverScenario(Scenario):
     name = "youbot_handover"
     action_names = ACTION_NAMES
     default_max_cycles = 100
+    action_meanings = {
+        **{f"arm-{d}": f"the grasp point ee_step (0.03 m) {d} ({axis}, the robot's base frame); without a feasible, "
+                       "collision-free IK step the arm stays"
+           for d, axis in (("up", "+z"), ("down", "-z"), ("forward", "+x"), ("backward", "-x"), ("right", "-y"),
+                           ("left", "+y"))},
+        **{f"base-{d}": f"the base base_step (0.05 m) {d} ({axis}, its own frame); out of the arena or into a "
+                        "collision the robot stays"
+           for d, axis in (("forward", "+x"), ("backward", "-x"), ("left", "+y"), ("right", "-y"))},
+    }
+    feature_units = ("m",) * 5
+    reward_summary = ("base_weight / (1 + |d_base - desired_base_distance| / base_scale) + ee_weight / (1 + d_ee / "
+                      "ee_scale): d_base the distance of the base centres, d_ee of the grasp points (m); 1 only at "
+                      "1 m with touching grasp points")
+    success_summary = ("grasp points within handover_distance (0.05 m) and bases within success_base_tolerance "
+                       "(0.1 m) of desired_base_distance (terminates)")
+    version_history = (GameVersion(0, "0.1.0", "the paper's hand-over of two youBots (the first release)"),)
 
     def __init__(
         self,
