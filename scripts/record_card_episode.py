@@ -48,7 +48,7 @@ def record(seed: int, n_simulations: int, out: pathlib.Path) -> None:
     np.savez_compressed(out, states=np.asarray(states), executed=np.asarray(executed, dtype=np.int8), seed=seed,
                         n_simulations=n_simulations, success=success, fingerprint=game_fingerprint(ENV_ID),
                         algo="vanilla-uct")
-    print(f"{out.relative_to(ROOT)}: {len(executed)} steps, success {success}, "
+    print(f"{out}: {len(executed)} steps, success {success}, "
           f"{out.stat().st_size / 1024:.1f} KB, {time.process_time() - started:.0f} CPU-s of search")
 
 
