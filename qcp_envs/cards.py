@@ -198,11 +198,12 @@ def game_card(env_id: str) -> GameCard:
     import gymnasium as gym
     import pettingzoo
 
+    from qcp_envs.parallel_env import CooperativeParallelEnv
     from qcp_envs.registration import make_team_env
 
     spec = gym.spec(env_id)
     env = make_team_env(env_id)
-    par = pettingzoo.make("parallel", env_id)
+    par = CooperativeParallelEnv(env.unwrapped.model)  # registered with PettingZoo or not
     try:
         model = env.unwrapped.model
         cls = type(model)
@@ -234,8 +235,11 @@ def game_card(env_id: str) -> GameCard:
             imports = ("import gymnasium as gym", "import pettingzoo", "import qcp_envs  # registers the qcp/ ids")
         else:
             imports = ("import gymnasium as gym", "import pettingzoo", f"import {module}  # registers {env_id}")
-        imports += (f'env = gym.make("{env_id}")  # the team view: joint actions, shared reward',
-                    f'par = pettingzoo.make("parallel", "{env_id}")  # one agent per robot; "aec" for turns')
+        imports += (f'env = gym.make("{env_id}")  # the team view: joint actions, shared reward',)
+        if env_id in pettingzoo.parallel_registry:
+            imports += (f'par = pettingzoo.make("parallel", "{env_id}")  # one agent per robot; "aec" for turns',)
+        else:
+            imports = tuple(line for line in imports if line != "import pettingzoo")
         return GameCard(
             env_id=env_id, title=_title(env_id), summary=summary, module=module,
             scenario=f"{cls.__module__}.{cls.__qualname__}", import_lines=imports,
