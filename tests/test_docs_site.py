@@ -38,9 +38,14 @@ def test_the_site_has_a_page_per_doc_an_env_card_per_game_and_the_api(site):
     pages = {p.relative_to(site).as_posix() for p in site.rglob("*.html")}
     for doc in (ROOT / "docs").glob("*.md"):
         assert f"{doc.stem}.html" in pages, doc.name
-    for name in ("coop_nav_3", "youbot_handover", "door_passing"):
+    from qcp_envs.cards import card_name
+    from qcp_envs.registration import BUILTIN_GAMES
+
+    for name in [*(card_name(env_id) for env_id in BUILTIN_GAMES), "rendezvous"]:  # and the example game's
         card = (site / "games" / f"{name}.html").read_text()
-        assert "Gymnasium id" in card and "MultiDiscrete" in card and f"{name}.png" in card
+        for needed in ("MultiDiscrete", "Actions", "Observation", "Arguments", "Version history",
+                       f'src="../_images/{name}.gif"'):
+            assert needed in card, (name, needed)
     assert "qcp_agents.QCP" in (site / "api.html").read_text()
     if (ROOT / "docs" / "results" / "results.md").is_file():
         assert {"results/results.html", "results/claims.html"} <= pages
