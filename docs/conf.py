@@ -14,8 +14,6 @@ DOCS = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(DOCS.parent))  # a checkout's packages, installed or not
 sys.path.insert(0, str(DOCS / "_ext"))  # the block extractor the tests use too
 
-import numpy as np  # noqa: E402
-
 project = "qcp-bench"
 author = "qcp-bench developers"
 copyright = "2026, qcp-bench developers"
@@ -96,13 +94,7 @@ def episode_gif(env_id: str, name: str, folder: pathlib.Path) -> tuple[str | Non
                 what = (f"The exact optimum's episode (value iteration, `qcp_envs.optimal`) from seed 0's start, "
                         f"slip included: {len(states) - 1} steps.")
             except StateSpaceTooLarge:
-                rng = np.random.default_rng(0)
-                states = [model.initial_state(rng)]
-                for _ in range(model.max_cycles):
-                    out = model.step(states[-1], rng.integers(0, model.n_actions, model.n_agents), rng)
-                    states.append(out.states[0])
-                    if out.terminated[0]:
-                        break
+                states = cards.random_states(model, seed=0)
                 what = "Random joint actions from seed 0's start (the game is too large for the exact optimum)."
             width = None
         target = folder / f"{name}.gif"
@@ -110,7 +102,7 @@ def episode_gif(env_id: str, name: str, folder: pathlib.Path) -> tuple[str | Non
             GIF_CACHE.mkdir(parents=True, exist_ok=True)
             for old in GIF_CACHE.glob(f"{name}-*.gif"):
                 old.unlink()
-            cards.episode_gif(model, np.asarray(states), cached, width=width)
+            cards.episode_gif(model, states, cached, width=width)
         shutil.copyfile(cached, target)
         return target.name, what
     finally:

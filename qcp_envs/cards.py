@@ -285,7 +285,8 @@ def card_markdown(card: GameCard, results_row: Mapping[str, str] | None = None, 
               f"| agents | {', '.join(f'`{a}`' for a in card.agents)} |",
               f"| team action | `MultiDiscrete([{card.n_actions}] * {len(card.agents)})`: one action per agent |",
               f"| team observation | float32 `{card.team_observation_shape}` |",
-              f"| agent observation | float32 `{card.agent_observation_shape}`: the team features and a one-hot of the agent |",
+              f"| agent observation | float32 `{card.agent_observation_shape}`: the team features and a one-hot "
+              "of the agent |",
               f"| state | PettingZoo `state()`: float32 `{card.state_shape}` (the team features); the planning "
               f"model's state: float64 `({card.raw_state_dim},)` |",
               "", "## Actions", ""]
@@ -339,12 +340,16 @@ def _figure(row: Mapping[str, str], key: str, digits: int) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- episodes
-def optimal_states(model: Scenario, seed: int = 0, max_states: int = 50_000) -> np.ndarray:
+def optimal_states(model: Scenario, seed: int = 0, max_states: int = 5_000, max_joint_actions: int = 128
+                   ) -> np.ndarray:
     """The states of one episode of the exact optimum (slip included) from the start ``seed``
     draws, ``(T + 1, state_dim)``; raises :class:`qcp_envs.optimal.StateSpaceTooLarge` for a game
-    too large to solve within ``max_states``."""
-    from qcp_envs.optimal import OptimalPolicy
+    too large to solve within ``max_states`` states, or with more than ``max_joint_actions``
+    joint actions (a card's picture is worth a second, not a minute)."""
+    from qcp_envs.optimal import OptimalPolicy, StateSpaceTooLarge
 
+    if model.n_actions ** model.n_agents > max_joint_actions:
+        raise StateSpaceTooLarge(f"{model.n_actions ** model.n_agents} joint actions, more than {max_joint_actions}")
     policy = OptimalPolicy(model, max_states=max_states)
     rng = np.random.default_rng(seed)
     state = model.initial_state(rng)
@@ -353,6 +358,19 @@ def optimal_states(model: Scenario, seed: int = 0, max_states: int = 50_000) -> 
         out = model.step(state, policy(state), rng)
         state = out.states[0]
         states.append(state)
+        if out.terminated[0]:
+            break
+    return np.asarray(states)
+
+
+def random_states(model: Scenario, seed: int = 0) -> np.ndarray:
+    """The states of one episode of uniformly random joint actions from the start ``seed`` draws
+    (a picture of a game too large for :func:`optimal_states`)."""
+    rng = np.random.default_rng(seed)
+    states = [model.initial_state(rng)]
+    for _ in range(model.max_cycles):
+        out = model.step(states[-1], rng.integers(0, model.n_actions, model.n_agents), rng)
+        states.append(out.states[0])
         if out.terminated[0]:
             break
     return np.asarray(states)
@@ -399,5 +417,5 @@ def episode_gif(model: Scenario, states: np.ndarray, path, *, max_frames: int = 
 
 
 __all__ = ["GameCard", "ActionTable", "Argument", "NOT_STATED", "game_card", "card_markdown", "card_name",
-           "parameter_docs", "constructor_parameters", "metadata_problems", "optimal_states", "recorded_states",
-           "episode_gif"]
+           "parameter_docs", "constructor_parameters", "metadata_problems", "optimal_states", "random_states",
+           "recorded_states", "episode_gif"]
