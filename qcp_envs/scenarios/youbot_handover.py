@@ -215,11 +215,11 @@ class YoubotHandoverScenario(Scenario):
     action_names = ACTION_NAMES
     default_max_cycles = 100
     action_meanings = {
-        **{f"arm-{d}": f"the grasp point ee_step (0.03 m) {d} ({axis}, the robot's base frame); without a feasible, "
-                       "collision-free IK step the arm stays"
+        **{f"arm-{d}": f"moves the grasp point ee_step (0.03 m) {d} ({axis}, the robot's base frame); without a "
+                       "feasible, collision-free IK step the arm stays"
            for d, axis in (("up", "+z"), ("down", "-z"), ("forward", "+x"), ("backward", "-x"), ("right", "-y"),
                            ("left", "+y"))},
-        **{f"base-{d}": f"the base base_step (0.05 m) {d} ({axis}, its own frame); out of the arena or into a "
+        **{f"base-{d}": f"moves the base base_step (0.05 m) {d} ({axis}, its own frame); out of the arena or into a "
                         "collision the robot stays"
            for d, axis in (("forward", "+x"), ("backward", "-x"), ("left", "+y"), ("right", "-y"))},
     }
