@@ -145,3 +145,22 @@ def test_console_scripts_of_the_wheel_explain_themselves_without_loading_the_gam
     heavy = sorted(m for m in imported if m.split(".")[0] in ("torch", "numba", "stable_baselines3", "pybullet",
                                                                  "sklearn", "ray") or m.startswith("qcp_envs.scenarios"))
     assert heavy == [], f"{script} --help imports {heavy[:8]}"
+
+
+@pytest.mark.slow
+def test_installed_qcp_train_imports_a_game_module_from_the_current_folder(installed, tmp_path):
+    """docs/planning_model.md's ``qcp-train --env rendezvous_v0:my/Rendezvous-v0`` as the installed
+    command runs it, from the folder holding the user's game module: no PYTHONPATH to that folder,
+    no checkout (PYTHONSAFEPATH=1, the wheel only), and the module is imported from the cwd."""
+    from helpers import write_module_blocks
+
+    game = tmp_path / "game"
+    game.mkdir()
+    assert "rendezvous_v0" in write_module_blocks(ROOT / "docs" / "planning_model.md", game)
+    done = subprocess.run([sys.executable, str(installed / "bin" / "qcp-train"), "--algo", "vanilla-uct",
+                           "--env", "rendezvous_v0:my/Rendezvous-v0", "--timesteps", "4", "--set", "policy_steps=2",
+                           "--set", "n_simulations=4", "--no-progress"],
+                          env=_outside(installed), cwd=game, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    run_dir = game / "runs" / "vanilla-uct_Rendezvous-v0_s0"
+    assert (run_dir / "model.zip").is_file(), sorted(p.name for p in (game / "runs").rglob("*"))
