@@ -26,7 +26,6 @@ myst_heading_anchors = 4             # [text](page.md#a-heading) links resolve
 myst_enable_extensions = ["colon_fence"]
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
-suppress_warnings = ["myst.header"]  # pages such as envs.md hold one H1 per game
 
 
 def _results_rows() -> dict[tuple[str, str], dict[str, str]]:
@@ -114,4 +113,40 @@ def write_env_cards() -> None:
         f"```{{toctree}}\n:maxdepth: 1\n\n{toc}\n```\n")
 
 
+LEADERBOARD_SOURCES = ("results.csv", "per_seed.csv", "claims.json", "experiment.json")
+
+
+def write_leaderboard() -> None:
+    """docs/leaderboard/index.md (generated, not committed): eval/report.py's leaderboard of the run
+    of record in docs/results/, cached in build/docs-cache/ by the hash of its inputs and renderer
+    (its aggregates' 10,000 bootstrap resamples take a few seconds)."""
+    import hashlib
+
+    folder = DOCS / "leaderboard"
+    folder.mkdir(exist_ok=True)
+    results = DOCS / "results"
+    if not (results / "results.csv").is_file():
+        (folder / "index.md").write_text("# Leaderboard\n\nNo run of record in docs/results/ yet "
+                                         "(docs/benchmark.md says how one is made).\n")
+        return
+    digest = hashlib.sha256()
+    for path in [*(results / n for n in LEADERBOARD_SOURCES),
+                 *sorted((DOCS.parent / "eval").glob("*.py"))]:
+        digest.update(path.read_bytes() if path.is_file() else b"-")
+    cache = DOCS.parent / "build" / "docs-cache" / f"leaderboard-{digest.hexdigest()[:16]}.md"
+    if cache.is_file():
+        text = cache.read_text()
+    else:
+        from eval.report import leaderboard_markdown
+
+        text = leaderboard_markdown(results, results_link="../results/results.md",
+                                    claims_link="../results/claims.md")
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        for old in cache.parent.glob("leaderboard-*.md"):
+            old.unlink()
+        cache.write_text(text)
+    (folder / "index.md").write_text(text)
+
+
 write_env_cards()
+write_leaderboard()

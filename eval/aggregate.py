@@ -131,14 +131,23 @@ def aggregates(per_seed: pd.DataFrame, algorithms: Sequence[str], versus: str = 
     return result
 
 
+def score_text(x: float) -> str:
+    """A normalised score or aggregate as results.md shows it: two decimals, never "-0.00"."""
+    return f"{round(x, 2) + 0.0:.2f}"
+
+
+def score_interval_text(v: Sequence[float]) -> str:
+    """An (estimate, low, high) triple as results.md shows it: ``0.80 [0.78, 0.83]``."""
+    return f"{score_text(v[0])} [{score_text(v[1])}, {score_text(v[2])}]"
+
+
 def aggregates_markdown(result: Mapping[str, Any], labels: Mapping[str, str]) -> str:
     """The section of results.md: normalised scores per game, the aggregates, Q-CP's probability
     of improvement."""
     if not result.get("aggregates"):
         return ""
     games = result["games"]
-    num = lambda x: f"{round(x, 2) + 0.0:.2f}"  # noqa: E731  (no "-0.00")
-    cell = lambda v: f"{num(v[0])} [{num(v[1])}, {num(v[2])}]"  # noqa: E731
+    num, cell = score_text, score_interval_text
     lines = ["## Across games", "",
              f"Normalised score per run = (episode reward - {result['floor_algo']}'s mean) / (reference - "
              f"{result['floor_algo']}'s mean), per game (0 = {result['floor_algo']}, 1 = the reference row: "
@@ -161,4 +170,5 @@ def aggregates_markdown(result: Mapping[str, Any], labels: Mapping[str, str]) ->
 
 
 __all__ = ["FLOOR", "REPS", "TAUS", "iqm", "mean", "optimality_gap", "probability_of_improvement", "score_distribution",
-           "stratified_resamples", "interval", "normalised_scores", "aggregates", "aggregates_markdown"]
+           "stratified_resamples", "interval", "normalised_scores", "aggregates", "aggregates_markdown",
+           "score_text", "score_interval_text"]

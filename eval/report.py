@@ -38,7 +38,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
-from eval.aggregate import aggregates, aggregates_markdown
+from eval.aggregate import aggregates, aggregates_markdown, score_interval_text, score_text
 from eval.export import FILE as MARL_EVAL_FILE, marl_eval_record
 from eval.files import atomic_write_bytes, atomic_write_text
 from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
@@ -714,6 +714,15 @@ def per_seed_markdown(seeds: pd.DataFrame, labels: Mapping[str, str]) -> str:
     return "\n".join(lines)
 
 
+#: claims.md's title (a page of its own on the docs site; results.md holds the same text under its H2)
+CLAIMS_TITLE = "# Claims"
+
+
+def claims_page(text: str) -> str:
+    """claims.md's text: :func:`eval.claims.claims_markdown`'s under :data:`CLAIMS_TITLE`."""
+    return f"{CLAIMS_TITLE}\n\n{text}"
+
+
 def render_report(folder: pathlib.Path) -> str:
     """results.md and claims.md of a run folder, written from its small outputs alone
     (:data:`SMALL_OUTPUTS` and ``figures/``): the same files give the same text, so a committed
@@ -764,7 +773,7 @@ def render_report(folder: pathlib.Path) -> str:
     try:  # the two reports of one run, or neither (a full disk must not leave new claims beside old results)
         atomic_write_text(folder / "results.md", result)
         if claims_md:
-            atomic_write_text(folder / "claims.md", claims_md)
+            atomic_write_text(folder / "claims.md", claims_page(claims_md))
     except OSError:
         for name in ("results.md", "claims.md"):
             (folder / name).unlink(missing_ok=True)
@@ -772,7 +781,100 @@ def render_report(folder: pathlib.Path) -> str:
     return result
 
 
+#: the leaderboard's tables have at most this many columns (they fit a laptop screen: furo's content
+#: column is about 46em wide at 1280 px)
+LEADERBOARD_COLUMNS = 5
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    assert len(head) <= LEADERBOARD_COLUMNS, head
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def leaderboard_markdown(folder: pathlib.Path, results_link: str = "results.md", claims_link: str = "claims.md",
+                         title: str = "# Leaderboard") -> str:
+    """A short view of a run folder's results (the run of record: docs/results/) that fits a laptop
+    screen: across games (ranked by IQM of the normalised score), per game (ranked by episode reward,
+    the reference row first) and the claims' verdicts, in tables of at most
+    :data:`LEADERBOARD_COLUMNS` short columns, with results.md's formatters and aggregates (the same
+    strings as results.md's) and links to the full ``results_link`` and ``claims_link``."""
+    from eval.claims import headline
+    from eval.reference import REFERENCE_ALGOS
+
+    folder = pathlib.Path(folder)
+    summary = pd.read_csv(folder / "results.csv")
+    seeds = pd.read_csv(folder / "per_seed.csv")
+    claims = json.loads((folder / "claims.json").read_text()) if (folder / "claims.json").is_file() else []
+    experiment = json.loads((folder / "experiment.json").read_text()) if (folder / "experiment.json").is_file() else {}
+    labels = dict(zip(summary["game"], summary["label"])) if "label" in summary else {}
+    games = list(dict.fromkeys(summary["game"]))
+    envs = {key: game.get("env") for key, game in ((experiment.get("config") or {}).get("games") or {}).items()}
+    for claim in claims:
+        envs.setdefault(claim.get("game"), claim.get("env"))
+    version = (experiment.get("versions") or {}).get("qcp-bench")
+    commit = experiment.get("git_commit")
+    header = run_header(experiment, seeds)
+    made = ", ".join(x for x in (f"qcp-bench {version}" if version else "",
+                                 f"commit {commit[:10]}" if commit and commit[:10] not in header else "") if x)
+    ran = ", ".join(f"{labels.get(g, g)} `{envs[g]}`" for g in games if envs.get(g))
+    text = [title, "", header, "",
+            f"Made with {made or 'an unrecorded version'}; the games and the env ids it ran: {ran or 'not recorded'}. "
+            f"The full tables: [results]({results_link}) (every metric, per seed, figures, time) and "
+            f"[claims]({claims_link}) (every test with its interval).", ""]
+
+    algos = [a for a in dict.fromkeys(summary["algo"]) if a not in REFERENCE_ALGOS]
+    across = across_games(seeds, algos)
+    if across.get("aggregates"):
+        ranked = sorted(across["aggregates"], key=lambda a: -across["aggregates"][a]["iqm"][0])
+        versus = across["versus"]
+        rows = [[str(i), a, score_interval_text(across["aggregates"][a]["iqm"]),
+                 score_interval_text(across["aggregates"][a]["optimality_gap"]),
+                 score_interval_text(across["improvement"][a]) if a in across["improvement"] else "-"]
+                for i, a in enumerate(ranked, 1)]
+        text += ["## Across games", "",
+                 f"Normalised score per run: 0 = {across['floor_algo']}'s mean, 1 = the game's reference row; "
+                 f"IQM and optimality gap over all {len(across['games'])} games' runs with 95 % stratified bootstrap "
+                 f"intervals; P({versus} > it) = the probability that a {versus} run scores above its run on the same "
+                 "game (as in results.md, \"Across games\").", "",
+                 *_table(["rank", "algorithm", "IQM [95 %]", "optimality gap", f"P({versus} > it)"], rows), ""]
+
+    fraction = reference_fractions(summary) if "episode_reward_mean" in summary else pd.Series(np.nan, summary.index)
+    text += ["## Per game", "",
+             "Episode reward = mean per-step reward over full evaluation episodes, mean over seeds [95 % interval]; "
+             "\"/ reference\" = its fraction of the reference row's; success = the success rate, by the searches "
+             "(plan) for a planner, by the greedy policy (predict) for a learner.", ""]
+    for game in games:
+        g = summary[summary["game"] == game]
+        ref = g[g["algo"].isin(REFERENCE_ALGOS)]
+        rest = g[~g["algo"].isin(REFERENCE_ALGOS)].sort_values("episode_reward_mean", ascending=False, kind="stable")
+        rows = []
+        for rank, (i, row) in zip(["ref"] * len(ref) + [str(k) for k in range(1, len(rest) + 1)],
+                                  [*ref.iterrows(), *rest.iterrows()]):
+            success = "n/a"
+            for col, how in (("plan_success_rate", "plan"), ("eval_success_rate", "predict")):
+                if np.isfinite(row.get(f"{col}_mean", np.nan)):
+                    success = f"{_number(row[f'{col}_mean'], 2)} ({how})"
+                    break
+            rows.append([rank, str(row["algo"]),
+                         _fmt(row["episode_reward_mean"], row["episode_reward_lo"], row["episode_reward_hi"], 3),
+                         _number(fraction[i], 2), success])
+        text += [f"### {labels.get(game, game)}", "",
+                 *_table(["rank", "algorithm", "episode reward [95 %]", "/ reference", "success"], rows), ""]
+
+    if claims:
+        main = headline(claims)
+        counts = pd.Series([c["verdict"] for c in main]).value_counts()
+        text += ["## The paper's claims", "",
+                 f"{len(main)} claims decided on the headline Q-CP: "
+                 + ", ".join(f"{n} {v}" for v, n in counts.items())
+                 + f". Each claim's test, interval and the same claims on the paper's Q-CP (GMR): [claims]({claims_link}).",
+                 "", *_table(["game", "claim", "verdict"],
+                             [[labels.get(c["game"], c["game"]), c["claim"], f"**{c['verdict']}**"] for c in main]), ""]
+    return "\n".join(text)
+
+
 __all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table",
            "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs", "plot_per_seed", "plot_profiles", "across_games", "smoothed",
            "write_report", "render_report", "run_header", "per_seed_table", "run_success", "timing_summary",
-           "SMALL_OUTPUTS", "FIGURE_KINDS"]
+           "SMALL_OUTPUTS", "FIGURE_KINDS", "leaderboard_markdown", "LEADERBOARD_COLUMNS",
+           "claims_page", "CLAIMS_TITLE"]

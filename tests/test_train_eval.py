@@ -107,7 +107,7 @@ def test_quick_pipeline_end_to_end(quick):
     # a quick run says what it is in the first line of its reports
     for name in ("results.md", "claims.md"):
         text_lines = [line for line in (quick / name).read_text().splitlines() if line.strip()]
-        assert text_lines[0 if name == "claims.md" else 1].startswith("**Quick smoke run**"), name
+        assert text_lines[1].startswith("**Quick smoke run**"), name  # after the title
     # per-seed results: a row per run, and a dot plot per game
     per_seed = pd.read_csv(quick / "per_seed.csv")
     assert len(per_seed[per_seed["algo"].isin(algos)]) == len(games) * len(algos) * seeds
