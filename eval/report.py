@@ -798,7 +798,7 @@ def leaderboard_markdown(folder: pathlib.Path, results_link: str = "results.md",
     the reference row first) and the claims' verdicts, in tables of at most
     :data:`LEADERBOARD_COLUMNS` short columns, with results.md's formatters and aggregates (the same
     strings as results.md's) and links to the full ``results_link`` and ``claims_link``."""
-    from eval.claims import headline
+    from eval.claims import headline, verdict_counts
     from eval.reference import REFERENCE_ALGOS
 
     folder = pathlib.Path(folder)
@@ -863,13 +863,15 @@ def leaderboard_markdown(folder: pathlib.Path, results_link: str = "results.md",
 
     if claims:
         main = headline(claims)
-        counts = pd.Series([c["verdict"] for c in main]).value_counts()
+        shown = [c for c in main if "game" in c]  # the claims of the games this run ran
         text += ["## The paper's claims", "",
                  f"{len(main)} claims decided on the headline Q-CP: "
-                 + ", ".join(f"{n} {v}" for v, n in counts.items())
-                 + f". Each claim's test, interval and the same claims on the paper's Q-CP (GMR): [claims]({claims_link}).",
-                 "", *_table(["game", "claim", "verdict"],
-                             [[labels.get(c["game"], c["game"]), c["claim"], f"**{c['verdict']}**"] for c in main]), ""]
+                 + ", ".join(f"{n} {v}" for v, n in verdict_counts(main).items())
+                 + (f" ({len(main) - len(shown)} of games not run, not listed)" if len(shown) < len(main) else "")
+                 + f". Each claim's test and interval, and the same claims on the paper's Q-CP (GMR): "
+                 f"[claims]({claims_link}).", "",
+                 *_table(["game", "claim", "verdict"],
+                         [[labels.get(c["game"], c["game"]), c["claim"], f"**{c['verdict']}**"] for c in shown]), ""]
     return "\n".join(text)
 
 

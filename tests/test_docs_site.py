@@ -105,3 +105,65 @@ def test_every_page_loads_its_images_and_internal_links_in_a_browser(site, serve
     assert len(pages) >= 15
     assert not broken_images, broken_images
     assert not broken_links, sorted(broken_links)[:20]
+
+
+def test_every_page_has_one_menu_entry(site):
+    """The side menu (furo's sidebar tree, on the first page) lists each page once: no two entries
+    share a target page or a text (a page with several H1s would get an entry per H1)."""
+    from html.parser import HTMLParser
+
+    class Sidebar(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.depth, self.link, self.entries = 0, None, []
+
+        def handle_starttag(self, tag, attrs):
+            attrs = dict(attrs)
+            if tag == "div" and (self.depth or "sidebar-tree" in (attrs.get("class") or "").split()):
+                self.depth += 1  # the divs inside the sidebar tree, itself included
+            if self.depth and tag == "a" and "reference" in (attrs.get("class") or "").split():
+                self.link = [attrs.get("href", ""), ""]
+
+        def handle_data(self, data):
+            if self.link is not None:
+                self.link[1] += data
+
+        def handle_endtag(self, tag):
+            if tag == "a" and self.link is not None:
+                self.entries.append((self.link[0].partition("#")[0], " ".join(self.link[1].split())))
+                self.link = None
+            elif tag == "div" and self.depth:
+                self.depth -= 1
+
+    parser = Sidebar()
+    parser.feed((site / "index.html").read_text())
+    hrefs = [h for h, _ in parser.entries]
+    texts = [t for _, t in parser.entries]
+    assert len(parser.entries) >= 15, parser.entries
+    assert len(set(hrefs)) == len(hrefs), sorted(h for h in hrefs if hrefs.count(h) > 1)
+    assert len(set(texts)) == len(texts), sorted(t for t in texts if texts.count(t) > 1)
+    assert "leaderboard/index.html" in hrefs
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (Debian: apt-get install chromium; .ci/run installs it)")
+def test_the_leaderboard_fits_a_laptop_screen(site, served):
+    """The leaderboard at 1280 x 800 (a laptop): the page does not scroll sideways and no table's
+    wrapper (furo's ``.table-wrapper``, ``overflow-x: auto``) scrolls either."""
+    from playwright.sync_api import sync_playwright
+
+    if not (ROOT / "docs" / "results" / "results.csv").is_file():
+        pytest.skip("no run of record in docs/results/")
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        response = page.goto(served + "leaderboard/index.html", wait_until="load")
+        assert response is not None and response.ok
+        width = page.evaluate("document.documentElement.scrollWidth")
+        tables = page.eval_on_selector_all(
+            "article table", "els => els.map(t => { const w = t.closest('.table-wrapper') || t.parentElement;"
+            " return [w.scrollWidth, w.clientWidth, t.rows[0].cells.length]; })")
+        browser.close()
+    assert width <= 1280, f"the page is {width} px wide at 1280"
+    assert len(tables) >= 4, tables  # across games, one per game, the claims
+    scrolling = [t for t in tables if t[0] > t[1] + 1]
+    assert not scrolling, f"tables scroll sideways at 1280 px (scrollWidth, clientWidth, columns): {scrolling}"

@@ -186,3 +186,60 @@ def test_reward_curves_can_be_smoothed():
         smoothed(g, "normalized_reward", 0)
     plt.close(fig)
 
+
+
+# ---------------------------------------------------------------- the leaderboard
+def _table_rows(text: str, heading: str) -> list[list[str]]:
+    """The rows (header first, the separator dropped) of the first table after ``heading``."""
+    lines = text.split(heading, 1)[1].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    table = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        table.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return [table[0], *table[2:]]
+
+
+def test_the_leaderboard_ranks_the_rows_in_short_tables_with_results_md_s_numbers(tmp_path):
+    """leaderboard_markdown on a small run folder: the across-games IQM strings are results.md's,
+    the rows are ranked (the reference row first in its game), every table has at most 5 columns,
+    it names the env ids the run ran and links the full pages."""
+    from eval.report import LEADERBOARD_COLUMNS, leaderboard_markdown, write_report
+
+    rng = np.random.default_rng(1)
+    frame = synthetic_frame()
+    frame["eval_reward"] = frame["algo"].map({"qcp": 0.5, "vanilla-uct": 0.45, "random-uct": 0.3}) \
+        + rng.normal(0, 0.02, len(frame))
+    reference = pd.DataFrame([dict(game="coopnav", env="qcp/CoopNav-3-v0", algo="optimal", seed=s, final_reward=0.6,
+                                   plan_success_rate=1.0, plan_episodes=5, plan_reward=0.6, episode_reward=0.6,
+                                   reference="exact optimum (value iteration)", reference_hash="x") for s in range(3)])
+    runs = per_run(frame, 3)
+    claims = check_claims(frame, runs, 3)
+    write_report(frame, tmp_path, algo_order=ALGOS, labels={"coopnav": "CoopNav-3"}, final_iterations=3,
+                 reference=reference, claims=claims)
+    text = leaderboard_markdown(tmp_path, results_link="../r/results.md", claims_link="../r/claims.md")
+    results_md = (tmp_path / "results.md").read_text()
+
+    tables = [line for line in text.splitlines() if line.startswith("|---")]
+    assert len(tables) >= 3 and all(line.count("|") - 1 <= LEADERBOARD_COLUMNS for line in tables)
+    across = _table_rows(text, "## Across games")
+    assert across[0][:3] == ["rank", "algorithm", "IQM [95 %]"]
+    full = {r[0]: r for r in _table_rows(results_md, "## Across games")[1:]}
+    iqm_col = _table_rows(results_md, "## Across games")[0].index("IQM")
+    for rank, algo, iqm_text, *_ in across[1:]:
+        assert iqm_text == full[algo][iqm_col], algo
+    assert [r[0] for r in across[1:]] == [str(i) for i in range(1, len(across))]
+    iqms = [float(r[2].split()[0]) for r in across[1:]]
+    assert iqms == sorted(iqms, reverse=True) and across[1][1] == "qcp"
+
+    game = _table_rows(text, "### CoopNav-3")
+    assert game[0] == ["rank", "algorithm", "episode reward [95 %]", "/ reference", "success"]
+    assert game[1][:2] == ["ref", "optimal"] and game[1][3] == "1.00"
+    rewards = [float(r[2].split()[0]) for r in game[2:]]
+    assert rewards == sorted(rewards, reverse=True) and {r[1] for r in game[2:]} == set(ALGOS)
+
+    verdicts = _table_rows(text, "## The paper's claims")
+    assert verdicts[0] == ["game", "claim", "verdict"] and len(verdicts) > 1
+    assert "`qcp/CoopNav-3-v0`" in text or "env ids it ran: not recorded" in text
+    assert "](../r/results.md)" in text and "](../r/claims.md)" in text
