@@ -4,6 +4,8 @@ number compared across processes is then computed the same way on both sides. An
 that the slow tests of several modules (resume, damaged files, the Ray backend) compare against."""
 
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -28,6 +30,30 @@ def quick(tmp_path_factory):
                       timeout=900)
     (out / "_stdout.txt").write_text(proc.stdout)
     return out
+
+
+@pytest.fixture(scope="session")
+def dists(tmp_path_factory):
+    """The wheel and the sdist of the checkout, built with ``python -m build`` once a session."""
+    from helpers import ROOT
+
+    out = tmp_path_factory.mktemp("dist")
+    subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(out), str(ROOT)],
+                   check=True, capture_output=True, text=True, timeout=600)
+    (wheel,) = out.glob("*.whl")
+    (sdist,) = out.glob("*.tar.gz")
+    return wheel, sdist
+
+
+@pytest.fixture(scope="session")
+def installed(dists, tmp_path_factory):
+    """The wheel installed with pip into a folder of its own (its console scripts in ``bin/``);
+    :func:`helpers.outside` is an environment that imports from it and never from the checkout."""
+    wheel, _ = dists
+    site = tmp_path_factory.mktemp("site")
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site),
+                    str(wheel)], check=True, capture_output=True, timeout=300)
+    return site
 
 
 def pytest_collection_modifyitems(config, items):

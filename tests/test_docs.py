@@ -2,13 +2,25 @@
 in a fresh folder. A block whose first line is ``# name.py`` is a file: it is written to that folder
 (where the other blocks of its page import it) and imported.
 
-The few long examples run too, with their budgets cut by :data:`CHEAP` (each cut must still find
-its text, so an example that changes is not silently run at full length)."""
+Every shell block (```bash) carries a marker on the line before its fence, an HTML comment that
+GitHub and the site do not show: ``<!-- run -->``, ``<!-- run: slow -->`` or ``<!-- not run: why
+-->``; an unmarked one fails :func:`test_every_shell_block_is_marked`. A marked block runs with
+``bash -e`` in a fresh folder holding its page's file blocks: a user's page (README, the site) with
+the installed commands, a ``run`` block in the default tier from the checkout (``qcp-train`` and
+``qcp-eval`` as pip writes them, importing the checkout) and every marked block in the slow tier
+from the installed wheel; docs/benchmark.md (a checkout's page: ``python -m eval``) from the checkout.
+
+The few long examples run too, with their budgets cut by :data:`CHEAP` and :data:`SHELL_CHEAP`
+(each cut must still find its text, so an example that changes is not silently run at full length)."""
 
 from __future__ import annotations
 
 import importlib
+import os
 import re
+import subprocess
+import sys
+import tomllib
 
 import gymnasium as gym
 import pettingzoo
@@ -16,7 +28,8 @@ import pytest
 
 import baselines
 import qcp_envs  # noqa: F401  (the built-in ids, registered before the blocks' registry snapshots)
-from helpers import DOC_FILES, ROOT, forget, python_blocks, write_module_blocks
+from helpers import (DOC_FILES, ROOT, RUN, RUN_SLOW, forget, outside, python_blocks, shell_blocks,
+                     write_module_blocks)
 
 BLOCKS = [block for path in DOC_FILES for block in python_blocks(path)]
 
@@ -31,9 +44,21 @@ CHEAP = {
 }
 
 
-def cheap(block) -> str:
+#: the same for the shell blocks that run (``<!-- run -->``, ``<!-- run: slow -->``)
+SHELL_CHEAP = {
+    "README.md": [("--timesteps 200", "--timesteps 28 --set n_simulations=4")],  # as written: ~35 s
+    "docs/planning_model.md": [("--timesteps 200", "--timesteps 4 --set policy_steps=2 --set n_simulations=4")],
+    "docs/benchmark.md": [("--timesteps 2000", "--timesteps 28 --set n_simulations=4")],
+}
+SHELL_BLOCKS = [block for path in DOC_FILES for block in shell_blocks(path)]
+RUNNABLE = [block for block in SHELL_BLOCKS if block.marker in (RUN, RUN_SLOW)]
+#: pages of a checkout (their commands are ``python -m ...``), run from the checkout, never the wheel
+CHECKOUT_PAGES = {"docs/benchmark.md"}
+
+
+def cheap(block, cuts_by_page=None) -> str:
     code = block.code
-    for page, cuts in CHEAP.items():
+    for page, cuts in (CHEAP if cuts_by_page is None else cuts_by_page).items():
         if block.id.startswith(page + ":"):
             for text, replacement in cuts:
                 if text in block.code:
@@ -42,10 +67,109 @@ def cheap(block) -> str:
 
 
 def test_every_cut_still_applies():
-    for page, cuts in CHEAP.items():
-        codes = [b.code for b in BLOCKS if b.id.startswith(page + ":")]
-        for text, _ in cuts:
-            assert any(text in code for code in codes), f"{page} no longer contains {text!r}: update CHEAP"
+    for name, table, blocks in (("CHEAP", CHEAP, BLOCKS), ("SHELL_CHEAP", SHELL_CHEAP, RUNNABLE)):
+        for page, cuts in table.items():
+            codes = [b.code for b in blocks if b.id.startswith(page + ":")]
+            for text, _ in cuts:
+                assert any(text in code for code in codes), f"{page} no longer contains {text!r}: update {name}"
+
+
+def test_every_shell_block_is_marked():
+    """A shell block says whether the tests run it: ``<!-- run -->``, ``<!-- run: slow -->`` or
+    ``<!-- not run: why -->`` on the line before its fence."""
+    unmarked = [b.id for b in SHELL_BLOCKS if b.marker is None]
+    assert not unmarked, (f"shell blocks without a marker on the line before the fence: {unmarked} "
+                          "(<!-- run -->, <!-- run: slow --> or <!-- not run: why -->)")
+    assert any(b.marker == RUN for b in SHELL_BLOCKS) and any(b.marker == RUN_SLOW for b in SHELL_BLOCKS)
+
+
+def test_the_markers_are_seen_where_github_and_the_site_hide_them():
+    from helpers import MARKER
+
+    for marker in ("<!-- run -->", "<!-- run: slow -->", "<!-- not run: it never exits -->"):
+        assert MARKER.match(marker)
+    for not_a_marker in ("<!-- run it -->", "<!-- not run -->", "<!-- not run: -->", "run"):
+        assert not MARKER.match(not_a_marker), not_a_marker
+
+
+def _install_lines(path) -> list[str]:
+    """The install commands of a page's shell blocks (comments and spacing dropped)."""
+    lines = [" ".join(line.split("#", 1)[0].split()) for b in shell_blocks(path) for line in b.code.splitlines()]
+    return [line for line in lines if line.startswith(("pip install", "python -m build"))]
+
+
+def test_index_and_readme_install_alike():
+    """The site's first page and the README give the same install commands (the torch build first,
+    the wheel with its extras), and both name the supported Pythons and the make commands."""
+    index, readme = ROOT / "docs" / "index.md", ROOT / "README.md"
+    lines = _install_lines(index)
+    assert lines == _install_lines(readme) and len(lines) >= 3, (lines, _install_lines(readme))
+    assert lines[0].startswith("pip install torch") and "[ppo-shared,ray]" in lines[-1]
+    for text in (index.read_text(), readme.read_text()):
+        assert "3.10" in text and "3.11" in text and "make demo" in text and "make test" in text
+        assert 'pip install -e ".[dev]"' in text
+
+
+def _pip_scripts(folder) -> None:
+    """``qcp-train`` and ``qcp-eval`` in ``folder`` as pip writes console scripts (pyproject's
+    [project.scripts]), importing what PYTHONPATH holds; and ``python``, this interpreter."""
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    folder.mkdir()
+    for name, target in scripts.items():
+        module, function = target.split(":")
+        path = folder / name
+        path.write_text(f"#!{sys.executable}\nimport sys\nfrom {module} import {function}\n"
+                        f"sys.exit({function}())\n")
+        path.chmod(0o755)
+    (folder / "python").symlink_to(sys.executable)
+
+
+def _run_shell_block(block, folder, env) -> None:
+    modules = write_module_blocks(block.path, folder)
+    assert all((folder / f"{m}.py").is_file() for m in modules)
+    done = subprocess.run(["bash", "-e", "-c", cheap(block, SHELL_CHEAP)], cwd=folder, env=env, capture_output=True,
+                          text=True, timeout=1800)
+    assert done.returncode == 0, f"{block.id} failed (exit {done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
+
+
+def _page(block) -> str:
+    return str(block.path.relative_to(ROOT))
+
+
+def _shell_env(bin_folder, pythonpath) -> dict[str, str]:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    env.update(PATH=os.pathsep.join([str(bin_folder), "/usr/bin", "/bin"]), PYTHONPATH=str(pythonpath),
+               PYTHONSAFEPATH="1")
+    return env
+
+
+@pytest.mark.parametrize("block", [b for b in RUNNABLE if b.marker == RUN], ids=lambda b: b.id)
+def test_shell_block_runs_as_written(block, tmp_path):
+    """A ``<!-- run -->`` block, from the checkout: the commands as pip would install them."""
+    _pip_scripts(tmp_path / "bin")
+    work = tmp_path / "work"
+    work.mkdir()
+    _run_shell_block(block, work, _shell_env(tmp_path / "bin", ROOT))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("block", RUNNABLE, ids=lambda b: b.id)
+def test_shell_block_runs_as_written_from_the_wheel(block, tmp_path, request):
+    """Every marked block: a user's page with the installed wheel's commands (no checkout on the
+    path); docs/benchmark.md from the checkout (``python -m eval``), its outputs in the fresh folder."""
+    work = tmp_path / "work"
+    work.mkdir()
+    if _page(block) in CHECKOUT_PAGES:
+        _pip_scripts(tmp_path / "bin")
+        env = _shell_env(tmp_path / "bin", ROOT)
+    else:
+        installed = request.getfixturevalue("installed")
+        (tmp_path / "bin").mkdir()
+        (tmp_path / "bin" / "python").symlink_to(sys.executable)
+        env = {**_shell_env(tmp_path / "bin", installed),
+               "PATH": os.pathsep.join([str(installed / "bin"), str(tmp_path / "bin"), "/usr/bin", "/bin"])}
+        assert outside(installed)["PYTHONPATH"] == env["PYTHONPATH"]
+    _run_shell_block(block, work, env)
 
 
 def test_there_are_blocks_on_every_page_that_shows_code():

@@ -1,5 +1,6 @@
 """The distributions a user installs: built with ``python -m build`` (sdist, then the wheel from the
-sdist), listed, and the wheel installed into a folder of its own."""
+sdist), listed, and the wheel installed into a folder of its own (the ``dists`` and ``installed``
+fixtures of conftest.py, built once a session: test_docs.py runs the docs' commands from it too)."""
 
 from __future__ import annotations
 
@@ -12,19 +13,9 @@ import zipfile
 
 import pytest
 
-from helpers import ROOT
+from helpers import ROOT, outside as _outside
 
 PACKAGES = {"qcp_envs", "qcp_agents", "baselines", "train", "eval"}
-
-
-@pytest.fixture(scope="module")
-def dists(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dist")
-    subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(out), str(ROOT)],
-                   check=True, capture_output=True, text=True, timeout=600)
-    (wheel,) = out.glob("*.whl")
-    (sdist,) = out.glob("*.tar.gz")
-    return wheel, sdist
 
 
 def test_wheel_installs_only_the_agreed_packages(dists):
@@ -92,21 +83,6 @@ def test_benchmarks_run_from_a_checkout():
     done = subprocess.run([sys.executable, "-m", "benchmarks", "--help"], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0 and "benchmark suite" in done.stdout
-
-
-@pytest.fixture(scope="module")
-def installed(dists, tmp_path_factory):
-    """The wheel installed with pip into a folder of its own (its console scripts in ``bin/``)."""
-    wheel, _ = dists
-    site = tmp_path_factory.mktemp("site")
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site),
-                    str(wheel)], check=True, capture_output=True, timeout=300)
-    return site
-
-
-def _outside(site, *extra):
-    """An environment whose imports come from the installed wheel (and ``extra`` folders), never the checkout."""
-    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *map(str, extra)]), PYTHONSAFEPATH="1")
 
 
 @pytest.mark.slow
