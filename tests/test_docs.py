@@ -48,7 +48,10 @@ CHEAP = {
 SHELL_CHEAP = {
     "README.md": [("--timesteps 200", "--timesteps 28 --set n_simulations=4")],  # as written: ~35 s
     "docs/planning_model.md": [("--timesteps 200", "--timesteps 4 --set policy_steps=2 --set n_simulations=4")],
-    "docs/benchmark.md": [("--timesteps 2000", "--timesteps 28 --set n_simulations=4")],
+    "docs/benchmark.md": [("--timesteps 2000", "--timesteps 28 --set n_simulations=4"),
+                          # the whole quick sweep runs in conftest.py's `quick` fixture (slow tier)
+                          ("paper --quick --out", "paper --quick --games door --algos vanilla-uct random-uct "
+                                                  "--seeds 1 --out")],
 }
 SHELL_BLOCKS = [block for path in DOC_FILES for block in shell_blocks(path)]
 RUNNABLE = [block for block in SHELL_BLOCKS if block.marker in (RUN, RUN_SLOW)]
@@ -121,7 +124,14 @@ def _pip_scripts(folder) -> None:
         path.write_text(f"#!{sys.executable}\nimport sys\nfrom {module} import {function}\n"
                         f"sys.exit({function}())\n")
         path.chmod(0o755)
-    (folder / "python").symlink_to(sys.executable)
+    _python(folder)
+
+
+def _python(folder) -> None:
+    """``python`` in ``folder``: this interpreter (a wrapper, since a symlink out of the venv loses it)."""
+    path = folder / "python"
+    path.write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+    path.chmod(0o755)
 
 
 def _run_shell_block(block, folder, env) -> None:
@@ -165,7 +175,7 @@ def test_shell_block_runs_as_written_from_the_wheel(block, tmp_path, request):
     else:
         installed = request.getfixturevalue("installed")
         (tmp_path / "bin").mkdir()
-        (tmp_path / "bin" / "python").symlink_to(sys.executable)
+        _python(tmp_path / "bin")
         env = {**_shell_env(tmp_path / "bin", installed),
                "PATH": os.pathsep.join([str(installed / "bin"), str(tmp_path / "bin"), "/usr/bin", "/bin"])}
         assert outside(installed)["PYTHONPATH"] == env["PYTHONPATH"]
