@@ -18,7 +18,13 @@ import pandas as pd
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 sys.path.insert(0, str(ROOT / "docs" / "_ext"))  # the docs' one block extractor, which the docs build uses too
-from doc_blocks import Block, python_blocks, write_module_blocks  # noqa: E402
+from doc_blocks import MARKER, RUN, RUN_SLOW, SHELL_LANGUAGES, Block, python_blocks, shell_blocks, write_module_blocks  # noqa: E402,F401
+
+
+def outside(site, *extra) -> dict[str, str]:
+    """An environment whose imports come from the installed wheel in ``site`` (and ``extra``
+    folders), never the checkout."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *map(str, extra)]), PYTHONSAFEPATH="1")
 
 
 def forget(module_names=(), env_ids=()) -> None:

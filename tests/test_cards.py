@@ -19,16 +19,7 @@ from qcp_envs.cards import (NOT_STATED, card_markdown, card_name, constructor_pa
 from qcp_envs.registration import BUILTIN_GAMES
 from qcp_envs.testing import card_metadata_agrees
 
-#: before H41v's rename the door's history (v0, v1) is one version ahead of its id
-DOOR_ID_BEHIND = pytest.mark.xfail("qcp/DoorPassing-v0" in BUILTIN_GAMES, reason="door id bump lands with H41v",
-                                   strict=True)
-
-
-def _builtin(env_id):
-    return pytest.param(env_id, marks=DOOR_ID_BEHIND) if env_id == "qcp/DoorPassing-v0" else env_id
-
-
-@pytest.mark.parametrize("env_id", [_builtin(e) for e in BUILTIN_GAMES])
+@pytest.mark.parametrize("env_id", list(BUILTIN_GAMES))
 def test_a_built_in_game_s_card_metadata_agrees_with_the_game(env_id):
     card_metadata_agrees(env_id)
 

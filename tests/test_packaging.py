@@ -1,5 +1,6 @@
 """The distributions a user installs: built with ``python -m build`` (sdist, then the wheel from the
-sdist), listed, and the wheel installed into a folder of its own."""
+sdist), listed, and the wheel installed into a folder of its own (the ``dists`` and ``installed``
+fixtures of conftest.py, built once a session: test_docs.py runs the docs' commands from it too)."""
 
 from __future__ import annotations
 
@@ -12,19 +13,9 @@ import zipfile
 
 import pytest
 
-from helpers import ROOT
+from helpers import ROOT, outside as _outside
 
 PACKAGES = {"qcp_envs", "qcp_agents", "baselines", "train", "eval"}
-
-
-@pytest.fixture(scope="module")
-def dists(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dist")
-    subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(out), str(ROOT)],
-                   check=True, capture_output=True, text=True, timeout=600)
-    (wheel,) = out.glob("*.whl")
-    (sdist,) = out.glob("*.tar.gz")
-    return wheel, sdist
 
 
 def test_wheel_installs_only_the_agreed_packages(dists):
@@ -94,21 +85,6 @@ def test_benchmarks_run_from_a_checkout():
     assert done.returncode == 0 and "benchmark suite" in done.stdout
 
 
-@pytest.fixture(scope="module")
-def installed(dists, tmp_path_factory):
-    """The wheel installed with pip into a folder of its own (its console scripts in ``bin/``)."""
-    wheel, _ = dists
-    site = tmp_path_factory.mktemp("site")
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site),
-                    str(wheel)], check=True, capture_output=True, timeout=300)
-    return site
-
-
-def _outside(site, *extra):
-    """An environment whose imports come from the installed wheel (and ``extra`` folders), never the checkout."""
-    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *map(str, extra)]), PYTHONSAFEPATH="1")
-
-
 @pytest.mark.slow
 def test_check_game_from_the_installed_wheel_on_a_third_party_game(installed, tmp_path):
     """docs/planning_model.md's game, in a folder of its own, checked by the installed package's
@@ -145,3 +121,22 @@ def test_console_scripts_of_the_wheel_explain_themselves_without_loading_the_gam
     heavy = sorted(m for m in imported if m.split(".")[0] in ("torch", "numba", "stable_baselines3", "pybullet",
                                                                  "sklearn", "ray") or m.startswith("qcp_envs.scenarios"))
     assert heavy == [], f"{script} --help imports {heavy[:8]}"
+
+
+@pytest.mark.slow
+def test_installed_qcp_train_imports_a_game_module_from_the_current_folder(installed, tmp_path):
+    """docs/planning_model.md's ``qcp-train --env rendezvous_v0:my/Rendezvous-v0`` as the installed
+    command runs it, from the folder holding the user's game module: no PYTHONPATH to that folder,
+    no checkout (PYTHONSAFEPATH=1, the wheel only), and the module is imported from the cwd."""
+    from helpers import write_module_blocks
+
+    game = tmp_path / "game"
+    game.mkdir()
+    assert "rendezvous_v0" in write_module_blocks(ROOT / "docs" / "planning_model.md", game)
+    done = subprocess.run([sys.executable, str(installed / "bin" / "qcp-train"), "--algo", "vanilla-uct",
+                           "--env", "rendezvous_v0:my/Rendezvous-v0", "--timesteps", "4", "--set", "policy_steps=2",
+                           "--set", "n_simulations=4", "--no-progress"],
+                          env=_outside(installed), cwd=game, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    run_dir = game / "runs" / "vanilla-uct_Rendezvous-v0_s0"
+    assert (run_dir / "model.zip").is_file(), sorted(p.name for p in (game / "runs").rglob("*"))
