@@ -191,7 +191,7 @@ def _report(config, out, specs, algos, wall, smooth=1, runs_done=None):
     print("report: the games' reference rows", flush=True)
     reference = reference_runs(config, out, games=list(dict.fromkeys(frame["game"])))
     print("report: claims, tables and figures", flush=True)
-    results = check_claims(frame, per_run(frame, final), final)
+    results = check_claims(frame, per_run(frame, final), final, config)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
                        claims=results, smooth=smooth, reference=reference, runs_done=runs_done)
     print()

@@ -295,11 +295,18 @@ def all_claims(qcp: str = "qcp") -> list[Claim]:
     return claims if qcp == "qcp" else [c for c in claims if qcp in c.needs]
 
 
-def check_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int) -> list[dict[str, Any]]:
+def check_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int,
+                 config: Mapping[str, Any] | None = None) -> list[dict[str, Any]]:
     """Evaluate every claim whose game was run: a three-way verdict with each test's estimate,
     paired 95 % interval and number of seeds, or NOT EVALUATED when the game or an algorithm it
     needs is missing. The headline claims are decided on ``qcp``; when the paper's ``qcp-paper``
-    ran, its claims follow (``"qcp": "qcp-paper"`` in each result)."""
+    ran, its claims follow (``"qcp": "qcp-paper"`` in each result).
+
+    An experiment ``config`` that states its own ``claims:`` has those decided instead of the
+    paper's (:func:`check_config_claims`): the scaling experiment's CoopNav-3 is the paper's game,
+    but not the paper's experiment."""
+    if config is not None and config.get("claims"):
+        return check_config_claims(frame, runs, final_iterations, config)
     env_of_game = frame.groupby("game")["env"].first().to_dict()
     claims = all_claims() + (all_claims("qcp-paper") if "qcp-paper" in set(frame["algo"]) else [])
     results = []
@@ -321,6 +328,237 @@ def check_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int)
         results.append({**out, "game": gk, "verdict": combine_verdicts([t["verdict"] for t in tests]),
                         "seeds": len(seeds), "tests": _plain(tests)})
     return results
+
+
+# ---------------------------------------------------------------------- an experiment file's own claims
+#: the kinds of claim an experiment file may state (``claims:``; eval/experiments/scaling.yaml):
+#: per-game kinds give one test per game of the claim (all must hold), ``trend`` and ``exponent``
+#: one test across its games
+PER_GAME_KINDS = ("states_ratio", "success_difference", "reward_relative", "difference")
+ACROSS_GAME_KINDS = ("trend", "exponent")
+CLAIM_KEYS = ("id", "claim", "definition", "kind", "a", "b", "column", "of", "side", "threshold", "games")
+
+
+@dataclasses.dataclass(frozen=True)
+class AcrossTest:
+    """A test over several games at once: each game's per-seed quantities are resampled on their
+    own (the games' seeds are different start states: there is nothing to pair across them; within
+    a game the names share the draw, paired as in :func:`paired_bootstrap`), ``per_game`` turns each
+    game's means into one value (with a leading resample axis in the bootstrap) and ``combine``
+    turns the games' values and their x (e.g. log2 N) into the statistic."""
+
+    name: str
+    quantities: Callable[["_Game", Sequence[int]], dict[str, np.ndarray]]
+    per_game: Callable[[Mapping[str, np.ndarray]], Any]
+    combine: Callable[[np.ndarray, np.ndarray], Any]  # (values of shape (games,) or (resamples, games), x) -> stat
+    side: str
+    threshold: float
+
+    def run_across(self, games: Sequence[tuple["_Game", Sequence[int], float]]) -> dict[str, Any]:
+        rng = np.random.default_rng(BOOTSTRAP_SEED)
+        x = np.array([xi for _, _, xi in games], dtype=float)
+        points, draws, n_seeds = [], [], []
+        for g, seeds, _ in games:
+            arrays = {k: np.asarray(v, dtype=float) for k, v in self.quantities(g, seeds).items()}
+            n = len(seeds)
+            n_seeds.append(n)
+            points.append(float(self.per_game({k: a.mean(axis=0) for k, a in arrays.items()})) if n else math.nan)
+            if n >= 2:
+                idx = rng.integers(0, n, size=(BOOTSTRAP_RESAMPLES, n))
+                draws.append(np.asarray(self.per_game({k: a[idx].mean(axis=1) for k, a in arrays.items()}), dtype=float))
+            else:
+                draws.append(np.full(BOOTSTRAP_RESAMPLES, math.nan))
+        point = float(self.combine(np.array(points), x)) if len(games) >= 2 else math.nan
+        lo = hi = math.nan
+        if len(games) >= 2 and min(n_seeds) >= 2:
+            stats = np.asarray(self.combine(np.stack(draws, axis=1), x), dtype=float)
+            lo, hi = (float(v) for v in np.quantile(stats, [(1 - CONFIDENCE) / 2, (1 + CONFIDENCE) / 2]))
+        return {"test": f"{self.name} {self.side} {_num(self.threshold)}", "statistic": self.name, "side": self.side,
+                "threshold": self.threshold, "estimate": point, "ci95": [lo, hi], "seeds": int(sum(n_seeds)),
+                "per_game": [None if not np.isfinite(v) else float(v) for v in points], "x": x.tolist(),
+                "verdict": one_sided_verdict(lo, hi, self.side, self.threshold)}
+
+
+def ols_slope(values: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The least-squares slope of ``values`` (last axis: the games) on ``x``."""
+    xc = np.asarray(x, dtype=float) - np.mean(x)
+    v = np.asarray(values, dtype=float)
+    return ((v - v.mean(axis=-1, keepdims=True)) * xc).sum(axis=-1) / (xc ** 2).sum()
+
+
+def cpu_per_decision(g: "_Game", algo: str, seeds: Sequence[int]) -> np.ndarray:
+    """Each seed's training CPU seconds per team step (``cpu_seconds / timesteps``): for a planner,
+    one team decision (N searches, one per robot) and its refits; for a learner, one env step of training."""
+    return g.run_value(algo, "cpu_seconds", seeds) / g.run_value(algo, "timesteps", seeds)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigClaim:
+    """A claim of an experiment file: per-game ``tests`` on each of ``games`` (keys of its games:),
+    or one ``across`` test over them, whose x is each game's ``x`` (log2 of its team size)."""
+
+    id: str
+    claim: str
+    definition: str
+    needs: tuple[str, ...]
+    games: tuple[str, ...]
+    tests: tuple[Test, ...] = ()
+    across: AcrossTest | None = None
+    qcp: str = "qcp"
+
+
+def _claim_error(i: int, spec: Any, message: str) -> ValueError:
+    name = spec.get("id", f"#{i + 1}") if isinstance(spec, Mapping) else f"#{i + 1}"
+    return ValueError(f"claims[{i}] ({name}): {message}")
+
+
+def _per_game_test(i: int, spec: Mapping[str, Any], kind: str, a: str, b: str, side: str, threshold: float) -> Test:
+    if kind == "states_ratio":
+        return _states_ratio(a, b, f"{a} / {b} expanded states", side, threshold)
+    if kind == "success_difference":
+        return _difference(a, b, "plan_success_rate", f"{a} - {b} success by plan", side, threshold)
+    if kind == "reward_relative":
+        return _relative_difference(a, b, f"({a} - {b}) / {b} final reward", side, threshold)
+    if kind == "difference":
+        column = spec.get("column")
+        if not isinstance(column, str):
+            raise _claim_error(i, spec, "kind difference needs column: (a per-run column, e.g. episode_reward)")
+        return _difference(a, b, column, f"{a} - {b} {column}", side, threshold)
+    raise _claim_error(i, spec, f"kind {kind!r} is not one of {', '.join(PER_GAME_KINDS + ACROSS_GAME_KINDS)}")
+
+
+def claims_from_config(config: Mapping[str, Any]) -> list[ConfigClaim]:
+    """The claims an experiment file states (``claims:``), to be decided instead of the paper's.
+
+    Each entry: ``id``, ``claim`` (the words), ``kind``, ``a`` and ``b`` (algorithms), ``side``
+    (``<=``, ``<``, ``>=``, ``>``), ``threshold``, optional ``games`` (keys of ``games:``; default:
+    all) and ``definition``. Kinds, each a statistic of per-seed quantities paired within a game:
+
+    * ``states_ratio``: a / b states expanded after the first iteration (per game);
+    * ``success_difference``: a - b success by plan (per game);
+    * ``reward_relative``: (a - b) / b final reward (per game);
+    * ``difference``: a - b of a per-run ``column`` (per game);
+    * ``trend``: the least-squares slope over the games' log2 team size of a per-game statistic
+      ``of: {kind: states_ratio, ...}`` (one of the per-game kinds, with its own a and b);
+    * ``exponent``: the log-log slope on team size of a's mean CPU per team decision, minus b's
+      (b omitted: a's exponent itself).
+
+    ``trend`` and ``exponent`` need ``team_size`` in each game and at least two games. A
+    ValueError names the entry and what is wrong."""
+    specs = config.get("claims") or []
+    if not isinstance(specs, list):
+        raise ValueError(f"claims must be a list of claims (id, claim, kind, a, b, side, threshold), got {excerpt_value(specs)}")
+    all_games = list(config.get("games") or {})
+    out, seen = [], set()
+    for i, spec in enumerate(specs):
+        if not isinstance(spec, Mapping):
+            raise _claim_error(i, spec, f"a claim is a mapping, got {excerpt_value(spec)}")
+        unknown = sorted(set(spec) - set(CLAIM_KEYS))
+        if unknown:
+            raise _claim_error(i, spec, f"unknown keys {unknown}; a claim has {', '.join(CLAIM_KEYS)}")
+        for key in ("id", "claim", "kind", "a", "side", "threshold"):
+            if key not in spec:
+                raise _claim_error(i, spec, f"no {key!r}")
+        cid, kind, a, b, side = spec["id"], spec["kind"], spec["a"], spec.get("b"), spec["side"]
+        if not isinstance(cid, str) or cid in seen:
+            raise _claim_error(i, spec, "id must be a string, unique in the file")
+        seen.add(cid)
+        if side not in _SIDES:
+            raise _claim_error(i, spec, f"side must be one of {', '.join(_SIDES)}, got {excerpt_value(side)}")
+        threshold = spec["threshold"]
+        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not math.isfinite(threshold):
+            raise _claim_error(i, spec, f"threshold must be a number, got {excerpt_value(threshold)}")
+        games = spec.get("games", all_games)
+        if not isinstance(games, list) or not games or any(g not in all_games for g in games):
+            raise _claim_error(i, spec, f"games must be a list of the experiment's games {all_games}, got "
+                               f"{excerpt_value(games)}")
+        if kind != "exponent" and kind != "trend" and not isinstance(b, str):
+            raise _claim_error(i, spec, f"kind {kind!r} needs b: (the algorithm a is compared with)")
+        text = spec.get("definition") or f"{kind} of {a}" + (f" vs {b}" if b else "") + f" {side} {threshold}"
+        needs = tuple(x for x in (a, b) if x)
+        if kind in ACROSS_GAME_KINDS:
+            if len(games) < 2:
+                raise _claim_error(i, spec, f"kind {kind} needs at least two games")
+            for g in games:
+                if "team_size" not in config["games"][g]:
+                    raise _claim_error(i, spec, f"kind {kind} needs team_size in games.{g}")
+            if kind == "trend":
+                of = spec.get("of")
+                if not isinstance(of, Mapping) or "kind" not in of:
+                    raise _claim_error(i, spec, "kind trend needs of: {kind: states_ratio, a: ..., b: ...} "
+                                       "(the per-game statistic whose slope on log2 N is tested)")
+                oa, ob = of.get("a", a), of.get("b", b)
+                inner = _per_game_test(i, {**spec, **of}, of["kind"], oa, ob, side, threshold)
+                needs = tuple(x for x in (oa, ob) if x)
+                across = AcrossTest(f"slope on log2 N of {inner.name}", inner.quantities, inner.statistic,
+                                    ols_slope, side, float(threshold))
+            elif kind == "exponent":
+                def quantities(g, seeds, a=a, b=b):
+                    q = {"a": cpu_per_decision(g, a, seeds)}
+                    if b:
+                        q["b"] = cpu_per_decision(g, b, seeds)
+                    return q
+
+                def per_game(m, b=b):
+                    la = np.log(m["a"])
+                    return la - np.log(m["b"]) if b else la  # slope of log(a/b) = exponent(a) - exponent(b)
+
+                name = f"exponent of {a}'s CPU per team decision on N" + (f" minus {b}'s" if b else "")
+                across = AcrossTest(name, quantities, per_game, ols_slope, side, float(threshold))
+            out.append(ConfigClaim(cid, str(spec["claim"]), text, needs, tuple(games), across=across))
+        else:
+            test = _per_game_test(i, spec, kind, a, b, side, float(threshold))
+            out.append(ConfigClaim(cid, str(spec["claim"]), text, needs, tuple(games), tests=(test,)))
+    return out
+
+
+def excerpt_value(value: Any) -> str:
+    from qcp_envs.checks import excerpt
+
+    return excerpt(value)
+
+
+def check_config_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iterations: int,
+                        config: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Decide the experiment file's own claims (:func:`claims_from_config`) on the runs: per-game
+    tests combined with :func:`combine_verdicts`, across-game tests by :class:`AcrossTest`; NOT
+    EVALUATED where a game or an algorithm is missing."""
+    results = []
+    ran = set(frame["game"]) if len(frame) else set()
+    env_of = {g: spec.get("env", g) for g, spec in config["games"].items()}
+    if "timesteps" not in runs and "timesteps_budget" in frame:
+        runs = runs.assign(timesteps=runs.apply(lambda r: _timesteps(frame, r), axis=1))
+    for c in claims_from_config(config):
+        out = {"id": c.id, "qcp": c.qcp, "claim": c.claim, "definition": c.definition,
+               "env": ", ".join(env_of[g] for g in c.games), "game": ", ".join(c.games)}
+        missing_games = [g for g in c.games if g not in ran]
+        if missing_games:
+            results.append({**out, "verdict": NOT_EVALUATED, "reason": f"games not run: {missing_games}", "tests": []})
+            continue
+        parts = [(g, _Game(frame[frame["game"] == g], runs[runs["game"] == g], final_iterations)) for g in c.games]
+        missing = sorted({a for _, gm in parts for a in c.needs if not gm.has(a)})
+        if missing:
+            results.append({**out, "verdict": NOT_EVALUATED, "reason": f"algorithms not run: {missing}", "tests": []})
+            continue
+        if c.across is not None:
+            triples = [(gm, gm.seeds(*c.needs), math.log2(config["games"][g]["team_size"])) for g, gm in parts]
+            tests = [c.across.run_across(triples)]
+            seeds = min(len(s) for _, s, _ in triples)
+        else:
+            tests = []
+            for g, gm in parts:
+                seeds_g = gm.seeds(*c.needs)
+                for t in c.tests:
+                    tests.append({**t.run(gm, seeds_g), "game": g})
+            seeds = min(t["seeds"] for t in tests)
+        results.append({**out, "verdict": combine_verdicts([t["verdict"] for t in tests]), "seeds": seeds,
+                        "tests": _plain(tests)})
+    return results
+
+
+def _timesteps(frame: pd.DataFrame, run: pd.Series) -> float:
+    rows = frame[(frame["game"] == run["game"]) & (frame["algo"] == run["algo"]) & (frame["seed"] == run["seed"])]
+    return float(rows["timesteps_budget"].iloc[-1]) if len(rows) else math.nan
 
 
 def headline(results: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
@@ -351,7 +589,9 @@ def _num(value: float | None) -> str:
 def _test_text(t: Mapping[str, Any]) -> str:
     lo, hi = t["ci95"]
     interval = f"[{_num(lo)}, {_num(hi)}]" if lo is not None and hi is not None else "(no interval)"
-    return f"{t['statistic']} {_num(t['estimate'])} {interval} ({t['verdict']}: {t['side']} {_num(t['threshold'])})"
+    where = f"{t['game']}: " if t.get("game") else ""
+    return (f"{where}{t['statistic']} {_num(t['estimate'])} {interval} "
+            f"({t['verdict']}: {t['side']} {_num(t['threshold'])})")
 
 
 def verdict_counts(results: Sequence[Mapping[str, Any]]) -> dict[str, int]:
@@ -371,11 +611,11 @@ def _counted(results: Sequence[Mapping[str, Any]]) -> str:
     return f"{len(results)} claims: " + ", ".join(f"{n} {v}" for v, n in verdict_counts(results).items())
 
 
-def claims_markdown(results: list[dict[str, Any]], header: str = "") -> str:
+def claims_markdown(results: list[dict[str, Any]], header: str = "", title: str = "The paper's claims") -> str:
     main = headline(results)
     paper = [r for r in results if r.get("qcp", "qcp") == "qcp-paper"]
     lines = ([header, ""] if header else []) + [
-        "## The paper's claims", "",
+        f"## {title}", "",
         f"{_counted(main)}. Each test is a paired 95 % bootstrap interval over the seeds "
         "(HELD: the interval is on the claimed side of the threshold; NOT HELD: on the other; INCONCLUSIVE: "
         "it straddles it; definitions: docs/benchmark.md, eval/claims.py).", "", *_claims_table(main)]
@@ -394,5 +634,6 @@ def write_claims(results: list[dict[str, Any]], out: pathlib.Path, header: str =
     return text
 
 
-__all__ = ["check_claims", "write_claims", "claims_markdown", "all_claims", "headline", "QCP_ROWS", "paired_bootstrap", "one_sided_verdict",
+__all__ = ["check_claims", "check_config_claims", "claims_from_config", "ConfigClaim", "AcrossTest", "ols_slope",
+           "cpu_per_decision", "write_claims", "claims_markdown", "all_claims", "headline", "QCP_ROWS", "paired_bootstrap", "one_sided_verdict",
            "combine_verdicts", "verdict_counts", "HELD", "NOT_HELD", "INCONCLUSIVE", "NOT_EVALUATED", "VERDICTS"]

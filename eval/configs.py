@@ -228,9 +228,9 @@ def load_experiment(path: str | pathlib.Path | None = None, quick: bool = False)
 #: what an experiment file holds at top level (``quick:`` is merged by --quick and then gone)
 EXPERIMENT_KEYS = ("experiment", "description", "seeds", "seed_set", "final_iterations", "eval_episodes",
                    "plan_episodes", "reference", "algorithms",
-                   "extra_algorithms", "kinds", "defaults", "games")
+                   "extra_algorithms", "kinds", "defaults", "games", "claims")
 #: what a game of ``games:`` holds besides its layers of hyperparameters
-GAME_KEYS = ("env", "label", "iterations", "eval_episodes", "plan_episodes", "reference")
+GAME_KEYS = ("env", "label", "iterations", "eval_episodes", "plan_episodes", "reference", "team_size")
 #: the budget keys a layer may hold besides hyperparameters
 BUDGET_KEYS = ("iterations", "timesteps_per_iteration", "timesteps")
 
@@ -396,6 +396,14 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
             check_file_env_id(game.get("env", g), f"games.{g}.env")
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+        if "team_size" in game:  # a scaling experiment's N: the game's own robots, checked
+            _count(f"games.{g}.team_size", game["team_size"])
+            from qcp_envs.registration import make_model
+
+            robots = make_model(game.get("env", g)).n_agents
+            if robots != game["team_size"]:
+                raise ConfigError(f"games.{g}.team_size is {game['team_size']}, but its game "
+                                  f"{game.get('env', g)!r} has {robots} robots")
         if "iterations" in game:
             _count(f"games.{g}.iterations", game["iterations"])
         for key in ("eval_episodes", "plan_episodes"):  # a game's own episode counts
@@ -408,6 +416,13 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
         for key in BUDGET_KEYS:
             if key in layer:
                 _count(f"{where}.{key}", layer[key])
+    if "claims" in config:  # the experiment's own claims (eval.claims.claims_from_config), checked now
+        from eval.claims import claims_from_config
+
+        try:
+            claims_from_config(config)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 def game_key(config: Mapping[str, Any], env_id: str) -> str:

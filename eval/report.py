@@ -163,6 +163,7 @@ def per_run(frame: pd.DataFrame, final_iterations: int) -> pd.DataFrame:
                "distinct_states": float(last["distinct_states"]),
                "simulator_transitions": float(last["simulator_transitions"]),
                "cpu_seconds": float(last["cpu_seconds"]),
+               "timesteps": float(last.get("timesteps_budget", math.nan)),  # team steps trained
                "wall_time": float(last.get("run_time", g["iteration_time"].sum())),
                "iterations": len(g)}
         for col in ("eval_success_rate", "eval_episodes", "eval_reward", "plan_success_rate", "plan_episodes",

@@ -27,7 +27,13 @@ from qcp_envs.checks import check_positive_int, check_probability
 
 
 class StateSpaceTooLarge(RuntimeError):
-    """More states are reachable than the solver was allowed to enumerate."""
+    """More states (or state, joint action pairs) are reachable than the solver was allowed to enumerate."""
+
+
+#: :func:`solve`'s default bound on the (state, executed joint action) pairs it enumerates: about
+#: 2.5 GB of tables and temporaries (CoopNav-3 on 4x4 needs 3,359 x 125 = 420k; CoopNav-4 on 5x5
+#: would need 303,599 x 625 = 190M, about 9 GiB)
+MAX_TRANSITIONS = 50_000_000
 
 
 def joint_actions(game: Scenario) -> np.ndarray:
@@ -88,12 +94,18 @@ class TabularSolution:
 
 
 def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float = 1e-9,
-          max_states: int = 200_000, horizon: int | None = None) -> TabularSolution:
+          max_states: int = 200_000, max_transitions: int = MAX_TRANSITIONS,
+          horizon: int | None = None) -> TabularSolution:
     """Value iteration over the states reachable from ``start``.
 
     :param gamma: discount (the planners' default, the paper's 0.8).
     :param tol: stop when successive values differ by less than this (sup norm).
     :param max_states: refuse (:class:`StateSpaceTooLarge`) beyond this many reachable states.
+    :param max_transitions: refuse (:class:`StateSpaceTooLarge`) before expanding a layer that
+        would bring the (state, executed joint action) pairs enumerated beyond this many: the
+        tables hold one row of ``n_actions ** n_agents`` transitions per state, so at four robots
+        on 5x5 (303,599 states x 625) the memory runs out long before ``max_states`` is reached;
+        the check comes before the layer's arrays are made, so the refusal costs nothing.
     :param horizon: if given, exactly ``horizon`` Bellman backups from ``V = 0`` (the
         finite-horizon optimum, what an expectimax of that depth computes) instead of convergence.
     """
@@ -101,9 +113,21 @@ def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float =
     if gamma >= 1.0:
         raise ValueError(f"gamma must be < 1 (success is valued r / (1 - gamma)), got {gamma}")
     check_positive_int("max_states", max_states)
+    check_positive_int("max_transitions", max_transitions)
     start = np.asarray(start, dtype=np.float64).reshape(1, game.state_dim)
+    n_joint = int(game.n_actions) ** int(game.n_agents)
+    expanded = 0
+
+    def refuse(more: int) -> None:
+        if expanded + more > max_transitions:
+            raise StateSpaceTooLarge(
+                f"value iteration on {type(game).__name__} ({game.n_agents} agents, {n_joint:,} joint actions) "
+                f"would enumerate more than max_transitions={max_transitions:,} (state, joint action) pairs "
+                f"from this start ({expanded:,} so far, {more:,} in the next layer); raise max_transitions "
+                "(memory: about 50 bytes a pair) or use a stated reference (a large search) instead")
+
+    refuse(n_joint)
     executed = joint_actions(game)
-    n_joint = len(executed)
 
     # breadth-first enumeration: rows of `next_row` point at states (-1: a success, not expanded)
     states = [start]
@@ -111,6 +135,8 @@ def solve(game: Scenario, start: np.ndarray, *, gamma: float = 0.8, tol: float =
     next_rows, rewards, successes = [], [], []
     frontier, count = start, 1
     while len(frontier):
+        refuse(len(frontier) * n_joint)  # before the layer's arrays: len(frontier) * n_joint rows of them
+        expanded += len(frontier) * n_joint
         batch = np.repeat(frontier, n_joint, axis=0)
         nxt, reward, success = game.dynamics(batch, np.tile(executed, (len(frontier), 1)))
         rows = np.full(len(batch), -1, dtype=np.int64)
@@ -176,10 +202,12 @@ class OptimalPolicy:
     It has a planner's ``plan`` so that eval scores it over the same episodes as every algorithm.
     """
 
-    def __init__(self, game: Scenario, *, gamma: float = 0.8, max_states: int = 200_000) -> None:
+    def __init__(self, game: Scenario, *, gamma: float = 0.8, max_states: int = 200_000,
+                 max_transitions: int = MAX_TRANSITIONS) -> None:
         self.game = game
         self.gamma = gamma
         self.max_states = max_states
+        self.max_transitions = max_transitions
         self.solutions: list[TabularSolution] = []
 
     def locate(self, state: np.ndarray) -> tuple[TabularSolution, int]:
@@ -190,7 +218,8 @@ class OptimalPolicy:
             row = sol.index.get(key)
             if row is not None:
                 return sol, row
-        sol = solve(self.game, state, gamma=self.gamma, max_states=self.max_states)
+        sol = solve(self.game, state, gamma=self.gamma, max_states=self.max_states,
+                    max_transitions=self.max_transitions)
         self.solutions.append(sol)
         return sol, sol.index[key]
 
@@ -209,4 +238,4 @@ class OptimalPolicy:
         return self(state)
 
 
-__all__ = ["solve", "OptimalPolicy", "TabularSolution", "StateSpaceTooLarge", "joint_actions", "slip_matrix"]
+__all__ = ["solve", "OptimalPolicy", "TabularSolution", "StateSpaceTooLarge", "MAX_TRANSITIONS", "joint_actions", "slip_matrix"]

@@ -15,11 +15,19 @@ BUILTIN_GAMES = {
     "qcp/CoopNav-3-v0": "qcp_envs.coop_nav_3_v0",
     "qcp/YoubotHandover-v0": "qcp_envs.youbot_handover_v0",
     "qcp/DoorPassing-v0": "qcp_envs.door_passing_v0",
+    **{f"qcp/CoopNav-{n}-v0": "qcp_envs.coop_nav_v0" for n in (2, 4, 5, 6, 7, 8)},
+}
+#: the keyword arguments a built-in id passes to its module (the spec's ``kwargs``): the team sizes of
+#: :mod:`qcp_envs.coop_nav_v0`, each on the grid of its rule (``coop_nav_v0.grid_for``; tests check they
+#: agree), written out so that ``import qcp_envs`` imports no game
+BUILTIN_GAME_KWARGS: dict[str, dict[str, Any]] = {
+    f"qcp/CoopNav-{n}-v0": {"n_agents": n, "grid_size": g} for n, g in ((2, 4), (4, 5), (5, 6), (6, 6), (7, 7), (8, 7))
 }
 #: their episode caps (each scenario's ``default_max_cycles``; tests/test_envs.py checks they agree), so
 #: that ``import qcp_envs`` registers the ids without importing the games (numba, pybullet): a module is
 #: imported by the first ``make`` of its id
-BUILTIN_EPISODE_STEPS = {"qcp/CoopNav-3-v0": 50, "qcp/YoubotHandover-v0": 100, "qcp/DoorPassing-v0": 40}
+BUILTIN_EPISODE_STEPS = {"qcp/CoopNav-3-v0": 50, "qcp/YoubotHandover-v0": 100, "qcp/DoorPassing-v0": 40,
+                         **{f"qcp/CoopNav-{n}-v0": 50 for n in (2, 4, 5, 6, 7, 8)}}
 
 #: the game modules the caller named as ``MODULE:ID`` in this process (:func:`import_game_module`),
 #: which a sweep's worker processes import too
@@ -32,7 +40,8 @@ HOW_TO_REGISTER = "a game of your own is found once the module that registers it
 GAME_ENTRY_POINTS = ("team_env", "vector_env", "parallel_env", "env")
 
 
-def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
+def register_game(env_id: str, module: str, *, max_episode_steps: int,
+                  kwargs: dict[str, Any] | None = None) -> None:
     """Register the game module ``module`` (one made with
     :func:`~qcp_envs.parallel_env.game_constructors` and
     :func:`~qcp_envs.vector_env.vector_constructor`) under ``env_id``. Exactly::
@@ -42,6 +51,9 @@ def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
         pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=max_episode_steps)
         pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=max_episode_steps)
 
+    each with ``kwargs=kwargs`` when given: keyword arguments every ``make`` of the id passes to the
+    module's functions (a caller's own keywords win), so that one module serves several ids, as
+    ``qcp_envs.coop_nav_v0`` serves ``qcp/CoopNav-N-v0`` with ``kwargs={"n_agents": N, ...}``
     (an id already registered is left as it is, so re-importing the module is harmless). The
     module is checked at the call: a ValueError names what it lacks.
     """
@@ -60,26 +72,30 @@ def register_game(env_id: str, module: str, *, max_episode_steps: int) -> None:
                          "module defines env, parallel_env and team_env (qcp_envs.parallel_env.game_constructors) "
                          "and vector_env (qcp_envs.vector_env.vector_constructor) before it calls register_game "
                          "(docs/planning_model.md)")
-    _register_ids(env_id, module, steps)
+    if kwargs is not None and (not isinstance(kwargs, dict) or not all(isinstance(k, str) for k in kwargs)):
+        raise ValueError(f"register_game({env_id!r}, ...): kwargs must be a dict of keyword arguments, "
+                         f"got {excerpt(kwargs)}")
+    _register_ids(env_id, module, steps, kwargs)
 
 
-def _register_ids(env_id: str, module: str, steps: int) -> None:
+def _register_ids(env_id: str, module: str, steps: int, kwargs: dict[str, Any] | None = None) -> None:
     """The registry entries of :func:`register_game`, by name only (nothing is imported)."""
     import pettingzoo
 
+    extra = {} if not kwargs else {"kwargs": dict(kwargs)}
     if env_id not in gymnasium.registry:
         gymnasium.register(id=env_id, entry_point=f"{module}:team_env", vector_entry_point=f"{module}:vector_env",
-                           max_episode_steps=steps)
+                           max_episode_steps=steps, **extra)
     if env_id not in pettingzoo.parallel_registry:
-        pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=steps)
+        pettingzoo.register("parallel", env_id, entry_point=f"{module}:parallel_env", max_cycles=steps, **extra)
     if env_id not in pettingzoo.aec_registry:
-        pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=steps)
+        pettingzoo.register("aec", env_id, entry_point=f"{module}:env", max_cycles=steps, **extra)
 
 
 def register_builtin_games() -> None:
     """Register the built-in games' ids; their modules are imported when first made."""
     for env_id, module in BUILTIN_GAMES.items():
-        _register_ids(env_id, module, BUILTIN_EPISODE_STEPS[env_id])
+        _register_ids(env_id, module, BUILTIN_EPISODE_STEPS[env_id], BUILTIN_GAME_KWARGS.get(env_id))
 
 
 def make_team_env(env_id: str, **kwargs: Any) -> gymnasium.Env:
@@ -156,5 +172,5 @@ def make_model(env_id: str, **kwargs: Any) -> Scenario:
     return make_team_env(env_id, **kwargs).unwrapped.model
 
 
-__all__ = ["BUILTIN_GAMES", "register_game", "make_team_env", "make_team_env_from_file", "check_file_env_id",
+__all__ = ["BUILTIN_GAMES", "BUILTIN_GAME_KWARGS", "register_game", "make_team_env", "make_team_env_from_file", "check_file_env_id",
            "import_game_module", "make_model"]
