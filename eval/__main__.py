@@ -194,6 +194,13 @@ def _report(config, out, specs, algos, wall, smooth=1, runs_done=None):
     results = check_claims(frame, per_run(frame, final), final, config)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
                        claims=results, smooth=smooth, reference=reference, runs_done=runs_done)
+    from eval.scaling import write_scaling
+
+    if write_scaling(out, config) is not None:  # a scaling experiment: scaling.csv/json, its figures, its section
+        from eval.report import render_report
+
+        render_report(out)
+        rep["figures"] = sorted((out / "figures").glob("*.png"))
     print()
     print(rep["table"])
     for r in results:
@@ -210,7 +217,7 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     from eval.files import atomic_write_bytes
     from eval.configs import describe_seeds
     from eval.ledger import LEDGER, check_publishable, record_spent
-    from eval.report import SMALL_OUTPUTS, render_report
+    from eval.report import OPTIONAL_OUTPUTS, SMALL_OUTPUTS, render_report
 
     missing = [name for name in SMALL_OUTPUTS if not (out / name).is_file()]
     if missing:
@@ -232,9 +239,11 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
         parser.error(str(exc))
     figures = sorted((out / "figures").glob("*.png"))
     if to.exists():
-        for old in [*(to / name for name in (*SMALL_OUTPUTS, "results.md", "claims.md")), *(to / "figures").glob("*.png")]:
+        for old in [*(to / name for name in (*SMALL_OUTPUTS, *OPTIONAL_OUTPUTS, "results.md", "claims.md")),
+                    *(to / "figures").glob("*.png")]:
             old.unlink(missing_ok=True)
-    for path in [*(out / name for name in SMALL_OUTPUTS), *figures]:
+    optional = [out / name for name in OPTIONAL_OUTPUTS if (out / name).is_file()]
+    for path in [*(out / name for name in SMALL_OUTPUTS), *optional, *figures]:
         atomic_write_bytes(to / path.relative_to(out), path.read_bytes())
     render_report(to)
     if record_spent(experiment, to, time.strftime("%Y-%m-%d")):

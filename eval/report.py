@@ -198,11 +198,19 @@ def searched_states(frame: pd.DataFrame) -> pd.Series | None:
 
 def per_seed_table(frame: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     """One row per run: its final reward, episode reward, success (and how it was acted), total
-    expanded and distinct states and ``states_ratio``: the states its searches expanded after the first
+    expanded and distinct states, CPU seconds, simulator transitions, team steps trained
+    (``timesteps``) and both per team step (``cpu_per_decision``, ``transitions_per_decision``), and ``states_ratio``: the states its searches expanded after the first
     iteration over vanilla-UCT's on the same seed (planners; NaN for learners and references)."""
     keep = ["game", "algo", "seed", "final_reward", "episode_reward", "success", "success_by", "plan_success_rate",
             "eval_success_rate", "expanded_states", "distinct_states"]
     table = runs[[c for c in keep if c in runs]].copy()
+    # the cost of one team step: for a planner one team decision (a search per robot) with its
+    # refits, for a learner one env step of training (the scaling experiment's time axis)
+    for col in ("cpu_seconds", "simulator_transitions", "timesteps"):
+        table[col] = runs[col] if col in runs else math.nan
+    steps = table["timesteps"].where(table["timesteps"] > 0)
+    table["cpu_per_decision"] = table["cpu_seconds"] / steps
+    table["transitions_per_decision"] = table["simulator_transitions"] / steps
     expanded = pd.Series(dtype=float)
     searched = searched_states(frame)
     if searched is not None:
@@ -586,6 +594,8 @@ def order_games(frame: pd.DataFrame, game_order: Sequence[str]) -> pd.DataFrame:
 #: the small outputs of a run that describe it whole (committed for the run of record under
 #: docs/results/, from which :func:`render_report` writes results.md and claims.md again)
 SMALL_OUTPUTS = ("results.csv", "per_seed.csv", "claims.json", "timing.json", "experiment.json", "marl_eval.json")
+#: small outputs only some experiments write (the scaling experiment's, eval/scaling.py), copied when present
+OPTIONAL_OUTPUTS = ("scaling.csv", "scaling.json")
 #: the figures of a game, in the order results.md shows them
 FIGURE_KINDS = ("reward", "states", *REWARD_AXES, "per_seed")
 
@@ -730,7 +740,9 @@ def render_report(folder: pathlib.Path) -> str:
     experiment = json.loads((folder / "experiment.json").read_text()) if (folder / "experiment.json").is_file() else {}
     labels = dict(zip(summary["game"], summary["label"])) if "label" in summary else {}
     header = run_header(experiment, seeds)
-    claims_md = claims_markdown(claims, header) if claims else ""
+    config = experiment.get("config") or {}
+    title = "The experiment's claims" if isinstance(config, dict) and config.get("claims") else "The paper's claims"
+    claims_md = claims_markdown(claims, header, title=title) if claims else ""
     text = ["# Results", "", header, "",
             "Means over seeds with 95 % percentile bootstrap intervals over seeds (10,000 resamples, fixed seed; "
             "the seed is the unit, success rates included); IQM = interquartile mean over seeds "
@@ -758,6 +770,11 @@ def render_report(folder: pathlib.Path) -> str:
     figs = [f"{g}_{k}.png" for g in games for k in FIGURE_KINDS if (folder / "figures" / f"{g}_{k}.png").is_file()]
     figs += [PROFILE_FIGURE] if (folder / "figures" / PROFILE_FIGURE).is_file() else []
     text += ["## Figures", ""] + [f"![{name[:-4]}](figures/{name})" for name in figs]
+    from eval.scaling import scaling_markdown
+
+    scaling_md = scaling_markdown(folder)
+    if scaling_md:
+        text += ["", scaling_md]
     text += ["", "## Time", "", timing_markdown(timing)]
     if claims_md:
         text += ["", claims_md.split("\n", 2)[2] if claims_md.startswith(header) else claims_md]
@@ -776,4 +793,4 @@ def render_report(folder: pathlib.Path) -> str:
 __all__ = ["Estimate", "bootstrap_interval", "wilson_interval", "success_interval", "iqm", "per_run", "summary_table",
            "markdown_table", "figures", "plot_reward", "plot_states", "plot_reward_vs", "plot_per_seed", "plot_profiles", "across_games", "smoothed",
            "write_report", "render_report", "run_header", "per_seed_table", "run_success", "timing_summary",
-           "SMALL_OUTPUTS", "FIGURE_KINDS"]
+           "SMALL_OUTPUTS", "OPTIONAL_OUTPUTS", "FIGURE_KINDS"]

@@ -15,7 +15,8 @@ RENDER_FPS = 10
 
 #: One colour per robot (and its target), as used in the paper's figures.
 AGENT_COLOURS = np.array(
-    [[220, 50, 47], [38, 139, 210], [133, 153, 0], [211, 54, 130], [181, 137, 0], [42, 161, 152], [108, 113, 196]],
+    [[220, 50, 47], [38, 139, 210], [133, 153, 0], [211, 54, 130], [181, 137, 0], [42, 161, 152], [108, 113, 196],
+     [120, 80, 40]],  # the 8th (brown): CoopNav-8's robots all differ; robots 0-6 kept theirs
     dtype=np.uint8,
 )
 

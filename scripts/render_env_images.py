@@ -10,7 +10,10 @@ import qcp_envs  # noqa: F401
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "img"
 
-for env_id, name in [("qcp/CoopNav-3-v0", "coop_nav_3"), ("qcp/DoorPassing-v0", "door_passing")]:
+GAMES = [("qcp/CoopNav-3-v0", "coop_nav_3"), ("qcp/DoorPassing-v0", "door_passing"),
+         *((f"qcp/CoopNav-{n}-v0", f"coop_nav_{n}") for n in (2, 4, 5, 6, 7, 8))]  # the team sizes (docs/envs.md)
+
+for env_id, name in GAMES:
     env = gym.make(env_id, render_mode="rgb_array")
     env.reset(seed=3)
     frame = env.render()
