@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import pandas as pd
 
+import qcp_envs
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 _FENCE = re.compile(r"^(?P<indent>[ \t]*)```python[ \t]*\n(?P<body>.*?)^(?P=indent)```[ \t]*$", re.S | re.M)
@@ -57,6 +59,34 @@ def write_module_blocks(path: pathlib.Path, folder: pathlib.Path) -> list[str]:
             (folder / f"{block.module_name}.py").write_text(block.code, encoding="utf-8")
             names.append(block.module_name)
     return names
+
+
+#: the built-in ids the per-game suites run on: the paper's three games and the largest team size,
+#: CoopNav-8 (the other CoopNav-N share its module and rules: tests/test_coop_nav_sizes.py checks
+#: every size, and the slow tier runs check_game on each)
+SUITE_GAME_IDS = [g for g in qcp_envs.GAMES
+                  if not re.fullmatch(r"qcp/CoopNav-\d+-v0", g) or g in ("qcp/CoopNav-3-v0", "qcp/CoopNav-8-v0")]
+
+
+def game_module(env_id):
+    """The module of a built-in game, with its functions taking the id's registered keywords
+    (``qcp/CoopNav-8-v0`` -> ``coop_nav_v0`` with ``n_agents=8, grid_size=7``), so that
+    ``game_module(id).parallel_env()`` is the id's game; the module itself for the other ids."""
+    import functools
+    import types
+
+    import qcp_envs
+    from qcp_envs.registration import BUILTIN_GAME_KWARGS
+
+    module = importlib.import_module(qcp_envs.GAMES[env_id])
+    kwargs = BUILTIN_GAME_KWARGS.get(env_id)
+    if not kwargs:
+        return module
+    shim = types.SimpleNamespace(__name__=module.__name__, module=module)
+    for name in ("env", "raw_env", "parallel_env", "team_env", "vector_env"):
+        fn = functools.partial(getattr(module, name), **kwargs)
+        setattr(shim, name, functools.wraps(getattr(module, name))(lambda *a, _fn=fn, **kw: _fn(*a, **kw)))
+    return shim
 
 
 def forget(module_names=(), env_ids=()) -> None:

@@ -11,6 +11,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import qcp_envs  # noqa: F401
+from helpers import SUITE_GAME_IDS
 from baselines import algorithm_names, load_agent, make_agent
 from qcp_envs.metrics import REWARD_CURVES, TAGS
 
@@ -24,7 +25,7 @@ def test_every_name_of_the_issue_is_registered():
         make_agent("mcts", "qcp/CoopNav-3-v0")
 
 
-@pytest.mark.parametrize("env_id", list(qcp_envs.GAMES))
+@pytest.mark.parametrize("env_id", SUITE_GAME_IDS)
 @pytest.mark.parametrize("name", PLANNERS)
 def test_each_planner_learns_on_each_game_and_writes_the_shared_tags(tmp_path, name, env_id):
     agent = make_agent(name, gym.make(env_id), seed=0, tensorboard_log=str(tmp_path), **SMALL)

@@ -18,14 +18,11 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import qcp_envs
 from qcp_envs.team_env import FlattenJointAction
+from helpers import SUITE_GAME_IDS, game_module
 
-GAME_IDS = list(qcp_envs.GAMES)
-FEATURES = {"qcp/CoopNav-3-v0": 12, "qcp/YoubotHandover-v0": 5, "qcp/DoorPassing-v0": 8}
-ACTIONS = {"qcp/CoopNav-3-v0": 5, "qcp/YoubotHandover-v0": 10, "qcp/DoorPassing-v0": 5}
-
-
-def game_module(env_id):
-    return importlib.import_module(qcp_envs.GAMES[env_id])
+GAME_IDS = SUITE_GAME_IDS  # the paper's games and CoopNav-8 (the other sizes: tests/test_coop_nav_sizes.py)
+FEATURES = {"qcp/CoopNav-3-v0": 12, "qcp/YoubotHandover-v0": 5, "qcp/DoorPassing-v0": 8, "qcp/CoopNav-8-v0": 32}
+ACTIONS = {"qcp/CoopNav-3-v0": 5, "qcp/YoubotHandover-v0": 10, "qcp/DoorPassing-v0": 5, "qcp/CoopNav-8-v0": 5}
 
 
 @pytest.fixture(params=GAME_IDS)
@@ -58,7 +55,8 @@ def test_ids_registered_without_importing_the_games(env_id):
     assert gym.spec(env_id).max_episode_steps == type(model).default_max_cycles
     assert pettingzoo.parallel_registry[env_id].max_cycles == type(model).default_max_cycles
     assert pettingzoo.aec_registry[env_id].max_cycles == type(model).default_max_cycles
-    assert getattr(qcp_envs, game_module(env_id).__name__.rsplit(".", 1)[1]) is game_module(env_id)
+    module = importlib.import_module(qcp_envs.GAMES[env_id])
+    assert getattr(qcp_envs, module.__name__.rsplit(".", 1)[1]) is module
 
 
 # ---------------------------------------------------------------- PettingZoo's own tests

@@ -172,7 +172,7 @@ def test_compiled_door_step_equals_the_numpy_rules():
             states = fast[0]
 
 
-@pytest.mark.parametrize("n_agents, grid_size", [(3, 4), (4, 4), (2, 2), (5, 3)])
+@pytest.mark.parametrize("n_agents, grid_size", [(3, 4), (4, 4), (2, 2), (5, 3), (6, 6), (8, 7)])
 def test_compiled_coop_nav_step_equals_the_numpy_rules(n_agents, grid_size):
     """The numba kernel behind CoopNavScenario.dynamics is the numpy reference, bit for bit,
     collisions included (thousands of them in these batches)."""

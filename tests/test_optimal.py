@@ -131,6 +131,41 @@ def test_too_many_states_is_a_clear_error():
         solve(game, start, gamma=1.0)
 
 
+@pytest.mark.parametrize("n_agents", [2, 3])
+def test_the_states_reachable_are_the_placements_of_the_robots(n_agents):
+    """Targets fixed, robots on distinct cells: P(16, N) placements, less the success (not expanded)."""
+    import math
+
+    game = CoopNavScenario(n_agents=n_agents, grid_size=4)
+    start = game.sample_initial_states(np.random.default_rng(1), 1)[0]
+    sol = solve(game, start)
+    assert len(sol.values) == math.perm(16, n_agents) - 1
+    assert sol.q.shape == (len(sol.values), 5 ** n_agents)
+
+
+def test_too_many_transitions_is_refused_before_any_big_allocation():
+    """Four robots on 5x5 (the scaling's CoopNav-4): 303,599 states x 625 joint actions from a
+    start; the bound on (state, joint action) pairs refuses it at once, before the layer's arrays."""
+    import tracemalloc
+
+    game = CoopNavScenario(n_agents=4, grid_size=5)
+    start = game.sample_initial_states(np.random.default_rng(0), 1)[0]
+    tracemalloc.start()
+    try:
+        with pytest.raises(StateSpaceTooLarge, match="max_transitions=1,000,000"):
+            solve(game, start, max_transitions=1_000_000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 200 * 2**20  # the last layer allowed is a few 100k pairs, not the next one's millions
+    with pytest.raises(StateSpaceTooLarge, match="joint actions"):  # 5^8 pairs for a single state: refused first
+        solve(CoopNavScenario(n_agents=8, grid_size=7), np.zeros(32), max_transitions=100_000)
+    with pytest.raises(StateSpaceTooLarge, match="max_transitions"):
+        OptimalPolicy(game, max_transitions=1_000).value(start)
+    with pytest.raises(ValueError, match="max_transitions"):
+        solve(game, start, max_transitions=0)
+
+
 def test_reference_rows_are_reproducible_and_cached(tmp_path):
     from eval.configs import load_experiment, run_seeds
     from eval.reference import reference_runs

@@ -14,9 +14,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import qcp_envs
+from helpers import SUITE_GAME_IDS, game_module
 from qcp_agents import QCP
 
-GAME_IDS = list(qcp_envs.GAMES)
+GAME_IDS = SUITE_GAME_IDS  # the paper's games and CoopNav-8
 
 junk = st.one_of(
     st.none(), st.booleans(), st.text(max_size=3), st.floats(allow_nan=True, allow_infinity=True),
@@ -27,7 +28,7 @@ junk = st.one_of(
 
 
 def _module(env_id):
-    return importlib.import_module(qcp_envs.GAMES[env_id])
+    return game_module(env_id)
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,12 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 import qcp_envs
-from helpers import SHORT_COOPNAV, make_vec
+from helpers import SHORT_COOPNAV, SUITE_GAME_IDS, make_vec
 from qcp_envs.vector_env import TeamVectorEnv
 
 from qcp_envs.testing import vector_matches_sync as vector_and_sync_agree
 
-GAME_IDS = list(qcp_envs.GAMES)
+GAME_IDS = SUITE_GAME_IDS  # the paper's games and CoopNav-8
 
 
 @pytest.fixture(params=GAME_IDS)
