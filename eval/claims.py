@@ -345,7 +345,8 @@ class AcrossTest:
     own (the games' seeds are different start states: there is nothing to pair across them; within
     a game the names share the draw, paired as in :func:`paired_bootstrap`), ``per_game`` turns each
     game's means into one value (with a leading resample axis in the bootstrap) and ``combine``
-    turns the games' values and their x (e.g. log2 N) into the statistic."""
+    turns the games' values and their x into the statistic: x = log N to the base ``log_base``
+    (2 for a trend per doubling of N; e for an exponent, the slope of log y on log N)."""
 
     name: str
     quantities: Callable[["_Game", Sequence[int]], dict[str, np.ndarray]]
@@ -353,10 +354,12 @@ class AcrossTest:
     combine: Callable[[np.ndarray, np.ndarray], Any]  # (values of shape (games,) or (resamples, games), x) -> stat
     side: str
     threshold: float
+    log_base: float = 2.0
 
     def run_across(self, games: Sequence[tuple["_Game", Sequence[int], float]]) -> dict[str, Any]:
+        """``games``: (game, its paired seeds, its team size N) per game."""
         rng = np.random.default_rng(BOOTSTRAP_SEED)
-        x = np.array([xi for _, _, xi in games], dtype=float)
+        x = np.log(np.array([n for _, _, n in games], dtype=float)) / math.log(self.log_base)
         points, draws, n_seeds = [], [], []
         for g, seeds, _ in games:
             arrays = {k: np.asarray(v, dtype=float) for k, v in self.quantities(g, seeds).items()}
@@ -504,7 +507,7 @@ def claims_from_config(config: Mapping[str, Any]) -> list[ConfigClaim]:
                     return la - np.log(m["b"]) if b else la  # slope of log(a/b) = exponent(a) - exponent(b)
 
                 name = f"exponent of {a}'s CPU per team decision on N" + (f" minus {b}'s" if b else "")
-                across = AcrossTest(name, quantities, per_game, ols_slope, side, float(threshold))
+                across = AcrossTest(name, quantities, per_game, ols_slope, side, float(threshold), log_base=math.e)
             out.append(ConfigClaim(cid, str(spec["claim"]), text, needs, tuple(games), across=across))
         else:
             test = _per_game_test(i, spec, kind, a, b, side, float(threshold))
@@ -541,7 +544,7 @@ def check_config_claims(frame: pd.DataFrame, runs: pd.DataFrame, final_iteration
             results.append({**out, "verdict": NOT_EVALUATED, "reason": f"algorithms not run: {missing}", "tests": []})
             continue
         if c.across is not None:
-            triples = [(gm, gm.seeds(*c.needs), math.log2(config["games"][g]["team_size"])) for g, gm in parts]
+            triples = [(gm, gm.seeds(*c.needs), float(config["games"][g]["team_size"])) for g, gm in parts]
             tests = [c.across.run_across(triples)]
             seeds = min(len(s) for _, s, _ in triples)
         else:

@@ -455,7 +455,7 @@ def test_packaged_configs_are_taken_by_name_from_any_folder(tmp_path, monkeypatc
 
     monkeypatch.chdir(tmp_path)  # no eval/experiments/ here, as with a wheel installed elsewhere
     assert load_experiment("paper") == load_experiment("paper.yaml") and "door" in load_experiment("paper")["games"]
-    with pytest.raises(ConfigError, match="the packaged configs are paper, train_qcp_door"):
+    with pytest.raises(ConfigError, match="the packaged configs are paper, scaling, train_qcp_door"):
         load_config("eval/experiments/paper.yaml")
     assert train_main(["--algo", "qcp", "--env", "qcp/DoorPassing-v0", "--config", "train_qcp_door",
                        "--set", "policy_steps=2", "--set", "n_simulations=2", "--timesteps", "2", "--logdir", "runs",

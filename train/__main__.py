@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--logdir", default="runs", help="root of the run folders (default: runs/)")
     p.add_argument("--name", default=None, help="run folder name (default: ALGO_GAME_sSEED)")
     p.add_argument("--config", default=None, help="YAML/TOML file of hyperparameters or an experiment file, or the "
-                   "name of a packaged one (paper, train_qcp_door)")
+                   "name of a packaged one (paper, scaling, train_qcp_door)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set n_simulations=32 "
                         "--set policy_kwargs.max_components=6 (repeatable)")
