@@ -25,7 +25,8 @@
 # policy grows with N; `ppo-shared` is the learner whose policy does not (one network for every
 # robot, input 5N, output Discrete(5)).
 #
-# Budget: see the probe's figures at the end of this file.
+# Budget: the issue asks for about an hour on this 2-core machine, with 10 evaluation seeds at every
+# size (its floor: no seeds are cut). The probe and the cuts it led to are at the end of this file.
 
 experiment: scaling
 description: "CoopNav with 2 to 8 robots: states, success and CPU per team decision against team size"
@@ -58,6 +59,7 @@ defaults:
   learner:
     timesteps_per_iteration: 1000
     log_every: 1000
+    iterations: 30   # budget cut 2 (below): 30 windows of 1,000 team steps, not the planners' 49
 
 # the largest first: the longest runs start first, so the two workers do not end on one long tail
 games:
@@ -66,6 +68,7 @@ games:
     label: CoopNav-8 (7x7)
     team_size: 8
     iterations: 49
+    plan_episodes: 3   # budget cut 1 (below)
     # value iteration: 1.8e13 states x 5^8 joint actions; refused (qcp_envs.optimal max_transitions)
     reference: none
   coopnav6:
@@ -73,6 +76,7 @@ games:
     label: CoopNav-6 (6x6)
     team_size: 6
     iterations: 49
+    plan_episodes: 3   # budget cut 1 (below)
     reference: none   # 1.4e9 states x 15,625 joint actions
   coopnav4:
     env: qcp/CoopNav-4-v0
@@ -172,9 +176,49 @@ quick:
     learner:
       timesteps_per_iteration: 200
       log_every: 200
+      iterations: 3
   games:
-    coopnav8: {iterations: 3}
-    coopnav6: {iterations: 3}
+    coopnav8: {iterations: 3, plan_episodes: 2}
+    coopnav6: {iterations: 3, plan_episodes: 2}
     coopnav4: {iterations: 3}
     coopnav3: {iterations: 3}
     coopnav2: {iterations: 3}
+
+# ---------------------------------------------------------------------------------------------------
+# The budget probe (2026-12-24, tuning seed 400, commit of issue 40's branch, 2 workers on a machine
+# shared with three other sessions: load 4-7 on 2 cores, so wall times were 3-7x the CPU seconds;
+# only CPU seconds are used below). Run on the two largest sizes only, the full probe projecting
+# past 25 minutes under that load; N = 2-4 are extrapolated:
+#
+#   python -m eval paper --config scaling --seed-set tuning --seeds 1 --games coopnav8 coopnav6 \
+#          --out results/scaling-probe --workers 2
+#
+# CPU seconds per run (training + searched episodes), at 49 learner windows and 5 plan episodes:
+#   N = 8 (7x7): ppo-shared 120.8; vanilla-uct 88.0 (66 training + 22 plan episodes); random-uct 41.8;
+#                qcp 143.6 and td-search 140.7 *with* the cold compile of the search (each was its
+#                worker's first planner run; about 110 s of it), so about 30 each without
+#   N = 6 (6x6): ppo-shared 95.3; qcp 15.9; td-search 14.7; random-uct 19.8; vanilla-uct 32.8
+# Per seed, all five algorithms: about 311 CPU-s at N = 8 and 179 at N = 6. ppo-shared came out
+# about 30 % dearer than planned, the planners as planned. Extrapolated from the plan's model
+# with ppo-shared's +30 %: about 107 at N = 4, 75 at N = 3 and 50 at N = 2, so about 720 CPU-s a
+# seed and 7,200 for 10 seeds, plus about 60 for the reference rows. At the record's wall/CPU
+# ratio with 2 workers (0.64), that is about 78 minutes: over the hour.
+#
+# The search's cold compile (about 110 CPU-s under load) is counted in the CPU seconds of each
+# worker's FIRST planner run, here coopnav8's qcp and td-search: it would inflate Q-CP's CPU per
+# decision at N = 8 and bias claim 5 against it. Before the run of record, compile once in the same
+# checkout (python -m eval paper --config scaling --quick ...: the same kernels, cached on disk
+# for every N); then every run loads the compiled search in about a second.
+#
+# Cuts, in the order planned before the probe:
+#   1. plan_episodes 5 -> 3 at N >= 6 (games.coopnav8/coopnav6): saves about 270 CPU-s
+#   2. the learner's windows 49 -> 30 (defaults.learner.iterations): saves about 1,360 CPU-s
+# which leave about 5,650 CPU-s: about 60 minutes of wall time on an unloaded machine with the
+# search compiled beforehand. The reserve cut, not taken: 3. the planners' iterations 49 -> 30
+# (about 1,150 CPU-s more, to about 50 minutes), to be chosen on tuning seeds from where the N = 3
+# and N = 8 reward curves flatten.
+#
+# What the probe also showed (one tuning seed, not a result): at N = 8 Q-CP's, TD-search's and
+# random-UCT's searched episodes never succeeded (success by plan 0.0) and vanilla-UCT's did in 0.6;
+# at N = 6 Q-CP's and TD-search's 0.0. Claim 3 (success within 0.05) may well not hold; that would be
+# the finding. The claims stay as stated.
