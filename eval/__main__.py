@@ -343,6 +343,12 @@ def _run(args, config, out, algos, specs) -> int:
         print(f"{len(specs)} runs ({len({s.game for s in specs})} games x {len(algos)} algorithms x "
               f"{len({s.seed for s in specs})} {run_seed_set(config)} seeds {describe_seeds(run_seeds(config))}) "
               f"-> {out}  [backend {args.backend}, {args.workers} workers]")
+        from eval.scaling import is_scaling, warm_search
+
+        if is_scaling(config) and specs:  # the compile must not be in a run's CPU seconds
+            print("compiling the planners' search once before the runs (cached on disk; seconds when it is)",
+                  flush=True)
+            warm_search(specs)
         t0 = time.perf_counter()
         previous = _terminate_on_sigterm()
         try:

@@ -270,6 +270,32 @@ def _figures(table: pd.DataFrame, record: Mapping[str, Any], folder: pathlib.Pat
     return paths
 
 
+def warm_search(specs: Sequence[Any]) -> list[str]:
+    """Compile each planner's search once in this process, before a scaling sweep starts: numba
+    caches it on disk, so that no worker's first planner run counts a cold compile (about a minute
+    and a half, more under load) in its CPU seconds, which would bias the time exponents against
+    whichever planner runs first (CoopNav-8's Q-CP in scaling.yaml). One tiny learn per planner
+    algorithm on the smallest team size (the compiled search is one for every N); a second in the
+    same checkout loads the cache in about a second. Returns the algorithms warmed."""
+    import gymnasium as gym
+
+    import baselines
+
+    planners = [s for s in specs if "n_simulations" in dict(s.hyperparameters)]
+    warmed = []
+    for algo in dict.fromkeys(s.algo for s in planners):
+        spec = min((s for s in planners if s.algo == algo), key=lambda s: gym.spec(s.env).kwargs.get("n_agents", 3))
+        hyper = {**dict(spec.hyperparameters), "policy_steps": 1, "n_simulations": 2}
+        env = gym.make(spec.env)
+        try:
+            agent = baselines.make_agent(algo, env, seed=0, **hyper)
+            agent.learn(1)
+        finally:
+            env.close()
+        warmed.append(algo)
+    return warmed
+
+
 def write_scaling(out: pathlib.Path, config: Mapping[str, Any]) -> dict[str, Any] | None:
     """scaling.csv, scaling.json and the three figures of a finished scaling run folder ``out``
     (from its per_seed.csv); None (nothing written) when the experiment's games state no team size."""
@@ -352,5 +378,5 @@ def scaling_markdown(folder: pathlib.Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["write_scaling", "scaling_markdown", "scaling_table", "exponents", "states_trend", "value_iteration_limits",
+__all__ = ["write_scaling", "warm_search", "scaling_markdown", "scaling_table", "exponents", "states_trend", "value_iteration_limits",
            "team_sizes", "is_scaling", "SCALING_CSV", "SCALING_JSON", "SCALING_FIGURES"]

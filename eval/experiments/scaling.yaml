@@ -206,9 +206,9 @@ quick:
 #
 # The search's cold compile (about 110 CPU-s under load) is counted in the CPU seconds of each
 # worker's FIRST planner run, here coopnav8's qcp and td-search: it would inflate Q-CP's CPU per
-# decision at N = 8 and bias claim 5 against it. Before the run of record, compile once in the same
-# checkout (python -m eval paper --config scaling --quick ...: the same kernels, cached on disk
-# for every N); then every run loads the compiled search in about a second.
+# decision at N = 8 and bias claim 5 against it. A scaling sweep therefore compiles each planner's
+# search in the driver before its first run (eval/scaling.py warm_search; cached on disk, one for
+# every N), so every run loads the compiled search in about a second.
 #
 # Cuts, in the order planned before the probe:
 #   1. plan_episodes 5 -> 3 at N >= 6 (games.coopnav8/coopnav6): saves about 270 CPU-s
