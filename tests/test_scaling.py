@@ -21,7 +21,10 @@ def test_the_scaling_file_loads_and_is_checked():
 
     config = load_experiment("scaling")
     check_experiment(config, baselines.algorithm_names())
-    check_experiment(load_experiment("scaling", quick=True), baselines.algorithm_names())
+    quick = load_experiment("scaling", quick=True)
+    check_experiment(quick, baselines.algorithm_names())
+    played = set(seed_sets(quick)["tuning"]) | set(seed_sets(quick)["evaluation"])
+    assert played <= set(seed_sets(config)["tuning"])  # --quick never plays an evaluation seed
     assert [g["team_size"] for g in config["games"].values()] == [8, 6, 4, 3, 2]  # the largest first
     assert config["algorithms"] == ["qcp", "td-search", "vanilla-uct", "random-uct", "ppo-shared"]
     sets, paper = seed_sets(config), seed_sets(load_experiment("paper"))

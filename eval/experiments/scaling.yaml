@@ -165,9 +165,10 @@ claims:
     side: ">"
     threshold: 0.0
 
-# --quick: the same pipeline, small enough for CI (2 sizes, 2 seeds, 3 iterations, small searches)
+# --quick: the same pipeline, small enough for CI (5 sizes, 2 seeds, 3 iterations, small searches).
+# Both of its sets lie inside the tuning seeds: a quick run never plays an evaluation seed's episodes
 quick:
-  seeds: {tuning: 400-401, evaluation: 500-501}
+  seeds: {tuning: 400-401, evaluation: 402-403}
   final_iterations: 2
   eval_episodes: 2
   plan_episodes: 2
