@@ -105,6 +105,7 @@ def _setup(args):
     """The experiment, its output folder, algorithms and runs, all checked: a ConfigError here is
     the only way bad input stops a sweep, and it does so before the first run."""
     import baselines
+    from eval.claims import check_claims_config
     from eval.files import check_output_dir
     from eval.runs import check_runs, plan_runs
     from eval.sweep import import_ray
@@ -117,6 +118,7 @@ def _setup(args):
     if args.seed_set is not None:
         config["seed_set"] = args.seed_set
     check_experiment(config, baselines.algorithm_names())
+    check_claims_config(config)
     if args.seeds is not None:
         if args.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
@@ -147,6 +149,7 @@ def _setup_report(args):
     """``eval report`` reports the run in ``--out``: its experiment is the one its sweep recorded in
     experiment.json (quick or not, seed sets, algorithms), never rebuilt from the command line."""
     import baselines
+    from eval.claims import check_claims_config
     from eval.runs import plan_runs
 
     out = pathlib.Path(args.out or "results/paper")
@@ -167,6 +170,7 @@ def _setup_report(args):
             raise TypeError(f"it holds a {type(record).__name__}, not an experiment record")
         config, algos = record["config"], list(record["algorithms"])
         check_experiment(config, baselines.algorithm_names())
+        check_claims_config(config)
         games = record.get("games")  # older records name no games: all of them
         specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()], games=games)
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OverflowError) as exc:

@@ -515,6 +515,18 @@ def claims_from_config(config: Mapping[str, Any]) -> list[ConfigClaim]:
     return out
 
 
+def check_claims_config(config: Mapping[str, Any]) -> None:
+    """The experiment's own ``claims:`` (:func:`claims_from_config`), checked before any run: a
+    ConfigError naming the claim and what is wrong."""
+    from eval.configs import ConfigError
+
+    if config.get("claims"):
+        try:
+            claims_from_config(config)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
+
 def excerpt_value(value: Any) -> str:
     from qcp_envs.checks import excerpt
 
@@ -637,6 +649,6 @@ def write_claims(results: list[dict[str, Any]], out: pathlib.Path, header: str =
     return text
 
 
-__all__ = ["check_claims", "check_config_claims", "claims_from_config", "ConfigClaim", "AcrossTest", "ols_slope",
+__all__ = ["check_claims", "check_config_claims", "check_claims_config", "claims_from_config", "ConfigClaim", "AcrossTest", "ols_slope",
            "cpu_per_decision", "write_claims", "claims_markdown", "all_claims", "headline", "QCP_ROWS", "paired_bootstrap", "one_sided_verdict",
            "combine_verdicts", "verdict_counts", "HELD", "NOT_HELD", "INCONCLUSIVE", "NOT_EVALUATED", "VERDICTS"]

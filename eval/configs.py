@@ -360,7 +360,8 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
     that would stop a run later: an unknown key (with the close matches and what is accepted),
     a count that is not a positive integer, a layer that is not a mapping. ``algorithms``: the
     registered names (each may name a layer). Hyperparameters inside the layers are checked by
-    building the agents (:func:`eval.runs.check_runs`)."""
+    building the agents (:func:`eval.runs.check_runs`); an experiment's own ``claims:`` by
+    :func:`eval.claims.check_claims_config`."""
     reject_unknown(config, EXPERIMENT_KEYS, "key {key!r} in the experiment", ConfigError)
     for key, minimum in (("final_iterations", 1), ("eval_episodes", 0), ("plan_episodes", 0)):
         if key in config:
@@ -416,13 +417,6 @@ def check_experiment(config: Mapping[str, Any], algorithms: Iterable[str] = ()) 
         for key in BUDGET_KEYS:
             if key in layer:
                 _count(f"{where}.{key}", layer[key])
-    if "claims" in config:  # the experiment's own claims (eval.claims.claims_from_config), checked now
-        from eval.claims import claims_from_config
-
-        try:
-            claims_from_config(config)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
 
 
 def game_key(config: Mapping[str, Any], env_id: str) -> str:

@@ -194,13 +194,30 @@ def _plain(x: Any) -> Any:
     return x
 
 
+#: the algorithms' colours, those of eval/report.py's figures (which imports this module, not the reverse)
+COLOURS = {"qcp": "tab:red", "td-search": "tab:green", "vanilla-uct": "tab:blue", "random-uct": "tab:orange",
+           "ppo-shared": "tab:olive"}
+
+
+def _colour(algo: str, i: int) -> str:
+    return COLOURS.get(algo, f"C{i % 10}")
+
+
+def _save(fig, path: pathlib.Path) -> None:
+    import io
+
+    from eval.files import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def _figures(table: pd.DataFrame, record: Mapping[str, Any], folder: pathlib.Path) -> list[pathlib.Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from eval.report import _colour, _save
 
     folder.mkdir(parents=True, exist_ok=True)
     algos = [a for a in dict.fromkeys(table["algo"]) if " - " not in a]

@@ -46,8 +46,11 @@ def test_a_team_size_that_is_not_the_game_s_is_refused():
         check_experiment(config)
     config = load_experiment("scaling")
     config["claims"][0]["kind"] = "magic"
+    check_experiment(config)  # the claims are eval.claims' to check
+    from eval.claims import check_claims_config
+
     with pytest.raises(ConfigError, match="kind 'magic'"):
-        check_experiment(config)
+        check_claims_config(config)
 
 
 def _per_seed(tmp_path, sizes=(2, 3, 4)):
