@@ -33,9 +33,10 @@ from eval.configs import ConfigError, apply_sets, deep_merge, describe_seeds, lo
 from eval.runs import check_runs, plan_runs, run_one
 
 
-def tuning_seeds(text: str | None) -> list[int]:
-    """The seeds to sweep: ``text`` (``"0-7"``, ``"0,3"``) or every tuning seed; never an evaluation seed."""
-    sets = seed_sets(load_experiment("paper"))
+def tuning_seeds(text: str | None, config: str = "paper") -> list[int]:
+    """The seeds to sweep: ``text`` (``"0-7"``, ``"0,3"``) or every tuning seed of the experiment
+    ``config``; never an evaluation seed."""
+    sets = seed_sets(load_experiment(config))
     seeds = parse_seeds(text, "--seeds") if text else sets["tuning"]
     held_out = sorted(set(seeds) & set(sets["evaluation"]))
     if held_out:
@@ -60,9 +61,9 @@ def variant_env(env_id: str, env_kwargs: dict) -> str:
 
 
 def sweep_specs(game: str, algo: str, seeds: list[int], settings: dict, iterations: int | None, plan_episodes: int,
-                eval_episodes: int, env_kwargs: dict | None = None) -> list:
+                eval_episodes: int, env_kwargs: dict | None = None, config_name: str = "paper") -> list:
     """The runs of one algorithm: the experiment's specs with the changes merged in."""
-    config = load_experiment("paper")
+    config = load_experiment(config_name)
     specs = plan_runs(config, algorithms=[algo], games=[game], seeds=seeds)
     env = variant_env(specs[0].env, env_kwargs) if env_kwargs else specs[0].env
     return [dataclasses.replace(s, env=env, hyperparameters=deep_merge(s.hyperparameters, settings),  # nested keys kept
@@ -71,8 +72,9 @@ def sweep_specs(game: str, algo: str, seeds: list[int], settings: dict, iteratio
             for s in sorted(specs, key=lambda s: s.seed)]
 
 
-def sweep(specs: list, settings: dict, workers: int, env_kwargs: dict | None = None) -> dict:
-    config = load_experiment("paper")
+def sweep(specs: list, settings: dict, workers: int, env_kwargs: dict | None = None,
+          config_name: str = "paper") -> dict:
+    config = load_experiment(config_name)
     start = time.perf_counter()
     with Pool(workers) as pool:
         results = pool.map(run_one, specs)
@@ -94,6 +96,8 @@ def sweep(specs: list, settings: dict, workers: int, env_kwargs: dict | None = N
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("game")
+    parser.add_argument("--config", default="paper", help="the experiment file whose game, settings and tuning seeds "
+                        "are swept (default: paper; e.g. scaling)")
     parser.add_argument("algo")
     parser.add_argument("--seeds", default=None, help="tuning seeds to sweep, e.g. 0-7 (default: all of them)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -108,17 +112,17 @@ def main(argv=None) -> None:
     settings = apply_sets({}, args.set)
     env_kwargs = apply_sets({}, args.env)
     try:
-        seeds = tuning_seeds(args.seeds)
+        seeds = tuning_seeds(args.seeds, args.config)
     except ConfigError as exc:
         parser.error(str(exc))
     runs = [sweep_specs(args.game, algo, seeds, settings, args.iterations, args.plan_episodes, args.eval_episodes,
-                        env_kwargs) for algo in [args.algo] + ([args.against] if args.against else [])]
+                        env_kwargs, args.config) for algo in [args.algo] + ([args.against] if args.against else [])]
     try:  # every algorithm's settings are checked before the first run (the agents check their arguments)
         for specs in runs:
             check_runs(specs)
     except ConfigError as exc:
         parser.error(f"{exc} (--set applies to --against {args.against} too)" if args.against else str(exc))
-    rows = [sweep(specs, settings, args.workers, env_kwargs) for specs in runs]
+    rows = [sweep(specs, settings, args.workers, env_kwargs, args.config) for specs in runs]
     if args.against:
         ratio = (rows[0]["_expanded"] / rows[1]["_expanded"]).mean(axis=0)
         rows[0]["ratio_by_iteration"] = ratio.round(3).tolist()
