@@ -215,6 +215,7 @@ def _save(fig, path: pathlib.Path) -> None:
 
 def _figures(table: pd.DataFrame, record: Mapping[str, Any], folder: pathlib.Path) -> list[pathlib.Path]:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -279,6 +280,7 @@ def _figures(table: pd.DataFrame, record: Mapping[str, Any], folder: pathlib.Pat
     sizes = sorted(set(table["team_size"]))
     ax.set_xticks(sizes)
     ax.set_xticklabels([str(n) for n in sizes])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # N's own ticks only
     ax.set(xlabel="robots N", ylabel="CPU s per team decision", title="Time per decision (log-log, fitted N^k)")
     ax.legend(fontsize=7)
     paths.append(folder / SCALING_FIGURES[2])
