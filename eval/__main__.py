@@ -105,6 +105,7 @@ def _setup(args):
     """The experiment, its output folder, algorithms and runs, all checked: a ConfigError here is
     the only way bad input stops a sweep, and it does so before the first run."""
     import baselines
+    from eval.claims import check_claims_config
     from eval.files import check_output_dir
     from eval.runs import check_runs, plan_runs
     from eval.sweep import import_ray
@@ -117,6 +118,7 @@ def _setup(args):
     if args.seed_set is not None:
         config["seed_set"] = args.seed_set
     check_experiment(config, baselines.algorithm_names())
+    check_claims_config(config)
     if args.seeds is not None:
         if args.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
@@ -147,6 +149,7 @@ def _setup_report(args):
     """``eval report`` reports the run in ``--out``: its experiment is the one its sweep recorded in
     experiment.json (quick or not, seed sets, algorithms), never rebuilt from the command line."""
     import baselines
+    from eval.claims import check_claims_config
     from eval.runs import plan_runs
 
     out = pathlib.Path(args.out or "results/paper")
@@ -167,6 +170,7 @@ def _setup_report(args):
             raise TypeError(f"it holds a {type(record).__name__}, not an experiment record")
         config, algos = record["config"], list(record["algorithms"])
         check_experiment(config, baselines.algorithm_names())
+        check_claims_config(config)
         games = record.get("games")  # older records name no games: all of them
         specs = plan_runs(config, algorithms=[a for a in algos if a in baselines.algorithm_names()], games=games)
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OverflowError) as exc:
@@ -191,9 +195,16 @@ def _report(config, out, specs, algos, wall, smooth=1, runs_done=None):
     print("report: the games' reference rows", flush=True)
     reference = reference_runs(config, out, games=list(dict.fromkeys(frame["game"])))
     print("report: claims, tables and figures", flush=True)
-    results = check_claims(frame, per_run(frame, final), final)
+    results = check_claims(frame, per_run(frame, final), final, config)
     rep = write_report(frame, out, algo_order=algos, labels=labels, final_iterations=final, sweep_wall=wall,
                        claims=results, smooth=smooth, reference=reference, runs_done=runs_done)
+    from eval.scaling import write_scaling
+
+    if write_scaling(out, config) is not None:  # a scaling experiment: scaling.csv/json, its figures, its section
+        from eval.report import render_report
+
+        render_report(out)
+        rep["figures"] = sorted((out / "figures").glob("*.png"))
     print()
     print(rep["table"])
     for r in results:
@@ -210,7 +221,7 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
     from eval.files import atomic_write_bytes
     from eval.configs import describe_seeds
     from eval.ledger import LEDGER, check_publishable, record_spent
-    from eval.report import SMALL_OUTPUTS, render_report
+    from eval.report import OPTIONAL_OUTPUTS, SMALL_OUTPUTS, render_report
 
     missing = [name for name in SMALL_OUTPUTS if not (out / name).is_file()]
     if missing:
@@ -240,9 +251,11 @@ def _publish(parser: argparse.ArgumentParser, out: pathlib.Path, to: pathlib.Pat
                      f"`python -m eval paper --out {out}` again to redo them, then publish")
     figures = sorted((out / "figures").glob("*.png"))
     if to.exists():
-        for old in [*(to / name for name in (*SMALL_OUTPUTS, "results.md", "claims.md")), *(to / "figures").glob("*.png")]:
+        for old in [*(to / name for name in (*SMALL_OUTPUTS, *OPTIONAL_OUTPUTS, "results.md", "claims.md")),
+                    *(to / "figures").glob("*.png")]:
             old.unlink(missing_ok=True)
-    for path in [*(out / name for name in SMALL_OUTPUTS), *figures]:
+    optional = [out / name for name in OPTIONAL_OUTPUTS if (out / name).is_file()]
+    for path in [*(out / name for name in SMALL_OUTPUTS), *optional, *figures]:
         atomic_write_bytes(to / path.relative_to(out), path.read_bytes())
     render_report(to)
     if record_spent(experiment, to, time.strftime("%Y-%m-%d")):
@@ -342,6 +355,12 @@ def _run(args, config, out, algos, specs) -> int:
         print(f"{len(specs)} runs ({len({s.game for s in specs})} games x {len(algos)} algorithms x "
               f"{len({s.seed for s in specs})} {run_seed_set(config)} seeds {describe_seeds(run_seeds(config))}) "
               f"-> {out}  [backend {args.backend}, {args.workers} workers]")
+        from eval.scaling import is_scaling, warm_search
+
+        if is_scaling(config) and specs:  # the compile must not be in a run's CPU seconds
+            print("compiling the planners' search once before the runs (cached on disk; seconds when it is)",
+                  flush=True)
+            warm_search(specs)
         t0 = time.perf_counter()
         previous = _terminate_on_sigterm()
         try:
