@@ -46,7 +46,7 @@ from qcp_agents.serialization import (MAX_JSON_BYTES, ModelFileError, excerpt, o
 from qcp_envs.checks import accepted_params, check_positive_float, check_positive_int, check_probability
 from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id
-from qcp_envs.versions import check_saved_fingerprint, model_fingerprint
+from qcp_envs.versions import check_saved_fingerprint, model_digest
 
 _HEX = re.compile(r"(?:[0-9a-f]{2})*")
 
@@ -144,10 +144,10 @@ class BenchAgentMixin:
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         """SB3's ``save`` (a zip SB3 reads too), with the distinct states as plain JSON (hex keys) and
-        the game's fingerprint (:func:`~qcp_envs.versions.model_fingerprint`)."""
+        the game's fingerprint (:func:`~qcp_envs.versions.model_digest`)."""
         self.bench_distinct_states = [row.tobytes().hex() for row in self.distinct.key_array()]
         # what a load by the file's own id checks (a game changed under its id is refused)
-        self.bench_game_fingerprint = model_fingerprint(self.game) if self.game is not None else None
+        self.bench_game_fingerprint = model_digest(self.game) if self.game is not None else None
         try:
             super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
         finally:

@@ -50,7 +50,7 @@ from qcp_envs.core import Scenario
 from qcp_envs.checks import check_positive_int, check_probability, check_seed
 from qcp_envs.metrics import DistinctStates
 from qcp_envs.registration import check_file_env_id, make_team_env
-from qcp_envs.versions import check_saved_fingerprint, model_fingerprint
+from qcp_envs.versions import check_saved_fingerprint, model_digest
 
 SelfPlanner = TypeVar("SelfPlanner", bound="UCTPlanner")
 
@@ -571,10 +571,10 @@ class UCTPlanner(BaseAlgorithm):
         return getattr(spec, "id", None) or getattr(self, "_saved_env_id", None)
 
     def _game_fingerprint(self) -> str | None:
-        """:func:`~qcp_envs.versions.model_fingerprint` of the agent's game (a load by the file's
+        """:func:`~qcp_envs.versions.model_digest` of the agent's game (a load by the file's
         own id checks it: a game changed under its id is refused), else the one it was loaded with."""
         if getattr(self, "game", None) is not None:
-            return model_fingerprint(self.game)
+            return model_digest(self.game)
         return getattr(self, "_saved_game_fingerprint", None)
 
     @classmethod

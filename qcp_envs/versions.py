@@ -34,6 +34,21 @@ def model_fingerprint(game: Scenario) -> str:
     return digest.hexdigest()[:12]
 
 
+def model_digest(game: Scenario, decimals: int = 9) -> str:
+    """:func:`model_fingerprint`'s draws with every number rounded to ``decimals`` places: the same
+    on any CPU, where the raw bytes of a game with trigonometry are not (numpy's SIMD ``arccos`` /
+    ``arctan2`` differ in the last bit between machines), so a test can pin it."""
+    rng = np.random.default_rng(0)
+    starts = game.sample_initial_states(rng, 4)
+    actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
+    nxt, reward, success = game.dynamics(starts, actions)
+    digest = hashlib.sha1()
+    for part in (starts, nxt, reward):
+        digest.update(np.ascontiguousarray(np.round(np.asarray(part, dtype=np.float64), decimals) + 0.0).tobytes())
+    digest.update(np.ascontiguousarray(np.asarray(success).astype(np.int8)).tobytes())
+    return digest.hexdigest()[:12]
+
+
 @functools.lru_cache(maxsize=None)
 def game_fingerprint(env_id: str) -> str:
     """:func:`model_fingerprint` of the registered game ``env_id`` with its default arguments: a
@@ -51,21 +66,26 @@ def game_fingerprint(env_id: str) -> str:
 
 
 def game_pin(env_id: str) -> dict[str, Any]:
-    """What tests/data/game_versions.json pins of a registered id: its :func:`game_fingerprint`,
-    its team spaces (observation bounds, action sizes) and its episode cap."""
+    """What tests/data/game_versions.json pins of a registered id: its model's :func:`model_digest`
+    (rounded, so the pin holds on any CPU), its team spaces (observation bounds, action sizes) and
+    its episode cap."""
     import gymnasium
 
-    env = gymnasium.make(env_id)
+    from qcp_envs.registration import make_model
+
+    env, model = gymnasium.make(env_id), make_model(env_id)
     try:
-        return {"game_fingerprint": game_fingerprint(env_id), "observation_low": env.observation_space.low.tolist(),
+        return {"model_digest": model_digest(model), "observation_low": env.observation_space.low.tolist(),
                 "observation_high": env.observation_space.high.tolist(),
                 "action_nvec": env.action_space.nvec.tolist(), "max_episode_steps": env.spec.max_episode_steps}
     finally:
         env.close()
+        model.close()
 
 
 def check_saved_fingerprint(saved: Any, game: Scenario | None, source: Any, env_id: Any = None) -> str | None:
-    """A saved agent's ``game_fingerprint`` (None in files saved before it was recorded): a ValueError
+    """A saved agent's ``game_fingerprint`` (its game's :func:`model_digest`; None in files saved
+    before it was recorded): a ValueError
     naming ``source`` when it is not a fingerprint or, given the ``game`` made from the file's own
     id, when that game is not the one the agent was saved with (the game changed under its id)."""
     if saved is None:
@@ -75,7 +95,7 @@ def check_saved_fingerprint(saved: Any, game: Scenario | None, source: Any, env_
 
         raise ValueError(f"{source}: its game_fingerprint {excerpt(saved)} is not a fingerprint (hex digits)")
     if game is not None:
-        now = model_fingerprint(game)
+        now = model_digest(game)  # rounded: an agent saved on another CPU loads
         if now != saved:
             raise ValueError(f"{source}: its game {env_id!r} is not the game it was saved with (fingerprint {saved}, "
                              f"the registered game's {now}): the game changed under its id; retrain, or pass env= "
@@ -83,4 +103,4 @@ def check_saved_fingerprint(saved: Any, game: Scenario | None, source: Any, env_
     return saved
 
 
-__all__ = ["model_fingerprint", "game_fingerprint", "game_pin", "check_saved_fingerprint"]
+__all__ = ["model_fingerprint", "model_digest", "game_fingerprint", "game_pin", "check_saved_fingerprint"]

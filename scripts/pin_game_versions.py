@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     for env_id in qcp_envs.BUILTIN_GAMES:
         if env_id not in doc["games"] or env_id in args.update:
             doc["games"][env_id] = game_pin(env_id)
-            print(f"pinned {env_id}: {doc['games'][env_id]['game_fingerprint']}")
+            print(f"pinned {env_id}: {doc['games'][env_id]['model_digest']}")
     unknown = sorted(set(args.update) - set(qcp_envs.BUILTIN_GAMES))
     if unknown:
         parser.error(f"not a built-in id: {', '.join(unknown)}")

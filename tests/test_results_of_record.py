@@ -85,7 +85,8 @@ def test_every_env_id_of_the_record_is_registered_with_its_pinned_fingerprint():
     import gymnasium as gym
 
     import qcp_envs  # noqa: F401  (registers the games)
-    from qcp_envs.versions import game_fingerprint
+    from qcp_envs.registration import make_model
+    from qcp_envs.versions import game_fingerprint, model_digest
 
     pins = json.loads((ROOT / "tests" / "data" / "game_versions.json").read_text())["games"]
     ids = _record_env_ids()
@@ -94,10 +95,10 @@ def test_every_env_id_of_the_record_is_registered_with_its_pinned_fingerprint():
     for env_id in sorted(ids):
         assert env_id in gym.registry, f"docs/results names {env_id}, which is not registered"
         assert env_id in pins, env_id
-        assert game_fingerprint(env_id) == pins[env_id]["game_fingerprint"], env_id
+        assert model_digest(make_model(env_id)) == pins[env_id]["model_digest"], env_id
     door = experiment["config"]["games"]["door"]["env"]  # renamed from -v0 since issue 41 (amended)
     assert door == "qcp/DoorPassing-v1" and "qcp/DoorPassing-v0" not in ids
-    assert f"fingerprint {pins[door]['game_fingerprint']}" in experiment["amended"]
+    assert f"fingerprint {game_fingerprint(door)}" in experiment["amended"]  # a lattice game: exact on any CPU
 
 
 @pytest.mark.parametrize("doc", [d for d in DOC_FILES if RECORD not in d.parents], ids=lambda d: d.name)

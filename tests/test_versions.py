@@ -17,7 +17,8 @@ import qcp_envs
 from eval.configs import ConfigError, check_experiment, load_experiment
 from qcp_agents.serialization import ModelFileError
 from qcp_envs.registration import RETIRED_GAMES, check_file_env_id, make_team_env, successor
-from qcp_envs.versions import game_fingerprint, game_pin
+from qcp_envs.registration import make_model
+from qcp_envs.versions import game_pin, model_digest
 
 from helpers import ROOT
 
@@ -139,9 +140,9 @@ def test_a_saved_agent_records_its_game_fingerprint(door_planner, door_learner):
     from qcp_agents.serialization import DOCUMENT
 
     with zipfile.ZipFile(door_planner) as archive:
-        assert json.loads(archive.read(DOCUMENT))["game_fingerprint"] == game_fingerprint(NEW)
+        assert json.loads(archive.read(DOCUMENT))["game_fingerprint"] == model_digest(make_model(NEW))
     with zipfile.ZipFile(door_learner) as archive:
-        assert json.loads(archive.read("data"))["bench_game_fingerprint"] == game_fingerprint(NEW)
+        assert json.loads(archive.read("data"))["bench_game_fingerprint"] == model_digest(make_model(NEW))
 
 
 def test_a_saved_agent_naming_the_old_door_is_refused_naming_the_new(door_planner, door_learner, tmp_path):
@@ -191,7 +192,7 @@ def test_a_saved_agent_without_a_fingerprint_still_loads(door_planner, door_lear
     assert loaded.num_timesteps == 2
     loaded.save(tmp_path / "again.zip")  # saved again: with the fingerprint of its game
     with zipfile.ZipFile(tmp_path / "again.zip") as archive:
-        assert json.loads(archive.read(DOCUMENT))["game_fingerprint"] == game_fingerprint(NEW)
+        assert json.loads(archive.read(DOCUMENT))["game_fingerprint"] == model_digest(make_model(NEW))
     from test_hostile_files import zip_members, write_zip
 
     members = zip_members(door_learner)
@@ -234,7 +235,7 @@ def test_a_game_changed_under_its_id_fails_its_pin_asking_for_a_bump():
         problem = pin_problem(test_id, PINS["games"][NEW], game_pin(test_id))
     finally:
         gym.registry.pop(test_id, None)
-    assert problem is not None and "game_fingerprint" in problem
+    assert problem is not None and "model_digest" in problem
     assert "bump to -v2, add a version entry, update the pin" in problem and "\n" not in problem
 
 
