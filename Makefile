@@ -21,15 +21,16 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) -m eval paper --quick --out results/quick
 
-# the default tier, one pytest worker per core (pytest-xdist; about 5 minutes on 2 cores, most of it
-# numba compiling the search for the test games); the slow tier (tests over ~20 s: whole sweeps,
-# training runs, PettingZoo's and SB3's suites on every game, Ray clusters, which share the
-# machine's one local cluster and so run one at a time) runs in CI too
+# the default tier, one pytest worker per core (pytest-xdist; about 3 minutes on 2 cores with numba's
+# cache warm, 8 from a fresh clone, most of it numba compiling the search for the test games); the
+# slow tier (tests over ~20 s: whole sweeps, training runs, the installed wheel, Ray clusters) runs
+# in CI too, also on every core: tests/conftest.py keeps the quick sweep's and Ray's tests on one
+# worker, and the installed wheel's on one
 test: setup
 	$(PY) -m pytest -q -m "not slow" -n auto
 
 test-slow: setup
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow -n auto --dist loadgroup
 
 test-all: setup
 	$(PY) -m pytest -q

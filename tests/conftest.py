@@ -58,8 +58,12 @@ def installed(dists, tmp_path_factory):
 
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (``-n``, ``--dist loadgroup``), the tests of the quick sweep run on one
-    worker: it computes the sweep once, and its Ray tests, which share the machine's one local Ray
-    cluster, run one at a time."""
+    worker: it computes the sweep once, and the Ray tests, which share the machine's one local Ray
+    cluster, run one at a time; the tests of the installed wheel run on one worker too, so that they
+    share one install (a session fixture is a worker's) and the numba cache compiled into it."""
     for item in items:
-        if "quick" in getattr(item, "fixturenames", ()):
+        names = getattr(item, "fixturenames", ())
+        if "quick" in names or "ray" in item.nodeid.lower().replace("array", ""):
             item.add_marker(pytest.mark.xdist_group("quick"))
+        elif "installed" in names or "dists" in names or "from_the_wheel" in item.nodeid:
+            item.add_marker(pytest.mark.xdist_group("wheel"))

@@ -1,6 +1,7 @@
 """Every ```python block of README.md and docs/*.md runs as written, on its own (its own imports),
 in a fresh folder. A block whose first line is ``# name.py`` is a file: it is written to that folder
-(where the other blocks of its page import it) and imported.
+(where the other blocks of its page import it) and imported. The python blocks of a user's page
+(:data:`USER_PAGES`) also run in the slow tier as scripts of their own from the installed wheel.
 
 Every shell block (```bash) carries a marker on the line before its fence, an HTML comment that
 GitHub and the site do not show: ``<!-- run -->``, ``<!-- run: slow -->`` or ``<!-- not run: why
@@ -180,6 +181,30 @@ def test_shell_block_runs_as_written_from_the_wheel(block, tmp_path, request):
                "PATH": os.pathsep.join([str(installed / "bin"), str(tmp_path / "bin"), "/usr/bin", "/bin"])}
         assert outside(installed)["PYTHONPATH"] == env["PYTHONPATH"]
     _run_shell_block(block, work, env)
+
+
+#: the pages a user reads before any checkout: their python blocks also run from the installed wheel
+USER_PAGES = ("README.md", "docs/index.md", "docs/envs.md", "docs/planning_model.md")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", USER_PAGES)
+def test_a_user_page_s_python_blocks_run_from_the_wheel(page, tmp_path, request):
+    """Each python block of a user's page as a script of its own, with the installed wheel only on
+    the path (and the page's own module blocks, as a reader would save them), in a fresh folder."""
+    installed = request.getfixturevalue("installed")
+    path = ROOT / page
+    modules = write_module_blocks(path, tmp_path)
+    scripts = [b for b in python_blocks(path) if not b.module_name]
+    assert scripts, f"{page} has no python block to run"
+    env = {**outside(installed, tmp_path), "MPLBACKEND": "Agg", "PYTHONWARNINGS": "ignore"}
+    for block in scripts:
+        script = tmp_path / f"block_{block.line}.py"
+        script.write_text(cheap(block), encoding="utf-8")
+        done = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                              timeout=1200)
+        assert done.returncode == 0, f"{block.id} failed from the wheel:\n{done.stdout[-1500:]}\n{done.stderr[-3000:]}"
+    assert all((tmp_path / f"{m}.py").is_file() for m in modules)
 
 
 def test_there_are_blocks_on_every_page_that_shows_code():

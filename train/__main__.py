@@ -31,6 +31,7 @@ import math
 import pathlib
 import re
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -279,6 +280,9 @@ def _main_reporting(argv: list[str] | None) -> int:
             raise full_in_thread[0]
         return code
     except KeyboardInterrupt:  # before training started (training's own Ctrl-C saves and returns 130)
+        # later Ctrl-Cs are ignored from here on, also where this one came before the guard took over
+        # (a second one during the interpreter's exit, once its handlers are reset, killed it by the signal)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         print("interrupted before training started; nothing was saved", file=sys.stderr)
         return 130
     except OSError as exc:
