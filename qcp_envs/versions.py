@@ -20,33 +20,34 @@ import numpy as np
 from qcp_envs.core import Scenario
 
 
-def model_fingerprint(game: Scenario) -> str:
-    """A digest of a game's model: four starts drawn with a fixed generator and one random joint
-    step from them (next states, rewards, success). The model is left as it was (its own generators
-    untouched, not closed)."""
+def _draws(game: Scenario) -> tuple[np.ndarray, ...]:
+    """Four starts drawn with a fixed generator and one random joint step from them: next states,
+    rewards, success. The model is left as it was (its own generators untouched, not closed)."""
     rng = np.random.default_rng(0)
     starts = game.sample_initial_states(rng, 4)
     actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
     nxt, reward, success = game.dynamics(starts, actions)
+    return starts, nxt, reward, np.asarray(success).astype(np.int8)
+
+
+def _digest(parts) -> str:
     digest = hashlib.sha1()
-    for part in (starts, nxt, reward, np.asarray(success).astype(np.int8)):
+    for part in parts:
         digest.update(np.ascontiguousarray(part).tobytes())
     return digest.hexdigest()[:12]
+
+
+def model_fingerprint(game: Scenario) -> str:
+    """A digest of a game's model: the raw bytes of :func:`_draws` (four starts and one step)."""
+    return _digest(_draws(game))
 
 
 def model_digest(game: Scenario, decimals: int = 9) -> str:
     """:func:`model_fingerprint`'s draws with every number rounded to ``decimals`` places: the same
     on any CPU, where the raw bytes of a game with trigonometry are not (numpy's SIMD ``arccos`` /
     ``arctan2`` differ in the last bit between machines), so a test can pin it."""
-    rng = np.random.default_rng(0)
-    starts = game.sample_initial_states(rng, 4)
-    actions = rng.integers(0, game.n_actions, size=(4, game.n_agents))
-    nxt, reward, success = game.dynamics(starts, actions)
-    digest = hashlib.sha1()
-    for part in (starts, nxt, reward):
-        digest.update(np.ascontiguousarray(np.round(np.asarray(part, dtype=np.float64), decimals) + 0.0).tobytes())
-    digest.update(np.ascontiguousarray(np.asarray(success).astype(np.int8)).tobytes())
-    return digest.hexdigest()[:12]
+    *floats, success = _draws(game)
+    return _digest([np.round(np.asarray(f, dtype=np.float64), decimals) + 0.0 for f in floats] + [success])
 
 
 @functools.lru_cache(maxsize=None)
