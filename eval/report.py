@@ -665,6 +665,15 @@ def _previous_invocations(out: pathlib.Path) -> list[dict[str, Any]]:
         return []
 
 
+def _record_tables(folder: pathlib.Path) -> tuple[pd.DataFrame, pd.DataFrame, list, dict]:
+    """A run folder's results.csv, per_seed.csv, claims.json (``[]`` without) and experiment.json
+    (``{}`` without): what results.md and the leaderboard are rendered from."""
+    claims_path, experiment_path = folder / "claims.json", folder / "experiment.json"
+    return (pd.read_csv(folder / "results.csv"), pd.read_csv(folder / "per_seed.csv"),
+            json.loads(claims_path.read_text()) if claims_path.is_file() else [],
+            json.loads(experiment_path.read_text()) if experiment_path.is_file() else {})
+
+
 def run_header(experiment: Mapping[str, Any], seeds: pd.DataFrame) -> str:
     """The first line of results.md and claims.md: what kind of run this is, on which seeds, and what
     was done to its files after the run (experiment.json's ``amended``, e.g. columns renamed)."""
@@ -761,11 +770,8 @@ def render_report(folder: pathlib.Path) -> str:
     from eval.reference import REFERENCE_ALGOS
 
     folder = pathlib.Path(folder)
-    summary = pd.read_csv(folder / "results.csv")
-    seeds = pd.read_csv(folder / "per_seed.csv")
+    summary, seeds, claims, experiment = _record_tables(folder)
     timing = json.loads((folder / "timing.json").read_text())
-    claims = json.loads((folder / "claims.json").read_text()) if (folder / "claims.json").is_file() else []
-    experiment = json.loads((folder / "experiment.json").read_text()) if (folder / "experiment.json").is_file() else {}
     labels = dict(zip(summary["game"], summary["label"])) if "label" in summary else {}
     header = run_header(experiment, seeds)
     config = experiment.get("config") or {}
@@ -839,10 +845,7 @@ def leaderboard_markdown(folder: pathlib.Path, results_link: str = "results.md",
     from eval.reference import REFERENCE_ALGOS
 
     folder = pathlib.Path(folder)
-    summary = pd.read_csv(folder / "results.csv")
-    seeds = pd.read_csv(folder / "per_seed.csv")
-    claims = json.loads((folder / "claims.json").read_text()) if (folder / "claims.json").is_file() else []
-    experiment = json.loads((folder / "experiment.json").read_text()) if (folder / "experiment.json").is_file() else {}
+    summary, seeds, claims, experiment = _record_tables(folder)
     labels = dict(zip(summary["game"], summary["label"])) if "label" in summary else {}
     games = list(dict.fromkeys(summary["game"]))
     envs = {key: game.get("env") for key, game in ((experiment.get("config") or {}).get("games") or {}).items()}
