@@ -33,7 +33,7 @@ import json
 import math
 import pathlib
 from statistics import NormalDist
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -41,7 +41,7 @@ import pandas as pd
 from eval.aggregate import aggregates, aggregates_markdown, score_interval_text, score_text
 from eval.export import FILE as MARL_EVAL_FILE, marl_eval_record
 from eval.files import atomic_write_bytes, atomic_write_text
-from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
+from eval.stats import CONFIDENCE, Estimate, bootstrap_interval, finite_values, iqm
 
 #: table metrics: column -> (label, how a run's value is taken from its rows)
 METRICS = {
@@ -60,53 +60,6 @@ PALETTE = {"qcp": "tab:red", "td-search": "tab:green", "vanilla-uct": "tab:blue"
 
 def _colour(algo: str, i: int) -> str:
     return PALETTE.get(algo, f"C{i % 10}")
-
-
-class Estimate(NamedTuple):
-    """A statistic over seeds and its interval; ``lo = hi = NaN`` when there is no interval."""
-
-    mean: float
-    lo: float
-    hi: float
-    n: int
-
-
-def _finite(values: Sequence[float]) -> np.ndarray:
-    return np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
-
-
-def iqm(values: Sequence[float] | np.ndarray, axis: int = -1) -> float | np.ndarray:
-    """Interquartile mean (as rliable) along ``axis``: the mean of the middle 50%, after dropping
-    ``floor(n / 4)`` values from each end (``scipy.stats.trim_mean(x, 0.25)``); the plain mean for
-    fewer than 4 values, NaN for none."""
-    x = np.sort(np.asarray(values, dtype=float), axis=axis)
-    n = x.shape[axis]
-    if n == 0:
-        return math.nan
-    cut = n // 4
-    return np.take(x, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
-
-
-def bootstrap_interval(values: Sequence[float], statistic: str = "mean", confidence: float = CONFIDENCE,
-                       resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> Estimate:
-    """The ``statistic`` (``"mean"`` or ``"iqm"``) of the values (one per seed) and its percentile
-    bootstrap interval: ``resamples`` resamples of the seeds with replacement, the interval between
-    the ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles of the resampled statistic
-    (rliable's percentile bootstrap). It lies within the values' range, so never outside the
-    metric's (a rate in [0, 1], a count >= 0). One value: no interval; none: NaN."""
-    if statistic not in ("mean", "iqm"):
-        raise ValueError(f"statistic must be 'mean' or 'iqm', got {statistic!r}")
-    x = _finite(values)
-    n = len(x)
-    if n == 0:
-        return Estimate(math.nan, math.nan, math.nan, 0)
-    point = float(x.mean() if statistic == "mean" else iqm(x))
-    if n == 1:
-        return Estimate(point, math.nan, math.nan, 1)
-    samples = x[np.random.default_rng(seed).integers(0, n, size=(resamples, n))]
-    stats = samples.mean(axis=1) if statistic == "mean" else iqm(samples, axis=1)
-    lo, hi = np.clip(np.quantile(stats, [(1 - confidence) / 2, (1 + confidence) / 2]), x.min(), x.max())
-    return Estimate(point, float(lo), float(hi), n)
 
 
 def wilson_interval(successes: float, trials: float, confidence: float = CONFIDENCE) -> Estimate:
@@ -130,7 +83,7 @@ def success_interval(rates: Sequence[float], episodes: Sequence[float] | None) -
     seeds (a seed's episodes share its learned values, so the seed is the unit: a bimodal
     algorithm, whose runs pass always or never, gets the wide interval it deserves). One seed: the
     Wilson interval over its ``episodes`` (when counted), the only spread there is."""
-    r = _finite(rates)
+    r = finite_values(rates)
     if len(r) != 1 or episodes is None:
         return bootstrap_interval(r)
     e = np.asarray(episodes, dtype=float)
@@ -246,7 +199,7 @@ def summary_table(runs: pd.DataFrame, algo_order: Sequence[str]) -> pd.DataFrame
                 else:
                     mean, lo, hi, _ = bootstrap_interval(r[m].tolist())
                 row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"] = mean, lo, hi
-                row[f"{m}_iqm"] = float(iqm(_finite(r[m].tolist())))
+                row[f"{m}_iqm"] = float(iqm(finite_values(r[m].tolist())))
             rows.append(row)
     return pd.DataFrame(rows)
 

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from eval.files import atomic_write_text
-from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE
+from eval.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE, bootstrap_interval
 
 SCALING_CSV, SCALING_JSON = "scaling.csv", "scaling.json"
 SCALING_FIGURES = ("scaling_states_ratio.png", "scaling_success.png", "scaling_time.png")
@@ -52,18 +52,6 @@ def is_scaling(config: Mapping[str, Any]) -> bool:
     return bool(team_sizes(config))
 
 
-def _interval(values: np.ndarray, rng_seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float, int]:
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if not len(v):
-        return math.nan, math.nan, math.nan, 0
-    if len(v) == 1:
-        return float(v[0]), math.nan, math.nan, 1
-    idx = np.random.default_rng(rng_seed).integers(0, len(v), size=(BOOTSTRAP_RESAMPLES, len(v)))
-    lo, hi = np.quantile(v[idx].mean(axis=1), [(1 - CONFIDENCE) / 2, (1 + CONFIDENCE) / 2])
-    return float(v.mean()), float(lo), float(hi), len(v)
-
-
 def scaling_table(seeds: pd.DataFrame, sizes: Mapping[str, int]) -> pd.DataFrame:
     """scaling.csv: one row per (team size, algorithm), sizes ascending."""
     rows = []
@@ -75,7 +63,7 @@ def scaling_table(seeds: pd.DataFrame, sizes: Mapping[str, int]) -> pd.DataFrame
             if "success_by" in r:
                 row["success_by"] = next((h for h in r["success_by"].dropna() if h), "")
             for q in QUANTITIES:
-                mean, lo, hi, _ = _interval(r[q].to_numpy(dtype=float)) if q in r else (math.nan,) * 3 + (0,)
+                mean, lo, hi, _ = bootstrap_interval(r[q].to_numpy(dtype=float)) if q in r else (math.nan,) * 3 + (0,)
                 row[f"{q}_mean"], row[f"{q}_lo"], row[f"{q}_hi"] = mean, lo, hi
             rows.append(row)
         # the paired differences Q-CP - vanilla-UCT, seed by seed
@@ -84,7 +72,7 @@ def scaling_table(seeds: pd.DataFrame, sizes: Mapping[str, int]) -> pd.DataFrame
         if both:
             for q, name in (("success", "success_diff"), ("final_reward", "reward_diff")):
                 d = a.loc[both, q].to_numpy(dtype=float) - b.loc[both, q].to_numpy(dtype=float)
-                mean, lo, hi, k = _interval(d)
+                mean, lo, hi, k = bootstrap_interval(d)
                 rows.append({"team_size": n, "game": game, "algo": f"{QCP} - {VANILLA}", "seeds": k,
                              f"{name}_mean": mean, f"{name}_lo": lo, f"{name}_hi": hi})
     return pd.DataFrame(rows)
