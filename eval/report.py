@@ -710,9 +710,18 @@ def per_seed_markdown(seeds: pd.DataFrame, labels: Mapping[str, str]) -> str:
 CLAIMS_TITLE = "# Claims"
 
 
-def claims_page(text: str) -> str:
-    """claims.md's text: :func:`eval.claims.claims_markdown`'s under :data:`CLAIMS_TITLE`."""
-    return f"{CLAIMS_TITLE}\n\n{text}"
+def page_title(title: str, experiment: Mapping[str, Any]) -> str:
+    """A results page's H1: ``title`` for the paper's experiment, with the experiment's name for any
+    other, so that the paper's and the scaling record's pages differ on the docs site's menu."""
+    config = experiment.get("config") if isinstance(experiment, Mapping) else None
+    name = config.get("experiment") if isinstance(config, Mapping) else None
+    return title if name in (None, "paper") else f"{title}: the {name} experiment"
+
+
+def claims_page(text: str, experiment: Mapping[str, Any] | None = None) -> str:
+    """claims.md's text: :func:`eval.claims.claims_markdown`'s under :data:`CLAIMS_TITLE` (named by
+    :func:`page_title`)."""
+    return f"{page_title(CLAIMS_TITLE, experiment or {})}\n\n{text}"
 
 
 def render_report(folder: pathlib.Path) -> str:
@@ -730,7 +739,7 @@ def render_report(folder: pathlib.Path) -> str:
     config = experiment.get("config") or {}
     title = "The experiment's claims" if isinstance(config, dict) and config.get("claims") else "The paper's claims"
     claims_md = claims_markdown(claims, header, title=title) if claims else ""
-    text = ["# Results", "", header, "",
+    text = [page_title("# Results", experiment), "", header, "",
             "Means over seeds with 95 % percentile bootstrap intervals over seeds (10,000 resamples, fixed seed; "
             "the seed is the unit, success rates included); IQM = interquartile mean over seeds "
             "(docs/benchmark.md, \"Intervals\"). Final normalized reward = mean over the last iterations of each run; "
@@ -769,7 +778,7 @@ def render_report(folder: pathlib.Path) -> str:
     try:  # the two reports of one run, or neither (a full disk must not leave new claims beside old results)
         atomic_write_text(folder / "results.md", result)
         if claims_md:
-            atomic_write_text(folder / "claims.md", claims_page(claims_md))
+            atomic_write_text(folder / "claims.md", claims_page(claims_md, experiment))
     except OSError:
         for name in ("results.md", "claims.md"):
             (folder / name).unlink(missing_ok=True)
