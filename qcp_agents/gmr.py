@@ -175,7 +175,18 @@ class BICSelection:
 
 
 def _n_distinct_rows(X: np.ndarray, upto: int) -> int:
-    """Number of distinct rows of ``X``, counted only up to ``upto`` (cheap: O(N D upto))."""
+    """Number of distinct rows of ``X``, counted only up to ``upto`` (cheap: O(N D upto)).
+
+    The first ``4 * upto`` rows are counted first: a subset has no more distinct rows than the
+    whole, so when they already hold ``upto`` the answer is ``upto`` without a pass over all N
+    (the usual case; the count is the same integer either way)."""
+    head = 4 * int(upto)
+    if X.shape[0] > head and _count_distinct(X[:head], upto) >= upto:
+        return int(upto)
+    return _count_distinct(X, upto)
+
+
+def _count_distinct(X: np.ndarray, upto: int) -> int:
     remaining = X
     count = 0
     while remaining.shape[0] and count < upto:
@@ -185,14 +196,89 @@ def _n_distinct_rows(X: np.ndarray, upto: int) -> int:
     return count
 
 
-def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None):
+#: scikit-learn's k-means pieces as ``KMeans.fit`` calls them (None: not looked up yet; False:
+#: this scikit-learn lacks one, the public ``KMeans`` is used)
+_SKLEARN_KMEANS = None
+
+
+def _sklearn_kmeans():
+    global _SKLEARN_KMEANS
+    if _SKLEARN_KMEANS is None:
+        try:
+            from sklearn.cluster import _kmeans as km
+            from sklearn.utils import check_random_state
+            from sklearn.utils._openmp_helpers import _openmp_effective_n_threads
+            from sklearn.utils.extmath import row_norms
+
+            _SKLEARN_KMEANS = (km._kmeans_plusplus, km._kmeans_single_lloyd, km._tolerance, row_norms,
+                               check_random_state, _openmp_effective_n_threads)
+        except ImportError:  # pragma: no cover - present in every scikit-learn >= 1.3
+            _SKLEARN_KMEANS = False
+    return _SKLEARN_KMEANS or None
+
+
+class KMeansStage:
+    """One dataset staged for ``KMeans(n_clusters, n_init=1, random_state=seed).fit(X).labels_``
+    at every ``n_clusters`` of a selection.
+
+    ``KMeans.fit`` validates and copies ``X``, computes the tolerance (``1e-4`` times the mean
+    column variance), centres the copy on its column means, computes its squared row norms and
+    unit sample weights, then runs k-means++ and one Lloyd run. The preparation depends on ``X``
+    only, so it is done once here for all the K of a BIC selection; :meth:`labels` then calls
+    the same two scikit-learn functions (``_kmeans_plusplus``, ``_kmeans_single_lloyd``) with the
+    same arguments, so the labels are ``KMeans``'s to the bit
+    (tests/test_gmr.py::test_kmeans_stage_labels_are_sklearns). With ``direct=False``, or a
+    scikit-learn without those functions, :meth:`labels` is the public ``KMeans`` itself.
+    """
+
+    TOL = 1e-4       # KMeans's defaults
+    MAX_ITER = 300
+
+    def __init__(self, X: np.ndarray, direct: bool = True) -> None:
+        self.X = X
+        self._km = _sklearn_kmeans() if direct else None
+        if self._km is None:
+            return
+        _, _, tolerance, row_norms, _, n_threads = self._km
+        Xc = np.array(X, dtype=np.float64, order="C", copy=True)
+        self._tol = tolerance(Xc, self.TOL)           # before centring, as KMeans computes it
+        Xc -= Xc.mean(axis=0)
+        self._Xc = Xc
+        self._sq_norms = row_norms(Xc, squared=True)
+        self._weights = np.ones(Xc.shape[0], dtype=np.float64)
+        self._n_threads = n_threads()
+
+    def labels(self, n_clusters: int, seed) -> np.ndarray:
+        if self._km is None:
+            import sklearn
+            from sklearn.cluster import KMeans
+
+            with warnings.catch_warnings(), sklearn.config_context(assume_finite=True,
+                                                                    skip_parameter_validation=True):
+                warnings.simplefilter("ignore")
+                return KMeans(n_clusters=n_clusters, n_init=1, random_state=seed).fit(self.X).labels_
+        plusplus, lloyd, _, _, check_random_state, _ = self._km
+        if self._Xc.shape[0] < n_clusters:
+            raise ValueError(f"n_samples={self._Xc.shape[0]} should be >= n_clusters={n_clusters}.")
+        random_state = check_random_state(seed)
+        centers, _ = plusplus(self._Xc, n_clusters, x_squared_norms=self._sq_norms,
+                              sample_weight=self._weights, random_state=random_state)
+        labels, _, _, _ = lloyd(self._Xc, self._weights, centers, max_iter=self.MAX_ITER, verbose=False,
+                                tol=self._tol, n_threads=self._n_threads)
+        return labels
+
+
+def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None, stage=None):
     """One EM run as scikit-learn's ``GaussianMixture(covariance_type="full", n_init=1,
     init_params="kmeans", random_state=seed).fit(X)`` runs it: started from the components of
     ``KMeans(n_clusters, n_init=1, random_state=seed)``'s labels (the same k-means, so the same
     start), or from ``init`` (a warm start, where scikit-learn's k-means is computed and discarded),
     then scikit-learn's loop in :func:`em_from`. The same fit up to float rounding, without
     scikit-learn's per-call work (validation, the k-means of a warm start, the one-cluster
-    k-means of K = 1), which was most of a refit's time on the planners' small datasets."""
+    k-means of K = 1), which was most of a refit's time on the planners' small datasets.
+
+    :param stage: ``X``'s :class:`KMeansStage` when several K are fitted on the same ``X`` (the
+        k-means preparation done once); built here when None."""
     X = np.asarray(X, dtype=np.float64)
     n = X.shape[0]
     if n < max(2, n_components) or n_components < 1:  # scikit-learn's checks
@@ -201,13 +287,7 @@ def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None):
         if n_components == 1:
             labels = np.zeros(n, dtype=np.int64)
         else:
-            import sklearn
-            from sklearn.cluster import KMeans
-
-            with warnings.catch_warnings(), sklearn.config_context(assume_finite=True,
-                                                                    skip_parameter_validation=True):
-                warnings.simplefilter("ignore")
-                labels = KMeans(n_clusters=n_components, n_init=1, random_state=seed).fit(X).labels_
+            labels = (KMeansStage(X) if stage is None else stage).labels(n_components, seed)
         resp = np.zeros((n, n_components))
         resp[np.arange(n), labels] = 1.0
         nk = resp.sum(axis=0) + 10.0 * np.finfo(np.float64).eps
@@ -352,9 +432,10 @@ def fit_gmm_bic(
                        _n_distinct_rows(train, int(max_components))))
     bic: dict[int, float] = {}
     fits: dict[int, Mixture] = {}
+    stage = KMeansStage(train) if k_max > 1 else None  # the k-means preparation, once for every K
     for k in range(1, k_max + 1):
         try:
-            mix = _em(train, k, reg_covar, em_seed, max_iter, tol)
+            mix = _em(train, k, reg_covar, em_seed, max_iter, tol, stage=stage)
             ll = log_likelihood(mix, test).sum()
             score = -2.0 * ll
             if criterion == "bic":

@@ -115,3 +115,57 @@ def test_em_is_scikit_learns_gaussian_mixture_fit(warm):
         np.testing.assert_allclose(ours.weights, gm.weights_, rtol=1e-7, atol=1e-12)
         np.testing.assert_allclose(ours.means, gm.means_, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(ours.covariances, gm.covariances_, rtol=1e-6, atol=1e-9)
+
+
+def _planner_like(rng, n=600, d=5):
+    centres = rng.normal(0, 3, (4, d))
+    X = centres[rng.integers(0, 4, n)] + rng.normal(0, 0.6, (n, d))
+    X[: n // 10] = X[0]                       # repeated rows, as a planner's dataset has
+    X[n // 10: n // 5, 1] = 0.25              # a column that is often one value
+    return X
+
+
+def test_kmeans_stage_labels_are_sklearns():
+    """:class:`KMeansStage` (the data staged once, then scikit-learn's k-means++ and Lloyd called
+    directly) gives ``KMeans(n_clusters, n_init=1, random_state=seed).fit(X).labels_`` to the bit,
+    for every K of a selection on one staged dataset, seeded and unseeded (the global RNG)."""
+    import warnings
+
+    from sklearn.cluster import KMeans
+
+    rng = np.random.default_rng(21)
+    for X in (_planner_like(rng), rng.normal(size=(37, 3)), np.round(rng.normal(size=(300, 4)), 1)):
+        stage = G.KMeansStage(X)
+        for k in range(2, 7):
+            for seed in (0, 123456789, None):
+                if seed is None:
+                    np.random.seed(k)
+                ours = stage.labels(k, seed)
+                if seed is None:
+                    np.random.seed(k)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    theirs = KMeans(n_clusters=k, n_init=1, random_state=seed).fit(X).labels_
+                assert np.array_equal(ours, theirs), (X.shape, k, seed)
+    with pytest.raises(ValueError):
+        G.KMeansStage(np.zeros((3, 2)) + np.arange(3)[:, None]).labels(4, 0)
+
+
+def test_em_from_a_staged_kmeans_equals_the_public_kmeans_path_to_the_bit():
+    """A refit's parameters: ``_em`` from the staged k-means equals ``_em`` from scikit-learn's
+    public ``KMeans`` (``KMeansStage(direct=False)``, what every K ran before), every array to the
+    bit, for every K; and the selection's distinct-row count equals the full count."""
+    rng = np.random.default_rng(22)
+    X = _planner_like(rng, 800, 6)
+    direct, public = G.KMeansStage(X), G.KMeansStage(X, direct=False)
+    for k in range(1, 7):
+        a = G._em(X, k, 1e-4, 77, 100, 1e-3, stage=direct)
+        b = G._em(X, k, 1e-4, 77, 100, 1e-3, stage=public)
+        c = G._em(X, k, 1e-4, 77, 100, 1e-3)       # a stage of its own
+        for m in (b, c):
+            assert np.array_equal(a.weights, m.weights) and np.array_equal(a.means, m.means)
+            assert np.array_equal(a.covariances, m.covariances)
+    for data in (X, np.repeat(X[:3], 50, axis=0), X[:10]):
+        for upto in (1, 3, 6):
+            assert G._n_distinct_rows(data, upto) == G._count_distinct(data, upto) == min(
+                upto, np.unique(data, axis=0).shape[0])

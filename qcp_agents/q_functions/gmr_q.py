@@ -29,6 +29,24 @@ FIT_THREADS = 1
 MIN_SPLIT_SAMPLES = 20
 
 
+_CONTROLLER = None
+
+
+def _fit_thread_limits():
+    """``threadpoolctl.threadpool_limits(limits=FIT_THREADS)`` through one controller kept for the
+    process: ``threadpool_limits`` looks the loaded libraries up again on every call (5 ms, a
+    few % of a small refit). The controller is made once numpy's, scipy's and scikit-learn's
+    pools (all a fit uses: scikit-learn's k-means is imported first) are loaded."""
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        import scipy.linalg  # noqa: F401
+        import sklearn.cluster  # noqa: F401
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER.limit(limits=FIT_THREADS)
+
+
 class GMRQFunction(QFunction):
     """The paper's Q-function: Gaussian Mixture Regression over the aggregated dataset.
 
@@ -154,9 +172,7 @@ class GMRQFunction(QFunction):
             criterion=self.criterion)
 
     def _fit(self, x, a, y):
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(limits=FIT_THREADS):  # restored afterwards
+        with _fit_thread_limits():  # restored afterwards
             self._fit_mixtures(x, a, y)
 
     # -- incremental refits --------------------------------------------------------------------
