@@ -22,6 +22,16 @@ Usage::
 
 All timings are medians over repeats of ``time.perf_counter`` differences, measured in the same
 process and run.
+
+``python -m benchmarks.gmr_bench --refit [--game door] [--iterations 12] [--peer DIR]`` measures
+instead one refit of ``qcp-paper``'s team policy (``GMMPolicy``: every robot's GMR, the held-out
+BIC over K = 1..Kmax per action, at the experiment's settings of ``eval/experiments/paper.yaml``)
+on the datasets of ``iterations`` iterations of a run of that game grown by this tree, in child
+processes that take turns with the checkout ``--peer`` (``rounds`` each, process CPU time,
+medians): ``cpu_ms_per_refit`` for both, ``x_peer_cpu`` (peer over this tree), the refit's share
+of an iteration in the grown run (and the same with the peer's refit), the split of one refit
+(k-means with its preparation, EM, held-out BIC scoring, the rest) and whether both trees fitted
+the same parameters to the bit (a digest of every mixture).
 """
 
 from __future__ import annotations
@@ -266,8 +276,169 @@ def run(quick: bool = False) -> list[dict]:
     return bench_predict(quick) + bench_fit(quick) + bench_quality(quick)
 
 
+# ------------------------------------------------------------------ --refit: qcp-paper's refit
+
+# The child: builds qcp-paper at the experiment's settings in its own tree (the current directory
+# first on sys.path), refits on the given datasets, prints the CPU seconds of each timed refit, the
+# split of one more refit and a digest of the fitted mixtures.
+REFIT_CHILD = r"""
+import collections, hashlib, json, sys, time
+import numpy as np
+import gymnasium as gym
+import qcp_envs  # noqa: F401
+from baselines import make_agent
+from eval.configs import algorithm_settings, load_experiment
+import qcp_agents.gmr as G
+import sklearn.cluster
+import sklearn.cluster._kmeans as KM
+
+args = json.loads(sys.argv[1])
+config = load_experiment()
+settings = algorithm_settings(config, args["game"], "qcp-paper")["hyperparameters"]
+agent = make_agent("qcp-paper", gym.make(config["games"][args["game"]]["env"]), seed=0, **settings)
+data = np.load(args["data"], allow_pickle=False)
+jobs = [(j, data[f"features{j}"], data[f"actions{j}"], data[f"targets{j}"]) for j in range(int(data["n_agents"]))]
+policy = agent.policy
+policy.fit_all(jobs)  # from scratch: the first refit of a run
+policy.fit_all(jobs)  # what every later refit starts from
+cpu = []
+for _ in range(args["repeats"]):
+    start = time.process_time()
+    policy.fit_all(jobs)
+    cpu.append(time.process_time() - start)
+digest = hashlib.sha256()
+for q in policy.q_functions:
+    for m in q._std_mixtures:
+        for a in (m.weights, m.means, m.covariances):
+            digest.update(np.ascontiguousarray(a).tobytes())
+# the split, in one more refit: wrappers count process CPU time in each part
+spent = collections.defaultdict(float)
+def timed(owner, name, part):
+    f = getattr(owner, name)
+    def wrapper(*a, **k):
+        start = time.process_time()
+        try:
+            return f(*a, **k)
+        finally:
+            spent[part] += time.process_time() - start
+    setattr(owner, name, wrapper)
+timed(KM, "_kmeans_plusplus", "kmeans++")
+timed(KM, "_kmeans_single_lloyd", "lloyd")
+timed(sklearn.cluster.KMeans, "fit", "kmeans")            # the public KMeans (a tree without KMeansStage)
+if hasattr(G, "KMeansStage"):
+    G._SKLEARN_KMEANS = None                                # looked up again: through the wrappers above
+    timed(G.KMeansStage, "__init__", "kmeans")
+    timed(G.KMeansStage, "labels", "kmeans")
+timed(G, "em_from", "em")
+timed(G, "log_likelihood", "bic")
+start = time.process_time()
+policy.fit_all(jobs)
+spent["refit"] = time.process_time() - start
+print("RESULT " + json.dumps({"cpu_seconds": cpu, "digest": digest.hexdigest(), "split": spent,
+                              "file": __import__("qcp_agents").__file__}))
+"""
+
+
+def grow(game: str, iterations: int, path: str) -> dict:
+    """``iterations`` iterations of qcp-paper on ``game`` at the experiment's settings (this tree);
+    its datasets saved to ``path``; the refit's share of an iteration over the last five."""
+    import gymnasium as gym
+
+    import qcp_envs  # noqa: F401
+    from baselines import make_agent
+    from eval.configs import algorithm_settings, load_experiment
+
+    config = load_experiment()
+    settings = algorithm_settings(config, game, "qcp-paper")["hyperparameters"]
+    env = config["games"][game]["env"]
+    agent = make_agent("qcp-paper", gym.make(env), seed=0, **settings)
+    agent.learn(agent.policy_steps * iterations)
+    arrays = {"n_agents": np.array(len(agent.datasets))}
+    for j, d in enumerate(agent.datasets):
+        arrays.update({f"features{j}": np.asarray(d.features), f"actions{j}": np.asarray(d.actions),
+                       f"targets{j}": np.asarray(d.targets)})
+    np.savez(path, **arrays)
+    last = agent.history[-min(5, len(agent.history)):]
+    return {"env": env, "samples": [len(d) for d in agent.datasets],
+            "refit_share": sum(h["refit_time"] for h in last) / sum(h["iteration_time"] for h in last)}
+
+
+def _refit_child(tree: str, game: str, data: str, repeats: int) -> dict:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    environ = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+               "MKL_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", REFIT_CHILD, json.dumps({"game": game, "data": data, "repeats": repeats})],
+                          cwd=tree, env=environ, capture_output=True, text=True, timeout=3600)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"the refit child in {tree} failed:\n{proc.stderr[-2000:]}")
+    result = json.loads(lines[-1][len("RESULT "):])
+    if not os.path.realpath(result["file"]).startswith(os.path.realpath(tree)):
+        raise RuntimeError(f"the child in {tree} imported {result['file']}, not that tree's package")
+    return result
+
+
+def refit_rows(game: str = "door", iterations: int = 12, peer: str | None = None, rounds: int = 3,
+               repeats: int = 3) -> list[dict]:
+    import os
+    import tempfile
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    trees = [("this tree", here)] + ([("peer", os.path.abspath(peer))] if peer else [])
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, f"{game}-{iterations}.npz")
+        grown = grow(game, iterations, path)
+        results = {name: [] for name, _ in trees}
+        for _ in range(rounds):  # the trees take turns
+            for name, tree in trees:
+                results[name].append(_refit_child(tree, game, path, repeats))
+    rows = []
+    for name, _ in trees:
+        cpu = float(np.median([s for r in results[name] for s in r["cpu_seconds"]]))
+        split = {k: float(np.median([r["split"].get(k, 0.0) for r in results[name]])) for k in
+                 ("refit", "kmeans", "kmeans++", "lloyd", "em", "bic")}
+        refit = split["refit"]
+        rows.append({"bench": "refit", "tree": name, "game": game, "iterations": iterations,
+                     "samples_per_robot": "/".join(map(str, grown["samples"])), "cpu_ms_per_refit": 1000 * cpu,
+                     "kmeans_share": split["kmeans"] / refit,
+                     "of_which_prep_share": (split["kmeans"] - split["kmeans++"] - split["lloyd"]) / refit,
+                     "em_share": split["em"] / refit, "bic_share": split["bic"] / refit,
+                     "rest_share": (refit - split["kmeans"] - split["em"] - split["bic"]) / refit,
+                     "digest": results[name][0]["digest"][:12],
+                     "same_digest_every_round": len({r["digest"] for r in results[name]}) == 1})
+    share = grown["refit_share"]
+    rows[0]["refit_share_of_iteration"] = share
+    if peer:
+        x = rows[1]["cpu_ms_per_refit"] / rows[0]["cpu_ms_per_refit"]
+        rows[0]["x_peer_cpu"] = x
+        # the grown run's iteration with the peer's refit in place of this tree's
+        rows[1]["refit_share_of_iteration"] = share * x / (share * x + 1.0 - share)
+        rows[0]["bit_equal_to_peer"] = rows[0]["digest"] == rows[1]["digest"]
+    return rows
+
+
 def main(argv=None) -> None:
-    bench_main(__doc__, run, markdown_tables, argv, quick_help='skip 100k fits, fewer repeats')
+    import argparse
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--refit" not in argv:
+        bench_main(__doc__, run, markdown_tables, argv, quick_help='skip 100k fits, fewer repeats')
+        return
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.gmr_bench --refit",
+                                     description="one refit of qcp-paper's GMR team policy, against a peer checkout")
+    parser.add_argument("--refit", action="store_true")
+    parser.add_argument("--game", default="door")
+    parser.add_argument("--iterations", type=int, default=12)
+    parser.add_argument("--peer", default=None, help="another checkout measured in the same run, turn about")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="timed refits per child")
+    args = parser.parse_args(argv)
+    markdown_tables(refit_rows(args.game, args.iterations, args.peer, args.rounds, args.repeats))
 
 
 if __name__ == "__main__":
