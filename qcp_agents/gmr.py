@@ -26,6 +26,8 @@ The output is always the *last* dimension of the mixture; every other dimension 
 from __future__ import annotations
 
 import math
+import numbers
+import threading
 import warnings
 from dataclasses import dataclass, field
 
@@ -217,6 +219,21 @@ def _sklearn_kmeans():
     return _SKLEARN_KMEANS or None
 
 
+_LOCAL = threading.local()
+
+
+def _seeded(seed: int) -> np.random.RandomState:
+    """``np.random.RandomState(seed)`` (what ``check_random_state(seed)`` gives ``KMeans``), as
+    this thread's one ``RandomState`` re-seeded: the same state (``RandomState.seed`` is the legacy
+    seeding ``RandomState(seed)`` does after drawing an entropy seed it then overwrites) in 3 us
+    instead of 190 (the entropy draw), 50 times a refit. Valid until the next call in the thread."""
+    state = getattr(_LOCAL, "random_state", None)
+    if state is None:
+        state = _LOCAL.random_state = np.random.RandomState(0)
+    state.seed(seed)
+    return state
+
+
 class KMeansStage:
     """One dataset staged for ``KMeans(n_clusters, n_init=1, random_state=seed).fit(X).labels_``
     at every ``n_clusters`` of a selection.
@@ -260,7 +277,7 @@ class KMeansStage:
         plusplus, lloyd, _, _, check_random_state, _ = self._km
         if self._Xc.shape[0] < n_clusters:
             raise ValueError(f"n_samples={self._Xc.shape[0]} should be >= n_clusters={n_clusters}.")
-        random_state = check_random_state(seed)
+        random_state = _seeded(seed) if isinstance(seed, numbers.Integral) else check_random_state(seed)
         centers, _ = plusplus(self._Xc, n_clusters, x_squared_norms=self._sq_norms,
                               sample_weight=self._weights, random_state=random_state)
         labels, _, _, _ = lloyd(self._Xc, self._weights, centers, max_iter=self.MAX_ITER, verbose=False,
