@@ -31,7 +31,8 @@ processes that take turns with the checkout ``--peer`` (``rounds`` each, process
 medians): ``cpu_ms_per_refit`` for both, ``x_peer_cpu`` (peer over this tree), the refit's share
 of an iteration in the grown run (and the same with the peer's refit), the split of one refit
 (k-means with its preparation, EM, held-out BIC scoring, the rest) and whether both trees fitted
-the same parameters to the bit (a digest of every mixture).
+the same parameters to the bit (a digest of every mixture) and the same K. ``--em compiled`` fits
+this tree's side with ``GMRQFunction(em="compiled")`` (the peer keeps its default).
 """
 
 from __future__ import annotations
@@ -295,6 +296,8 @@ import sklearn.cluster._kmeans as KM
 args = json.loads(sys.argv[1])
 config = load_experiment()
 settings = algorithm_settings(config, args["game"], "qcp-paper")["hyperparameters"]
+if args.get("em"):
+    settings = {**settings, "policy_kwargs": {**settings.get("policy_kwargs", {}), "em": args["em"]}}
 agent = make_agent("qcp-paper", gym.make(config["games"][args["game"]]["env"]), seed=0, **settings)
 data = np.load(args["data"], allow_pickle=False)
 jobs = [(j, data[f"features{j}"], data[f"actions{j}"], data[f"targets{j}"]) for j in range(int(data["n_agents"]))]
@@ -334,7 +337,8 @@ timed(G, "log_likelihood", "bic")
 start = time.process_time()
 policy.fit_all(jobs)
 spent["refit"] = time.process_time() - start
-print("RESULT " + json.dumps({"cpu_seconds": cpu, "digest": digest.hexdigest(), "split": spent,
+ks = [int(k) for q in policy.q_functions for k in np.atleast_1d(q.n_components_)]
+print("RESULT " + json.dumps({"cpu_seconds": cpu, "digest": digest.hexdigest(), "split": spent, "K": ks,
                               "file": __import__("qcp_agents").__file__}))
 """
 
@@ -363,7 +367,7 @@ def grow(game: str, iterations: int, path: str) -> dict:
             "refit_share": sum(h["refit_time"] for h in last) / sum(h["iteration_time"] for h in last)}
 
 
-def _refit_child(tree: str, game: str, data: str, repeats: int) -> dict:
+def _refit_child(tree: str, game: str, data: str, repeats: int, em: str | None = None) -> dict:
     import json
     import os
     import subprocess
@@ -371,7 +375,7 @@ def _refit_child(tree: str, game: str, data: str, repeats: int) -> dict:
 
     environ = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                "MKL_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-c", REFIT_CHILD, json.dumps({"game": game, "data": data, "repeats": repeats})],
+    proc = subprocess.run([sys.executable, "-c", REFIT_CHILD, json.dumps({"game": game, "data": data, "repeats": repeats, "em": em})],
                           cwd=tree, env=environ, capture_output=True, text=True, timeout=3600)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
@@ -383,7 +387,7 @@ def _refit_child(tree: str, game: str, data: str, repeats: int) -> dict:
 
 
 def refit_rows(game: str = "door", iterations: int = 12, peer: str | None = None, rounds: int = 3,
-               repeats: int = 3) -> list[dict]:
+               repeats: int = 3, em: str | None = None) -> list[dict]:
     import os
     import tempfile
 
@@ -395,21 +399,23 @@ def refit_rows(game: str = "door", iterations: int = 12, peer: str | None = None
         results = {name: [] for name, _ in trees}
         for _ in range(rounds):  # the trees take turns
             for name, tree in trees:
-                results[name].append(_refit_child(tree, game, path, repeats))
+                results[name].append(_refit_child(tree, game, path, repeats, em if name == "this tree" else None))
     rows = []
     for name, _ in trees:
         cpu = float(np.median([s for r in results[name] for s in r["cpu_seconds"]]))
         split = {k: float(np.median([r["split"].get(k, 0.0) for r in results[name]])) for k in
                  ("refit", "kmeans", "kmeans++", "lloyd", "em", "bic")}
         refit = split["refit"]
-        rows.append({"bench": "refit", "tree": name, "game": game, "iterations": iterations,
+        rows.append({"bench": "refit", "tree": name + (f" (em={em})" if em and name == "this tree" else ""),
+                     "game": game, "iterations": iterations,
                      "samples_per_robot": "/".join(map(str, grown["samples"])), "cpu_ms_per_refit": 1000 * cpu,
                      "kmeans_share": split["kmeans"] / refit,
                      "of_which_prep_share": (split["kmeans"] - split["kmeans++"] - split["lloyd"]) / refit,
                      "em_share": split["em"] / refit, "bic_share": split["bic"] / refit,
                      "rest_share": (refit - split["kmeans"] - split["em"] - split["bic"]) / refit,
                      "digest": results[name][0]["digest"][:12],
-                     "same_digest_every_round": len({r["digest"] for r in results[name]}) == 1})
+                     "same_digest_every_round": len({r["digest"] for r in results[name]}) == 1,
+                     "K": results[name][0]["K"]})
     share = grown["refit_share"]
     rows[0]["refit_share_of_iteration"] = share
     if peer:
@@ -418,6 +424,7 @@ def refit_rows(game: str = "door", iterations: int = 12, peer: str | None = None
         # the grown run's iteration with the peer's refit in place of this tree's
         rows[1]["refit_share_of_iteration"] = share * x / (share * x + 1.0 - share)
         rows[0]["bit_equal_to_peer"] = rows[0]["digest"] == rows[1]["digest"]
+        rows[0]["same_K_as_peer"] = rows[0]["K"] == rows[1]["K"]
     return rows
 
 
@@ -437,8 +444,9 @@ def main(argv=None) -> None:
     parser.add_argument("--peer", default=None, help="another checkout measured in the same run, turn about")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=3, help="timed refits per child")
+    parser.add_argument("--em", default=None, help="this tree's GMRQFunction(em=...), e.g. compiled (default: the experiment's)")
     args = parser.parse_args(argv)
-    markdown_tables(refit_rows(args.game, args.iterations, args.peer, args.rounds, args.repeats))
+    markdown_tables(refit_rows(args.game, args.iterations, args.peer, args.rounds, args.repeats, args.em))
 
 
 if __name__ == "__main__":

@@ -285,7 +285,7 @@ class KMeansStage:
         return labels
 
 
-def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None, stage=None):
+def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None, stage=None, compiled=False):
     """One EM run as scikit-learn's ``GaussianMixture(covariance_type="full", n_init=1,
     init_params="kmeans", random_state=seed).fit(X)`` runs it: started from the components of
     ``KMeans(n_clusters, n_init=1, random_state=seed)``'s labels (the same k-means, so the same
@@ -295,7 +295,8 @@ def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None, stage=None):
     k-means of K = 1), which was most of a refit's time on the planners' small datasets.
 
     :param stage: ``X``'s :class:`KMeansStage` when several K are fitted on the same ``X`` (the
-        k-means preparation done once); built here when None."""
+        k-means preparation done once); built here when None.
+    :param compiled: :func:`em_from`'s compiled loop (equal to float rounding, not to the bit)."""
     X = np.asarray(X, dtype=np.float64)
     n = X.shape[0]
     if n < max(2, n_components) or n_components < 1:  # scikit-learn's checks
@@ -315,7 +316,7 @@ def _em(X, n_components, reg_covar, seed, max_iter, tol, init=None, stage=None):
             covs[j] = (resp[:, j] * diff.T) @ diff / nk[j]
             covs[j].flat[:: X.shape[1] + 1] += reg_covar
         init = Mixture(nk / n, means, covs)
-    mix, _ = em_from(X, init, reg_covar=reg_covar, max_iter=max_iter, tol=tol)
+    mix, _ = em_from(X, init, reg_covar=reg_covar, max_iter=max_iter, tol=tol, compiled=compiled)
     return mix
 
 
@@ -339,12 +340,143 @@ def _component_log_prob(X: np.ndarray, weights, means, covariances) -> np.ndarra
     return out.T
 
 
+try:  # pragma: no cover - exercised where numba is (or is not) installed
+    import numba as _numba
+except ImportError:  # pragma: no cover
+    _numba = None
+
+
+def _compiled(func):
+    """``func`` compiled by numba (cached on disk, reassociation and fused multiply-adds allowed),
+    or None without numba."""
+    if _numba is None:  # pragma: no cover
+        return None
+    return _numba.njit(nogil=True, cache=True, fastmath={"reassoc", "contract"})(func)
+
+
+def _em_kernel(Xt, weights, means, covs, reg_covar, max_iter, tol, resp, Z):
+    """:func:`em_from`'s loop compiled: the same E-step (each component's Cholesky factor, the
+    whitened residuals by forward substitution, log-sum-exp over the components), M-step (weights,
+    means, then covariances about the new means, ``reg_covar`` on the diagonal) and stopping rule,
+    in place on ``weights``, ``means``, ``covs``. The sums run in another order than numpy's (and
+    BLAS's) and may be reassociated and fused: the result equals :func:`em_from`'s to float
+    rounding, not to the bit. ``Xt`` is ``X.T`` (``(D, N)``, C order); ``resp`` ``(K, N)`` and
+    ``Z`` ``(D, N)`` are work space. Returns ``(n_iter, status)``: 0, -1 (a covariance not positive
+    definite) or -2 (a non-finite log-likelihood)."""
+    D, N = Xt.shape
+    K = weights.shape[0]
+    L = np.zeros((D, D))
+    logc = np.empty(K)
+    nk = np.empty(K)
+    eps = 10.0 * 2.220446049250313e-16
+    prev = -np.inf
+    it = 0
+    for it in range(1, max_iter + 1):
+        for k in range(K):
+            # Cholesky
+            c = covs[k]
+            logdet = 0.0
+            for i in range(D):
+                for j in range(i + 1):
+                    s = c[i, j]
+                    for m in range(j):
+                        s -= L[i, m] * L[j, m]
+                    if i == j:
+                        if not s > 0.0:
+                            return it, -1
+                        L[i, i] = math.sqrt(s)
+                        logdet += math.log(L[i, i])
+                    else:
+                        L[i, j] = s / L[j, j]
+            logc[k] = math.log(max(weights[k], 1e-300)) - 0.5 * D * _LOG_2PI - logdet
+            q = resp[k]
+            for n in range(N):
+                q[n] = 0.0
+            for i in range(D):
+                zi = Z[i]
+                mu = means[k, i]
+                xi = Xt[i]
+                for n in range(N):
+                    zi[n] = xi[n] - mu
+                for j in range(i):
+                    lij = L[i, j]
+                    zj = Z[j]
+                    for n in range(N):
+                        zi[n] -= lij * zj[n]
+                inv = 1.0 / L[i, i]
+                for n in range(N):
+                    zi[n] *= inv
+                    q[n] += zi[n] * zi[n]
+            lc = logc[k]
+            for n in range(N):
+                q[n] = lc - 0.5 * q[n]
+        ll = 0.0
+        for n in range(N):
+            top = resp[0, n]
+            for k in range(1, K):
+                if resp[k, n] > top:
+                    top = resp[k, n]
+            s = 0.0
+            for k in range(K):
+                e = math.exp(resp[k, n] - top)
+                resp[k, n] = e
+                s += e
+            inv = 1.0 / s
+            for k in range(K):
+                resp[k, n] *= inv
+            ll += top + math.log(s)
+        ll /= N
+        total = 0.0
+        for k in range(K):
+            r = resp[k]
+            s = 0.0
+            for n in range(N):
+                s += r[n]
+            nk[k] = s + eps
+            total += nk[k]
+            for i in range(D):
+                xi = Xt[i]
+                s = 0.0
+                for n in range(N):
+                    s += r[n] * xi[n]
+                means[k, i] = s / nk[k]
+            for i in range(D):
+                zi = Z[i]
+                xi = Xt[i]
+                mu = means[k, i]
+                for n in range(N):
+                    zi[n] = xi[n] - mu
+            for i in range(D):
+                zi = Z[i]
+                for j in range(i + 1):
+                    zj = Z[j]
+                    s = 0.0
+                    for n in range(N):
+                        s += r[n] * zi[n] * zj[n]
+                    v = s / nk[k]
+                    covs[k, i, j] = v
+                    covs[k, j, i] = v
+                covs[k, i, i] += reg_covar
+        for k in range(K):
+            weights[k] = nk[k] / total
+        if not math.isfinite(ll):
+            return it, -2
+        if abs(ll - prev) < tol:
+            break
+        prev = ll
+    return it, 0
+
+
+_em_kernel = _compiled(_em_kernel)
+
+
 def em_from(
     X: np.ndarray,
     init: Mixture,
     reg_covar: float = 1e-6,
     max_iter: int = 100,
     tol: float = 1e-3,
+    compiled: bool = False,
 ) -> tuple[Mixture, int]:
     """EM for a full-covariance GMM started from ``init`` (same K), no k-means.
 
@@ -355,6 +487,9 @@ def em_from(
 
     :param X: ``(N, D)`` samples (standardised, as for :func:`fit_gmm_bic`).
     :param init: the starting mixture over the same D dimensions.
+    :param compiled: run the loop compiled (:func:`_em_kernel`, numba): the same updates, 2-4.6x
+        faster at 1,000-16,000 samples, equal to float rounding (not to the bit). Without numba
+        the numpy loop runs.
     :return: ``(mixture, n_iter)``. Raises ``FloatingPointError`` / ``LinAlgError`` if EM
         produced non-finite or non-PD parameters (the caller falls back to a selection).
     """
@@ -365,6 +500,15 @@ def em_from(
     weights = init.weights.copy()
     means = init.means.copy()
     covs = init.covariances.copy()
+    if compiled and _em_kernel is not None:
+        Xt = np.ascontiguousarray(X.T)
+        n_iter, status = _em_kernel(Xt, weights, means, covs, float(reg_covar), int(max_iter), float(tol),
+                                    np.empty((weights.shape[0], n)), np.empty_like(Xt))
+        if status == -1:
+            raise np.linalg.LinAlgError("EM: a covariance is not positive definite")
+        if status == -2:
+            raise FloatingPointError("EM log-likelihood is not finite")
+        return _checked(weights, means, covs), int(n_iter)
     eye = reg_covar * np.eye(d)
     eps = 10.0 * np.finfo(np.float64).eps
     prev = -np.inf
@@ -389,13 +533,17 @@ def em_from(
         if abs(ll - prev) < tol:
             break
         prev = ll
+    return _checked(weights, means, covs), n_iter
+
+
+def _checked(weights, means, covs) -> Mixture:
     mix = Mixture(weights, means, 0.5 * (covs + covs.transpose(0, 2, 1)))
     if not (np.all(np.isfinite(mix.weights)) and np.all(np.isfinite(mix.means))
             and np.all(np.isfinite(mix.covariances))):
         raise FloatingPointError("EM produced non-finite parameters")
     for j in range(mix.n_components):  # raises LinAlgError if not positive definite
         np.linalg.cholesky(mix.covariances[j])
-    return mix, n_iter
+    return mix
 
 
 def fit_gmm_bic(
@@ -409,6 +557,7 @@ def fit_gmm_bic(
     refit: bool = True,
     min_split_samples: int = 20,
     criterion: str = "bic",
+    compiled: bool = False,
 ) -> BICSelection:
     """Fit a full-covariance GMM by EM with K chosen by BIC on held-out data.
 
@@ -427,6 +576,8 @@ def fit_gmm_bic(
     :param criterion: ``"bic"`` (the paper) or ``"nll"``: ``-2 log-likelihood`` of the held-out
         part without the ``n_parameters log n`` penalty (the held-out split alone guards against
         over-fitting; with no split this would always pick ``max_components``).
+    :param compiled: every EM through :func:`em_from`'s compiled loop (the same model and
+        selection; the parameters equal to float rounding, not to the bit).
     :return: a :class:`BICSelection`.
     """
     if criterion not in ("bic", "nll"):
@@ -452,7 +603,7 @@ def fit_gmm_bic(
     stage = KMeansStage(train) if k_max > 1 else None  # the k-means preparation, once for every K
     for k in range(1, k_max + 1):
         try:
-            mix = _em(train, k, reg_covar, em_seed, max_iter, tol, stage=stage)
+            mix = _em(train, k, reg_covar, em_seed, max_iter, tol, stage=stage, compiled=compiled)
             ll = log_likelihood(mix, test).sum()
             score = -2.0 * ll
             if criterion == "bic":
@@ -471,7 +622,7 @@ def fit_gmm_bic(
     mixture, did_refit, fallback = fits[best], False, ""
     if refit and held_out:
         try:
-            mixture = _em(X, best, reg_covar, em_seed, max_iter, tol, init=fits[best])
+            mixture = _em(X, best, reg_covar, em_seed, max_iter, tol, init=fits[best], compiled=compiled)
             did_refit = True
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             fallback = "refit on all data failed: kept the training-split fit"

@@ -169,3 +169,30 @@ def test_em_from_a_staged_kmeans_equals_the_public_kmeans_path_to_the_bit():
         for upto in (1, 3, 6):
             assert G._n_distinct_rows(data, upto) == G._count_distinct(data, upto) == min(
                 upto, np.unique(data, axis=0).shape[0])
+
+
+@pytest.mark.skipif(G._em_kernel is None, reason="numba is not installed")
+def test_compiled_em_equals_the_numpy_loop_to_rounding():
+    """``em_from(compiled=True)``: the same updates and stopping rule as the numpy loop, so the same
+    iterations and the parameters to float rounding (not to the bit), for every K, from the k-means
+    start and from a warm start; and the same failures."""
+    rng = np.random.default_rng(23)
+    X = _planner_like(rng, 900, 6)
+    for k in range(1, 7):
+        for init in (G._em(X, k, 1e-4, 3, 1, 1e-3), G._em(X[:500], k, 1e-4, 3, 100, 1e-3)):
+            a, ia = G.em_from(X, init, 1e-4, 100, 1e-3)
+            b, ib = G.em_from(X, init, 1e-4, 100, 1e-3, compiled=True)
+            assert ia == ib
+            np.testing.assert_allclose(b.weights, a.weights, rtol=1e-10, atol=1e-13)
+            np.testing.assert_allclose(b.means, a.means, rtol=1e-10, atol=1e-11)
+            np.testing.assert_allclose(b.covariances, a.covariances, rtol=1e-9, atol=1e-11)
+            assert np.array_equal(b.covariances, b.covariances.transpose(0, 2, 1))
+    a = G.fit_gmm_bic(X, max_components=6, reg_covar=1e-4, seed=4)
+    b = G.fit_gmm_bic(X, max_components=6, reg_covar=1e-4, seed=4, compiled=True)
+    assert a.n_components == b.n_components and set(a.bic) == set(b.bic)
+    for k in a.bic:
+        assert b.bic[k] == pytest.approx(a.bic[k], rel=1e-9, abs=1e-9)
+    bad = G.Mixture(np.ones(1), np.zeros((1, 2)), -np.eye(2)[None])   # not positive definite
+    for compiled in (False, True):
+        with pytest.raises(np.linalg.LinAlgError):
+            G.em_from(rng.normal(size=(50, 2)), bad, compiled=compiled)

@@ -454,3 +454,21 @@ def test_incremental_constructor_validation():
                          (dict(max_fit_samples=True), "max_fit_samples")):
         with pytest.raises(ValueError, match=name):
             GMRQFunction(3, 4, **kwargs)
+
+
+def test_em_compiled_fits_the_numpy_loops_model_to_rounding():
+    """``em="compiled"``: the same K per action and predictions equal to rounding; a state saved
+    before the setting existed loads with the numpy loop (what fitted it); other values refused."""
+    x, a, y = clustered_data(800, seed=16)
+    ours = GMRQFunction(3, 4, seed=0).fit(x, a, y)
+    fast = GMRQFunction(3, 4, seed=0, em="compiled").fit(x, a, y)
+    assert ours.n_components_.tolist() == fast.n_components_.tolist()
+    for p, q in zip(ours.predict(x), fast.predict(x)):
+        np.testing.assert_allclose(q, p, rtol=1e-8, atol=1e-10)
+    state = ours.state_dict()
+    del state["em"]
+    fresh = GMRQFunction(3, 4)
+    fresh.load_state_dict(state)
+    assert fresh.em == "numpy"
+    with pytest.raises(ValueError, match="em must be one of"):
+        GMRQFunction(3, 4, em="numba")

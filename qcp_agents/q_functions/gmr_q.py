@@ -76,6 +76,11 @@ class GMRQFunction(QFunction):
     :param refit: refit the chosen K on all data (True) or keep the training-split fit.
     :param criterion: ``"bic"`` (the paper: held-out BIC) or ``"nll"`` (held-out negative
         log-likelihood, no parameter penalty).
+    :param em: ``"numpy"`` (default) or ``"compiled"``: every EM of a fit through the compiled
+        loop of :func:`qcp_agents.gmr.em_from` (numba; the same model, k-means starts and
+        selection, parameters equal to float rounding but not to the bit, so a run's later
+        values part from the numpy loop's at the first rounding that flips a decision; measured
+        in docs/performance.md, "GMR's refit"). Without numba the numpy loop runs.
 
     Incremental refits (all off by default: every :meth:`fit` is the paper's from-scratch BIC
     selection; measured trade-offs in docs/performance.md). A mixture's K is *re-selected* (the
@@ -101,6 +106,7 @@ class GMRQFunction(QFunction):
     """
 
     MODES = ("per_action", "joint")
+    EM = ("numpy", "compiled")
 
     def __init__(self, n_features: int, n_actions: int, max_components: int = 5,
                  mode: str = "per_action", held_out_fraction: float = 0.25,
@@ -108,8 +114,11 @@ class GMRQFunction(QFunction):
                  max_iter: int = 100, tol: float = 1e-3, refit: bool = True,
                  criterion: str = "bic", warm_start: bool = False,
                  reselect_every: int | None = None, reselect_growth: float | None = None,
-                 max_fit_samples: int | None = None) -> None:
+                 max_fit_samples: int | None = None, em: str = "numpy") -> None:
         super().__init__(n_features, n_actions, seed, prior_variance)
+        if em not in self.EM:
+            raise ValueError(f"em must be one of {self.EM}, got {em!r}")
+        self.em = em
         self.warm_start = bool(warm_start)
         self.reselect_every = None if reselect_every is None else check_positive_int("reselect_every", reselect_every, minimum=0)
         if reselect_growth is not None:
@@ -169,7 +178,14 @@ class GMRQFunction(QFunction):
             data, max_components=self.max_components, held_out_fraction=self.held_out_fraction,
             reg_covar=self.reg_covar, seed=self._seed_for(i), max_iter=self.max_iter,
             tol=self.tol, refit=self.refit, min_split_samples=MIN_SPLIT_SAMPLES,
-            criterion=self.criterion)
+            criterion=self.criterion, compiled=self.em == "compiled")
+
+    def load_state_dict(self, state: dict) -> None:
+        """As :meth:`QFunction.load_state_dict`; a state saved before the ``em`` setting existed
+        loads with the loop it was fitted with, ``"numpy"``."""
+        if isinstance(state, dict) and "q_function_class" in state and "em" not in state:
+            state = {**state, "em": "numpy"}
+        super().load_state_dict(state)
 
     def _fit(self, x, a, y):
         with _fit_thread_limits():  # restored afterwards
@@ -237,11 +253,11 @@ class GMRQFunction(QFunction):
             try:
                 if self.warm_start:
                     mix, n_iter = _gmr.em_from(fit_data, prev, self.reg_covar, self.max_iter,
-                                               self.tol)
+                                               self.tol, compiled=self.em == "compiled")
                     how = "warm"
                 else:
                     mix = _gmr._em(fit_data, k, self.reg_covar, self._seed_for(i),
-                                   self.max_iter, self.tol)
+                                   self.max_iter, self.tol, compiled=self.em == "compiled")
                     n_iter, how = 0, "kept_k"
                 sel = _gmr.BICSelection(mix, k, dict(prev_sel.bic), fit_data.shape[0], 0,
                                         False, True, "", how, n_iter)
