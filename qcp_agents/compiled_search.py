@@ -99,9 +99,8 @@ def _reserve(visited, extra):
     """Room in ``visited`` (the distinct keys the trees' transitions produced: rows ``[t, key...]``
     in the order first seen, an open-addressing index over them) for ``extra`` more rows with the
     index under half full: grown (doubled until so, and indexed again) before a batch of
-    :func:`_visit` calls, which then take its arrays and never grow them. Returns its rows and
-    index (``visited.rows[0]``, ``visited.index[0]``: a typed List's item is read once a batch,
-    not once a state)."""
+    :func:`_visit`, which then never grows them. Returns its rows and index (``visited.rows[0]``,
+    ``visited.index[0]``: a typed List's item is read once a batch, not once a state)."""
     rows, index = visited.rows[0], visited.index[0]
     n = visited.count[0]
     if 2 * (n + extra) < index.shape[0]:
@@ -124,31 +123,39 @@ def _reserve(visited, extra):
 
 
 @njit
-def _visit(rows, index, count, key, resolution, t, features):
-    """Add tree ``t``'s state of ``features`` to the distinct keys its search visited, in the
-    arrays :func:`_reserve` returned (``count`` ``(1,)``, ``key`` ``(F,)`` scratch); plain arrays,
-    not the tree: a call that takes the tree's struct pays its reference counts."""
-    F = features.shape[0]
-    for i in range(F):
-        key[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
+def _visit(visited, resolution, owners, features, n):
+    """Add each state of ``features[:n]`` to the distinct keys its tree ``owners[i]``'s search
+    visited, in order: one call a batch (the set grown first by :func:`_reserve`), as a call per
+    state paid the reference counts of its arrays each time."""
+    rows, index = _reserve(visited, n)
+    count, key = visited.count, visited.key
+    F = features.shape[1]
     mask = np.uint64(index.shape[0] - 1)
-    slot = np.int64(_visited_hash(t, key) & mask)
-    while index[slot] >= 0:
-        r = index[slot]
-        same = rows[r, 0] == t
-        if same:
-            for i in range(F):
-                if rows[r, i + 1] != key[i]:
-                    same = False
-                    break
-        if same:
-            return
-        slot = np.int64((np.uint64(slot) + np.uint64(1)) & mask)
-    n = count[0]
-    rows[n, 0] = t
-    rows[n, 1:] = key
-    index[slot] = n
-    count[0] = n + 1
+    for j in range(n):
+        t = owners[j]
+        for i in range(F):
+            key[i] = np.int64(np.floor(features[j, i] / resolution[i] + 0.5))
+        slot = np.int64(_visited_hash(t, key) & mask)
+        seen = False
+        while index[slot] >= 0:
+            r = index[slot]
+            same = rows[r, 0] == t
+            if same:
+                for i in range(F):
+                    if rows[r, i + 1] != key[i]:
+                        same = False
+                        break
+            if same:
+                seen = True
+                break
+            slot = np.int64((np.uint64(slot) + np.uint64(1)) & mask)
+        if seen:
+            continue
+        c = count[0]
+        rows[c, 0] = t
+        rows[c, 1:] = key
+        index[slot] = c
+        count[0] = c + 1
 
 
 @njit
@@ -183,17 +190,6 @@ def _step(game, rng, states, joint):
 
 
 # ---------------------------------------------------------------------------------------- Q-hat
-@njit
-def _hash(game, features):
-    """FNV-1a over the state's cells (its keys), without an array of them."""
-    resolution = game.resolution
-    h = np.uint64(1469598103934665603)
-    for i in range(features.shape[0]):
-        key = np.int64(np.floor(features[i] / resolution[i] + 0.5))
-        h = (h ^ np.uint64(key & 0xFFFFFFFF)) * np.uint64(1099511628211)
-    return h
-
-
 @njit
 def _row_hash(agent, row):
     h = np.uint64(1469598103934665603) ^ np.uint64(agent)
@@ -270,43 +266,38 @@ def _row_slot(rkeys, rused, agent, view):
 
 
 @njit
-def _member_outputs(q, cache, agent, view, slot):
-    """Fill the free slot ``slot`` (:func:`_row_slot`) of the row cache with agent ``agent``'s
-    members' outputs (target units) for the input row ``view``; returns the slot (another one if
-    the cache was emptied): a game's views repeat across states (CoopNav-3's offsets to the
-    targets take 49 values), and a row's outputs do not depend on the batch it is computed in."""
+def _member_outputs(q, cache, agent, views, slots):
+    """Fill the free slots ``slots`` of the row cache (:func:`_row_slot`) with agent ``agent``'s
+    members' outputs (target units) for the input rows ``views`` ``(M, D)``, and with which of each
+    row's groups lack data near it (``support_radius``): one call for a batch's missing rows (a call
+    that takes the kernels' structs pays a reference count for each of their arrays). A game's
+    views repeat across states (CoopNav-3's offsets to the targets take 49 values), and a row's
+    outputs do not depend on the batch it is computed in (:func:`mlp_members` is row by row)."""
     weights, biases, n_members, s_mean, s_std, q_mean, q_std = q.weights, q.biases, q.n_members, q.s_mean, q.s_std, q.q_mean, q.q_std
-    rkeys, rused, rvals, rcount = cache.row_keys, cache.row_used, cache.row_values, cache.row_count
-    capacity = rused.shape[0]
-    D = view.shape[0]
-    if rcount[0] + 1 > capacity // 2:
-        rused[:] = False
-        rcount[0] = 0
-        slot = np.int64(_row_hash(agent, view) & np.uint64(capacity - 1))
-    rused[slot] = True
-    rcount[0] += 1
-    rkeys[slot, 0] = agent
-    rkeys[slot, 1:] = view
-    x = np.empty((1, D), dtype=np.float32)
-    for d in range(D):
-        x[0, d] = np.float32((view[d] - s_mean[agent, d]) / s_std[agent, d])
+    rvals, far = cache.row_values, cache.row_far
+    M, D = views.shape
+    x = np.empty((M, D), dtype=np.float32)
+    for m in range(M):
+        for d in range(D):
+            x[m, d] = np.float32((views[m, d] - s_mean[agent, d]) / s_std[agent, d])
     outputs = rvals.shape[2]
-    out = np.empty((n_members, 1, outputs), dtype=np.float32)
+    out = np.empty((n_members, M, outputs), dtype=np.float32)
     mlp_members(weights, biases, agent * n_members, x, out)
-    for e in range(n_members):
-        for k in range(outputs):
-            rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, 0, k])
-    far = cache.row_far
+    for m in range(M):
+        slot = slots[m]
+        for e in range(n_members):
+            for k in range(outputs):
+                rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, m, k])
     if q.support_active[agent]:  # support_radius: which of the row's groups (one, or one per action) lack data near it
         groups = far.shape[1]
         scaled = np.empty(D)
-        for d in range(D):
-            scaled[d] = view[d] / q.support_scale[agent, d]
-        for group in range(groups):
-            far[slot, group] = not _within_radius(q.support_radius, q.support_meta, q.support_points, q.support_order,
-                                                  q.support_nodes, q.support_low, q.support_high,
-                                                  agent * groups + group, scaled)
-    return slot
+        for m in range(M):
+            for d in range(D):
+                scaled[d] = views[m, d] / q.support_scale[agent, d]
+            for group in range(groups):
+                far[slots[m], group] = not _within_radius(q.support_radius, q.support_meta, q.support_points,
+                                                          q.support_order, q.support_nodes, q.support_low,
+                                                          q.support_high, agent * groups + group, scaled)
 
 
 @njit
@@ -320,64 +311,96 @@ def _input_view(params, team_view, features, j, out):
 
 
 @njit
-def _ensemble_q(game, q, cache, j, after, view, with_variance, mean, var):
-    """Agent ``j``'s ensemble ``Q-hat`` of the input rows of ``after`` (one per action for
-    afterstates, one for states) into ``mean`` and ``var`` ``(1, A)``: the members' outputs of each
-    row (cached by row), then :func:`ensemble_stats`, as :meth:`QPolicy._from_members` computes them."""
-    rows, n_actions = after.shape[0], mean.shape[1]
+def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
+    """Agent ``j``'s ensemble ``Q-hat`` of ``B`` states, whose input rows are ``after`` (``B x
+    rows``: one per action for afterstates, one for states), into ``mean`` and ``var`` ``(B, A)``
+    and which actions lack data near them into ``unsupported`` ``(B, A)``: the members' outputs of
+    each row (cached by row; the batch's missing rows computed in one call), then
+    :func:`ensemble_stats`, as :meth:`QPolicy._from_members` computes them."""
+    B, n_actions = mean.shape
+    rows = after.shape[0] // B
     outputs = n_actions // rows
-    members = np.empty((q.n_members, 1, n_actions))
-    rvals, far, rkeys, rused, params, team_view = cache.row_values, cache.row_far, cache.row_keys, cache.row_used, game.params, q.team_view
-    for r in range(rows):
-        _input_view(params, team_view, after[r], j, view)
-        row = _row_slot(rkeys, rused, j, view)
-        if row < 0:
-            row = _member_outputs(q, cache, j, view, -1 - row)
-        for e in range(q.n_members):
-            for k in range(outputs):
-                members[e, 0, r * outputs + k] = rvals[row, e, k]
-        # copied now, as the outputs are: a later row may empty the row cache and take this slot
-        for k in range(far.shape[1]):
-            cache.row_unsupported[r + k] = far[row, k]
+    rvals, far, rkeys, rused, rcount, params, team_view = (cache.row_values, cache.row_far, cache.row_keys,
+                                                           cache.row_used, cache.row_count, game.params, q.team_view)
+    capacity = rused.shape[0]
+    R = B * rows
+    if rcount[0] + R > capacity // 2:  # no room for the batch's rows: start again (each row is computed anew)
+        rused[:] = False
+        rcount[0] = 0
+    views = np.empty((R, q.view_dim))
+    slot_of = np.empty(R, dtype=np.int64)
+    missing = np.empty(R, dtype=np.int64)
+    n_missing = 0
+    for r in range(R):  # every row's slot, a missing row's taken now (a repeat of it in the batch finds it)
+        _input_view(params, team_view, after[r], j, views[r])
+        slot = _row_slot(rkeys, rused, j, views[r])
+        if slot < 0:
+            slot = -1 - slot
+            rused[slot] = True
+            rcount[0] += 1
+            rkeys[slot, 0] = j
+            rkeys[slot, 1:] = views[r]
+            missing[n_missing] = r
+            n_missing += 1
+        slot_of[r] = slot
+    if n_missing > 0:
+        fill = np.empty(n_missing, dtype=np.int64)
+        for i in range(n_missing):
+            fill[i] = slot_of[missing[i]]
+        _member_outputs(q, cache, j, views[missing[:n_missing]], fill)
+    members = np.empty((q.n_members, B, n_actions))
+    for b in range(B):
+        for r in range(rows):
+            row = slot_of[b * rows + r]
+            for e in range(q.n_members):
+                for k in range(outputs):
+                    members[e, b, r * outputs + k] = rvals[row, e, k]
+            for k in range(far.shape[1]):
+                unsupported[b, r + k] = far[row, k]
     ensemble_stats(members, q.min_variance[j], with_variance, mean, var)
 
 
 @njit
-def _gmr_q(game, q, cache, j, after, view, with_variance, mean, var):
-    """Agent ``j``'s GMR ``Q-hat`` of the input rows of ``after`` into ``mean`` and ``var``, row by
-    row as :func:`gmr_rows` computes them for the team policy."""
-    rows = after.shape[0]
-    outputs = mean.shape[1] // rows
-    for r in range(rows):
-        _input_view(game.params, q.team_view, after[r], j, view)
-        if not _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, False, mean[0], var[0],
-                        r * outputs):
-            _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, True, mean[0], var[0],
-                     r * outputs)
-        if with_variance and q.support_active[j]:
-            groups = cache.row_far.shape[1]
-            scaled = np.empty(view.shape[0])
-            for d in range(view.shape[0]):
-                scaled[d] = view[d] / q.support_scale[j, d]
-            for group in range(groups):
-                cache.row_unsupported[r + group] = not _within_radius(
-                    q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes,
-                    q.support_low, q.support_high, j * groups + group, scaled)
+def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
+    """Agent ``j``'s GMR ``Q-hat`` of ``B`` states (the input rows ``after``, as
+    :func:`_ensemble_q`) into ``mean``, ``var`` and ``unsupported``, row by row as :func:`gmr_rows`
+    computes them for the team policy."""
+    B, n_actions = mean.shape
+    rows = after.shape[0] // B
+    outputs = n_actions // rows
+    view = np.empty(q.view_dim)
+    for b in range(B):
+        for r in range(rows):
+            _input_view(game.params, q.team_view, after[b * rows + r], j, view)
+            if not _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, False, mean[b], var[b],
+                            r * outputs):
+                _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, True, mean[b], var[b],
+                         r * outputs)
+            if with_variance and q.support_active[j]:
+                groups = cache.row_far.shape[1]
+                scaled = np.empty(view.shape[0])
+                for d in range(view.shape[0]):
+                    scaled[d] = view[d] / q.support_scale[j, d]
+                for group in range(groups):
+                    unsupported[b, r + group] = not _within_radius(
+                        q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes,
+                        q.support_low, q.support_high, j * groups + group, scaled)
 
 
-def agent_q(game, q, cache, j, after, view, with_variance, mean, var):
-    """Agent ``j``'s ``Q-hat`` by the policy's kernel: :func:`_ensemble_q` or :func:`_gmr_q`
-    (numba picks one by the kernel's class when it compiles the search)."""
-    (_gmr_q if isinstance(q, GMRKernel) else _ensemble_q)(game, q, cache, j, after, view, with_variance, mean, var)
+def agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
+    """Agent ``j``'s ``Q-hat`` of a batch of states by the policy's kernel: :func:`_ensemble_q` or
+    :func:`_gmr_q` (numba picks one by the kernel's class when it compiles the search)."""
+    (_gmr_q if isinstance(q, GMRKernel) else _ensemble_q)(game, q, cache, j, after, with_variance, mean, var,
+                                                          unsupported)
 
 
 if _overload is not None:  # pragma: no branch
     @_overload(agent_q, inline="always")
-    def _agent_q(game, q, cache, j, after, view, with_variance, mean, var):
+    def _agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
         impl = {GMRKernel: _gmr_q, EnsembleKernel: _ensemble_q}.get(getattr(q, "instance_class", None))
-        # its Python function, inlined into the caller by numba: a call taking the kernels' structs
-        # pays a reference count for each of their arrays, twice (1.7 us a call on the hand-over,
-        # where every roll-out state misses the caches)
+        # its Python function, inlined into the caller by numba (a call taking the kernels' structs
+        # pays a reference count for each of their arrays; inlined, it still copies them once, so it
+        # is called once an agent and batch of states, not once a state)
         return None if impl is None else getattr(impl, "py_func", impl)
 
 
@@ -385,9 +408,7 @@ if _overload is not None:  # pragma: no branch
 def _cached_slot(keys, used, has_var, resolution, features, with_variance):
     """The slot of the Q-hat cache by state holding ``features`` (with its variance if
     ``with_variance``), or ``-1 - slot`` of the slot to fill (a free one, or the state's own
-    without a variance): the lookup of :func:`_team_q` on the cache's arrays alone, which the
-    roll-outs call once a state and step (a call that takes the kernels' structs pays their
-    reference counts)."""
+    without a variance): the lookup of :func:`_team_q_rows` on the cache's arrays alone."""
     capacity = used.shape[0]
     h = np.uint64(1469598103934665603)
     for i in range(features.shape[0]):
@@ -409,63 +430,95 @@ def _cached_slot(keys, used, has_var, resolution, features, with_variance):
 
 
 @njit
-def _team_q(game, q, cache, features, with_variance):
-    """The cache slot holding every agent's ``Q-hat(s, .)`` mean and variance at ``features``
-    (computed on a miss as :meth:`QPolicy._predict_team` computes it)."""
-    slot = _cached_slot(cache.keys, cache.used, cache.has_variance, game.resolution, features, with_variance)
-    if slot >= 0:
-        return slot
-    return _fill_team_q(game, q, cache, features, with_variance, -1 - slot)
+def _q_batch(cache):
+    """The most states :func:`_team_q_rows` takes at once: their rows (up to A a state) fill at
+    most a quarter of the caches, so no slot of the batch is taken by another before it is read."""
+    return max(1, cache.used.shape[0] // (4 * cache.means.shape[2]))
 
 
 @njit
-def _fill_team_q(game, q, cache, features, with_variance, slot):
-    """:func:`_team_q`'s miss: every agent's Q-hat at ``features`` into ``slot``."""
-    fitted, prior_var, afterstate, view_dim = q.fitted, q.prior_variance, q.afterstate, q.view_dim
-    keys, used, means, variances, has_var, count = cache.keys, cache.used, cache.means, cache.variances, cache.has_variance, cache.count
-    n_agents, n_actions = means.shape[1], means.shape[2]
+def _team_q_rows(game, q, cache, features, lo, hi, with_variance, slots):
+    """The cache slots holding every agent's ``Q-hat(s, .)`` mean and variance at the states
+    ``features[lo:hi]`` (at most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the
+    next call: looked up in order, the missing states then computed together
+    (:func:`_fill_team_q`), as :meth:`QPolicy._predict_team` computes them. One call a batch: a
+    call (or an inlined function) that takes the kernels' structs pays a reference count for each
+    of their arrays, which cost more than a hand-over state's lookup. A state's values do not
+    depend on the batch, nor on the caches' contents."""
+    keys, used, has_var, count, resolution = cache.keys, cache.used, cache.has_variance, cache.count, game.resolution
     capacity = used.shape[0]
-    if not used[slot]:
-        if count[0] + 1 > capacity // 2:  # full: start again, as the policy's cache does
-            used[:] = False
-            count[0] = 0
-            slot = np.int64(_hash(game, features) & np.uint64(capacity - 1))
-        used[slot] = True
-        count[0] += 1
-        keys[slot] = features
-    has_var[slot] = with_variance
+    if count[0] + (hi - lo) > capacity // 2:  # no room for the batch: start again, as the policy's cache does
+        used[:] = False
+        count[0] = 0
+    missing = np.empty(hi - lo, dtype=np.int64)
+    n_missing = 0
+    for i in range(lo, hi):  # a missing state's slot taken now: a repeat of it in the batch finds it
+        slot = _cached_slot(keys, used, has_var, resolution, features[i], with_variance)
+        if slot < 0:
+            slot = -1 - slot
+            if not used[slot]:
+                used[slot] = True
+                count[0] += 1
+                keys[slot] = features[i]
+            has_var[slot] = with_variance
+            missing[n_missing] = i
+            n_missing += 1
+        slots[i] = slot
+    if n_missing > 0:
+        _fill_team_q(game, q, cache, features, missing[:n_missing], slots, with_variance)
+
+
+@njit
+def _team_q(game, q, cache, features, with_variance):
+    """The cache slot holding every agent's ``Q-hat(s, .)`` at the state ``features``
+    (:func:`_team_q_rows` of one state)."""
+    slots = np.empty(1, dtype=np.int64)
+    _team_q_rows(game, q, cache, features.reshape(1, -1), 0, 1, with_variance, slots)
+    return slots[0]
+
+
+@njit
+def _fill_team_q(game, q, cache, features, missing, slots, with_variance):
+    """:func:`_team_q_rows`' misses: every agent's Q-hat at the states ``features[missing]`` into
+    their ``slots``, agent by agent over the batch."""
+    fitted, prior_var, afterstate, support_active = q.fitted, q.prior_variance, q.afterstate, q.support_active
+    means, variances = cache.means, cache.variances
+    n_agents, n_actions = means.shape[1], means.shape[2]
+    B = missing.shape[0]
     rows = n_actions if afterstate else 1
-    outputs = 1 if afterstate else n_actions
-    states = np.empty((rows, features.shape[0]))
-    for r in range(rows):
-        states[r] = features
-    mean = np.empty((1, n_actions))
-    var = np.empty((1, n_actions))
-    view = np.empty(view_dim)
+    states = np.empty((B * rows, features.shape[1]))
+    for b in range(B):
+        for r in range(rows):
+            states[b * rows + r] = features[missing[b]]
+    mean = np.empty((B, n_actions))
+    var = np.empty((B, n_actions))
+    unsupported = np.zeros((B, n_actions), dtype=np.bool_)
     after = states
     for j in range(n_agents):
         if not fitted[j]:
-            means[slot, j] = 0.0
-            variances[slot, j] = prior_var[j]
+            for b in range(B):
+                means[slots[missing[b]], j] = 0.0
+                variances[slots[missing[b]], j] = prior_var[j]
             continue
         if afterstate:  # every action of agent j, teammates idle, no slip
-            joint = np.full((rows, n_agents), game.idle_action, dtype=np.int64)
-            for a in range(n_actions):
-                joint[a, j] = a
+            joint = np.full((B * rows, n_agents), game.idle_action, dtype=np.int64)
+            for b in range(B):
+                for a in range(n_actions):
+                    joint[b * rows + a, j] = a
             after = np.empty_like(states)
-            reward = np.empty(rows)
-            success = np.empty(rows, dtype=np.bool_)
+            reward = np.empty(B * rows)
+            success = np.empty(B * rows, dtype=np.bool_)
             kernel_step(game.params, states, joint, after, reward, success)
-        agent_q(game, q, cache, j, after, view, with_variance, mean, var)
-        if with_variance and q.support_active[j]:  # no data near an action's input: infinite variance (admitted)
-            unsupported = cache.row_unsupported
-            for a in range(n_actions):
-                if unsupported[a]:
-                    var[0, a] = np.inf
-        means[slot, j] = mean[0]
-        if with_variance:
-            variances[slot, j] = var[0]
-    return slot
+        agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported)
+        for b in range(B):
+            slot = slots[missing[b]]
+            if with_variance and support_active[j]:  # no data near an action's input: infinite variance (admitted)
+                for a in range(n_actions):
+                    if unsupported[b, a]:
+                        var[b, a] = np.inf
+            means[slot, j] = mean[b]
+            if with_variance:
+                variances[slot, j] = var[b]
 
 
 @njit
@@ -504,22 +557,25 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     alive = np.arange(R)
     n_alive = R
     discount = 1.0
-    ckeys, cused, chas_var = cache.keys, cache.used, cache.has_variance
+    slots = np.empty(R, dtype=np.int64)
+    owner = np.empty(R, dtype=np.int64)  # the tree each roll-out state is visited by
+    batch = _q_batch(cache)
     for _ in range(np.int64(length)):
         joint = np.empty((n_alive, n_agents), dtype=np.int64)
-        for i in range(n_alive):
-            slot = _cached_slot(ckeys, cused, chas_var, resolution, feats[i], False)
-            if slot < 0:
-                slot = _fill_team_q(game, q, cache, feats[i], False, -1 - slot)
-            for j in range(n_agents):
-                joint[i, j] = _greedy(means, slot, j)
+        for lo in range(0, n_alive, batch):
+            hi = min(n_alive, lo + batch)
+            _team_q_rows(game, q, cache, feats, lo, hi, False, slots)
+            for i in range(lo, hi):
+                for j in range(n_agents):
+                    joint[i, j] = _greedy(means, slots[i], j)
         _replace_at_random(rng, joint, epsilon, n_actions)
         nxt, nxt_feats, reward, success = _step(game, rng, cur[:n_alive], joint)
         going = 0
-        vrows, vindex = _reserve(visited, n_alive)
+        for i in range(n_alive):
+            owner[i] = owners[alive[i] // m]
+        _visit(visited, resolution, owner, nxt_feats, n_alive)
         for i in range(n_alive):
             row = alive[i]
-            _visit(vrows, vindex, visited.count, visited.key, resolution, owners[row // m], nxt_feats[i])
             steps[row] += 1
             total[row] += discount * (reward[i] * scale if success[i] else reward[i])
         discount *= gamma
@@ -533,13 +589,16 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
         if n_alive == 0:
             break
     if tail_value and n_alive > 0:  # cut by the cap: the learned value of the rest
-        for i in range(n_alive):
-            slot = _team_q(game, q, cache, feats[i], False)
-            owner = agents[alive[i] // m]
-            best = means[slot, owner, 0]
-            for k in range(1, n_actions):
-                best = max(best, means[slot, owner, k])
-            total[alive[i]] += discount * best
+        for lo in range(0, n_alive, batch):
+            hi = min(n_alive, lo + batch)
+            _team_q_rows(game, q, cache, feats, lo, hi, False, slots)
+            for i in range(lo, hi):
+                slot = slots[i]
+                owner = agents[alive[i] // m]
+                best = means[slot, owner, 0]
+                for k in range(1, n_actions):
+                    best = max(best, means[slot, owner, k])
+                total[alive[i]] += discount * best
     values = np.empty(K)
     counts = np.zeros(K, dtype=np.int64)
     for k in range(K):
@@ -750,16 +809,24 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     generated = np.empty((n_expand, n_actions), dtype=np.int64)
     n_generated = np.empty(n_expand, dtype=np.int64)
     variance = np.empty((n_expand, n_actions))  # the searching agent's, kept: a later lookup may empty the cache
-    for i in range(n_expand):  # Q-hat of every node first, as the Python search asks it in one batch
-        t = expand[i]
-        node = cur[t]
-        slot = _team_q(game, q, cache, tree.features[t, node], True)
-        variance[i] = variances[slot, agents[t]]
-        for j in range(greedy.shape[2]):
-            greedy[t, node, j] = _greedy(means, slot, j)
-        prior[t, node] = means[slot, agents[t]]
-        counts[t, node] = 0.0
-        sums[t, node] = 0.0
+    node_features = np.empty((n_expand, tree.features.shape[2]))
+    for i in range(n_expand):
+        node_features[i] = tree.features[expand[i], cur[expand[i]]]
+    slots = np.empty(n_expand, dtype=np.int64)
+    batch = _q_batch(cache)
+    for lo in range(0, n_expand, batch):  # Q-hat of every node first, as the Python search asks it in one batch
+        hi = min(n_expand, lo + batch)
+        _team_q_rows(game, q, cache, node_features, lo, hi, True, slots)
+        for i in range(lo, hi):
+            t = expand[i]
+            node = cur[t]
+            slot = slots[i]
+            variance[i] = variances[slot, agents[t]]
+            for j in range(greedy.shape[2]):
+                greedy[t, node, j] = _greedy(means, slot, j)
+            prior[t, node] = means[slot, agents[t]]
+            counts[t, node] = 0.0
+            sums[t, node] = 0.0
     for i in range(n_expand):
         t = expand[i]
         node = cur[t]
@@ -817,8 +884,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         returns[alive[k]] += gamma * values[k]
     key = np.empty(tree.keys.shape[2], dtype=np.int64)
     node_values = np.empty(n_actions)
-    visited = tree.visited
-    vrows, vindex = _reserve(visited, rows)
+    _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, rows)
     r = 0
     for i in range(n_expand):
         t = expand[i]
@@ -829,7 +895,6 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             a = generated[i, g]
             _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
-            _visit(vrows, vindex, visited.count, visited.key, game.resolution, t, nxt_feats[r])
             child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree.depth[t, node] + 1)
             tree.visits[t, child] = 1
             _add_child(tree, t, node, a, child)
@@ -859,13 +924,11 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
     nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
     key = np.empty(tree.keys.shape[2], dtype=np.int64)
     children = np.empty(n_going, dtype=np.int64)
-    visited = tree.visited
-    vrows, vindex = _reserve(visited, n_going)
+    _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, n_going)
     for i in range(n_going):
         t, node = at[i, 0], at[i, 1]
         tree.simulator_steps[t] += 1
         _keys(game, nxt_feats[i], key)
-        _visit(vrows, vindex, visited.count, visited.key, game.resolution, t, nxt_feats[i])
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
@@ -1218,7 +1281,6 @@ class Cache(NamedTuple):
     row_values: np.ndarray  #: (CACHE_SIZE, E, outputs)
     row_count: np.ndarray
     row_far: np.ndarray  #: (CACHE_SIZE, groups) bool
-    row_unsupported: np.ndarray  #: (A,) bool: scratch, the actions of one agent without data near them
 
     @classmethod
     def empty(cls, F: int, n: int, A: int, D: int, E: int, outputs: int, groups: int) -> "Cache":
@@ -1226,7 +1288,7 @@ class Cache(NamedTuple):
         return cls(np.zeros((C, F)), np.zeros(C, dtype=np.bool_), np.zeros((C, n, A)), np.zeros((C, n, A)),
                    np.zeros(C, dtype=np.bool_), np.zeros(1, dtype=np.int64), np.zeros((C, D + 1)),
                    np.zeros(C, dtype=np.bool_), np.zeros((C, E, outputs)), np.zeros(1, dtype=np.int64),
-                   np.zeros((C, groups), dtype=np.bool_), np.zeros(A, dtype=np.bool_))
+                   np.zeros((C, groups), dtype=np.bool_))
 
     def clear(self) -> None:
         for used, count in ((self.used, self.count), (self.row_used, self.row_count)):
