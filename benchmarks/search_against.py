@@ -44,6 +44,10 @@ from benchmarks.search_bench import time_ours
 cases, quick = json.loads(sys.argv[1]), sys.argv[2] == "1"
 out = {}
 for label, algo, game, overrides in cases:
+    try:
+        gym.spec(game)
+    except gym.error.Error:  # a checkout from before the door's id counted its releases (issue 41): the same game as -v0
+        game = game.replace("-v1", "-v0")
     # search_bench's trained(): one refit per iteration, 5 team steps an iteration
     learning = {"refit": "iteration", **overrides.pop("learning", {})}
     agent = make_agent(algo, gym.make(game), seed=0, policy_steps=5, n_simulations=8 if quick else 32,
