@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 
 from qcp_agents.policies import QPolicy
+from qcp_agents.q_functions.base import CodedRows
+from qcp_agents.q_functions.kernels import coded_values
 
 
 class AggregatedDataset:
@@ -116,10 +118,23 @@ class InputCodes:
         if new_rows:
             self.table = np.concatenate([self.table.reshape(-1, width), np.stack(new_rows)])
 
+    def inputs(self) -> CodedRows:
+        """Every encoded sample's ``(s, a)`` input row, as codes into :attr:`table`: the rows
+        ``QPolicy.inputs_of`` computes for the samples (what ``Q-hat`` is fitted on)."""
+        return CodedRows(self.table, self.pair[:, 0])
+
     def values(self, policy: QPolicy, agent: int, data: AggregatedDataset, rows: slice):
         """``(Q-hat(s, a), max_a' Q-hat(s', a'))`` of the samples ``rows``, from one prediction of
-        the distinct input rows."""
-        q = policy.q_functions[agent].predict(self.table)[0]  # (distinct, 1) or (distinct, A)
+        the distinct input rows (the gathers and maxima in one compiled pass,
+        :func:`~qcp_agents.q_functions.kernels.coded_values`, where its maxima are numpy's bits)."""
+        q = policy.q_functions[agent].predict_mean(self.table)  # (distinct, 1) or (distinct, A)
+        if coded_values.compiled and type(policy).values_from is QPolicy.values_from and len(self.table):
+            pair, after = np.ascontiguousarray(self.pair[rows, 0]), np.ascontiguousarray(self.after[rows])
+            q_sa, q_next = np.empty(len(pair)), np.empty(len(pair))
+            if coded_values(np.ascontiguousarray(q, dtype=np.float64), pair, after,
+                            np.ascontiguousarray(data.actions[rows], dtype=np.int64), policy.inputs == "state",
+                            q_sa, q_next):
+                return q_sa, q_next
         q_sa = policy.values_from(q[self.pair[rows, 0]], data.actions[rows])
         q_next = policy.values_from(q[self.after[rows].ravel()]).reshape(len(q_sa), -1).max(axis=1)
         return q_sa, q_next

@@ -514,9 +514,10 @@ class UCTPlanner(BaseAlgorithm):
                 continue
             # Eq. 1 relabelled: every sample's target with the current Q-hat (the samples keep r and s')
             data.targets[:] = self._q_targets(agent, data, slice(None))
-            jobs.append((agent, data.features, data.actions, data.targets))
+            # the inputs as codes into the relabel's table of distinct rows (no afterstate recomputed)
+            jobs.append((agent, self._input_codes[agent].inputs(), data.features, data.actions, data.targets))
         if jobs:
-            self.policy.fit_all(jobs)
+            self.policy.fit_inputs(jobs)
         return time.perf_counter() - start
 
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:

@@ -463,14 +463,26 @@ class QPolicy:
     def fit_all(self, jobs: list) -> None:
         """:meth:`fit` for several ``(agent, features, actions, targets)`` at once (the approximator
         may batch them: MLPQFunction trains every agent's ensemble in one loop)."""
-        work = []
+        inputs = []
         for agent, features, actions, targets in jobs:
             actions = np.asarray(actions, dtype=np.int64)
-            x = self.inputs_of(agent, np.asarray(features, dtype=np.float64), actions)
+            inputs.append((agent, self.inputs_of(agent, np.asarray(features, dtype=np.float64), actions), features,
+                           actions, targets))
+        self.fit_inputs(inputs)
+
+    def fit_inputs(self, jobs: list) -> None:
+        """:meth:`fit_all` of ``(agent, inputs, features, actions, targets)`` whose approximator
+        inputs are given: ``inputs_of(agent, features, actions)``, as an array or as
+        :class:`~qcp_agents.q_functions.base.CodedRows` of the same rows (what a planner keeps of
+        its dataset, :class:`~qcp_agents.dataset.InputCodes`, instead of recomputing every
+        sample's afterstate at every refit)."""
+        work = []
+        for agent, x, _, actions, targets in jobs:
+            actions = np.asarray(actions, dtype=np.int64)
             work.append((self.q_functions[agent], x, actions if self.inputs == "state" else np.zeros_like(actions),
                          targets))
         self.q_function_class.fit_many(work)
-        for agent, features, actions, _ in jobs:
+        for agent, _, features, actions, _ in jobs:
             self.update_support(agent, features, actions)
         self._cache.clear()
 

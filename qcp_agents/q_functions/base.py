@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,11 +38,29 @@ def blocked_matmul(u: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 def standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Column means and scales; a (near-)constant column gets scale 1 so nothing divides by 0."""
-    mean = x.mean(axis=0)
-    std = x.std(axis=0)
+    return scale_guard(x.mean(axis=0), x.std(axis=0))
+
+
+def scale_guard(mean: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`standardiser` from the columns' mean and standard deviation."""
     tiny = 1e-12 * np.maximum(1.0, np.abs(mean))
     std = np.where(std > tiny, std, 1.0)
     return mean, std
+
+
+class CodedRows(NamedTuple):
+    """Input rows given as codes into a table of distinct rows: row ``i`` is ``table[codes[i]]``.
+    What a planner keeps of its dataset's inputs (:class:`~qcp_agents.dataset.InputCodes`), which
+    :meth:`QFunction.fit_many` takes in place of a features array: an approximator that reads the
+    table (:attr:`QFunction.takes_coded_rows`) works on its distinct rows, any other gets the
+    rows gathered (the same array as the features it stands for)."""
+
+    table: np.ndarray  #: (T, F) float64
+    codes: np.ndarray  #: (N,) int64 in [0, T)
+
+    def rows(self) -> np.ndarray:
+        """The ``(N, F)`` rows themselves."""
+        return self.table[self.codes]
 
 
 class QFunction:
@@ -57,6 +76,10 @@ class QFunction:
     :param prior_variance: predictive variance returned before any fit (mean is ``Q^0 = 0``),
         and for an action that has no sample at all.
     """
+
+    #: :meth:`_fit_many` takes a job's features as :class:`CodedRows` (checked: finite table,
+    #: codes in range) and computes the same fit as on the rows they stand for
+    takes_coded_rows = False
 
     def __init__(self, n_features: int, n_actions: int, seed: int | None = None,
                  prior_variance: float = 1.0) -> None:
@@ -144,18 +167,30 @@ class QFunction:
         work (MLPQFunction trains all their ensembles in one loop)."""
         checked = []
         for q, features, actions, targets in jobs:
-            x = q._check_features(features)
-            if x.shape[0] == 0:
+            x = q._check_coded(features) if isinstance(features, CodedRows) else q._check_features(features)
+            n = len(x.codes) if isinstance(x, CodedRows) else x.shape[0]
+            if n == 0:
                 raise ValueError("features must contain at least one sample, got shape "
-                                 f"{x.shape}")
-            checked.append((q, x, q._check_actions(actions, x.shape[0]), q._check_targets(targets, x.shape[0])))
+                                 f"{(0, q.n_features)}")
+            checked.append((q, x, q._check_actions(actions, n), q._check_targets(targets, n)))
         start = time.perf_counter()
         cls._fit_many(checked)
         seconds = (time.perf_counter() - start) / max(len(checked), 1)
         for q, x, a, _ in checked:
             q.fit_seconds_ = seconds
-            q.n_samples_fitted = int(x.shape[0])
+            q.n_samples_fitted = int(len(a))
             q.samples_per_action_ = np.bincount(a, minlength=q.n_actions).astype(np.int64)
+
+    def _check_coded(self, features: CodedRows):
+        """Coded rows as :meth:`fit_many` hands them on: kept where this class takes them and the
+        table is finite with codes in range, else the rows gathered and checked as features."""
+        table, codes = features
+        if (self.takes_coded_rows and isinstance(table, np.ndarray) and table.dtype == np.float64 and table.ndim == 2
+                and table.shape[1] == self.n_features and table.flags.c_contiguous and isinstance(codes, np.ndarray)
+                and codes.ndim == 1 and codes.dtype == np.int64 and np.isfinite(table).all()
+                and (codes.size == 0 or (codes.min() >= 0 and codes.max() < len(table)))):
+            return features
+        return self._check_features(CodedRows(np.asarray(table), np.asarray(codes)).rows())
 
     @classmethod
     def _fit_many(cls, checked: list) -> None:
@@ -173,6 +208,10 @@ class QFunction:
             shape = (x.shape[0], self.n_actions)
             return np.zeros(shape), np.full(shape, self.prior_variance)
         return self._predict(x)
+
+    def predict_mean(self, features) -> np.ndarray:
+        """:meth:`predict`'s mean alone, ``(B, A)`` (a subclass may skip the variance's work)."""
+        return self.predict(features)[0]
 
     def predict_actions(self, features, actions) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of Q for one given action per row.

@@ -370,3 +370,66 @@ class GMRKernel(NamedTuple):
     support_nodes: np.ndarray
     support_low: np.ndarray
     support_high: np.ndarray
+
+
+@njit
+def coded_moments(table, codes, mean, std):
+    """``x.mean(axis=0)`` and ``x.std(axis=0)`` of ``x = table[codes]`` ``(N, D)`` without
+    gathering ``x``, by numpy's own arithmetic for a C-contiguous ``x`` with ``D >= 2``: every
+    column summed over the rows in row order from ``+0.0``, divided by ``N``; then the squares of
+    ``x - mean``, summed the same way, divided by ``N``, square-rooted (numpy's ``_var``). Only
+    for ``D >= 2``: a single column numpy sums pairwise."""
+    N = codes.shape[0]
+    D = table.shape[1]
+    for j in range(D):
+        mean[j] = 0.0
+        std[j] = 0.0
+    for i in range(N):
+        c = codes[i]
+        for j in range(D):
+            mean[j] += table[c, j]
+    for j in range(D):
+        mean[j] = mean[j] / N
+    for i in range(N):
+        c = codes[i]
+        for j in range(D):
+            d = table[c, j] - mean[j]
+            std[j] += d * d
+    for j in range(D):
+        std[j] = np.sqrt(std[j] / N)
+
+
+@njit
+def coded_values(q, pair, after, actions, per_action, q_sa, q_next):
+    """The relabel's ``Q-hat(s, a)`` and ``max_a' Q-hat(s', a')`` from the predicted means ``q``
+    ``(T, outputs)`` of an input table: sample ``i``'s ``(s, a)`` row is ``pair[i]`` and its ``s'``
+    rows ``after[i]`` (afterstate inputs: one per ``a'``, one output each; ``per_action``: the
+    state's one row, an output per action, ``actions[i]`` picks ``q_sa``'s). Returns False where
+    a maximum may not be numpy's ``max``'s bits: a NaN among the candidates, or a maximum of zero
+    (``-0.0`` and ``+0.0`` compare equal, and which one numpy keeps depends on its SIMD loop);
+    elsewhere the candidates equal to the maximum have its very bits, whatever the order."""
+    exact = True
+    for i in range(pair.shape[0]):
+        c = pair[i]
+        q_sa[i] = q[c, actions[i]] if per_action else q[c, 0]
+        if per_action:
+            r = after[i, 0]
+            m = q[r, 0]
+            for k in range(1, q.shape[1]):
+                v = q[r, k]
+                if v > m:
+                    m = v
+                elif v != v:
+                    exact = False
+        else:
+            m = q[after[i, 0], 0]
+            for k in range(1, after.shape[1]):
+                v = q[after[i, k], 0]
+                if v > m:
+                    m = v
+                elif v != v:
+                    exact = False
+        if m != m or m == 0.0:
+            exact = False
+        q_next[i] = m
+    return exact

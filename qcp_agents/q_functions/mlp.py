@@ -11,8 +11,8 @@ import numpy as np
 
 from qcp_envs.checks import check_choice, check_positive_float, check_positive_int
 
-from .base import QFunction, standardiser
-from .kernels import mlp_members, row_codes, train_members
+from .base import CodedRows, QFunction, scale_guard, standardiser
+from .kernels import coded_moments, mlp_members, row_codes, train_members
 
 
 @contextlib.contextmanager
@@ -65,7 +65,13 @@ class MLPQFunction(QFunction):
     :param warm_steps: gradient steps of a warm-started refit.
     :param variance: ``"epistemic"`` or ``"predictive"`` (see above). Q-CP's delta margin draws from
         it (docs/algorithm.md measures both).
+
+    A fit takes its features also as :class:`~qcp_agents.q_functions.base.CodedRows` (what a
+    planner keeps of its dataset): the standardisation, the scaled inputs and their distinct rows
+    are then computed on the table's rows, with the same numbers as on the rows gathered.
     """
+
+    takes_coded_rows = True
 
     def __init__(self, n_features: int, n_actions: int, hidden: tuple = (32, 32),
                  n_ensemble: int = 5, epochs: int = 30, batch_size: int = 128,
@@ -129,8 +135,17 @@ class MLPQFunction(QFunction):
                 q._finish(job, a)
 
     def _prepare(self, x, a, y) -> dict:
-        """Standardise this fit's data and set up its members' start (warm or fresh) and seed."""
-        s_mean, s_std = standardiser(x)
+        """Standardise this fit's data and set up its members' start (warm or fresh) and seed.
+        Coded rows (:class:`CodedRows`) are scaled on their table alone (``xs_table``; element by
+        element, so ``xs_table[codes]`` is the scaled rows' very bits), their column moments by
+        numpy's own arithmetic on the rows (:func:`~qcp_agents.q_functions.kernels.coded_moments`)."""
+        coded = isinstance(x, CodedRows)
+        if coded and x.table.shape[1] >= 2 and coded_moments.compiled:
+            mean, std = np.empty(x.table.shape[1]), np.empty(x.table.shape[1])
+            coded_moments(x.table, x.codes, mean, std)
+            s_mean, s_std = scale_guard(mean, std)
+        else:
+            s_mean, s_std = standardiser(x.rows() if coded else x)
         q_mean, q_std = standardiser(y[:, None])
         q_mean, q_std = float(q_mean[0]), float(q_std[0])
         scaling = dict(s_mean=s_mean, s_std=s_std, q_mean=q_mean, q_std=q_std)
@@ -141,12 +156,17 @@ class MLPQFunction(QFunction):
         if self.warm_start:  # successive fits draw fresh bootstraps and mini-batches
             seed = int(np.random.SeedSequence([seed, self._n_fits]).generate_state(1)[0])
         self._n_fits += 1
-        N = x.shape[0]
+        N = len(a)
         bs = min(self.batch_size, N)
         steps = self.epochs * math.ceil(N / bs)
         steps = self.warm_steps if previous is not None else max(self.min_steps, min(self.max_steps, steps))
-        return dict(q=self, xs=((x - s_mean) / s_std).astype(np.float32), a=a,
-                    ys=((y - q_mean) / q_std).astype(np.float32), previous=previous, seed=seed, steps=steps)
+        job = dict(q=self, n=N, a=a, ys=((y - q_mean) / q_std).astype(np.float32), previous=previous, seed=seed,
+                   steps=steps)
+        if coded:
+            job.update(xs_table=((x.table - s_mean) / s_std).astype(np.float32), codes=x.codes)
+        else:
+            job.update(xs=((x - s_mean) / s_std).astype(np.float32))
+        return job
 
     def _finish(self, job: dict, a: np.ndarray) -> None:
         """Keep the trained weights; the residual noise per action from out-of-bag predictions (only
@@ -154,7 +174,7 @@ class MLPQFunction(QFunction):
         self._weights, self.n_steps_, self.final_loss_ = job["weights"], job["steps"], job["loss"]
         if self.variance != "predictive":
             return
-        xs, ys, counts = job["xs"], job["ys"], job["counts"]
+        xs, ys, counts = _job_inputs(job), job["ys"], job["counts"]
         N, E = xs.shape[0], self.n_ensemble
         out = self._members(xs)[:, np.arange(N), a]                    # (E, N) standardised
         oob = counts == 0 if E > 1 else np.zeros((E, N), dtype=bool)
@@ -212,11 +232,28 @@ class MLPQFunction(QFunction):
         return [q._scaling["q_mean"] + q._scaling["q_std"] * q._members(x).astype(np.float64)
                 for q, x in zip(qs, scaled)]
 
-    def _predict(self, x):
+    def predict_mean(self, features) -> np.ndarray:
+        """:meth:`predict`'s mean (the same bits) without the variance."""
+        x = self._check_features(features)
+        if not self.n_samples_fitted:
+            return np.zeros((x.shape[0], self.n_actions))
+        return self._mean_of(x)[0]
+
+    def _mean_of(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """The ensemble's mean in target units (actions without a sample at 0) and every member's
+        standardised output ``(E, B, A)``."""
         s = self._scaling
         xs = ((x - s["s_mean"]) / s["s_std"]).astype(np.float32)
         out = self._members(xs).astype(np.float64)                  # (E, B, A)
         mean = s["q_mean"] + s["q_std"] * out.mean(axis=0)
+        unseen = self.samples_per_action_ == 0
+        if unseen.any():
+            mean[:, unseen] = 0.0
+        return mean, out
+
+    def _predict(self, x):
+        s = self._scaling
+        mean, out = self._mean_of(x)
         if out.shape[0] > 1:
             spread = (s["q_std"] ** 2) * out.var(axis=0)
         else:
@@ -224,7 +261,6 @@ class MLPQFunction(QFunction):
         var = np.maximum(spread + self.noise_var_ if self.variance == "predictive" else spread, self.min_variance)
         unseen = self.samples_per_action_ == 0
         if unseen.any():
-            mean[:, unseen] = 0.0
             var[:, unseen] = self.prior_variance
         return mean, var
 
@@ -259,7 +295,7 @@ def _train_ensembles(jobs: list) -> None:
                 bs_.append(b)
             weights.append(np.ascontiguousarray(np.concatenate(Ws), dtype=np.float32))
             biases.append(np.ascontiguousarray(np.concatenate(bs_), dtype=np.float32))
-        sizes_n = [job["xs"].shape[0] for job in jobs]
+        sizes_n = [job["n"] for job in jobs]
         offsets = np.concatenate([[0], np.cumsum(sizes_n)[:-1]]).astype(np.int64)
         boot = np.zeros((len(jobs) * E, max(sizes_n)), dtype=np.int64)
         for j, (job, n, off) in enumerate(zip(jobs, sizes_n, offsets)):
@@ -274,8 +310,10 @@ def _train_ensembles(jobs: list) -> None:
         else:
             draws = np.stack([np.concatenate([torch.randint(0, n, (E, bs), generator=g).numpy() for n in sizes_n])
                               for _ in range(steps)])
-    xs = np.concatenate([job["xs"] for job in jobs])
-    inputs, codes = _distinct_rows(xs)
+    if all("xs_table" in job for job in jobs):  # each table's distinct rows: the rows' partition
+        inputs, codes = _distinct_coded(jobs)
+    else:
+        inputs, codes = _distinct_rows(np.concatenate([_job_inputs(job) for job in jobs]))
     loss = np.zeros(len(jobs) * E)
     train_members(tuple(weights), tuple(biases), inputs, codes, np.concatenate([job["a"] for job in jobs]).astype(np.int64),
                   np.concatenate([job["ys"] for job in jobs]).astype(np.float32), boot, draws,
@@ -285,6 +323,25 @@ def _train_ensembles(jobs: list) -> None:
         job["weights"] = [(W[part].copy(), b[part].copy()) for W, b in zip(weights, biases)]
         job["loss"] = float(loss[part].astype(np.float32).mean())
         job["steps"] = steps
+
+
+def _job_inputs(job: dict) -> np.ndarray:
+    """A prepared job's scaled input rows, ``(N, D)`` float32 (gathered from its table if coded)."""
+    return job["xs"] if "xs" in job else job["xs_table"][job["codes"]]
+
+
+def _distinct_coded(jobs: list) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_distinct_rows` of the jobs' rows from their tables: each table's distinct scaled
+    rows, one after the other, and every row's code among them. Two rows of a job get one code
+    exactly when their scaled bits are equal, as with the rows themselves; rows of different jobs
+    never share a member's mini-batch, so their codes need not meet."""
+    inputs, codes, offset = [], [], 0
+    for job in jobs:
+        table_inputs, table_codes = _distinct_rows(job["xs_table"])
+        inputs.append(table_inputs)
+        codes.append(table_codes[job["codes"]] + offset)
+        offset += len(table_inputs)
+    return np.ascontiguousarray(np.concatenate(inputs)), np.concatenate(codes)
 
 
 def _distinct_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -317,10 +374,10 @@ def _train_ensembles_torch(jobs: list) -> None:
                 Ws.append(W)
                 bs_.append(b)
             params += [torch.cat(Ws).requires_grad_(), torch.cat(bs_).requires_grad_()]
-        X = torch.from_numpy(np.concatenate([job["xs"] for job in jobs]))
+        X = torch.from_numpy(np.concatenate([_job_inputs(job) for job in jobs]))
         Y = torch.from_numpy(np.concatenate([job["ys"] for job in jobs]))
         Aidx = torch.from_numpy(np.concatenate([job["a"] for job in jobs]))
-        sizes_n = [job["xs"].shape[0] for job in jobs]
+        sizes_n = [job["n"] for job in jobs]
         offsets = np.concatenate([[0], np.cumsum(sizes_n)[:-1]])
         boots = []
         for job, n, off in zip(jobs, sizes_n, offsets):
