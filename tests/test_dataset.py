@@ -84,3 +84,50 @@ def test_an_n_step_sample_discounts_its_bootstrap_by_gamma_to_the_n():
                     next_features=np.zeros((1, 1)), next_terminal=np.array([True]), search_values=np.zeros(1),
                     targets=np.zeros(1))
     assert one_step.steps.tolist() == [1] and one_step.last_rewards.tolist() == [0.5]
+
+
+@pytest.mark.parametrize("policy_cls, kwargs", [(MlpPolicy, {}), (MlpPolicy, {"inputs": "state"}),
+                                                (GMMPolicy, {"inputs": "state", "view": "team"})])
+def test_the_relabel_and_the_refit_on_coded_inputs_are_the_arrays_bits(coopnav, policy_cls, kwargs):
+    """The planner's refit reads its InputCodes: the relabel's compiled gathers and maxima give
+    numpy's bits (``values_from`` of the gathered predictions, ``max``), and a fit on the coded
+    inputs (``fit_inputs`` with CodedRows) is ``fit_all``'s on the features, weight for weight."""
+    game, test, _ = coopnav
+    rng = np.random.default_rng(4)
+    n = 400
+    data, codes = AggregatedDataset(game.n_features), InputCodes()
+    data.extend(1, features=test[rng.integers(0, 150, n)], actions=rng.integers(0, game.n_actions, n),
+                rewards=np.zeros(n), next_features=test[rng.integers(0, 150, n)], next_terminal=np.zeros(n, bool),
+                search_values=np.zeros(n), targets=np.zeros(n))
+    targets = rng.normal(size=n)
+    policies = [policy_cls(game.n_agents, game.n_features, game.n_actions, seed=0, game=game, **kwargs) for _ in range(2)]
+    codes.extend(policies[0], 0, data)
+    for refit in range(2):
+        policies[0].fit_all([(0, data.features, data.actions, targets + refit)])
+        policies[1].fit_inputs([(0, codes.inputs(), data.features, data.actions, targets + refit)])
+        for p, q in zip(*(pol.q_functions for pol in policies)):
+            np.testing.assert_array_equal(p.predict(codes.table)[0], q.predict(codes.table)[0])
+            np.testing.assert_array_equal(p.predict_mean(codes.table), p.predict(codes.table)[0])
+        policy = policies[1]
+        q = policy.q_functions[0].predict(codes.table)[0]
+        q_sa, q_next = codes.values(policy, 0, data, slice(None))
+        want_sa = policy.values_from(q[codes.pair[:, 0]], data.actions)
+        want_next = policy.values_from(q[codes.after.ravel()]).reshape(n, -1).max(axis=1)
+        np.testing.assert_array_equal(q_sa.view(np.uint64), want_sa.view(np.uint64))
+        np.testing.assert_array_equal(q_next.view(np.uint64), want_next.view(np.uint64))
+
+
+def test_the_relabel_s_compiled_maxima_leave_zeros_and_nans_to_numpy():
+    """Of equal maxima -0.0 and +0.0 numpy's SIMD loop keeps one or the other: the compiled pass
+    says where a maximum is zero or a NaN is among the candidates, and the relabel then takes
+    numpy's path."""
+    from qcp_agents.q_functions.kernels import coded_values
+
+    q = np.array([[0.5], [-0.0], [0.0], [np.nan], [-1.0]])
+    acts = np.zeros(1, dtype=np.int64)
+    out_sa, out_next = np.empty(1), np.empty(1)
+    for after, exact, want in (([0, 4, 1], True, 0.5), ([1, 2, 4], False, None), ([4, 3, 0], False, None)):
+        got = coded_values(q, np.array([0]), np.array([after]), acts, False, out_sa, out_next)
+        assert got == exact and out_sa[0] == 0.5
+        if exact:
+            assert out_next[0] == want

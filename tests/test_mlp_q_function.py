@@ -137,3 +137,52 @@ def test_row_codes_label_rows_equal_byte_for_byte(dtype):
     assert (rows[first[:n]][codes] == rows).all()  # every row is its code's first row, byte for byte
     assert (np.diff(first[:n]) > 0).all() and codes[first[:n]].tolist() == list(range(n))
     assert codes[-4] != codes[-3] and codes[-2] == codes[-1]  # 0.0 / -0.0 apart, NaN rows together
+
+
+@pytest.mark.parametrize("n, d, t", [(1, 2, 1), (7, 2, 3), (5000, 6, 300), (40000, 2, 45), (3000, 17, 3000)])
+def test_coded_moments_are_numpy_s_mean_and_std_bit_for_bit(n, d, t):
+    """A refit on coded rows standardises them without gathering them: the column means and
+    standard deviations of ``table[codes]`` by numpy's own arithmetic (its row-order sums of a
+    C-contiguous array of two or more columns), so the scaled inputs are the same bits."""
+    from qcp_agents.q_functions.kernels import coded_moments
+
+    rng = np.random.default_rng(n + d)
+    for table in (rng.normal(size=(t, d)) * np.exp(3 * rng.normal(size=(1, d))) + 10 * rng.normal(size=(1, d)),
+                  rng.integers(-5, 6, (t, d)).astype(float)):  # a lattice's few values
+        table[rng.random(table.shape) < 0.1] = -0.0
+        codes = rng.integers(0, t, n)
+        mean, std = np.empty(d), np.empty(d)
+        coded_moments(table, codes, mean, std)
+        rows = table[codes]
+        np.testing.assert_array_equal(mean.view(np.uint64), rows.mean(axis=0).view(np.uint64))
+        np.testing.assert_array_equal(std.view(np.uint64), rows.std(axis=0).view(np.uint64))
+
+
+@pytest.mark.parametrize("variance", ["epistemic", "predictive"])
+@pytest.mark.parametrize("d", [1, 2, 6])
+def test_a_fit_on_coded_rows_is_the_fit_on_the_rows_bit_for_bit(d, variance):
+    """MLPQFunction fitted on CodedRows (a table of distinct rows and every sample's code, what a
+    planner keeps) computes the very fit of the rows themselves: weights, scaling, noise, fresh
+    and warm, one approximator or two batched."""
+    from qcp_agents.q_functions.base import CodedRows
+
+    rng = np.random.default_rng(d)
+    tables = [rng.integers(-4, 5, (60, d)).astype(float) for _ in range(2)]
+    codes = [rng.integers(0, 60, n) for n in (700, 650)]
+    actions = [rng.integers(0, 3, len(c)) for c in codes]
+    kw = dict(n_ensemble=3, hidden=(8, 8), warm_steps=7, min_steps=20, max_steps=20, variance=variance)
+    plain = [MLPQFunction(d, 3, seed=s, **kw) for s in (0, 1)]
+    coded = [MLPQFunction(d, 3, seed=s, **kw) for s in (0, 1)]
+    for refit in range(2):  # fresh, then warm
+        targets = [t[c].sum(axis=1) * 0.1 + a + 0.01 * refit for t, c, a in zip(tables, codes, actions)]
+        MLPQFunction.fit_many([(q, t[c], a, y) for q, t, c, a, y in zip(plain, tables, codes, actions, targets)])
+        MLPQFunction.fit_many([(q, CodedRows(t, c), a, y) for q, t, c, a, y in zip(coded, tables, codes, actions, targets)])
+        for p, q in zip(plain, coded):
+            assert p.n_samples_fitted == q.n_samples_fitted
+            for (Wp, bp), (Wq, bq) in zip(p._weights, q._weights):
+                np.testing.assert_array_equal(Wp, Wq)
+                np.testing.assert_array_equal(bp, bq)
+            for key in ("s_mean", "s_std", "q_mean", "q_std"):
+                np.testing.assert_array_equal(p._scaling[key], q._scaling[key])
+            np.testing.assert_array_equal(p.noise_var_, q.noise_var_)
+            np.testing.assert_array_equal(p.predict_mean(tables[0]), q.predict(tables[0])[0])
