@@ -9,14 +9,22 @@ import numpy as np
 
 from qcp_agents.policies import QPolicy
 from qcp_agents.q_functions.base import CodedRows
-from qcp_agents.q_functions.kernels import coded_values
+from qcp_agents.q_functions.kernels import coded_values, encode_rows
 
 
 class AggregatedDataset:
     """``D_j^{0:i}``: one agent's samples of all iterations: ``(s, a_j, Q^i_j(s, a_j))`` with the
-    reward ``r`` and successor ``s'`` they came from (so targets can be recomputed)."""
+    reward ``r`` and successor ``s'`` they came from (so targets can be recomputed).
+
+    Each column is an array of the dataset's length; :meth:`extend` appends to buffers with room
+    to spare (the columns are their first rows), so a team step's samples cost their own copy
+    rather than one of the whole dataset. The buffers are no attribute of the dataset's
+    (``vars`` holds the columns alone, what a model file saves)."""
+
+    __slots__ = ("__dict__", "__weakref__", "_buffers")
 
     def __init__(self, n_features: int) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
         self.features = np.empty((0, n_features))
         self.actions = np.empty(0, dtype=np.int64)
         self.targets = np.empty(0)
@@ -34,7 +42,27 @@ class AggregatedDataset:
         columns.setdefault("steps", np.ones(n, dtype=np.int64))  # one-step samples, a search's edges
         columns.setdefault("last_rewards", columns["rewards"])
         for name, value in columns.items():
-            setattr(self, name, np.concatenate([getattr(self, name), value]))
+            setattr(self, name, self._appended(name, getattr(self, name), np.asarray(value)))
+
+    def _appended(self, name: str, column: np.ndarray, value: np.ndarray) -> np.ndarray:
+        """``np.concatenate([column, value])``'s values, as the first rows of a buffer kept for
+        ``name`` (one twice the size when the room runs out, or where ``column`` is not the
+        buffer's: set from outside, or of another dtype than the concatenation's)."""
+        if getattr(self, "_buffers", None) is None:  # a dataset made without __init__ (copied, unpickled)
+            self._buffers = {}
+        n, k = len(column), len(value)
+        dtype = np.result_type(column, value)
+        buffer = self._buffers.get(name)
+        ours = (buffer is not None and column.base is buffer and column.ctypes.data == buffer.ctypes.data
+                and buffer.dtype == dtype and value.shape[1:] == column.shape[1:] and len(buffer) >= n + k)
+        if not ours:
+            if value.shape[1:] != column.shape[1:] or value.ndim != column.ndim:
+                return np.concatenate([column, value])  # numpy's error, or its broadcast
+            buffer = np.empty((max(2 * (n + k), 64), *column.shape[1:]), dtype=dtype)
+            buffer[:n] = column
+            self._buffers[name] = buffer
+        buffer[n:n + k] = value
+        return buffer[:n + k]
 
     @classmethod
     def from_columns(cls, columns: Any, n_features: int) -> "AggregatedDataset":
@@ -80,24 +108,50 @@ class InputCodes:
 
     def __init__(self) -> None:
         self.table = np.empty((0, 0))  # the distinct input rows, in order of first use
-        self.index: dict[bytes, int] = {}
+        self.index: dict[bytes, int] = {}  # row bytes -> code, without numba
+        self._rows: np.ndarray | None = None  # with numba: the table's buffer (table = its first rows)
+        self._slots = np.empty(0, dtype=np.int64)  # and its open-addressing slots (encode_rows)
         self.pair = np.empty((0, 1), dtype=np.int64)  # (N, 1): the row of (s, a)
         self.after = np.empty((0, 1), dtype=np.int64)  # (N, A) or (N, 1): the rows of s' (every a')
 
     def __len__(self) -> int:
         return len(self.pair)
 
-    def _codes(self, x: np.ndarray, n: int, new: list[np.ndarray]) -> np.ndarray:
-        """``(n, rows per sample)`` codes of ``x``'s rows; rows not seen before go to ``new``."""
-        codes = np.empty(len(x), dtype=np.int64)
-        for i, row in enumerate(np.ascontiguousarray(x, dtype=np.float64)):
+    def _codes(self, x: np.ndarray, n: int) -> np.ndarray:
+        """``(n, rows per sample)`` codes of ``x``'s rows; rows not seen before join the table."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        if encode_rows.compiled:
+            return self._encode(x).reshape(n, -1)
+        codes, new = np.empty(len(x), dtype=np.int64), []
+        for i, row in enumerate(x):
             key = row.tobytes()
             code = self.index.get(key)
             if code is None:
                 code = self.index[key] = len(self.index)
                 new.append(row)
             codes[i] = code
+        if new:
+            self.table = np.concatenate([self.table.reshape(-1, x.shape[1]), np.stack(new)])
         return codes.reshape(n, -1)
+
+    def _encode(self, x: np.ndarray) -> np.ndarray:
+        """The compiled ``_codes``: the same codes and table (numbered in order of first use)."""
+        T, (R, width) = len(self.table), x.shape
+        if self._rows is None or len(self._rows) < T + R:  # room for every row being new
+            rows = np.empty((max(2 * (T + R), 64), width))
+            rows[:T] = self.table.reshape(T, width)
+            self._rows = rows
+        if len(self._slots) < 2 * (T + R):  # a larger table of slots: the distinct rows again, in order
+            size = 16
+            while size < 4 * (T + R):
+                size *= 2
+            self._slots = np.full(size, -1, dtype=np.int64)
+            words = self._rows.view(np.uint32)
+            encode_rows(words, 0, self._slots, words[:T].copy(), np.empty(T, dtype=np.int64))
+        codes = np.empty(R, dtype=np.int64)
+        T = encode_rows(self._rows.view(np.uint32), T, self._slots, x.view(np.uint32), codes)
+        self.table = self._rows[:T]
+        return codes
 
     def extend(self, policy: QPolicy, agent: int, data: AggregatedDataset) -> None:
         """Encode the samples of ``data`` not encoded yet, sample by sample (its ``(s, a)`` row,
@@ -111,12 +165,9 @@ class InputCodes:
         after = policy.value_inputs(agent, data.next_features[new_samples])
         width = pair.shape[1]
         rows = np.concatenate([pair.reshape(n, -1, width), after.reshape(n, -1, width)], axis=1)
-        new_rows: list[np.ndarray] = []
-        codes = self._codes(rows.reshape(-1, width), n, new_rows)
+        codes = self._codes(rows.reshape(-1, width), n)
         self.pair = np.concatenate([self.pair, codes[:, :1]])
         self.after = np.concatenate([self.after.reshape(-1, codes.shape[1] - 1), codes[:, 1:]])
-        if new_rows:
-            self.table = np.concatenate([self.table.reshape(-1, width), np.stack(new_rows)])
 
     def inputs(self) -> CodedRows:
         """Every encoded sample's ``(s, a)`` input row, as codes into :attr:`table`: the rows

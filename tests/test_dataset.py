@@ -131,3 +131,48 @@ def test_the_relabel_s_compiled_maxima_leave_zeros_and_nans_to_numpy():
         assert got == exact and out_sa[0] == 0.5
         if exact:
             assert out_next[0] == want
+
+
+def test_the_dataset_s_columns_are_the_concatenations_of_its_samples():
+    """extend appends into buffers with room to spare: every column is the concatenation of what
+    was given (dtype promoted as np.concatenate does), a column set from outside is taken as it
+    is, and the buffers are no attribute (vars, what a model file saves, holds the columns)."""
+    rng = np.random.default_rng(5)
+    data, given = AggregatedDataset(3), []
+    for step in range(40):
+        n = int(rng.integers(0, 30))
+        part = dict(features=rng.normal(size=(n, 3)), actions=rng.integers(0, 5, n), rewards=rng.normal(size=n),
+                    next_features=rng.normal(size=(n, 3)), next_terminal=rng.random(n) < 0.1,
+                    search_values=rng.normal(size=n), targets=np.zeros(n))
+        if step == 20:
+            data.targets = data.targets.copy()  # set from outside: not the buffer's any more
+        data.extend(step, **part)
+        data.targets[:] = step  # the planner's relabel writes in place
+        given.append(part)
+    for name in ("features", "actions", "rewards", "next_features", "next_terminal", "search_values"):
+        want = np.concatenate([p[name] for p in given])
+        got = getattr(data, name)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    assert (data.targets == 39).all() and len(data) == sum(len(p["actions"]) for p in given)
+    assert sorted(vars(data)) == sorted(vars(AggregatedDataset(3)))
+    data.extend(40, features=np.zeros((2, 3)), actions=np.array([1.5, 2.5]), rewards=np.zeros(2),
+                next_features=np.zeros((2, 3)), next_terminal=np.zeros(2, bool), search_values=np.zeros(2),
+                targets=np.zeros(2))
+    assert data.actions.dtype == np.float64 and data.actions[-1] == 2.5  # promoted, as np.concatenate
+
+
+def test_the_input_codes_number_rows_by_first_use_byte_for_byte():
+    """InputCodes' table (compiled: slots kept from extend to extend, grown and rehashed) is the
+    distinct rows in order of first use, equal meaning byte for byte (0.0 and -0.0 apart)."""
+    rng = np.random.default_rng(6)
+    codes, seen, want = InputCodes(), {}, []
+    for n in (1, 3, 50, 400, 2000, 7):
+        x = rng.integers(-3, 4, (n, 4)).astype(float)
+        x[rng.random(x.shape) < 0.2] = -0.0
+        got = codes._codes(x, n)
+        for row in x:
+            want.append(seen.setdefault(row.tobytes(), len(seen)))
+        np.testing.assert_array_equal(got.ravel(), want[-n:])
+    table = np.frombuffer(b"".join(seen), dtype=np.float64).reshape(-1, 4)
+    np.testing.assert_array_equal(codes.table.view(np.uint64), table.view(np.uint64))

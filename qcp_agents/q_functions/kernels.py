@@ -433,3 +433,40 @@ def coded_values(q, pair, after, actions, per_action, q_sa, q_next):
             exact = False
         q_next[i] = m
     return exact
+
+
+@njit
+def encode_rows(table, n, slots, rows, codes):
+    """:func:`row_codes` kept from call to call: ``codes[i]`` is the code of ``rows[i]`` among the
+    distinct rows ``table[:n]`` (words as unsigned integers; a row's code is its index there,
+    equal meaning byte for byte), a row not among them appended as ``table[n]`` with code ``n``.
+    ``slots`` is their open-addressing table (a power-of-two size, -1 where empty), kept by the
+    caller with ``table``: ``len(table) >= n + len(rows)``, ``len(slots) >= 2 (n + len(rows))``.
+    Returns the new number of distinct rows."""
+    mask = np.uint64(slots.shape[0] - 1)
+    W = rows.shape[1]
+    for i in range(rows.shape[0]):
+        h = np.uint64(0x9E3779B97F4A7C15)
+        for j in range(W):
+            h = (h ^ np.uint64(rows[i, j])) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(31)
+        slot = h & mask
+        while True:
+            c = slots[slot]
+            if c < 0:
+                for j in range(W):
+                    table[n, j] = rows[i, j]
+                slots[slot] = n
+                codes[i] = n
+                n += 1
+                break
+            same = True
+            for j in range(W):
+                if table[c, j] != rows[i, j]:
+                    same = False
+                    break
+            if same:
+                codes[i] = c
+                break
+            slot = (slot + np.uint64(1)) & mask
+    return n
