@@ -200,8 +200,8 @@ def test_a_missing_file_is_named_as_given(tmp_path):
 def test_refit_after_every_search_as_alg_1_is_written():
     model = small_qcp(learning={"refit": "search"})
     fits = []
-    original = model.policy.fit_all
-    model.policy.fit_all = lambda jobs: (fits.extend(job[0] for job in jobs), original(jobs))
+    original = model.policy.fit_inputs  # the planner's refit: its dataset's inputs as coded rows
+    model.policy.fit_inputs = lambda jobs: (fits.extend(job[0] for job in jobs), original(jobs))
     model.learn(3)
     assert fits == [0, 1, 2] * 3  # T x n searches, one refit each
     assert model.history[-1]["refit_time"] > 0
@@ -212,8 +212,8 @@ def test_refit_after_every_search_as_alg_1_is_written():
 def test_refit_after_every_team_step():
     model = small_qcp(learning={"refit": "step"})
     fits, lockstep = [], []
-    original_fit, original_team = model.policy.fit_all, model._search.run_team
-    model.policy.fit_all = lambda jobs: (fits.append(sorted(job[0] for job in jobs)), original_fit(jobs))
+    original_fit, original_team = model.policy.fit_inputs, model._search.run_team
+    model.policy.fit_inputs = lambda jobs: (fits.append(sorted(job[0] for job in jobs)), original_fit(jobs))
     model._search.run_team = lambda *args: (lockstep.append(1), original_team(*args))[1]
     model.learn(3)
     assert fits == [[0, 1, 2]] * 3  # one refit of every agent after each of the T team steps
