@@ -491,7 +491,8 @@ class UCTPlanner(BaseAlgorithm):
     def _commit_samples(self, samples: dict[int, list], iteration: int) -> float:
         """Eq. 1 targets for each agent's searched transitions (with the current ``Q-hat``),
         aggregated into ``D_agent``; then every such agent's ``Q-hat`` is refit on its whole
-        dataset, all in one :meth:`QPolicy.fit_all`. Returns the seconds spent."""
+        dataset, all in one :meth:`QPolicy.fit_inputs` (its inputs the relabel's coded rows).
+        Returns the seconds spent."""
         start = time.perf_counter()
         jobs = []
         for agent, edges in samples.items():
