@@ -491,7 +491,8 @@ class UCTPlanner(BaseAlgorithm):
     def _commit_samples(self, samples: dict[int, list], iteration: int) -> float:
         """Eq. 1 targets for each agent's searched transitions (with the current ``Q-hat``),
         aggregated into ``D_agent``; then every such agent's ``Q-hat`` is refit on its whole
-        dataset, all in one :meth:`QPolicy.fit_all`. Returns the seconds spent."""
+        dataset, all in one :meth:`QPolicy.fit_inputs` (its inputs the relabel's coded rows).
+        Returns the seconds spent."""
         start = time.perf_counter()
         jobs = []
         for agent, edges in samples.items():
@@ -514,9 +515,10 @@ class UCTPlanner(BaseAlgorithm):
                 continue
             # Eq. 1 relabelled: every sample's target with the current Q-hat (the samples keep r and s')
             data.targets[:] = self._q_targets(agent, data, slice(None))
-            jobs.append((agent, data.features, data.actions, data.targets))
+            # the inputs as codes into the relabel's table of distinct rows (no afterstate recomputed)
+            jobs.append((agent, self._input_codes[agent].inputs(), data.features, data.actions, data.targets))
         if jobs:
-            self.policy.fit_all(jobs)
+            self.policy.fit_inputs(jobs)
         return time.perf_counter() - start
 
     def _q_targets(self, agent: int, data: AggregatedDataset, rows: slice) -> np.ndarray:
