@@ -103,12 +103,13 @@ def read_json(path: pathlib.Path) -> Any:
 
 # ---------------------------------------------------------------------- run CSVs
 #: columns that are measured times, so differ between two runs of the same spec
-TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time"]
+TIMING_COLUMNS = ["iteration_time", "run_time", "cpu_time", "wall_time", "cpu_per_decision"]
 
 
 def is_timing_column(name: str) -> bool:
-    """Measured durations (``*_time``, e.g. an agent's ``refit_time``) and the report's statistics
-    of them (``wall_time_mean``, ``_lo``, ``_hi``): they differ between two runs of the same spec,
+    """Measured durations (``*_time``, e.g. an agent's ``refit_time``; ``cpu_per_decision``, CPU
+    seconds over team steps) and the report's statistics of them (``wall_time_mean``, ``_lo``,
+    ``_hi``): they differ between two runs of the same spec,
     every other column is reproducible."""
     base = re.sub(r"_(mean|lo|hi|std|iqm)$", "", name)
     return base in TIMING_COLUMNS or base.endswith("_time") or base.endswith("_seconds")

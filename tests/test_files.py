@@ -54,3 +54,13 @@ def test_an_unparsable_run_csv_is_one_line_naming_it(tmp_path):
         verify_run_csv(path)
     message = str(info.value)
     assert "seed0.csv: not a readable CSV (ParserError" in message and "\n" not in message, message
+
+
+def test_timing_columns_are_the_measured_durations_and_only_those():
+    from eval.files import is_timing_column
+
+    for name in ("wall_time", "cpu_time", "refit_time", "cpu_seconds", "wall_time_mean", "cpu_per_decision",
+                 "cpu_per_decision_lo"):
+        assert is_timing_column(name), name
+    for name in ("final_reward", "success", "expanded_states", "transitions_per_decision", "timesteps", "states_ratio"):
+        assert not is_timing_column(name), name
