@@ -63,8 +63,10 @@ def compare(out: pathlib.Path) -> int:
     differing = 0
     for key, row in now.iterrows():
         old = record.loc[key]
+        # a states ratio is to vanilla-UCT's run on the same seed: none when that run was not redone
+        peerless = (key[0], "vanilla-uct", key[2]) not in now.index
         diffs = {c: (old[c], row[c]) for c in COLUMNS if c in now and not (pd.isna(old[c]) and pd.isna(row[c]))
-                 and old[c] != row[c]}
+                 and not (c == "states_ratio" and peerless and pd.isna(row[c])) and old[c] != row[c]}
         differing += bool(diffs)
         print(f"{'/'.join(map(str, key)):32s} " + ("identical" if not diffs else
               "DIFFERS " + ", ".join(f"{c}: record {a} now {b}" for c, (a, b) in diffs.items())))
