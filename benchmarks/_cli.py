@@ -7,6 +7,29 @@ import time
 from typing import Callable
 
 
+def run_in_tree(tree: str, code: str, args: dict, timeout: float) -> dict:
+    """Run ``code`` (a child script that prints ``RESULT <json>``, the json naming the package
+    ``file`` it imported) in a fresh process on checkout ``tree``, one BLAS thread, with ``args``
+    as its one argument; its result. Fails when the child fails or imported another tree's
+    package (an editable install can shadow ``PYTHONPATH``)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    environ = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+               "MKL_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(args)], cwd=tree, env=environ,
+                          capture_output=True, text=True, timeout=timeout)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"the child in {tree} failed:\n{proc.stderr[-2000:]}")
+    result = json.loads(lines[-1][len("RESULT "):])
+    if not os.path.realpath(result["file"]).startswith(os.path.realpath(tree)):
+        raise RuntimeError(f"the child in {tree} imported {result['file']}, not that tree's package")
+    return result
+
+
 def bench_main(doc: str, run: Callable[[bool], list], print_table: Callable[[list], None], argv=None,
                quick_help: str = "the small, fast version") -> None:
     parser = argparse.ArgumentParser(description=doc.strip().splitlines()[0])

@@ -41,7 +41,7 @@ import time
 
 import numpy as np
 
-from benchmarks._cli import bench_main, markdown_tables
+from benchmarks._cli import bench_main, markdown_tables, run_in_tree
 from qcp_agents.q_functions import GMRQFunction, MLPQFunction
 
 N_FEATURES = 12
@@ -368,22 +368,7 @@ def grow(game: str, iterations: int, path: str) -> dict:
 
 
 def _refit_child(tree: str, game: str, data: str, repeats: int, em: str | None = None) -> dict:
-    import json
-    import os
-    import subprocess
-    import sys
-
-    environ = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-               "MKL_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-c", REFIT_CHILD, json.dumps({"game": game, "data": data, "repeats": repeats, "em": em})],
-                          cwd=tree, env=environ, capture_output=True, text=True, timeout=3600)
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"the refit child in {tree} failed:\n{proc.stderr[-2000:]}")
-    result = json.loads(lines[-1][len("RESULT "):])
-    if not os.path.realpath(result["file"]).startswith(os.path.realpath(tree)):
-        raise RuntimeError(f"the child in {tree} imported {result['file']}, not that tree's package")
-    return result
+    return run_in_tree(tree, REFIT_CHILD, {"game": game, "data": data, "repeats": repeats, "em": em}, timeout=3600)
 
 
 def refit_rows(game: str = "door", iterations: int = 12, peer: str | None = None, rounds: int = 3,

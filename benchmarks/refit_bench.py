@@ -24,14 +24,13 @@ datasets are grown once, by this tree, and handed to both children as arrays (np
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
-import sys
 import tempfile
 import time
 
 import numpy as np
+
+from benchmarks._cli import run_in_tree
 
 GAME = "coopnav"
 
@@ -126,18 +125,8 @@ def grow_datasets(algo: str, iterations: int, path: str) -> dict:
 
 
 def time_child(tree: str, algo: str, env: str, data: str, repeats: int) -> dict:
-    args = json.dumps({"game": GAME, "algo": algo, "env": env, "data": data, "repeats": repeats})
-    environ = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-               "MKL_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-c", CHILD, args], cwd=tree, env=environ, capture_output=True,
-                          text=True, timeout=1800)
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"the refit child in {tree} failed:\n{proc.stderr[-2000:]}")
-    result = json.loads(lines[-1][len("RESULT "):])
-    if not os.path.realpath(result["file"]).startswith(os.path.realpath(tree)):
-        raise RuntimeError(f"the child in {tree} imported {result['file']}, not that tree's package")
-    return result
+    return run_in_tree(tree, CHILD, {"game": GAME, "algo": algo, "env": env, "data": data, "repeats": repeats},
+                       timeout=1800)
 
 
 def refit_rows(quick: bool, peer: str | None = None, matmul: list[dict] | None = None) -> list[dict]:
