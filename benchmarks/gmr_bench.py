@@ -346,25 +346,10 @@ print("RESULT " + json.dumps({"cpu_seconds": cpu, "digest": digest.hexdigest(), 
 def grow(game: str, iterations: int, path: str) -> dict:
     """``iterations`` iterations of qcp-paper on ``game`` at the experiment's settings (this tree);
     its datasets saved to ``path``; the refit's share of an iteration over the last five."""
-    import gymnasium as gym
+    from benchmarks.refit_bench import grow_datasets
 
-    import qcp_envs  # noqa: F401
-    from baselines import make_agent
-    from eval.configs import algorithm_settings, load_experiment
-
-    config = load_experiment()
-    settings = algorithm_settings(config, game, "qcp-paper")["hyperparameters"]
-    env = config["games"][game]["env"]
-    agent = make_agent("qcp-paper", gym.make(env), seed=0, **settings)
-    agent.learn(agent.policy_steps * iterations)
-    arrays = {"n_agents": np.array(len(agent.datasets))}
-    for j, d in enumerate(agent.datasets):
-        arrays.update({f"features{j}": np.asarray(d.features), f"actions{j}": np.asarray(d.actions),
-                       f"targets{j}": np.asarray(d.targets)})
-    np.savez(path, **arrays)
-    last = agent.history[-min(5, len(agent.history)):]
-    return {"env": env, "samples": [len(d) for d in agent.datasets],
-            "refit_share": sum(h["refit_time"] for h in last) / sum(h["iteration_time"] for h in last)}
+    grown = grow_datasets("qcp-paper", iterations, path, game=game)
+    return {k: grown[k] for k in ("env", "samples", "refit_share")}
 
 
 def _refit_child(tree: str, game: str, data: str, repeats: int, em: str | None = None) -> dict:

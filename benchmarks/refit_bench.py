@@ -99,9 +99,10 @@ def matmul_rows(quick: bool) -> list[dict]:
     return rows
 
 
-def grow_datasets(algo: str, iterations: int, path: str) -> dict:
-    """Run ``algo`` for ``iterations`` iterations at the experiment's CoopNav-3 settings (this tree)
-    and save its datasets to ``path``; return the sizes."""
+def grow_datasets(algo: str, iterations: int, path: str, game: str = GAME) -> dict:
+    """Run ``algo`` for ``iterations`` iterations at the experiment's settings of ``game`` (this
+    tree; CoopNav-3 unless told) and save its datasets to ``path``; return the sizes, the first
+    robot's Q-function, the refit's share of an iteration over the last five and the env id."""
     import gymnasium as gym
 
     import qcp_envs  # noqa: F401
@@ -109,8 +110,8 @@ def grow_datasets(algo: str, iterations: int, path: str) -> dict:
     from eval.configs import algorithm_settings, load_experiment
 
     config = load_experiment()
-    settings = algorithm_settings(config, GAME, algo)["hyperparameters"]
-    agent = make_agent(algo, gym.make(config["games"][GAME]["env"]), seed=0, **settings)
+    settings = algorithm_settings(config, game, algo)["hyperparameters"]
+    agent = make_agent(algo, gym.make(config["games"][game]["env"]), seed=0, **settings)
     agent.learn(agent.policy_steps * iterations)
     arrays = {"n_agents": np.array(len(agent.datasets))}
     for j, d in enumerate(agent.datasets):
@@ -121,7 +122,7 @@ def grow_datasets(algo: str, iterations: int, path: str) -> dict:
     history = agent.history[-min(5, len(agent.history)):]
     return {"samples": [len(d) for d in agent.datasets], "q": q,
             "refit_share": sum(h["refit_time"] for h in history) / sum(h["iteration_time"] for h in history),
-            "env": config["games"][GAME]["env"]}
+            "env": config["games"][game]["env"]}
 
 
 def time_child(tree: str, algo: str, env: str, data: str, repeats: int) -> dict:
