@@ -242,6 +242,18 @@ class EnsembleKernel(NamedTuple):
 
 
 @njit
+def _row_hash(words, i):
+    """The open-addressing hash of row ``i`` of ``words`` (a float array's words as unsigned
+    integers), shared by :func:`row_codes` and :func:`encode_rows`: every word mixed into all
+    bits, since a lattice's floats differ only in their high bits."""
+    h = np.uint64(0x9E3779B97F4A7C15)
+    for j in range(words.shape[1]):
+        h = (h ^ np.uint64(words[i, j])) * np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(31)
+    return h
+
+
+@njit
 def row_codes(bits, codes, first):
     """Equal rows of ``bits`` ``(N, W)`` (a float array's words viewed as unsigned integers, so
     rows are equal when their bytes are, as in ``np.unique`` over rows) get one code: ``codes[i]``
@@ -256,11 +268,7 @@ def row_codes(bits, codes, first):
     table = np.full(size, -1, dtype=np.int64)
     n = 0
     for i in range(N):
-        h = np.uint64(0x9E3779B97F4A7C15)
-        for j in range(W):  # mix every word into all bits: a lattice's floats differ only in high bits
-            h = (h ^ np.uint64(bits[i, j])) * np.uint64(0xBF58476D1CE4E5B9)
-            h ^= h >> np.uint64(31)
-        slot = h & mask
+        slot = _row_hash(bits, i) & mask
         while True:
             c = table[slot]
             if c < 0:
@@ -446,11 +454,7 @@ def encode_rows(table, n, slots, rows, codes):
     mask = np.uint64(slots.shape[0] - 1)
     W = rows.shape[1]
     for i in range(rows.shape[0]):
-        h = np.uint64(0x9E3779B97F4A7C15)
-        for j in range(W):
-            h = (h ^ np.uint64(rows[i, j])) * np.uint64(0xBF58476D1CE4E5B9)
-            h ^= h >> np.uint64(31)
-        slot = h & mask
+        slot = _row_hash(rows, i) & mask
         while True:
             c = slots[slot]
             if c < 0:
