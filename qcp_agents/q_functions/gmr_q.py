@@ -185,6 +185,8 @@ class GMRQFunction(QFunction):
         loads with the loop it was fitted with, ``"numpy"``."""
         if isinstance(state, dict) and "q_function_class" in state and "em" not in state:
             state = {**state, "em": "numpy"}
+        if isinstance(state, dict) and state.get("em", "numpy") not in self.EM:
+            raise ValueError(f"a GMRQFunction state's em must be one of {self.EM}, got {state['em']!r}")
         super().load_state_dict(state)
 
     def _fit(self, x, a, y):
