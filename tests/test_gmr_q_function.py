@@ -475,8 +475,6 @@ def test_em_compiled_fits_the_numpy_loops_model_to_rounding():
 
 
 def test_a_state_with_an_unknown_em_loop_is_refused_by_name():
-
-
     q = GMRQFunction(n_features=2, n_actions=2, seed=0)
     x, a, y = np.random.default_rng(0).normal(size=(40, 2)), np.arange(40) % 2, np.linspace(0, 1, 40)
     q.fit(x, a, y)
