@@ -22,20 +22,44 @@ except ImportError:  # pragma: no cover
     numba = None
 
 
-def njit(func: Callable) -> Callable:
+def njit(func: Callable | None = None, *, inline: bool = False) -> Callable:
     """``numba.njit(cache=True)`` of ``func`` with ``compiled = True``, or ``func`` itself with
     ``compiled = False`` when numba is missing. The on-disk cache is numba's, keyed also by the
-    source files of the game kernels a compiled search was built for (:class:`_KernelCache`)."""
+    source files of the game kernels a compiled search was built for (:class:`_KernelCache`).
+
+    ``@njit(inline=True)`` has numba inline the function into its compiled callers, for a
+    function called from one place: compiled apart, every caller above it would optimize and emit
+    its machine code again (numba links a callee's code into each caller's and compiles the whole),
+    which for the search's nested calls was most of a first compile."""
+    if func is None:
+        return lambda f: njit(f, inline=inline)
     if numba is None:
         func.compiled = False
         return func
-    compiled = numba.njit(nogil=True)(func)
+    compiled = numba.njit(nogil=True, inline="always" if inline else "never")(func)
     try:
         compiled._cache = _KernelCache(func)
     except (ImportError, AttributeError, TypeError):  # pragma: no cover - another numba's internals: its own cache
         compiled.enable_caching()
+    _typed_by_class(compiled)
     compiled.compiled = True
     return compiled
+
+
+def _typed_by_class(dispatcher) -> None:
+    """Make compiled callers compile ``dispatcher`` for their arguments' types, not their values.
+    numba types a constant argument (``0``, ``False``) as a literal and compiles the callee once
+    for it, and a counter set to 0 before a loop reaches the callee first as the literal ``0``,
+    then as ``int64``: every search function was compiled twice, a fifth of a cold first compile.
+    No kernel here branches on an argument's value at compile time."""
+    from numba.core import types
+
+    template = dispatcher.get_call_template
+
+    def get_call_template(args, kws):
+        return template(tuple(types.unliteral(a) for a in args), {k: types.unliteral(v) for k, v in kws.items()})
+
+    dispatcher.get_call_template = get_call_template
 
 
 # ---------------------------------------------------------------------------------------- the game kernel protocol
