@@ -94,7 +94,7 @@ def _visited_hash(t, key):
     return h
 
 
-@njit
+@njit(inline=True)
 def _reserve(visited, extra):
     """Room in ``visited`` (the distinct keys the trees' transitions produced: rows ``[t, key...]``
     in the order first seen, an open-addressing index over them) for ``extra`` more rows with the
@@ -245,7 +245,7 @@ def _within_radius(radius, meta, points, order, nodes, low, high, tree, x):
     return False
 
 
-@njit
+@njit(inline=True)
 def _row_slot(rkeys, rused, agent, view):
     """The slot of the row cache holding agent ``agent``'s members' outputs for the input row
     ``view``, or ``-1 - slot`` of the free slot to fill (the lookup of :func:`_member_outputs` on
@@ -265,7 +265,7 @@ def _row_slot(rkeys, rused, agent, view):
     return -1 - slot
 
 
-@njit
+@njit(inline=True)
 def _member_outputs(q, cache, agent, views, slots):
     """Fill the free slots ``slots`` of the row cache (:func:`_row_slot`) with agent ``agent``'s
     members' outputs (target units) for the input rows ``views`` ``(M, D)``, and with which of each
@@ -395,16 +395,15 @@ def agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
 
 
 if _overload is not None:  # pragma: no branch
-    @_overload(agent_q, inline="always")
+    @_overload(agent_q)
     def _agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
         impl = {GMRKernel: _gmr_q, EnsembleKernel: _ensemble_q}.get(getattr(q, "instance_class", None))
-        # its Python function, inlined into the caller by numba (a call taking the kernels' structs
-        # pays a reference count for each of their arrays; inlined, it still copies them once, so it
-        # is called once an agent and batch of states, not once a state)
+        # its Python function, compiled as this overload and called (once an agent and batch of
+        # states, not once a state): inlined, numba compiles it for its types, then again inlined
         return None if impl is None else getattr(impl, "py_func", impl)
 
 
-@njit
+@njit(inline=True)
 def _cached_slot(keys, used, has_var, resolution, features, with_variance):
     """The slot of the Q-hat cache by state holding ``features`` (with its variance if
     ``with_variance``), or ``-1 - slot`` of the slot to fill (a free one, or the state's own
@@ -477,7 +476,7 @@ def _team_q(game, q, cache, features, with_variance):
     return slots[0]
 
 
-@njit
+@njit(inline=True)
 def _fill_team_q(game, q, cache, features, missing, slots, with_variance):
     """:func:`_team_q_rows`' misses: every agent's Q-hat at the states ``features[missing]`` into
     their ``slots``, agent by agent over the batch."""
@@ -532,7 +531,7 @@ def _greedy(means, slot, agent):
 
 
 # ---------------------------------------------------------------------------------------- roll-outs
-@njit
+@njit(inline=True)
 def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     """:class:`~qcp_agents.evaluators.RolloutEvaluator`: the value of each state for its agent and
     the model steps each valuation took; every state a roll-out reaches is visited by the tree of
@@ -669,7 +668,7 @@ def _select(tree, t, node, rng, rule, exploration):
     return best[rng.integers(0, n_best)] if n_best > 1 else best[0]
 
 
-@njit
+@njit(inline=True)
 def _admissible(rule, rng, mean, variance, out):
     """:meth:`ExpansionRule.admissible` into ``out`` (ascending); returns how many."""
     kind, lam, threshold_range, delta_variance, random_each, eps_admissible, _ = rule
@@ -795,10 +794,11 @@ def _joint_rows(tree, nodes, agents, actions):
     return states, joint
 
 
-@njit
+@njit(inline=True)
 def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf):
     """:meth:`UCTSearch._expand` of the trees in ``expand[:n_expand]`` at their current node, with
-    the valuation of the horizon leaves in one batch; the values go to ``leaf``."""
+    the valuation of the horizon leaves in one batch (alone when ``n_expand`` is 0); the values go
+    to ``leaf``."""
     game = tree.game
     cur = tree.current
     adm, n_adm, prior, greedy, counts, sums, expanded = tree.admissible, tree.n_admissible, tree.prior, tree.greedy, tree.counts, tree.sums, tree.expanded
@@ -911,7 +911,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         leaf[horizon[i]] = values[n_alive + i]
 
 
-@njit
+@njit(inline=True)
 def _outcomes(tree, rng, agents, going, n_going, actions):
     """:meth:`UCTSearch._outcomes`: draw each selected action's outcome again; a new outcome is a
     new child. Returns the children."""
@@ -938,9 +938,44 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
     return children
 
 
+@njit(inline=True)
+def _start(tree, agents, root):
+    """The trees as :meth:`Tree.empty` makes them, each with the node of ``root``: the nodes the
+    last search used (the rest were never written) set again to what a search reads of a new
+    node, and the visited states emptied (both are kept by the search object between calls)."""
+    for t in range(tree.n_nodes.shape[0]):
+        used = tree.n_nodes[t]
+        tree.n_admissible[t, :used] = 0
+        tree.prior[t, :used] = 0.0
+        tree.greedy[t, :used] = 0
+        tree.counts[t, :used] = 0.0
+        tree.sums[t, :used] = 0.0
+        tree.first_child[t, :used] = -1
+        tree.last_child[t, :used] = -1
+        tree.next_sibling[t, :used] = -1
+        tree.n_order[t, :used] = 0
+    tree.n_nodes[:] = 0
+    tree.n_successors[:] = 0
+    tree.simulator_steps[:] = 0
+    tree.current[:] = 0
+    tree.expansions[:] = 0
+    visited = tree.visited
+    visited.count[0] = 0
+    visited.index[0][:] = -1
+    features = kernel_features(tree.game.params, root.reshape(1, -1))[0]
+    key = np.empty(features.shape[0], dtype=np.int64)
+    _keys(tree.game, features, key)
+    for t in range(agents.shape[0]):
+        _new_node(tree, t, root, features, key, 0.0, False, 0)
+
+
 @njit
-def _search(tree, q, cache, rng, rule, settings, agents):
-    """Every tree's simulations in lockstep: :meth:`UCTSearch._simulate`, ``settings.n_simulations`` times."""
+def _run(tree, q, cache, rng, rule, settings, agents, root, whole_tree):
+    """A search of every tree from ``root``, their simulations in lockstep
+    (:meth:`UCTSearch._simulate`, ``settings.n_simulations`` times); returns :func:`_all_edges`.
+    One compiled function with the steps of a simulation inlined: compiled apart, each caller
+    would optimize and emit their code again (numba links a callee's code into its caller's)."""
+    _start(tree, agents, root)
     n_simulations, horizon_depth, exploration, gamma = np.int64(settings.n_simulations), settings.horizon, settings.exploration, settings.gamma
     T = agents.shape[0]
     scale = 1.0 / (1.0 - gamma)
@@ -996,18 +1031,7 @@ def _search(tree, q, cache, rng, rule, settings, agents):
                 descending[i] = going[i]
             n_descending = n_going
         if n_expand > 0 or n_horizon > 0:
-            if n_expand > 0:
-                _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf)
-            else:
-                states = np.empty((n_horizon, tree.states.shape[2]))
-                value_agents = np.empty(n_horizon, dtype=np.int64)
-                for i in range(n_horizon):
-                    states[i] = tree.states[horizon[i], cur[horizon[i]]]
-                    value_agents[i] = agents[horizon[i]]
-                values, steps = _rollouts(tree, q, cache, rng, states, value_agents, horizon[:n_horizon], settings)
-                for i in range(n_horizon):
-                    tree.simulator_steps[horizon[i]] += steps[i]
-                    leaf[horizon[i]] = values[i]
+            _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horizon, n_horizon, leaf)
         for t in range(T):
             ret = leaf[t]
             for p in range(path_len[t] - 1, -1, -1):
@@ -1016,42 +1040,7 @@ def _search(tree, q, cache, rng, rule, settings, agents):
                 ret = rewards[t, child] + gamma * ret
                 counts[t, parent, action] += 1.0
                 sums[t, parent, action] += ret
-
-
-@njit
-def _clear(tree):
-    """The trees as :meth:`Tree.empty` makes them, for the next search: the nodes the last one
-    used (the rest were never written) set again to what the later searches read of a new node."""
-    for t in range(tree.n_nodes.shape[0]):
-        used = tree.n_nodes[t]
-        tree.n_admissible[t, :used] = 0
-        tree.prior[t, :used] = 0.0
-        tree.greedy[t, :used] = 0
-        tree.counts[t, :used] = 0.0
-        tree.sums[t, :used] = 0.0
-        tree.first_child[t, :used] = -1
-        tree.last_child[t, :used] = -1
-        tree.next_sibling[t, :used] = -1
-        tree.n_order[t, :used] = 0
-    tree.n_nodes[:] = 0
-    tree.n_successors[:] = 0
-    tree.simulator_steps[:] = 0
-    tree.current[:] = 0
-    tree.expansions[:] = 0
-
-
-@njit
-def _run(tree, q, cache, rng, rule, settings, agents, root):
-    _clear(tree)  # the trees are kept by the search object between its calls
-    visited = tree.visited  # kept by the search object between its calls: emptied here
-    visited.count[0] = 0
-    visited.index[0][:] = -1
-    features = kernel_features(tree.game.params, root.reshape(1, -1))[0]
-    key = np.empty(features.shape[0], dtype=np.int64)
-    _keys(tree.game, features, key)
-    for t in range(agents.shape[0]):
-        _new_node(tree, t, root, features, key, 0.0, False, 0)
-    _search(tree, q, cache, rng, rule, settings, agents)
+    return _all_edges(tree, whole_tree)
 
 
 @njit
@@ -1089,7 +1078,7 @@ def _most_visited(tree, t, node, action):
     return best
 
 
-@njit
+@njit(inline=True)
 def _edges(tree, t, whole_tree):
     """The edges :meth:`UCTSearch._principal_variation` (or, with ``whole_tree``,
     :meth:`UCTSearch._tree_edges`) returns, in its order: rows of (node, action, child,
@@ -1144,12 +1133,12 @@ def _edges(tree, t, whole_tree):
     return rows[:k], values_out[:k]
 
 
-@njit
+@njit(inline=True)
 def _all_edges(tree, whole_tree):
     """:func:`_edges` of every tree, the principal variation's and (``whole_tree``) the whole
-    tree's, and each tree's :func:`_best_action` at the root, in one call (a call from Python
-    types the whole tree: once per search, not per tree): rows and values concatenated, tree
-    ``t``'s ``[offsets[t], offsets[t + 1])`` (pv) and ``[offsets[T + t], offsets[T + t + 1])``."""
+    tree's, and each tree's :func:`_best_action` at the root, what :func:`_run` returns: rows and
+    values concatenated, tree ``t``'s ``[offsets[t], offsets[t + 1])`` (pv) and
+    ``[offsets[T + t], offsets[T + t + 1])``."""
     T = tree.n_nodes.shape[0]
     n_actions = tree.admissible.shape[2]
     capacity = 0
@@ -1423,11 +1412,9 @@ class CompiledUCTSearch(UCTSearch):
         settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
-        args = (tree, q, self._cache, rng, rule, settings, agents, root_state)
+        args = (tree, q, self._cache, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
-        self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None))
-        whole = self.config.samples == "tree"
-        edges = self._call(_all_edges, (tree, whole), ("tree", None))
+        edges = self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None, None))
         return [self._result(tree, t, edges) for t in range(T)]
 
     def _call(self, function, args, held):
