@@ -228,3 +228,26 @@ def test_each_game_s_kernel_is_its_model():
 
     for game in GAMES.values():
         assert check_kernel(make_model(game))
+
+
+
+def test_a_kernel_called_with_a_constant_compiles_once_for_its_type():
+    """numba types a constant argument (``0``, ``False``), and a counter set to 0 before a loop,
+    as a literal, and would compile the callee once for the literal and once for its type (every
+    function of the search was compiled twice): a kernel compiles for types only."""
+    numba = pytest.importorskip("numba")
+    from qcp_envs.kernels import njit
+
+    @njit
+    def twice(x, flag):
+        return 2 * x if flag else x
+
+    @njit
+    def caller(n):  # uses twice, so it is compiled here (numba does not cache a closure)
+        total = 0
+        for i in range(n):
+            total += twice(total + i, True)
+        return total + twice(0, False)
+
+    assert caller(3) == 10
+    assert twice.signatures == [(numba.int64, numba.boolean)]
