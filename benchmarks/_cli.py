@@ -7,18 +7,18 @@ import time
 from typing import Callable
 
 
-def run_in_tree(tree: str, code: str, args: dict, timeout: float) -> dict:
+def run_in_tree(tree: str, code: str, args: dict, timeout: float, env: dict | None = None) -> dict:
     """Run ``code`` (a child script that prints ``RESULT <json>``, the json naming the package
     ``file`` it imported) in a fresh process on checkout ``tree``, one BLAS thread, with ``args``
-    as its one argument; its result. Fails when the child fails or imported another tree's
-    package (an editable install can shadow ``PYTHONPATH``)."""
+    as its one argument (and ``env`` added to its environment); its result. Fails when the child
+    fails or imported another tree's package (an editable install can shadow ``PYTHONPATH``)."""
     import json
     import os
     import subprocess
     import sys
 
     environ = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-               "MKL_NUM_THREADS": "1"}
+               "MKL_NUM_THREADS": "1", **(env or {})}
     proc = subprocess.run([sys.executable, "-c", code, json.dumps(args)], cwd=tree, env=environ,
                           capture_output=True, text=True, timeout=timeout)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
