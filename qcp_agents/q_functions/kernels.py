@@ -258,35 +258,18 @@ def row_codes(bits, codes, first):
     """Equal rows of ``bits`` ``(N, W)`` (a float array's words viewed as unsigned integers, so
     rows are equal when their bytes are, as in ``np.unique`` over rows) get one code: ``codes[i]``
     is row ``i``'s, numbered in order of first appearance, and ``first[c]`` the first row with
-    code ``c``. Returns the number of distinct rows. One pass with an open-addressing table
-    (a sort of the rows per refit cost a door run a fifth of its time)."""
+    code ``c``. Returns the number of distinct rows. One pass of :func:`encode_rows` from an empty
+    table (a sort of the rows per refit cost a door run a fifth of its time)."""
     N, W = bits.shape
     size = 16
     while size < 2 * N:
         size *= 2
-    mask = np.uint64(size - 1)
-    table = np.full(size, -1, dtype=np.int64)
-    n = 0
-    for i in range(N):
-        slot = _row_hash(bits, i) & mask
-        while True:
-            c = table[slot]
-            if c < 0:
-                table[slot] = n
-                first[n] = i
-                codes[i] = n
-                n += 1
-                break
-            r = first[c]
-            same = True
-            for j in range(W):
-                if bits[r, j] != bits[i, j]:
-                    same = False
-                    break
-            if same:
-                codes[i] = c
-                break
-            slot = (slot + np.uint64(1)) & mask
+    n = encode_rows(np.empty((N, W), dtype=bits.dtype), 0, np.full(size, -1, dtype=np.int64), bits, codes)
+    seen = 0
+    for i in range(N):  # codes are numbered in order of first appearance
+        if codes[i] == seen:
+            first[seen] = i
+            seen += 1
     return n
 
 
