@@ -112,14 +112,18 @@ def _table(path: pathlib.Path) -> pd.DataFrame:
 # ---------------------------------------------------------------------------------------- eval
 @pytest.fixture(scope="module")
 def sweep_reference(tmp_path_factory) -> tuple[pathlib.Path, float]:
-    """An uninterrupted sweep (under UMASK) and the seconds from its start of work (experiment.json
-    written, the input checked) to its end."""
-    out = tmp_path_factory.mktemp("sweep") / "reference"
-    proc = _start([*SWEEP, "--out", str(out)], umask=UMASK)
-    began = _when((out / "experiment.json").exists, proc)
-    stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 0, stdout + stderr
-    return out, time.monotonic() - began
+    """An uninterrupted sweep (under UMASK) and the seconds from the start of work (experiment.json
+    written, the input checked) to the end of a second one: the first may compile numba's kernels
+    (a fresh clone's cache is empty), the trials then run with them cached, and a window as long
+    as a cold sweep would let most kills land after the end."""
+    folder = tmp_path_factory.mktemp("sweep")
+    for name in ("reference", "warm"):
+        out = folder / name
+        proc = _start([*SWEEP, "--out", str(out)], umask=UMASK)
+        began = _when((out / "experiment.json").exists, proc)
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stdout + stderr
+    return folder / "reference", time.monotonic() - began
 
 
 @pytest.mark.slow
