@@ -20,8 +20,9 @@ and anything else runs the Python search, with the same results:
   compiled kernel");
 * the team policy: :meth:`QPolicy.compiled_kernel`, an
   :class:`~qcp_agents.q_functions.kernels.EnsembleKernel` (``MlpPolicy`` with
-  ``action_variance="gap"``, with or without a ``support_radius``, whose test walks
-  scikit-learn's own KD-tree arrays; GMR's ``GMMPolicy`` has none and runs the Python search);
+  ``action_variance="gap"``) or a :class:`~qcp_agents.q_functions.kernels.GMRKernel` (the
+  paper's GMR per action, ``GMMPolicy``), with or without a ``support_radius``, whose test walks
+  scikit-learn's own KD-tree arrays; an input row's values are cached by row for either;
 * the expansion rule: :meth:`ExpansionRule.compiled`, a
   :class:`~qcp_agents.expansion.CompiledRule` (the four rules of :mod:`qcp_agents.expansion`),
   and the roll-out evaluator.
@@ -310,28 +311,21 @@ def _input_view(params, team_view, features, j, out):
         kernel_view(params, features, j, out)
 
 
-@njit
-def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
-    """Agent ``j``'s ensemble ``Q-hat`` of ``B`` states, whose input rows are ``after`` (``B x
-    rows``: one per action for afterstates, one for states), into ``mean`` and ``var`` ``(B, A)``
-    and which actions lack data near them into ``unsupported`` ``(B, A)``: the members' outputs of
-    each row (cached by row; the batch's missing rows computed in one call), then
-    :func:`ensemble_stats`, as :meth:`QPolicy._from_members` computes them."""
-    B, n_actions = mean.shape
-    rows = after.shape[0] // B
-    outputs = n_actions // rows
-    rvals, far, rkeys, rused, rcount, params, team_view = (cache.row_values, cache.row_far, cache.row_keys,
-                                                           cache.row_used, cache.row_count, game.params, q.team_view)
-    capacity = rused.shape[0]
-    R = B * rows
-    if rcount[0] + R > capacity // 2:  # no room for the batch's rows: start again (each row is computed anew)
+@njit(inline=True)
+def _row_slots(game, q, cache, j, after):
+    """Agent ``j``'s input rows of the states' rows ``after`` (``R x F``), their slots in the row
+    cache, and which rows it lacks (their slots taken now: a repeat of a row in the batch finds
+    it); the cache starts again when the batch's rows might not fit."""
+    rkeys, rused, rcount, params, team_view = cache.row_keys, cache.row_used, cache.row_count, game.params, q.team_view
+    R = after.shape[0]
+    if rcount[0] + R > rused.shape[0] // 2:  # no room for the batch's rows: start again (each row is computed anew)
         rused[:] = False
         rcount[0] = 0
     views = np.empty((R, q.view_dim))
     slot_of = np.empty(R, dtype=np.int64)
     missing = np.empty(R, dtype=np.int64)
     n_missing = 0
-    for r in range(R):  # every row's slot, a missing row's taken now (a repeat of it in the batch finds it)
+    for r in range(R):
         _input_view(params, team_view, after[r], j, views[r])
         slot = _row_slot(rkeys, rused, j, views[r])
         if slot < 0:
@@ -343,11 +337,23 @@ def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported)
             missing[n_missing] = r
             n_missing += 1
         slot_of[r] = slot
-    if n_missing > 0:
-        fill = np.empty(n_missing, dtype=np.int64)
-        for i in range(n_missing):
-            fill[i] = slot_of[missing[i]]
-        _member_outputs(q, cache, j, views[missing[:n_missing]], fill)
+    return views, slot_of, missing[:n_missing]
+
+
+@njit
+def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
+    """Agent ``j``'s ensemble ``Q-hat`` of ``B`` states, whose input rows are ``after`` (``B x
+    rows``: one per action for afterstates, one for states), into ``mean`` and ``var`` ``(B, A)``
+    and which actions lack data near them into ``unsupported`` ``(B, A)``: the members' outputs of
+    each row (cached by row; the batch's missing rows computed in one call), then
+    :func:`ensemble_stats`, as :meth:`QPolicy._from_members` computes them."""
+    B, n_actions = mean.shape
+    rows = after.shape[0] // B
+    outputs = n_actions // rows
+    rvals, far = cache.row_values, cache.row_far
+    views, slot_of, missing = _row_slots(game, q, cache, j, after)
+    if missing.shape[0] > 0:
+        _member_outputs(q, cache, j, views[missing], slot_of[missing])
     members = np.empty((q.n_members, B, n_actions))
     for b in range(B):
         for r in range(rows):
@@ -363,28 +369,38 @@ def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported)
 @njit
 def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     """Agent ``j``'s GMR ``Q-hat`` of ``B`` states (the input rows ``after``, as
-    :func:`_ensemble_q`) into ``mean``, ``var`` and ``unsupported``, row by row as :func:`gmr_rows`
-    computes them for the team policy."""
+    :func:`_ensemble_q`) into ``mean``, ``var`` and ``unsupported``: each row's mean and variance
+    (cached by row, as the members' outputs are) as :func:`gmr_rows` computes them for the team
+    policy."""
     B, n_actions = mean.shape
     rows = after.shape[0] // B
     outputs = n_actions // rows
-    view = np.empty(q.view_dim)
+    rvals, far = cache.row_values, cache.row_far
+    views, slot_of, missing = _row_slots(game, q, cache, j, after)
+    WT, log_norm, comp_var, K, KD, q_mean = q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j]
+    P = np.empty(WT.shape[2])
+    logp = np.empty(K)
+    groups = far.shape[1]
+    scaled = np.empty(views.shape[1])
+    for m in range(missing.shape[0]):
+        view, slot = views[missing[m]], slot_of[missing[m]]
+        if not _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, False, rvals[slot, 0], rvals[slot, 1], 0, P, logp):
+            _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, True, rvals[slot, 0], rvals[slot, 1], 0, P, logp)
+        if q.support_active[j]:  # which of the row's groups (one, or one per action) lack data near it
+            for d in range(view.shape[0]):
+                scaled[d] = view[d] / q.support_scale[j, d]
+            for group in range(groups):
+                far[slot, group] = not _within_radius(
+                    q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes,
+                    q.support_low, q.support_high, j * groups + group, scaled)
     for b in range(B):
         for r in range(rows):
-            _input_view(game.params, q.team_view, after[b * rows + r], j, view)
-            if not _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, False, mean[b], var[b],
-                            r * outputs):
-                _gmr_row(q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j], view, True, mean[b], var[b],
-                         r * outputs)
-            if with_variance and q.support_active[j]:
-                groups = cache.row_far.shape[1]
-                scaled = np.empty(view.shape[0])
-                for d in range(view.shape[0]):
-                    scaled[d] = view[d] / q.support_scale[j, d]
-                for group in range(groups):
-                    unsupported[b, r + group] = not _within_radius(
-                        q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes,
-                        q.support_low, q.support_high, j * groups + group, scaled)
+            row = slot_of[b * rows + r]
+            for k in range(outputs):
+                mean[b, r * outputs + k] = rvals[row, 0, k]
+                var[b, r * outputs + k] = rvals[row, 1, k]
+            for k in range(groups):
+                unsupported[b, r + k] = far[row, k]
 
 
 def agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
@@ -1354,7 +1370,7 @@ class CompiledUCTSearch(UCTSearch):
         if q is self._q_source:
             return q
         self._q_source = q
-        n, A, F, D, E = policy.n_agents, policy.n_actions, policy.n_features, q.view_dim, q.n_members
+        n, A, F, D, E = policy.n_agents, policy.n_actions, policy.n_features, q.view_dim, q.row_width()
         shapes = (F, n, A, D, E, 1 if q.afterstate else A, 1 if q.afterstate else A)
         if self._cache is not None and self._cache_shapes == shapes:  # new networks: empty the caches
             self._cache.clear()

@@ -384,7 +384,7 @@ class QPolicy:
             WT[j, :, :, K * D:K * D + k] = wt[:, :, kd:]
             log_norm[j, :, :k], var[j, :, :k], q_mean[j] = ln, v, qm
         return GMRKernel(np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
-                         self.inputs == "afterstate", D, self.view == "team", 1, WT, log_norm, var, K, K * D, q_mean,
+                         self.inputs == "afterstate", D, self.view == "team", WT, log_norm, var, K, K * D, q_mean,
                          *self._support_arrays(D))
 
     def _export(self, qs, exported) -> EnsembleKernel | None:

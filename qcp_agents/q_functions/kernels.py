@@ -240,6 +240,11 @@ class EnsembleKernel(NamedTuple):
     support_low: np.ndarray
     support_high: np.ndarray
 
+    def row_width(self) -> int:
+        """The values a compiled search's row cache keeps of an input row, per output: each
+        member's output (their mean and variance follow from them, :func:`ensemble_stats`)."""
+        return self.n_members
+
 
 @njit
 def _row_hash(words, i):
@@ -274,23 +279,26 @@ def row_codes(bits, codes, first):
 
 
 @njit
-def _gmr_row(WT, log_norm, var, K, KD, q_mean, x, clip, out_mean, out_var, g_offset):
+def _gmr_row(WT, log_norm, var, K, KD, q_mean, x, clip, out_mean, out_var, g_offset, P, logp):
     """GMR (Eqs. 4-7) of one input row ``x`` ``(F,)`` for every action ``g`` of the packed
     per-action tables (``WT`` ``(G, F + 1, C)``: ``[x, 1] @ WT[g]`` gives the half-whitened inputs
     and the centred component means, see ``GMRQFunction._pack``) into ``out_mean[g_offset + g]``
-    and ``out_var``; every sum in index order. Returns False if a result is not finite."""
+    and ``out_var``, with ``P`` ``(C,)`` and ``logp`` ``(K,)`` as scratch; every sum in index order
+    (``P``'s columns are summed side by side, each in the order constant row, then the inputs).
+    Returns False if a result is not finite."""
     G, n_in, C = WT.shape
-    P = np.empty(C)
-    logp = np.empty(K)
+    din = KD // K
     for g in range(G):
+        W = WT[g]
         for c in range(C):
-            s = WT[g, n_in - 1, c]  # the constant row first, then the inputs in order
-            for i in range(n_in - 1):
-                s += x[i] * WT[g, i, c]
-            if clip:
-                s = min(max(s, -1e150), 1e150)
-            P[c] = s
-        din = KD // K
+            P[c] = W[n_in - 1, c]
+        for i in range(n_in - 1):
+            xi = x[i]
+            for c in range(C):
+                P[c] += xi * W[i, c]
+        if clip:
+            for c in range(C):
+                P[c] = min(max(P[c], -1e150), 1e150)
         top = -np.inf
         for k in range(K):
             h = 0.0
@@ -329,9 +337,11 @@ def gmr_rows(WT, log_norm, var, K, KD, q_mean, xs, mean, variance):
     (a row whose result overflows is computed again with its inputs' products clipped, as
     ``GMRQFunction._predict`` retries): each row on its own, so its values do not depend on the
     batch it came in (the team policy and the compiled search compute the same bits)."""
+    P = np.empty(WT.shape[2])
+    logp = np.empty(K)
     for b in range(xs.shape[0]):
-        if not _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], False, mean[b], variance[b], 0):
-            _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], True, mean[b], variance[b], 0)
+        if not _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], False, mean[b], variance[b], 0, P, logp):
+            _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], True, mean[b], variance[b], 0, P, logp)
 
 
 class GMRKernel(NamedTuple):
@@ -345,7 +355,6 @@ class GMRKernel(NamedTuple):
     afterstate: bool
     view_dim: int
     team_view: bool  #: the inputs are the team features (``view="team"``), not the game's agent view
-    n_members: int  #: 1 (the caches' shapes)
     WT: np.ndarray  #: (n, G, D + 1, C)
     log_norm: np.ndarray  #: (n, G, K)
     var: np.ndarray  #: (n, G, K)
@@ -361,6 +370,11 @@ class GMRKernel(NamedTuple):
     support_nodes: np.ndarray
     support_low: np.ndarray
     support_high: np.ndarray
+
+    def row_width(self) -> int:
+        """The values a compiled search's row cache keeps of an input row, per output: its mean
+        and its variance."""
+        return 2
 
 
 @njit
