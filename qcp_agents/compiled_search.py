@@ -51,12 +51,62 @@ from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
 from qcp_envs.kernels import kernel_features, kernel_step, kernel_view, njit
 
 try:  # pragma: no cover - exercised where numba is (or is not) installed
+    from numba.core import types as _types
+    from numba.experimental import structref as _structref
     from numba.extending import overload as _overload
 except ImportError:  # pragma: no cover
     _overload = None
 #: slots of the compiled search's caches of Q-hat, by state and by input row, kept between
 #: searches until a refit (each is emptied when half full)
 CACHE_SIZE = 1 << 15
+
+
+# ---------------------------------------------------------------------------------------- by reference
+def by_reference(value):
+    """``value`` (a :class:`Tree` or a :class:`Cache`) as the compiled search takes it: a numba
+    structref of the same arrays, under the same field names. numba passes a named tuple by value,
+    each of its arrays a separate argument with its own reference count at every call that is not
+    inlined, which made the compile grow with (fields x call sites); a structref is one pointer.
+    The Python side keeps reading the named tuple (an attribute of a structref read from Python is
+    a compiled call). Without numba, ``value`` itself."""
+    return value if _overload is None else _struct_of(value)
+
+
+def _as_struct(value):
+    """Compiled only (:func:`by_reference`)."""
+    raise NotImplementedError
+
+
+if _overload is not None:  # pragma: no branch
+    @_structref.register
+    class TreeStruct(_types.StructRef):
+        """The numba type of a :class:`Tree` by reference."""
+
+    @_structref.register
+    class CacheStruct(_types.StructRef):
+        """The numba type of a :class:`Cache` by reference."""
+
+    class ByReference(_structref.StructRefProxy):
+        """A struct of :func:`by_reference` in Python: handed to the compiled search, never read."""
+
+    for _struct in (TreeStruct, CacheStruct):
+        _structref.define_boxing(_struct, ByReference)
+
+    @_overload(_as_struct)
+    def _as_struct_impl(value):
+        struct = {Tree: TreeStruct, Cache: CacheStruct}.get(getattr(value, "instance_class", None))
+        if struct is None:
+            return None
+        code = ("def impl(value):\n    out = new(struct)\n"
+                + "".join(f"    out.{name} = value.{name}\n" for name in value.fields) + "    return out\n")
+        scope = {"new": _structref.new, "struct": struct(list(zip(value.fields, value.types)))}
+        exec(code, scope)  # one assignment a field: a structref's fields are set by name
+        return scope["impl"]
+
+
+@njit
+def _struct_of(value):
+    return _as_struct(value)
 
 
 # ---------------------------------------------------------------------------------------- game
@@ -798,15 +848,15 @@ def _count_successor(tree, t, node, key):
 @njit
 def _joint_rows(tree, nodes, agents, actions):
     """The joint actions of a batch: each node's teammates greedy, the searching agent's as given."""
-    greedy = tree.greedy
+    greedy, tree_states = tree.greedy, tree.states
     n_agents = greedy.shape[2]
     joint = np.empty((nodes.shape[0], n_agents), dtype=np.int64)
-    states = np.empty((nodes.shape[0], tree.states.shape[2]))
+    states = np.empty((nodes.shape[0], tree_states.shape[2]))
     for i in range(nodes.shape[0]):
         t, node = nodes[i, 0], nodes[i, 1]
         joint[i] = greedy[t, node]
         joint[i, agents[t]] = actions[i]
-        states[i] = tree.states[t, node]
+        states[i] = tree_states[t, node]
     return states, joint
 
 
@@ -818,6 +868,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     game = tree.game
     cur = tree.current
     adm, n_adm, prior, greedy, counts, sums, expanded = tree.admissible, tree.n_admissible, tree.prior, tree.greedy, tree.counts, tree.sums, tree.expanded
+    tree_states, tree_features, depth, visits, expansions = tree.states, tree.features, tree.depth, tree.visits, tree.expansions
     means, variances = cache.means, cache.variances
     n_actions = prior.shape[2]
     gamma = settings.gamma
@@ -825,9 +876,9 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     generated = np.empty((n_expand, n_actions), dtype=np.int64)
     n_generated = np.empty(n_expand, dtype=np.int64)
     variance = np.empty((n_expand, n_actions))  # the searching agent's, kept: a later lookup may empty the cache
-    node_features = np.empty((n_expand, tree.features.shape[2]))
+    node_features = np.empty((n_expand, tree_features.shape[2]))
     for i in range(n_expand):
-        node_features[i] = tree.features[expand[i], cur[expand[i]]]
+        node_features[i] = tree_features[expand[i], cur[expand[i]]]
     slots = np.empty(n_expand, dtype=np.int64)
     batch = _q_batch(cache)
     for lo in range(0, n_expand, batch):  # Q-hat of every node first, as the Python search asks it in one batch
@@ -888,7 +939,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             k += 1
     for i in range(n_horizon):
         t = horizon[i]
-        value_states[n_alive + i] = tree.states[t, cur[t]]
+        value_states[n_alive + i] = tree_states[t, cur[t]]
         value_agents[n_alive + i] = agents[t]
         value_owners[n_alive + i] = t
     values, steps = _rollouts(tree, q, cache, rng, value_states, value_agents, value_owners, settings)
@@ -906,13 +957,13 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         t = expand[i]
         node = cur[t]
         tree_steps[t] += n_generated[i]
-        tree.expansions[t] += 1  # expansions
+        expansions[t] += 1
         for g in range(n_generated[i]):
             a = generated[i, g]
             _keys(game, nxt_feats[r], key)
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], tree.depth[t, node] + 1)
-            tree.visits[t, child] = 1
+            child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], depth[t, node] + 1)
+            visits[t, child] = 1
             _add_child(tree, t, node, a, child)
             counts[t, node, a] = 1.0
             sums[t, node, a] = returns[r]
@@ -941,14 +992,15 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
     key = np.empty(tree.keys.shape[2], dtype=np.int64)
     children = np.empty(n_going, dtype=np.int64)
     _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, n_going)
+    tree_steps, depth = tree.simulator_steps, tree.depth
     for i in range(n_going):
         t, node = at[i, 0], at[i, 1]
-        tree.simulator_steps[t] += 1
+        tree_steps[t] += 1
         _keys(game, nxt_feats[i], key)
         child = _find_outcome(tree, t, node, actions[i], key)
         if child < 0:
             _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[i], nxt_feats[i], key, reward[i], success[i], tree.depth[t, node] + 1)
+            child = _new_node(tree, t, nxt[i], nxt_feats[i], key, reward[i], success[i], depth[t, node] + 1)
             _add_child(tree, t, node, actions[i], child)
         children[i] = child
     return children
@@ -1349,6 +1401,7 @@ class CompiledUCTSearch(UCTSearch):
         self._custom_evaluator = evaluator is not None
         self._visited = None  # the visited-state set the compiled searches fill, one at a time
         self._tree = self._tree_shape = None  # the trees, reused by the searches
+        self._tree_ref = None  # the same trees by reference, as _run takes them (by_reference)
         self._types: dict = {}  # argument name -> (the argument, its numba type): see _call
         self._entries: dict = {}  # the ids of a function and its argument types -> its compiled entry point
         self._game = game_of(model) if evaluator is None else None
@@ -1423,12 +1476,13 @@ class CompiledUCTSearch(UCTSearch):
         if self._tree is None or self._tree_shape != shape or self._tree.visited is not self._visited:
             # kept for the next searches (under the lock), emptied by the search: allocated and typed once
             self._tree = Tree.empty(self._game, T, N, S, policy.n_features, A, n, self._visited)
+            self._tree_ref = by_reference(self._tree)
             self._tree_shape = shape
         tree = self._tree
         settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
-        args = (tree, q, self._cache, rng, rule, settings, agents, root_state, self.config.samples == "tree")
+        args = (self._tree_ref, q, self._cache, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
         edges = self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None, None))
         return [self._result(tree, t, edges) for t in range(T)]

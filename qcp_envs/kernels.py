@@ -186,8 +186,11 @@ def _kernels_in(numba_type, out: set) -> None:
     cls = getattr(numba_type, "instance_class", None)
     if cls in _GAME_KERNELS:
         out.add(cls)
-    for inner in getattr(numba_type, "types", ()):
-        _kernels_in(inner, out)
+    inner = getattr(numba_type, "types", None)
+    if inner is None:  # a structref (the compiled search's trees): its fields
+        inner = getattr(numba_type, "field_dict", {}).values()
+    for t in inner:
+        _kernels_in(t, out)
 
 
 def _kernel_stamps(classes) -> tuple:
