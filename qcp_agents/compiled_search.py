@@ -1406,7 +1406,7 @@ class CompiledUCTSearch(UCTSearch):
         self._entries: dict = {}  # the ids of a function and its argument types -> its compiled entry point
         self._game = game_of(model) if evaluator is None else None
         self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
-        self._cache = None
+        self._cache = self._cache_ref = None  # the caches, and the same by reference (by_reference)
         self._cache_shapes = None
         self._lock = threading.Lock()  # the cache is shared by the calls: one at a time writes it
 
@@ -1430,6 +1430,7 @@ class CompiledUCTSearch(UCTSearch):
         else:
             self._cache_shapes = shapes
             self._cache = Cache.empty(*shapes)
+            self._cache_ref = by_reference(self._cache)
         return q
 
     def compiles(self, policy, iteration: int = 1) -> bool:
@@ -1482,7 +1483,7 @@ class CompiledUCTSearch(UCTSearch):
         settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
-        args = (self._tree_ref, q, self._cache, rng, rule, settings, agents, root_state, self.config.samples == "tree")
+        args = (self._tree_ref, q, self._cache_ref, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
         edges = self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None, None))
         return [self._result(tree, t, edges) for t in range(T)]

@@ -123,7 +123,7 @@ def test_the_compiled_support_test_is_the_kd_trees(game, inputs):
     far = agent.game.features(agent.game.sample_initial_states(np.random.default_rng(9), 20))
     features = np.concatenate([near, far])
     _, expected = policy.all_q_values(features)
-    got = np.stack([search._cache.variances[_team_q(search._game, q, search._cache, np.ascontiguousarray(f), True)]
+    got = np.stack([search._cache.variances[_team_q(search._game, q, search._cache_ref, np.ascontiguousarray(f), True)]
                     for f in features])
     np.testing.assert_array_equal(np.isinf(got), np.isinf(expected))
     assert np.isinf(expected).any() and not np.isinf(expected).all()  # the test decides something here
