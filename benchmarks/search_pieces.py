@@ -37,7 +37,8 @@ def main(argv=None) -> None:
     search, policy, game_model = agent._search, agent.policy, agent.game
     initial = game_model.sample_initial_states(np.random.default_rng(1), 30)
     time_ours(search, policy, initial[:2], agent.iteration + 1)  # loads the compiled search, fills its caches
-    q, cache, game = search._policy_kernel(policy), search._cache, search._game
+    search._policy_kernel(policy)
+    q, cache, game = search._q_ref, search._cache_ref, search._game  # by reference, as the search takes them
     rng = np.random.default_rng(2)
     walk, s = [], np.ascontiguousarray(initial, dtype=np.float64)
     for _ in range(8):

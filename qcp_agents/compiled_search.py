@@ -63,7 +63,7 @@ CACHE_SIZE = 1 << 15
 
 # ---------------------------------------------------------------------------------------- by reference
 def by_reference(value):
-    """``value`` (a :class:`Tree` or a :class:`Cache`) as the compiled search takes it: a numba
+    """``value`` (a :class:`Tree`, a :class:`Cache` or a policy's kernel) as the compiled search takes it: a numba
     structref of the same arrays, under the same field names. numba passes a named tuple by value,
     each of its arrays a separate argument with its own reference count at every call that is not
     inlined, which made the compile grow with (fields x call sites); a structref is one pointer.
@@ -86,15 +86,24 @@ if _overload is not None:  # pragma: no branch
     class CacheStruct(_types.StructRef):
         """The numba type of a :class:`Cache` by reference."""
 
+    @_structref.register
+    class EnsembleStruct(_types.StructRef):
+        """The numba type of an :class:`~qcp_agents.q_functions.kernels.EnsembleKernel` by reference."""
+
+    @_structref.register
+    class GMRStruct(_types.StructRef):
+        """The numba type of a :class:`~qcp_agents.q_functions.kernels.GMRKernel` by reference."""
+
     class ByReference(_structref.StructRefProxy):
         """A struct of :func:`by_reference` in Python: handed to the compiled search, never read."""
 
-    for _struct in (TreeStruct, CacheStruct):
+    for _struct in (TreeStruct, CacheStruct, EnsembleStruct, GMRStruct):
         _structref.define_boxing(_struct, ByReference)
 
     @_overload(_as_struct)
     def _as_struct_impl(value):
-        struct = {Tree: TreeStruct, Cache: CacheStruct}.get(getattr(value, "instance_class", None))
+        struct = {Tree: TreeStruct, Cache: CacheStruct, EnsembleKernel: EnsembleStruct,
+                  GMRKernel: GMRStruct}.get(getattr(value, "instance_class", None))
         if struct is None:
             return None
         code = ("def impl(value):\n    out = new(struct)\n"
@@ -342,13 +351,15 @@ def _member_outputs(q, cache, agent, views, slots):
     if q.support_active[agent]:  # support_radius: which of the row's groups (one, or one per action) lack data near it
         groups = far.shape[1]
         scaled = np.empty(D)
+        radius, scale, meta, points, order, nodes, low, high = (q.support_radius, q.support_scale, q.support_meta,
+                                                                 q.support_points, q.support_order, q.support_nodes,
+                                                                 q.support_low, q.support_high)
         for m in range(M):
             for d in range(D):
-                scaled[d] = views[m, d] / q.support_scale[agent, d]
+                scaled[d] = views[m, d] / scale[agent, d]
             for group in range(groups):
-                far[slots[m], group] = not _within_radius(q.support_radius, q.support_meta, q.support_points,
-                                                          q.support_order, q.support_nodes, q.support_low,
-                                                          q.support_high, agent * groups + group, scaled)
+                far[slots[m], group] = not _within_radius(radius, meta, points, order, nodes, low, high,
+                                                          agent * groups + group, scaled)
 
 
 @njit
@@ -404,11 +415,12 @@ def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported)
     views, slot_of, missing = _row_slots(game, q, cache, j, after)
     if missing.shape[0] > 0:
         _member_outputs(q, cache, j, views[missing], slot_of[missing])
-    members = np.empty((q.n_members, B, n_actions))
+    E = q.n_members
+    members = np.empty((E, B, n_actions))
     for b in range(B):
         for r in range(rows):
             row = slot_of[b * rows + r]
-            for e in range(q.n_members):
+            for e in range(E):
                 for k in range(outputs):
                     members[e, b, r * outputs + k] = rvals[row, e, k]
             for k in range(far.shape[1]):
@@ -432,17 +444,20 @@ def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     logp = np.empty(K)
     groups = far.shape[1]
     scaled = np.empty(views.shape[1])
+    supported = q.support_active[j]
+    radius, scale, meta, points, order, nodes, low, high = (q.support_radius, q.support_scale, q.support_meta,
+                                                             q.support_points, q.support_order, q.support_nodes,
+                                                             q.support_low, q.support_high)
     for m in range(missing.shape[0]):
         view, slot = views[missing[m]], slot_of[missing[m]]
         if not _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, False, rvals[slot, 0], rvals[slot, 1], 0, P, logp):
             _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, True, rvals[slot, 0], rvals[slot, 1], 0, P, logp)
-        if q.support_active[j]:  # which of the row's groups (one, or one per action) lack data near it
+        if supported:  # which of the row's groups (one, or one per action) lack data near it
             for d in range(view.shape[0]):
-                scaled[d] = view[d] / q.support_scale[j, d]
+                scaled[d] = view[d] / scale[j, d]
             for group in range(groups):
-                far[slot, group] = not _within_radius(
-                    q.support_radius, q.support_meta, q.support_points, q.support_order, q.support_nodes,
-                    q.support_low, q.support_high, j * groups + group, scaled)
+                far[slot, group] = not _within_radius(radius, meta, points, order, nodes, low, high,
+                                                      j * groups + group, scaled)
     for b in range(B):
         for r in range(rows):
             row = slot_of[b * rows + r]
@@ -463,7 +478,8 @@ def agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
 if _overload is not None:  # pragma: no branch
     @_overload(agent_q)
     def _agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
-        impl = {GMRKernel: _gmr_q, EnsembleKernel: _ensemble_q}.get(getattr(q, "instance_class", None))
+        kind = type(q) if isinstance(q, _types.StructRef) else getattr(q, "instance_class", None)
+        impl = {GMRStruct: _gmr_q, GMRKernel: _gmr_q, EnsembleStruct: _ensemble_q, EnsembleKernel: _ensemble_q}.get(kind)
         # its Python function, compiled as this overload and called (once an agent and batch of
         # states, not once a state): inlined, numba compiles it for its types, then again inlined
         return None if impl is None else getattr(impl, "py_func", impl)
@@ -1406,6 +1422,7 @@ class CompiledUCTSearch(UCTSearch):
         self._entries: dict = {}  # the ids of a function and its argument types -> its compiled entry point
         self._game = game_of(model) if evaluator is None else None
         self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
+        self._q_ref = None  # the same by reference, as _run takes it (by_reference)
         self._cache = self._cache_ref = None  # the caches, and the same by reference (by_reference)
         self._cache_shapes = None
         self._lock = threading.Lock()  # the cache is shared by the calls: one at a time writes it
@@ -1423,6 +1440,7 @@ class CompiledUCTSearch(UCTSearch):
         if q is self._q_source:
             return q
         self._q_source = q
+        self._q_ref = by_reference(q)
         n, A, F, D, E = policy.n_agents, policy.n_actions, policy.n_features, q.view_dim, q.row_width()
         shapes = (F, n, A, D, E, 1 if q.afterstate else A, 1 if q.afterstate else A)
         if self._cache is not None and self._cache_shapes == shapes:  # new networks: empty the caches
@@ -1483,7 +1501,7 @@ class CompiledUCTSearch(UCTSearch):
         settings = Settings(float(cfg.n_simulations), float(cfg.horizon), float(cfg.n_rollouts),
                             float(cfg.rollout_length), float(cfg.exploration), float(cfg.gamma), float(cfg.epsilon),
                             cfg.rollout_tail == "value")
-        args = (self._tree_ref, q, self._cache_ref, rng, rule, settings, agents, root_state, self.config.samples == "tree")
+        args = (self._tree_ref, self._q_ref, self._cache_ref, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
         edges = self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None, None))
         return [self._result(tree, t, edges) for t in range(T)]

@@ -118,12 +118,13 @@ def test_the_compiled_support_test_is_the_kd_trees(game, inputs):
     agent = _trained("qcp", game, policy_kwargs={"support_radius": 0.3}, learning={"samples": "tree"})
     policy, search = agent.policy, agent._search
     assert policy.inputs == inputs and search.compiles(policy, agent.iteration + 1)
-    q = search._policy_kernel(policy)
+    search._policy_kernel(policy)  # the kernel and its caches, by reference as the search takes them
+    q, cache = search._q_ref, search._cache_ref
     near = agent.datasets[0].features[::7]
     far = agent.game.features(agent.game.sample_initial_states(np.random.default_rng(9), 20))
     features = np.concatenate([near, far])
     _, expected = policy.all_q_values(features)
-    got = np.stack([search._cache.variances[_team_q(search._game, q, search._cache_ref, np.ascontiguousarray(f), True)]
+    got = np.stack([search._cache.variances[_team_q(search._game, q, cache, np.ascontiguousarray(f), True)]
                     for f in features])
     np.testing.assert_array_equal(np.isinf(got), np.isinf(expected))
     assert np.isinf(expected).any() and not np.isinf(expected).all()  # the test decides something here
