@@ -27,7 +27,9 @@ and anything else runs the Python search, with the same results:
   :class:`~qcp_agents.expansion.CompiledRule` (the four rules of :mod:`qcp_agents.expansion`),
   and the roll-out evaluator.
 
-The trees are a :class:`Tree` of named arrays, the caches of Q-hat a :class:`Cache`.
+The trees are a :class:`Tree` of named arrays, the caches of Q-hat a :class:`Cache`; the compiled
+code takes them, and the policy's kernel, by reference (:func:`by_reference`: numba structrefs of
+the same arrays under the same names), which the Python side keeps reading as named tuples.
 
 numba caches the compiled search on disk (``__pycache__``), one index per game kernel, keyed by
 this file's time stamp and the kernel's source files (:mod:`qcp_envs.kernels`); after editing
@@ -63,12 +65,12 @@ CACHE_SIZE = 1 << 15
 
 # ---------------------------------------------------------------------------------------- by reference
 def by_reference(value):
-    """``value`` (a :class:`Tree`, a :class:`Cache` or a policy's kernel) as the compiled search takes it: a numba
-    structref of the same arrays, under the same field names. numba passes a named tuple by value,
-    each of its arrays a separate argument with its own reference count at every call that is not
-    inlined, which made the compile grow with (fields x call sites); a structref is one pointer.
-    The Python side keeps reading the named tuple (an attribute of a structref read from Python is
-    a compiled call). Without numba, ``value`` itself."""
+    """``value`` (a :class:`Tree`, a :class:`Cache` or a policy's kernel) as the compiled search
+    takes it: a numba structref of the same arrays, under the same field names. numba passes a
+    named tuple by value, each of its arrays a separate argument with its own reference count at
+    every call that is not inlined, which made the compile grow with (fields x call sites); a
+    structref is one pointer. The Python side keeps reading the named tuple (an attribute of a
+    structref read from Python is a compiled call). Without numba, ``value`` itself."""
     return value if _overload is None else _struct_of(value)
 
 
@@ -265,8 +267,7 @@ def _within_radius(radius, meta, points, order, nodes, low, high, tree, x):
     :meth:`CompiledUCTSearch._support_arrays`), whose distances it computes as the tree computes
     them, so ``not within`` is exactly ``tree.query(x)[0] > r``. A box is skipped only when it is
     clearly farther than ``r``; every point is then checked exactly. It takes the policy kernel's
-    ``support_*`` arrays, not the kernel: a call that takes a struct of arrays pays a reference
-    count for each of them, twice."""
+    ``support_*`` arrays, not the kernel, so that either kernel's search calls the same code."""
     if meta[tree, 2] == 0:  # no data for this group: nothing supports it
         return False
     first = meta[tree, 1]
@@ -329,8 +330,7 @@ def _row_slot(rkeys, rused, agent, view):
 def _member_outputs(q, cache, agent, views, slots):
     """Fill the free slots ``slots`` of the row cache (:func:`_row_slot`) with agent ``agent``'s
     members' outputs (target units) for the input rows ``views`` ``(M, D)``, and with which of each
-    row's groups lack data near it (``support_radius``): one call for a batch's missing rows (a call
-    that takes the kernels' structs pays a reference count for each of their arrays). A game's
+    row's groups lack data near it (``support_radius``): one call for a batch's missing rows. A game's
     views repeat across states (CoopNav-3's offsets to the targets take 49 values), and a row's
     outputs do not depend on the batch it is computed in (:func:`mlp_members` is row by row)."""
     weights, biases, n_members, s_mean, s_std, q_mean, q_std = q.weights, q.biases, q.n_members, q.s_mean, q.s_std, q.q_mean, q.q_std
@@ -478,8 +478,10 @@ def agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
 if _overload is not None:  # pragma: no branch
     @_overload(agent_q)
     def _agent_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
+        # the kernel by reference (as the search takes it) or its named tuple
         kind = type(q) if isinstance(q, _types.StructRef) else getattr(q, "instance_class", None)
-        impl = {GMRStruct: _gmr_q, GMRKernel: _gmr_q, EnsembleStruct: _ensemble_q, EnsembleKernel: _ensemble_q}.get(kind)
+        impl = {GMRStruct: _gmr_q, GMRKernel: _gmr_q, EnsembleStruct: _ensemble_q,
+                EnsembleKernel: _ensemble_q}.get(kind)
         # its Python function, compiled as this overload and called (once an agent and batch of
         # states, not once a state): inlined, numba compiles it for its types, then again inlined
         return None if impl is None else getattr(impl, "py_func", impl)
@@ -522,10 +524,9 @@ def _team_q_rows(game, q, cache, features, lo, hi, with_variance, slots):
     """The cache slots holding every agent's ``Q-hat(s, .)`` mean and variance at the states
     ``features[lo:hi]`` (at most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the
     next call: looked up in order, the missing states then computed together
-    (:func:`_fill_team_q`), as :meth:`QPolicy._predict_team` computes them. One call a batch: a
-    call (or an inlined function) that takes the kernels' structs pays a reference count for each
-    of their arrays, which cost more than a hand-over state's lookup. A state's values do not
-    depend on the batch, nor on the caches' contents."""
+    (:func:`_fill_team_q`), as :meth:`QPolicy._predict_team` computes them. One call a batch (a
+    call's own work cost more than a hand-over state's lookup). A state's values do not depend on
+    the batch, nor on the caches' contents."""
     keys, used, has_var, count, resolution = cache.keys, cache.used, cache.has_variance, cache.count, game.resolution
     capacity = used.shape[0]
     if count[0] + (hi - lo) > capacity // 2:  # no room for the batch: start again, as the policy's cache does
@@ -1251,7 +1252,9 @@ def _all_edges(tree, whole_tree):
 # ---------------------------------------------------------------------------------------- Python side
 class Tree(NamedTuple):
     """The trees of a team search, one per searching agent ``t``, as arrays over nodes (``N`` per
-    tree, preallocated): per node, and per node and action ``(T, N, A)``."""
+    tree, preallocated): per node, and per node and action ``(T, N, A)``. The search takes them
+    by reference (:func:`by_reference` of the same arrays, made once an allocation); Python reads
+    the results here."""
 
     states: np.ndarray  #: (T, N, S)
     features: np.ndarray  #: (T, N, F)
@@ -1341,7 +1344,8 @@ def _one(items: list):
 class Cache(NamedTuple):
     """The compiled search's caches of Q-hat, kept between searches until a refit: by state (every
     agent's mean and variance) and by input row (an agent's members' outputs, and which of the
-    row's groups lack data near it); open addressing, each emptied when half full."""
+    row's groups lack data near it); open addressing, each emptied when half full. The search
+    takes them by reference (:func:`by_reference`, made once an allocation)."""
 
     keys: np.ndarray  #: (CACHE_SIZE, F)
     used: np.ndarray
