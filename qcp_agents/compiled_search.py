@@ -1350,6 +1350,7 @@ class CompiledUCTSearch(UCTSearch):
         self._visited = None  # the visited-state set the compiled searches fill, one at a time
         self._tree = self._tree_shape = None  # the trees, reused by the searches
         self._types: dict = {}  # argument name -> (the argument, its numba type): see _call
+        self._array_types: dict = {}  # an array's dtype, dimensions and flags -> its numba type
         self._entries: dict = {}  # the ids of a function and its argument types -> its compiled entry point
         self._game = game_of(model) if evaluator is None else None
         self._q_source = None  # the policy's exported kernel the cached Q-hat values came from
@@ -1430,7 +1431,7 @@ class CompiledUCTSearch(UCTSearch):
                             cfg.rollout_tail == "value")
         args = (tree, q, self._cache, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
-        edges = self._call(_run, args, ("tree", "q", "cache", "rule", "settings", None, None, None, None))
+        edges = self._call(_run, args, ("tree", "q", "cache", "rng", "rule", "settings", None, None, None))
         return [self._result(tree, t, edges) for t in range(T)]
 
     def _call(self, function, args, held):
@@ -1444,7 +1445,16 @@ class CompiledUCTSearch(UCTSearch):
         types = []
         for arg, name in zip(args, held):
             if name is None:
-                types.append(function.typeof_pyval(arg))
+                if type(arg) is np.ndarray:  # numba types an array by these alone; typeof_pyval costs ~10 us
+                    flags = arg.flags
+                    name = (arg.dtype, arg.ndim, flags.c_contiguous, flags.f_contiguous, flags.writeable,
+                            flags.aligned)
+                    known = self._array_types.get(name)
+                    if known is None:
+                        known = self._array_types[name] = function.typeof_pyval(arg)
+                    types.append(known)
+                else:
+                    types.append(function.typeof_pyval(arg))
                 continue
             known = self._types.get(name)
             if known is None or not _same_object(known[0], arg):
@@ -1489,7 +1499,8 @@ class CompiledUCTSearch(UCTSearch):
         root_values = (1.0 * prior + tree.sums[t, 0]) / np.maximum(1.0 + counts, 1e-12)
         summary = RootSummary(tree.admissible[t, 0, :n_adm].copy(), prior, counts, root_values, tree.greedy[t, 0].copy())
         n_succ = int(tree.n_successors[t])
-        keys = [row.tobytes() for row in tree.successor_keys[t, :n_succ]]
+        raw, width = tree.successor_keys[t, :n_succ].tobytes(), 8 * tree.successor_keys.shape[2]
+        keys = [raw[i:i + width] for i in range(0, len(raw), width)]
         return SearchResult(pv, samples, n_succ, keys, int(tree.simulator_steps[t]), int(tree.expansions[t]),
                             int(best[t]), summary, tree.visited.keys_of(t))
 
