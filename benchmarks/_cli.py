@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
-from typing import Callable
+from typing import Callable, Iterator
 
 
 def run_in_tree(tree: str, code: str, args: dict, timeout: float, env: dict | None = None) -> dict:
@@ -28,6 +29,23 @@ def run_in_tree(tree: str, code: str, args: dict, timeout: float, env: dict | No
     if not os.path.realpath(result["file"]).startswith(os.path.realpath(tree)):
         raise RuntimeError(f"the child in {tree} imported {result['file']}, not that tree's package")
     return result
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """BLAS and torch on one thread for the block: the compiled kernels run on one core, so their
+    Python and library peers get one too (on a shared 2-core machine a second BLAS thread also
+    competes with the other processes, which makes the peer's times swing)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def bench_main(doc: str, run: Callable[[bool], list], print_table: Callable[[list], None], argv=None,

@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from benchmarks._cli import run_in_tree
+from benchmarks._cli import one_thread, run_in_tree
 
 GAME = "coopnav"
 
@@ -65,37 +65,31 @@ print("RESULT " + json.dumps({"seconds": seconds, "cpu_seconds": cpu, "file": __
 def matmul_rows(quick: bool) -> list[dict]:
     """GFLOP/s of one-thread fp32 batched matmuls, torch and numpy, median of repeats."""
     import torch
-    from threadpoolctl import threadpool_limits
 
     sizes = [(15, 128, 32, 32, "a refit's hidden layer: 15 members x 128 rows, 32 -> 32"),
              (1, 29, 32, 32, "one member's distinct inputs: 29 rows, 32 -> 32"),
              (1, 512, 512, 512, "512 x 512 x 512 (the peak)")]
     rows = []
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with threadpool_limits(limits=1):
-            for b, n, k, m, what in sizes:
-                rng = np.random.default_rng(0)
-                a = rng.standard_normal((b, n, k), dtype=np.float32)
-                w = rng.standard_normal((b, k, m), dtype=np.float32)
-                out = np.empty((b, n, m), dtype=np.float32)
-                ta, tw, tout = torch.from_numpy(a), torch.from_numpy(w), torch.from_numpy(out)
-                flops = 2.0 * b * n * k * m
-                reps = max(3, int((2e6 if quick else 2e7) / flops))
-                for lib, f in (("torch", lambda: torch.bmm(ta, tw, out=tout)),
-                               ("numpy", lambda: np.matmul(a, w, out=out))):
-                    f()
-                    times = []
-                    for _ in range(5 if quick else 9):
-                        start = time.perf_counter()
-                        for _ in range(reps):
-                            f()
-                        times.append((time.perf_counter() - start) / reps)
-                    rows.append({"bench": "matmul", "lib": lib, "shape": f"{b}x({n}x{k} @ {k}x{m})", "what": what,
-                                 "gflop_per_s": flops / float(np.median(times)) / 1e9})
-    finally:
-        torch.set_num_threads(old)
+    with one_thread():
+        for b, n, k, m, what in sizes:
+            rng = np.random.default_rng(0)
+            a = rng.standard_normal((b, n, k), dtype=np.float32)
+            w = rng.standard_normal((b, k, m), dtype=np.float32)
+            out = np.empty((b, n, m), dtype=np.float32)
+            ta, tw, tout = torch.from_numpy(a), torch.from_numpy(w), torch.from_numpy(out)
+            flops = 2.0 * b * n * k * m
+            reps = max(3, int((2e6 if quick else 2e7) / flops))
+            for lib, f in (("torch", lambda: torch.bmm(ta, tw, out=tout)),
+                           ("numpy", lambda: np.matmul(a, w, out=out))):
+                f()
+                times = []
+                for _ in range(5 if quick else 9):
+                    start = time.perf_counter()
+                    for _ in range(reps):
+                        f()
+                    times.append((time.perf_counter() - start) / reps)
+                rows.append({"bench": "matmul", "lib": lib, "shape": f"{b}x({n}x{k} @ {k}x{m})", "what": what,
+                             "gflop_per_s": flops / float(np.median(times)) / 1e9})
     return rows
 
 

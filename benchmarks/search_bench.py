@@ -8,7 +8,9 @@
    Q-hat cache (as after the refit of every team step), by the compiled search the planners use
    (:mod:`qcp_agents.compiled_search`) and by the Python reference (:class:`~qcp_agents.uct.UCTSearch`,
    the search of the run of record before it: ``speedup`` is the ratio of the two, same run, same
-   states, same results). Beside them, on the same machine in the same run:
+   states, same results, each on one thread: the compiled search runs on one core, and the
+   reference's numpy would otherwise take a second BLAS thread). Beside them, on the same machine
+   in the same run:
 
    * OpenSpiel's C++ ``MCTSBot`` and its pure-Python ``MCTSBot`` on tic-tac-toe (the game in C++,
      3 random roll-outs per leaf, C = 0.7, the same simulations): the floor of a game's cost per
@@ -37,7 +39,7 @@ import gymnasium as gym
 import numpy as np
 
 import qcp_envs  # noqa: F401  (registers the games)
-from benchmarks._cli import bench_main
+from benchmarks._cli import bench_main, one_thread
 
 GAME = "qcp/CoopNav-3-v0"
 
@@ -152,6 +154,13 @@ def time_tic_tac_toe(n_simulations: int, n_states: int) -> dict[str, dict]:
 
 
 def search_rows(quick: bool) -> list[dict]:
+    """The search rows (1. above), every search and peer on one BLAS and torch thread, as the
+    compiled search runs."""
+    with one_thread():
+        return _search_rows(quick)
+
+
+def _search_rows(quick: bool) -> list[dict]:
     from baselines import make_agent
     from qcp_agents.uct import UCTSearch
 
