@@ -312,7 +312,8 @@ def _gmr_row(WT, log_norm, var, K, KD, q_mean, x, clip, out_mean, out_var, g_off
         spread = 0.0
         variance = 0.0
         for k in range(K):
-            beta = math.exp(logp[k] - top)
+            d = logp[k] - top
+            beta = math.exp(d) if d > -750.0 else 0.0  # exp is 0.0 there too; its underflow path is slow
             m = P[KD + k]
             total += beta
             mean += beta * m
