@@ -10,6 +10,7 @@ import json
 import os
 import pathlib
 import random
+import shutil
 import signal
 import stat
 import subprocess
@@ -89,14 +90,19 @@ def _kill_group(proc: subprocess.Popen) -> bool:
     return alive
 
 
-def _kill_at_random(args: list[str], started, window: float, rng: random.Random) -> tuple[float, bool]:
+def _kill_at_random(args: list[str], started, window: float, rng: random.Random) -> tuple[float, bool, float]:
     """Start ``args``, wait until ``started()`` (the work begins), SIGKILL the process group a
-    random time into ``window`` seconds; returns (delay, whether it was still running)."""
+    random time into ``window`` seconds; returns (delay, whether it was still running, the
+    seconds it ran for if it ended first)."""
     proc = _start(args)
-    _when(started, proc)
+    began = _when(started, proc)
     delay = rng.uniform(0, window)
-    time.sleep(delay)
-    return delay, _kill_group(proc)
+    try:
+        proc.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+        return delay, _kill_group(proc), delay
+    ran_for = time.monotonic() - began
+    return delay, _kill_group(proc), ran_for
 
 
 def _modes(folder: pathlib.Path) -> dict[str, int]:
@@ -134,7 +140,11 @@ def test_killed_sweeps_end_with_the_tables_of_an_uninterrupted_one(sweep_referen
     for trial in range(TRIALS):
         out = tmp_path / f"trial{trial}"
         args = [*SWEEP, "--out", str(out)]
-        delay, killed = _kill_at_random(args, (out / "experiment.json").exists, window, rng)
+        delay, killed, ran_for = _kill_at_random(args, (out / "experiment.json").exists, window, rng)
+        if not killed:  # it ended first: the machine runs faster than when the window was measured
+            window = ran_for  # (other processes slowed the reference): draw again over this sweep's time
+            shutil.rmtree(out)
+            delay, killed, ran_for = _kill_at_random(args, (out / "experiment.json").exists, window, rng)
         kills.append((round(delay, 2), killed))
         complete = 0
         for csv in (out / "runs").rglob("*.csv"):  # what a kill leaves is whole or absent
@@ -224,7 +234,7 @@ def test_killed_training_resumes_to_the_model_of_an_uninterrupted_run(train_refe
                 kills.append((f"in checkpoint write {k}", killed))
             else:
                 before = _events(run_dir)
-                delay, killed = _kill_at_random(args, lambda: _events(run_dir) > before, window, rng)
+                delay, killed, _ = _kill_at_random(args, lambda: _events(run_dir) > before, window, rng)
                 kills.append((f"{delay:.2f} s into learning", killed))
             for path in (run_dir / "checkpoints").glob("*_steps.zip"):  # each holds the steps its name says
                 n = int(path.name.split("_")[1])
