@@ -53,6 +53,7 @@ from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
 from qcp_envs.kernels import kernel_features, kernel_step, kernel_view, njit
 
 try:  # pragma: no cover - exercised where numba is (or is not) installed
+    from numba.core import datamodel as _datamodel
     from numba.core import types as _types
     from numba.experimental import structref as _structref
     from numba.extending import overload as _overload
@@ -80,20 +81,41 @@ def _as_struct(value):
 
 
 if _overload is not None:  # pragma: no branch
+    class _Payload(_types.StructRefPayload):
+        """numba's struct payload type, told apart by its fields' types (see :class:`_Struct`)."""
+
+        @property
+        def key(self):
+            return self._typename, self._fields
+
+    _datamodel.register_default(_Payload)(_datamodel.models.StructPayloadModel)
+
+    class _Struct(_types.StructRef):
+        """numba's structref type, told apart by its fields' types, not by their names as printed:
+        two games' params classes of one name (a module imported again, or from two folders)
+        print alike, and numba would take the second struct type for the first."""
+
+        @property
+        def key(self):
+            return self._typename, self._fields
+
+        def get_data_type(self):
+            return _Payload(typename=self.__class__.__name__, fields=self._fields)
+
     @_structref.register
-    class TreeStruct(_types.StructRef):
+    class TreeStruct(_Struct):
         """The numba type of a :class:`Tree` by reference."""
 
     @_structref.register
-    class CacheStruct(_types.StructRef):
+    class CacheStruct(_Struct):
         """The numba type of a :class:`Cache` by reference."""
 
     @_structref.register
-    class EnsembleStruct(_types.StructRef):
+    class EnsembleStruct(_Struct):
         """The numba type of an :class:`~qcp_agents.q_functions.kernels.EnsembleKernel` by reference."""
 
     @_structref.register
-    class GMRStruct(_types.StructRef):
+    class GMRStruct(_Struct):
         """The numba type of a :class:`~qcp_agents.q_functions.kernels.GMRKernel` by reference."""
 
     class ByReference(_structref.StructRefProxy):

@@ -252,3 +252,20 @@ def test_a_kernel_called_with_a_constant_compiles_once_for_its_type():
 
     assert caller(3) == 10
     assert twice.signatures == [(numba.int64, numba.boolean)]
+
+
+def test_trees_of_two_params_classes_of_one_name_go_by_reference_each_as_its_own_type():
+    """A game module imported again (or from two folders) makes a second params class of the same
+    name: numba prints both struct types alike, and once took the second tree for the first."""
+    import typing
+
+    from numba import typeof
+
+    from qcp_agents.compiled_search import Game, Tree, by_reference
+
+    refs = []
+    for _ in range(2):
+        params_class = typing.NamedTuple("SameNameParams", [("speed", np.ndarray), ("radius", float)])
+        game = Game(params_class(np.ones(2), 0.5), 5, 0, 0.05, np.ones(3))
+        refs.append(by_reference(Tree.empty(game, 1, 4, 2, 3, 5, 2)))
+    assert typeof(refs[0]) != typeof(refs[1])
