@@ -356,7 +356,7 @@ def _member_outputs(q, cache, agent, views, slots):
     views repeat across states (CoopNav-3's offsets to the targets take 49 values), and a row's
     outputs do not depend on the batch it is computed in (:func:`mlp_members` is row by row)."""
     weights, biases, n_members, s_mean, s_std, q_mean, q_std = q.weights, q.biases, q.n_members, q.s_mean, q.s_std, q.q_mean, q.q_std
-    rvals, far = cache.row_values, cache.row_far
+    rvals = cache.row_values
     M, D = views.shape
     x = np.empty((M, D), dtype=np.float32)
     for m in range(M):
@@ -370,18 +370,27 @@ def _member_outputs(q, cache, agent, views, slots):
         for e in range(n_members):
             for k in range(outputs):
                 rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, m, k])
-    if q.support_active[agent]:  # support_radius: which of the row's groups (one, or one per action) lack data near it
-        groups = far.shape[1]
-        scaled = np.empty(D)
-        radius, scale, meta, points, order, nodes, low, high = (q.support_radius, q.support_scale, q.support_meta,
-                                                                 q.support_points, q.support_order, q.support_nodes,
-                                                                 q.support_low, q.support_high)
-        for m in range(M):
-            for d in range(D):
-                scaled[d] = views[m, d] / scale[agent, d]
-            for group in range(groups):
-                far[slots[m], group] = not _within_radius(radius, meta, points, order, nodes, low, high,
-                                                          agent * groups + group, scaled)
+    _mark_unsupported(q, cache, agent, views, slots)
+
+
+@njit
+def _mark_unsupported(q, cache, agent, views, slots):
+    """Which of each input row's groups (one, or one per action) lack data near it, for the row
+    cache's ``slots`` (``support_radius``; nothing without a support test): either kernel's."""
+    if not q.support_active[agent]:
+        return
+    far = cache.row_far
+    groups = far.shape[1]
+    scaled = np.empty(views.shape[1])
+    radius, scale, meta, points, order, nodes, low, high = (q.support_radius, q.support_scale, q.support_meta,
+                                                             q.support_points, q.support_order, q.support_nodes,
+                                                             q.support_low, q.support_high)
+    for m in range(views.shape[0]):
+        for d in range(views.shape[1]):
+            scaled[d] = views[m, d] / scale[agent, d]
+        for group in range(groups):
+            far[slots[m], group] = not _within_radius(radius, meta, points, order, nodes, low, high,
+                                                      agent * groups + group, scaled)
 
 
 @njit
@@ -464,22 +473,13 @@ def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     WT, log_norm, comp_var, K, KD, q_mean = q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j]
     P = np.empty(WT.shape[2])
     logp = np.empty(K)
-    groups = far.shape[1]
-    scaled = np.empty(views.shape[1])
-    supported = q.support_active[j]
-    radius, scale, meta, points, order, nodes, low, high = (q.support_radius, q.support_scale, q.support_meta,
-                                                             q.support_points, q.support_order, q.support_nodes,
-                                                             q.support_low, q.support_high)
     for m in range(missing.shape[0]):
         view, slot = views[missing[m]], slot_of[missing[m]]
         if not _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, False, rvals[slot, 0], rvals[slot, 1], 0, P, logp):
             _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, True, rvals[slot, 0], rvals[slot, 1], 0, P, logp)
-        if supported:  # which of the row's groups (one, or one per action) lack data near it
-            for d in range(view.shape[0]):
-                scaled[d] = view[d] / scale[j, d]
-            for group in range(groups):
-                far[slot, group] = not _within_radius(radius, meta, points, order, nodes, low, high,
-                                                      j * groups + group, scaled)
+    if missing.shape[0] > 0:
+        _mark_unsupported(q, cache, j, views[missing], slot_of[missing])
+    groups = far.shape[1]
     for b in range(B):
         for r in range(rows):
             row = slot_of[b * rows + r]
