@@ -281,7 +281,8 @@ def state_features(params, states):
 @njit
 def team_view(params, features, agent, out):
     """``agent_view`` of a game whose agents see the team features (the default :meth:`Scenario.agent_view`)."""
-    out[:] = features
+    for i in range(out.shape[0]):  # element by element: a slice assignment compiles a shape check and its error
+        out[i] = features[i]
 
 
 
