@@ -48,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 
 from qcp_agents.expansion import RULE_QCP, RULE_RANDOM, RULE_TD
-from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, _gmr_row, ensemble_stats, mlp_members
+from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, ensemble_stats, gmr_into, mlp_members
 from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
 from qcp_envs.kernels import kernel_features, kernel_step, kernel_view, njit
 
@@ -164,13 +164,6 @@ def game_of(model) -> Game | None:
 
 
 @njit
-def _keys(game, features, out):
-    resolution = game.resolution
-    for i in range(features.shape[0]):
-        out[i] = np.int64(np.floor(features[i] / resolution[i] + 0.5))
-
-
-@njit
 def _visited_hash(t, key):
     h = np.uint64(1469598103934665603) ^ np.uint64(t)
     for i in range(key.shape[0]):
@@ -193,7 +186,9 @@ def _reserve(visited, extra):
     while 2 * (n + extra) >= capacity:
         capacity *= 2
     grown = np.empty((capacity // 2, rows.shape[1]), dtype=np.int64)
-    grown[:n] = rows[:n]
+    for r in range(n):
+        for d in range(rows.shape[1]):
+            grown[r, d] = rows[r, d]
     new_index = np.full(capacity, -1, dtype=np.int64)
     new_mask = np.uint64(capacity - 1)
     for r in range(n):
@@ -237,7 +232,8 @@ def _visit(visited, resolution, owners, features, n):
             continue
         c = count[0]
         rows[c, 0] = t
-        rows[c, 1:] = key
+        for i in range(F):
+            rows[c, i + 1] = key[i]
         index[slot] = c
         count[0] = c + 1
 
@@ -274,14 +270,6 @@ def _step(game, rng, states, joint):
 
 
 # ---------------------------------------------------------------------------------------- Q-hat
-@njit
-def _row_hash(agent, row):
-    h = np.uint64(1469598103934665603) ^ np.uint64(agent)
-    for v in row:
-        h = (h ^ np.uint64(np.int64(np.floor(v * 1024.0 + 0.5)) & 0xFFFFFFFF)) * np.uint64(1099511628211)
-    return h
-
-
 @njit
 def _within_radius(radius, meta, points, order, nodes, low, high, tree, x):
     """Whether some input of the fitted-data KD-tree ``tree`` lies within ``support_radius`` of
@@ -329,28 +317,8 @@ def _within_radius(radius, meta, points, order, nodes, low, high, tree, x):
 
 
 @njit(inline=True)
-def _row_slot(rkeys, rused, agent, view):
-    """The slot of the row cache holding agent ``agent``'s members' outputs for the input row
-    ``view``, or ``-1 - slot`` of the free slot to fill (the lookup of :func:`_member_outputs` on
-    the cache's arrays alone)."""
-    capacity = rused.shape[0]
-    D = view.shape[0]
-    slot = np.int64(_row_hash(agent, view) & np.uint64(capacity - 1))
-    while rused[slot]:
-        same = rkeys[slot, 0] == agent
-        for d in range(D):
-            if rkeys[slot, d + 1] != view[d]:
-                same = False
-                break
-        if same:
-            return slot
-        slot = (slot + 1) & (capacity - 1)
-    return -1 - slot
-
-
-@njit(inline=True)
 def _member_outputs(q, cache, agent, views, slots):
-    """Fill the free slots ``slots`` of the row cache (:func:`_row_slot`) with agent ``agent``'s
+    """Fill the free slots ``slots`` of the row cache (:func:`_row_slots`) with agent ``agent``'s
     members' outputs (target units) for the input rows ``views`` ``(M, D)``, and with which of each
     row's groups lack data near it (``support_radius``): one call for a batch's missing rows. A game's
     views repeat across states (CoopNav-3's offsets to the targets take 49 values), and a row's
@@ -393,16 +361,6 @@ def _mark_unsupported(q, cache, agent, views, slots):
                                                       agent * groups + group, scaled)
 
 
-@njit
-def _input_view(params, team_view, features, j, out):
-    """Agent ``j``'s approximator input of team ``features``: the game's agent view, or the team
-    features themselves for a policy with ``view="team"`` (``QPolicy._view``)."""
-    if team_view:
-        out[:] = features
-    else:
-        kernel_view(params, features, j, out)
-
-
 @njit(inline=True)
 def _row_slots(game, q, cache, j, after):
     """Agent ``j``'s input rows of the states' rows ``after`` (``R x F``), their slots in the row
@@ -417,15 +375,37 @@ def _row_slots(game, q, cache, j, after):
     slot_of = np.empty(R, dtype=np.int64)
     missing = np.empty(R, dtype=np.int64)
     n_missing = 0
-    for r in range(R):
-        _input_view(params, team_view, after[r], j, views[r])
-        slot = _row_slot(rkeys, rused, j, views[r])
-        if slot < 0:
-            slot = -1 - slot
+    capacity = rused.shape[0]
+    D = views.shape[1]
+    for r in range(R):  # agent j's approximator input: the team features (QPolicy._view "team") or its view
+        if team_view:
+            for d in range(D):
+                views[r, d] = after[r, d]
+        else:
+            kernel_view(params, after[r], j, views[r])
+        # the row's slot, else the free slot to fill: written out, the row indexed (as the states'
+        # lookup of _team_q_rows, and for its reason)
+        h = np.uint64(1469598103934665603) ^ np.uint64(j)
+        for d in range(D):
+            h = (h ^ np.uint64(np.int64(np.floor(views[r, d] * 1024.0 + 0.5)) & 0xFFFFFFFF)) * np.uint64(1099511628211)
+        slot = np.int64(h & np.uint64(capacity - 1))
+        found = False
+        while rused[slot]:
+            same = rkeys[slot, 0] == j
+            for d in range(D):
+                if rkeys[slot, d + 1] != views[r, d]:
+                    same = False
+                    break
+            if same:
+                found = True
+                break
+            slot = (slot + 1) & (capacity - 1)
+        if not found:
             rused[slot] = True
             rcount[0] += 1
             rkeys[slot, 0] = j
-            rkeys[slot, 1:] = views[r]
+            for d in range(D):
+                rkeys[slot, d + 1] = views[r, d]
             missing[n_missing] = r
             n_missing += 1
         slot_of[r] = slot
@@ -463,7 +443,7 @@ def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported)
 def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     """Agent ``j``'s GMR ``Q-hat`` of ``B`` states (the input rows ``after``, as
     :func:`_ensemble_q`) into ``mean``, ``var`` and ``unsupported``: each row's mean and variance
-    (cached by row, as the members' outputs are) as :func:`gmr_rows` computes them for the team
+    (cached by row, as the members' outputs are) as :func:`gmr_into` computes them for the team
     policy."""
     B, n_actions = mean.shape
     rows = after.shape[0] // B
@@ -471,13 +451,8 @@ def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     rvals, far = cache.row_values, cache.row_far
     views, slot_of, missing = _row_slots(game, q, cache, j, after)
     WT, log_norm, comp_var, K, KD, q_mean = q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j]
-    P = np.empty(WT.shape[2])
-    logp = np.empty(K)
-    for m in range(missing.shape[0]):
-        view, slot = views[missing[m]], slot_of[missing[m]]
-        if not _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, False, rvals[slot, 0], rvals[slot, 1], 0, P, logp):
-            _gmr_row(WT, log_norm, comp_var, K, KD, q_mean, view, True, rvals[slot, 0], rvals[slot, 1], 0, P, logp)
-    if missing.shape[0] > 0:
+    gmr_into(WT, log_norm, comp_var, K, KD, q_mean, views, missing, rvals, slot_of)
+    if missing.shape[0] > 0 and q.support_active[j]:
         _mark_unsupported(q, cache, j, views[missing], slot_of[missing])
     groups = far.shape[1]
     for b in range(B):
@@ -509,31 +484,6 @@ if _overload is not None:  # pragma: no branch
         return None if impl is None else getattr(impl, "py_func", impl)
 
 
-@njit(inline=True)
-def _cached_slot(keys, used, has_var, resolution, features, with_variance):
-    """The slot of the Q-hat cache by state holding ``features`` (with its variance if
-    ``with_variance``), or ``-1 - slot`` of the slot to fill (a free one, or the state's own
-    without a variance): the lookup of :func:`_team_q_rows` on the cache's arrays alone."""
-    capacity = used.shape[0]
-    h = np.uint64(1469598103934665603)
-    for i in range(features.shape[0]):
-        key = np.int64(np.floor(features[i] / resolution[i] + 0.5))
-        h = (h ^ np.uint64(key & 0xFFFFFFFF)) * np.uint64(1099511628211)
-    slot = np.int64(h & np.uint64(capacity - 1))
-    while used[slot]:
-        same = True
-        for i in range(features.shape[0]):
-            if keys[slot, i] != features[i]:
-                same = False
-                break
-        if same:
-            if has_var[slot] or not with_variance:
-                return slot
-            break
-        slot = (slot + 1) & (capacity - 1)
-    return -1 - slot
-
-
 @njit
 def _q_batch(cache):
     """The most states :func:`_team_q_rows` takes at once: their rows (up to A a state) fill at
@@ -551,19 +501,38 @@ def _team_q_rows(game, q, cache, features, lo, hi, with_variance, slots):
     the batch, nor on the caches' contents."""
     keys, used, has_var, count, resolution = cache.keys, cache.used, cache.has_variance, cache.count, game.resolution
     capacity = used.shape[0]
+    F = features.shape[1]
     if count[0] + (hi - lo) > capacity // 2:  # no room for the batch: start again, as the policy's cache does
         used[:] = False
         count[0] = 0
     missing = np.empty(hi - lo, dtype=np.int64)
     n_missing = 0
     for i in range(lo, hi):  # a missing state's slot taken now: a repeat of it in the batch finds it
-        slot = _cached_slot(keys, used, has_var, resolution, features[i], with_variance)
-        if slot < 0:
-            slot = -1 - slot
+        # the state's slot (with its variance if asked), else the slot to fill: a free one or the
+        # state's own without a variance. Written out, rows indexed: an array handed to a function
+        # (inlined too) or a row viewed is an atomic reference count taken and dropped, once a state
+        h = np.uint64(1469598103934665603)
+        for d in range(F):
+            key = np.int64(np.floor(features[i, d] / resolution[d] + 0.5))
+            h = (h ^ np.uint64(key & 0xFFFFFFFF)) * np.uint64(1099511628211)
+        slot = np.int64(h & np.uint64(capacity - 1))
+        found = False
+        while used[slot]:
+            same = True
+            for d in range(F):
+                if keys[slot, d] != features[i, d]:
+                    same = False
+                    break
+            if same:
+                found = has_var[slot] or not with_variance
+                break
+            slot = (slot + 1) & (capacity - 1)
+        if not found:
             if not used[slot]:
                 used[slot] = True
                 count[0] += 1
-                keys[slot] = features[i]
+                for d in range(F):
+                    keys[slot, d] = features[i, d]
             has_var[slot] = with_variance
             missing[n_missing] = i
             n_missing += 1
@@ -590,10 +559,12 @@ def _fill_team_q(game, q, cache, features, missing, slots, with_variance):
     n_agents, n_actions = means.shape[1], means.shape[2]
     B = missing.shape[0]
     rows = n_actions if afterstate else 1
-    states = np.empty((B * rows, features.shape[1]))
-    for b in range(B):
+    F = features.shape[1]
+    states = np.empty((B * rows, F))
+    for b in range(B):  # rows indexed, not viewed (a view is a reference count taken and dropped)
         for r in range(rows):
-            states[b * rows + r] = features[missing[b]]
+            for d in range(F):
+                states[b * rows + r, d] = features[missing[b], d]
     mean = np.empty((B, n_actions))
     var = np.empty((B, n_actions))
     unsupported = np.zeros((B, n_actions), dtype=np.bool_)
@@ -620,22 +591,28 @@ def _fill_team_q(game, q, cache, features, missing, slots, with_variance):
                 for a in range(n_actions):
                     if unsupported[b, a]:
                         var[b, a] = np.inf
-            means[slot, j] = mean[b]
-            if with_variance:
-                variances[slot, j] = var[b]
+            for a in range(n_actions):
+                means[slot, j, a] = mean[b, a]
+                if with_variance:
+                    variances[slot, j, a] = var[b, a]
 
 
 @njit
-def _greedy(means, slot, agent):
-    row = means[slot, agent]
-    g = 0
-    for k in range(1, row.shape[0]):
-        if row[k] > row[g]:
-            g = k
-    return g
+def _greedy_rows(means, slots, lo, hi, joint):
+    """The greedy joint action of the states in the cache's ``slots[lo:hi]`` into ``joint[lo:hi]``:
+    each agent's first action of the highest mean. One call a batch: a call per state and agent
+    cost its reference counts and call each time."""
+    n_agents, n_actions = means.shape[1], means.shape[2]
+    for i in range(lo, hi):
+        slot = slots[i]
+        for j in range(n_agents):
+            g = 0
+            for k in range(1, n_actions):
+                if means[slot, j, k] > means[slot, j, g]:
+                    g = k
+            joint[i, j] = g
 
 
-# ---------------------------------------------------------------------------------------- roll-outs
 @njit(inline=True)
 def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     """:class:`~qcp_agents.evaluators.RolloutEvaluator`: the value of each state for its agent and
@@ -654,7 +631,8 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     R = K * m
     cur = np.empty((R, states.shape[1]))
     for r in range(R):
-        cur[r] = states[r // m]
+        for d in range(states.shape[1]):
+            cur[r, d] = states[r // m, d]
     feats = kernel_features(game.params, cur)
     total = np.zeros(R)
     steps = np.zeros(R, dtype=np.int64)
@@ -669,9 +647,7 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
         for lo in range(0, n_alive, batch):
             hi = min(n_alive, lo + batch)
             _team_q_rows(game, q, cache, feats, lo, hi, False, slots)
-            for i in range(lo, hi):
-                for j in range(n_agents):
-                    joint[i, j] = _greedy(means, slots[i], j)
+            _greedy_rows(means, slots, lo, hi, joint)
         _replace_at_random(rng, joint, epsilon, n_actions)
         nxt, nxt_feats, reward, success = _step(game, rng, cur[:n_alive], joint)
         going = 0
@@ -684,10 +660,12 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
             total[row] += discount * (reward[i] * scale if success[i] else reward[i])
         discount *= gamma
         for i in range(n_alive):
-            if not success[i]:
+            if not success[i]:  # rows indexed, not viewed: a view is a reference count taken and dropped
                 alive[going] = alive[i]
-                cur[going] = nxt[i]
-                feats[going] = nxt_feats[i]
+                for d in range(cur.shape[1]):
+                    cur[going, d] = nxt[i, d]
+                for d in range(feats.shape[1]):
+                    feats[going, d] = nxt_feats[i, d]
                 going += 1
         n_alive = going
         if n_alive == 0:
@@ -829,59 +807,75 @@ def _admissible(rule, rng, mean, variance, out):
 
 
 @njit
-def _new_node(tree, t, state, features, key, reward, terminal, depth):
-    i = tree.n_nodes[t]
-    tree.n_nodes[t] += 1
-    tree.states[t, i] = state
-    tree.features[t, i] = features
-    tree.keys[t, i] = key
-    tree.rewards[t, i] = reward
-    tree.terminal[t, i] = terminal
-    tree.depth[t, i] = depth
-    tree.visits[t, i] = 0
-    tree.expanded[t, i] = False
-    tree.next_sibling[t, i] = -1
-    tree.n_order[t, i] = 0
-    return i
-
-
-@njit
-def _add_child(tree, t, node, action, child):
-    first_child, last_child, next_sibling, order, n_order = tree.first_child, tree.last_child, tree.next_sibling, tree.order, tree.n_order
-    if first_child[t, node, action] < 0:
-        first_child[t, node, action] = child
-        order[t, node, n_order[t, node]] = action
-        n_order[t, node] += 1
-    else:
-        next_sibling[t, last_child[t, node, action]] = child
-    last_child[t, node, action] = child
-
-
-@njit
-def _find_outcome(tree, t, node, action, key):
-    keys, first_child, next_sibling = tree.keys, tree.first_child, tree.next_sibling
-    c = first_child[t, node, action]
-    while c >= 0:
-        same = True
-        for d in range(key.shape[0]):
-            if keys[t, c, d] != key[d]:
-                same = False
-                break
-        if same:
-            return c
-        c = next_sibling[t, c]
-    return -1
-
-
-@njit
-def _count_successor(tree, t, node, key):
-    """Count ``key`` as a successor of ``node`` unless one of its children has it already."""
-    order, n_order, succ_keys, n_succ = tree.order, tree.n_order, tree.successor_keys, tree.n_successors
-    for i in range(n_order[t, node]):
-        if _find_outcome(tree, t, node, order[t, node, i], key) >= 0:
-            return
-    succ_keys[t, n_succ[t]] = key
-    n_succ[t] += 1
+def _add_nodes(tree, at, actions, states, features, reward, success, reuse, children):
+    """The transitions ``i`` from node ``at[i, 1]`` of tree ``at[i, 0]`` by ``actions[i]`` to
+    ``states[i]`` (``features[i]``), in order, as :class:`UCTSearch` adds them, their nodes into
+    ``children``: with ``reuse``, the action's child of the same state key if it has one; else a new
+    node, counted as a successor of its parent unless a child of another action has its key, and
+    made the action's last child. A parent of -1 makes a root (depth 0). One call a batch, the
+    tree's arrays read once: a field read or a call is an atomic reference count each time."""
+    resolution = tree.game.resolution
+    keys, first_child, last_child, next_sibling, order, n_order = (tree.keys, tree.first_child, tree.last_child,
+                                                                   tree.next_sibling, tree.order, tree.n_order)
+    succ_keys, n_succ, n_nodes, depth = tree.successor_keys, tree.n_successors, tree.n_nodes, tree.depth
+    tree_states, tree_features, rewards, terminal = tree.states, tree.features, tree.rewards, tree.terminal
+    visits, expanded = tree.visits, tree.expanded
+    S, F = states.shape[1], features.shape[1]
+    key = np.empty(F, dtype=np.int64)
+    for i in range(at.shape[0]):
+        t, parent, action = at[i, 0], at[i, 1], actions[i]
+        for d in range(F):  # Scenario.feature_keys
+            key[d] = np.int64(np.floor(features[i, d] / resolution[d] + 0.5))
+        child = -1
+        seen = False  # a child of the parent has the key
+        if parent >= 0:
+            for o in range(n_order[t, parent]):
+                a = order[t, parent, o]
+                c = first_child[t, parent, a]
+                while c >= 0:
+                    same = True
+                    for d in range(F):
+                        if keys[t, c, d] != key[d]:
+                            same = False
+                            break
+                    if same:
+                        break
+                    c = next_sibling[t, c]
+                if c >= 0:
+                    seen = True
+                    if not reuse:
+                        break
+                    if a == action:  # the action's first child of the key
+                        child = c
+                        break
+        if child < 0:
+            if parent >= 0 and not seen:
+                for d in range(F):
+                    succ_keys[t, n_succ[t], d] = key[d]
+                n_succ[t] += 1
+            child = n_nodes[t]
+            n_nodes[t] += 1
+            for d in range(S):
+                tree_states[t, child, d] = states[i, d]
+            for d in range(F):
+                tree_features[t, child, d] = features[i, d]
+                keys[t, child, d] = key[d]
+            rewards[t, child] = reward[i]
+            terminal[t, child] = success[i]
+            depth[t, child] = depth[t, parent] + 1 if parent >= 0 else 0
+            visits[t, child] = 0
+            expanded[t, child] = False
+            next_sibling[t, child] = -1
+            n_order[t, child] = 0
+            if parent >= 0:
+                if first_child[t, parent, action] < 0:
+                    first_child[t, parent, action] = child
+                    order[t, parent, n_order[t, parent]] = action
+                    n_order[t, parent] += 1
+                else:
+                    next_sibling[t, last_child[t, parent, action]] = child
+                last_child[t, parent, action] = child
+        children[i] = child
 
 
 @njit
@@ -893,9 +887,11 @@ def _joint_rows(tree, nodes, agents, actions):
     states = np.empty((nodes.shape[0], tree_states.shape[2]))
     for i in range(nodes.shape[0]):
         t, node = nodes[i, 0], nodes[i, 1]
-        joint[i] = greedy[t, node]
+        for j in range(n_agents):
+            joint[i, j] = greedy[t, node, j]
         joint[i, agents[t]] = actions[i]
-        states[i] = tree_states[t, node]
+        for d in range(states.shape[1]):
+            states[i, d] = tree_states[t, node, d]
     return states, joint
 
 
@@ -917,22 +913,26 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     variance = np.empty((n_expand, n_actions))  # the searching agent's, kept: a later lookup may empty the cache
     node_features = np.empty((n_expand, tree_features.shape[2]))
     for i in range(n_expand):
-        node_features[i] = tree_features[expand[i], cur[expand[i]]]
+        for d in range(node_features.shape[1]):
+            node_features[i, d] = tree_features[expand[i], cur[expand[i]], d]
     slots = np.empty(n_expand, dtype=np.int64)
+    node_greedy = np.empty((n_expand, greedy.shape[2]), dtype=np.int64)
     batch = _q_batch(cache)
     for lo in range(0, n_expand, batch):  # Q-hat of every node first, as the Python search asks it in one batch
         hi = min(n_expand, lo + batch)
         _team_q_rows(game, q, cache, node_features, lo, hi, True, slots)
+        _greedy_rows(means, slots, lo, hi, node_greedy)
         for i in range(lo, hi):
             t = expand[i]
             node = cur[t]
             slot = slots[i]
-            variance[i] = variances[slot, agents[t]]
             for j in range(greedy.shape[2]):
-                greedy[t, node, j] = _greedy(means, slot, j)
-            prior[t, node] = means[slot, agents[t]]
-            counts[t, node] = 0.0
-            sums[t, node] = 0.0
+                greedy[t, node, j] = node_greedy[i, j]
+            for a in range(n_actions):
+                variance[i, a] = variances[slot, agents[t], a]
+                prior[t, node, a] = means[slot, agents[t], a]
+                counts[t, node, a] = 0.0
+                sums[t, node, a] = 0.0
     for i in range(n_expand):
         t = expand[i]
         node = cur[t]
@@ -945,7 +945,8 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
             n_generated[i] = 1
         else:
             n_generated[i] = n_adm[t, node]
-            generated[i, :n_adm[t, node]] = adm[t, node, :n_adm[t, node]]
+            for k in range(n_adm[t, node]):
+                generated[i, k] = adm[t, node, k]
     rows = 0
     for i in range(n_expand):
         rows += n_generated[i]
@@ -972,13 +973,15 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     for r in range(rows):
         if not success[r]:
             alive[k] = r
-            value_states[k] = nxt[r]
+            for d in range(value_states.shape[1]):
+                value_states[k, d] = nxt[r, d]
             value_agents[k] = agents[at[r, 0]]
             value_owners[k] = at[r, 0]
             k += 1
     for i in range(n_horizon):
         t = horizon[i]
-        value_states[n_alive + i] = tree_states[t, cur[t]]
+        for d in range(value_states.shape[1]):
+            value_states[n_alive + i, d] = tree_states[t, cur[t], d]
         value_agents[n_alive + i] = agents[t]
         value_owners[n_alive + i] = t
     values, steps = _rollouts(tree, q, cache, rng, value_states, value_agents, value_owners, settings)
@@ -988,9 +991,10 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         tree_steps[owner] += steps[k]
     for k in range(n_alive):
         returns[alive[k]] += gamma * values[k]
-    key = np.empty(tree.keys.shape[2], dtype=np.int64)
     node_values = np.empty(n_actions)
     _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, rows)
+    children = np.empty(rows, dtype=np.int64)
+    _add_nodes(tree, at, actions, nxt, nxt_feats, reward, success, False, children)
     r = 0
     for i in range(n_expand):
         t = expand[i]
@@ -999,11 +1003,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
         expansions[t] += 1
         for g in range(n_generated[i]):
             a = generated[i, g]
-            _keys(game, nxt_feats[r], key)
-            _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[r], nxt_feats[r], key, reward[r], success[r], depth[t, node] + 1)
-            visits[t, child] = 1
-            _add_child(tree, t, node, a, child)
+            visits[t, children[r]] = 1
             counts[t, node, a] = 1.0
             sums[t, node, a] = returns[r]
             r += 1
@@ -1028,20 +1028,12 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
         at[i, 0], at[i, 1] = going[i], cur[going[i]]
     states, joint = _joint_rows(tree, at, agents, actions)
     nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
-    key = np.empty(tree.keys.shape[2], dtype=np.int64)
     children = np.empty(n_going, dtype=np.int64)
     _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, n_going)
-    tree_steps, depth = tree.simulator_steps, tree.depth
+    tree_steps = tree.simulator_steps
     for i in range(n_going):
-        t, node = at[i, 0], at[i, 1]
-        tree_steps[t] += 1
-        _keys(game, nxt_feats[i], key)
-        child = _find_outcome(tree, t, node, actions[i], key)
-        if child < 0:
-            _count_successor(tree, t, node, key)
-            child = _new_node(tree, t, nxt[i], nxt_feats[i], key, reward[i], success[i], depth[t, node] + 1)
-            _add_child(tree, t, node, actions[i], child)
-        children[i] = child
+        tree_steps[at[i, 0]] += 1
+    _add_nodes(tree, at, actions, nxt, nxt_feats, reward, success, True, children)
     return children
 
 
@@ -1069,11 +1061,15 @@ def _start(tree, agents, root):
     visited = tree.visited
     visited.count[0] = 0
     visited.index[0][:] = -1
-    features = kernel_features(tree.game.params, root.reshape(1, -1))[0]
-    key = np.empty(features.shape[0], dtype=np.int64)
-    _keys(tree.game, features, key)
-    for t in range(agents.shape[0]):
-        _new_node(tree, t, root, features, key, 0.0, False, 0)
+    T = agents.shape[0]
+    roots = np.empty((T, root.shape[0]))
+    at = np.empty((T, 2), dtype=np.int64)
+    for t in range(T):
+        for d in range(root.shape[0]):
+            roots[t, d] = root[d]
+        at[t, 0], at[t, 1] = t, -1
+    _add_nodes(tree, at, np.zeros(T, dtype=np.int64), roots, kernel_features(tree.game.params, roots), np.zeros(T),
+               np.zeros(T, dtype=np.bool_), False, np.empty(T, dtype=np.int64))
 
 
 @njit
@@ -1262,8 +1258,10 @@ def _all_edges(tree, whole_tree):
             if part == 1 and not whole_tree:
                 continue
             r, v = _edges(tree, t, part == 1)
-            rows[k:k + r.shape[0]] = r
-            values[k:k + r.shape[0]] = v
+            for e in range(r.shape[0]):
+                for c in range(4):
+                    rows[k + e, c] = r[e, c]
+                values[k + e] = v[e]
             k += r.shape[0]
     offsets[2 * T] = k
     for t in range(T):
@@ -1349,9 +1347,14 @@ class Visited(NamedTuple):
 
     def keys_of(self, t: int) -> list[bytes]:
         rows = self.rows[0][:int(self.count[0])]
-        mine = np.ascontiguousarray(rows[rows[:, 0] == t, 1:])
-        raw, width = mine.tobytes(), mine.shape[1] * 8
-        return [raw[i:i + width] for i in range(0, len(raw), width)]
+        return _row_bytes(rows[rows[:, 0] == t, 1:])
+
+
+def _row_bytes(keys: np.ndarray) -> list[bytes]:
+    """Each row of the int64 array ``keys`` as its bytes (a state key as the Python search makes
+    it), split by numpy (one void item a row): a Python slice a row cost 5x more."""
+    keys = np.ascontiguousarray(keys, dtype=np.int64)
+    return keys.view(f"V{8 * keys.shape[1]}").ravel().tolist()
 
 
 def _one(items: list):
@@ -1598,9 +1601,8 @@ class CompiledUCTSearch(UCTSearch):
         root_values = (1.0 * prior + tree.sums[t, 0]) / np.maximum(1.0 + counts, 1e-12)
         summary = RootSummary(tree.admissible[t, 0, :n_adm].copy(), prior, counts, root_values, tree.greedy[t, 0].copy())
         n_succ = int(tree.n_successors[t])
-        raw, width = tree.successor_keys[t, :n_succ].tobytes(), 8 * tree.successor_keys.shape[2]
-        keys = [raw[i:i + width] for i in range(0, len(raw), width)]
-        return SearchResult(pv, samples, n_succ, keys, int(tree.simulator_steps[t]), int(tree.expansions[t]),
+        return SearchResult(pv, samples, n_succ, _row_bytes(tree.successor_keys[t, :n_succ]),
+                            int(tree.simulator_steps[t]), int(tree.expansions[t]),
                             int(best[t]), summary, tree.visited.keys_of(t))
 
 

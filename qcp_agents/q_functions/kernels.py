@@ -279,70 +279,83 @@ def row_codes(bits, codes, first):
 
 
 @njit
-def _gmr_row(WT, log_norm, var, K, KD, q_mean, x, clip, out_mean, out_var, g_offset, P, logp):
-    """GMR (Eqs. 4-7) of one input row ``x`` ``(F,)`` for every action ``g`` of the packed
-    per-action tables (``WT`` ``(G, F + 1, C)``: ``[x, 1] @ WT[g]`` gives the half-whitened inputs
-    and the centred component means, see ``GMRQFunction._pack``) into ``out_mean[g_offset + g]``
-    and ``out_var``, with ``P`` ``(C,)`` and ``logp`` ``(K,)`` as scratch; every sum in index order
-    (``P``'s columns are summed side by side, each in the order constant row, then the inputs).
-    Returns False if a result is not finite."""
+def gmr_into(WT, log_norm, var, K, KD, q_mean, xs, rows, out, slots):
+    """GMR (Eqs. 4-7) of each input row ``xs[rows[m]]`` ``(F,)`` for every action ``g`` of the
+    packed per-action tables (``WT`` ``(G, F + 1, C)``: ``[x, 1] @ WT[g]`` gives the half-whitened
+    inputs and the centred component means, see ``GMRQFunction._pack``) into ``out[slot, 0, g]``
+    (the mean) and ``out[slot, 1, g]`` (the variance), ``slot = slots[rows[m]]``. A row with a
+    result that is not finite is computed again with its inputs' products clipped, as
+    ``GMRQFunction._predict`` retries.
+
+    Every sum in index order (``P``'s columns are summed side by side, each in the order constant
+    row, then the inputs), each row on its own: its values do not depend on the batch it came in
+    (the team policy and the compiled search compute the same bits). One call a batch, rows and
+    tables indexed, not viewed: a call or a view is an atomic reference count of each array."""
     G, n_in, C = WT.shape
     din = KD // K
-    for g in range(G):
-        W = WT[g]
-        for c in range(C):
-            P[c] = W[n_in - 1, c]
-        for i in range(n_in - 1):
-            xi = x[i]
+    P = np.empty(C)
+    logp = np.empty(K)
+    for m in range(rows.shape[0]):
+        row = rows[m]
+        slot = slots[row]
+        clip = False
+        g = 0
+        while g < G:
             for c in range(C):
-                P[c] += xi * W[i, c]
-        if clip:
-            for c in range(C):
-                P[c] = min(max(P[c], -1e150), 1e150)
-        top = -np.inf
-        for k in range(K):
-            h = 0.0
-            for d in range(din):
-                z = P[k * din + d]
-                h += z * z
-            logp[k] = log_norm[g, k] - h
-            top = max(top, logp[k])
-        total = 0.0
-        mean = 0.0
-        spread = 0.0
-        variance = 0.0
-        for k in range(K):
-            d = logp[k] - top
-            beta = math.exp(d) if d > -750.0 else 0.0  # exp is 0.0 there too; its underflow path is slow
-            m = P[KD + k]
-            total += beta
-            mean += beta * m
-            spread += beta * m * m
-            variance += beta * var[g, k]
-        inv_total = 1.0 / total
-        mean *= inv_total
-        spread = spread * inv_total - mean * mean
-        if spread < 0.0:
+                P[c] = WT[g, n_in - 1, c]
+            for i in range(n_in - 1):
+                xi = xs[row, i]
+                for c in range(C):
+                    P[c] += xi * WT[g, i, c]
+            if clip:
+                for c in range(C):
+                    P[c] = min(max(P[c], -1e150), 1e150)
+            top = -np.inf
+            for k in range(K):
+                h = 0.0
+                for d in range(din):
+                    z = P[k * din + d]
+                    h += z * z
+                logp[k] = log_norm[g, k] - h
+                top = max(top, logp[k])
+            total = 0.0
+            mean = 0.0
             spread = 0.0
-        variance = variance * inv_total + spread
-        if not math.isfinite(variance):
-            return False
-        out_mean[g_offset + g] = mean + q_mean
-        out_var[g_offset + g] = variance
-    return True
+            variance = 0.0
+            for k in range(K):
+                d = logp[k] - top
+                beta = math.exp(d) if d > -750.0 else 0.0  # exp is 0.0 there too; its underflow path is slow
+                mu = P[KD + k]
+                total += beta
+                mean += beta * mu
+                spread += beta * mu * mu
+                variance += beta * var[g, k]
+            inv_total = 1.0 / total
+            mean *= inv_total
+            spread = spread * inv_total - mean * mean
+            if spread < 0.0:
+                spread = 0.0
+            variance = variance * inv_total + spread
+            if not clip and not math.isfinite(variance):  # the row again, from its first action, clipped
+                clip = True
+                g = 0
+                continue
+            out[slot, 0, g] = mean + q_mean
+            out[slot, 1, g] = variance
+            g += 1
 
 
 @njit
 def gmr_rows(WT, log_norm, var, K, KD, q_mean, xs, mean, variance):
-    """:func:`_gmr_row` of every row of ``xs`` ``(B, F)`` into ``mean`` and ``variance`` ``(B, G)``
-    (a row whose result overflows is computed again with its inputs' products clipped, as
-    ``GMRQFunction._predict`` retries): each row on its own, so its values do not depend on the
-    batch it came in (the team policy and the compiled search compute the same bits)."""
-    P = np.empty(WT.shape[2])
-    logp = np.empty(K)
-    for b in range(xs.shape[0]):
-        if not _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], False, mean[b], variance[b], 0, P, logp):
-            _gmr_row(WT, log_norm, var, K, KD, q_mean, xs[b], True, mean[b], variance[b], 0, P, logp)
+    """:func:`gmr_into` of every row of ``xs`` ``(B, F)`` into ``mean`` and ``variance`` ``(B, G)``."""
+    B, G = xs.shape[0], WT.shape[0]
+    out = np.empty((B, 2, G))
+    every = np.arange(B)
+    gmr_into(WT, log_norm, var, K, KD, q_mean, xs, every, out, every)
+    for b in range(B):
+        for g in range(G):
+            mean[b, g] = out[b, 0, g]
+            variance[b, g] = out[b, 1, g]
 
 
 class GMRKernel(NamedTuple):
