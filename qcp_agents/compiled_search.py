@@ -202,26 +202,39 @@ def _reserve(visited, extra):
 
 
 @njit
-def _visit(visited, resolution, owners, features, n):
-    """Add each state of ``features[:n]`` to the distinct keys its tree ``owners[i]``'s search
-    visited, in order: one call a batch (the set grown first by :func:`_reserve`), as a call per
-    state paid the reference counts of its arrays each time."""
-    rows, index = _reserve(visited, n)
-    count, key = visited.count, visited.key
+def _feature_keys(resolution, features, n):
+    """:meth:`Scenario.feature_keys` of ``features[:n]``: each feature rounded to its
+    ``state_resolution`` step. Once a batch, for the visited set, the Q-hat cache and the tree."""
     F = features.shape[1]
+    keys = np.empty((n, F), dtype=np.int64)
+    for j in range(n):
+        for i in range(F):
+            keys[j, i] = np.int64(np.floor(features[j, i] / resolution[i] + 0.5))
+    return keys
+
+
+@njit
+def _visit(visited, owners, keys, n):
+    """Add each state key of ``keys[:n]`` (:func:`_feature_keys`) to the distinct keys its tree
+    ``owners[i]``'s search visited, in order: one call a batch (the set grown first by
+    :func:`_reserve`), as a call per state paid the reference counts of its arrays each time."""
+    rows, index = _reserve(visited, n)
+    count = visited.count
+    F = keys.shape[1]
     mask = np.uint64(index.shape[0] - 1)
     for j in range(n):
         t = owners[j]
+        h = np.uint64(1469598103934665603) ^ np.uint64(t)  # _visited_hash, written out (the row indexed)
         for i in range(F):
-            key[i] = np.int64(np.floor(features[j, i] / resolution[i] + 0.5))
-        slot = np.int64(_visited_hash(t, key) & mask)
+            h = (h ^ np.uint64(keys[j, i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+        slot = np.int64(h & mask)
         seen = False
         while index[slot] >= 0:
             r = index[slot]
             same = rows[r, 0] == t
             if same:
                 for i in range(F):
-                    if rows[r, i + 1] != key[i]:
+                    if rows[r, i + 1] != keys[j, i]:
                         same = False
                         break
             if same:
@@ -233,7 +246,7 @@ def _visit(visited, resolution, owners, features, n):
         c = count[0]
         rows[c, 0] = t
         for i in range(F):
-            rows[c, i + 1] = key[i]
+            rows[c, i + 1] = keys[j, i]
         index[slot] = c
         count[0] = c + 1
 
@@ -492,14 +505,15 @@ def _q_batch(cache):
 
 
 @njit
-def _team_q_rows(game, q, cache, features, lo, hi, with_variance, slots):
+def _team_q_rows(game, q, cache, features, state_keys, lo, hi, with_variance, slots):
     """The cache slots holding every agent's ``Q-hat(s, .)`` mean and variance at the states
-    ``features[lo:hi]`` (at most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the
+    ``features[lo:hi]`` (their :func:`_feature_keys` ``state_keys``, which the lookup hashes; at
+    most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the
     next call: looked up in order, the missing states then computed together
     (:func:`_fill_team_q`), as :meth:`QPolicy._predict_team` computes them. One call a batch (a
     call's own work cost more than a hand-over state's lookup). A state's values do not depend on
     the batch, nor on the caches' contents."""
-    keys, used, has_var, count, resolution = cache.keys, cache.used, cache.has_variance, cache.count, game.resolution
+    keys, used, has_var, count = cache.keys, cache.used, cache.has_variance, cache.count
     capacity = used.shape[0]
     F = features.shape[1]
     if count[0] + (hi - lo) > capacity // 2:  # no room for the batch: start again, as the policy's cache does
@@ -513,8 +527,7 @@ def _team_q_rows(game, q, cache, features, lo, hi, with_variance, slots):
         # (inlined too) or a row viewed is an atomic reference count taken and dropped, once a state
         h = np.uint64(1469598103934665603)
         for d in range(F):
-            key = np.int64(np.floor(features[i, d] / resolution[d] + 0.5))
-            h = (h ^ np.uint64(key & 0xFFFFFFFF)) * np.uint64(1099511628211)
+            h = (h ^ np.uint64(state_keys[i, d] & 0xFFFFFFFF)) * np.uint64(1099511628211)
         slot = np.int64(h & np.uint64(capacity - 1))
         found = False
         while used[slot]:
@@ -546,7 +559,8 @@ def _team_q(game, q, cache, features, with_variance):
     """The cache slot holding every agent's ``Q-hat(s, .)`` at the state ``features``
     (:func:`_team_q_rows` of one state)."""
     slots = np.empty(1, dtype=np.int64)
-    _team_q_rows(game, q, cache, features.reshape(1, -1), 0, 1, with_variance, slots)
+    rows = features.reshape(1, -1)
+    _team_q_rows(game, q, cache, rows, _feature_keys(game.resolution, rows, 1), 0, 1, with_variance, slots)
     return slots[0]
 
 
@@ -634,6 +648,7 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
         for d in range(states.shape[1]):
             cur[r, d] = states[r // m, d]
     feats = kernel_features(game.params, cur)
+    keys = _feature_keys(resolution, feats, R)
     total = np.zeros(R)
     steps = np.zeros(R, dtype=np.int64)
     alive = np.arange(R)
@@ -642,18 +657,20 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     slots = np.empty(R, dtype=np.int64)
     owner = np.empty(R, dtype=np.int64)  # the tree each roll-out state is visited by
     batch = _q_batch(cache)
+    joints = np.empty((R, n_agents), dtype=np.int64)
     for _ in range(np.int64(length)):
-        joint = np.empty((n_alive, n_agents), dtype=np.int64)
+        joint = joints[:n_alive]
         for lo in range(0, n_alive, batch):
             hi = min(n_alive, lo + batch)
-            _team_q_rows(game, q, cache, feats, lo, hi, False, slots)
+            _team_q_rows(game, q, cache, feats, keys, lo, hi, False, slots)
             _greedy_rows(means, slots, lo, hi, joint)
         _replace_at_random(rng, joint, epsilon, n_actions)
         nxt, nxt_feats, reward, success = _step(game, rng, cur[:n_alive], joint)
         going = 0
         for i in range(n_alive):
             owner[i] = owners[alive[i] // m]
-        _visit(visited, resolution, owner, nxt_feats, n_alive)
+        nxt_keys = _feature_keys(resolution, nxt_feats, n_alive)
+        _visit(visited, owner, nxt_keys, n_alive)
         for i in range(n_alive):
             row = alive[i]
             steps[row] += 1
@@ -666,6 +683,7 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
                     cur[going, d] = nxt[i, d]
                 for d in range(feats.shape[1]):
                     feats[going, d] = nxt_feats[i, d]
+                    keys[going, d] = nxt_keys[i, d]
                 going += 1
         n_alive = going
         if n_alive == 0:
@@ -673,7 +691,7 @@ def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     if tail_value and n_alive > 0:  # cut by the cap: the learned value of the rest
         for lo in range(0, n_alive, batch):
             hi = min(n_alive, lo + batch)
-            _team_q_rows(game, q, cache, feats, lo, hi, False, slots)
+            _team_q_rows(game, q, cache, feats, keys, lo, hi, False, slots)
             for i in range(lo, hi):
                 slot = slots[i]
                 owner = agents[alive[i] // m]
@@ -807,25 +825,21 @@ def _admissible(rule, rng, mean, variance, out):
 
 
 @njit
-def _add_nodes(tree, at, actions, states, features, reward, success, reuse, children):
+def _add_nodes(tree, at, actions, states, features, state_keys, reward, success, reuse, children):
     """The transitions ``i`` from node ``at[i, 1]`` of tree ``at[i, 0]`` by ``actions[i]`` to
-    ``states[i]`` (``features[i]``), in order, as :class:`UCTSearch` adds them, their nodes into
+    ``states[i]`` (``features[i]``, keys ``state_keys[i]``), in order, as :class:`UCTSearch` adds them, their nodes into
     ``children``: with ``reuse``, the action's child of the same state key if it has one; else a new
     node, counted as a successor of its parent unless a child of another action has its key, and
     made the action's last child. A parent of -1 makes a root (depth 0). One call a batch, the
     tree's arrays read once: a field read or a call is an atomic reference count each time."""
-    resolution = tree.game.resolution
     keys, first_child, last_child, next_sibling, order, n_order = (tree.keys, tree.first_child, tree.last_child,
                                                                    tree.next_sibling, tree.order, tree.n_order)
     succ_keys, n_succ, n_nodes, depth = tree.successor_keys, tree.n_successors, tree.n_nodes, tree.depth
     tree_states, tree_features, rewards, terminal = tree.states, tree.features, tree.rewards, tree.terminal
     visits, expanded = tree.visits, tree.expanded
     S, F = states.shape[1], features.shape[1]
-    key = np.empty(F, dtype=np.int64)
     for i in range(at.shape[0]):
         t, parent, action = at[i, 0], at[i, 1], actions[i]
-        for d in range(F):  # Scenario.feature_keys
-            key[d] = np.int64(np.floor(features[i, d] / resolution[d] + 0.5))
         child = -1
         seen = False  # a child of the parent has the key
         if parent >= 0:
@@ -835,7 +849,7 @@ def _add_nodes(tree, at, actions, states, features, reward, success, reuse, chil
                 while c >= 0:
                     same = True
                     for d in range(F):
-                        if keys[t, c, d] != key[d]:
+                        if keys[t, c, d] != state_keys[i, d]:
                             same = False
                             break
                     if same:
@@ -851,7 +865,7 @@ def _add_nodes(tree, at, actions, states, features, reward, success, reuse, chil
         if child < 0:
             if parent >= 0 and not seen:
                 for d in range(F):
-                    succ_keys[t, n_succ[t], d] = key[d]
+                    succ_keys[t, n_succ[t], d] = state_keys[i, d]
                 n_succ[t] += 1
             child = n_nodes[t]
             n_nodes[t] += 1
@@ -859,7 +873,7 @@ def _add_nodes(tree, at, actions, states, features, reward, success, reuse, chil
                 tree_states[t, child, d] = states[i, d]
             for d in range(F):
                 tree_features[t, child, d] = features[i, d]
-                keys[t, child, d] = key[d]
+                keys[t, child, d] = state_keys[i, d]
             rewards[t, child] = reward[i]
             terminal[t, child] = success[i]
             depth[t, child] = depth[t, parent] + 1 if parent >= 0 else 0
@@ -912,15 +926,18 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     n_generated = np.empty(n_expand, dtype=np.int64)
     variance = np.empty((n_expand, n_actions))  # the searching agent's, kept: a later lookup may empty the cache
     node_features = np.empty((n_expand, tree_features.shape[2]))
+    node_keys = np.empty((n_expand, tree_features.shape[2]), dtype=np.int64)  # the nodes' own keys
+    tree_keys = tree.keys
     for i in range(n_expand):
         for d in range(node_features.shape[1]):
             node_features[i, d] = tree_features[expand[i], cur[expand[i]], d]
+            node_keys[i, d] = tree_keys[expand[i], cur[expand[i]], d]
     slots = np.empty(n_expand, dtype=np.int64)
     node_greedy = np.empty((n_expand, greedy.shape[2]), dtype=np.int64)
     batch = _q_batch(cache)
     for lo in range(0, n_expand, batch):  # Q-hat of every node first, as the Python search asks it in one batch
         hi = min(n_expand, lo + batch)
-        _team_q_rows(game, q, cache, node_features, lo, hi, True, slots)
+        _team_q_rows(game, q, cache, node_features, node_keys, lo, hi, True, slots)
         _greedy_rows(means, slots, lo, hi, node_greedy)
         for i in range(lo, hi):
             t = expand[i]
@@ -992,9 +1009,10 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     for k in range(n_alive):
         returns[alive[k]] += gamma * values[k]
     node_values = np.empty(n_actions)
-    _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, rows)
+    nxt_keys = _feature_keys(game.resolution, nxt_feats, rows)
+    _visit(tree.visited, at[:, 0].copy(), nxt_keys, rows)
     children = np.empty(rows, dtype=np.int64)
-    _add_nodes(tree, at, actions, nxt, nxt_feats, reward, success, False, children)
+    _add_nodes(tree, at, actions, nxt, nxt_feats, nxt_keys, reward, success, False, children)
     r = 0
     for i in range(n_expand):
         t = expand[i]
@@ -1029,11 +1047,12 @@ def _outcomes(tree, rng, agents, going, n_going, actions):
     states, joint = _joint_rows(tree, at, agents, actions)
     nxt, nxt_feats, reward, success = _step(game, rng, states, joint)
     children = np.empty(n_going, dtype=np.int64)
-    _visit(tree.visited, game.resolution, at[:, 0].copy(), nxt_feats, n_going)
+    nxt_keys = _feature_keys(game.resolution, nxt_feats, n_going)
+    _visit(tree.visited, at[:, 0].copy(), nxt_keys, n_going)
     tree_steps = tree.simulator_steps
     for i in range(n_going):
         tree_steps[at[i, 0]] += 1
-    _add_nodes(tree, at, actions, nxt, nxt_feats, reward, success, True, children)
+    _add_nodes(tree, at, actions, nxt, nxt_feats, nxt_keys, reward, success, True, children)
     return children
 
 
@@ -1068,8 +1087,9 @@ def _start(tree, agents, root):
         for d in range(root.shape[0]):
             roots[t, d] = root[d]
         at[t, 0], at[t, 1] = t, -1
-    _add_nodes(tree, at, np.zeros(T, dtype=np.int64), roots, kernel_features(tree.game.params, roots), np.zeros(T),
-               np.zeros(T, dtype=np.bool_), False, np.empty(T, dtype=np.int64))
+    features = kernel_features(tree.game.params, roots)
+    _add_nodes(tree, at, np.zeros(T, dtype=np.int64), roots, features, _feature_keys(tree.game.resolution, features, T),
+               np.zeros(T), np.zeros(T, dtype=np.bool_), False, np.empty(T, dtype=np.int64))
 
 
 @njit
@@ -1337,13 +1357,16 @@ class Visited(NamedTuple):
     rows: object
     index: object
     count: np.ndarray
-    key: np.ndarray  #: (F,) int64: scratch, the key being added
 
     @classmethod
     def empty(cls, F: int, capacity: int = 1024) -> "Visited":
         rows, index = _one([np.empty((capacity // 2, 1 + F), dtype=np.int64)]), \
             _one([np.full(capacity, -1, dtype=np.int64)])
-        return cls(rows, index, np.zeros(1, dtype=np.int64), np.empty(F, dtype=np.int64))
+        return cls(rows, index, np.zeros(1, dtype=np.int64))
+
+    @property
+    def n_features(self) -> int:
+        return self.rows[0].shape[1] - 1
 
     def keys_of(self, t: int) -> list[bytes]:
         rows = self.rows[0][:int(self.count[0])]
@@ -1519,7 +1542,7 @@ class CompiledUCTSearch(UCTSearch):
         agents = np.array(range(policy.n_agents) if agents is None else agents, dtype=np.int64)
         T, A, n, S = len(agents), policy.n_actions, policy.n_agents, root_state.shape[0]
         N = 1 + cfg.n_simulations * (A + cfg.horizon + 1)
-        if self._visited is None or self._visited.key.shape[0] != policy.n_features:
+        if self._visited is None or self._visited.n_features != policy.n_features:
             self._visited = Visited.empty(policy.n_features)  # grown by the searches, reused (under the lock)
         shape = (T, N, S, policy.n_features, A, n)
         if self._tree is None or self._tree_shape != shape or self._tree.visited is not self._visited:
