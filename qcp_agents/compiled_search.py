@@ -508,9 +508,9 @@ def _q_batch(cache):
 def _team_q_rows(game, q, cache, features, state_keys, lo, hi, with_variance, slots):
     """The cache slots holding every agent's ``Q-hat(s, .)`` mean and variance at the states
     ``features[lo:hi]`` (their :func:`_feature_keys` ``state_keys``, which the lookup hashes; at
-    most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the
-    next call: looked up in order, the missing states then computed together
-    (:func:`_fill_team_q`), as :meth:`QPolicy._predict_team` computes them. One call a batch (a
+    most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the next call: looked up in
+    order, the missing states then computed together (:func:`_fill_team_q`), as
+    :meth:`QPolicy._predict_team` computes them. One call a batch (a
     call's own work cost more than a hand-over state's lookup). A state's values do not depend on
     the batch, nor on the caches' contents."""
     keys, used, has_var, count = cache.keys, cache.used, cache.has_variance, cache.count
@@ -627,6 +627,7 @@ def _greedy_rows(means, slots, lo, hi, joint):
             joint[i, j] = g
 
 
+# ---------------------------------------------------------------------------------------- roll-outs
 @njit(inline=True)
 def _rollouts(tree, q, cache, rng, states, agents, owners, settings):
     """:class:`~qcp_agents.evaluators.RolloutEvaluator`: the value of each state for its agent and
