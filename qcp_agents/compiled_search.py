@@ -163,11 +163,15 @@ def game_of(model) -> Game | None:
                 float(model.slip_prob), np.ascontiguousarray(model.state_resolution, dtype=np.float64))
 
 
+_FNV_SEED = np.uint64(1469598103934665603)
+
+
 @njit
-def _visited_hash(t, key):
-    h = np.uint64(1469598103934665603) ^ np.uint64(t)
-    for i in range(key.shape[0]):
-        h = (h ^ np.uint64(key[i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
+def _key_hash(h, keys, r, first):
+    """FNV-1a from ``h`` over the int64 keys ``keys[r, first:]``: the hash of the visited set (``h``
+    the seed xor the tree) and of the Q-hat cache by state (the seed). The row indexed, not viewed."""
+    for i in range(first, keys.shape[1]):
+        h = (h ^ np.uint64(keys[r, i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
     return h
 
 
@@ -192,7 +196,7 @@ def _reserve(visited, extra):
     new_index = np.full(capacity, -1, dtype=np.int64)
     new_mask = np.uint64(capacity - 1)
     for r in range(n):
-        at = np.int64(_visited_hash(grown[r, 0], grown[r, 1:]) & new_mask)
+        at = np.int64(_key_hash(_FNV_SEED ^ np.uint64(grown[r, 0]), grown, r, 1) & new_mask)
         while new_index[at] >= 0:
             at = np.int64((np.uint64(at) + np.uint64(1)) & new_mask)
         new_index[at] = r
@@ -224,10 +228,7 @@ def _visit(visited, owners, keys, n):
     mask = np.uint64(index.shape[0] - 1)
     for j in range(n):
         t = owners[j]
-        h = np.uint64(1469598103934665603) ^ np.uint64(t)  # _visited_hash, written out (the row indexed)
-        for i in range(F):
-            h = (h ^ np.uint64(keys[j, i] & 0xFFFFFFFF)) * np.uint64(1099511628211)
-        slot = np.int64(h & mask)
+        slot = np.int64(_key_hash(_FNV_SEED ^ np.uint64(t), keys, j, 0) & mask)
         seen = False
         while index[slot] >= 0:
             r = index[slot]
@@ -398,7 +399,7 @@ def _row_slots(game, q, cache, j, after):
             kernel_view(params, after[r], j, views[r])
         # the row's slot, else the free slot to fill: written out, the row indexed (as the states'
         # lookup of _team_q_rows, and for its reason)
-        h = np.uint64(1469598103934665603) ^ np.uint64(j)
+        h = _FNV_SEED ^ np.uint64(j)  # _key_hash of the row's values rounded to 1/1024
         for d in range(D):
             h = (h ^ np.uint64(np.int64(np.floor(views[r, d] * 1024.0 + 0.5)) & 0xFFFFFFFF)) * np.uint64(1099511628211)
         slot = np.int64(h & np.uint64(capacity - 1))
@@ -510,9 +511,9 @@ def _team_q_rows(game, q, cache, features, state_keys, lo, hi, with_variance, sl
     ``features[lo:hi]`` (their :func:`_feature_keys` ``state_keys``, which the lookup hashes; at
     most :func:`_q_batch` of them) into ``slots[lo:hi]``, valid until the next call: looked up in
     order, the missing states then computed together (:func:`_fill_team_q`), as
-    :meth:`QPolicy._predict_team` computes them. One call a batch (a
-    call's own work cost more than a hand-over state's lookup). A state's values do not depend on
-    the batch, nor on the caches' contents."""
+    :meth:`QPolicy._predict_team` computes them. One call a batch (a call's own work cost more than
+    a hand-over state's lookup). A state's values do not depend on the batch, nor on the caches'
+    contents."""
     keys, used, has_var, count = cache.keys, cache.used, cache.has_variance, cache.count
     capacity = used.shape[0]
     F = features.shape[1]
@@ -525,10 +526,7 @@ def _team_q_rows(game, q, cache, features, state_keys, lo, hi, with_variance, sl
         # the state's slot (with its variance if asked), else the slot to fill: a free one or the
         # state's own without a variance. Written out, rows indexed: an array handed to a function
         # (inlined too) or a row viewed is an atomic reference count taken and dropped, once a state
-        h = np.uint64(1469598103934665603)
-        for d in range(F):
-            h = (h ^ np.uint64(state_keys[i, d] & 0xFFFFFFFF)) * np.uint64(1099511628211)
-        slot = np.int64(h & np.uint64(capacity - 1))
+        slot = np.int64(_key_hash(_FNV_SEED, state_keys, i, 0) & np.uint64(capacity - 1))
         found = False
         while used[slot]:
             same = True
@@ -828,8 +826,8 @@ def _admissible(rule, rng, mean, variance, out):
 @njit
 def _add_nodes(tree, at, actions, states, features, state_keys, reward, success, reuse, children):
     """The transitions ``i`` from node ``at[i, 1]`` of tree ``at[i, 0]`` by ``actions[i]`` to
-    ``states[i]`` (``features[i]``, keys ``state_keys[i]``), in order, as :class:`UCTSearch` adds them, their nodes into
-    ``children``: with ``reuse``, the action's child of the same state key if it has one; else a new
+    ``states[i]`` (``features[i]``, keys ``state_keys[i]``), in order, as :class:`UCTSearch` adds
+    them, their nodes into ``children``: with ``reuse``, the action's child of the same state key if it has one; else a new
     node, counted as a successor of its parent unless a child of another action has its key, and
     made the action's last child. A parent of -1 makes a root (depth 0). One call a batch, the
     tree's arrays read once: a field read or a call is an atomic reference count each time."""
@@ -918,7 +916,7 @@ def _expand(tree, q, cache, rng, rule, settings, agents, expand, n_expand, horiz
     game = tree.game
     cur = tree.current
     adm, n_adm, prior, greedy, counts, sums, expanded = tree.admissible, tree.n_admissible, tree.prior, tree.greedy, tree.counts, tree.sums, tree.expanded
-    tree_states, tree_features, depth, visits, expansions = tree.states, tree.features, tree.depth, tree.visits, tree.expansions
+    tree_states, tree_features, visits, expansions = tree.states, tree.features, tree.visits, tree.expansions
     means, variances = cache.means, cache.variances
     n_actions = prior.shape[2]
     gamma = settings.gamma
