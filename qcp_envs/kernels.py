@@ -36,7 +36,7 @@ def njit(func: Callable | None = None, *, inline: bool = False) -> Callable:
     if numba is None:
         func.compiled = False
         return func
-    compiled = numba.njit(nogil=True, inline="always" if inline else "never")(func)
+    compiled = numba.njit(nogil=True, error_model="numpy", inline="always" if inline else "never")(func)
     try:
         compiled._cache = _KernelCache(func)
     except (ImportError, AttributeError, TypeError):  # pragma: no cover - another numba's internals: its own cache
