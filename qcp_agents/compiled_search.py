@@ -166,7 +166,7 @@ def game_of(model) -> Game | None:
 _FNV_SEED = np.uint64(1469598103934665603)
 
 
-@njit
+@njit(inline=True)
 def _key_hash(h, keys, r, first):
     """FNV-1a from ``h`` over the int64 keys ``keys[r, first:]``: the hash of the visited set (``h``
     the seed xor the tree) and of the Q-hat cache by state (the seed). The row indexed, not viewed."""
@@ -352,16 +352,16 @@ def _member_outputs(q, cache, agent, views, slots):
         for e in range(n_members):
             for k in range(outputs):
                 rvals[slot, e, k] = q_mean[agent] + q_std[agent] * np.float64(out[e, m, k])
-    _mark_unsupported(q, cache, agent, views, slots)
+    _mark_unsupported(q, cache.row_far, agent, views, slots)
 
 
 @njit
-def _mark_unsupported(q, cache, agent, views, slots):
-    """Which of each input row's groups (one, or one per action) lack data near it, for the row
-    cache's ``slots`` (``support_radius``; nothing without a support test): either kernel's."""
+def _mark_unsupported(q, far, agent, views, slots):
+    """Which of each input row's groups (one, or one per action) lack data near it into
+    ``far[slots]`` (the row cache's, or a batch's own; ``support_radius``; nothing without a
+    support test): either kernel's."""
     if not q.support_active[agent]:
         return
-    far = cache.row_far
     groups = far.shape[1]
     scaled = np.empty(views.shape[1])
     radius, scale, meta, points, order, nodes, low, high = (q.support_radius, q.support_scale, q.support_meta,
@@ -457,17 +457,29 @@ def _ensemble_q(game, q, cache, j, after, with_variance, mean, var, unsupported)
 def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     """Agent ``j``'s GMR ``Q-hat`` of ``B`` states (the input rows ``after``, as
     :func:`_ensemble_q`) into ``mean``, ``var`` and ``unsupported``: each row's mean and variance
-    (cached by row, as the members' outputs are) as :func:`gmr_into` computes them for the team
-    policy."""
+    as :func:`gmr_into` computes them for the team policy, cached by row (as the members' outputs
+    are) unless the rows are the states themselves (the team view of states), which the cache by
+    state already keys."""
     B, n_actions = mean.shape
     rows = after.shape[0] // B
     outputs = n_actions // rows
+    WT, log_norm, comp_var, K, KD, q_mean = q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j]
+    if q.team_view and rows == 1:
+        out = np.empty((B, 2, n_actions))
+        every = np.arange(B)
+        gmr_into(WT, log_norm, comp_var, K, KD, q_mean, after, every, out, every)
+        for b in range(B):
+            for k in range(n_actions):
+                mean[b, k] = out[b, 0, k]
+                var[b, k] = out[b, 1, k]
+        if q.support_active[j]:
+            _mark_unsupported(q, unsupported, j, after, every)
+        return
     rvals, far = cache.row_values, cache.row_far
     views, slot_of, missing = _row_slots(game, q, cache, j, after)
-    WT, log_norm, comp_var, K, KD, q_mean = q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j]
     gmr_into(WT, log_norm, comp_var, K, KD, q_mean, views, missing, rvals, slot_of)
     if missing.shape[0] > 0 and q.support_active[j]:
-        _mark_unsupported(q, cache, j, views[missing], slot_of[missing])
+        _mark_unsupported(q, far, j, views[missing], slot_of[missing])
     groups = far.shape[1]
     for b in range(B):
         for r in range(rows):
