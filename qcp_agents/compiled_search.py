@@ -1106,7 +1106,9 @@ def _start(tree, agents, root):
 @njit
 def _run(tree, q, cache, rng, rule, settings, agents, root, whole_tree):
     """A search of every tree from ``root``, their simulations in lockstep
-    (:meth:`UCTSearch._simulate`, ``settings.n_simulations`` times); returns :func:`_all_edges`.
+    (:meth:`UCTSearch._simulate`, ``settings.n_simulations`` times); returns :func:`_all_edges` and
+    the visited states' rows (``visited.rows[0]``, which the search may have grown: a typed List's
+    item read from Python is a compiled call of its own).
     One compiled function with the steps of a simulation inlined: compiled apart, each caller
     would optimize and emit their code again (numba links a callee's code into its caller's)."""
     _start(tree, agents, root)
@@ -1174,7 +1176,8 @@ def _run(tree, q, cache, rng, rule, settings, agents, root, whole_tree):
                 ret = rewards[t, child] + gamma * ret
                 counts[t, parent, action] += 1.0
                 sums[t, parent, action] += ret
-    return _all_edges(tree, whole_tree)
+    rows, values, offsets, best = _all_edges(tree, whole_tree)
+    return rows, values, offsets, best, tree.visited.rows[0]
 
 
 @njit
@@ -1379,9 +1382,11 @@ class Visited(NamedTuple):
     def n_features(self) -> int:
         return self.rows[0].shape[1] - 1
 
-    def keys_of(self, t: int) -> list[bytes]:
-        rows = self.rows[0][:int(self.count[0])]
-        return _row_bytes(rows[rows[:, 0] == t, 1:])
+    def keys_by_tree(self, rows: np.ndarray, T: int) -> list[list[bytes]]:
+        """The keys of each tree ``t < T`` in the order first seen, from the rows the search
+        returned (``rows[0]`` as it left it)."""
+        rows = rows[:int(self.count[0])]
+        return [_row_bytes(rows[rows[:, 0] == t, 1:]) for t in range(T)]
 
 
 def _row_bytes(keys: np.ndarray) -> list[bytes]:
@@ -1568,7 +1573,8 @@ class CompiledUCTSearch(UCTSearch):
         args = (self._tree_ref, self._q_ref, self._cache_ref, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
         edges = self._call(_run, args, ("tree", "q", "cache", "rng", "rule", "settings", None, None, None))
-        return [self._result(tree, t, edges) for t in range(T)]
+        visited = tree.visited.keys_by_tree(edges[4], T)
+        return [self._result(tree, t, edges, visited[t]) for t in range(T)]
 
     def _call(self, function, args, held):
         """``function(*args)`` through its compiled entry point for these arguments' types, the types
@@ -1607,37 +1613,33 @@ class CompiledUCTSearch(UCTSearch):
         return entry[2](*args)
 
     # ------------------------------------------------------------ results, as UCTSearch gives them
-    def _result(self, tree, t, edges) -> SearchResult:
+    def _result(self, tree, t, edges, visited_keys) -> SearchResult:
         features, rewards, terminal = tree.features[t], tree.rewards[t], tree.terminal[t]
-        samples, pv = [], []
-        all_rows, all_values, offsets, best = edges
+        all_rows, all_values, offsets, best, _ = edges
         T = len(best)
 
-        def part(whole: bool):
+        def part(whole: bool) -> list[Edge]:
+            """The edges of the pv (or the whole tree) and whether each is on the pv: the
+            conversions done by numpy for all edges at once (copies: the trees are reused)."""
             lo, hi = offsets[T * whole + t], offsets[T * whole + t + 1]
-            return all_rows[lo:hi], all_values[lo:hi]
+            rows = all_rows[lo:hi]
+            nodes, actions, children = rows[:, 0], rows[:, 1].tolist(), rows[:, 2]
+            edges = list(map(Edge, features[nodes], actions, rewards[children].tolist(), features[children],
+                             terminal[children].tolist(), all_values[lo:hi].tolist()))
+            return edges, rows[:, 3].tolist()
 
-        rows, values = part(self.config.samples == "tree")
-        if len(rows):
-            parents, children = features[rows[:, 0]], features[rows[:, 2]]  # copies: the trees are reused
-            for i, (node, action, child, on_pv) in enumerate(rows.tolist()):
-                edge = Edge(parents[i], action, float(rewards[child]), children[i], bool(terminal[child]),
-                            float(values[i]))
-                samples.append(edge)
-                if on_pv:
-                    pv.append(edge)
+        samples, on_pv = part(self.config.samples == "tree")
+        pv = [edge for edge, on in zip(samples, on_pv) if on]
         if self.config.samples == "tree":  # the principal variation apart
-            rows, values = part(False)
-            pv = [Edge(features[node].copy(), action, float(rewards[child]), features[child].copy(),
-                       bool(terminal[child]), float(values[i]))
-                  for i, (node, action, child, on_pv) in enumerate(rows.tolist()) if on_pv]
+            edges, on_pv = part(False)
+            pv = [edge for edge, on in zip(edges, on_pv) if on]
         n_adm, counts, prior = int(tree.n_admissible[t, 0]), tree.counts[t, 0].copy(), tree.prior[t, 0].copy()
         root_values = (1.0 * prior + tree.sums[t, 0]) / np.maximum(1.0 + counts, 1e-12)
         summary = RootSummary(tree.admissible[t, 0, :n_adm].copy(), prior, counts, root_values, tree.greedy[t, 0].copy())
         n_succ = int(tree.n_successors[t])
         return SearchResult(pv, samples, n_succ, _row_bytes(tree.successor_keys[t, :n_succ]),
                             int(tree.simulator_steps[t]), int(tree.expansions[t]),
-                            int(best[t]), summary, tree.visited.keys_of(t))
+                            int(best[t]), summary, visited_keys)
 
 
 def _same_object(known, arg) -> bool:
