@@ -529,6 +529,11 @@ def _team_q_rows(game, q, cache, features, state_keys, lo, hi, with_variance, sl
     keys, used, has_var, count = cache.keys, cache.used, cache.has_variance, cache.count
     capacity = used.shape[0]
     F = features.shape[1]
+    full = with_variance  # the variances kept: also unasked where they cost nothing (variance_free)
+    if q.variance_free and not with_variance:
+        full = True
+        for j in range(q.support_active.shape[0]):
+            full = full and not q.support_active[j]
     if count[0] + (hi - lo) > capacity // 2:  # no room for the batch: start again, as the policy's cache does
         used[:] = False
         count[0] = 0
@@ -556,12 +561,12 @@ def _team_q_rows(game, q, cache, features, state_keys, lo, hi, with_variance, sl
                 count[0] += 1
                 for d in range(F):
                     keys[slot, d] = features[i, d]
-            has_var[slot] = with_variance
+            has_var[slot] = full
             missing[n_missing] = i
             n_missing += 1
         slots[i] = slot
     if n_missing > 0:
-        _fill_team_q(game, q, cache, features, missing[:n_missing], slots, with_variance)
+        _fill_team_q(game, q, cache, features, missing[:n_missing], slots, full)
 
 
 @njit

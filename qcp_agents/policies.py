@@ -384,7 +384,7 @@ class QPolicy:
             WT[j, :, :, K * D:K * D + k] = wt[:, :, kd:]
             log_norm[j, :, :k], var[j, :, :k], q_mean[j] = ln, v, qm
         return GMRKernel(np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
-                         self.inputs == "afterstate", D, self.view == "team", WT, log_norm, var, K, K * D, q_mean,
+                         self.inputs == "afterstate", D, self.view == "team", True, WT, log_norm, var, K, K * D, q_mean,
                          *self._support_arrays(D))
 
     def _export(self, qs, exported) -> EnsembleKernel | None:
@@ -418,7 +418,7 @@ class QPolicy:
         q_std = np.array([m[5] if m is not None else 1.0 for m in exported], dtype=np.float64)
         return EnsembleKernel(np.array(fitted), np.array([q.prior_variance for q in qs], dtype=np.float64),
                               np.array([q.min_variance for q in qs], dtype=np.float64), self.inputs == "afterstate",
-                              D, self.view == "team", weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std),
+                              D, self.view == "team", False, weights, biases, E, np.ascontiguousarray(s_mean), np.ascontiguousarray(s_std),
                               q_mean, q_std, *self._support_arrays(D))
 
     def _support_arrays(self, D: int) -> tuple:

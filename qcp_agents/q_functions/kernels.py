@@ -223,6 +223,7 @@ class EnsembleKernel(NamedTuple):
     afterstate: bool  #: the inputs are afterstates (one output), not states (one per action)
     view_dim: int  #: D, an agent's input width
     team_view: bool  #: the inputs are the team features (``view="team"``), not the game's agent view
+    variance_free: bool  #: False: the variance is computed only when asked for (see GMRKernel)
     weights: tuple  #: layer l: (n * E, in, out) float32
     biases: tuple  #: layer l: (n * E, 1, out) float32
     n_members: int  #: E
@@ -369,6 +370,10 @@ class GMRKernel(NamedTuple):
     afterstate: bool
     view_dim: int
     team_view: bool  #: the inputs are the team features (``view="team"``), not the game's agent view
+    #: True: a row's variance comes with its mean at no cost, so the search keeps it even when
+    #: not asked for (without a support test), and a state first valued in a roll-out is not
+    #: valued again when it is expanded
+    variance_free: bool
     WT: np.ndarray  #: (n, G, D + 1, C)
     log_norm: np.ndarray  #: (n, G, K)
     var: np.ndarray  #: (n, G, K)
