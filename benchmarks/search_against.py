@@ -4,8 +4,9 @@
 
 Times the compiled team search (simulations/s, each state searched with empty Q-hat caches, by
 that checkout's own ``benchmarks.search_bench.time_ours``, after 5 iterations as its ``trained``) of
-Q-CP and vanilla-UCT on CoopNav-3, Q-CP on DoorPassing and vanilla-UCT and Q-CP (data-support
-test, radius 0.3) on the hand-over, in this checkout and in ``OTHER_CHECKOUT`` (e.g. a
+Q-CP, the paper's GMR Q-CP (``qcp-paper``) and vanilla-UCT on CoopNav-3, Q-CP on DoorPassing and
+vanilla-UCT and Q-CP (data-support test, radius 0.3) on the hand-over, in this checkout and in
+``OTHER_CHECKOUT`` (e.g. a
 ``git worktree`` of an older commit), each in a subprocess of its own with the other's files off
 the path, alternating ``--rounds`` times (default 2) so that both see the same load; prints each
 round's figures and the ratio of the medians (this checkout / the other). The numba cache is
@@ -28,6 +29,7 @@ HERE = pathlib.Path(__file__).resolve().parent.parent
 #: (label, algorithm, game, make_agent overrides)
 CASES = [
     ("qcp, coopnav", "qcp", "qcp/CoopNav-3-v0", {}),
+    ("qcp-paper, coopnav", "qcp-paper", "qcp/CoopNav-3-v0", {}),
     ("vanilla-uct, coopnav", "vanilla-uct", "qcp/CoopNav-3-v0", {}),
     ("qcp, door", "qcp", "qcp/DoorPassing-v1", {}),
     ("vanilla-uct, handover", "vanilla-uct", "qcp/YoubotHandover-v0", {"learning": {"samples": "tree"}}),
