@@ -1623,7 +1623,7 @@ class CompiledUCTSearch(UCTSearch):
         all_rows, all_values, offsets, best, _ = edges
         T = len(best)
 
-        def part(whole: bool) -> list[Edge]:
+        def part(whole: bool) -> tuple[list[Edge], list[int]]:
             """The edges of the pv (or the whole tree) and whether each is on the pv: the
             conversions done by numpy for all edges at once (copies: the trees are reused)."""
             lo, hi = offsets[T * whole + t], offsets[T * whole + t + 1]
