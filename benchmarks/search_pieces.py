@@ -85,7 +85,7 @@ def main(argv=None) -> None:
         chunks = [F[lo:lo + B].copy() for lo in range(0, F.shape[0] - B + 1, B)]
         for _ in range(reps):
             visited.count[0] = 0
-            visited.index[0][:] = -1
+            visited.index[:] = -1
             for chunk in chunks:
                 cs._visit(visited, resolution, owners, chunk, B)
                 n += B

@@ -111,6 +111,10 @@ if _overload is not None:  # pragma: no branch
         """The numba type of a :class:`Cache` by reference."""
 
     @_structref.register
+    class VisitedStruct(_Struct):
+        """The numba type of a :class:`Visited` by reference."""
+
+    @_structref.register
     class EnsembleStruct(_Struct):
         """The numba type of an :class:`~qcp_agents.q_functions.kernels.EnsembleKernel` by reference."""
 
@@ -126,7 +130,7 @@ if _overload is not None:  # pragma: no branch
 
     @_overload(_as_struct)
     def _as_struct_impl(value):
-        struct = {Tree: TreeStruct, Cache: CacheStruct, EnsembleKernel: EnsembleStruct,
+        struct = {Tree: TreeStruct, Cache: CacheStruct, Visited: VisitedStruct, EnsembleKernel: EnsembleStruct,
                   GMRKernel: GMRStruct}.get(getattr(value, "instance_class", None))
         if struct is None:
             return None
@@ -180,9 +184,9 @@ def _reserve(visited, extra):
     """Room in ``visited`` (the distinct keys the trees' transitions produced: rows ``[t, key...]``
     in the order first seen, an open-addressing index over them) for ``extra`` more rows with the
     index under half full: grown (doubled until so, and indexed again) before a batch of
-    :func:`_visit`, which then never grows them. Returns its rows and index (``visited.rows[0]``,
-    ``visited.index[0]``: a typed List's item is read once a batch, not once a state)."""
-    rows, index = visited.rows[0], visited.index[0]
+    :func:`_visit`, which then never grows them (the grown arrays put in the struct's fields).
+    Returns its rows and index."""
+    rows, index = visited.rows, visited.index
     n = visited.count[0]
     if 2 * (n + extra) < index.shape[0]:
         return rows, index
@@ -200,8 +204,8 @@ def _reserve(visited, extra):
         while new_index[at] >= 0:
             at = np.int64((np.uint64(at) + np.uint64(1)) & new_mask)
         new_index[at] = r
-    visited.rows[0] = grown
-    visited.index[0] = new_index
+    visited.rows = grown
+    visited.index = new_index
     return grown, new_index
 
 
@@ -1095,7 +1099,7 @@ def _start(tree, agents, root):
     tree.expansions[:] = 0
     visited = tree.visited
     visited.count[0] = 0
-    visited.index[0][:] = -1
+    visited.index[:] = -1
     T = agents.shape[0]
     roots = np.empty((T, root.shape[0]))
     at = np.empty((T, 2), dtype=np.int64)
@@ -1111,9 +1115,8 @@ def _start(tree, agents, root):
 @njit
 def _run(tree, q, cache, rng, rule, settings, agents, root, whole_tree):
     """A search of every tree from ``root``, their simulations in lockstep
-    (:meth:`UCTSearch._simulate`, ``settings.n_simulations`` times); returns :func:`_all_edges` and
-    the visited states' rows (``visited.rows[0]``, which the search may have grown: a typed List's
-    item read from Python is a compiled call of its own).
+    (:meth:`UCTSearch._simulate`, ``settings.n_simulations`` times); returns :func:`_all_edges`
+    and the rows of the visited states (grown by the search, :class:`Visited`).
     One compiled function with the steps of a simulation inlined: compiled apart, each caller
     would optimize and emit their code again (numba links a callee's code into its caller's)."""
     _start(tree, agents, root)
@@ -1182,7 +1185,7 @@ def _run(tree, q, cache, rng, rule, settings, agents, root, whole_tree):
                 counts[t, parent, action] += 1.0
                 sums[t, parent, action] += ret
     rows, values, offsets, best = _all_edges(tree, whole_tree)
-    return rows, values, offsets, best, tree.visited.rows[0]
+    return rows, values, offsets, best, tree.visited.rows
 
 
 @njit
@@ -1369,29 +1372,46 @@ class Tree(NamedTuple):
 
 class Visited(NamedTuple):
     """The distinct state keys of every tree's transitions (``SearchResult.visited_keys``), grown
-    by the search: ``rows[0]`` ``(capacity, 1 + F)`` int64, a row ``[tree, key...]`` per state in the
-    order first seen, ``count[0]`` of them; ``index[0]`` an open-addressing table of row numbers
-    (-1: free). One-element lists, so the search can put grown arrays in their place."""
+    by the search: ``rows`` ``(capacity, 1 + F)`` int64, a row ``[tree, key...]`` per state in the
+    order first seen, ``count[0]`` of them; ``index`` an open-addressing table of row numbers (-1:
+    free). The search takes it by reference (:func:`by_reference`) and puts grown arrays in the
+    struct's fields (a struct's field is set by compiled code without numba's typed List, whose
+    operations compiled for a second and a half); :meth:`empty` gives that struct, a
+    :class:`VisitedRef`, which Python reads by the rows each search returns."""
 
-    rows: object
-    index: object
+    rows: np.ndarray
+    index: np.ndarray
     count: np.ndarray
 
     @classmethod
-    def empty(cls, F: int, capacity: int = 1024) -> "Visited":
-        rows, index = _one([np.empty((capacity // 2, 1 + F), dtype=np.int64)]), \
-            _one([np.full(capacity, -1, dtype=np.int64)])
-        return cls(rows, index, np.zeros(1, dtype=np.int64))
+    def empty(cls, F: int, capacity: int = 1024):
+        held = cls(np.empty((capacity // 2, 1 + F), dtype=np.int64), np.full(capacity, -1, dtype=np.int64),
+                   np.zeros(1, dtype=np.int64))
+        if _overload is None:  # pragma: no cover - no compiled search without numba
+            return held
+        ref = by_reference(held)
+        ref.rows, ref.count = held.rows, held.count  # Python's view: the count is shared, rows set after a search
+        return ref
 
     @property
     def n_features(self) -> int:
-        return self.rows[0].shape[1] - 1
+        return self.rows.shape[1] - 1
 
-    def keys_by_tree(self, rows: np.ndarray, T: int) -> list[list[bytes]]:
-        """The keys of each tree ``t < T`` in the order first seen, from the rows the search
-        returned (``rows[0]`` as it left it)."""
-        rows = rows[:int(self.count[0])]
+    def keys_by_tree(self, T: int) -> list[list[bytes]]:
+        """The keys of each tree ``t < T`` in the order first seen (the rows split once)."""
+        rows = self.rows[:int(self.count[0])]
         return [_row_bytes(rows[rows[:, 0] == t, 1:]) for t in range(T)]
+
+
+if _overload is not None:  # pragma: no branch
+    class VisitedRef(ByReference):
+        """A :class:`Visited` by reference in Python: its ``rows`` (as the last search returned them)
+        and ``count`` (the struct's own array) read as :class:`Visited` reads them."""
+
+        n_features = Visited.n_features
+        keys_by_tree = Visited.keys_by_tree
+
+    _structref.define_boxing(VisitedStruct, VisitedRef)
 
 
 def _row_bytes(keys: np.ndarray) -> list[bytes]:
@@ -1399,15 +1419,6 @@ def _row_bytes(keys: np.ndarray) -> list[bytes]:
     it), split by numpy (one void item a row): a Python slice a row cost 5x more."""
     keys = np.ascontiguousarray(keys, dtype=np.int64)
     return keys.view(f"V{8 * keys.shape[1]}").ravel().tolist()
-
-
-def _one(items: list):
-    """A list numba can assign to (a typed List), or the Python list without numba."""
-    try:
-        from numba.typed import List
-    except ImportError:  # pragma: no cover
-        return items
-    return List(items)
 
 
 class Cache(NamedTuple):
@@ -1577,8 +1588,9 @@ class CompiledUCTSearch(UCTSearch):
                             cfg.rollout_tail == "value")
         args = (self._tree_ref, self._q_ref, self._cache_ref, rng, rule, settings, agents, root_state, self.config.samples == "tree")
         _announce(type(self.model).__name__, (type(self._game.params), type(q), q.afterstate), args)
-        edges = self._call(_run, args, ("tree", "q", "cache", "rng", "rule", "settings", None, None, None))
-        visited = tree.visited.keys_by_tree(edges[4], T)
+        *edges, self._visited.rows = self._call(_run, args, ("tree", "q", "cache", "rng", "rule", "settings", None, None,
+                                                             None))  # the visited rows: perhaps grown
+        visited = self._visited.keys_by_tree(T)
         return [self._result(tree, t, edges, visited[t]) for t in range(T)]
 
     def _call(self, function, args, held):
@@ -1620,7 +1632,7 @@ class CompiledUCTSearch(UCTSearch):
     # ------------------------------------------------------------ results, as UCTSearch gives them
     def _result(self, tree, t, edges, visited_keys) -> SearchResult:
         features, rewards, terminal = tree.features[t], tree.rewards[t], tree.terminal[t]
-        all_rows, all_values, offsets, best, _ = edges
+        all_rows, all_values, offsets, best = edges
         T = len(best)
 
         def part(whole: bool) -> tuple[list[Edge], list[int]]:
