@@ -801,11 +801,20 @@ def _admissible(rule, rng, mean, variance, out):
         for a in range(n):
             out[a] = a
         return n
-    var = np.maximum(variance, 0.0)
+    # np.maximum(variance, 0.0), then the margins, written out: numba compiles each array expression
+    # (np.maximum, np.abs, np.sqrt, *) as a function of its own, with numpy's broadcasting and its errors
+    var = np.empty(n)
+    for a in range(n):
+        v = variance[a]
+        var[a] = v if v >= 0.0 or np.isnan(v) else 0.0  # np.maximum's: a nan kept
+    delta = np.empty(n)
     if delta_variance:
-        delta = var.copy()
+        for a in range(n):
+            delta[a] = var[a]
     else:
-        delta = np.abs(rng.standard_normal(n)) * np.sqrt(var)
+        noise = rng.standard_normal(n)
+        for a in range(n):
+            delta[a] = np.abs(noise[a]) * np.sqrt(var[a])
     top = mean[0]
     low = mean[0]
     greedy = 0
