@@ -48,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 
 from qcp_agents.expansion import RULE_QCP, RULE_RANDOM, RULE_TD
-from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, ensemble_stats, gmr_into, mlp_members
+from qcp_agents.q_functions.kernels import EnsembleKernel, GMRKernel, ensemble_stats, gmr_into, gmr_rows, mlp_members
 from qcp_agents.uct import Edge, RootSummary, SearchResult, UCTSearch
 from qcp_envs.kernels import kernel_features, kernel_step, kernel_view, njit
 
@@ -469,15 +469,9 @@ def _gmr_q(game, q, cache, j, after, with_variance, mean, var, unsupported):
     outputs = n_actions // rows
     WT, log_norm, comp_var, K, KD, q_mean = q.WT[j], q.log_norm[j], q.var[j], q.K, q.KD, q.q_mean[j]
     if q.team_view and rows == 1:
-        out = np.empty((B, 2, n_actions))
-        every = np.arange(B)
-        gmr_into(WT, log_norm, comp_var, K, KD, q_mean, after, every, out, every)
-        for b in range(B):
-            for k in range(n_actions):
-                mean[b, k] = out[b, 0, k]
-                var[b, k] = out[b, 1, k]
+        gmr_rows(WT, log_norm, comp_var, K, KD, q_mean, after, mean, var)
         if q.support_active[j]:
-            _mark_unsupported(q, unsupported, j, after, every)
+            _mark_unsupported(q, unsupported, j, after, np.arange(B))
         return
     rvals, far = cache.row_values, cache.row_far
     views, slot_of, missing = _row_slots(game, q, cache, j, after)
