@@ -82,12 +82,12 @@ def main(argv=None) -> None:
     def t_visit(visited, resolution, F, B, reps):
         n = 0
         owners = np.zeros(B, dtype=np.int64)
-        chunks = [F[lo:lo + B].copy() for lo in range(0, F.shape[0] - B + 1, B)]
+        chunks = [cs._feature_keys(resolution, F[lo:lo + B], B) for lo in range(0, F.shape[0] - B + 1, B)]
         for _ in range(reps):
             visited.count[0] = 0
             visited.index[:] = -1
-            for chunk in chunks:
-                cs._visit(visited, resolution, owners, chunk, B)
+            for keys in chunks:
+                cs._visit(visited, owners, keys, B)
                 n += B
         return n
 
@@ -95,13 +95,14 @@ def main(argv=None) -> None:
     def t_q(game, q, cache, F, B, reps):
         n = 0
         slots = np.empty(F.shape[0], dtype=np.int64)
+        keys = cs._feature_keys(game.resolution, F, F.shape[0])
         for _ in range(reps):
             cache.used[:] = False
             cache.count[0] = 0
             cache.row_used[:] = False
             cache.row_count[0] = 0
             for lo in range(0, F.shape[0] - B + 1, B):
-                cs._team_q_rows(game, q, cache, F, lo, lo + B, False, slots)
+                cs._team_q_rows(game, q, cache, F, keys, lo, lo + B, False, slots)
                 n += B
         return n
 
